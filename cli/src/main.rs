@@ -1,0 +1,59 @@
+//! `gravity-ft`: the command-line tool of the GRAVITY fringe-tracker toolkit (DESIGN.md §1).
+//!
+//! A thin layer over the `gravity-ft` library: argument parsing (clap derive), one function per
+//! subcommand in [`cmd`], and the output policy of DESIGN.md §7 in [`output`] — with `--json` a
+//! machine-readable summary on stdout, human-readable text always on stderr, errors with their
+//! context and a non-zero exit status, never a panic.
+//!
+//! Subcommands so far: `sensitivity` (photon budget and fringe S/N, paper Sect. "sec:results",
+//! subsections "Sensitivity" and "Signal-to-noise ratio", and Sect. "sec:conclusion"). To add one:
+//! a module in `cmd/` with an `Args` struct and a `run(&Args, &Global) -> anyhow::Result<()>`, and
+//! a variant of [`Command`].
+
+mod cmd;
+mod output;
+
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
+
+/// Offline analysis tools for the VLTI GRAVITY fringe tracker (Lacour et al. 2019).
+#[derive(Debug, Parser)]
+#[command(name = "gravity-ft", version, propagate_version = true)]
+struct Cli {
+    /// Print a machine-readable JSON summary on stdout (human-readable text always goes to stderr).
+    #[arg(long, global = true)]
+    json: bool,
+
+    #[command(subcommand)]
+    command: Command,
+}
+
+/// Options shared by every subcommand.
+#[derive(Debug, Clone, Copy)]
+pub struct Global {
+    /// `--json`: the summary goes to stdout as JSON.
+    pub json: bool,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Photons per telescope and expected fringe S/N for a K magnitude, or the K magnitude giving
+    /// a number of photons per coherence time.
+    #[command(long_about = cmd::sensitivity::LONG_ABOUT)]
+    Sensitivity(cmd::sensitivity::SensitivityArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let global = Global { json: cli.json };
+    let result = match &cli.command {
+        Command::Sensitivity(args) => cmd::sensitivity::run(args, &global),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            output::error(&e);
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,249 @@
+//! Integration tests of the `gravity-ft` executable: the `sensitivity` subcommand (paper Sect.
+//! "sec:results", subsections "Sensitivity" and "Signal-to-noise ratio", Sect. "sec:conclusion")
+//! and the output policy of DESIGN.md §7 (`--json` on stdout, human text on stderr, errors with a
+//! message and a non-zero exit, never a panic).
+
+use serde_json::Value;
+use std::process::{Command, Output};
+
+fn run(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_gravity-ft"))
+        .args(args)
+        .output()
+        .expect("the gravity-ft binary runs")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Runs with `--json`, checks success and that stdout is JSON and nothing else.
+fn run_json(args: &[&str]) -> Value {
+    let o = run(args);
+    assert!(o.status.success(), "{args:?} failed: {}", stderr(&o));
+    serde_json::from_slice(&o.stdout).unwrap_or_else(|e| {
+        panic!(
+            "stdout is not JSON ({e}): {}",
+            String::from_utf8_lossy(&o.stdout)
+        )
+    })
+}
+
+fn num(v: &Value, path: &[&str]) -> f64 {
+    let mut x = v;
+    for k in path {
+        x = &x[*k];
+    }
+    x.as_f64()
+        .unwrap_or_else(|| panic!("{path:?} is not a number in {v}"))
+}
+
+fn rel(a: f64, b: f64) -> f64 {
+    (a - b).abs() / b.abs()
+}
+
+/// Fails on a panic message or an empty explanation: bad input must be reported, not crash.
+fn assert_clean_failure(o: &Output, must_mention: &[&str]) {
+    let err = stderr(o);
+    assert!(
+        !o.status.success(),
+        "expected failure, got success; stderr: {err}"
+    );
+    assert!(o.status.code().is_some(), "killed by a signal: {err}");
+    assert!(
+        !err.contains("panicked"),
+        "panic instead of an error: {err}"
+    );
+    assert!(
+        o.stdout.is_empty(),
+        "nothing on stdout on error: {}",
+        String::from_utf8_lossy(&o.stdout)
+    );
+    for m in must_mention {
+        assert!(err.contains(m), "stderr does not mention {m:?}: {err}");
+    }
+}
+
+#[test]
+fn kmag_10_ut_909hz_json_numbers() {
+    let v = run_json(&[
+        "sensitivity",
+        "--kmag",
+        "10",
+        "--telescope",
+        "ut",
+        "--rate",
+        "909",
+        "--json",
+    ]);
+    assert_eq!(v["command"], "sensitivity");
+    assert_eq!(num(&v, &["query", "kmag"]), 10.0);
+    assert_eq!(v["params"]["telescope"], "UT");
+    // 9.537e8 ph/s at K = 0 (2MASS zero point, 2.0–2.4 µm, 8 m, 1 %) → 9.537e4 at K = 10.
+    let per_s = num(&v, &["photons_per_s"]);
+    assert!(rel(per_s, 9.537e4) < 1e-3, "{per_s}");
+    let per_dit = num(&v, &["photons_per_dit"]);
+    assert!(rel(per_dit, per_s / 909.0) < 1e-12, "{per_dit}");
+    assert!(rel(num(&v, &["photons_per_tau0"]), per_s * 0.01) < 1e-12);
+    // σ_sky = 4 ADU (paper, 909 Hz), γ = 7: S/N = N / √(3 (N + 36·(4/7)²)).
+    assert_eq!(v["sigma_sky_source"], "measured");
+    assert_eq!(num(&v, &["sigma_sky_adu"]), 4.0);
+    let snr = per_dit / (3.0 * (per_dit + 36.0 * 16.0 / 49.0)).sqrt();
+    assert!(rel(num(&v, &["snr_per_dit"]), snr) < 1e-9, "{v}");
+    assert!((snr - 5.608).abs() < 1e-3);
+    assert!(
+        rel(
+            num(&v, &["snr_photon_only_per_dit"]),
+            (per_dit / 3.0).sqrt()
+        ) < 1e-9
+    );
+    let k1 = num(&v, &["limits", "kmag_one_photon_per_tau0"]);
+    assert!((k1 - 17.45).abs() < 0.01, "{k1}");
+}
+
+#[test]
+fn photons_per_tau0_gives_the_paper_limiting_magnitude() {
+    // Sect. "sec:conclusion": 1 photon per τ0 = 10 ms per UT, 1 % throughput → K = 17.5.
+    let v = run_json(&["sensitivity", "--photons-per-tau0", "1", "--json"]);
+    let k = num(&v, &["kmag"]);
+    assert!((k - 17.5).abs() < 0.2, "{k}");
+    assert!((k - 17.45).abs() < 0.01, "{k}");
+    assert_eq!(num(&v, &["query", "photons_per_tau0"]), 1.0);
+    assert!(rel(num(&v, &["photons_per_tau0"]), 1.0) < 1e-9);
+    // A longer coherence time collects more photons: one photon per 20 ms is 0.75 mag fainter.
+    let v20 = run_json(&[
+        "sensitivity",
+        "--photons-per-tau0",
+        "1",
+        "--tau0-ms",
+        "20",
+        "--json",
+    ]);
+    assert!((num(&v20, &["kmag"]) - k - 2.5 * 2f64.log10()).abs() < 1e-9);
+}
+
+#[test]
+fn at_ut_ratio_off_axis_and_rates() {
+    let ut = run_json(&["sensitivity", "--kmag", "8", "--json"]);
+    let at = run_json(&["--json", "sensitivity", "--kmag", "8", "--telescope", "AT"]);
+    let ratio = num(&ut, &["photons_per_s"]) / num(&at, &["photons_per_s"]);
+    assert!(rel(ratio, (8.0f64 / 1.8).powi(2)) < 1e-9, "{ratio}");
+    let off = run_json(&["sensitivity", "--kmag", "8", "--off-axis", "--json"]);
+    assert!(
+        rel(
+            num(&off, &["photons_per_s"]) / num(&ut, &["photons_per_s"]),
+            2.0
+        ) < 1e-12
+    );
+    assert_eq!(off["params"]["on_axis"], false);
+    let on = run_json(&["sensitivity", "--kmag", "8", "--on-axis", "--json"]);
+    assert_eq!(num(&on, &["photons_per_s"]), num(&ut, &["photons_per_s"]));
+    // 97 Hz: σ_sky 8 ADU measured; 500 Hz: interpolated between 4 and 5 ADU.
+    let slow = run_json(&["sensitivity", "--kmag", "8", "--rate", "97", "--json"]);
+    assert_eq!(num(&slow, &["sigma_sky_adu"]), 8.0);
+    let mid = run_json(&["sensitivity", "--kmag", "8", "--rate", "500", "--json"]);
+    assert_eq!(mid["sigma_sky_source"], "interpolated");
+    let s = num(&mid, &["sigma_sky_adu"]);
+    assert!(s > 4.0 && s < 5.0, "{s}");
+    // A DIT shorter than the frame period collects proportionally fewer photons.
+    let short = run_json(&["sensitivity", "--kmag", "8", "--dit-ms", "0.5", "--json"]);
+    assert!(
+        rel(
+            num(&short, &["photons_per_dit"]),
+            num(&ut, &["photons_per_s"]) * 5e-4
+        ) < 1e-12
+    );
+}
+
+#[test]
+fn human_text_on_stderr_only() {
+    let o = run(&["sensitivity", "--kmag", "10"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(o.stdout.is_empty(), "without --json stdout stays empty");
+    let err = stderr(&o);
+    assert!(err.contains("S/N") && err.contains("photons"), "{err}");
+    // With --json the same text still goes to stderr, and stdout is only the JSON.
+    let o = run(&["sensitivity", "--kmag", "10", "--json"]);
+    assert!(stderr(&o).contains("S/N"));
+    assert!(serde_json::from_slice::<Value>(&o.stdout).is_ok());
+}
+
+#[test]
+fn negative_throughput_is_a_clear_error() {
+    let o = run(&[
+        "sensitivity",
+        "--kmag",
+        "10",
+        "--throughput",
+        "-0.01",
+        "--json",
+    ]);
+    assert_clean_failure(&o, &["--throughput", "-0.01", "(0, 1]"]);
+    let o = run(&["sensitivity", "--kmag", "10", "--throughput=-0.01"]);
+    assert_clean_failure(&o, &["throughput"]);
+}
+
+#[test]
+fn unknown_telescope_is_a_clear_error() {
+    let o = run(&[
+        "sensitivity",
+        "--kmag",
+        "10",
+        "--telescope",
+        "vlt",
+        "--json",
+    ]);
+    assert_clean_failure(&o, &["vlt", "--telescope", "ut", "at"]);
+}
+
+#[test]
+fn other_bad_inputs_fail_cleanly() {
+    // Neither a magnitude nor a photon count.
+    assert_clean_failure(&run(&["sensitivity", "--json"]), &["--kmag"]);
+    // Both.
+    let o = run(&["sensitivity", "--kmag", "10", "--photons-per-tau0", "1"]);
+    assert_clean_failure(&o, &["--photons-per-tau0"]);
+    assert_clean_failure(
+        &run(&["sensitivity", "--kmag", "10", "--on-axis", "--off-axis"]),
+        &["--off-axis"],
+    );
+    assert_clean_failure(
+        &run(&["sensitivity", "--photons-per-tau0", "0"]),
+        &["--photons-per-tau0"],
+    );
+    assert_clean_failure(
+        &run(&["sensitivity", "--kmag", "10", "--rate", "0"]),
+        &["--rate", "frame_rate_hz"],
+    );
+    assert_clean_failure(
+        &run(&["sensitivity", "--kmag", "10", "--visibility", "1.5"]),
+        &["--visibility", "(0, 1]"],
+    );
+    assert_clean_failure(
+        &run(&["sensitivity", "--kmag", "10", "--dit-ms", "5"]),
+        &["--dit-ms", "frame period"],
+    );
+    assert_clean_failure(&run(&["sensitivity", "--kmag", "ten"]), &["--kmag"]);
+    assert_clean_failure(&run(&["sensitivity", "--kmag", "nan"]), &["kmag"]);
+    assert_clean_failure(&run(&["frobnicate"]), &["frobnicate"]);
+}
+
+#[test]
+fn help_names_units() {
+    let o = run(&["sensitivity", "--help"]);
+    assert!(o.status.success());
+    let h = String::from_utf8_lossy(&o.stdout);
+    for needle in [
+        "(Hz)",
+        "(ms)",
+        "(ADU RMS)",
+        "(µm)",
+        "FRACTION",
+        "beam splitter",
+        "Unit Telescope",
+    ] {
+        assert!(h.contains(needle), "help lacks {needle:?}:\n{h}");
+    }
+    let o = run(&["--help"]);
+    assert!(String::from_utf8_lossy(&o.stdout).contains("sensitivity"));
+}

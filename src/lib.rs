@@ -1,0 +1,20 @@
+//! `gravity-ft`: offline data reduction and analysis for the VLTI GRAVITY fringe tracker.
+//!
+//! The system is the one of Lacour et al. (2019), "The GRAVITY fringe tracker"; equation names in
+//! the documentation are the paper's `\label`s. The layering follows DESIGN.md §2:
+//!
+//! - [`geometry`]: baselines, triangles, `M`, `M†`, reference vectors, region names;
+//! - [`config`]: the typed configuration with the paper's defaults;
+//! - [`instrument`]: what the core must know of the instrument (wavelengths, regions, P2VM, dark);
+//! - [`rt`]: the pure, allocation-free real-time core, `Core::step(&Frame) -> Telemetry`;
+//! - [`ident`]: identification (Riccati / asymptotic Kalman gain, AR models, piezo FIR);
+//! - [`sensitivity`]: photons per DIT and S/N from a K magnitude;
+//! - [`sim`]: the plant (true actuators) and frame synthesis shared by the simulator and tests.
+
+pub mod config;
+pub mod geometry;
+pub mod ident;
+pub mod instrument;
+pub mod rt;
+pub mod sensitivity;
+pub mod sim;

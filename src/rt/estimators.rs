@@ -1,0 +1,346 @@
+//! Estimators of Sect. "sec:estim": pixels → F, Γ → flux, phase delay, phase variance, group delay,
+//! closure phases.
+//!
+//! - Pixels (DESIGN.md §4 item 1): `q = pix − background`, summed over the `nx` pixels of an
+//!   output; `Var(q) = Σ σ_sky² + F²·γ·max(q, 0)`. NaN, infinite, flagged or saturated pixels are
+//!   excluded: the V2PM rows of their outputs are zeroed and the channel's P2VM recomputed for that
+//!   frame, so the unknowns are estimated from the remaining outputs and their variance grows.
+//! - `P2VM_λ · q_λ` (Eq. "eq:P2VM"); variances of Re Γ, Im Γ from `diag(P2VM diag(Var q) P2VMᵀ)`.
+//! - Dispersion: `Γ' = Γ exp(i D [1 − λ0/λ]²)` (Sect. "sec:pd").
+//! - Flux `F_i = Σ_λ F_i,λ` (Sect. "sec:flux"); phase delay `Φ = arg Σ_λ Γ'` (Sect. "sec:pd").
+//! - Phase variance, Eq. "eq:varPhi", with the 5-DIT coherent average.
+//! - Group delay, Eqs. "eq:psiavg" and "eq:gd", with the 40-DIT average of `Γ' e^{−iΦ}`.
+//! - Closure-phase bispectra of Sect. "sec:cp", averaged over 300 DIT.
+//!
+//! In split polarization the polarizations are extra spectral channels: Φ sums Γ' over both;
+//! the group delay sums the consecutive-channel products within each polarization.
+//! Until a window is full its quantity is invalid: variances are +∞ (weight 0), Ψ is flagged
+//! invalid, closure phases are not available.
+
+use super::running::{Ring, VarianceRing};
+use crate::config::CoreConfig;
+use crate::geometry::N_TEL as NT;
+use crate::geometry::{N_BASE, N_TEL, N_TRI, TRIANGLE_BASELINES};
+use crate::instrument::{pseudo_inverse, Instrument, P2vm, N_OUT, N_UNK};
+use num_complex::Complex64;
+use serde::{Deserialize, Serialize};
+
+/// Phase variances below this floor (S/N above 10⁴) are raised to it, so that a noise-free frame
+/// gives a finite weight `1/Var Φ`.
+pub const VAR_PHI_FLOOR: f64 = 1e-8;
+
+/// The immutable part of the estimators, prepared once from the instrument.
+#[derive(Debug, Clone)]
+pub struct PixelModel {
+    nk: usize,
+    nwave: usize,
+    nx: usize,
+    /// First pixel of each output, per (channel, polarization) `k = j + nwave·p`.
+    first_pixel: Vec<[usize; N_OUT]>,
+    v2pm: Vec<crate::instrument::V2pm>,
+    p2vm: Vec<P2vm>,
+    background_mean: Vec<f64>,
+    background_var: Vec<f64>,
+    bad_pixels: Vec<bool>,
+    gamma_adu: f64,
+    excess_noise_f2: f64,
+    saturation: f64,
+    /// `exp(i D_b [1 − λ0/λ_j]²)`, index `b·nwave + j`.
+    dispersion: Vec<Complex64>,
+    /// The channels are in order of decreasing wavenumber (increasing wavelength): the
+    /// consecutive-channel product then turns the other way, and is conjugated so that Ψ has the
+    /// sign of Φ (`Ψ ≈ Φ/R`), whatever the order of `OI_WAVELENGTH`.
+    psi_conjugate: bool,
+}
+
+impl PixelModel {
+    /// Prepare the P2VMs, pixel indices and dispersion phasors.
+    pub fn new(inst: &Instrument, cfg: &CoreConfig) -> PixelModel {
+        let nwave = inst.nwave();
+        let nk = nwave * inst.npol();
+        let mut first_pixel = Vec::with_capacity(nk);
+        for k in 0..nk {
+            let (j, p) = (k % nwave, k / nwave);
+            let mut idx = [0usize; N_OUT];
+            for (r, slot) in idx.iter_mut().enumerate() {
+                *slot = inst.pixel_index(r, j, p);
+            }
+            first_pixel.push(idx);
+        }
+        let p2vm = inst.v2pm.iter().map(|m| pseudo_inverse(m).0).collect();
+        let mut dispersion = Vec::with_capacity(N_BASE * nwave);
+        for b in 0..N_BASE {
+            for &l in &inst.wavelengths_m {
+                let x = 1.0 - cfg.lambda0_um * 1e-6 / l;
+                dispersion.push(Complex64::from_polar(1.0, cfg.dispersion[b] * x * x));
+            }
+        }
+        let w = &inst.wavelengths_m;
+        let psi_conjugate = w.last() > w.first();
+        PixelModel {
+            psi_conjugate,
+            nk,
+            nwave,
+            nx: inst.nx,
+            first_pixel,
+            v2pm: inst.v2pm.clone(),
+            p2vm,
+            background_mean: inst.background_mean.clone(),
+            background_var: inst.background_var.clone(),
+            bad_pixels: inst.bad_pixels.clone(),
+            gamma_adu: inst.gain_adu_per_e,
+            excess_noise_f2: cfg.pixels.excess_noise_f2,
+            saturation: cfg.pixels.saturation_adu.unwrap_or(f64::INFINITY),
+            dispersion,
+        }
+    }
+
+    /// Number of (channel, polarization) pairs.
+    pub fn nk(&self) -> usize {
+        self.nk
+    }
+
+    /// Pixels per frame.
+    pub fn npix(&self) -> usize {
+        self.background_mean.len()
+    }
+}
+
+/// Per-DIT estimates.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Estimates {
+    /// Flux per beam `F_i` (ADU per DIT, summed over channels and polarizations).
+    pub flux: [f64; N_TEL],
+    /// Coherent flux summed over channels `Σ_λ Γ'` per baseline.
+    pub coherent: [Complex64; N_BASE],
+    /// Phase delay Φ (rad, wrapped).
+    pub phi: [f64; N_BASE],
+    /// Phase variance of Eq. "eq:varPhi" (rad²; +∞ while invalid).
+    pub var_phi: [f64; N_BASE],
+    /// `⟨Var Φ⟩_40` (rad²; +∞ while invalid).
+    pub var_phi_40: [f64; N_BASE],
+    /// `⟨Var Φ⟩_300` (rad²; +∞ while invalid).
+    pub var_phi_300: [f64; N_BASE],
+    /// Group delay Ψ (rad of Ψ, wrapped; 0 while invalid).
+    pub psi: [f64; N_BASE],
+    /// Ψ is valid (its 40-DIT window is full).
+    pub psi_valid: bool,
+    /// Closure phases from the phase delay, `arg ⟨B_PD⟩_300` (rad; NaN while invalid).
+    pub theta_pd_raw: [f64; N_TRI],
+    /// Closure phases from the group delay, `arg ⟨B_GD⟩_300` (rad; NaN while invalid).
+    pub theta_gd_raw: [f64; N_TRI],
+    /// Number of pixels excluded in this frame.
+    pub excluded_pixels: u32,
+}
+
+/// The evolving part of the estimators (ring buffers).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EstimatorState {
+    coherent_5: Ring<Complex64>,
+    variance_5: Ring<f64>,
+    cophased_40: Ring<Complex64>,
+    var_phi_40: VarianceRing,
+    var_phi_300: VarianceRing,
+    bisp_pd_300: Ring<Complex64>,
+    bisp_gd_300: Ring<Complex64>,
+}
+
+/// Scratch buffers, allocated once.
+#[derive(Debug, Clone)]
+pub struct Scratch {
+    /// Γ' per baseline and (channel, pol), index `b·nk + k`.
+    gamma: Vec<Complex64>,
+    /// Γ' e^{−iΦ} for the 40-DIT ring.
+    cophased: Vec<Complex64>,
+}
+
+impl Scratch {
+    /// Buffers for `nk` (channel, polarization) pairs.
+    pub fn new(nk: usize) -> Scratch {
+        Scratch {
+            gamma: vec![Complex64::default(); N_BASE * nk],
+            cophased: vec![Complex64::default(); N_BASE * nk],
+        }
+    }
+}
+
+impl EstimatorState {
+    /// Empty windows.
+    pub fn new(cfg: &CoreConfig, nk: usize) -> EstimatorState {
+        let a = &cfg.averaging;
+        EstimatorState {
+            coherent_5: Ring::new(a.variance, N_BASE),
+            variance_5: Ring::new(a.variance, N_BASE),
+            cophased_40: Ring::new(a.group_delay, N_BASE * nk),
+            var_phi_40: VarianceRing::new(a.group_delay, N_BASE),
+            var_phi_300: VarianceRing::new(a.closure, N_BASE),
+            bisp_pd_300: Ring::new(a.closure, N_TRI),
+            bisp_gd_300: Ring::new(a.closure, N_TRI),
+        }
+    }
+
+    /// Whether the windows have the sizes this model and configuration need.
+    pub fn fits(&self, cfg: &CoreConfig, nk: usize) -> bool {
+        let a = &cfg.averaging;
+        self.coherent_5.len() == a.variance
+            && self.cophased_40.len() == a.group_delay
+            && self.cophased_40.sum().len() == N_BASE * nk
+            && self.bisp_pd_300.len() == a.closure
+    }
+}
+
+/// Run the estimators on one frame of pixels (ADU).
+pub fn estimate(
+    model: &PixelModel,
+    state: &mut EstimatorState,
+    scratch: &mut Scratch,
+    pixels: &[f32],
+) -> Estimates {
+    let mut est = Estimates::default();
+    let nk = model.nk;
+    let mut sum_var = [0.0; N_BASE];
+    for k in 0..nk {
+        let mut q = [0.0f64; N_OUT];
+        let mut var = [0.0f64; N_OUT];
+        let mut any_bad = false;
+        let mut bad = [false; N_OUT];
+        for r in 0..N_OUT {
+            let first = model.first_pixel[k][r];
+            let mut qr = 0.0;
+            let mut vr = 0.0;
+            for s in 0..model.nx {
+                let i = first + s;
+                let raw = pixels[i] as f64;
+                if !raw.is_finite() || raw >= model.saturation || model.bad_pixels[i] {
+                    bad[r] = true;
+                }
+                qr += raw - model.background_mean[i];
+                vr += model.background_var[i];
+            }
+            if bad[r] {
+                any_bad = true;
+                est.excluded_pixels += model.nx as u32;
+                q[r] = 0.0;
+                var[r] = 0.0;
+            } else {
+                q[r] = qr;
+                var[r] = vr + model.excess_noise_f2 * model.gamma_adu * qr.max(0.0);
+            }
+        }
+        let masked_p2vm;
+        let p2vm = if any_bad {
+            let mut v = model.v2pm[k];
+            for r in 0..N_OUT {
+                if bad[r] {
+                    v.row_mut(r).fill(0.0);
+                }
+            }
+            masked_p2vm = pseudo_inverse(&v).0;
+            &masked_p2vm
+        } else {
+            &model.p2vm[k]
+        };
+        // x = P2VM q, and the variance rows of diag(P2VM diag(var) P2VMᵀ).
+        let mut x = [0.0f64; N_UNK];
+        let mut vx = [0.0f64; N_UNK];
+        for r in 0..N_OUT {
+            let (qr, vr) = (q[r], var[r]);
+            let col = p2vm.column(r);
+            for u in 0..N_UNK {
+                let c = col[u];
+                x[u] += c * qr;
+                vx[u] += c * c * vr;
+            }
+        }
+        for t in 0..NT {
+            est.flux[t] += x[t];
+        }
+        let j = k % model.nwave;
+        for b in 0..N_BASE {
+            let g = Complex64::new(x[NT + b], x[NT + N_BASE + b])
+                * model.dispersion[b * model.nwave + j];
+            scratch.gamma[b * nk + k] = g;
+            est.coherent[b] += g;
+            sum_var[b] += vx[NT + b] + vx[NT + N_BASE + b];
+        }
+    }
+
+    for b in 0..N_BASE {
+        est.phi[b] = est.coherent[b].arg();
+    }
+
+    // Phase variance (Eq. "eq:varPhi"), 5-DIT coherent average.
+    state.coherent_5.push(&est.coherent);
+    state.variance_5.push(&sum_var);
+    let n5 = state.coherent_5.len() as f64;
+    for b in 0..N_BASE {
+        est.var_phi[b] = if state.coherent_5.is_full() {
+            let mean_gamma = state.coherent_5.sum()[b] / n5;
+            let mean_var = state.variance_5.sum()[b] / n5;
+            let denom = 2.0 * mean_gamma.norm_sqr();
+            if denom > 0.0 {
+                (mean_var / denom).max(VAR_PHI_FLOOR)
+            } else {
+                f64::INFINITY
+            }
+        } else {
+            f64::INFINITY
+        };
+    }
+    state.var_phi_40.push(&est.var_phi);
+    state.var_phi_300.push(&est.var_phi);
+    for b in 0..N_BASE {
+        est.var_phi_40[b] = state.var_phi_40.mean(b);
+        est.var_phi_300[b] = state.var_phi_300.mean(b);
+    }
+
+    // Group delay (Eqs. "eq:psiavg", "eq:gd").
+    for b in 0..N_BASE {
+        let rot = Complex64::from_polar(1.0, -est.phi[b]);
+        for k in 0..nk {
+            scratch.cophased[b * nk + k] = scratch.gamma[b * nk + k] * rot;
+        }
+    }
+    state.cophased_40.push(&scratch.cophased);
+    let mut gd_phasor = [Complex64::default(); N_BASE];
+    est.psi_valid = state.cophased_40.is_full();
+    let sums = state.cophased_40.sum();
+    let npol = nk / model.nwave;
+    for (b, phasor) in gd_phasor.iter_mut().enumerate() {
+        let mut acc = Complex64::default();
+        for p in 0..npol {
+            for j in 0..model.nwave - 1 {
+                let lo = sums[b * nk + p * model.nwave + j];
+                let hi = sums[b * nk + p * model.nwave + j + 1];
+                acc += hi * lo.conj();
+            }
+        }
+        *phasor = if model.psi_conjugate { acc.conj() } else { acc };
+        est.psi[b] = if est.psi_valid { phasor.arg() } else { 0.0 };
+    }
+
+    // Closure-phase bispectra (Sect. "sec:cp"), 300-DIT averages.
+    let mut bpd = [Complex64::default(); N_TRI];
+    let mut bgd = [Complex64::default(); N_TRI];
+    for (t, &[ij, jk, ik]) in TRIANGLE_BASELINES.iter().enumerate() {
+        bpd[t] = est.coherent[ij] * est.coherent[jk] * est.coherent[ik].conj();
+        if est.psi_valid {
+            bgd[t] = gd_phasor[ij] * gd_phasor[jk] * gd_phasor[ik].conj();
+        }
+    }
+    state.bisp_pd_300.push(&bpd);
+    state.bisp_gd_300.push(&bgd);
+    for t in 0..N_TRI {
+        est.theta_pd_raw[t] = if state.bisp_pd_300.is_full() {
+            state.bisp_pd_300.sum()[t].arg()
+        } else {
+            f64::NAN
+        };
+        est.theta_gd_raw[t] = if state.bisp_gd_300.is_full() && est.psi_valid {
+            state.bisp_gd_300.sum()[t].arg()
+        } else {
+            f64::NAN
+        };
+    }
+    est
+}

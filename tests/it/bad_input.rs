@@ -1,0 +1,116 @@
+//! Bad input: typed errors or documented behaviour, never a panic.
+
+use crate::harness::Loop;
+use gravity_ft::config::CoreConfig;
+use gravity_ft::instrument::{Instrument, Polarization};
+use gravity_ft::rt::{Core, CoreError, Frame};
+
+#[test]
+fn wrong_p2vm_shape_is_an_error() {
+    let mut inst = Instrument::ideal(6, Polarization::Combined, 1);
+    inst.v2pm.truncate(5);
+    let e = Core::new(CoreConfig::default(), &inst).unwrap_err();
+    assert!(matches!(e, CoreError::Instrument(_)), "{e}");
+    assert!(e.to_string().contains("V2PM"), "{e}");
+}
+
+#[test]
+fn wrong_frame_size_is_an_error() {
+    let inst = Instrument::ideal(6, Polarization::Combined, 1);
+    let mut core = Core::new(CoreConfig::default(), &inst).unwrap();
+    let pixels = vec![0.0f32; 10];
+    let e = core
+        .step(&Frame {
+            time_s: 0.0,
+            pixels: &pixels,
+        })
+        .unwrap_err();
+    assert_eq!(
+        e,
+        CoreError::FrameSize {
+            expected: 144,
+            got: 10
+        }
+    );
+}
+
+#[test]
+fn invalid_config_is_an_error() {
+    let inst = Instrument::ideal(6, Polarization::Combined, 1);
+    let mut cfg = CoreConfig::default();
+    cfg.averaging.group_delay = 0;
+    let e = Core::new(cfg, &inst).unwrap_err();
+    assert!(e.to_string().contains("averaging.group_delay"), "{e}");
+}
+
+/// A NaN pixel is excluded: its channel is inverted without it, the baseline's S/N falls, and
+/// nothing becomes NaN.
+#[test]
+fn nan_pixels_are_excluded_and_snr_falls() {
+    let cfg = CoreConfig::default();
+    let inst = Loop::noisy_instrument(7.0, 4.0);
+    let mut clean = Loop::new(cfg.clone(), inst.clone(), 9, true);
+    let mut dirty = Core::new(cfg, &inst).unwrap();
+    // Region 21 (baseline 12) is rows 20..24 in the ESO order: poison its output A (row 20) in
+    // every channel, and output C (row 21) in two channels.
+    let mut snr_clean = 0.0;
+    let mut snr_dirty = 0.0;
+    for k in 0..2000 {
+        let t = clean.time();
+        let s = clean.step(&[0.0, 0.3, 0.1, -0.2], &[800.0; 4]);
+        let mut px = clean.pixels.clone();
+        for j in 0..6 {
+            px[inst.pixel_index(20, j, 0)] = f32::NAN;
+        }
+        px[inst.pixel_index(21, 0, 0)] = f32::NAN;
+        px[inst.pixel_index(21, 1, 0)] = f32::NAN;
+        let d = dirty
+            .step(&Frame {
+                time_s: t,
+                pixels: &px,
+            })
+            .unwrap();
+        assert_eq!(d.excluded_pixels, 8);
+        for x in d.phi.iter().chain(d.u.iter()).chain(d.flux.iter()) {
+            assert!(x.is_finite(), "NaN leaked into the telemetry at DIT {k}");
+        }
+        if k > 100 {
+            snr_clean += s.tm.snr[0];
+            snr_dirty += d.snr[0];
+        }
+    }
+    assert!(
+        snr_dirty < 0.95 * snr_clean,
+        "S/N of 12: {snr_dirty} vs {snr_clean}"
+    );
+    assert!(
+        snr_dirty > 0.3 * snr_clean,
+        "S/N of 12 fell too far: {snr_dirty} vs {snr_clean}"
+    );
+}
+
+/// A beam with no flux from the start: that telescope is lost, the other three track (rank 2),
+/// commands stay finite.
+#[test]
+fn zero_flux_beam_is_lost_not_a_panic() {
+    let mut cfg = CoreConfig::default();
+    cfg.state_machine.target_rank = 2;
+    let inst = Loop::noisy_instrument(7.0, 4.0);
+    let mut lp = Loop::new(cfg, inst, 13, true);
+    let mut last = None;
+    for _ in 0..3000 {
+        let s = lp.step(&[0.0, 0.5, 1.0, 1.5], &[800.0, 800.0, 0.0, 800.0]);
+        for u in s.tm.u {
+            assert!(u.is_finite());
+        }
+        last = Some(s.tm);
+    }
+    let tm = last.unwrap();
+    assert!(tm.lost[2]);
+    assert_eq!(tm.rank, 2);
+    assert_eq!(tm.weights[1], 0.0);
+    assert_eq!(tm.weights[3], 0.0);
+    assert_eq!(tm.weights[5], 0.0);
+    assert!(tm.weights[0] > 0.0 && tm.weights[2] > 0.0 && tm.weights[4] > 0.0);
+    assert_eq!(tm.state, gravity_ft::rt::TrackState::Tracking);
+}

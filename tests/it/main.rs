@@ -1,0 +1,7 @@
+//! Integration tests of the real-time core in closed loop (one test crate, modules per topic).
+
+mod bad_input;
+mod closed_loop;
+mod harness;
+mod startup;
+mod telescope_loss;
