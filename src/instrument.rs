@@ -370,7 +370,7 @@ mod tests {
         // −π/2 instead of +π/2.
         let regions = Instrument::eso_regions();
         let v = ideal_v2pm(&regions, &[1.0 / 12.0; 4], 1.0, &[0.0; 4]);
-        let f = [100.0, 200.0, 300.0, 400.0];
+        let f: [f64; 4] = [100.0, 200.0, 300.0, 400.0];
         let phi23 = 0.7;
         let g23 = Complex64::from_polar((f[1] * f[2]).sqrt(), phi23);
         let mut x = SVector::<f64, 16>::zeros();

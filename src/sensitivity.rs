@@ -27,9 +27,10 @@
 //! The throughput τ is telescope to detected photo-electrons on the FT detector. Its default, 1 %,
 //! is the paper's and *includes* the 50 % beam splitter of on-axis (single-field) observations
 //! ("Most of the observations are made on-axis, meaning that 50% of the flux is lost", Fig.
-//! "fig:Photons"). [`SensitivityParams::on_axis`] says which configuration the throughput was
-//! quoted for being used: `true` (default) uses τ as given; `false` (off-axis / dual-field, where the
-//! FT star is not split) doubles it, τ_eff = 2τ, as the paper's off-axis CIAO points show.
+//! "fig:Photons"). [`SensitivityParams::on_axis`] selects the observing mode: `true` (default,
+//! on-axis / single-field) uses τ as given, the splitter being already in it; `false` (off-axis /
+//! dual-field, where the FT star is not split) doubles it, τ_eff = 2τ — the paper's off-axis CIAO
+//! points of Fig. "fig:Photons" sit higher for this reason.
 //!
 //! # S/N: closed form of Eq. "eq:varPhi" for an ideal combiner
 //!
@@ -67,15 +68,18 @@
 //! paper's "36 (72 in split polarizations)" and the √N_p of its detector-noise curve in Fig.
 //! "fig:Photons". For GRAVITY, S/N = V N / √(3 (F² N + 36 σ_e²)). The result does not depend on how
 //! the photons are distributed over the channels (only Σ_λ a_λ enters), nor on φ. It is the
-//! expectation of the estimator per DIT with steady fringes; the 5-DIT average of Eq. "eq:varPhi"
-//! only adds a bias of relative order Var Φ (checked by the Monte-Carlo test below). Equal fluxes on
-//! all telescopes are assumed; an unbalanced pair loses contrast (fold it into V).
+//! phase variance per DIT with steady fringes. The estimator of Eq. "eq:varPhi" itself, with its
+//! 5-DIT averages, has to first order the mean Var Φ·(1 + 2 Var Φ/5 − 2F⁴/(5Σ)), Σ the numerator
+//! in e⁻² — the noise in |⟨Γ⟩₅|² and the photon noise shared by numerator and Γ̂ —, e.g.
+//! +2.6 % at S/N 3 (909 Hz, F² = 2) and +0.14 % at S/N 15; the Monte-Carlo tests below check both
+//! the closed form and this bias. Equal fluxes on all telescopes are assumed; an unbalanced pair
+//! loses contrast (fold it into V).
 //!
 //! The background/read noise σ_sky defaults to the paper's measured 4, 5, 8 ADU per pixel at 909,
 //! 303, 97 Hz (subsection "Signal-to-noise ratio"). Between those rates the *variance* is
 //! interpolated linearly in the frame period — read noise is constant and background and scattered
-//! metrology light accumulate with the integration time (σ² ≈ 10 + 5200·T ADU² fits all three
-//! points to 5 %); outside 97–909 Hz the nearest measured value is taken rather than extrapolated.
+//! metrology light accumulate with the integration time (σ² ≈ 10 + 5200·T ADU² gives all three
+//! σ to 5 %); outside 97–909 Hz the nearest measured value is taken rather than extrapolated.
 //! [`SigmaSkySource`] records which applied.
 
 use serde::{Deserialize, Serialize};
@@ -205,25 +209,23 @@ pub fn default_sigma_sky_adu(frame_rate_hz: f64) -> (f64, SigmaSkySource) {
         }
     }
     let (fast_r, fast_s) = MEASURED_SIGMA_SKY_ADU[0];
-    let (slow_r, slow_s) = MEASURED_SIGMA_SKY_ADU[MEASURED_SIGMA_SKY_ADU.len() - 1];
+    let (_, slow_s) = MEASURED_SIGMA_SKY_ADU[MEASURED_SIGMA_SKY_ADU.len() - 1];
     if frame_rate_hz >= fast_r {
         return (fast_s, SigmaSkySource::Nearest);
-    }
-    if frame_rate_hz <= slow_r {
-        return (slow_s, SigmaSkySource::Nearest);
     }
     let t = 1.0 / frame_rate_hz;
     for w in MEASURED_SIGMA_SKY_ADU.windows(2) {
         let (r0, s0) = w[0];
         let (r1, s1) = w[1];
-        if frame_rate_hz <= r0 && frame_rate_hz >= r1 {
+        if frame_rate_hz <= r0 && frame_rate_hz > r1 {
             let (t0, t1) = (1.0 / r0, 1.0 / r1);
             let x = (t - t0) / (t1 - t0);
             let var = s0 * s0 + x * (s1 * s1 - s0 * s0);
             return (var.sqrt(), SigmaSkySource::Interpolated);
         }
     }
-    unreachable!("the measured rates cover [97, 909] Hz without gaps")
+    // Slower than 97 Hz (and, for a caller that skipped validation, NaN or ≤ 0).
+    (slow_s, SigmaSkySource::Nearest)
 }
 
 /// Inputs of the sensitivity calculation. [`Default`] gives the paper's UT case at 909 Hz.
@@ -511,7 +513,7 @@ pub struct Limits {
     /// The same with photon noise only (the paper's dotted curves of Fig. "fig:SNR").
     pub kmag_snr_threshold_per_dit_photon_only: f64,
     /// K for S/N = threshold per baseline per coherence time, photon noise only (the paper states
-    /// K ≈ 16 for UTs; this closed form gives ≈ 15.4, see the crate's tests).
+    /// K ≈ 16 for UTs; this closed form gives ≈ 15.4, see the module's tests).
     pub kmag_snr_threshold_per_tau0_photon_only: f64,
 }
 
@@ -550,7 +552,8 @@ pub struct SensitivityResult {
     pub snr_per_dit: f64,
     /// S/N per baseline per DIT with photon noise only.
     pub snr_photon_only_per_dit: f64,
-    /// S/N of the phase averaged over the τ0/DIT frames of one coherence time: √(τ0/DIT)·S/N.
+    /// S/N of the phase averaged over the τ0/DIT frames of one coherence time: √(τ0/DIT)·S/N
+    /// (meaningful for τ0 ≥ DIT).
     pub snr_per_tau0: f64,
     /// OPD noise per DIT, λ0/(2π S/N) at λ0 = 2.2 µm (nm) — the measurement term of Fig.
     /// "fig:OPDrms_snr".
@@ -753,6 +756,10 @@ mod tests {
             (4.0, SigmaSkySource::Nearest)
         );
         assert_eq!(default_sigma_sky_adu(50.0), (8.0, SigmaSkySource::Nearest));
+        assert_eq!(
+            default_sigma_sky_adu(f64::NAN),
+            (8.0, SigmaSkySource::Nearest)
+        );
         // 500 Hz: period 2 ms between 1.1 ms (16 ADU²) and 3.3 ms (25 ADU²).
         let (s, src) = default_sigma_sky_adu(500.0);
         assert_eq!(src, SigmaSkySource::Interpolated);

@@ -21,7 +21,8 @@ use super::running::{Ring, VarianceRing};
 use crate::config::CoreConfig;
 use crate::geometry::N_TEL as NT;
 use crate::geometry::{N_BASE, N_TEL, N_TRI, TRIANGLE_BASELINES};
-use crate::instrument::{pseudo_inverse, Instrument, P2vm, N_OUT, N_UNK};
+use crate::instrument::{pseudo_inverse, Instrument, P2vm, N_OUT};
+use nalgebra::SVector;
 use num_complex::Complex64;
 use serde::{Deserialize, Serialize};
 
@@ -39,6 +40,8 @@ pub struct PixelModel {
     first_pixel: Vec<[usize; N_OUT]>,
     v2pm: Vec<crate::instrument::V2pm>,
     p2vm: Vec<P2vm>,
+    /// Element-wise squares of the P2VMs, for `diag(P2VM diag(Var q) P2VMᵀ)`.
+    p2vm_sq: Vec<P2vm>,
     background_mean: Vec<f64>,
     background_var: Vec<f64>,
     bad_pixels: Vec<bool>,
@@ -67,7 +70,8 @@ impl PixelModel {
             }
             first_pixel.push(idx);
         }
-        let p2vm = inst.v2pm.iter().map(|m| pseudo_inverse(m).0).collect();
+        let p2vm: Vec<P2vm> = inst.v2pm.iter().map(|m| pseudo_inverse(m).0).collect();
+        let p2vm_sq = p2vm.iter().map(|m| m.component_mul(m)).collect();
         let mut dispersion = Vec::with_capacity(N_BASE * nwave);
         for b in 0..N_BASE {
             for &l in &inst.wavelengths_m {
@@ -85,6 +89,7 @@ impl PixelModel {
             first_pixel,
             v2pm: inst.v2pm.clone(),
             p2vm,
+            p2vm_sq,
             background_mean: inst.background_mean.clone(),
             background_var: inst.background_var.clone(),
             bad_pixels: inst.bad_pixels.clone(),
@@ -227,31 +232,21 @@ pub fn estimate(
                 var[r] = vr + model.excess_noise_f2 * model.gamma_adu * qr.max(0.0);
             }
         }
-        let masked_p2vm;
-        let p2vm = if any_bad {
+        // x = P2VM q, and the variances diag(P2VM diag(Var q) P2VMᵀ) = (P2VM∘P2VM) Var q.
+        let q = SVector::<f64, N_OUT>::from(q);
+        let var = SVector::<f64, N_OUT>::from(var);
+        let (x, vx) = if any_bad {
             let mut v = model.v2pm[k];
             for r in 0..N_OUT {
                 if bad[r] {
                     v.row_mut(r).fill(0.0);
                 }
             }
-            masked_p2vm = pseudo_inverse(&v).0;
-            &masked_p2vm
+            let p = pseudo_inverse(&v).0;
+            (p * q, p.component_mul(&p) * var)
         } else {
-            &model.p2vm[k]
+            (model.p2vm[k] * q, model.p2vm_sq[k] * var)
         };
-        // x = P2VM q, and the variance rows of diag(P2VM diag(var) P2VMᵀ).
-        let mut x = [0.0f64; N_UNK];
-        let mut vx = [0.0f64; N_UNK];
-        for r in 0..N_OUT {
-            let (qr, vr) = (q[r], var[r]);
-            let col = p2vm.column(r);
-            for u in 0..N_UNK {
-                let c = col[u];
-                x[u] += c * qr;
-                vx[u] += c * c * vr;
-            }
-        }
         for t in 0..NT {
             est.flux[t] += x[t];
         }

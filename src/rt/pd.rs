@@ -69,22 +69,23 @@ impl PdState {
     ) -> PdOutput {
         let mut out = PdOutput::default();
         let mut eps = Vector6::zeros();
+        let mut predicted = [0.0; N_BASE];
         for b in 0..N_BASE {
-            let x = &mut self.x_hat[b];
-            let v = &model.v[b];
-            let predicted: f64 = v.iter().zip(x.iter()).map(|(a, b)| a * b).sum();
-            x.copy_within(0..AR_ORDER - 1, 1);
-            x[0] = predicted;
-            let e = wrap(ref_phi[b] - phi[b] + actuator_opd[b] - predicted);
+            predicted[b] = dot(&model.v[b], &self.x_hat[b]);
+            let e = wrap(ref_phi[b] - phi[b] + actuator_opd[b] - predicted[b]);
             out.innovation[b] = e;
             eps[b] = e;
         }
         let e1 = i_pd6 * eps;
         for b in 0..N_BASE {
+            // x̂_n = A_V x̂_{n−1} + G ε': the companion shift and the update in one backward
+            // pass (no memmove).
             let x = &mut self.x_hat[b];
-            for (xi, gi) in x.iter_mut().zip(model.gain[b].iter()) {
-                *xi += gi * e1[b];
+            let g = &model.gain[b];
+            for k in (1..AR_ORDER).rev() {
+                x[k] = x[k - 1] + g[k] * e1[b];
             }
+            x[0] = predicted[b] + g[0] * e1[b];
             out.kalman_opd[b] = predict_first(&model.v[b], x, model.n_dit);
         }
         out.u_pd = opd_to_pistons(&out.kalman_opd);
@@ -99,4 +100,9 @@ impl PdState {
         }
         opd_to_pistons(&k)
     }
+}
+
+#[inline]
+fn dot(a: &[f64; AR_ORDER], b: &[f64; AR_ORDER]) -> f64 {
+    a.iter().zip(b.iter()).map(|(x, y)| x * y).sum()
 }

@@ -143,7 +143,7 @@ mod tests {
         assert_eq!(s.dropped, before);
         s.update(
             true,
-            &[9.0, 9.0, 9.0, 0.01, 0.01, 0.01],
+            &[9.0, 9.0, 0.01, 9.0, 0.01, 0.01],
             &all,
             &raw_pd,
             &raw_gd,

@@ -19,8 +19,6 @@ use nalgebra::{Matrix4, Matrix6, SymmetricEigen};
 pub struct Projections {
     /// Rank of `I_GD⁶`: 4 − connected components.
     pub rank: usize,
-    /// Singular values of `MᵀWM`, descending.
-    pub singular_values: [f64; N_TEL],
     /// `I_GD⁶` (6×6).
     pub i_gd6: Matrix6<f64>,
     /// `I_PD⁶` (6×6).
@@ -29,10 +27,9 @@ pub struct Projections {
     pub i_gd4: Matrix4<f64>,
 }
 
-/// Rank of the tracked-baseline graph: 4 − number of connected components (isolated telescopes
-/// count as components).
-pub fn rank_from_weights(w: &[f64; N_BASE]) -> usize {
-    // Union-find on four nodes.
+/// Connected components of the tracked-baseline graph: a label per telescope (the root of its
+/// component) and the number of components (isolated telescopes count).
+pub fn components(w: &[f64; N_BASE]) -> ([usize; N_TEL], usize) {
     let mut parent = [0usize, 1, 2, 3];
     fn find(p: &mut [usize; 4], mut x: usize) -> usize {
         while p[x] != x {
@@ -41,17 +38,26 @@ pub fn rank_from_weights(w: &[f64; N_BASE]) -> usize {
         }
         x
     }
-    let mut components = N_TEL;
+    let mut count = N_TEL;
     for (b, &(i, j)) in BASELINES.iter().enumerate() {
         if w[b] > 0.0 {
             let (ri, rj) = (find(&mut parent, i), find(&mut parent, j));
             if ri != rj {
                 parent[ri] = rj;
-                components -= 1;
+                count -= 1;
             }
         }
     }
-    N_TEL - components
+    let mut label = [0usize; N_TEL];
+    for (t, l) in label.iter_mut().enumerate() {
+        *l = find(&mut parent, t);
+    }
+    (label, count)
+}
+
+/// Rank of the tracked-baseline graph: 4 − number of connected components.
+pub fn rank_from_weights(w: &[f64; N_BASE]) -> usize {
+    N_TEL - components(w).1
 }
 
 /// `MᵀWM`, the weighted Laplacian of the telescope graph.
@@ -67,48 +73,74 @@ pub fn mtwm(w: &[f64; N_BASE]) -> Matrix4<f64> {
     l
 }
 
+/// Singular values of `MᵀWM`, descending (its eigenvalues: the matrix is symmetric PSD).
+pub fn singular_values(w: &[f64; N_BASE]) -> [f64; N_TEL] {
+    let eig = SymmetricEigen::new(mtwm(w));
+    let mut s: [f64; N_TEL] = std::array::from_fn(|k| eig.eigenvalues[k].max(0.0));
+    s.sort_by(|a, b| b.total_cmp(a));
+    s
+}
+
 /// All projections of one DIT from the weights (Eqs. "eq:sinvPD", "eq:sinvPD2").
+///
+/// The `rank` largest singular values of the Laplacian `L = MᵀWM` are exactly those outside its
+/// null space, which is spanned by the indicator vectors of the connected components. So
+/// `(MᵀWM)^†GD = (L + P₀)⁻¹ − P₀`, with `P₀` the projector on that null space — a 4×4 inverse
+/// instead of an SVD, and no singular value is compared with zero. The SVD is needed only for
+/// `S†PD` when a kept singular value may be below `snr_pd²`; since `L^†` is PSD its largest
+/// eigenvalue is at most its trace, so `trace(L^†) < 1/snr_pd²` proves that none is, and then
+/// `I_PD⁶ = I_GD⁶`.
 pub fn projections(w: &[f64; N_BASE], snr_pd: f64) -> Projections {
-    let rank = rank_from_weights(w);
+    let (label, ncomp) = components(w);
+    let rank = N_TEL - ncomp;
+    if rank == 0 {
+        return Projections {
+            rank,
+            i_gd6: Matrix6::zeros(),
+            i_pd6: Matrix6::zeros(),
+            i_gd4: Matrix4::zeros(),
+        };
+    }
     let l = mtwm(w);
-    let eig = SymmetricEigen::new(l);
-    // Sort eigenpairs by decreasing eigenvalue (nalgebra does not order them).
-    let mut order = [0usize, 1, 2, 3];
-    order.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));
-    let mut s = [0.0; N_TEL];
-    let mut sinv_gd = [0.0; N_TEL];
-    let mut sinv_pd = [0.0; N_TEL];
-    let thr = snr_pd * snr_pd;
-    for (k, &o) in order.iter().enumerate() {
-        s[k] = eig.eigenvalues[o].max(0.0);
-        if k < rank && s[k] > 0.0 {
-            sinv_gd[k] = 1.0 / s[k];
-            sinv_pd[k] = if s[k] > thr {
-                1.0 / s[k]
-            } else {
-                s[k] / (thr * thr)
-            };
+    let mut p0 = Matrix4::zeros();
+    for a in 0..N_TEL {
+        let size = label.iter().filter(|&&x| x == label[a]).count() as f64;
+        for b in 0..N_TEL {
+            if label[a] == label[b] {
+                p0[(a, b)] = 1.0 / size;
+            }
         }
     }
-    // (MᵀWM)† = V S† Vᵀ; then I⁶ = M (MᵀWM)† Mᵀ W.
-    let mut pinv_gd = Matrix4::zeros();
-    let mut pinv_pd = Matrix4::zeros();
-    for (k, &o) in order.iter().enumerate().take(rank) {
-        let v = eig.eigenvectors.column(o);
-        let vvt = v * v.transpose();
-        pinv_gd += vvt * sinv_gd[k];
-        pinv_pd += vvt * sinv_pd[k];
-    }
+    let pinv_gd = (l + p0).try_inverse().expect("L + P₀ is positive definite") - p0;
+    let thr = snr_pd * snr_pd;
+    let pinv_pd = if pinv_gd.trace() < 1.0 / thr {
+        pinv_gd
+    } else {
+        pinv_pd_from_svd(&l, rank, thr)
+    };
     let i_gd6 = i6(&pinv_gd, w);
     let i_pd6 = i6(&pinv_pd, w);
-    let i_gd4 = i4(&i_gd6);
-    Projections {
-        rank,
-        singular_values: s,
-        i_gd6,
-        i_pd6,
-        i_gd4,
+    // I⁴ = M† M L† L = (I − 11ᵀ/4)(I − P₀).
+    let i_gd4 = crate::geometry::piston_projector() * (Matrix4::identity() - p0);
+    Projections { rank, i_gd6, i_pd6, i_gd4 }
+}
+
+/// `V S†PD Vᵀ` of Eq. "eq:sinvPD": `1/s` above `snr_pd²`, `s/snr_pd⁴` below, on the `rank`
+/// largest singular values.
+fn pinv_pd_from_svd(l: &Matrix4<f64>, rank: usize, thr: f64) -> Matrix4<f64> {
+    let eig = SymmetricEigen::new(*l);
+    let mut order = [0usize, 1, 2, 3];
+    order.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));
+    let mut pinv = Matrix4::zeros();
+    for &o in order.iter().take(rank) {
+        let s = eig.eigenvalues[o].max(0.0);
+        if s > 0.0 {
+            let v = eig.eigenvectors.column(o);
+            let sinv = if s > thr { 1.0 / s } else { s / (thr * thr) };
+            pinv += v * v.transpose() * sinv;
+        }
     }
+    pinv
 }
 
 /// `M P Mᵀ W` for a 4×4 `P`, without forming `M`.
@@ -122,12 +154,6 @@ fn i6(p: &Matrix4<f64>, w: &[f64; N_BASE]) -> Matrix6<f64> {
         }
     }
     out
-}
-
-/// `I⁴ = M† I⁶ M`.
-fn i4(i6: &Matrix6<f64>) -> Matrix4<f64> {
-    let m = crate::geometry::m_matrix();
-    crate::geometry::m_dagger() * i6 * m
 }
 
 #[cfg(test)]
@@ -180,7 +206,7 @@ mod tests {
         let w = [1e-6, 0.0, 0.0, 5.0, 5.0, 5.0];
         let p = projections(&w, 1.5);
         assert_eq!(p.rank, 3);
-        let s_min = p.singular_values[p.rank - 1];
+        let s_min = singular_values(&w)[p.rank - 1];
         let pinv_norm = {
             let l = mtwm(&w);
             let eig = SymmetricEigen::new(l);
@@ -209,6 +235,39 @@ mod tests {
         assert!(out.norm() < 1e-12);
         // I_GD⁴ = I − 11ᵀ/4.
         assert!((p.i_gd4 - crate::geometry::piston_projector()).abs().max() < 1e-12);
+    }
+
+    /// The Laplacian shortcut against the SVD of Eq. "eq:sinvPD2" computed directly.
+    #[test]
+    fn shortcut_matches_svd_construction() {
+        let cases: [[f64; 6]; 6] = [
+            [4.0, 9.0, 2.5, 16.0, 5.0, 7.0],
+            [0.0, 9.0, 2.5, 0.0, 0.0, 7.0],
+            [4.0, 0.0, 0.0, 0.0, 0.0, 7.0],
+            [0.3, 0.2, 0.0, 0.1, 0.0, 0.4],
+            [100.0, 0.5, 0.0, 0.0, 0.0, 0.0],
+            [1.0, 1.0, 1.0, 1.0, 1.0, 1.0],
+        ];
+        for w in cases {
+            let p = projections(&w, 1.5);
+            let rank = p.rank;
+            let l = mtwm(&w);
+            let eig = SymmetricEigen::new(l);
+            let mut order = [0usize, 1, 2, 3];
+            order.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));
+            let mut pinv = Matrix4::zeros();
+            for &o in order.iter().take(rank) {
+                let v = eig.eigenvectors.column(o);
+                pinv += v * v.transpose() / eig.eigenvalues[o];
+            }
+            let expect_gd = i6(&pinv, &w);
+            let expect_pd = i6(&pinv_pd_from_svd(&l, rank, 2.25), &w);
+            assert!((p.i_gd6 - expect_gd).abs().max() < 1e-9, "{w:?}");
+            assert!((p.i_pd6 - expect_pd).abs().max() < 1e-9, "{w:?}");
+            let m = crate::geometry::m_matrix();
+            let i4 = crate::geometry::m_dagger() * expect_gd * m;
+            assert!((p.i_gd4 - i4).abs().max() < 1e-9, "{w:?}");
+        }
     }
 
     #[test]

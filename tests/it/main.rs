@@ -1,5 +1,6 @@
 //! Integration tests of the real-time core in closed loop (one test crate, modules per topic).
 
+mod alloc;
 mod bad_input;
 mod closed_loop;
 mod harness;
