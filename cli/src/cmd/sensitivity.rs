@@ -306,10 +306,10 @@ fn human_text(query: Query, r: &SensitivityResult) -> String {
     );
     // Writing into a String cannot fail.
     let _ = match query {
-        Query::Kmag(k) => writeln!(s, "gravity-ft sensitivity: K = {k:.2} on a {tel}"),
+        Query::Kmag(k) => writeln!(s, "gravity-ft sensitivity: K = {k:.2}, {tel}"),
         Query::PhotonsPerTau0(n) => writeln!(
             s,
-            "gravity-ft sensitivity: K = {:.2} gives {n} detected photon(s) per telescope per τ0 on a {tel}",
+            "gravity-ft sensitivity: K = {:.2} gives {n} detected photon(s) per telescope per τ0, {tel}",
             r.kmag
         ),
     };
