@@ -37,7 +37,12 @@ fn bench_mode(c: &mut Criterion, name: &str, pol: Polarization) {
     let mut plant = Plant::new(cfg.piezo.taps, cfg.offload.delay_dit, 2.2);
     // Warm up into TRACKING so every block runs.
     for (k, px) in fr.iter().enumerate() {
-        let tm = core.step(&Frame { time_s: k as f64 / 909.0, pixels: px }).unwrap();
+        let tm = core
+            .step(&Frame {
+                time_s: k as f64 / 909.0,
+                pixels: px,
+            })
+            .unwrap();
         plant.apply_telemetry(&tm);
     }
     let mut k = 0usize;
@@ -47,7 +52,10 @@ fn bench_mode(c: &mut Criterion, name: &str, pol: Polarization) {
         b.iter(|| {
             let px = &fr[k % fr.len()];
             let tm = core
-                .step(&Frame { time_s: (4096 + k) as f64 / 909.0, pixels: black_box(px) })
+                .step(&Frame {
+                    time_s: (4096 + k) as f64 / 909.0,
+                    pixels: black_box(px),
+                })
                 .unwrap();
             k += 1;
             black_box(tm.u)

@@ -111,10 +111,15 @@ pub fn reference_vector(theta: &[f64; N_TRI], dropped: usize) -> [f64; N_BASE] {
 /// Wrap an angle to `[−π, π)`.
 #[inline]
 pub fn wrap(x: f64) -> f64 {
-    let y = (x + PI).rem_euclid(2.0 * PI) - PI;
-    // rem_euclid can return exactly 2π for tiny negative inputs through rounding.
+    if (-PI..PI).contains(&x) {
+        return x;
+    }
+    let y = x - 2.0 * PI * ((x + PI) / (2.0 * PI)).floor();
+    // Rounding can land exactly on π (or just below −π) for inputs near an odd multiple of π.
     if y >= PI {
         y - 2.0 * PI
+    } else if y < -PI {
+        y + 2.0 * PI
     } else {
         y
     }

@@ -11,6 +11,10 @@
 //! - [`sensitivity`]: photons per DIT and S/N from a K magnitude;
 //! - [`sim`]: the plant (true actuators) and frame synthesis shared by the simulator and tests.
 
+// The numerical code indexes parallel arrays by the paper's subscripts (beam t, baseline b,
+// output r); iterator chains over four arrays at once would hide the equations.
+#![allow(clippy::needless_range_loop)]
+
 pub mod config;
 pub mod geometry;
 pub mod ident;

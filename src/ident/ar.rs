@@ -71,7 +71,11 @@ pub fn predict_first(v: &[f64], x: &[f64], steps: usize) -> f64 {
     if steps == 0 {
         return x.first().copied().unwrap_or(0.0);
     }
-    if steps <= STACK_STEPS {
+    if steps <= 8 {
+        // The core's horizon (n_DIT = 2 or 3): a small buffer is cheaper to clear.
+        let mut buf = [0.0; 8];
+        predict_into(v, x, &mut buf[..steps])
+    } else if steps <= STACK_STEPS {
         let mut buf = [0.0; STACK_STEPS];
         predict_into(v, x, &mut buf[..steps])
     } else {
@@ -86,13 +90,41 @@ pub fn predict_first(v: &[f64], x: &[f64], steps: usize) -> f64 {
 /// prediction when `i < j` and the state entry `x[i − j]` otherwise.
 fn predict_into(v: &[f64], x: &[f64], y: &mut [f64]) -> f64 {
     for j in 1..=y.len() {
-        let mut acc = 0.0;
-        for (i, &vi) in v.iter().enumerate().map(|(k, vi)| (k + 1, vi)) {
-            acc += vi * if i < j { y[j - i - 1] } else { x[i - j] };
-        }
-        y[j - 1] = acc;
+        // Prediction j uses the j − 1 earlier predictions (newest first) through v_1..v_{j−1},
+        // then the state through v_j..v_n: two straight dot products, no branch per tap.
+        let (v_pred, v_state) = v.split_at((j - 1).min(v.len()));
+        let from_pred: f64 = v_pred
+            .iter()
+            .zip(y[..j - 1].iter().rev())
+            .map(|(a, b)| a * b)
+            .sum();
+        y[j - 1] = from_pred + dot(v_state, x);
     }
     y.last().copied().unwrap_or(0.0)
+}
+
+/// Dot product over the common length with four independent accumulators: the real-time core
+/// computes several 30-term products per baseline and DIT, and a single accumulator makes each
+/// one a chain of dependent additions.
+#[inline]
+pub fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut acc = [0.0f64; 4];
+    let mut ca = a.chunks_exact(4);
+    let mut cb = b.chunks_exact(4);
+    for (x, y) in (&mut ca).zip(&mut cb) {
+        for k in 0..4 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    let tail: f64 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
 }
 
 #[cfg(test)]

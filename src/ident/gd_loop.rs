@@ -43,7 +43,13 @@ pub fn open_loop(gain: f64, n_avg: usize, delay_dit: usize, f_hz: f64, rate_hz: 
 }
 
 /// The Bode curve at the given frequencies.
-pub fn bode(gain: f64, n_avg: usize, delay_dit: usize, rate_hz: f64, freqs: &[f64]) -> Vec<GdLoopPoint> {
+pub fn bode(
+    gain: f64,
+    n_avg: usize,
+    delay_dit: usize,
+    rate_hz: f64,
+    freqs: &[f64],
+) -> Vec<GdLoopPoint> {
     freqs
         .iter()
         .map(|&f| {
@@ -88,7 +94,10 @@ mod tests {
     fn gain_choice_at_909_hz() {
         let (f, peak) = cutoff_and_resonance(0.075, 40, 3, 909.0);
         assert!((12.0..14.5).contains(&f), "g = 0.075: cut-off {f} Hz");
-        assert!((12.0..16.0).contains(&peak), "g = 0.075: resonance {peak} dB");
+        assert!(
+            (12.0..16.0).contains(&peak),
+            "g = 0.075: resonance {peak} dB"
+        );
         let (f, peak) = cutoff_and_resonance(0.03, 40, 3, 909.0);
         assert!((7.0..9.5).contains(&f), "g = 0.03: cut-off {f} Hz");
         assert!(peak < 1.0, "g = 0.03: resonance {peak} dB");

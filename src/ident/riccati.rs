@@ -359,6 +359,25 @@ fn gemm(
     matmul(dst, accum, lhs, rhs, alpha, Par::Seq);
 }
 
+/// Frobenius norm, scaled by the largest entry so that it neither overflows nor underflows.
+/// (faer's `norm_l2` does the same with three accumulators and costs ≈ 9 µs at 30 × 30, several
+/// matrix products' worth: it dominated the doubling step.)
+fn frobenius(m: MatRef<'_, f64>) -> f64 {
+    let scale = m.norm_max();
+    if !(scale.is_finite() && scale > 0.0) {
+        return scale;
+    }
+    let inv = 1.0 / scale;
+    let mut acc = 0.0;
+    for j in 0..m.ncols() {
+        for i in 0..m.nrows() {
+            let x = m[(i, j)] * inv;
+            acc += x * x;
+        }
+    }
+    scale * acc.sqrt()
+}
+
 fn check_shape(
     what: &'static str,
     m: MatRef<'_, f64>,
@@ -438,7 +457,7 @@ impl SdaFailure {
 /// spectrum for positive semi-definite `G_k`, `H_k`.
 fn sda(a: MatRef<'_, f64>, g0: Mat<f64>, h0: Mat<f64>) -> Result<(Mat<f64>, usize), SdaFailure> {
     let n = a.nrows();
-    let a_scale = a.norm_l2().max(1.0);
+    let a_scale = frobenius(a).max(1.0);
     let mut ak = a.transpose().to_owned();
     let mut a_next = Mat::<f64>::zeros(n, n);
     let mut gk = g0;
@@ -508,10 +527,10 @@ fn sda(a: MatRef<'_, f64>, g0: Mat<f64>, h0: Mat<f64>) -> Result<(Mat<f64>, usiz
                 last_h,
             });
         }
-        let h_norm = hk.norm_l2();
-        let step = dh.norm_l2();
+        let h_norm = frobenius(hk.as_ref());
+        let step = frobenius(dh.as_ref());
         h_settled = step <= STEP_TOLERANCE * h_norm;
-        if h_settled && ak.norm_l2() <= VANISH_TOLERANCE * a_scale {
+        if h_settled && frobenius(ak.as_ref()) <= VANISH_TOLERANCE * a_scale {
             return Ok((hk, k));
         }
     }
@@ -558,8 +577,10 @@ fn evaluate(
     let af = a * filtered.as_ref();
     gemm(rhs.as_mut(), Accum::Add, af.as_ref(), a.transpose(), 1.0);
     let residual = &rhs - sigma;
-    let denom = sigma.norm_l2().max(q.norm_l2()).max(f64::MIN_POSITIVE);
-    let relative_residual = residual.norm_l2() / denom;
+    let denom = frobenius(sigma.as_ref())
+        .max(frobenius(q))
+        .max(f64::MIN_POSITIVE);
+    let relative_residual = frobenius(residual.as_ref()) / denom;
     Evaluation {
         residual,
         relative_residual,
@@ -598,7 +619,7 @@ fn newton_step(
         if !delta.norm_max().is_finite() || !f.norm_max().is_finite() {
             return None;
         }
-        if inc.norm_l2() <= STEP_TOLERANCE * delta.norm_l2() {
+        if frobenius(inc.as_ref()) <= STEP_TOLERANCE * frobenius(delta.as_ref()) {
             let refined = Mat::from_fn(n, n, |i, k| {
                 sigma[(i, k)] + 0.5 * (delta[(i, k)] + delta[(k, i)])
             });

@@ -21,8 +21,7 @@ use super::running::{Ring, VarianceRing};
 use crate::config::CoreConfig;
 use crate::geometry::N_TEL as NT;
 use crate::geometry::{N_BASE, N_TEL, N_TRI, TRIANGLE_BASELINES};
-use crate::instrument::{pseudo_inverse, Instrument, P2vm, N_OUT};
-use nalgebra::SVector;
+use crate::instrument::{pseudo_inverse, Instrument, P2vm, N_OUT, N_UNK};
 use num_complex::Complex64;
 use serde::{Deserialize, Serialize};
 
@@ -40,11 +39,18 @@ pub struct PixelModel {
     first_pixel: Vec<[usize; N_OUT]>,
     v2pm: Vec<crate::instrument::V2pm>,
     p2vm: Vec<P2vm>,
-    /// Element-wise squares of the P2VMs, for `diag(P2VM diag(Var q) P2VMᵀ)`.
-    p2vm_sq: Vec<P2vm>,
-    background_mean: Vec<f64>,
-    background_var: Vec<f64>,
-    bad_pixels: Vec<bool>,
+    /// Per baseline, `P2VM²[Re Γ_b, r] + P2VM²[Im Γ_b, r]`: the only part of
+    /// `diag(P2VM diag(Var q) P2VMᵀ)` that Eq. "eq:varPhi" uses is `Var ReΓ + Var ImΓ`.
+    variance_rows: Vec<VarianceRows>,
+    /// `variance_rows · σ_sky²` summed over outputs: the background part of the variance, fixed.
+    background_variance: Vec<[f64; N_BASE]>,
+    npix: usize,
+    /// Background summed over the pixels of each output, per (channel, polarization).
+    output_background: Vec<[f64; N_OUT]>,
+    /// σ_sky² summed over the pixels of each output.
+    output_background_var: Vec<[f64; N_OUT]>,
+    /// An output with a pixel of the static bad-pixel mask.
+    output_static_bad: Vec<[bool; N_OUT]>,
     gamma_adu: f64,
     excess_noise_f2: f64,
     saturation: f64,
@@ -71,7 +77,7 @@ impl PixelModel {
             first_pixel.push(idx);
         }
         let p2vm: Vec<P2vm> = inst.v2pm.iter().map(|m| pseudo_inverse(m).0).collect();
-        let p2vm_sq = p2vm.iter().map(|m| m.component_mul(m)).collect();
+        let variance_rows: Vec<VarianceRows> = p2vm.iter().map(variance_rows).collect();
         let mut dispersion = Vec::with_capacity(N_BASE * nwave);
         for b in 0..N_BASE {
             for &l in &inst.wavelengths_m {
@@ -79,6 +85,12 @@ impl PixelModel {
                 dispersion.push(Complex64::from_polar(1.0, cfg.dispersion[b] * x * x));
             }
         }
+        let output_background = output_sums(&first_pixel, inst.nx, &inst.background_mean);
+        let output_background_var = output_sums(&first_pixel, inst.nx, &inst.background_var);
+        let output_static_bad = first_pixel
+            .iter()
+            .map(|idx| idx.map(|f| (f..f + inst.nx).any(|i| inst.bad_pixels[i])))
+            .collect();
         let w = &inst.wavelengths_m;
         let psi_conjugate = w.last() > w.first();
         PixelModel {
@@ -89,10 +101,16 @@ impl PixelModel {
             first_pixel,
             v2pm: inst.v2pm.clone(),
             p2vm,
-            p2vm_sq,
-            background_mean: inst.background_mean.clone(),
-            background_var: inst.background_var.clone(),
-            bad_pixels: inst.bad_pixels.clone(),
+            background_variance: variance_rows
+                .iter()
+                .zip(&output_background_var)
+                .map(|(w, v)| apply_variance_rows(w, v))
+                .collect(),
+            variance_rows,
+            npix: inst.npix(),
+            output_background,
+            output_background_var,
+            output_static_bad,
             gamma_adu: inst.gain_adu_per_e,
             excess_noise_f2: cfg.pixels.excess_noise_f2,
             saturation: cfg.pixels.saturation_adu.unwrap_or(f64::INFINITY),
@@ -107,7 +125,7 @@ impl PixelModel {
 
     /// Pixels per frame.
     pub fn npix(&self) -> usize {
-        self.background_mean.len()
+        self.npix
     }
 }
 
@@ -194,6 +212,14 @@ impl EstimatorState {
     }
 }
 
+/// Sum a per-pixel map over the pixels of each output.
+fn output_sums(first_pixel: &[[usize; N_OUT]], nx: usize, map: &[f64]) -> Vec<[f64; N_OUT]> {
+    first_pixel
+        .iter()
+        .map(|idx| idx.map(|f| map[f..f + nx].iter().sum()))
+        .collect()
+}
+
 /// Run the estimators on one frame of pixels (ADU).
 pub fn estimate(
     model: &PixelModel,
@@ -206,36 +232,38 @@ pub fn estimate(
     let mut sum_var = [0.0; N_BASE];
     for k in 0..nk {
         let mut q = [0.0f64; N_OUT];
-        let mut var = [0.0f64; N_OUT];
+        // Var(q) = σ_sky² + F²·γ·max(q, 0): the σ_sky² part is propagated once in `new`.
+        let mut photon = [0.0f64; N_OUT];
         let mut any_bad = false;
         let mut bad = [false; N_OUT];
+        let first_pixel = &model.first_pixel[k];
+        let (bg, bg_var, static_bad) = (
+            &model.output_background[k],
+            &model.output_background_var[k],
+            &model.output_static_bad[k],
+        );
         for r in 0..N_OUT {
-            let first = model.first_pixel[k][r];
-            let mut qr = 0.0;
-            let mut vr = 0.0;
-            for s in 0..model.nx {
-                let i = first + s;
-                let raw = pixels[i] as f64;
-                if !raw.is_finite() || raw >= model.saturation || model.bad_pixels[i] {
-                    bad[r] = true;
-                }
-                qr += raw - model.background_mean[i];
-                vr += model.background_var[i];
+            let first = first_pixel[r];
+            let mut raw_sum = 0.0;
+            let mut ok = !static_bad[r];
+            for &p in &pixels[first..first + model.nx] {
+                let raw = p as f64;
+                ok &= raw.is_finite() && raw < model.saturation;
+                raw_sum += raw;
             }
-            if bad[r] {
+            if ok {
+                let qr = raw_sum - bg[r];
+                q[r] = qr;
+                photon[r] = qr.max(0.0);
+            } else {
+                bad[r] = true;
                 any_bad = true;
                 est.excluded_pixels += model.nx as u32;
-                q[r] = 0.0;
-                var[r] = 0.0;
-            } else {
-                q[r] = qr;
-                var[r] = vr + model.excess_noise_f2 * model.gamma_adu * qr.max(0.0);
             }
         }
         // x = P2VM q, and the variances diag(P2VM diag(Var q) P2VMᵀ) = (P2VM∘P2VM) Var q.
-        let q = SVector::<f64, N_OUT>::from(q);
-        let var = SVector::<f64, N_OUT>::from(var);
-        let (x, vx) = if any_bad {
+        let masked;
+        let (p2vm, rows, background_var) = if any_bad {
             let mut v = model.v2pm[k];
             for r in 0..N_OUT {
                 if bad[r] {
@@ -243,10 +271,24 @@ pub fn estimate(
                 }
             }
             let p = pseudo_inverse(&v).0;
-            (p * q, p.component_mul(&p) * var)
+            let w = variance_rows(&p);
+            let mut bg = *bg_var;
+            for r in 0..N_OUT {
+                if bad[r] {
+                    bg[r] = 0.0;
+                }
+            }
+            masked = (p, w, apply_variance_rows(&w, &bg));
+            (&masked.0, &masked.1, &masked.2)
         } else {
-            (model.p2vm[k] * q, model.p2vm_sq[k] * var)
+            (
+                &model.p2vm[k],
+                &model.variance_rows[k],
+                &model.background_variance[k],
+            )
         };
+        let x = p2vm_apply(p2vm, &q);
+        let photon_var = apply_variance_rows(rows, &photon);
         for t in 0..NT {
             est.flux[t] += x[t];
         }
@@ -256,7 +298,8 @@ pub fn estimate(
                 * model.dispersion[b * model.nwave + j];
             scratch.gamma[b * nk + k] = g;
             est.coherent[b] += g;
-            sum_var[b] += vx[NT + b] + vx[NT + N_BASE + b];
+            sum_var[b] +=
+                background_var[b] + model.excess_noise_f2 * model.gamma_adu * photon_var[b];
         }
     }
 
@@ -291,7 +334,13 @@ pub fn estimate(
 
     // Group delay (Eqs. "eq:psiavg", "eq:gd").
     for b in 0..N_BASE {
-        let rot = Complex64::from_polar(1.0, -est.phi[b]);
+        // e^{−iΦ} without trigonometry: the conjugate phasor of Σ Γ', normalised.
+        let norm = est.coherent[b].norm();
+        let rot = if norm > 0.0 {
+            est.coherent[b].conj() / norm
+        } else {
+            Complex64::new(1.0, 0.0)
+        };
         for k in 0..nk {
             scratch.cophased[b * nk + k] = scratch.gamma[b * nk + k] * rot;
         }
@@ -338,4 +387,39 @@ pub fn estimate(
         };
     }
     est
+}
+
+/// Variance rows of a P2VM (see `PixelModel::variance_rows`).
+type VarianceRows = [[f64; N_OUT]; N_BASE];
+
+fn variance_rows(p: &P2vm) -> VarianceRows {
+    let mut w = [[0.0; N_OUT]; N_BASE];
+    for (b, row) in w.iter_mut().enumerate() {
+        for (r, x) in row.iter_mut().enumerate() {
+            *x = p[(NT + b, r)].powi(2) + p[(NT + N_BASE + b, r)].powi(2);
+        }
+    }
+    w
+}
+
+#[inline]
+fn apply_variance_rows(w: &VarianceRows, v: &[f64; N_OUT]) -> [f64; N_BASE] {
+    let mut out = [0.0; N_BASE];
+    for (o, row) in out.iter_mut().zip(w) {
+        *o = crate::ident::ar::dot(row, v);
+    }
+    out
+}
+
+/// `P q` for one channel: column-major axpys over contiguous 16-value columns, which the
+/// compiler vectorises.
+#[inline]
+fn p2vm_apply(p: &P2vm, q: &[f64; N_OUT]) -> [f64; N_UNK] {
+    let mut x = [0.0f64; N_UNK];
+    for (col, &qr) in p.as_slice().chunks_exact(N_UNK).zip(q) {
+        for u in 0..N_UNK {
+            x[u] += col[u] * qr;
+        }
+    }
+    x
 }

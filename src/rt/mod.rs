@@ -2,7 +2,7 @@
 //!
 //! Each DIT (DESIGN.md §4): pixels → P2VM → estimators ([`estimators`], Sect. "sec:estim") →
 //! telescope-loss detection and weights ([`weighting`], Sect. "sec:I") → reference vectors
-//! ([`reference`], Sect. "sc:reference") → state machine (Sect. "sec:fringeSearch") → group-delay
+//! ([`mod@reference`], Sect. "sc:reference") → state machine (Sect. "sec:fringeSearch") → group-delay
 //! controller, modulation and fringe search ([`gd`], Sect. "sec:control2") → phase-delay
 //! controller ([`pd`], Sect. "sec:control3") → command, clip, offload ([`actuators`]).
 //!
@@ -417,8 +417,9 @@ impl Core {
             .push(&[if mean_now.is_finite() { mean_now } else { 0.0 }]);
         let mean_avg = st.mean_flux.sum()[0] / st.mean_flux.count() as f64;
         for t in 0..N_TEL {
-            tm.lost[t] =
-                !(est.flux[t] >= cfg.telescope_loss.fraction * mean_avg) || mean_avg <= 0.0;
+            // Written so that a NaN flux counts as lost.
+            let present = est.flux[t] >= cfg.telescope_loss.fraction * mean_avg && mean_avg > 0.0;
+            tm.lost[t] = !present;
         }
 
         // Weights (Sect. "sec:I").

@@ -16,7 +16,7 @@
 
 use crate::config::AR_ORDER;
 use crate::geometry::{opd_to_pistons, wrap, N_BASE, N_TEL};
-use crate::ident::ar::predict_first;
+use crate::ident::ar::{dot, predict_first};
 use nalgebra::{Matrix6, Vector6};
 use serde::{Deserialize, Serialize};
 
@@ -100,9 +100,4 @@ impl PdState {
         }
         opd_to_pistons(&k)
     }
-}
-
-#[inline]
-fn dot(a: &[f64; AR_ORDER], b: &[f64; AR_ORDER]) -> f64 {
-    a.iter().zip(b.iter()).map(|(x, y)| x * y).sum()
 }

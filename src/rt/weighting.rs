@@ -122,7 +122,12 @@ pub fn projections(w: &[f64; N_BASE], snr_pd: f64) -> Projections {
     let i_pd6 = i6(&pinv_pd, w);
     // I⁴ = M† M L† L = (I − 11ᵀ/4)(I − P₀).
     let i_gd4 = crate::geometry::piston_projector() * (Matrix4::identity() - p0);
-    Projections { rank, i_gd6, i_pd6, i_gd4 }
+    Projections {
+        rank,
+        i_gd6,
+        i_pd6,
+        i_gd4,
+    }
 }
 
 /// `V S†PD Vᵀ` of Eq. "eq:sinvPD": `1/s` above `snr_pd²`, `s/snr_pd⁴` below, on the `rank`

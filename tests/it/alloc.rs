@@ -56,7 +56,11 @@ fn core_step_is_allocation_free() {
             .collect();
         let n = count_allocations(|| {
             for (k, px) in frames.iter().enumerate() {
-                core.step(&Frame { time_s: k as f64 / 909.0, pixels: px }).unwrap();
+                core.step(&Frame {
+                    time_s: k as f64 / 909.0,
+                    pixels: px,
+                })
+                .unwrap();
             }
         });
         assert_eq!(n, 0, "{pol:?}: {n} allocations in 2000 DITs");

@@ -1,8 +1,8 @@
 //! Closed loop through `Core` on synthetic frames.
 
 use crate::harness::{fringe_jumps, residual, Loop, RandomWalk};
-use gravity_ft::geometry::wrap;
 use gravity_ft::config::CoreConfig;
+use gravity_ft::geometry::wrap;
 use gravity_ft::instrument::{Instrument, Polarization};
 use gravity_ft::rt::TrackState;
 use std::f64::consts::PI;
@@ -79,7 +79,7 @@ fn sixty_seconds_with_modulation_and_noise_no_fringe_jumps() {
     // 0.01 µm per DIT per beam: ≈ 0.4 µm of OPD drift per second.
     let mut atm = RandomWalk::new([0.0, 1.0, -2.0, 0.5], 0.01 / 2.2 * 2.0 * PI, 11);
     let n = 909 * 60;
-    let mut res: Vec<Vec<f64>> = vec![Vec::with_capacity(n); 6];
+    let mut res: Vec<Vec<f64>> = (0..6).map(|_| Vec::with_capacity(n)).collect();
     let mut snr_sum = 0.0;
     let mut tracking = 0usize;
     let settle = 909 * 3;

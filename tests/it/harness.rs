@@ -135,5 +135,8 @@ pub fn fringe_jumps(residuals: &[f64], block: usize) -> usize {
         .filter(|c| c.len() == block)
         .map(|c| c.iter().sum::<f64>() / block as f64)
         .collect();
-    means.windows(2).filter(|w| (w[1] - w[0]).abs() > std::f64::consts::PI).count()
+    means
+        .windows(2)
+        .filter(|w| (w[1] - w[0]).abs() > std::f64::consts::PI)
+        .count()
 }

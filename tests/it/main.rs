@@ -1,5 +1,7 @@
 //! Integration tests of the real-time core in closed loop (one test crate, modules per topic).
 
+#![allow(clippy::needless_range_loop)]
+
 mod alloc;
 mod bad_input;
 mod closed_loop;

@@ -61,8 +61,14 @@ fn beam_two_dark_for_three_seconds() {
         for k in drop..t_back {
             assert!(steps[k].tm.weights[b] > 0.0, "baseline {b} lost at DIT {k}");
         }
-        let r: Vec<f64> = (drop - 500..t_back).map(|k| residual(&steps[k])[b]).collect();
-        assert_eq!(fringe_jumps(&r, 100), 0, "baseline {b} jumped while beam 2 was dark");
+        let r: Vec<f64> = (drop - 500..t_back)
+            .map(|k| residual(&steps[k])[b])
+            .collect();
+        assert_eq!(
+            fringe_jumps(&r, 100),
+            0,
+            "baseline {b} jumped while beam 2 was dark"
+        );
     }
     // SEARCHING 1 s (± 1 DIT) after the rank drop.
     let searching = (drop..t_back)
