@@ -11,6 +11,9 @@
 //! - [`add_noise`]: photon noise with excess factor F² and background/read noise σ_sky, in the
 //!   Gaussian limit: `Var(q) = σ_sky² + F²·γ·(q − q_sky)`, the model the estimators assume.
 
+pub mod atmosphere;
+pub mod scenario;
+
 use crate::geometry::{BASELINES, N_BASE, N_TEL};
 use crate::instrument::{Instrument, N_OUT, N_UNK};
 use crate::rt::Telemetry;

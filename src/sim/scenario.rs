@@ -1,0 +1,800 @@
+//! The simulator (DESIGN.md §6): realistic exposures with known truth, closed loop through the
+//! same [`Core`] that `replay` runs.
+//!
+//! Each DIT: disturbances (atmospheric piston, vibrations, injection) → OPD seen by the detector
+//! (disturbance + the plant's response to the previous commands, Table "tb:gain" FIR and delayed
+//! delay lines) → fringes through the true V2PM (smeared by the OPD motion within the DIT,
+//! dispersed, with the object's visibilities) → photon, excess, read and background noise → the
+//! pixels exactly as they are stored (float32 or integer ADU) → `Core::step` → commands to the
+//! plant. Calibration scenarios (dark, flats, P2VM scans, PIEZOTF) run the plant open loop, as
+//! at the telescope.
+//!
+//! `seed` draws the noise and the turbulence; `instrument_seed` the instrument (V2PM errors,
+//! background pattern). The same seeds give the same products.
+
+use super::atmosphere::{
+    Dropout, Injection, InjectionConfig, Turbulence, TurbulenceConfig, VibrationLine, Vibrations,
+};
+use super::{add_noise, Plant};
+use crate::config::{CoreConfig, TABLE_GAIN_TAPS};
+use crate::geometry::{pistons_to_opd, BASELINES, N_BASE, N_TEL};
+use crate::instrument::{Instrument, Polarization, V2pm, N_OUT, N_UNK};
+use crate::io::recording::{
+    encode_steps, DetectorRegion, DprType, FrameBlock, Header, KeyValue, Layout, Opdc,
+};
+use crate::io::IoError;
+use crate::rt::{Core, CoreError, Frame, TrackState};
+use crate::sensitivity;
+use nalgebra::SVector;
+use num_complex::Complex64;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use serde::{Deserialize, Serialize};
+use std::f64::consts::PI;
+
+/// Telescope type.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum TelescopeKind {
+    /// 8 m Unit Telescopes.
+    UT,
+    /// 1.8 m Auxiliary Telescopes.
+    AT,
+}
+
+/// The observed object.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub enum Target {
+    /// Unresolved: V = 1 on every baseline.
+    Point,
+    /// Binary star: two point sources.
+    Binary {
+        /// Separation (mas).
+        separation_mas: f64,
+        /// Position angle (degrees east of north).
+        position_angle_deg: f64,
+        /// Flux ratio secondary/primary.
+        flux_ratio: f64,
+    },
+}
+
+/// What the simulated detector and instrument are like.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DetectorConfig {
+    /// Detector gain γ (ADU/e⁻), `ESO INS DET3 GAIN` (SAPHIRA: 7).
+    pub gain_adu_per_e: f64,
+    /// Read + background noise per pixel (ADU); `None`: 4, 5, 8 ADU at 909, 303, 97 Hz.
+    pub sigma_sky_adu: Option<f64>,
+    /// APD excess-noise factor F² (the paper's "50 % lost to multiplicative noise" ≈ 2).
+    pub excess_noise_f2: f64,
+    /// Mean dark level (ADU) with a fixed pattern of this RMS.
+    pub dark_level_adu: f64,
+    /// RMS of the dark's fixed pattern (ADU).
+    pub dark_pattern_adu: f64,
+    /// Pixels stored as integers (16-bit ADU) rather than float.
+    pub integer_pixels: bool,
+    /// Pixels per output (1 or 2).
+    pub nx: usize,
+    /// Spectral channels.
+    pub nwave: usize,
+    /// Polarization mode.
+    pub polarization: Polarization,
+    /// RMS error of the ABCD phases (degrees).
+    pub phase_error_deg: f64,
+    /// RMS relative error of the transmissions.
+    pub transmission_error: f64,
+    /// Instrumental contrast (mean) and its RMS.
+    pub contrast: f64,
+    /// RMS of the instrumental contrast.
+    pub contrast_error: f64,
+}
+
+impl Default for DetectorConfig {
+    fn default() -> Self {
+        DetectorConfig {
+            gain_adu_per_e: 7.0,
+            sigma_sky_adu: None,
+            excess_noise_f2: 1.5,
+            dark_level_adu: 50.0,
+            dark_pattern_adu: 3.0,
+            integer_pixels: false,
+            nx: 1,
+            nwave: 6,
+            polarization: Polarization::Combined,
+            phase_error_deg: 3.0,
+            transmission_error: 0.05,
+            contrast: 0.93,
+            contrast_error: 0.02,
+        }
+    }
+}
+
+/// Every physical parameter of a simulation (presets fill it; everything can be overridden).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SimConfig {
+    /// Telescopes.
+    pub telescope: TelescopeKind,
+    /// Frame rate (Hz).
+    pub rate_hz: f64,
+    /// Recorded duration (s).
+    pub duration_s: f64,
+    /// Closed-loop time before the first recorded frame (s).
+    pub warmup_s: f64,
+    /// Photons per telescope per DIT (detected, whole band); overridden by `kmag` when set.
+    pub photons_per_dit: f64,
+    /// Photons per telescope per DIT during the warm-up, when different (acquire on a bright
+    /// phase, then see how long tracking holds at the recorded flux).
+    pub warmup_photons_per_dit: Option<f64>,
+    /// K magnitude (through [`crate::sensitivity`], 1 % throughput).
+    pub kmag: Option<f64>,
+    /// Atmospheric piston.
+    pub turbulence: TurbulenceConfig,
+    /// Vibration lines (per telescope).
+    pub vibrations: Vec<VibrationLine>,
+    /// Injection fluctuations and drop-outs.
+    pub injection: InjectionConfig,
+    /// The object.
+    pub target: Target,
+    /// Detector and instrument.
+    pub detector: DetectorConfig,
+    /// True piezo taps (rad/V), Table "tb:gain".
+    pub piezo_taps: [[f64; 5]; N_TEL],
+    /// Science DIT (s), `ESO DET2 SEQ1 DIT`: the modulation switches at each science frame.
+    pub science_dit_s: f64,
+    /// The real-time core's configuration (its rate, taps and science DIT follow this file).
+    pub core: CoreConfig,
+    /// Set the core's random-walk Kalman variances from the simulated conditions (σ_v² from the
+    /// turbulence, Σ_w from the photon budget), as the FT's Kalman workstation would from the
+    /// first seconds of data (DESIGN.md §10 "Default PD model"); false keeps `core.pd` as given.
+    pub tune_kalman: bool,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        SimConfig {
+            telescope: TelescopeKind::AT,
+            rate_hz: 909.0,
+            duration_s: 10.0,
+            warmup_s: 1.0,
+            photons_per_dit: 2000.0,
+            warmup_photons_per_dit: None,
+            kmag: None,
+            turbulence: TurbulenceConfig::default(),
+            vibrations: vec![],
+            injection: InjectionConfig::default(),
+            target: Target::Point,
+            detector: DetectorConfig::default(),
+            piezo_taps: TABLE_GAIN_TAPS,
+            science_dit_s: 0.5,
+            core: CoreConfig::default(),
+            tune_kalman: true,
+        }
+    }
+}
+
+/// The presets of the simulator; their parameters and sources are listed in `docs/simulator.md`.
+pub const PRESETS: [&str; 6] =
+    ["at-good", "ut-vibrations", "faint", "telescope-loss", "binary", "bad-seeing"];
+
+impl SimConfig {
+    /// A preset by name.
+    pub fn preset(name: &str) -> Option<SimConfig> {
+        let at_good = SimConfig {
+            telescope: TelescopeKind::AT,
+            turbulence: TurbulenceConfig { tau0_ms: 7.0, ..TurbulenceConfig::default() },
+            vibrations: vec![
+                VibrationLine { frequency_hz: 25.0, rms_nm: 8.0, width_hz: 1.0 },
+                VibrationLine { frequency_hz: 48.0, rms_nm: 8.0, width_hz: 1.0 },
+            ],
+            photons_per_dit: 2000.0,
+            ..SimConfig::default()
+        };
+        Some(match name {
+            "at-good" => at_good,
+            "ut-vibrations" => SimConfig {
+                telescope: TelescopeKind::UT,
+                turbulence: TurbulenceConfig { tau0_ms: 6.0, ..TurbulenceConfig::default() },
+                vibrations: vec![
+                    VibrationLine { frequency_hz: 18.0, rms_nm: 70.0, width_hz: 0.5 },
+                    VibrationLine { frequency_hz: 47.0, rms_nm: 90.0, width_hz: 0.5 },
+                    VibrationLine { frequency_hz: 73.0, rms_nm: 60.0, width_hz: 1.0 },
+                ],
+                ..at_good
+            },
+            "faint" => SimConfig { photons_per_dit: 48.0, duration_s: 20.0, ..at_good },
+            "telescope-loss" => SimConfig {
+                duration_s: 12.0,
+                injection: InjectionConfig {
+                    dropouts: vec![Dropout { beam: 2, start_s: 4.0, duration_s: 3.0 }],
+                    ..InjectionConfig::default()
+                },
+                ..at_good
+            },
+            "binary" => SimConfig {
+                target: Target::Binary {
+                    separation_mas: 4.0,
+                    position_angle_deg: 30.0,
+                    flux_ratio: 0.6,
+                },
+                ..at_good
+            },
+            "bad-seeing" => SimConfig {
+                turbulence: TurbulenceConfig { tau0_ms: 2.0, ..TurbulenceConfig::default() },
+                ..at_good
+            },
+            _ => return None,
+        })
+    }
+
+    /// Photons per telescope per DIT in effect.
+    pub fn photons(&self) -> f64 {
+        match self.kmag {
+            Some(k) => {
+                let tel = match self.telescope {
+                    TelescopeKind::UT => sensitivity::Telescope::Ut,
+                    TelescopeKind::AT => sensitivity::Telescope::At,
+                };
+                let p = sensitivity::SensitivityParams::new(tel, self.rate_hz);
+                sensitivity::photons_per_second(k, &p).map(|r| r / self.rate_hz).unwrap_or(f64::NAN)
+            }
+            None => self.photons_per_dit,
+        }
+    }
+
+    /// σ_sky in effect (ADU).
+    pub fn sigma_sky(&self) -> f64 {
+        self.detector.sigma_sky_adu.unwrap_or_else(|| sensitivity::default_sigma_sky_adu(self.rate_hz).0)
+    }
+}
+
+/// Which exposure to simulate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Scenario {
+    /// Closed-loop observation.
+    Observation,
+    /// Detector dark (shutters closed).
+    Dark,
+    /// One-beam flat, beam 1..4.
+    Flat(usize),
+    /// Two-beam P2VM scan of pair (i, j), 1-based.
+    P2vm(usize, usize),
+    /// Top-hat injections on each piezo in turn (open loop).
+    Piezotf,
+}
+
+impl Scenario {
+    /// `ESO DPR TYPE` of the scenario.
+    pub fn dpr_type(self) -> DprType {
+        match self {
+            Scenario::Observation => DprType::Object,
+            Scenario::Dark => DprType::Dark,
+            Scenario::Flat(_) => DprType::Flat,
+            Scenario::P2vm(..) => DprType::P2vm,
+            Scenario::Piezotf => DprType::Piezotf,
+        }
+    }
+
+    /// Open beam shutters.
+    pub fn shutters(self) -> [bool; N_TEL] {
+        match self {
+            Scenario::Observation | Scenario::Piezotf => [true; N_TEL],
+            Scenario::Dark => [false; N_TEL],
+            Scenario::Flat(b) => std::array::from_fn(|t| t + 1 == b),
+            Scenario::P2vm(i, j) => std::array::from_fn(|t| t + 1 == i || t + 1 == j),
+        }
+    }
+}
+
+/// An error of the simulator.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    /// The core refused the configuration.
+    #[error(transparent)]
+    Core(#[from] CoreError),
+    /// Writing failed.
+    #[error(transparent)]
+    Io(#[from] IoError),
+    /// An invalid simulation parameter.
+    #[error("invalid simulation parameter {0}")]
+    Invalid(String),
+}
+
+/// Where the frames go (a FITS writer, an MCAP night log, or memory in tests).
+pub trait FrameSink {
+    /// Receive a block of frames.
+    fn frames(&mut self, block: &FrameBlock) -> Result<(), IoError>;
+}
+
+impl FrameSink for Vec<FrameBlock> {
+    fn frames(&mut self, block: &FrameBlock) -> Result<(), IoError> {
+        self.push(block.clone());
+        Ok(())
+    }
+}
+
+/// Everything the simulator knows that the recording does not say.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Truth {
+    /// TIME of each recorded frame (µs).
+    pub time_us: Vec<i64>,
+    /// Disturbance piston per telescope (µm): turbulence + vibrations.
+    pub atmosphere_um: Vec<[f64; N_TEL]>,
+    /// OPD seen by the detector on each baseline (µm): disturbance + actuators.
+    pub opd_um: Vec<[f64; N_BASE]>,
+    /// Photons per DIT of each beam (after injection and shutters).
+    pub flux: Vec<[f64; N_TEL]>,
+    /// The object's complex visibility per channel and baseline (`j·6 + b`).
+    pub visibility: Vec<Complex64>,
+    /// The true V2PM per channel and polarization.
+    pub v2pm: Vec<V2pm>,
+    /// The true piezo taps (rad/V).
+    pub piezo_taps: [[f64; 5]; N_TEL],
+    /// The instrument the core ran with (background, V2PM, regions, wavelengths).
+    pub instrument: Instrument,
+    /// The core's state at the first recorded frame (TOML).
+    pub core_state_toml: String,
+    /// The core's configuration (TOML).
+    pub core_config_toml: String,
+    /// The simulation parameters (TOML).
+    pub sim_config_toml: String,
+    /// Seeds.
+    pub seed: u64,
+    /// Instrument seed.
+    pub instrument_seed: u64,
+    /// Double-precision commands per recorded DIT: u_piezo (rad per beam).
+    pub u_piezo: Vec<[f64; N_TEL]>,
+    /// The core's own S/N estimate per recorded DIT and baseline (not a truth: what the FT saw).
+    pub snr: Vec<[f64; N_BASE]>,
+    /// The core's reference vector Ref_Φ per recorded DIT (rad).
+    pub ref_phi: Vec<[f64; N_BASE]>,
+    /// The core's closure phases Θ^PD per recorded DIT (rad).
+    pub theta_pd: Vec<[f64; 4]>,
+    /// The core's group-delay command u_GD per recorded DIT (rad per beam).
+    pub u_gd: Vec<[f64; N_TEL]>,
+}
+
+/// The simulated instrument: true V2PM with errors, dark with a fixed pattern.
+pub fn simulated_instrument(cfg: &SimConfig, instrument_seed: u64) -> Instrument {
+    let d = &cfg.detector;
+    let mut rng = ChaCha8Rng::seed_from_u64(instrument_seed ^ 0x5eed_1257);
+    let mut inst = Instrument::ideal(d.nwave, d.polarization, d.nx);
+    // GRAVITY's FT channels: 1.98–2.45 µm in 6 channels (5 in older files).
+    inst.wavelengths_m =
+        (0..d.nwave).map(|j| (1.98 + 0.47 * j as f64 / (d.nwave - 1).max(1) as f64) * 1e-6).collect();
+    inst.gain_adu_per_e = d.gain_adu_per_e;
+    let sigma = cfg.sigma_sky();
+    for (m, v) in inst.background_mean.iter_mut().zip(inst.background_var.iter_mut()) {
+        let n: f64 = rng.sample(StandardNormal);
+        *m = d.dark_level_adu + d.dark_pattern_adu * n;
+        *v = sigma * sigma;
+    }
+    let regions = inst.regions.clone();
+    for v in inst.v2pm.iter_mut() {
+        let mut m = V2pm::zeros();
+        for (r, reg) in regions.iter().enumerate() {
+            let (i, j) = BASELINES[reg.baseline];
+            let g = |rng: &mut ChaCha8Rng| -> f64 { rng.sample(StandardNormal) };
+            let ti = (1.0 + d.transmission_error * g(&mut rng)) / 12.0;
+            let tj = (1.0 + d.transmission_error * g(&mut rng)) / 12.0;
+            let c = (d.contrast + d.contrast_error * g(&mut rng)).clamp(0.0, 1.0);
+            let phi = f64::from(reg.sign)
+                * (reg.output as f64 * PI / 2.0 + d.phase_error_deg.to_radians() * g(&mut rng));
+            let coh = 2.0 * (ti * tj).sqrt() * c;
+            m[(r, i)] = ti;
+            m[(r, j)] = tj;
+            m[(r, N_TEL + reg.baseline)] = coh * phi.cos();
+            m[(r, N_TEL + N_BASE + reg.baseline)] = coh * phi.sin();
+        }
+        *v = m;
+    }
+    inst
+}
+
+/// Station positions (east, north; m) of a representative configuration: UT1–UT4, or the AT
+/// small configuration A0-B2-C1-D0. Only used for the binary's visibilities and ARRAY_GEOMETRY.
+pub fn stations(kind: TelescopeKind) -> [(&'static str, f64, f64); N_TEL] {
+    match kind {
+        TelescopeKind::UT => [("U1", -9.9, -20.3), ("U2", 14.8, 30.5), ("U3", 44.9, 66.7), ("U4", 103.3, 43.9)],
+        TelescopeKind::AT => [("A0", -14.6, -55.8), ("B2", 0.0, -35.1), ("C1", 15.1, -30.9), ("D0", 14.6, -55.8)],
+    }
+}
+
+/// The object's complex visibility per channel and baseline (`j·6 + b`), normalised.
+pub fn visibilities(target: &Target, kind: TelescopeKind, wavelengths_m: &[f64]) -> Vec<Complex64> {
+    let st = stations(kind);
+    let mut out = Vec::with_capacity(wavelengths_m.len() * N_BASE);
+    for &l in wavelengths_m {
+        for &(i, j) in BASELINES.iter() {
+            let v = match target {
+                Target::Point => Complex64::new(1.0, 0.0),
+                Target::Binary { separation_mas, position_angle_deg, flux_ratio } => {
+                    let (bx, by) = (st[j].1 - st[i].1, st[j].2 - st[i].2);
+                    let sep = separation_mas * 1e-3 / 206_264.806;
+                    let pa = position_angle_deg.to_radians();
+                    let (sx, sy) = (sep * pa.sin(), sep * pa.cos());
+                    let phase = -2.0 * PI * (bx * sx + by * sy) / l;
+                    (Complex64::new(1.0, 0.0) + flux_ratio * Complex64::from_polar(1.0, phase))
+                        / (1.0 + flux_ratio)
+                }
+            };
+            out.push(v);
+        }
+    }
+    out
+}
+
+/// The primary header of a simulated exposure (DESIGN.md §7, including what the ESO pipeline's
+/// recipes require of every raw file).
+pub fn exposure_header(scenario: Scenario, cfg: &SimConfig, n_frames: usize) -> Header {
+    let mut h = Header::default();
+    let s = |x: &str| KeyValue::Str(x.to_string());
+    h.set("ORIGIN", s("gravity-ft simulate"), "simulated exposure");
+    h.set("INSTRUME", s("GRAVITY"), "");
+    h.set("ESO DPR CATG", s(if scenario == Scenario::Observation { "SCIENCE" } else { "CALIB" }), "");
+    h.set("ESO DPR TYPE", s(scenario.dpr_type().as_str()), "observation type");
+    let shut = scenario.shutters();
+    for t in 0..N_TEL {
+        h.set(&format!("ESO INS SHUT1{} ST", t + 1), KeyValue::Bool(shut[t]), &format!("beam shutter FCSH1{}", t + 1));
+    }
+    let period = 1.0 / cfg.rate_hz;
+    h.set("ESO FT RATE", KeyValue::Float(period), "[s] FT frame period");
+    h.set("ESO DET3 SEQ1 DIT", KeyValue::Float(0.95 * period), "[s] FT detector integration time");
+    h.set("ESO FT POLA MODE", s(match cfg.detector.polarization {
+        Polarization::Combined => "COMBINED",
+        Polarization::Split => "SPLIT",
+    }), "");
+    h.set("ESO INS DET3 GAIN", KeyValue::Float(cfg.detector.gain_adu_per_e), "[ADU/e-] FT detector gain");
+    h.set("ESO PCR ACQ START", s("2026-12-14T00:00:00.000000"), "acquisition start");
+    h.set("ESO DET2 SEQ1 DIT", KeyValue::Float(cfg.science_dit_s), "[s] science DIT");
+    let ndit = ((n_frames as f64 * period) / cfg.science_dit_s).round().max(1.0) as i64;
+    h.set("ESO DET2 NDIT", KeyValue::Int(ndit), "science DITs");
+    for t in 0..N_TEL {
+        for k in 0..5 {
+            h.set(
+                &format!("ESO FT KAL P{}_RESP{}", t + 1, k + 1),
+                KeyValue::Float(cfg.core.piezo.taps[t][k]),
+                "[rad/V] piezo response",
+            );
+        }
+    }
+    for (t, st) in stations(cfg.telescope).iter().enumerate() {
+        h.set(&format!("ESO ISS CONF STATION{}", t + 1), s(st.0), "");
+        h.set(&format!("ESO ISS CONF T{}NAME", t + 1), s(&format!("{}{}", match cfg.telescope {
+            TelescopeKind::UT => "UT",
+            TelescopeKind::AT => "AT",
+        }, t + 1)), "");
+    }
+    h.set("ESO INS SPEC RES", s("LOW"), "");
+    h.set("ESO INS FILT2 NAME", s("OPEN"), "");
+    h.set("ESO INS OPTI1 NAME", s(if scenario == Scenario::Observation { "SKY" } else { "CALIB" }), "");
+    h.set("ESO INS FDDL WINDOW", KeyValue::Float(0.0), "");
+    h.set("ESO INS TIM1 START", s("2026-12-14T00:00:00.000000"), "");
+    h.set("ESO INS TIM1 PERIOD", KeyValue::Float(period), "");
+    h
+}
+
+/// The detector layout of a simulated exposure (regions in ESO order).
+pub fn exposure_layout(inst: &Instrument) -> Layout {
+    let npol = inst.npol();
+    let mut regions = Vec::with_capacity(N_OUT * npol);
+    for (r, reg) in inst.regions.iter().enumerate() {
+        let (i, j) = BASELINES[reg.baseline];
+        let (a, b) = if reg.sign > 0 { (i + 1, j + 1) } else { (j + 1, i + 1) };
+        for p in 0..npol {
+            let suffix = match (inst.polarization, p) {
+                (Polarization::Combined, _) => "C",
+                (Polarization::Split, 0) => "S",
+                _ => "P",
+            };
+            regions.push(DetectorRegion {
+                region: (regions.len() + 1) as i32,
+                detector: 1,
+                ports: [a as i32, b as i32],
+                correlation: 2,
+                regname: format!("{a}{b}-{}-{suffix}", (b'A' + reg.output) as char),
+                center: [(r * inst.nx) as f64 + 1.0, (p * inst.nwave()) as f64 + 1.0],
+            });
+        }
+    }
+    Layout {
+        regions,
+        wavelengths_m: inst.wavelengths_m.clone(),
+        bandwidths_m: vec![0.08e-6; inst.nwave()],
+        nx: inst.nx,
+        polarization: inst.polarization,
+    }
+}
+
+/// Progress callback: (frames done, frames total).
+pub type Progress<'a> = &'a mut dyn FnMut(usize, usize);
+
+/// Run one exposure. Frames go to `sink` in blocks; the OPDC table and the truth come back.
+pub fn run(
+    scenario: Scenario,
+    cfg: &SimConfig,
+    seed: u64,
+    instrument_seed: u64,
+    sink: &mut dyn FrameSink,
+    progress: Progress,
+) -> Result<(Header, Layout, Opdc, Truth), SimError> {
+    validate(cfg)?;
+    let inst = simulated_instrument(cfg, instrument_seed);
+    let mut core_cfg = cfg.core.clone();
+    core_cfg.rate_hz = cfg.rate_hz;
+    core_cfg.modulation.science_dit_s = cfg.science_dit_s;
+    core_cfg.pixels.excess_noise_f2 = cfg.detector.excess_noise_f2;
+    let closed_loop = scenario == Scenario::Observation;
+    core_cfg.state_machine.start_searching = closed_loop;
+    if cfg.tune_kalman {
+        let (v2, w2) = kalman_variances(cfg);
+        core_cfg.pd.sigma_v2 = [v2; N_BASE];
+        core_cfg.pd.sigma_w2 = [w2; N_BASE];
+    }
+    let mut core = Core::new(core_cfg.clone(), &inst)?;
+    let mut plant = Plant::new(cfg.piezo_taps, core_cfg.offload.delay_dit, core_cfg.lambda0_um);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut turbulence = Turbulence::new(&cfg.turbulence, cfg.rate_hz);
+    let mut vibrations = Vibrations::new(&cfg.vibrations, cfg.rate_hz);
+    let mut injection = Injection::new(&cfg.injection, cfg.rate_hz);
+    let photons = cfg.photons();
+    let vis = visibilities(&cfg.target, cfg.telescope, &inst.wavelengths_m);
+    let shutters = scenario.shutters();
+    let internal_source = scenario != Scenario::Observation;
+
+    let warmup = if closed_loop { (cfg.warmup_s * cfg.rate_hz).round() as usize } else { 0 };
+    let n_rec = (cfg.duration_s * cfg.rate_hz).round() as usize;
+    let period_us = 1e6 / cfg.rate_hz;
+    let header = exposure_header(scenario, cfg, n_rec);
+    let layout = exposure_layout(&inst);
+    let npix = inst.npix();
+
+    let mut opdc = Opdc {
+        state: Some(Vec::with_capacity(n_rec)),
+        opd: Some(Vec::with_capacity(n_rec)),
+        piezo_dl_offset: Some(Vec::with_capacity(n_rec)),
+        vlti_dl_offset: Some(Vec::with_capacity(n_rec)),
+        kalman_opd: Some(Vec::with_capacity(n_rec)),
+        kalman_piezo: Some(Vec::with_capacity(n_rec)),
+        steps: Some(Vec::with_capacity(n_rec)),
+        baseline_state: Some(Vec::with_capacity(n_rec)),
+        sim_u_piezo: Some(Vec::with_capacity(n_rec)),
+        sim_dl: Some(Vec::with_capacity(n_rec)),
+        ..Opdc::default()
+    };
+    let mut truth = Truth {
+        time_us: Vec::with_capacity(n_rec),
+        atmosphere_um: Vec::with_capacity(n_rec),
+        opd_um: Vec::with_capacity(n_rec),
+        flux: Vec::with_capacity(n_rec),
+        visibility: vis.clone(),
+        v2pm: inst.v2pm.clone(),
+        piezo_taps: cfg.piezo_taps,
+        instrument: inst.clone(),
+        core_state_toml: String::new(),
+        core_config_toml: core_cfg.to_toml(),
+        sim_config_toml: toml::to_string(cfg).unwrap_or_default(),
+        seed,
+        instrument_seed,
+        u_piezo: Vec::with_capacity(n_rec),
+        snr: Vec::with_capacity(n_rec),
+        ref_phi: Vec::with_capacity(n_rec),
+        theta_pd: Vec::with_capacity(n_rec),
+        u_gd: Vec::with_capacity(n_rec),
+    };
+
+    let block_len = 1024;
+    let mut block = FrameBlock::default();
+    let mut pixels = vec![0.0f32; npix];
+    let rad_per_um = 2.0 * PI / core_cfg.lambda0_um;
+    let mut previous_opd_rad = [0.0; N_BASE];
+    let integer = cfg.detector.integer_pixels;
+    let total = warmup + n_rec;
+    for n in 0..total {
+        let t_s = n as f64 / cfg.rate_hz;
+        let rec = n >= warmup;
+        if n == warmup {
+            truth.core_state_toml = toml::to_string(&core.snapshot()).unwrap_or_default();
+        }
+        // Disturbances (the internal source has neither atmosphere nor vibrations).
+        let (atm_um, inj) = if internal_source {
+            ([0.0; N_TEL], [1.0; N_TEL])
+        } else {
+            let a = turbulence.next(&mut rng);
+            let v = vibrations.next(&mut rng);
+            (std::array::from_fn(|t| a[t] + v[t]), injection.next(&mut rng, t_s))
+        };
+        // Open-loop commands of the calibration scenarios (volts per beam).
+        let open_volts = open_loop_command(scenario, cfg, t_s);
+        let act = plant.actuator_phase();
+        let total_rad: [f64; N_TEL] = std::array::from_fn(|t| atm_um[t] * rad_per_um + act[t]);
+        let opd_rad = pistons_to_opd(&total_rad);
+        let photons_now = if rec { photons } else { cfg.warmup_photons_per_dit.unwrap_or(photons) };
+        let flux: [f64; N_TEL] = std::array::from_fn(|t| {
+            if shutters[t] {
+                photons_now * inj[t]
+            } else {
+                0.0
+            }
+        });
+        synthesize_smeared(&inst, core_cfg.lambda0_um, &opd_rad, &previous_opd_rad, &flux, &vis, &mut pixels);
+        previous_opd_rad = opd_rad;
+        add_noise(&inst, cfg.detector.excess_noise_f2, &mut rng, &mut pixels);
+        if integer {
+            for p in pixels.iter_mut() {
+                *p = p.round().clamp(i16::MIN as f32, i16::MAX as f32);
+            }
+        }
+        let time_us = (n as f64 * period_us).round() as i64;
+        let tm = core.step(&Frame { time_s: time_us as f64 * 1e-6, pixels: &pixels })?;
+        let (volts, dl_m) = match open_volts {
+            Some(v) => (v, [0.0; N_TEL]),
+            None => (tm.piezo_volts, tm.dl_m),
+        };
+        plant.apply(&volts, &dl_m);
+        if rec {
+            block.time_us.push(time_us);
+            block.pix.extend_from_slice(&pixels);
+            opdc.time_us.push(time_us);
+            let state = if closed_loop { tm.state } else { TrackState::Idle };
+            opdc.state.as_mut().unwrap().push(state as i32);
+            opdc.opd.as_mut().unwrap().push(tm.phi.map(|x| x as f32));
+            opdc.piezo_dl_offset.as_mut().unwrap().push(volts.map(|x| x as f32));
+            opdc.vlti_dl_offset.as_mut().unwrap().push(dl_m.map(|x| x as f32));
+            opdc.kalman_opd.as_mut().unwrap().push(tm.kalman_opd.map(|x| x as f32));
+            opdc.kalman_piezo.as_mut().unwrap().push(tm.u_pd.map(|x| x as f32));
+            opdc.steps.as_mut().unwrap().push(encode_steps(&tm.u_mod));
+            opdc.baseline_state.as_mut().unwrap().push(tm.baseline_state(core_cfg.pd.enabled) as i32);
+            let u_piezo: [f64; N_TEL] = std::array::from_fn(|t| volts[t] * static_gain(&core_cfg.piezo.taps[t]));
+            opdc.sim_u_piezo.as_mut().unwrap().push(u_piezo);
+            opdc.sim_dl.as_mut().unwrap().push(dl_m);
+            truth.time_us.push(time_us);
+            truth.atmosphere_um.push(atm_um);
+            truth.opd_um.push(opd_rad.map(|x| x / rad_per_um));
+            truth.flux.push(flux);
+            truth.u_piezo.push(u_piezo);
+            truth.snr.push(tm.snr);
+            truth.ref_phi.push(tm.ref_phi);
+            truth.theta_pd.push(tm.theta_pd);
+            truth.u_gd.push(tm.u_gd);
+            if block.len() == block_len {
+                sink.frames(&block)?;
+                block.clear();
+            }
+        }
+        if n % 4096 == 0 {
+            progress(n, total);
+        }
+    }
+    if !block.is_empty() {
+        sink.frames(&block)?;
+    }
+    progress(total, total);
+    Ok((header, layout, opdc, truth))
+}
+
+/// Random-walk innovation variance of the OPD per DIT (rad²) and the expected phase-noise
+/// variance per DIT (rad²) of the simulated conditions.
+pub fn kalman_variances(cfg: &SimConfig) -> (f64, f64) {
+    let rad_per_um = 2.0 * PI / cfg.core.lambda0_um;
+    let level = cfg.turbulence.level_um2_hz * (cfg.turbulence.tau0_ms / 6.0).powf(-5.0 / 3.0);
+    // Two pistons of σ² = π² level / f_s each (see `atmosphere`).
+    let v2 = 2.0 * PI * PI * level / cfg.rate_hz * rad_per_um * rad_per_um;
+    // Eq. "eq:varPhi" for an ABCD with each beam over 3 baselines × 4 outputs, in photo-electrons:
+    // Var Φ = 3 (F² N + N_pix σ_e²) / (V² N²) with N_pix = 36 pixels per telescope.
+    let n = cfg.photons().max(1e-3);
+    let sigma_e = cfg.sigma_sky() / cfg.detector.gain_adu_per_e;
+    let npix = 36.0 * cfg.detector.nx as f64 * cfg.detector.nwave as f64 / 6.0
+        * cfg.detector.polarization.count() as f64;
+    let v = cfg.detector.contrast;
+    let w2 = 3.0 * (cfg.detector.excess_noise_f2 * n + npix * sigma_e * sigma_e) / (v * v * n * n);
+    (v2.max(1e-8), w2.clamp(1e-6, 1e3))
+}
+
+fn static_gain(taps: &[f64; 5]) -> f64 {
+    taps.iter().sum()
+}
+
+fn validate(cfg: &SimConfig) -> Result<(), SimError> {
+    let bad = |m: &str| Err(SimError::Invalid(m.to_string()));
+    if !(cfg.rate_hz.is_finite() && cfg.rate_hz > 0.0) {
+        return bad("rate_hz: must be > 0");
+    }
+    if !(cfg.duration_s.is_finite() && cfg.duration_s > 0.0) {
+        return bad("duration_s: must be > 0");
+    }
+    if !(cfg.warmup_s.is_finite() && cfg.warmup_s >= 0.0) {
+        return bad("warmup_s: must be ≥ 0");
+    }
+    if cfg.duration_s * cfg.rate_hz * 1e6 / cfg.rate_hz > i32::MAX as f64 {
+        return bad("duration_s: TIME (1J µs) would overflow; at most 35 minutes per exposure");
+    }
+    if !(cfg.photons().is_finite() && cfg.photons() >= 0.0) {
+        return bad("photons_per_dit: must be ≥ 0");
+    }
+    if cfg.detector.nwave < 2 {
+        return bad("detector.nwave: at least 2 channels");
+    }
+    if !(cfg.detector.nx == 1 || cfg.detector.nx == 2) {
+        return bad("detector.nx: 1 or 2");
+    }
+    if cfg.turbulence.tau0_ms <= 0.0 {
+        return bad("turbulence.tau0_ms: must be > 0");
+    }
+    Ok(())
+}
+
+/// Open-loop commands (V per beam) of the calibration scenarios; `None` in closed loop.
+fn open_loop_command(scenario: Scenario, cfg: &SimConfig, t_s: f64) -> Option<[f64; N_TEL]> {
+    match scenario {
+        Scenario::Observation => None,
+        Scenario::Dark | Scenario::Flat(_) => Some([0.0; N_TEL]),
+        Scenario::P2vm(i, j) => {
+            // A triangular scan of the second beam over ±4 µm of OPD, 2 s per period: several
+            // fringes per channel, slow enough that the smearing within a DIT stays small.
+            let gain = static_gain(&cfg.piezo_taps[j - 1]);
+            let amp_rad = 4.0 * 2.0 * PI / cfg.core.lambda0_um;
+            let phase = (t_s / 2.0).fract();
+            let tri = if phase < 0.5 { 4.0 * phase - 1.0 } else { 3.0 - 4.0 * phase };
+            let mut v = [0.0; N_TEL];
+            v[j - 1] = amp_rad * tri / gain;
+            let _ = i;
+            Some(v)
+        }
+        Scenario::Piezotf => {
+            // Top hats of 0.1 V, 0.25 s on then 0.25 s off, on beams 1, 2, 3, 4 in turn.
+            let slot = (t_s / 0.5).floor() as usize;
+            let on = (t_s / 0.5).fract() < 0.5;
+            let mut v = [0.0; N_TEL];
+            if on {
+                v[slot % N_TEL] = 0.1;
+            }
+            Some(v)
+        }
+    }
+}
+
+/// Pixels of one DIT with the OPD moving from `previous` to `opd` during the DIT: the fringe
+/// phase is the mean and the contrast is reduced by `sinc(Δφ/2)` (OPD smearing, DESIGN.md §6).
+fn synthesize_smeared(
+    inst: &Instrument,
+    lambda0_um: f64,
+    opd: &[f64; N_BASE],
+    previous: &[f64; N_BASE],
+    flux: &[f64; N_TEL],
+    vis: &[Complex64],
+    out: &mut [f32],
+) {
+    let nwave = inst.nwave();
+    let npol = inst.npol();
+    let per_channel = 1.0 / (nwave * npol) as f64;
+    for p in 0..npol {
+        for j in 0..nwave {
+            let k = j + nwave * p;
+            let scale = lambda0_um * 1e-6 / inst.wavelengths_m[j];
+            let mut x = SVector::<f64, N_UNK>::zeros();
+            for t in 0..N_TEL {
+                x[t] = flux[t] * per_channel;
+            }
+            for (b, &(i, jj)) in BASELINES.iter().enumerate() {
+                let amp = (x[i] * x[jj]).max(0.0).sqrt();
+                let mean = opd[b] * scale;
+                let delta = (opd[b] - previous[b]) * scale;
+                let smear = if delta.abs() > 1e-9 { (0.5 * delta).sin() / (0.5 * delta) } else { 1.0 };
+                let g = vis[j * N_BASE + b] * Complex64::from_polar(amp * smear, mean);
+                x[N_TEL + b] = g.re;
+                x[N_TEL + N_BASE + b] = g.im;
+            }
+            let q = inst.v2pm[k] * x;
+            for r in 0..N_OUT {
+                let first = inst.pixel_index(r, j, p);
+                let share = q[r] * inst.gain_adu_per_e / inst.nx as f64;
+                for s in 0..inst.nx {
+                    out[first + s] = (share + inst.background_mean[first + s]) as f32;
+                }
+            }
+        }
+    }
+}
