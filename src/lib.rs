@@ -19,6 +19,7 @@ pub mod config;
 pub mod geometry;
 pub mod ident;
 pub mod instrument;
+pub mod io;
 pub mod rt;
 pub mod sensitivity;
 pub mod sim;

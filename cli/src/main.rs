@@ -5,7 +5,8 @@
 //! machine-readable summary on stdout, human-readable text always on stderr, errors with their
 //! context and a non-zero exit status, never a panic.
 //!
-//! Subcommands so far: `sensitivity` (photon budget and fringe S/N, paper Sect. "sec:results",
+//! Subcommands: `info` (what a recording contains), `simulate` (exposures and night logs with
+//! truth, DESIGN.md §6), `sensitivity` (photon budget and fringe S/N, paper Sect. "sec:results",
 //! subsections "Sensitivity" and "Signal-to-noise ratio", and Sect. "sec:conclusion"). To add one:
 //! a module in `cmd/` with an `Args` struct and a `run(&Args, &Global) -> anyhow::Result<()>`, and
 //! a variant of [`Command`].
@@ -41,6 +42,11 @@ enum Command {
     /// a number of photons per coherence time.
     #[command(long_about = cmd::sensitivity::LONG_ABOUT)]
     Sensitivity(cmd::sensitivity::SensitivityArgs),
+    /// What a recording or night log contains: type, rate, frames, regions, wavelengths, gaps.
+    Info(cmd::info::InfoArgs),
+    /// Simulate an exposure (FITS) or a night log (MCAP) through the real-time core, with truth.
+    #[command(long_about = cmd::simulate::LONG_ABOUT)]
+    Simulate(cmd::simulate::SimulateArgs),
 }
 
 fn main() -> ExitCode {
@@ -48,6 +54,8 @@ fn main() -> ExitCode {
     let global = Global { json: cli.json };
     let result = match &cli.command {
         Command::Sensitivity(args) => cmd::sensitivity::run(args, &global),
+        Command::Simulate(args) => cmd::simulate::run_cmd(args, &global),
+        Command::Info(args) => cmd::info::run(args, &global),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -247,3 +247,124 @@ fn help_names_units() {
     let o = run(&["--help"]);
     assert!(String::from_utf8_lossy(&o.stdout).contains("sensitivity"));
 }
+
+// ---- simulate and info ------------------------------------------------------------------
+
+fn tmpdir(name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("gravity-ft-cli-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+#[test]
+fn simulate_then_info_describes_the_exposure() {
+    let d = tmpdir("sim");
+    let obs = d.join("obs.fits");
+    let s = run_json(&["--json", "simulate", "observation", "--preset", "at-good", "--duration", "1", "-q", "-o", obs.to_str().unwrap()]);
+    assert_eq!(s["exposures"][0]["frames"], 909);
+    assert!(s["exposures"][0]["tracking_fraction"].as_f64().unwrap() > 0.9);
+    assert!(d.join("obs.truth.fits").exists());
+    let i = run_json(&["--json", "info", obs.to_str().unwrap()]);
+    let e = &i["exposures"][0];
+    assert_eq!(e["dpr_type"], "OBJECT");
+    assert_eq!(e["frames"], 909);
+    assert_eq!(e["channels"], 6);
+    assert_eq!(e["regions"].as_array().unwrap().len(), 24);
+    assert_eq!(e["regions"][0]["regname"], "34-A-C");
+    assert_eq!(e["regions"][4]["baseline"], "23");
+    assert_eq!(e["regions"][4]["sign"], -1);
+    assert!((e["rate_hz"].as_f64().unwrap() - 909.0).abs() < 0.5);
+    let cols: Vec<&str> = e["opdc_columns"].as_array().unwrap().iter().map(|c| c.as_str().unwrap()).collect();
+    for c in ["TIME", "STATE", "OPD", "PIEZO_DL_OFFSET", "VLTI_DL_OFFSET", "STEPS", "BASELINE_STATE"] {
+        assert!(cols.contains(&c), "{c} missing from {cols:?}");
+    }
+    // Products are not overwritten without --force.
+    let again = run(&["simulate", "observation", "--duration", "1", "-q", "-o", obs.to_str().unwrap()]);
+    assert!(!again.status.success());
+    assert!(stderr(&again).contains("--force"), "{}", stderr(&again));
+}
+
+#[test]
+fn simulate_is_deterministic_for_a_seed() {
+    let d = tmpdir("det");
+    let a = d.join("a.fits");
+    let b = d.join("b.fits");
+    for p in [&a, &b] {
+        let o = run(&["simulate", "observation", "--duration", "0.5", "--seed", "7", "-q", "-o", p.to_str().unwrap()]);
+        assert!(o.status.success(), "{}", stderr(&o));
+    }
+    assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap(), "same seed, different files");
+    let c = d.join("c.fits");
+    let o = run(&["simulate", "observation", "--duration", "0.5", "--seed", "8", "-q", "-o", c.to_str().unwrap()]);
+    assert!(o.status.success());
+    assert_ne!(std::fs::read(&a).unwrap(), std::fs::read(&c).unwrap(), "the seed changes nothing");
+}
+
+#[test]
+fn simulate_calibration_scenarios_and_modes() {
+    let d = tmpdir("cal");
+    let cases: [(&[&str], &str, usize, usize); 4] = [
+        (&["flat", "--beam", "3"], "FLAT", 24, 6),
+        (&["p2vm", "--pair", "24"], "P2VM", 24, 6),
+        (&["piezotf", "--split", "--nx", "2"], "PIEZOTF", 48, 6),
+        (&["dark", "--nwave", "5", "--integer-pixels"], "DARK", 24, 5),
+    ];
+    for (k, (extra, dpr, regions, channels)) in cases.iter().enumerate() {
+        let f = d.join(format!("f{k}.fits"));
+        let mut args = vec!["simulate"];
+        args.extend_from_slice(extra);
+        args.extend_from_slice(&["--duration", "0.5", "-q", "-o", f.to_str().unwrap()]);
+        let o = run(&args);
+        assert!(o.status.success(), "{args:?}: {}", stderr(&o));
+        let i = run_json(&["--json", "info", f.to_str().unwrap()]);
+        let e = &i["exposures"][0];
+        assert_eq!(e["dpr_type"], *dpr);
+        assert_eq!(e["regions"].as_array().unwrap().len(), *regions);
+        assert_eq!(e["channels"], *channels);
+    }
+}
+
+#[test]
+fn simulate_and_info_reject_bad_input() {
+    let d = tmpdir("bad");
+    let f = d.join("x.fits");
+    for (args, needle) in [
+        (vec!["simulate", "flat", "-o", f.to_str().unwrap()], "--beam"),
+        (vec!["simulate", "p2vm", "--pair", "55", "-o", f.to_str().unwrap()], "--pair"),
+        (vec!["simulate", "observation", "--preset", "nope", "-o", f.to_str().unwrap()], "preset"),
+        (vec!["simulate", "night", "-o", f.to_str().unwrap()], "MCAP"),
+        (vec!["info", d.join("missing.fits").to_str().unwrap()], "no such file"),
+    ] {
+        let o = run(&args);
+        assert!(!o.status.success(), "{args:?} succeeded");
+        assert!(stderr(&o).contains(needle), "{args:?}: {}", stderr(&o));
+        assert!(!stderr(&o).contains("panicked"), "{args:?} panicked");
+    }
+    // A truncated file is a clear error naming it.
+    let good = d.join("good.fits");
+    assert!(run(&["simulate", "dark", "--duration", "0.3", "-q", "-o", good.to_str().unwrap()]).status.success());
+    let bytes = std::fs::read(&good).unwrap();
+    let cut = d.join("cut.fits");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let o = run(&["info", cut.to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("cut.fits"), "{}", stderr(&o));
+}
+
+#[test]
+fn night_log_lists_its_exposures() {
+    let d = tmpdir("night");
+    let n = d.join("night.mcap");
+    let o = run(&["simulate", "night", "--duration", "1", "-q", "-o", n.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let i = run_json(&["--json", "info", n.to_str().unwrap()]);
+    let ex = i["exposures"].as_array().unwrap();
+    assert_eq!(ex.len(), 14, "dark, 4 flats, 6 P2VM, PIEZOTF, 2 observations");
+    let types: Vec<&str> = ex.iter().map(|e| e["dpr_type"].as_str().unwrap()).collect();
+    assert_eq!(types[0], "DARK");
+    assert_eq!(types.iter().filter(|t| **t == "FLAT").count(), 4);
+    assert_eq!(types.iter().filter(|t| **t == "P2VM").count(), 6);
+    assert_eq!(types.iter().filter(|t| **t == "OBJECT").count(), 2);
+    assert_eq!(ex[13]["frames"], 909);
+}

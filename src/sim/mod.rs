@@ -13,6 +13,7 @@
 
 pub mod atmosphere;
 pub mod scenario;
+pub mod truth;
 
 use crate::geometry::{BASELINES, N_BASE, N_TEL};
 use crate::instrument::{Instrument, N_OUT, N_UNK};

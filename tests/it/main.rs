@@ -5,6 +5,10 @@
 mod alloc;
 mod bad_input;
 mod closed_loop;
+mod fits_io;
 mod harness;
+mod mcap_io;
+mod sim_files;
+mod simulator;
 mod startup;
 mod telescope_loss;

@@ -1,3 +1,5 @@
 //! One module per subcommand: its clap `Args` and its `run` function (DESIGN.md §1).
 
+pub mod info;
 pub mod sensitivity;
+pub mod simulate;

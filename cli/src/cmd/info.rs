@@ -1,0 +1,211 @@
+//! `gravity-ft info`: what a newcomer needs to know about a recording or a night log (type, rate,
+//! duration, frames, polarization, regions and their baselines, wavelengths, exposures, gaps in
+//! TIME, OPDC columns present).
+
+use crate::{output, Global};
+use anyhow::{Context, Result};
+use clap::Args;
+use gravity_ft::geometry::{parse_regname, BASELINE_NAMES};
+use gravity_ft::io::mcap::NightLog;
+use gravity_ft::io::recording::time_gaps;
+use gravity_ft::io::{fits::FitsRecording, is_mcap, Recording};
+use serde::Serialize;
+use std::fmt::Write as _;
+use std::path::PathBuf;
+
+/// Flags of `gravity-ft info`.
+#[derive(Debug, Args)]
+pub struct InfoArgs {
+    /// A recording (.fits, ESO layout) or a night log (.mcap)
+    pub file: PathBuf,
+}
+
+#[derive(Debug, Serialize)]
+struct RegionSummary {
+    regname: String,
+    baseline: String,
+    sign: i8,
+    output: char,
+}
+
+#[derive(Debug, Serialize)]
+struct Gap {
+    frame: usize,
+    time_s: f64,
+    length_s: f64,
+}
+
+#[derive(Debug, Serialize)]
+struct ExposureSummary {
+    index: usize,
+    dpr_type: Option<String>,
+    frames: usize,
+    rate_hz: Option<f64>,
+    header_rate_hz: Option<f64>,
+    duration_s: f64,
+    polarization: String,
+    nx: usize,
+    channels: usize,
+    wavelengths_um: Vec<f64>,
+    regions: Vec<RegionSummary>,
+    gaps: Vec<Gap>,
+    opdc_rows: Option<usize>,
+    opdc_columns: Vec<String>,
+    opdc_missing_columns: Vec<String>,
+}
+
+#[derive(Debug, Serialize)]
+struct Summary {
+    command: &'static str,
+    file: PathBuf,
+    container: &'static str,
+    exposures: Vec<ExposureSummary>,
+}
+
+const OPDC_COLUMNS: [&str; 9] = [
+    "TIME",
+    "STATE",
+    "OPD",
+    "PIEZO_DL_OFFSET",
+    "VLTI_DL_OFFSET",
+    "KALMAN_OPD",
+    "KALMAN_PIEZO",
+    "STEPS",
+    "BASELINE_STATE",
+];
+
+fn summarise(index: usize, rec: &mut dyn Recording) -> Result<ExposureSummary> {
+    let header = rec.header().clone();
+    let layout = rec.layout().clone();
+    let times = rec.frame_times()?;
+    let median_step = {
+        let mut steps: Vec<i64> = times.windows(2).map(|w| w[1] - w[0]).collect();
+        steps.sort_unstable();
+        steps.get(steps.len() / 2).copied()
+    };
+    let rate_hz = median_step.filter(|&s| s > 0).map(|s| 1e6 / s as f64);
+    let duration_s = match (times.first(), times.last(), median_step) {
+        (Some(a), Some(b), Some(s)) => (b - a + s) as f64 * 1e-6,
+        _ => 0.0,
+    };
+    let gaps = time_gaps(&times)
+        .into_iter()
+        .map(|(frame, len)| Gap { frame, time_s: times[frame] as f64 * 1e-6, length_s: len as f64 * 1e-6 })
+        .collect();
+    let regions = layout
+        .regions
+        .iter()
+        .map(|r| {
+            let parsed = parse_regname(&r.regname);
+            RegionSummary {
+                regname: r.regname.clone(),
+                baseline: parsed
+                    .as_ref()
+                    .map(|p| BASELINE_NAMES[p.baseline].to_string())
+                    .unwrap_or_else(|e| e.clone()),
+                sign: parsed.as_ref().map(|p| p.sign).unwrap_or(0),
+                output: parsed.as_ref().map(|p| (b'A' + p.output) as char).unwrap_or('?'),
+            }
+        })
+        .collect();
+    let opdc = rec.opdc()?;
+    let present: Vec<String> =
+        opdc.as_ref().map(|o| o.columns_present().iter().map(|s| s.to_string()).collect()).unwrap_or_default();
+    let missing = if opdc.is_some() {
+        OPDC_COLUMNS.iter().filter(|c| !present.iter().any(|p| p == *c)).map(|s| s.to_string()).collect()
+    } else {
+        vec![]
+    };
+    Ok(ExposureSummary {
+        index,
+        dpr_type: header.dpr_type().map(|t| t.to_string()).or_else(|| header.string("ESO DPR TYPE").map(str::to_string)),
+        frames: rec.n_frames(),
+        rate_hz,
+        header_rate_hz: header.ft_period_s().filter(|p| *p > 0.0).map(|p| 1.0 / p),
+        duration_s,
+        polarization: format!("{:?}", layout.polarization).to_uppercase(),
+        nx: layout.nx,
+        channels: layout.wavelengths_m.len(),
+        wavelengths_um: layout.wavelengths_m.iter().map(|w| w * 1e6).collect(),
+        regions,
+        gaps,
+        opdc_rows: opdc.as_ref().map(|o| o.len()),
+        opdc_columns: present,
+        opdc_missing_columns: missing,
+    })
+}
+
+fn describe(e: &ExposureSummary, out: &mut String) {
+    let _ = writeln!(
+        out,
+        "exposure {}: {}, {} frames, {:.2} s at {} Hz{}",
+        e.index,
+        e.dpr_type.as_deref().unwrap_or("(no DPR TYPE)"),
+        e.frames,
+        e.duration_s,
+        e.rate_hz.map(|r| format!("{r:.1}")).unwrap_or_else(|| "?".into()),
+        e.header_rate_hz.map(|r| format!(" (ESO FT RATE: {r:.1} Hz)")).unwrap_or_default()
+    );
+    let _ = writeln!(
+        out,
+        "  detector  {} polarization, {} pixel(s) per output, {} channels: {}",
+        e.polarization,
+        e.nx,
+        e.channels,
+        if e.wavelengths_um.iter().all(|w| w.is_finite()) {
+            e.wavelengths_um.iter().map(|w| format!("{w:.3}")).collect::<Vec<_>>().join(", ") + " µm"
+        } else {
+            "wavelengths unknown (no OI_WAVELENGTH)".to_string()
+        }
+    );
+    let mut by_baseline = String::new();
+    for r in e.regions.iter().step_by(4) {
+        let _ = write!(by_baseline, "{}→{}{} ", r.regname.split('-').next().unwrap_or(""), r.baseline, if r.sign < 0 { "(−)" } else { "" });
+    }
+    let _ = writeln!(out, "  regions   {} rows; pairs: {}", e.regions.len(), by_baseline.trim_end());
+    if e.gaps.is_empty() {
+        let _ = writeln!(out, "  TIME      no gaps");
+    } else {
+        let _ = writeln!(out, "  TIME      {} gap(s), the first at {:.3} s ({:.3} s long)", e.gaps.len(), e.gaps[0].time_s, e.gaps[0].length_s);
+    }
+    match e.opdc_rows {
+        Some(n) => {
+            let _ = writeln!(out, "  OPDC      {n} rows; columns {}", e.opdc_columns.join(", "));
+            if !e.opdc_missing_columns.is_empty() {
+                let _ = writeln!(out, "            missing: {}", e.opdc_missing_columns.join(", "));
+            }
+        }
+        None => {
+            let _ = writeln!(out, "  OPDC      none (no recorded commands: POL cannot be computed)");
+        }
+    }
+}
+
+/// Run `gravity-ft info`.
+pub fn run(args: &InfoArgs, global: &Global) -> Result<()> {
+    let path = &args.file;
+    if !path.exists() {
+        anyhow::bail!("{}: no such file", path.display());
+    }
+    let (container, exposures) = if is_mcap(path) {
+        let night = NightLog::open(path)?;
+        let mut ex = vec![];
+        for i in 0..night.exposures().len() {
+            let mut rec = night.exposure(i)?;
+            ex.push(summarise(i, &mut rec).with_context(|| format!("exposure {i}"))?);
+        }
+        ("MCAP night log", ex)
+    } else {
+        let mut rec = FitsRecording::open(path)?;
+        ("FITS (ESO layout)", vec![summarise(0, &mut rec)?])
+    };
+    let mut text = format!("{}: {container}, {} exposure(s)\n", path.display(), exposures.len());
+    for e in &exposures {
+        describe(e, &mut text);
+    }
+    output::human(&text);
+    if global.json {
+        output::json(&Summary { command: "info", file: path.clone(), container, exposures })?;
+    }
+    Ok(())
+}

@@ -1,0 +1,77 @@
+//! Simulated files through the readers: the core sees the pixels exactly as stored, and the
+//! snapshot in the truth file lets a fresh core reproduce the simulator's commands.
+
+use gravity_ft::config::CoreConfig;
+use gravity_ft::io::fits::{write_tables, FitsRecording, FitsWriter, PixelType};
+use gravity_ft::io::{FrameBlock, IoError, Recording};
+use gravity_ft::rt::{Core, CoreState, Frame};
+use gravity_ft::sim::scenario::{run, FrameSink, Scenario, SimConfig};
+use gravity_ft::sim::truth::{read_text, truth_tables};
+
+struct Sink<'a>(&'a mut FitsWriter);
+
+impl FrameSink for Sink<'_> {
+    fn frames(&mut self, block: &FrameBlock) -> Result<(), IoError> {
+        self.0.write_frames(block)
+    }
+}
+
+fn replay_reproduces(integer_pixels: bool) {
+    let dir = std::env::temp_dir().join(format!("gft-simfiles-{}-{integer_pixels}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let rec_path = dir.join("obs.fits");
+    let truth_path = dir.join("obs.truth.fits");
+    let mut cfg = SimConfig::preset("at-good").unwrap();
+    cfg.duration_s = 2.0;
+    cfg.detector.integer_pixels = integer_pixels;
+    let inst = gravity_ft::sim::scenario::simulated_instrument(&cfg, 3);
+    let layout = gravity_ft::sim::scenario::exposure_layout(&inst);
+    let header = gravity_ft::sim::scenario::exposure_header(Scenario::Observation, &cfg, 0);
+    let px = if integer_pixels { PixelType::I16 } else { PixelType::F32 };
+    let mut w = FitsWriter::create(&rec_path, &header, &layout, px, false).unwrap();
+    let (_h, _l, opdc, truth) = run(Scenario::Observation, &cfg, 9, 3, &mut Sink(&mut w), &mut |_, _| {}).unwrap();
+    w.finish(Some(&opdc), &[]).unwrap();
+    write_tables(&truth_path, &header, &truth_tables(&truth), false).unwrap();
+
+    // A fresh core from the truth's configuration, instrument and snapshot.
+    let core_cfg = CoreConfig::from_toml(&read_text(&truth_path, "CORE_CONFIG").unwrap()).unwrap();
+    let state: CoreState = toml::from_str(&read_text(&truth_path, "CORE_STATE").unwrap()).unwrap();
+    let mut core = Core::new(core_cfg, &truth.instrument).unwrap();
+    core.restore(state).unwrap();
+
+    let mut rec = FitsRecording::open(&rec_path).unwrap();
+    let npix = rec.layout().npix();
+    let recorded = rec.opdc().unwrap().unwrap();
+    let exact = recorded.sim_u_piezo.as_ref().expect("SIM_U_PIEZO");
+    let volts = recorded.piezo_dl_offset.as_ref().unwrap();
+    let mut block = FrameBlock::default();
+    let mut k = 0;
+    let mut worst: f64 = 0.0;
+    while rec.read_frames(k, 500, &mut block).unwrap() > 0 {
+        for i in 0..block.len() {
+            let tm = core
+                .step(&Frame { time_s: block.time_us[i] as f64 * 1e-6, pixels: block.frame(i, npix) })
+                .unwrap();
+            for t in 0..4 {
+                worst = worst.max((tm.u_piezo[t] - exact[k + i][t]).abs());
+                // The float32 OPDC column to its precision.
+                let v = volts[k + i][t] as f64;
+                assert!((tm.piezo_volts[t] - v).abs() <= 1e-6 * v.abs().max(1.0), "DIT {}: {} V vs {v}", k + i, tm.piezo_volts[t]);
+            }
+        }
+        k += block.len();
+    }
+    assert_eq!(k, opdc.len());
+    assert!(worst < 1e-9, "recomputed commands differ from the simulator's by {worst} rad");
+}
+
+#[test]
+fn replay_from_truth_snapshot_reproduces_float_pixels() {
+    replay_reproduces(false);
+}
+
+#[test]
+fn replay_from_truth_snapshot_reproduces_integer_pixels() {
+    replay_reproduces(true);
+}
