@@ -20,6 +20,7 @@ pub mod geometry;
 pub mod ident;
 pub mod instrument;
 pub mod io;
+pub mod plot;
 pub mod rt;
 pub mod sensitivity;
 pub mod sim;

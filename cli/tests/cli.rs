@@ -261,7 +261,18 @@ fn tmpdir(name: &str) -> std::path::PathBuf {
 fn simulate_then_info_describes_the_exposure() {
     let d = tmpdir("sim");
     let obs = d.join("obs.fits");
-    let s = run_json(&["--json", "simulate", "observation", "--preset", "at-good", "--duration", "1", "-q", "-o", obs.to_str().unwrap()]);
+    let s = run_json(&[
+        "--json",
+        "simulate",
+        "observation",
+        "--preset",
+        "at-good",
+        "--duration",
+        "1",
+        "-q",
+        "-o",
+        obs.to_str().unwrap(),
+    ]);
     assert_eq!(s["exposures"][0]["frames"], 909);
     assert!(s["exposures"][0]["tracking_fraction"].as_f64().unwrap() > 0.9);
     assert!(d.join("obs.truth.fits").exists());
@@ -275,12 +286,33 @@ fn simulate_then_info_describes_the_exposure() {
     assert_eq!(e["regions"][4]["baseline"], "23");
     assert_eq!(e["regions"][4]["sign"], -1);
     assert!((e["rate_hz"].as_f64().unwrap() - 909.0).abs() < 0.5);
-    let cols: Vec<&str> = e["opdc_columns"].as_array().unwrap().iter().map(|c| c.as_str().unwrap()).collect();
-    for c in ["TIME", "STATE", "OPD", "PIEZO_DL_OFFSET", "VLTI_DL_OFFSET", "STEPS", "BASELINE_STATE"] {
+    let cols: Vec<&str> = e["opdc_columns"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c.as_str().unwrap())
+        .collect();
+    for c in [
+        "TIME",
+        "STATE",
+        "OPD",
+        "PIEZO_DL_OFFSET",
+        "VLTI_DL_OFFSET",
+        "STEPS",
+        "BASELINE_STATE",
+    ] {
         assert!(cols.contains(&c), "{c} missing from {cols:?}");
     }
     // Products are not overwritten without --force.
-    let again = run(&["simulate", "observation", "--duration", "1", "-q", "-o", obs.to_str().unwrap()]);
+    let again = run(&[
+        "simulate",
+        "observation",
+        "--duration",
+        "1",
+        "-q",
+        "-o",
+        obs.to_str().unwrap(),
+    ]);
     assert!(!again.status.success());
     assert!(stderr(&again).contains("--force"), "{}", stderr(&again));
 }
@@ -291,14 +323,42 @@ fn simulate_is_deterministic_for_a_seed() {
     let a = d.join("a.fits");
     let b = d.join("b.fits");
     for p in [&a, &b] {
-        let o = run(&["simulate", "observation", "--duration", "0.5", "--seed", "7", "-q", "-o", p.to_str().unwrap()]);
+        let o = run(&[
+            "simulate",
+            "observation",
+            "--duration",
+            "0.5",
+            "--seed",
+            "7",
+            "-q",
+            "-o",
+            p.to_str().unwrap(),
+        ]);
         assert!(o.status.success(), "{}", stderr(&o));
     }
-    assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap(), "same seed, different files");
+    assert_eq!(
+        std::fs::read(&a).unwrap(),
+        std::fs::read(&b).unwrap(),
+        "same seed, different files"
+    );
     let c = d.join("c.fits");
-    let o = run(&["simulate", "observation", "--duration", "0.5", "--seed", "8", "-q", "-o", c.to_str().unwrap()]);
+    let o = run(&[
+        "simulate",
+        "observation",
+        "--duration",
+        "0.5",
+        "--seed",
+        "8",
+        "-q",
+        "-o",
+        c.to_str().unwrap(),
+    ]);
     assert!(o.status.success());
-    assert_ne!(std::fs::read(&a).unwrap(), std::fs::read(&c).unwrap(), "the seed changes nothing");
+    assert_ne!(
+        std::fs::read(&a).unwrap(),
+        std::fs::read(&c).unwrap(),
+        "the seed changes nothing"
+    );
 }
 
 #[test]
@@ -330,11 +390,37 @@ fn simulate_and_info_reject_bad_input() {
     let d = tmpdir("bad");
     let f = d.join("x.fits");
     for (args, needle) in [
-        (vec!["simulate", "flat", "-o", f.to_str().unwrap()], "--beam"),
-        (vec!["simulate", "p2vm", "--pair", "55", "-o", f.to_str().unwrap()], "--pair"),
-        (vec!["simulate", "observation", "--preset", "nope", "-o", f.to_str().unwrap()], "preset"),
+        (
+            vec!["simulate", "flat", "-o", f.to_str().unwrap()],
+            "--beam",
+        ),
+        (
+            vec![
+                "simulate",
+                "p2vm",
+                "--pair",
+                "55",
+                "-o",
+                f.to_str().unwrap(),
+            ],
+            "--pair",
+        ),
+        (
+            vec![
+                "simulate",
+                "observation",
+                "--preset",
+                "nope",
+                "-o",
+                f.to_str().unwrap(),
+            ],
+            "preset",
+        ),
         (vec!["simulate", "night", "-o", f.to_str().unwrap()], "MCAP"),
-        (vec!["info", d.join("missing.fits").to_str().unwrap()], "no such file"),
+        (
+            vec!["info", d.join("missing.fits").to_str().unwrap()],
+            "no such file",
+        ),
     ] {
         let o = run(&args);
         assert!(!o.status.success(), "{args:?} succeeded");
@@ -343,7 +429,17 @@ fn simulate_and_info_reject_bad_input() {
     }
     // A truncated file is a clear error naming it.
     let good = d.join("good.fits");
-    assert!(run(&["simulate", "dark", "--duration", "0.3", "-q", "-o", good.to_str().unwrap()]).status.success());
+    assert!(run(&[
+        "simulate",
+        "dark",
+        "--duration",
+        "0.3",
+        "-q",
+        "-o",
+        good.to_str().unwrap()
+    ])
+    .status
+    .success());
     let bytes = std::fs::read(&good).unwrap();
     let cut = d.join("cut.fits");
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
@@ -356,11 +452,23 @@ fn simulate_and_info_reject_bad_input() {
 fn night_log_lists_its_exposures() {
     let d = tmpdir("night");
     let n = d.join("night.mcap");
-    let o = run(&["simulate", "night", "--duration", "1", "-q", "-o", n.to_str().unwrap()]);
+    let o = run(&[
+        "simulate",
+        "night",
+        "--duration",
+        "1",
+        "-q",
+        "-o",
+        n.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let i = run_json(&["--json", "info", n.to_str().unwrap()]);
     let ex = i["exposures"].as_array().unwrap();
-    assert_eq!(ex.len(), 14, "dark, 4 flats, 6 P2VM, PIEZOTF, 2 observations");
+    assert_eq!(
+        ex.len(),
+        14,
+        "dark, 4 flats, 6 P2VM, PIEZOTF, 2 observations"
+    );
     let types: Vec<&str> = ex.iter().map(|e| e["dpr_type"].as_str().unwrap()).collect();
     assert_eq!(types[0], "DARK");
     assert_eq!(types.iter().filter(|t| **t == "FLAT").count(), 4);

@@ -27,7 +27,11 @@
 //! counts each chunk's frame and OPDC messages from the chunk's message-index record headers,
 //! and decompresses only the chunks holding exposure or event messages. Frames are then read
 //! chunk by chunk, so memory does not grow with the night; every frame read is checked against
-//! its exposure index and the layout's pixel count.
+//! its exposure index and the layout's pixel count. Chunks are decompressed whole and their CRC
+//! checked before any record is parsed; record lengths are bounded by the chunk size, so a
+//! corrupt file is an error, not a panic or a huge allocation. Only zstd (and uncompressed)
+//! chunks are read: the `mcap` crate is built without lz4, and an lz4 chunk is an error naming
+//! the file and channel (re-compress with `mcap compress`).
 //!
 //! Writing is atomic (DESIGN.md §7 products): a temporary file next to the target, renamed by
 //! [`NightLogWriter::finish`]; an existing file is not replaced without `force`; a writer dropped
@@ -1930,14 +1934,10 @@ impl Recording for McapRecording {
                 table.sim_dl = with(!row.sim_dl.is_empty(), n);
             }
             table.time_us.push(row.time_us);
-            scalar(&mut table.state, row.state, "STATE").map_err(|m| bad(Some("STATE"), m))?;
-            scalar(&mut table.steps, row.steps, "STEPS").map_err(|m| bad(Some("STEPS"), m))?;
-            scalar(
-                &mut table.baseline_state,
-                row.baseline_state,
-                "BASELINE_STATE",
-            )
-            .map_err(|m| bad(Some("BASELINE_STATE"), m))?;
+            scalar(&mut table.state, row.state).map_err(|m| bad(Some("STATE"), m))?;
+            scalar(&mut table.steps, row.steps).map_err(|m| bad(Some("STEPS"), m))?;
+            scalar(&mut table.baseline_state, row.baseline_state)
+                .map_err(|m| bad(Some("BASELINE_STATE"), m))?;
             fixed(&mut table.opd, &row.opd).map_err(|m| bad(Some("OPD"), m))?;
             fixed(&mut table.piezo_dl_offset, &row.piezo_dl_offset)
                 .map_err(|m| bad(Some("PIEZO_DL_OFFSET"), m))?;
@@ -1969,7 +1969,7 @@ fn with<T>(present: bool, n: usize) -> Option<Vec<T>> {
 }
 
 /// Append an optional scalar to a column whose presence the first row decided.
-fn scalar(column: &mut Option<Vec<i32>>, value: Option<i32>, _name: &str) -> Result<(), String> {
+fn scalar(column: &mut Option<Vec<i32>>, value: Option<i32>) -> Result<(), String> {
     match (column, value) {
         (Some(c), Some(v)) => {
             c.push(v);

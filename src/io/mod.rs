@@ -45,5 +45,6 @@ pub fn open_recording(path: &Path, exposure: Option<usize>) -> Result<Box<dyn Re
 
 /// True when the file name says MCAP.
 pub fn is_mcap(path: &Path) -> bool {
-    path.extension().is_some_and(|e| e.eq_ignore_ascii_case("mcap"))
+    path.extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("mcap"))
 }

@@ -105,7 +105,12 @@ impl DprType {
     /// Parse a keyword value. ESO files may carry compound values such as `WAVE,LAMP` or
     /// `OBJECT,SINGLE`: the first word decides.
     pub fn parse(s: &str) -> Option<DprType> {
-        let first = s.trim().split([',', ' ']).next().unwrap_or("").to_ascii_uppercase();
+        let first = s
+            .trim()
+            .split([',', ' '])
+            .next()
+            .unwrap_or("")
+            .to_ascii_uppercase();
         DprType::ALL.into_iter().find(|t| t.as_str() == first)
     }
 }
@@ -152,7 +157,10 @@ pub struct Header {
 impl Header {
     /// The keyword `name`, if present.
     pub fn get(&self, name: &str) -> Option<&KeyValue> {
-        self.keywords.iter().find(|k| k.name == name).map(|k| &k.value)
+        self.keywords
+            .iter()
+            .find(|k| k.name == name)
+            .map(|k| &k.value)
     }
 
     /// Set (replace or append) a keyword.
@@ -161,7 +169,11 @@ impl Header {
             k.value = value;
             k.comment = comment.to_string();
         } else {
-            self.keywords.push(Keyword { name: name.into(), value, comment: comment.into() });
+            self.keywords.push(Keyword {
+                name: name.into(),
+                value,
+                comment: comment.into(),
+            });
         }
     }
 
@@ -214,7 +226,10 @@ impl Header {
 
     /// `ESO FT POLA MODE` (COMBINED unless SPLIT).
     pub fn polarization(&self) -> Polarization {
-        match self.string("ESO FT POLA MODE").map(|s| s.trim().to_ascii_uppercase()) {
+        match self
+            .string("ESO FT POLA MODE")
+            .map(|s| s.trim().to_ascii_uppercase())
+        {
             Some(s) if s == "SPLIT" => Polarization::Split,
             _ => Polarization::Combined,
         }
@@ -328,12 +343,19 @@ impl Layout {
     pub fn validate(&self) -> Result<(), String> {
         self.outputs()?;
         if self.wavelengths_m.len() < 2 {
-            return Err(format!("{} spectral channels (at least 2)", self.wavelengths_m.len()));
+            return Err(format!(
+                "{} spectral channels (at least 2)",
+                self.wavelengths_m.len()
+            ));
         }
         if self.bandwidths_m.len() != self.wavelengths_m.len() {
             return Err("EFF_BAND and EFF_WAVE have different lengths".into());
         }
-        if self.wavelengths_m.iter().any(|w| !(w.is_finite() && *w > 0.0 && *w < 1e-4)) {
+        if self
+            .wavelengths_m
+            .iter()
+            .any(|w| !(w.is_finite() && *w > 0.0 && *w < 1e-4))
+        {
             return Err("EFF_WAVE values are not wavelengths in metres".into());
         }
         if !(self.nx == 1 || self.nx == 2) {
@@ -512,7 +534,12 @@ pub trait Recording {
     fn n_frames(&self) -> usize;
     /// Read up to `max` frames starting at frame `start` into `block` (cleared first); returns
     /// the number read (0 at the end).
-    fn read_frames(&mut self, start: usize, max: usize, block: &mut FrameBlock) -> Result<usize, IoError>;
+    fn read_frames(
+        &mut self,
+        start: usize,
+        max: usize,
+        block: &mut FrameBlock,
+    ) -> Result<usize, IoError>;
     /// All frame times (µs) without the pixels.
     fn frame_times(&mut self) -> Result<Vec<i64>, IoError>;
     /// The OPDC table, if the exposure has one.
@@ -532,7 +559,11 @@ mod tests {
         let d = decode_steps(v);
         for t in 0..4 {
             let expect = u[t].rem_euclid(2.0 * std::f64::consts::PI);
-            assert!((d[t] - expect).abs() < 1e-12, "beam {t}: {} vs {expect}", d[t]);
+            assert!(
+                (d[t] - expect).abs() < 1e-12,
+                "beam {t}: {} vs {expect}",
+                d[t]
+            );
         }
         // A file with beam 4 only at 12–15 (community script) still decodes.
         assert!((decode_steps(12 << 12)[3] - 1.5 * std::f64::consts::PI).abs() < 1e-12);
@@ -540,7 +571,10 @@ mod tests {
 
     #[test]
     fn gaps_and_wraps() {
-        let t: Vec<i64> = (0..100).map(|k| k * 1100).chain((103..110).map(|k| k * 1100)).collect();
+        let t: Vec<i64> = (0..100)
+            .map(|k| k * 1100)
+            .chain((103..110).map(|k| k * 1100))
+            .collect();
         assert_eq!(time_gaps(&t), vec![(100, 4 * 1100)]);
         let raw = [i32::MAX - 1000, i32::MAX - 10, i32::MIN + 90];
         let u = unwrap_time_1j(&raw);

@@ -38,7 +38,12 @@ pub struct TurbulenceConfig {
 
 impl Default for TurbulenceConfig {
     fn default() -> Self {
-        TurbulenceConfig { tau0_ms: 6.0, level_um2_hz: 1.0, f_low_hz: 0.05, f_high_hz: 20.0 }
+        TurbulenceConfig {
+            tau0_ms: 6.0,
+            level_um2_hz: 1.0,
+            f_low_hz: 0.05,
+            f_high_hz: 20.0,
+        }
     }
 }
 
@@ -80,7 +85,11 @@ pub struct Dropout {
 
 impl Default for InjectionConfig {
     fn default() -> Self {
-        InjectionConfig { log_rms: 0.1, time_constant_s: 0.3, dropouts: vec![] }
+        InjectionConfig {
+            log_rms: 0.1,
+            time_constant_s: 0.3,
+            dropouts: vec![],
+        }
     }
 }
 
@@ -116,7 +125,8 @@ impl Turbulence {
         for t in 0..N_TEL {
             let e: f64 = rng.sample(StandardNormal);
             self.integrated[t] = self.a_low * self.integrated[t] + self.sigma * e;
-            self.filtered[t] = self.a_high * self.filtered[t] + (1.0 - self.a_high) * self.integrated[t];
+            self.filtered[t] =
+                self.a_high * self.filtered[t] + (1.0 - self.a_high) * self.integrated[t];
         }
         self.filtered
     }
@@ -149,7 +159,12 @@ impl Vibrations {
                 // Stationary variance of x_n = a1 x_{n−1} + a2 x_{n−2} + e_n.
                 let var = (1.0 - a2) / ((1.0 + a2) * ((1.0 - a2).powi(2) - a1 * a1));
                 let drive = l.rms_nm * 1e-3 / var.sqrt();
-                Resonator { a1, a2, drive, state: [[0.0; 2]; N_TEL] }
+                Resonator {
+                    a1,
+                    a2,
+                    drive,
+                    state: [[0.0; 2]; N_TEL],
+                }
             })
             .collect();
         Vibrations { lines }

@@ -176,18 +176,35 @@ impl Default for SimConfig {
 }
 
 /// The presets of the simulator; their parameters and sources are listed in `docs/simulator.md`.
-pub const PRESETS: [&str; 6] =
-    ["at-good", "ut-vibrations", "faint", "telescope-loss", "binary", "bad-seeing"];
+pub const PRESETS: [&str; 6] = [
+    "at-good",
+    "ut-vibrations",
+    "faint",
+    "telescope-loss",
+    "binary",
+    "bad-seeing",
+];
 
 impl SimConfig {
     /// A preset by name.
     pub fn preset(name: &str) -> Option<SimConfig> {
         let at_good = SimConfig {
             telescope: TelescopeKind::AT,
-            turbulence: TurbulenceConfig { tau0_ms: 7.0, ..TurbulenceConfig::default() },
+            turbulence: TurbulenceConfig {
+                tau0_ms: 7.0,
+                ..TurbulenceConfig::default()
+            },
             vibrations: vec![
-                VibrationLine { frequency_hz: 25.0, rms_nm: 8.0, width_hz: 1.0 },
-                VibrationLine { frequency_hz: 48.0, rms_nm: 8.0, width_hz: 1.0 },
+                VibrationLine {
+                    frequency_hz: 25.0,
+                    rms_nm: 8.0,
+                    width_hz: 1.0,
+                },
+                VibrationLine {
+                    frequency_hz: 48.0,
+                    rms_nm: 8.0,
+                    width_hz: 1.0,
+                },
             ],
             photons_per_dit: 2000.0,
             ..SimConfig::default()
@@ -196,19 +213,42 @@ impl SimConfig {
             "at-good" => at_good,
             "ut-vibrations" => SimConfig {
                 telescope: TelescopeKind::UT,
-                turbulence: TurbulenceConfig { tau0_ms: 6.0, ..TurbulenceConfig::default() },
+                turbulence: TurbulenceConfig {
+                    tau0_ms: 6.0,
+                    ..TurbulenceConfig::default()
+                },
                 vibrations: vec![
-                    VibrationLine { frequency_hz: 18.0, rms_nm: 70.0, width_hz: 0.5 },
-                    VibrationLine { frequency_hz: 47.0, rms_nm: 90.0, width_hz: 0.5 },
-                    VibrationLine { frequency_hz: 73.0, rms_nm: 60.0, width_hz: 1.0 },
+                    VibrationLine {
+                        frequency_hz: 18.0,
+                        rms_nm: 70.0,
+                        width_hz: 0.5,
+                    },
+                    VibrationLine {
+                        frequency_hz: 47.0,
+                        rms_nm: 90.0,
+                        width_hz: 0.5,
+                    },
+                    VibrationLine {
+                        frequency_hz: 73.0,
+                        rms_nm: 60.0,
+                        width_hz: 1.0,
+                    },
                 ],
                 ..at_good
             },
-            "faint" => SimConfig { photons_per_dit: 48.0, duration_s: 20.0, ..at_good },
+            "faint" => SimConfig {
+                photons_per_dit: 48.0,
+                duration_s: 20.0,
+                ..at_good
+            },
             "telescope-loss" => SimConfig {
                 duration_s: 12.0,
                 injection: InjectionConfig {
-                    dropouts: vec![Dropout { beam: 2, start_s: 4.0, duration_s: 3.0 }],
+                    dropouts: vec![Dropout {
+                        beam: 2,
+                        start_s: 4.0,
+                        duration_s: 3.0,
+                    }],
                     ..InjectionConfig::default()
                 },
                 ..at_good
@@ -222,7 +262,10 @@ impl SimConfig {
                 ..at_good
             },
             "bad-seeing" => SimConfig {
-                turbulence: TurbulenceConfig { tau0_ms: 2.0, ..TurbulenceConfig::default() },
+                turbulence: TurbulenceConfig {
+                    tau0_ms: 2.0,
+                    ..TurbulenceConfig::default()
+                },
                 ..at_good
             },
             _ => return None,
@@ -238,7 +281,9 @@ impl SimConfig {
                     TelescopeKind::AT => sensitivity::Telescope::At,
                 };
                 let p = sensitivity::SensitivityParams::new(tel, self.rate_hz);
-                sensitivity::photons_per_second(k, &p).map(|r| r / self.rate_hz).unwrap_or(f64::NAN)
+                sensitivity::photons_per_second(k, &p)
+                    .map(|r| r / self.rate_hz)
+                    .unwrap_or(f64::NAN)
             }
             None => self.photons_per_dit,
         }
@@ -246,7 +291,9 @@ impl SimConfig {
 
     /// σ_sky in effect (ADU).
     pub fn sigma_sky(&self) -> f64 {
-        self.detector.sigma_sky_adu.unwrap_or_else(|| sensitivity::default_sigma_sky_adu(self.rate_hz).0)
+        self.detector
+            .sigma_sky_adu
+            .unwrap_or_else(|| sensitivity::default_sigma_sky_adu(self.rate_hz).0)
     }
 }
 
@@ -362,11 +409,16 @@ pub fn simulated_instrument(cfg: &SimConfig, instrument_seed: u64) -> Instrument
     let mut rng = ChaCha8Rng::seed_from_u64(instrument_seed ^ 0x5eed_1257);
     let mut inst = Instrument::ideal(d.nwave, d.polarization, d.nx);
     // GRAVITY's FT channels: 1.98–2.45 µm in 6 channels (5 in older files).
-    inst.wavelengths_m =
-        (0..d.nwave).map(|j| (1.98 + 0.47 * j as f64 / (d.nwave - 1).max(1) as f64) * 1e-6).collect();
+    inst.wavelengths_m = (0..d.nwave)
+        .map(|j| (1.98 + 0.47 * j as f64 / (d.nwave - 1).max(1) as f64) * 1e-6)
+        .collect();
     inst.gain_adu_per_e = d.gain_adu_per_e;
     let sigma = cfg.sigma_sky();
-    for (m, v) in inst.background_mean.iter_mut().zip(inst.background_var.iter_mut()) {
+    for (m, v) in inst
+        .background_mean
+        .iter_mut()
+        .zip(inst.background_var.iter_mut())
+    {
         let n: f64 = rng.sample(StandardNormal);
         *m = d.dark_level_adu + d.dark_pattern_adu * n;
         *v = sigma * sigma;
@@ -397,8 +449,18 @@ pub fn simulated_instrument(cfg: &SimConfig, instrument_seed: u64) -> Instrument
 /// small configuration A0-B2-C1-D0. Only used for the binary's visibilities and ARRAY_GEOMETRY.
 pub fn stations(kind: TelescopeKind) -> [(&'static str, f64, f64); N_TEL] {
     match kind {
-        TelescopeKind::UT => [("U1", -9.9, -20.3), ("U2", 14.8, 30.5), ("U3", 44.9, 66.7), ("U4", 103.3, 43.9)],
-        TelescopeKind::AT => [("A0", -14.6, -55.8), ("B2", 0.0, -35.1), ("C1", 15.1, -30.9), ("D0", 14.6, -55.8)],
+        TelescopeKind::UT => [
+            ("U1", -9.9, -20.3),
+            ("U2", 14.8, 30.5),
+            ("U3", 44.9, 66.7),
+            ("U4", 103.3, 43.9),
+        ],
+        TelescopeKind::AT => [
+            ("A0", -14.6, -55.8),
+            ("B2", 0.0, -35.1),
+            ("C1", 15.1, -30.9),
+            ("D0", 14.6, -55.8),
+        ],
     }
 }
 
@@ -410,7 +472,11 @@ pub fn visibilities(target: &Target, kind: TelescopeKind, wavelengths_m: &[f64])
         for &(i, j) in BASELINES.iter() {
             let v = match target {
                 Target::Point => Complex64::new(1.0, 0.0),
-                Target::Binary { separation_mas, position_angle_deg, flux_ratio } => {
+                Target::Binary {
+                    separation_mas,
+                    position_angle_deg,
+                    flux_ratio,
+                } => {
                     let (bx, by) = (st[j].1 - st[i].1, st[j].2 - st[i].2);
                     let sep = separation_mas * 1e-3 / 206_264.806;
                     let pa = position_angle_deg.to_radians();
@@ -433,23 +499,65 @@ pub fn exposure_header(scenario: Scenario, cfg: &SimConfig, n_frames: usize) -> 
     let s = |x: &str| KeyValue::Str(x.to_string());
     h.set("ORIGIN", s("gravity-ft simulate"), "simulated exposure");
     h.set("INSTRUME", s("GRAVITY"), "");
-    h.set("ESO DPR CATG", s(if scenario == Scenario::Observation { "SCIENCE" } else { "CALIB" }), "");
-    h.set("ESO DPR TYPE", s(scenario.dpr_type().as_str()), "observation type");
+    h.set(
+        "ESO DPR CATG",
+        s(if scenario == Scenario::Observation {
+            "SCIENCE"
+        } else {
+            "CALIB"
+        }),
+        "",
+    );
+    h.set(
+        "ESO DPR TYPE",
+        s(scenario.dpr_type().as_str()),
+        "observation type",
+    );
     let shut = scenario.shutters();
     for t in 0..N_TEL {
-        h.set(&format!("ESO INS SHUT1{} ST", t + 1), KeyValue::Bool(shut[t]), &format!("beam shutter FCSH1{}", t + 1));
+        h.set(
+            &format!("ESO INS SHUT1{} ST", t + 1),
+            KeyValue::Bool(shut[t]),
+            &format!("beam shutter FCSH1{}", t + 1),
+        );
     }
     let period = 1.0 / cfg.rate_hz;
-    h.set("ESO FT RATE", KeyValue::Float(period), "[s] FT frame period");
-    h.set("ESO DET3 SEQ1 DIT", KeyValue::Float(0.95 * period), "[s] FT detector integration time");
-    h.set("ESO FT POLA MODE", s(match cfg.detector.polarization {
-        Polarization::Combined => "COMBINED",
-        Polarization::Split => "SPLIT",
-    }), "");
-    h.set("ESO INS DET3 GAIN", KeyValue::Float(cfg.detector.gain_adu_per_e), "[ADU/e-] FT detector gain");
-    h.set("ESO PCR ACQ START", s("2026-12-14T00:00:00.000000"), "acquisition start");
-    h.set("ESO DET2 SEQ1 DIT", KeyValue::Float(cfg.science_dit_s), "[s] science DIT");
-    let ndit = ((n_frames as f64 * period) / cfg.science_dit_s).round().max(1.0) as i64;
+    h.set(
+        "ESO FT RATE",
+        KeyValue::Float(period),
+        "[s] FT frame period",
+    );
+    h.set(
+        "ESO DET3 SEQ1 DIT",
+        KeyValue::Float(0.95 * period),
+        "[s] FT detector integration time",
+    );
+    h.set(
+        "ESO FT POLA MODE",
+        s(match cfg.detector.polarization {
+            Polarization::Combined => "COMBINED",
+            Polarization::Split => "SPLIT",
+        }),
+        "",
+    );
+    h.set(
+        "ESO INS DET3 GAIN",
+        KeyValue::Float(cfg.detector.gain_adu_per_e),
+        "[ADU/e-] FT detector gain",
+    );
+    h.set(
+        "ESO PCR ACQ START",
+        s("2026-12-14T00:00:00.000000"),
+        "acquisition start",
+    );
+    h.set(
+        "ESO DET2 SEQ1 DIT",
+        KeyValue::Float(cfg.science_dit_s),
+        "[s] science DIT",
+    );
+    let ndit = ((n_frames as f64 * period) / cfg.science_dit_s)
+        .round()
+        .max(1.0) as i64;
     h.set("ESO DET2 NDIT", KeyValue::Int(ndit), "science DITs");
     for t in 0..N_TEL {
         for k in 0..5 {
@@ -462,14 +570,30 @@ pub fn exposure_header(scenario: Scenario, cfg: &SimConfig, n_frames: usize) -> 
     }
     for (t, st) in stations(cfg.telescope).iter().enumerate() {
         h.set(&format!("ESO ISS CONF STATION{}", t + 1), s(st.0), "");
-        h.set(&format!("ESO ISS CONF T{}NAME", t + 1), s(&format!("{}{}", match cfg.telescope {
-            TelescopeKind::UT => "UT",
-            TelescopeKind::AT => "AT",
-        }, t + 1)), "");
+        h.set(
+            &format!("ESO ISS CONF T{}NAME", t + 1),
+            s(&format!(
+                "{}{}",
+                match cfg.telescope {
+                    TelescopeKind::UT => "UT",
+                    TelescopeKind::AT => "AT",
+                },
+                t + 1
+            )),
+            "",
+        );
     }
     h.set("ESO INS SPEC RES", s("LOW"), "");
     h.set("ESO INS FILT2 NAME", s("OPEN"), "");
-    h.set("ESO INS OPTI1 NAME", s(if scenario == Scenario::Observation { "SKY" } else { "CALIB" }), "");
+    h.set(
+        "ESO INS OPTI1 NAME",
+        s(if scenario == Scenario::Observation {
+            "SKY"
+        } else {
+            "CALIB"
+        }),
+        "",
+    );
     h.set("ESO INS FDDL WINDOW", KeyValue::Float(0.0), "");
     h.set("ESO INS TIM1 START", s("2026-12-14T00:00:00.000000"), "");
     h.set("ESO INS TIM1 PERIOD", KeyValue::Float(period), "");
@@ -482,7 +606,11 @@ pub fn exposure_layout(inst: &Instrument) -> Layout {
     let mut regions = Vec::with_capacity(N_OUT * npol);
     for (r, reg) in inst.regions.iter().enumerate() {
         let (i, j) = BASELINES[reg.baseline];
-        let (a, b) = if reg.sign > 0 { (i + 1, j + 1) } else { (j + 1, i + 1) };
+        let (a, b) = if reg.sign > 0 {
+            (i + 1, j + 1)
+        } else {
+            (j + 1, i + 1)
+        };
         for p in 0..npol {
             let suffix = match (inst.polarization, p) {
                 (Polarization::Combined, _) => "C",
@@ -534,7 +662,11 @@ pub fn run(
         core_cfg.pd.sigma_w2 = [w2; N_BASE];
     }
     let mut core = Core::new(core_cfg.clone(), &inst)?;
-    let mut plant = Plant::new(cfg.piezo_taps, core_cfg.offload.delay_dit, core_cfg.lambda0_um);
+    let mut plant = Plant::new(
+        cfg.piezo_taps,
+        core_cfg.offload.delay_dit,
+        core_cfg.lambda0_um,
+    );
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut turbulence = Turbulence::new(&cfg.turbulence, cfg.rate_hz);
     let mut vibrations = Vibrations::new(&cfg.vibrations, cfg.rate_hz);
@@ -544,7 +676,11 @@ pub fn run(
     let shutters = scenario.shutters();
     let internal_source = scenario != Scenario::Observation;
 
-    let warmup = if closed_loop { (cfg.warmup_s * cfg.rate_hz).round() as usize } else { 0 };
+    let warmup = if closed_loop {
+        (cfg.warmup_s * cfg.rate_hz).round() as usize
+    } else {
+        0
+    };
     let n_rec = (cfg.duration_s * cfg.rate_hz).round() as usize;
     let period_us = 1e6 / cfg.rate_hz;
     let header = exposure_header(scenario, cfg, n_rec);
@@ -604,14 +740,21 @@ pub fn run(
         } else {
             let a = turbulence.next(&mut rng);
             let v = vibrations.next(&mut rng);
-            (std::array::from_fn(|t| a[t] + v[t]), injection.next(&mut rng, t_s))
+            (
+                std::array::from_fn(|t| a[t] + v[t]),
+                injection.next(&mut rng, t_s),
+            )
         };
         // Open-loop commands of the calibration scenarios (volts per beam).
         let open_volts = open_loop_command(scenario, cfg, t_s);
         let act = plant.actuator_phase();
         let total_rad: [f64; N_TEL] = std::array::from_fn(|t| atm_um[t] * rad_per_um + act[t]);
         let opd_rad = pistons_to_opd(&total_rad);
-        let photons_now = if rec { photons } else { cfg.warmup_photons_per_dit.unwrap_or(photons) };
+        let photons_now = if rec {
+            photons
+        } else {
+            cfg.warmup_photons_per_dit.unwrap_or(photons)
+        };
         let flux: [f64; N_TEL] = std::array::from_fn(|t| {
             if shutters[t] {
                 photons_now * inj[t]
@@ -619,7 +762,15 @@ pub fn run(
                 0.0
             }
         });
-        synthesize_smeared(&inst, core_cfg.lambda0_um, &opd_rad, &previous_opd_rad, &flux, &vis, &mut pixels);
+        synthesize_smeared(
+            &inst,
+            core_cfg.lambda0_um,
+            &opd_rad,
+            &previous_opd_rad,
+            &flux,
+            &vis,
+            &mut pixels,
+        );
         previous_opd_rad = opd_rad;
         add_noise(&inst, cfg.detector.excess_noise_f2, &mut rng, &mut pixels);
         if integer {
@@ -628,7 +779,10 @@ pub fn run(
             }
         }
         let time_us = (n as f64 * period_us).round() as i64;
-        let tm = core.step(&Frame { time_s: time_us as f64 * 1e-6, pixels: &pixels })?;
+        let tm = core.step(&Frame {
+            time_s: time_us as f64 * 1e-6,
+            pixels: &pixels,
+        })?;
         let (volts, dl_m) = match open_volts {
             Some(v) => (v, [0.0; N_TEL]),
             None => (tm.piezo_volts, tm.dl_m),
@@ -638,16 +792,36 @@ pub fn run(
             block.time_us.push(time_us);
             block.pix.extend_from_slice(&pixels);
             opdc.time_us.push(time_us);
-            let state = if closed_loop { tm.state } else { TrackState::Idle };
+            let state = if closed_loop {
+                tm.state
+            } else {
+                TrackState::Idle
+            };
             opdc.state.as_mut().unwrap().push(state as i32);
             opdc.opd.as_mut().unwrap().push(tm.phi.map(|x| x as f32));
-            opdc.piezo_dl_offset.as_mut().unwrap().push(volts.map(|x| x as f32));
-            opdc.vlti_dl_offset.as_mut().unwrap().push(dl_m.map(|x| x as f32));
-            opdc.kalman_opd.as_mut().unwrap().push(tm.kalman_opd.map(|x| x as f32));
-            opdc.kalman_piezo.as_mut().unwrap().push(tm.u_pd.map(|x| x as f32));
+            opdc.piezo_dl_offset
+                .as_mut()
+                .unwrap()
+                .push(volts.map(|x| x as f32));
+            opdc.vlti_dl_offset
+                .as_mut()
+                .unwrap()
+                .push(dl_m.map(|x| x as f32));
+            opdc.kalman_opd
+                .as_mut()
+                .unwrap()
+                .push(tm.kalman_opd.map(|x| x as f32));
+            opdc.kalman_piezo
+                .as_mut()
+                .unwrap()
+                .push(tm.u_pd.map(|x| x as f32));
             opdc.steps.as_mut().unwrap().push(encode_steps(&tm.u_mod));
-            opdc.baseline_state.as_mut().unwrap().push(tm.baseline_state(core_cfg.pd.enabled) as i32);
-            let u_piezo: [f64; N_TEL] = std::array::from_fn(|t| volts[t] * static_gain(&core_cfg.piezo.taps[t]));
+            opdc.baseline_state
+                .as_mut()
+                .unwrap()
+                .push(tm.baseline_state(core_cfg.pd.enabled) as i32);
+            let u_piezo: [f64; N_TEL] =
+                std::array::from_fn(|t| volts[t] * static_gain(&core_cfg.piezo.taps[t]));
             opdc.sim_u_piezo.as_mut().unwrap().push(u_piezo);
             opdc.sim_dl.as_mut().unwrap().push(dl_m);
             truth.time_us.push(time_us);
@@ -737,7 +911,11 @@ fn open_loop_command(scenario: Scenario, cfg: &SimConfig, t_s: f64) -> Option<[f
             let gain = static_gain(&cfg.piezo_taps[j - 1]);
             let amp_rad = 4.0 * 2.0 * PI / cfg.core.lambda0_um;
             let phase = (t_s / 2.0).fract();
-            let tri = if phase < 0.5 { 4.0 * phase - 1.0 } else { 3.0 - 4.0 * phase };
+            let tri = if phase < 0.5 {
+                4.0 * phase - 1.0
+            } else {
+                3.0 - 4.0 * phase
+            };
             let mut v = [0.0; N_TEL];
             v[j - 1] = amp_rad * tri / gain;
             let _ = i;
@@ -782,7 +960,11 @@ fn synthesize_smeared(
                 let amp = (x[i] * x[jj]).max(0.0).sqrt();
                 let mean = opd[b] * scale;
                 let delta = (opd[b] - previous[b]) * scale;
-                let smear = if delta.abs() > 1e-9 { (0.5 * delta).sin() / (0.5 * delta) } else { 1.0 };
+                let smear = if delta.abs() > 1e-9 {
+                    (0.5 * delta).sin() / (0.5 * delta)
+                } else {
+                    1.0
+                };
                 let g = vis[j * N_BASE + b] * Complex64::from_polar(amp * smear, mean);
                 x[N_TEL + b] = g.re;
                 x[N_TEL + N_BASE + b] = g.im;

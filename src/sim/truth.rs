@@ -64,9 +64,16 @@ fn unescape(text: &str) -> String {
 /// Read one of the TOML documents of a truth file (`CORE_STATE`, `CORE_CONFIG`, `SIM_CONFIG`).
 pub fn read_text(path: &std::path::Path, name: &str) -> Result<String, crate::io::IoError> {
     let table = crate::io::fits::read_table(path, "TRUTH_TEXT")?;
-    let missing = |c: &str| crate::io::IoError::content(path, "TRUTH_TEXT", Some(c), "missing column");
-    let names = table.column("NAME").and_then(|c| c.strings()).ok_or_else(|| missing("NAME"))?;
-    let texts = table.column("TEXT").and_then(|c| c.strings()).ok_or_else(|| missing("TEXT"))?;
+    let missing =
+        |c: &str| crate::io::IoError::content(path, "TRUTH_TEXT", Some(c), "missing column");
+    let names = table
+        .column("NAME")
+        .and_then(|c| c.strings())
+        .ok_or_else(|| missing("NAME"))?;
+    let texts = table
+        .column("TEXT")
+        .and_then(|c| c.strings())
+        .ok_or_else(|| missing("TEXT"))?;
     let parts = table.f64_values("PART").ok_or_else(|| missing("PART"))?.0;
     let mut rows: Vec<(usize, &str)> = names
         .iter()
@@ -76,11 +83,20 @@ pub fn read_text(path: &std::path::Path, name: &str) -> Result<String, crate::io
         .map(|((_, t), p)| (p as usize, t.as_str()))
         .collect();
     if rows.is_empty() {
-        return Err(crate::io::IoError::content(path, "TRUTH_TEXT", Some("NAME"), format!("no {name} in the truth file")));
+        return Err(crate::io::IoError::content(
+            path,
+            "TRUTH_TEXT",
+            Some("NAME"),
+            format!("no {name} in the truth file"),
+        ));
     }
     rows.sort_by_key(|r| r.0);
     // The escaped text has no spaces, so FITS's padding is removed by trimming.
-    let joined: String = rows.iter().map(|(_, t)| t.trim_end()).collect::<Vec<_>>().concat();
+    let joined: String = rows
+        .iter()
+        .map(|(_, t)| t.trim_end())
+        .collect::<Vec<_>>()
+        .concat();
     Ok(unescape(&joined))
 }
 
@@ -95,16 +111,36 @@ fn flat<const N: usize>(rows: &[[f64; N]]) -> Vec<f64> {
 /// The truth as FITS tables.
 pub fn truth_tables(truth: &Truth) -> Vec<Table> {
     let mut dit = Table::new("TRUTH_DIT")
-        .with_column(Column::new("TIME", "usec", ColumnData::I64 { values: truth.time_us.clone(), repeat: 1 }))
-        .with_column(f64_column("ATM_PISTON", "um", flat(&truth.atmosphere_um), 4))
+        .with_column(Column::new(
+            "TIME",
+            "usec",
+            ColumnData::I64 {
+                values: truth.time_us.clone(),
+                repeat: 1,
+            },
+        ))
+        .with_column(f64_column(
+            "ATM_PISTON",
+            "um",
+            flat(&truth.atmosphere_um),
+            4,
+        ))
         .with_column(f64_column("OPD", "um", flat(&truth.opd_um), 6))
         .with_column(f64_column("FLUX", "photon", flat(&truth.flux), 4))
         .with_column(f64_column("U_PIEZO", "rad", flat(&truth.u_piezo), 4))
         .with_column(f64_column("SNR", "", flat(&truth.snr), 6))
         .with_column(f64_column("REF_PHI", "rad", flat(&truth.ref_phi), 6))
         .with_column(f64_column("U_GD", "rad", flat(&truth.u_gd), 4));
-    dit.set_keyword("SEED", KeyValue::Int(truth.seed as i64), "noise and turbulence seed");
-    dit.set_keyword("INSTSEED", KeyValue::Int(truth.instrument_seed as i64), "instrument seed");
+    dit.set_keyword(
+        "SEED",
+        KeyValue::Int(truth.seed as i64),
+        "noise and turbulence seed",
+    );
+    dit.set_keyword(
+        "INSTSEED",
+        KeyValue::Int(truth.instrument_seed as i64),
+        "instrument seed",
+    );
 
     let inst = &truth.instrument;
     let mut v2pm_values = Vec::with_capacity(truth.v2pm.len() * N_OUT * N_UNK);
@@ -121,26 +157,51 @@ pub fn truth_tables(truth: &Truth) -> Vec<Table> {
         .with_column(Column::new(
             "CHANNEL",
             "",
-            ColumnData::I32 { values: (0..nk).map(|k| (k % inst.nwave()) as i32).collect(), repeat: 1 },
+            ColumnData::I32 {
+                values: (0..nk).map(|k| (k % inst.nwave()) as i32).collect(),
+                repeat: 1,
+            },
         ))
         .with_column(Column::new(
             "POLARIZATION",
             "",
-            ColumnData::I32 { values: (0..nk).map(|k| (k / inst.nwave()) as i32).collect(), repeat: 1 },
+            ColumnData::I32 {
+                values: (0..nk).map(|k| (k / inst.nwave()) as i32).collect(),
+                repeat: 1,
+            },
         ))
         .with_column(f64_column("V2PM", "", v2pm_values, N_OUT * N_UNK));
     v2pm.set_dims("V2PM", &[N_UNK, N_OUT]);
 
     let background = Table::new("TRUTH_BACKGROUND")
         .with_column(f64_column("MEAN", "adu", inst.background_mean.clone(), 1))
-        .with_column(f64_column("VARIANCE", "adu2", inst.background_var.clone(), 1));
+        .with_column(f64_column(
+            "VARIANCE",
+            "adu2",
+            inst.background_var.clone(),
+            1,
+        ));
 
-    let mut model = Table::new("TRUTH_MODEL")
-        .with_column(f64_column("TAPS", "rad/V", flat(&truth.piezo_taps), 5));
+    let mut model = Table::new("TRUTH_MODEL").with_column(f64_column(
+        "TAPS",
+        "rad/V",
+        flat(&truth.piezo_taps),
+        5,
+    ));
     model.set_keyword("NWAVE", KeyValue::Int(inst.nwave() as i64), "channels");
     let vis = Table::new("TRUTH_VISIBILITY")
-        .with_column(f64_column("VIS_RE", "", truth.visibility.iter().map(|v| v.re).collect(), 6))
-        .with_column(f64_column("VIS_IM", "", truth.visibility.iter().map(|v| v.im).collect(), 6));
+        .with_column(f64_column(
+            "VIS_RE",
+            "",
+            truth.visibility.iter().map(|v| v.re).collect(),
+            6,
+        ))
+        .with_column(f64_column(
+            "VIS_IM",
+            "",
+            truth.visibility.iter().map(|v| v.im).collect(),
+            6,
+        ));
 
     let texts = [
         ("CORE_STATE", &truth.core_state_toml),
@@ -157,9 +218,30 @@ pub fn truth_tables(truth: &Truth) -> Vec<Table> {
         }
     }
     let text = Table::new("TRUTH_TEXT")
-        .with_column(Column::new("NAME", "", ColumnData::Str { values: names, width: 16 }))
-        .with_column(Column::new("PART", "", ColumnData::I32 { values: parts, repeat: 1 }))
-        .with_column(Column::new("TEXT", "", ColumnData::Str { values: chunks, width: TEXT_WIDTH }));
+        .with_column(Column::new(
+            "NAME",
+            "",
+            ColumnData::Str {
+                values: names,
+                width: 16,
+            },
+        ))
+        .with_column(Column::new(
+            "PART",
+            "",
+            ColumnData::I32 {
+                values: parts,
+                repeat: 1,
+            },
+        ))
+        .with_column(Column::new(
+            "TEXT",
+            "",
+            ColumnData::Str {
+                values: chunks,
+                width: TEXT_WIDTH,
+            },
+        ));
     vec![dit, v2pm, background, model, vis, text]
 }
 

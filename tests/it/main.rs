@@ -8,6 +8,7 @@ mod closed_loop;
 mod fits_io;
 mod harness;
 mod mcap_io;
+mod python_fits;
 mod sim_files;
 mod simulator;
 mod startup;

@@ -780,10 +780,7 @@ fn expectations(exps: &[Exp], n_events: usize) -> String {
 
 #[test]
 fn generic_python_readers_decode_the_night() {
-    let Some(python) = std::env::var_os("GRAVITY_FT_PYTHON") else {
-        eprintln!(
-            "skipped: set GRAVITY_FT_PYTHON to a python with mcap, mcap-protobuf-support, protobuf"
-        );
+    let Some(python) = crate::python_fits::python() else {
         return;
     };
     let dir = scratch("python");

@@ -17,7 +17,10 @@ impl FrameSink for Sink<'_> {
 }
 
 fn replay_reproduces(integer_pixels: bool) {
-    let dir = std::env::temp_dir().join(format!("gft-simfiles-{}-{integer_pixels}", std::process::id()));
+    let dir = std::env::temp_dir().join(format!(
+        "gft-simfiles-{}-{integer_pixels}",
+        std::process::id()
+    ));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let rec_path = dir.join("obs.fits");
@@ -28,9 +31,21 @@ fn replay_reproduces(integer_pixels: bool) {
     let inst = gravity_ft::sim::scenario::simulated_instrument(&cfg, 3);
     let layout = gravity_ft::sim::scenario::exposure_layout(&inst);
     let header = gravity_ft::sim::scenario::exposure_header(Scenario::Observation, &cfg, 0);
-    let px = if integer_pixels { PixelType::I16 } else { PixelType::F32 };
+    let px = if integer_pixels {
+        PixelType::I16
+    } else {
+        PixelType::F32
+    };
     let mut w = FitsWriter::create(&rec_path, &header, &layout, px, false).unwrap();
-    let (_h, _l, opdc, truth) = run(Scenario::Observation, &cfg, 9, 3, &mut Sink(&mut w), &mut |_, _| {}).unwrap();
+    let (_h, _l, opdc, truth) = run(
+        Scenario::Observation,
+        &cfg,
+        9,
+        3,
+        &mut Sink(&mut w),
+        &mut |_, _| {},
+    )
+    .unwrap();
     w.finish(Some(&opdc), &[]).unwrap();
     write_tables(&truth_path, &header, &truth_tables(&truth), false).unwrap();
 
@@ -51,19 +66,30 @@ fn replay_reproduces(integer_pixels: bool) {
     while rec.read_frames(k, 500, &mut block).unwrap() > 0 {
         for i in 0..block.len() {
             let tm = core
-                .step(&Frame { time_s: block.time_us[i] as f64 * 1e-6, pixels: block.frame(i, npix) })
+                .step(&Frame {
+                    time_s: block.time_us[i] as f64 * 1e-6,
+                    pixels: block.frame(i, npix),
+                })
                 .unwrap();
             for t in 0..4 {
                 worst = worst.max((tm.u_piezo[t] - exact[k + i][t]).abs());
                 // The float32 OPDC column to its precision.
                 let v = volts[k + i][t] as f64;
-                assert!((tm.piezo_volts[t] - v).abs() <= 1e-6 * v.abs().max(1.0), "DIT {}: {} V vs {v}", k + i, tm.piezo_volts[t]);
+                assert!(
+                    (tm.piezo_volts[t] - v).abs() <= 1e-6 * v.abs().max(1.0),
+                    "DIT {}: {} V vs {v}",
+                    k + i,
+                    tm.piezo_volts[t]
+                );
             }
         }
         k += block.len();
     }
     assert_eq!(k, opdc.len());
-    assert!(worst < 1e-9, "recomputed commands differ from the simulator's by {worst} rad");
+    assert!(
+        worst < 1e-9,
+        "recomputed commands differ from the simulator's by {worst} rad"
+    );
 }
 
 #[test]

@@ -90,7 +90,11 @@ fn summarise(index: usize, rec: &mut dyn Recording) -> Result<ExposureSummary> {
     };
     let gaps = time_gaps(&times)
         .into_iter()
-        .map(|(frame, len)| Gap { frame, time_s: times[frame] as f64 * 1e-6, length_s: len as f64 * 1e-6 })
+        .map(|(frame, len)| Gap {
+            frame,
+            time_s: times[frame] as f64 * 1e-6,
+            length_s: len as f64 * 1e-6,
+        })
         .collect();
     let regions = layout
         .regions
@@ -104,21 +108,33 @@ fn summarise(index: usize, rec: &mut dyn Recording) -> Result<ExposureSummary> {
                     .map(|p| BASELINE_NAMES[p.baseline].to_string())
                     .unwrap_or_else(|e| e.clone()),
                 sign: parsed.as_ref().map(|p| p.sign).unwrap_or(0),
-                output: parsed.as_ref().map(|p| (b'A' + p.output) as char).unwrap_or('?'),
+                output: parsed
+                    .as_ref()
+                    .map(|p| (b'A' + p.output) as char)
+                    .unwrap_or('?'),
             }
         })
         .collect();
     let opdc = rec.opdc()?;
-    let present: Vec<String> =
-        opdc.as_ref().map(|o| o.columns_present().iter().map(|s| s.to_string()).collect()).unwrap_or_default();
+    let present: Vec<String> = opdc
+        .as_ref()
+        .map(|o| o.columns_present().iter().map(|s| s.to_string()).collect())
+        .unwrap_or_default();
     let missing = if opdc.is_some() {
-        OPDC_COLUMNS.iter().filter(|c| !present.iter().any(|p| p == *c)).map(|s| s.to_string()).collect()
+        OPDC_COLUMNS
+            .iter()
+            .filter(|c| !present.iter().any(|p| p == *c))
+            .map(|s| s.to_string())
+            .collect()
     } else {
         vec![]
     };
     Ok(ExposureSummary {
         index,
-        dpr_type: header.dpr_type().map(|t| t.to_string()).or_else(|| header.string("ESO DPR TYPE").map(str::to_string)),
+        dpr_type: header
+            .dpr_type()
+            .map(|t| t.to_string())
+            .or_else(|| header.string("ESO DPR TYPE").map(str::to_string)),
         frames: rec.n_frames(),
         rate_hz,
         header_rate_hz: header.ft_period_s().filter(|p| *p > 0.0).map(|p| 1.0 / p),
@@ -143,8 +159,12 @@ fn describe(e: &ExposureSummary, out: &mut String) {
         e.dpr_type.as_deref().unwrap_or("(no DPR TYPE)"),
         e.frames,
         e.duration_s,
-        e.rate_hz.map(|r| format!("{r:.1}")).unwrap_or_else(|| "?".into()),
-        e.header_rate_hz.map(|r| format!(" (ESO FT RATE: {r:.1} Hz)")).unwrap_or_default()
+        e.rate_hz
+            .map(|r| format!("{r:.1}"))
+            .unwrap_or_else(|| "?".into()),
+        e.header_rate_hz
+            .map(|r| format!(" (ESO FT RATE: {r:.1} Hz)"))
+            .unwrap_or_default()
     );
     let _ = writeln!(
         out,
@@ -153,30 +173,63 @@ fn describe(e: &ExposureSummary, out: &mut String) {
         e.nx,
         e.channels,
         if e.wavelengths_um.iter().all(|w| w.is_finite()) {
-            e.wavelengths_um.iter().map(|w| format!("{w:.3}")).collect::<Vec<_>>().join(", ") + " µm"
+            e.wavelengths_um
+                .iter()
+                .map(|w| format!("{w:.3}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+                + " µm"
         } else {
             "wavelengths unknown (no OI_WAVELENGTH)".to_string()
         }
     );
     let mut by_baseline = String::new();
     for r in e.regions.iter().step_by(4) {
-        let _ = write!(by_baseline, "{}→{}{} ", r.regname.split('-').next().unwrap_or(""), r.baseline, if r.sign < 0 { "(−)" } else { "" });
+        let _ = write!(
+            by_baseline,
+            "{}→{}{} ",
+            r.regname.split('-').next().unwrap_or(""),
+            r.baseline,
+            if r.sign < 0 { "(−)" } else { "" }
+        );
     }
-    let _ = writeln!(out, "  regions   {} rows; pairs: {}", e.regions.len(), by_baseline.trim_end());
+    let _ = writeln!(
+        out,
+        "  regions   {} rows; pairs: {}",
+        e.regions.len(),
+        by_baseline.trim_end()
+    );
     if e.gaps.is_empty() {
         let _ = writeln!(out, "  TIME      no gaps");
     } else {
-        let _ = writeln!(out, "  TIME      {} gap(s), the first at {:.3} s ({:.3} s long)", e.gaps.len(), e.gaps[0].time_s, e.gaps[0].length_s);
+        let _ = writeln!(
+            out,
+            "  TIME      {} gap(s), the first at {:.3} s ({:.3} s long)",
+            e.gaps.len(),
+            e.gaps[0].time_s,
+            e.gaps[0].length_s
+        );
     }
     match e.opdc_rows {
         Some(n) => {
-            let _ = writeln!(out, "  OPDC      {n} rows; columns {}", e.opdc_columns.join(", "));
+            let _ = writeln!(
+                out,
+                "  OPDC      {n} rows; columns {}",
+                e.opdc_columns.join(", ")
+            );
             if !e.opdc_missing_columns.is_empty() {
-                let _ = writeln!(out, "            missing: {}", e.opdc_missing_columns.join(", "));
+                let _ = writeln!(
+                    out,
+                    "            missing: {}",
+                    e.opdc_missing_columns.join(", ")
+                );
             }
         }
         None => {
-            let _ = writeln!(out, "  OPDC      none (no recorded commands: POL cannot be computed)");
+            let _ = writeln!(
+                out,
+                "  OPDC      none (no recorded commands: POL cannot be computed)"
+            );
         }
     }
 }
@@ -199,13 +252,22 @@ pub fn run(args: &InfoArgs, global: &Global) -> Result<()> {
         let mut rec = FitsRecording::open(path)?;
         ("FITS (ESO layout)", vec![summarise(0, &mut rec)?])
     };
-    let mut text = format!("{}: {container}, {} exposure(s)\n", path.display(), exposures.len());
+    let mut text = format!(
+        "{}: {container}, {} exposure(s)\n",
+        path.display(),
+        exposures.len()
+    );
     for e in &exposures {
         describe(e, &mut text);
     }
     output::human(&text);
     if global.json {
-        output::json(&Summary { command: "info", file: path.clone(), container, exposures })?;
+        output::json(&Summary {
+            command: "info",
+            file: path.clone(),
+            container,
+            exposures,
+        })?;
     }
     Ok(())
 }

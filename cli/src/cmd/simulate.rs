@@ -139,17 +139,24 @@ struct Summary {
 /// The truth file next to `output`: `obs.fits` → `obs.truth.fits`, `night.mcap` →
 /// `night.truth.fits`.
 pub fn default_truth_path(output: &Path) -> PathBuf {
-    let stem = output.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
+    let stem = output
+        .file_stem()
+        .map(|s| s.to_string_lossy().to_string())
+        .unwrap_or_default();
     output.with_file_name(format!("{stem}.truth.fits"))
 }
 
 fn build_config(args: &SimulateArgs) -> Result<SimConfig> {
     let mut cfg = SimConfig::preset(&args.preset).with_context(|| {
-        format!("unknown preset {:?}; presets are {}", args.preset, PRESETS.join(", "))
+        format!(
+            "unknown preset {:?}; presets are {}",
+            args.preset,
+            PRESETS.join(", ")
+        )
     })?;
     if let Some(path) = &args.config {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("reading {}", path.display()))?;
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
         // Overrides apply over the preset: merge the TOML tables.
         let mut base: toml::Table = toml::from_str(&toml::to_string(&cfg)?)?;
         let over: toml::Table = toml::from_str(&text)
@@ -202,9 +209,14 @@ fn merge(base: &mut toml::Table, over: toml::Table) {
 }
 
 fn parse_pair(s: &str) -> Result<(usize, usize)> {
-    let d: Vec<usize> = s.chars().filter_map(|c| c.to_digit(10).map(|d| d as usize)).collect();
+    let d: Vec<usize> = s
+        .chars()
+        .filter_map(|c| c.to_digit(10).map(|d| d as usize))
+        .collect();
     match d.as_slice() {
-        [i, j] if (1..=4).contains(i) && (1..=4).contains(j) && i != j => Ok(((*i).min(*j), (*i).max(*j))),
+        [i, j] if (1..=4).contains(i) && (1..=4).contains(j) && i != j => {
+            Ok(((*i).min(*j), (*i).max(*j)))
+        }
         _ => bail!("--pair {s:?}: two different beams 1..4, e.g. 13"),
     }
 }
@@ -221,7 +233,11 @@ fn scenario(args: &SimulateArgs) -> Result<Scenario> {
             Scenario::Flat(b)
         }
         ScenarioArg::P2vm => {
-            let (i, j) = parse_pair(args.pair.as_deref().context("p2vm needs --pair ij, e.g. 13")?)?;
+            let (i, j) = parse_pair(
+                args.pair
+                    .as_deref()
+                    .context("p2vm needs --pair ij, e.g. 13")?,
+            )?;
             Scenario::P2vm(i, j)
         }
         ScenarioArg::Piezotf => Scenario::Piezotf,
@@ -269,7 +285,10 @@ fn tracking_fraction(opdc: &gravity_ft::io::Opdc) -> f64 {
 /// Run `gravity-ft simulate`.
 pub fn run_cmd(args: &SimulateArgs, global: &Global) -> Result<()> {
     let cfg = build_config(args)?;
-    let truth_path = args.truth.clone().unwrap_or_else(|| default_truth_path(&args.output));
+    let truth_path = args
+        .truth
+        .clone()
+        .unwrap_or_else(|| default_truth_path(&args.output));
     if !args.force {
         for p in [&args.output, &truth_path] {
             if p.exists() {
@@ -303,10 +322,17 @@ pub fn run_cmd(args: &SimulateArgs, global: &Global) -> Result<()> {
             let inst = gravity_ft::sim::scenario::simulated_instrument(&c, args.instrument_seed);
             let layout = gravity_ft::sim::scenario::exposure_layout(&inst);
             writer.begin_exposure(&header, &layout, start_ns)?;
-            let (_h, _l, opdc, truth) = run(sc, &c, seed, args.instrument_seed, &mut McapSink(&mut writer), &mut |d, t| {
-                pb.set_length(t as u64);
-                pb.set_position(d as u64);
-            })?;
+            let (_h, _l, opdc, truth) = run(
+                sc,
+                &c,
+                seed,
+                args.instrument_seed,
+                &mut McapSink(&mut writer),
+                &mut |d, t| {
+                    pb.set_length(t as u64);
+                    pb.set_position(d as u64);
+                },
+            )?;
             pb.finish_and_clear();
             writer.write_opdc(&opdc)?;
             writer.end_exposure()?;
@@ -344,15 +370,34 @@ pub fn run_cmd(args: &SimulateArgs, global: &Global) -> Result<()> {
         let (opdc, truth) = if mcap {
             let mut writer = NightLogWriter::create(&args.output, args.force)?;
             writer.begin_exposure(&header, &layout, 1_797_206_400_000_000_000)?;
-            let (_h, _l, opdc, truth) = run(sc, &cfg, args.seed, args.instrument_seed, &mut McapSink(&mut writer), &mut progress)?;
+            let (_h, _l, opdc, truth) = run(
+                sc,
+                &cfg,
+                args.seed,
+                args.instrument_seed,
+                &mut McapSink(&mut writer),
+                &mut progress,
+            )?;
             writer.write_opdc(&opdc)?;
             writer.end_exposure()?;
             writer.finish()?;
             (opdc, truth)
         } else {
-            let pixels = if cfg.detector.integer_pixels { PixelType::I16 } else { PixelType::F32 };
-            let mut writer = FitsWriter::create(&args.output, &header, &layout, pixels, args.force)?;
-            let (_h, _l, opdc, truth) = run(sc, &cfg, args.seed, args.instrument_seed, &mut FitsSink(&mut writer), &mut progress)?;
+            let pixels = if cfg.detector.integer_pixels {
+                PixelType::I16
+            } else {
+                PixelType::F32
+            };
+            let mut writer =
+                FitsWriter::create(&args.output, &header, &layout, pixels, args.force)?;
+            let (_h, _l, opdc, truth) = run(
+                sc,
+                &cfg,
+                args.seed,
+                args.instrument_seed,
+                &mut FitsSink(&mut writer),
+                &mut progress,
+            )?;
             writer.finish(Some(&opdc), &[])?;
             (opdc, truth)
         };
@@ -375,7 +420,11 @@ pub fn run_cmd(args: &SimulateArgs, global: &Global) -> Result<()> {
         instrument_seed: args.instrument_seed,
         exposures,
     };
-    let mut text = format!("gravity-ft simulate: wrote {} (truth {})\n", args.output.display(), truth_path.display());
+    let mut text = format!(
+        "gravity-ft simulate: wrote {} (truth {})\n",
+        args.output.display(),
+        truth_path.display()
+    );
     for e in &summary.exposures {
         text.push_str(&format!(
             "  {:8} {:>7} frames, {:.1} s at {:.0} Hz, tracking {:.0} %\n",
