@@ -113,7 +113,9 @@ impl LineChart {
             file: path.display().to_string(),
             message: m,
         };
-        let tmp = path.with_extension("png.tmp");
+        // The image encoder picks the format from the extension: the temporary name ends in .png.
+        let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+        let tmp = path.with_file_name(format!(".{name}.partial.png"));
         {
             let root = BitMapBackend::new(&tmp, self.size).into_drawing_area();
             root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
