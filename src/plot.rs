@@ -114,7 +114,10 @@ impl LineChart {
             message: m,
         };
         // The image encoder picks the format from the extension: the temporary name ends in .png.
-        let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+        let name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().to_string())
+            .unwrap_or_default();
         let tmp = path.with_file_name(format!(".{name}.partial.png"));
         {
             let root = BitMapBackend::new(&tmp, self.size).into_drawing_area();

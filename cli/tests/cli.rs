@@ -476,3 +476,35 @@ fn night_log_lists_its_exposures() {
     assert_eq!(types.iter().filter(|t| **t == "OBJECT").count(), 2);
     assert_eq!(ex[13]["frames"], 909);
 }
+
+/// The shipped sample is what the documented command produces (testdata/README.md).
+#[test]
+fn shipped_sample_regenerates_identically() {
+    let d = tmpdir("sample");
+    let f = d.join("obs_at_good.fits");
+    let o = run(&[
+        "simulate",
+        "observation",
+        "--preset",
+        "at-good",
+        "--duration",
+        "3",
+        "--seed",
+        "1",
+        "--instrument-seed",
+        "1",
+        "-q",
+        "-o",
+        f.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    for name in ["obs_at_good.fits", "obs_at_good.truth.fits"] {
+        let shipped = std::fs::read(root.join("testdata/sim").join(name)).unwrap();
+        let fresh = std::fs::read(d.join(name)).unwrap();
+        assert!(
+            shipped == fresh,
+            "testdata/sim/{name} is stale: regenerate it with the command in testdata/README.md"
+        );
+    }
+}

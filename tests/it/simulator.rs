@@ -363,6 +363,21 @@ fn snr_sweep_finds_the_tracking_limit() {
         points.push((expected_snr, tracking_fraction(&r), median_snr(&r)));
     }
     println!("(expected S/N per DIT, tracking ratio, median estimated S/N): {points:?}");
+    // The curve as a plot (docs/img/snr_sweep.png is a copy of this file).
+    let png = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("snr_sweep.png");
+    let mut chart = gravity_ft::plot::LineChart::new(
+        "Tracking ratio vs S/N per DIT (faint preset, snr_gd = 2, snr_pd = 1.5)",
+        "expected S/N per DIT",
+        "fraction of DITs in TRACKING",
+    );
+    chart.series.push(gravity_ft::plot::Series {
+        label: "tracking ratio".into(),
+        points: points.iter().map(|p| (p.0, p.1)).collect(),
+    });
+    chart.h_lines.push((0.5, "50 %".into()));
+    chart.write_png(&png).unwrap();
+    assert!(std::fs::metadata(&png).unwrap().len() > 5_000);
+    println!("plot: {}", png.display());
     let limit = points
         .windows(2)
         .find(|w| w[0].1 < 0.5 && w[1].1 >= 0.5)
