@@ -364,10 +364,12 @@ fn simulate_is_deterministic_for_a_seed() {
 #[test]
 fn simulate_calibration_scenarios_and_modes() {
     let d = tmpdir("cal");
-    let cases: [(&[&str], &str, usize, usize); 4] = [
+    let cases: [(&[&str], &str, usize, usize); 6] = [
         (&["flat", "--beam", "3"], "FLAT", 24, 6),
         (&["p2vm", "--pair", "24"], "P2VM", 24, 6),
         (&["piezotf", "--split", "--nx", "2"], "PIEZOTF", 48, 6),
+        (&["vltitf"], "VLTITF", 24, 6),
+        (&["wave"], "WAVE", 24, 6),
         (&["dark", "--nwave", "5", "--integer-pixels"], "DARK", 24, 5),
     ];
     for (k, (extra, dpr, regions, channels)) in cases.iter().enumerate() {
@@ -466,15 +468,16 @@ fn night_log_lists_its_exposures() {
     let ex = i["exposures"].as_array().unwrap();
     assert_eq!(
         ex.len(),
-        14,
-        "dark, 4 flats, 6 P2VM, PIEZOTF, 2 observations"
+        15,
+        "dark, 4 flats, 6 P2VM, WAVE, PIEZOTF, 2 observations"
     );
     let types: Vec<&str> = ex.iter().map(|e| e["dpr_type"].as_str().unwrap()).collect();
     assert_eq!(types[0], "DARK");
     assert_eq!(types.iter().filter(|t| **t == "FLAT").count(), 4);
     assert_eq!(types.iter().filter(|t| **t == "P2VM").count(), 6);
     assert_eq!(types.iter().filter(|t| **t == "OBJECT").count(), 2);
-    assert_eq!(ex[13]["frames"], 909);
+    assert_eq!(types.iter().filter(|t| **t == "WAVE").count(), 1);
+    assert_eq!(ex[14]["frames"], 909);
 }
 
 /// The shipped sample is what the documented command produces (testdata/README.md).

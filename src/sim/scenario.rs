@@ -310,6 +310,10 @@ pub enum Scenario {
     P2vm(usize, usize),
     /// Top-hat injections on each piezo in turn (open loop).
     Piezotf,
+    /// Top-hat injections on each VLTI delay line in turn (open loop).
+    Vltitf,
+    /// Four beams on the internal source, piezos scanning (the WAVE calibration).
+    Wave,
 }
 
 impl Scenario {
@@ -321,13 +325,17 @@ impl Scenario {
             Scenario::Flat(_) => DprType::Flat,
             Scenario::P2vm(..) => DprType::P2vm,
             Scenario::Piezotf => DprType::Piezotf,
+            Scenario::Vltitf => DprType::Vltitf,
+            Scenario::Wave => DprType::Wave,
         }
     }
 
     /// Open beam shutters.
     pub fn shutters(self) -> [bool; N_TEL] {
         match self {
-            Scenario::Observation | Scenario::Piezotf => [true; N_TEL],
+            Scenario::Observation | Scenario::Piezotf | Scenario::Vltitf | Scenario::Wave => {
+                [true; N_TEL]
+            }
             Scenario::Dark => [false; N_TEL],
             Scenario::Flat(b) => std::array::from_fn(|t| t + 1 == b),
             Scenario::P2vm(i, j) => std::array::from_fn(|t| t + 1 == i || t + 1 == j),
@@ -783,10 +791,7 @@ pub fn run(
             time_s: time_us as f64 * 1e-6,
             pixels: &pixels,
         })?;
-        let (volts, dl_m) = match open_volts {
-            Some(v) => (v, [0.0; N_TEL]),
-            None => (tm.piezo_volts, tm.dl_m),
-        };
+        let (volts, dl_m) = open_volts.unwrap_or((tm.piezo_volts, tm.dl_m));
         plant.apply(&volts, &dl_m);
         if rec {
             block.time_us.push(time_us);
@@ -900,38 +905,59 @@ fn validate(cfg: &SimConfig) -> Result<(), SimError> {
     Ok(())
 }
 
-/// Open-loop commands (V per beam) of the calibration scenarios; `None` in closed loop.
-fn open_loop_command(scenario: Scenario, cfg: &SimConfig, t_s: f64) -> Option<[f64; N_TEL]> {
+/// Triangular wave in [−1, 1] of period `period_s`, starting at 0 and rising.
+fn triangle(t_s: f64, period_s: f64) -> f64 {
+    let phase = (t_s / period_s + 0.25).fract();
+    if phase < 0.5 {
+        4.0 * phase - 1.0
+    } else {
+        3.0 - 4.0 * phase
+    }
+}
+
+/// Open-loop commands of the calibration scenarios — piezo volts and delay-line offsets (m) per
+/// beam; `None` in closed loop.
+fn open_loop_command(
+    scenario: Scenario,
+    cfg: &SimConfig,
+    t_s: f64,
+) -> Option<([f64; N_TEL], [f64; N_TEL])> {
+    let rad_per_um = 2.0 * PI / cfg.core.lambda0_um;
+    let mut v = [0.0; N_TEL];
+    let mut dl = [0.0; N_TEL];
     match scenario {
-        Scenario::Observation => None,
-        Scenario::Dark | Scenario::Flat(_) => Some([0.0; N_TEL]),
-        Scenario::P2vm(i, j) => {
+        Scenario::Observation => return None,
+        Scenario::Dark | Scenario::Flat(_) => {}
+        Scenario::P2vm(_, j) => {
             // A triangular scan of the second beam over ±4 µm of OPD, 2 s per period: several
             // fringes per channel, slow enough that the smearing within a DIT stays small.
             let gain = static_gain(&cfg.piezo_taps[j - 1]);
-            let amp_rad = 4.0 * 2.0 * PI / cfg.core.lambda0_um;
-            let phase = (t_s / 2.0).fract();
-            let tri = if phase < 0.5 {
-                4.0 * phase - 1.0
-            } else {
-                3.0 - 4.0 * phase
-            };
-            let mut v = [0.0; N_TEL];
-            v[j - 1] = amp_rad * tri / gain;
-            let _ = i;
-            Some(v)
+            v[j - 1] = 4.0 * rad_per_um * triangle(t_s, 2.0) / gain;
+        }
+        Scenario::Wave => {
+            // Beams 2, 3, 4 scan ±2, ±4, ±6 µm with periods of 2, 3, 5 s: every baseline's OPD
+            // sweeps several fringes and its group delay is measurable.
+            for (t, (amp, period)) in [(1usize, (2.0, 2.0)), (2, (4.0, 3.0)), (3, (6.0, 5.0))] {
+                let gain = static_gain(&cfg.piezo_taps[t]);
+                v[t] = amp * rad_per_um * triangle(t_s, period) / gain;
+            }
         }
         Scenario::Piezotf => {
             // Top hats of 0.1 V, 0.25 s on then 0.25 s off, on beams 1, 2, 3, 4 in turn.
             let slot = (t_s / 0.5).floor() as usize;
-            let on = (t_s / 0.5).fract() < 0.5;
-            let mut v = [0.0; N_TEL];
-            if on {
+            if (t_s / 0.5).fract() < 0.5 {
                 v[slot % N_TEL] = 0.1;
             }
-            Some(v)
+        }
+        Scenario::Vltitf => {
+            // Delay-line top hats of 0.3 µm, 0.25 s on then 0.25 s off, beams 1..4 in turn.
+            let slot = (t_s / 0.5).floor() as usize;
+            if (t_s / 0.5).fract() < 0.5 {
+                dl[slot % N_TEL] = 0.3e-6;
+            }
         }
     }
+    Some((v, dl))
 }
 
 /// Pixels of one DIT with the OPD moving from `previous` to `opd` during the DIT: the fringe

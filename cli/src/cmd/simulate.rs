@@ -22,8 +22,9 @@ loop, with the truth (atmosphere, OPD, V2PM, piezo taps, the core's state at the
 frame) in a separate FILE.truth.fits.
 
 Scenarios: observation (closed loop), dark, flat --beam N, p2vm --pair ij (two-beam piezo scan), \
-piezotf (top-hat injections on each piezo in turn, open loop), night (an MCAP night log: dark, four \
-flats, six P2VM scans, a PIEZOTF and two observations).
+wave (four beams, piezos scanning), piezotf (top-hat injections on each piezo in turn, open loop), \
+vltitf (the same on the delay lines), night (an MCAP night log: dark, four \
+flats, six P2VM scans, a WAVE, a PIEZOTF and two observations).
 
 Presets (observation): at-good, ut-vibrations, faint, telescope-loss, binary, bad-seeing; their \
 parameters and sources are in docs/simulator.md. Every parameter can be overridden with \
@@ -47,6 +48,10 @@ pub enum ScenarioArg {
     P2vm,
     /// Piezo top-hat injections, open loop
     Piezotf,
+    /// Delay-line top-hat injections, open loop
+    Vltitf,
+    /// Four beams on the internal source with the piezos scanning
+    Wave,
     /// A night log (MCAP) mixing calibrations and observations
     Night,
 }
@@ -241,6 +246,8 @@ fn scenario(args: &SimulateArgs) -> Result<Scenario> {
             Scenario::P2vm(i, j)
         }
         ScenarioArg::Piezotf => Scenario::Piezotf,
+        ScenarioArg::Vltitf => Scenario::Vltitf,
+        ScenarioArg::Wave => Scenario::Wave,
         ScenarioArg::Night => bail!("night is written as a whole night log"),
     })
 }
@@ -308,6 +315,7 @@ pub fn run_cmd(args: &SimulateArgs, global: &Global) -> Result<()> {
         for (i, j) in gravity_ft::geometry::BASELINES {
             plan.push((Scenario::P2vm(i + 1, j + 1), 4.0));
         }
+        plan.push((Scenario::Wave, 4.0));
         plan.push((Scenario::Piezotf, 4.0));
         plan.push((Scenario::Observation, cfg.duration_s));
         plan.push((Scenario::Observation, cfg.duration_s));
