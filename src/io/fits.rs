@@ -2305,6 +2305,9 @@ impl FitsRecording {
             keywords: read_keywords(&fits, true)
                 .map_err(|s| IoError::content(path, PRIMARY, None, status_text(s)))?,
         };
+        header
+            .check_dpr_type()
+            .map_err(|m| IoError::content(path, PRIMARY, None, m))?;
         let (ft, data, time_col) = read_ft_layout(&fits, path, &hdus, &header, EXT_DATA)?;
         fits.move_to(data.num)
             .map_err(|s| IoError::content(path, EXT_DATA, None, status_text(s)))?;

@@ -1376,6 +1376,7 @@ fn exposure_from_proto(path: &Path, m: proto::Exposure) -> Result<ExposureInfo, 
         }
     };
     let header = Header { keywords };
+    header.check_dpr_type().map_err(|m| bad("keywords", m))?;
     Ok(ExposureInfo {
         index: i as usize,
         dpr_type: header.dpr_type(),

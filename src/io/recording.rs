@@ -219,6 +219,20 @@ impl Header {
         }
     }
 
+    /// Reject a `ESO DPR TYPE` that is present but not one of [`DprType::ALL`]: a recording of an
+    /// unknown kind would be processed as something it is not. A missing keyword is accepted
+    /// (pipeline products such as dark maps have `ESO PRO CATG` instead).
+    pub fn check_dpr_type(&self) -> Result<(), String> {
+        match self.get("ESO DPR TYPE") {
+            None => Ok(()),
+            Some(KeyValue::Str(s)) if DprType::parse(s).is_some() => Ok(()),
+            Some(v) => Err(format!(
+                "keyword ESO DPR TYPE: unknown value {v:?} (known: {})",
+                DprType::ALL.map(|t| t.as_str()).join(", ")
+            )),
+        }
+    }
+
     /// `ESO DPR TYPE`.
     pub fn dpr_type(&self) -> Option<DprType> {
         self.string("ESO DPR TYPE").and_then(DprType::parse)

@@ -409,6 +409,12 @@ pub struct Truth {
     pub theta_pd: Vec<[f64; 4]>,
     /// The core's group-delay command u_GD per recorded DIT (rad per beam).
     pub u_gd: Vec<[f64; N_TEL]>,
+    /// The AR model the core's phase-delay controller ran with: first rows v_1..v_30 per baseline.
+    pub pd_ar: Vec<Vec<f64>>,
+    /// Its asymptotic Kalman gains per baseline.
+    pub pd_gain: Vec<Vec<f64>>,
+    /// Its prediction horizon n_DIT.
+    pub pd_n_dit: usize,
 }
 
 /// The simulated instrument: true V2PM with errors, dark with a fixed pattern.
@@ -727,6 +733,9 @@ pub fn run(
         ref_phi: Vec::with_capacity(n_rec),
         theta_pd: Vec::with_capacity(n_rec),
         u_gd: Vec::with_capacity(n_rec),
+        pd_ar: core.pd_model().v.iter().map(|r| r.to_vec()).collect(),
+        pd_gain: core.pd_model().gain.iter().map(|r| r.to_vec()).collect(),
+        pd_n_dit: core.pd_model().n_dit,
     };
 
     let block_len = 1024;

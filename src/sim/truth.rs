@@ -7,8 +7,10 @@
 //!   `REF_PHI` (6D, rad), `U_GD` (4D, rad).
 //! - `TRUTH_V2PM`: one row per channel and polarization, `V2PM` (24 × 16, TDIM), plus the
 //!   background mean and variance per pixel in `TRUTH_BACKGROUND`.
-//! - `TRUTH_MODEL`: the piezo taps (`TAPS`, 4 × 5 rad/V) and the object's visibilities
-//!   (`VIS_RE`, `VIS_IM`, channel × baseline).
+//! - `TRUTH_MODEL`: the piezo taps (`TAPS`, 4 × 5 rad/V), with the turbulence parameters as
+//!   keywords; `TRUTH_VISIBILITY`: the object's visibilities (`VIS_RE`, `VIS_IM`, channel ×
+//!   baseline); `TRUTH_AR`: the AR(30) model (`V`, 30D) and Kalman gain (`GAIN`, 30D) the core's
+//!   phase-delay controller ran with, one row per baseline, `NDIT` keyword.
 //! - `TRUTH_TEXT`: the core's snapshot at the first recorded frame (`CORE_STATE`, TOML; what
 //!   `replay --initial-state` restores), the core's and the simulation's configurations.
 
@@ -189,6 +191,35 @@ pub fn truth_tables(truth: &Truth) -> Vec<Table> {
         5,
     ));
     model.set_keyword("NWAVE", KeyValue::Int(inst.nwave() as i64), "channels");
+    if let Ok(sim) = toml::from_str::<super::scenario::SimConfig>(&truth.sim_config_toml) {
+        let t = &sim.turbulence;
+        model.set_keyword("TAU0", KeyValue::Float(t.tau0_ms), "[ms] coherence time");
+        model.set_keyword(
+            "LEVEL",
+            KeyValue::Float(t.level_um2_hz),
+            "[um2/Hz] OPD PSD at 6 ms",
+        );
+        model.set_keyword("F_LOW", KeyValue::Float(t.f_low_hz), "[Hz] flat below");
+        model.set_keyword("F_HIGH", KeyValue::Float(t.f_high_hz), "[Hz] f^-4 above");
+    }
+    let mut ar = Table::new("TRUTH_AR")
+        .with_column(f64_column(
+            "V",
+            "",
+            truth.pd_ar.concat(),
+            crate::config::AR_ORDER,
+        ))
+        .with_column(f64_column(
+            "GAIN",
+            "",
+            truth.pd_gain.concat(),
+            crate::config::AR_ORDER,
+        ));
+    ar.set_keyword(
+        "NDIT",
+        KeyValue::Int(truth.pd_n_dit as i64),
+        "prediction horizon",
+    );
     let vis = Table::new("TRUTH_VISIBILITY")
         .with_column(f64_column(
             "VIS_RE",
@@ -242,7 +273,7 @@ pub fn truth_tables(truth: &Truth) -> Vec<Table> {
                 width: TEXT_WIDTH,
             },
         ));
-    vec![dit, v2pm, background, model, vis, text]
+    vec![dit, v2pm, background, model, vis, ar, text]
 }
 
 #[cfg(test)]

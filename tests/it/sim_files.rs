@@ -101,3 +101,42 @@ fn replay_from_truth_snapshot_reproduces_float_pixels() {
 fn replay_from_truth_snapshot_reproduces_integer_pixels() {
     replay_reproduces(true);
 }
+
+/// A recording whose `ESO DPR TYPE` is present but unknown is refused, naming the file, the
+/// primary header and the keyword; a missing one (pipeline products) is accepted.
+#[test]
+fn unknown_dpr_type_is_an_error() {
+    let dir = std::env::temp_dir().join(format!("gft-dpr-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("bias.fits");
+    let cfg = SimConfig::default();
+    let inst = gravity_ft::sim::scenario::simulated_instrument(&cfg, 1);
+    let layout = gravity_ft::sim::scenario::exposure_layout(&inst);
+    let mut header = gravity_ft::sim::scenario::exposure_header(Scenario::Dark, &cfg, 0);
+    header.set(
+        "ESO DPR TYPE",
+        gravity_ft::io::KeyValue::Str("BIAS".into()),
+        "",
+    );
+    let mut w = FitsWriter::create(&path, &header, &layout, PixelType::F32, false).unwrap();
+    w.write_frames(&FrameBlock {
+        time_us: vec![0, 1100],
+        pix: vec![0.0; 2 * layout.npix()],
+    })
+    .unwrap();
+    w.finish(None, &[]).unwrap();
+    let e = FitsRecording::open(&path).unwrap_err().to_string();
+    assert!(
+        e.contains("bias.fits")
+            && e.contains("primary header")
+            && e.contains("ESO DPR TYPE")
+            && e.contains("BIAS"),
+        "{e}"
+    );
+    assert!(FitsRecording::open(std::path::Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/testdata/eso/gravi_dark_map.fits"
+    )))
+    .is_ok());
+}

@@ -388,3 +388,23 @@ fn snr_sweep_finds_the_tracking_limit() {
         "tracking lost at S/N {limit} per DIT"
     );
 }
+
+/// The three frame rates of the instrument close the loop (σ_sky and n_DIT follow the rate).
+#[test]
+fn closed_loop_at_303_and_97_hz() {
+    for rate in [303.0, 97.0] {
+        let mut cfg = SimConfig::preset("at-good").unwrap();
+        cfg.rate_hz = rate;
+        cfg.core.rate_hz = rate;
+        cfg.duration_s = 10.0;
+        cfg.warmup_s = 3.0;
+        let r = simulate(Scenario::Observation, &cfg, 3);
+        assert!(
+            tracking_fraction(&r) > 0.99,
+            "{rate} Hz: tracking {}",
+            tracking_fraction(&r)
+        );
+        assert_eq!(r.truth.time_us.len(), (10.0 * rate) as usize);
+        assert_eq!(r.truth.pd_n_dit, 2, "n_DIT at {rate} Hz");
+    }
+}
