@@ -99,9 +99,26 @@ pub fn synthesize(
     visibility: &[Complex64; N_BASE],
     out: &mut [f32],
 ) {
+    synthesize_frame(inst, lambda0_um, opd_rad, None, flux, visibility, out);
+}
+
+/// [`synthesize`] with OPD smearing and chromatic visibilities: with `smear_from` (the OPD of
+/// the previous DIT) the fringe contrast is reduced by `sinc(Δφ/2)`, Δφ the phase change during
+/// the DIT (DESIGN.md §6); `visibility` holds either one value per baseline or one per channel and
+/// baseline (`j·6 + b`).
+pub fn synthesize_frame(
+    inst: &Instrument,
+    lambda0_um: f64,
+    opd_rad: &[f64; N_BASE],
+    smear_from: Option<&[f64; N_BASE]>,
+    flux: &[f64; N_TEL],
+    visibility: &[Complex64],
+    out: &mut [f32],
+) {
     let nwave = inst.nwave();
     let npol = inst.npol();
     let per_channel = 1.0 / (nwave * npol) as f64;
+    let chromatic = visibility.len() == nwave * N_BASE;
     for p in 0..npol {
         for j in 0..nwave {
             let k = j + nwave * p;
@@ -112,7 +129,19 @@ pub fn synthesize(
             }
             for (b, &(i, jj)) in BASELINES.iter().enumerate() {
                 let amp = (x[i] * x[jj]).max(0.0).sqrt();
-                let g = visibility[b] * Complex64::from_polar(amp, opd_rad[b] * scale);
+                let smear = match smear_from {
+                    Some(prev) => {
+                        let delta = (opd_rad[b] - prev[b]) * scale;
+                        if delta.abs() > 1e-9 {
+                            (0.5 * delta).sin() / (0.5 * delta)
+                        } else {
+                            1.0
+                        }
+                    }
+                    None => 1.0,
+                };
+                let v = visibility[if chromatic { j * N_BASE + b } else { b }];
+                let g = v * Complex64::from_polar(amp * smear, opd_rad[b] * scale);
                 x[N_TEL + b] = g.re;
                 x[N_TEL + N_BASE + b] = g.im;
             }

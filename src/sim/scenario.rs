@@ -15,17 +15,16 @@
 use super::atmosphere::{
     Dropout, Injection, InjectionConfig, Turbulence, TurbulenceConfig, VibrationLine, Vibrations,
 };
-use super::{add_noise, Plant};
+use super::{add_noise, synthesize_frame, Plant};
 use crate::config::{CoreConfig, TABLE_GAIN_TAPS};
 use crate::geometry::{pistons_to_opd, BASELINES, N_BASE, N_TEL};
-use crate::instrument::{Instrument, Polarization, V2pm, N_OUT, N_UNK};
+use crate::instrument::{Instrument, Polarization, V2pm, N_OUT};
 use crate::io::recording::{
     encode_steps, DetectorRegion, DprType, FrameBlock, Header, KeyValue, Layout, Opdc,
 };
 use crate::io::IoError;
 use crate::rt::{Core, CoreError, Frame, TrackState};
 use crate::sensitivity;
-use nalgebra::SVector;
 use num_complex::Complex64;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -779,11 +778,11 @@ pub fn run(
                 0.0
             }
         });
-        synthesize_smeared(
+        synthesize_frame(
             &inst,
             core_cfg.lambda0_um,
             &opd_rad,
-            &previous_opd_rad,
+            Some(&previous_opd_rad),
             &flux,
             &vis,
             &mut pixels,
@@ -967,51 +966,4 @@ fn open_loop_command(
         }
     }
     Some((v, dl))
-}
-
-/// Pixels of one DIT with the OPD moving from `previous` to `opd` during the DIT: the fringe
-/// phase is the mean and the contrast is reduced by `sinc(Δφ/2)` (OPD smearing, DESIGN.md §6).
-fn synthesize_smeared(
-    inst: &Instrument,
-    lambda0_um: f64,
-    opd: &[f64; N_BASE],
-    previous: &[f64; N_BASE],
-    flux: &[f64; N_TEL],
-    vis: &[Complex64],
-    out: &mut [f32],
-) {
-    let nwave = inst.nwave();
-    let npol = inst.npol();
-    let per_channel = 1.0 / (nwave * npol) as f64;
-    for p in 0..npol {
-        for j in 0..nwave {
-            let k = j + nwave * p;
-            let scale = lambda0_um * 1e-6 / inst.wavelengths_m[j];
-            let mut x = SVector::<f64, N_UNK>::zeros();
-            for t in 0..N_TEL {
-                x[t] = flux[t] * per_channel;
-            }
-            for (b, &(i, jj)) in BASELINES.iter().enumerate() {
-                let amp = (x[i] * x[jj]).max(0.0).sqrt();
-                let mean = opd[b] * scale;
-                let delta = (opd[b] - previous[b]) * scale;
-                let smear = if delta.abs() > 1e-9 {
-                    (0.5 * delta).sin() / (0.5 * delta)
-                } else {
-                    1.0
-                };
-                let g = vis[j * N_BASE + b] * Complex64::from_polar(amp * smear, mean);
-                x[N_TEL + b] = g.re;
-                x[N_TEL + N_BASE + b] = g.im;
-            }
-            let q = inst.v2pm[k] * x;
-            for r in 0..N_OUT {
-                let first = inst.pixel_index(r, j, p);
-                let share = q[r] * inst.gain_adu_per_e / inst.nx as f64;
-                for s in 0..inst.nx {
-                    out[first + s] = (share + inst.background_mean[first + s]) as f32;
-                }
-            }
-        }
-    }
 }
