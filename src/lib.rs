@@ -15,6 +15,8 @@
 // output r); iterator chains over four arrays at once would hide the equations.
 #![allow(clippy::needless_range_loop)]
 
+pub mod analysis;
+pub mod calib;
 pub mod config;
 pub mod geometry;
 pub mod ident;

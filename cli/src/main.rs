@@ -44,9 +44,15 @@ enum Command {
     Sensitivity(cmd::sensitivity::SensitivityArgs),
     /// What a recording or night log contains: type, rate, frames, regions, wavelengths, gaps.
     Info(cmd::info::InfoArgs),
+    /// Identify the piezo (PIEZOTF) or delay-line (VLTITF) FIR of each beam: taps, gain, delay, Bode.
+    #[command(long_about = cmd::identify_piezo::LONG_ABOUT)]
+    IdentifyPiezo(cmd::identify_piezo::IdentifyPiezoArgs),
     /// Simulate an exposure (FITS) or a night log (MCAP) through the real-time core, with truth.
     #[command(long_about = cmd::simulate::LONG_ABOUT)]
     Simulate(cmd::simulate::SimulateArgs),
+    /// V2PM and P2VM from a calibration set (DARK, 4 FLATs, 6 P2VM scans, optional WAVE).
+    #[command(long_about = cmd::calibrate::LONG_ABOUT)]
+    Calibrate(cmd::calibrate::CalibrateArgs),
 }
 
 fn main() -> ExitCode {
@@ -56,6 +62,8 @@ fn main() -> ExitCode {
         Command::Sensitivity(args) => cmd::sensitivity::run(args, &global),
         Command::Simulate(args) => cmd::simulate::run_cmd(args, &global),
         Command::Info(args) => cmd::info::run(args, &global),
+        Command::Calibrate(args) => cmd::calibrate::run(args, &global),
+        Command::IdentifyPiezo(args) => cmd::identify_piezo::run(args, &global),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -511,3 +511,220 @@ fn shipped_sample_regenerates_identically() {
         );
     }
 }
+
+/// `calibrate` on a simulated calibration set (files in any order): the product is written,
+/// the JSON summary reports the roles and the quality; a missing role and an existing product
+/// are clean errors.
+#[test]
+fn calibrate_simulated_set_json_and_errors() {
+    let d = tmpdir("calibrate");
+    let mut files: Vec<String> = vec![];
+    let mut sim = |name: &str, extra: &[&str]| {
+        let f = d.join(format!("{name}.fits"));
+        let mut args = vec!["simulate"];
+        args.extend_from_slice(extra);
+        args.extend_from_slice(&["--duration", "1", "--instrument-seed", "3", "-q", "-o"]);
+        args.push(f.to_str().unwrap());
+        let o = run(&args);
+        assert!(o.status.success(), "{args:?}: {}", stderr(&o));
+        files.push(f.to_str().unwrap().to_string());
+    };
+    for pair in ["34", "12", "13", "14", "23", "24"] {
+        sim(&format!("p2vm{pair}"), &["p2vm", "--pair", pair]);
+    }
+    for beam in ["2", "1", "4", "3"] {
+        sim(&format!("flat{beam}"), &["flat", "--beam", beam]);
+    }
+    sim("dark", &["dark"]);
+    let out = d.join("p2vm.fits");
+    let mut args: Vec<&str> = vec!["--json", "calibrate"];
+    args.extend(files.iter().map(String::as_str));
+    args.extend_from_slice(&["-o", out.to_str().unwrap()]);
+    let v = run_json(&args);
+    assert_eq!(v["files"].as_array().unwrap().len(), 11);
+    assert_eq!(v["channels"].as_u64(), Some(6));
+    assert!(num(&v, &["condition_number_max"]) < 5.0);
+    let coh = num(&v, &["coherence_avg"]);
+    assert!(coh > 0.85 && coh < 1.0, "{coh}");
+    assert!(out.exists());
+    // The product exists: no overwrite without --force.
+    let o = run(&args);
+    assert_clean_failure(&o, &["--force"]);
+    // A missing flat.
+    let without: Vec<&str> = args
+        .iter()
+        .copied()
+        .filter(|a| !a.ends_with("flat3.fits"))
+        .chain(["--force"])
+        .collect();
+    let o = run(&without);
+    assert_clean_failure(&o, &["missing FLAT beam 3"]);
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+/// `identify-piezo` on a simulated PIEZOTF (40 s, see tests/it/identify_piezo.rs for the noise
+/// budget): each tap of Table "tb:gain" within 2 % of G_piezo, G_piezo within 1 %, the −90°
+/// frequencies of Fig. "fig:bode" within 1 Hz; the product and both Bode PNGs are written and not
+/// overwritten without --force.
+#[test]
+fn identify_piezo_recovers_table_gain() {
+    const TAPS: [[f64; 5]; 4] = [
+        [0.16, -0.15, 6.52, 9.61, 1.31],
+        [-0.03, 0.09, 4.08, 9.01, 4.72],
+        [-0.22, 0.11, 3.56, 7.12, 7.05],
+        [-0.10, 0.12, 4.41, 11.14, 1.85],
+    ];
+    const F90: [f64; 4] = [61.5, 56.4, 53.9, 59.0];
+    let d = tmpdir("identify-piezo");
+    let rec = d.join("ptf.fits");
+    let o = run(&[
+        "simulate",
+        "piezotf",
+        "--duration",
+        "40",
+        "-q",
+        "-o",
+        rec.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = d.join("piezo.fits");
+    let args = [
+        "--json",
+        "identify-piezo",
+        rec.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+    ];
+    let v = run_json(&args);
+    assert_eq!(v["command"], "identify-piezo");
+    assert_eq!(v["tap_unit"], "rad/V");
+    let beams = v["beams"].as_array().unwrap();
+    assert_eq!(beams.len(), 4);
+    for (t, b) in beams.iter().enumerate() {
+        assert_eq!(b["beam"].as_u64(), Some(t as u64 + 1));
+        let g: f64 = TAPS[t].iter().sum();
+        let taps: Vec<f64> = b["taps"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
+        assert_eq!(taps.len(), 5);
+        for k in 0..5 {
+            assert!(
+                (taps[k] - TAPS[t][k]).abs() < 0.02 * g,
+                "beam {} tap {}: {}",
+                t + 1,
+                k + 1,
+                taps[k]
+            );
+        }
+        assert!(rel(num(b, &["gain"]), g) < 0.01, "beam {}: {b}", t + 1);
+        assert!((num(b, &["f_minus90_hz"]) - F90[t]).abs() < 1.0, "{b}");
+        let delay = num(b, &["delay_dit"]);
+        assert!((3.5..4.5).contains(&delay), "{delay}");
+        let r = num(b, &["residual_rms_rad"]);
+        assert!(r > 0.0 && r < 0.2, "{r}");
+        assert_eq!(b["header_taps"].as_array().unwrap().len(), 5);
+    }
+    assert!(out.exists());
+    assert!(d.join("piezo.png").exists());
+    assert!(d.join("piezo_gain.png").exists());
+    let o = run(&args);
+    assert_clean_failure(&o, &["--force"]);
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+/// `identify-piezo --from-pixels --p2vm`: phases from a P2VM calibrated on simulated files give
+/// the same taps; and bad input fails cleanly with nothing written.
+#[test]
+fn identify_piezo_from_pixels_and_bad_input() {
+    let d = tmpdir("identify-piezo-bad");
+    let sim = |name: &str, extra: &[&str], dur: &str| -> String {
+        let f = d.join(format!("{name}.fits"));
+        let mut args = vec!["simulate"];
+        args.extend_from_slice(extra);
+        args.extend_from_slice(&["--duration", dur, "-q", "-o"]);
+        args.push(f.to_str().unwrap());
+        let o = run(&args);
+        assert!(o.status.success(), "{args:?}: {}", stderr(&o));
+        f.to_str().unwrap().to_string()
+    };
+    let ptf = sim("ptf", &["piezotf"], "8");
+    let mut cal = vec![];
+    for pair in ["12", "13", "14", "23", "24", "34"] {
+        cal.push(sim(&format!("p2vm{pair}"), &["p2vm", "--pair", pair], "1"));
+    }
+    for beam in ["1", "2", "3", "4"] {
+        cal.push(sim(&format!("flat{beam}"), &["flat", "--beam", beam], "1"));
+    }
+    let dark = sim("dark", &["dark"], "1");
+    cal.push(dark.clone());
+    let p2vm = d.join("p2vm.fits");
+    let mut args: Vec<&str> = vec!["calibrate"];
+    args.extend(cal.iter().map(String::as_str));
+    args.extend_from_slice(&["-o", p2vm.to_str().unwrap()]);
+    let o = run(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+
+    let a = d.join("a.fits");
+    let b = d.join("b.fits");
+    let va = run_json(&[
+        "--json",
+        "identify-piezo",
+        &ptf,
+        "-o",
+        a.to_str().unwrap(),
+        "--no-plot",
+    ]);
+    let vb = run_json(&[
+        "--json",
+        "identify-piezo",
+        &ptf,
+        "--from-pixels",
+        "--p2vm",
+        p2vm.to_str().unwrap(),
+        "-o",
+        b.to_str().unwrap(),
+        "--no-plot",
+    ]);
+    assert!(vb["phase_source"].as_str().unwrap().starts_with("pixels"));
+    for t in 0..4 {
+        let ga = num(&va["beams"][t], &["gain"]);
+        let gb = num(&vb["beams"][t], &["gain"]);
+        // The calibrated P2VM differs slightly from the true V2PM: same gains to 0.5 %.
+        assert!(rel(gb, ga) < 0.005, "beam {}: {gb} vs {ga}", t + 1);
+        let fb = num(&vb["beams"][t], &["f_minus90_hz"]);
+        assert!((fb - [61.5, 56.4, 53.9, 59.0][t]).abs() < 1.0, "{fb}");
+    }
+
+    let out = d.join("bad.fits");
+    let out_s = out.to_str().unwrap();
+    // Wrong DPR TYPE.
+    let r = run(&["identify-piezo", &dark, "-o", out_s]);
+    assert_clean_failure(&r, &["DARK", "PIEZOTF or VLTITF"]);
+    // Too short.
+    let short = sim("short", &["piezotf"], "0.2");
+    let r = run(&["identify-piezo", &short, "-o", out_s]);
+    assert_clean_failure(&r, &["too short"]);
+    // Bad parameters.
+    let r = run(&["identify-piezo", &ptf, "-o", out_s, "--highpass", "200"]);
+    assert_clean_failure(&r, &["odd"]);
+    let r = run(&["identify-piezo", &ptf, "-o", out_s, "--from-pixels"]);
+    assert_clean_failure(&r, &["--p2vm"]);
+    let r = run(&[
+        "identify-piezo",
+        &ptf,
+        "-o",
+        out_s,
+        "--from-pixels",
+        "--p2vm",
+        &dark,
+    ]);
+    assert_clean_failure(&r, &["P2VM"]);
+    let r = run(&["identify-piezo", "no-such.fits", "-o", out_s]);
+    assert_clean_failure(&r, &["no-such.fits"]);
+    assert!(!out.exists(), "nothing written on error");
+    assert!(!d.join("bad.png").exists());
+    let _ = std::fs::remove_dir_all(&d);
+}

@@ -7,6 +7,8 @@
 //! - [`piezo`]: the 5-tap piezo FIR of Table "tb:gain", its frequency response and −90° frequency.
 
 pub mod ar;
+pub mod ar_fit;
 pub mod gd_loop;
 pub mod piezo;
+pub mod piezo_fit;
 pub mod riccati;

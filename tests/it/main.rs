@@ -3,10 +3,13 @@
 #![allow(clippy::needless_range_loop)]
 
 mod alloc;
+mod ar_psd;
 mod bad_input;
+mod calibrate;
 mod closed_loop;
 mod fits_io;
 mod harness;
+mod identify_piezo;
 mod mcap_io;
 mod python_fits;
 mod sim_files;

@@ -1,0 +1,143 @@
+//! `gravity-ft calibrate`: V2PM and P2VM from a calibration set (DESIGN.md §5 "Calibration set",
+//! §7 "P2VM"). The numerical work is in `gravity_ft::calib`; this module maps flags, writes the
+//! product and formats the summary.
+
+use crate::{output, Global};
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use gravity_ft::calib::{calibrate, write_p2vm, CalibOptions};
+use gravity_ft::geometry::BASELINES;
+use serde::Serialize;
+use std::fmt::Write as _;
+use std::path::PathBuf;
+
+/// `--help` text of the subcommand.
+pub const LONG_ABOUT: &str = "\
+V2PM and P2VM from a calibration set: one DARK, four one-beam FLATs, six two-beam P2VM scans and \
+optionally a WAVE, in any order (roles from ESO DPR TYPE and ESO INS SHUT11..14 ST).
+
+Dark mean and sigma per pixel and bad pixels; transmissions from the flats (each beam's 12 \
+outputs sum to 1 per channel); each output of each pair fitted per channel to [1, sin phi, \
+cos phi] with the OPD from the recorded piezo commands (PIEZO_DL_OFFSET volts through the header \
+taps ESO FT KAL P{t}_RESP{k}: opd = P_j - P_i); phases relative to output A; COHERENCE = \
+2 sqrt(Ti Tj) C; V2PM [T | coh cos phi | coh sin phi] and its SVD pseudo-inverse per channel and \
+polarization. The product has the ESO P2VM_FT layout (PHASE in radians, this project's sign, \
+keyword ESO PRO P2VM PHASE CONV = 'GRAVITY-FT') plus the dark.
+
+With a WAVE (four beams scanning, commands recorded) the output-A phase of each baseline is \
+measured and taken out: the phases become absolute. Not implemented: the ellipse method for \
+scans without recorded commands (such a scan is an error).
+
+Example:
+    gravity-ft calibrate dark.fits flat*.fits p2vm*.fits -o p2vm.fits --json";
+
+/// Flags of `gravity-ft calibrate`.
+#[derive(Debug, Args)]
+pub struct CalibrateArgs {
+    /// The calibration files (DARK, FLAT ×4, P2VM ×6, optional WAVE), any order
+    #[arg(required = true, value_name = "FILE")]
+    pub files: Vec<PathBuf>,
+
+    /// The P2VM product to write
+    #[arg(short, long, value_name = "FILE")]
+    pub output: PathBuf,
+
+    /// Detector gain (ADU/e⁻) [default: ESO INS DET3 GAIN]
+    #[arg(long, value_name = "ADU_PER_E")]
+    pub gain: Option<f64>,
+
+    /// Overwrite an existing product
+    #[arg(long)]
+    pub force: bool,
+}
+
+#[derive(Debug, Serialize)]
+struct FileRole {
+    file: PathBuf,
+    role: String,
+}
+
+#[derive(Debug, Serialize)]
+struct Summary {
+    output: PathBuf,
+    files: Vec<FileRole>,
+    channels: usize,
+    polarizations: usize,
+    nx: usize,
+    wavelengths_um: Vec<f64>,
+    condition_number_max: f64,
+    coherence_avg: f64,
+    quality: gravity_ft::calib::CalibQuality,
+}
+
+/// Run the subcommand.
+pub fn run(args: &CalibrateArgs, global: &Global) -> Result<()> {
+    if args.output.exists() && !args.force {
+        bail!("{} exists; use --force to overwrite", args.output.display());
+    }
+    let opts = CalibOptions {
+        gain: args.gain,
+        ..CalibOptions::default()
+    };
+    let cal = calibrate(&args.files, &opts).context("calibrating the P2VM")?;
+    write_p2vm(&args.output, &cal.product, &cal.header, args.force)
+        .with_context(|| format!("writing {}", args.output.display()))?;
+    let q = &cal.quality;
+    let cmax = q.condition_number.iter().copied().fold(0.0, f64::max);
+    let mut text = String::new();
+    let _ = writeln!(
+        text,
+        "P2VM: {} channels × {} polarization(s), nx = {}, written to {}",
+        cal.instrument.nwave(),
+        cal.instrument.npol(),
+        cal.instrument.nx,
+        args.output.display()
+    );
+    for (f, r) in &cal.files {
+        let _ = writeln!(text, "  {:<14} {}", r.to_string(), f.display());
+    }
+    let _ = writeln!(
+        text,
+        "condition number ≤ {cmax:.2}; mean COHERENCE/(Ti+Tj) {:.3}; flux conservation {:.3}; bad pixels {}",
+        q.coherence_avg, q.flux_conservation, q.bad_pixels
+    );
+    for p in &q.pairs {
+        let (i, j) = p.pair;
+        let _ = writeln!(
+            text,
+            "  pair {i}{j}: {} frames, contrast {:.3}, reduced χ² {:.2}, flux vs flats {:.3}/{:.3}",
+            p.frames, p.contrast, p.chi2_reduced, p.flux_ratio[0], p.flux_ratio[1]
+        );
+    }
+    for n in &q.notes {
+        let _ = writeln!(text, "note: {n}");
+    }
+    debug_assert_eq!(q.pairs.len(), BASELINES.len());
+    output::human(&text);
+    if global.json {
+        output::json(&Summary {
+            output: args.output.clone(),
+            files: cal
+                .files
+                .iter()
+                .map(|(f, r)| FileRole {
+                    file: f.clone(),
+                    role: r.to_string(),
+                })
+                .collect(),
+            channels: cal.instrument.nwave(),
+            polarizations: cal.instrument.npol(),
+            nx: cal.instrument.nx,
+            wavelengths_um: cal
+                .instrument
+                .wavelengths_m
+                .iter()
+                .map(|w| w * 1e6)
+                .collect(),
+            condition_number_max: cmax,
+            coherence_avg: q.coherence_avg,
+            quality: q.clone(),
+        })?;
+    }
+    Ok(())
+}

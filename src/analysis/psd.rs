@@ -1,0 +1,332 @@
+//! Power spectral densities of phase and OPD series (DESIGN.md §5 "PSD", Fig. "fig:PSDgc").
+//!
+//! - [`welch`] / [`Welch`]: Welch's averaged periodogram with exactly the conventions of
+//!   `scipy.signal.welch(x, fs, window='hann', nperseg, noverlap=nperseg//2, detrend='constant',
+//!   scaling='density', return_onesided=True, average='mean')`: periodic Hann window (scipy's
+//!   `get_window('hann', nperseg)`, `w_j = ½ − ½ cos(2πj/nperseg)`), segments starting every
+//!   `nperseg − nperseg/2` samples, as many as fit (`(n − noverlap) / step`, no padding, trailing
+//!   samples dropped), each segment's mean removed before windowing, `|FFT|² / (fs Σ w²)`, doubled
+//!   at every frequency except DC and (for even `nperseg`) Nyquist, averaged with equal weights.
+//!   Frequencies `k fs / nperseg`, `k = 0..=nperseg/2`. Units: the series' unit squared per Hz
+//!   (µm²/Hz for OPD in µm).
+//! - [`Psd::reverse_cumulative_rms`]: `sqrt(∫_f^{f_max} PSD df)`, the curve of Fig. "fig:PSDgc".
+//! - [`Psd::fit_power_law`]: `PSD ≈ A f^α` over a band, least squares in log-log (the paper
+//!   measures `≈ 1·f⁻²` µm²/Hz below 10 Hz).
+//!
+//! The FFT is `rustfft`'s, planned once per segment length and reused for every segment (and, with
+//! a [`Welch`] value, for every series of that length).
+
+use rustfft::num_complex::Complex;
+use rustfft::{Fft, FftPlanner};
+use std::sync::Arc;
+
+/// A one-sided power spectral density.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Psd {
+    /// Frequencies (Hz), increasing from 0.
+    pub frequency_hz: Vec<f64>,
+    /// One-sided density at each frequency (unit² / Hz).
+    pub density: Vec<f64>,
+}
+
+/// Why a PSD or a quantity derived from it cannot be computed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PsdError {
+    /// Sampling rate not finite and positive.
+    #[error("sampling rate must be finite and > 0 (got {0})")]
+    InvalidRate(f64),
+    /// Segment length below 2 (a 1-point Hann window is 0).
+    #[error("segment length must be at least 2 (got {0})")]
+    InvalidSegment(usize),
+    /// Series shorter than the segment length (a [`Welch`] value has a fixed segment length;
+    /// [`welch`] shortens the segment instead, as scipy does).
+    #[error("series of {n} samples is shorter than the segment length {nperseg}")]
+    TooShort {
+        /// Samples given.
+        n: usize,
+        /// Segment length.
+        nperseg: usize,
+    },
+    /// A NaN or infinite sample.
+    #[error("non-finite sample at index {index}")]
+    NonFinite {
+        /// Index of the first non-finite sample.
+        index: usize,
+    },
+    /// Fewer than two usable points (f > 0, density > 0, distinct frequencies) in the band.
+    #[error("power-law fit needs at least two distinct positive-frequency points with positive density in [{f_min}, {f_max}] Hz (found {found})")]
+    NotEnoughPoints {
+        /// Band start (Hz).
+        f_min: f64,
+        /// Band end (Hz).
+        f_max: f64,
+        /// Usable points found.
+        found: usize,
+    },
+}
+
+/// Quadrature rule of [`Psd::reverse_cumulative_rms`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Integration {
+    /// Trapezoids between consecutive bins: the integral `∫_{f_k}^{f_max}` of the piecewise-linear
+    /// PSD; 0 at the last bin.
+    #[default]
+    Trapezoid,
+    /// Each bin `j ≥ k` counts `PSD_j Δf`: at DC this is the total power the Welch estimate
+    /// represents (Parseval; the variance of the series for white noise); `PSD_last Δf` at the last
+    /// bin.
+    Rectangle,
+}
+
+/// A power law `PSD ≈ amplitude · f^exponent`.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct PowerLaw {
+    /// `A`, the density at 1 Hz (unit²/Hz).
+    pub amplitude: f64,
+    /// `α`.
+    pub exponent: f64,
+    /// Number of bins used.
+    pub n_points: usize,
+    /// RMS of the log-log residuals `ln PSD − ln(A f^α)` (natural log).
+    pub rms_log_residual: f64,
+}
+
+/// A reusable Welch estimator for one sampling rate and segment length: the window, the FFT plan
+/// and its buffers are built once.
+pub struct Welch {
+    fs: f64,
+    nperseg: usize,
+    window: Vec<f64>,
+    scale: f64,
+    fft: Arc<dyn Fft<f64>>,
+    buf: Vec<Complex<f64>>,
+    scratch: Vec<Complex<f64>>,
+}
+
+impl std::fmt::Debug for Welch {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Welch")
+            .field("fs", &self.fs)
+            .field("nperseg", &self.nperseg)
+            .finish_non_exhaustive()
+    }
+}
+
+/// scipy's `get_window('hann', n)` (periodic): `½ − ½ cos(2πj/n)`.
+pub fn hann_periodic(n: usize) -> Vec<f64> {
+    (0..n)
+        .map(|j| 0.5 - 0.5 * (2.0 * std::f64::consts::PI * j as f64 / n as f64).cos())
+        .collect()
+}
+
+impl Welch {
+    /// An estimator for sampling rate `fs` (Hz) and segment length `nperseg` (overlap
+    /// `nperseg / 2`).
+    ///
+    /// # Errors
+    /// [`PsdError::InvalidRate`], [`PsdError::InvalidSegment`] (`nperseg < 2`).
+    pub fn new(fs: f64, nperseg: usize) -> Result<Self, PsdError> {
+        if !(fs.is_finite() && fs > 0.0) {
+            return Err(PsdError::InvalidRate(fs));
+        }
+        if nperseg < 2 {
+            return Err(PsdError::InvalidSegment(nperseg));
+        }
+        let window = hann_periodic(nperseg);
+        let s2: f64 = window.iter().map(|w| w * w).sum();
+        let scale = 1.0 / (fs * s2);
+        let fft = FftPlanner::new().plan_fft_forward(nperseg);
+        let scratch = vec![Complex::new(0.0, 0.0); fft.get_inplace_scratch_len()];
+        Ok(Self {
+            fs,
+            nperseg,
+            window,
+            scale,
+            fft,
+            buf: vec![Complex::new(0.0, 0.0); nperseg],
+            scratch,
+        })
+    }
+
+    /// Segment length.
+    pub fn nperseg(&self) -> usize {
+        self.nperseg
+    }
+
+    /// Sampling rate (Hz).
+    pub fn fs(&self) -> f64 {
+        self.fs
+    }
+
+    /// The frequencies of the estimate, `k · (1 / (nperseg / fs))` as numpy's `rfftfreq`.
+    pub fn frequencies(&self) -> Vec<f64> {
+        let val = 1.0 / (self.nperseg as f64 * (1.0 / self.fs));
+        (0..=self.nperseg / 2).map(|k| k as f64 * val).collect()
+    }
+
+    /// The Welch PSD of `x`.
+    ///
+    /// # Errors
+    /// [`PsdError::TooShort`] when `x.len() < nperseg`, [`PsdError::NonFinite`].
+    pub fn psd(&mut self, x: &[f64]) -> Result<Psd, PsdError> {
+        let n = x.len();
+        let nperseg = self.nperseg;
+        if n < nperseg {
+            return Err(PsdError::TooShort { n, nperseg });
+        }
+        if let Some(index) = x.iter().position(|v| !v.is_finite()) {
+            return Err(PsdError::NonFinite { index });
+        }
+        let noverlap = nperseg / 2;
+        let step = nperseg - noverlap;
+        let nseg = (n - noverlap) / step;
+        let nfreq = nperseg / 2 + 1;
+        let mut acc = vec![0.0; nfreq];
+        for s in 0..nseg {
+            let seg = &x[s * step..s * step + nperseg];
+            let mean = seg.iter().sum::<f64>() / nperseg as f64;
+            for ((b, &v), &w) in self.buf.iter_mut().zip(seg).zip(&self.window) {
+                *b = Complex::new(w * (v - mean), 0.0);
+            }
+            self.fft
+                .process_with_scratch(&mut self.buf, &mut self.scratch);
+            for (a, c) in acc.iter_mut().zip(&self.buf) {
+                *a += c.norm_sqr();
+            }
+        }
+        // One-sided doubling: every bin except DC and, for even nperseg, Nyquist.
+        let last_doubled = if nperseg % 2 == 0 { nfreq - 1 } else { nfreq };
+        let density = acc
+            .iter()
+            .enumerate()
+            .map(|(k, &a)| {
+                let one = a * self.scale;
+                let one = if k >= 1 && k < last_doubled {
+                    2.0 * one
+                } else {
+                    one
+                };
+                one / nseg as f64
+            })
+            .collect();
+        Ok(Psd {
+            frequency_hz: self.frequencies(),
+            density,
+        })
+    }
+}
+
+/// The Welch PSD of `x` sampled at `fs` Hz with segments of `nperseg` samples, 50 % overlap,
+/// periodic Hann window, per-segment mean removal, one-sided density: the numbers of
+/// `scipy.signal.welch(x, fs, window='hann', nperseg=nperseg)` (module documentation).
+///
+/// As scipy does, a segment longer than the series is shortened to the series' length (scipy
+/// warns; the caller can compare [`Psd::frequency_hz`]'s length with `nperseg / 2 + 1`).
+/// DESIGN.md §10 uses `nperseg = min(4096, N)`.
+///
+/// # Errors
+/// [`PsdError::InvalidRate`], [`PsdError::InvalidSegment`] (`nperseg` < 2 or a series shorter than
+/// 2), [`PsdError::NonFinite`].
+pub fn welch(x: &[f64], fs: f64, nperseg: usize) -> Result<Psd, PsdError> {
+    let nperseg = if nperseg > x.len() { x.len() } else { nperseg };
+    Welch::new(fs, nperseg)?.psd(x)
+}
+
+impl Psd {
+    /// Frequency resolution of a uniform grid (`f_1 − f_0`), 0 with fewer than two bins.
+    pub fn resolution_hz(&self) -> f64 {
+        if self.frequency_hz.len() < 2 {
+            0.0
+        } else {
+            self.frequency_hz[1] - self.frequency_hz[0]
+        }
+    }
+
+    /// Reverse cumulative RMS `c_k = sqrt(∫_{f_k}^{f_max} PSD df)` at every bin (Fig.
+    /// "fig:PSDgc"), in the series' unit, with the quadrature `rule` ([`Integration`]; trapezoid by
+    /// default). Works on non-uniform grids (rectangle width `f_{j+1} − f_j`, the last bin taking
+    /// the previous width).
+    pub fn reverse_cumulative_rms(&self, rule: Integration) -> Vec<f64> {
+        let f = &self.frequency_hz;
+        let p = &self.density;
+        let k = f.len().min(p.len());
+        let mut out = vec![0.0; k];
+        if k == 0 {
+            return out;
+        }
+        let mut tail = 0.0;
+        match rule {
+            Integration::Trapezoid => {
+                for j in (0..k - 1).rev() {
+                    tail += 0.5 * (p[j] + p[j + 1]) * (f[j + 1] - f[j]);
+                    out[j] = tail.max(0.0).sqrt();
+                }
+            }
+            Integration::Rectangle => {
+                for j in (0..k).rev() {
+                    let df = if j + 1 < k {
+                        f[j + 1] - f[j]
+                    } else if k >= 2 {
+                        f[k - 1] - f[k - 2]
+                    } else {
+                        0.0
+                    };
+                    tail += p[j] * df;
+                    out[j] = tail.max(0.0).sqrt();
+                }
+            }
+        }
+        out
+    }
+
+    /// Fits `PSD ≈ A f^α` to the bins with `f_min ≤ f ≤ f_max`, `f > 0` and a positive finite
+    /// density, by unweighted least squares of `ln PSD = ln A + α ln f`.
+    ///
+    /// Every bin counts once, so on Welch's linear grid the upper part of a band weighs more than
+    /// its lower decades. The log of an averaged periodogram is biased low by a constant (≈ −1/K
+    /// for K independent segments), which lowers `A` slightly and leaves `α` unchanged.
+    ///
+    /// # Errors
+    /// [`PsdError::NotEnoughPoints`] when fewer than two usable bins with distinct frequencies lie
+    /// in the band.
+    pub fn fit_power_law(&self, f_min: f64, f_max: f64) -> Result<PowerLaw, PsdError> {
+        let pts: Vec<(f64, f64)> = self
+            .frequency_hz
+            .iter()
+            .zip(&self.density)
+            .filter(|(&f, &p)| f > 0.0 && f >= f_min && f <= f_max && p > 0.0 && p.is_finite())
+            .map(|(&f, &p)| (f.ln(), p.ln()))
+            .collect();
+        let not_enough = PsdError::NotEnoughPoints {
+            f_min,
+            f_max,
+            found: pts.len(),
+        };
+        if pts.len() < 2 {
+            return Err(not_enough);
+        }
+        let m = pts.len() as f64;
+        let mx = pts.iter().map(|p| p.0).sum::<f64>() / m;
+        let my = pts.iter().map(|p| p.1).sum::<f64>() / m;
+        let sxx: f64 = pts.iter().map(|p| (p.0 - mx) * (p.0 - mx)).sum();
+        let sxy: f64 = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
+        if sxx <= 0.0 {
+            return Err(not_enough);
+        }
+        let exponent = sxy / sxx;
+        let ln_a = my - exponent * mx;
+        let ss: f64 = pts
+            .iter()
+            .map(|p| {
+                let r = p.1 - (ln_a + exponent * p.0);
+                r * r
+            })
+            .sum();
+        Ok(PowerLaw {
+            amplitude: ln_a.exp(),
+            exponent,
+            n_points: pts.len(),
+            rms_log_residual: (ss / m).sqrt(),
+        })
+    }
+}
