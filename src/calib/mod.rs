@@ -25,8 +25,15 @@
 //!    A-referenced P2VM, de-rotated by the commanded phases, give each baseline's output-A phase
 //!    θ_b per channel; subtracting it from the baseline's output phases makes them absolute.
 //!
-//! Not implemented (the caller gets a clear error): the ellipse method for scans without
-//! recorded commands.
+//! 6. Scans without recorded commands (DESIGN.md §10): the ellipse method. Per frame and
+//!    channel, `X = C − A`, `Y = D − B` of the pair's outputs trace an ellipse as the OPD scans;
+//!    a least-squares conic (`ellipse_angles`: centre, axes, tilt) maps it onto the unit
+//!    circle, whose angle, unwrapped in time and scaled by `λ_k/λ0`, is `±Φ + const`; the
+//!    channels' signs are aligned by correlation and averaged into `Φ` per frame, and step 3
+//!    proceeds with it. The offset is irrelevant (phases relative to A); the sign comes from
+//!    the WAVE (recorded commands required): its outputs, fitted against the commanded OPD
+//!    `P_j − P_i`, give the phases relative to A that the pair's must match — the wrong sign
+//!    mirrors them (B ↔ D). With neither commands nor WAVE the caller gets a clear error.
 
 pub mod product;
 
@@ -547,6 +554,133 @@ pub fn calibrate(paths: &[PathBuf], opts: &CalibOptions) -> Result<Calibration, 
         }
     }
     let mut pair_quality = vec![];
+    // Scans without recorded commands use the ellipse method (DESIGN.md §10); its OPD sign
+    // comes from the WAVE: every output's phase relative to output A of its baseline, fitted
+    // there against the commanded OPD, fixes the direction in which the ellipse turns.
+    let mut no_commands = [false; N_BASE];
+    for (bl, &(bi, bj)) in BASELINES.iter().enumerate() {
+        let idx = find(&files, Role::Pair(bi + 1, bj + 1)).expect("checked");
+        let opdc = files[idx].rec.opdc()?;
+        no_commands[bl] = opdc.as_ref().is_none_or(|t| t.piezo_dl_offset.is_none());
+    }
+    let wave_ref: Option<Vec<[f64; N_OUT]>> = if let Some(bl) = no_commands.iter().position(|&b| b)
+    {
+        let (bi, bj) = BASELINES[bl];
+        let pidx = find(&files, Role::Pair(bi + 1, bj + 1)).expect("checked");
+        let Some(w) = find(&files, Role::Wave) else {
+            return Err(input(
+                &files[pidx].path,
+                "no recorded piezo commands (OPDC PIEZO_DL_OFFSET) and no WAVE in the set: the \
+                 ellipse method takes the sign of the OPD from a WAVE file's group delay; add the \
+                 WAVE or record the commands",
+            ));
+        };
+        let pair_path = files[pidx].path.clone();
+        let o = &mut files[w];
+        let path = o.path.clone();
+        let taps = o
+            .rec
+            .header()
+            .piezo_taps()
+            .or_else(|| header.piezo_taps())
+            .ok_or_else(|| input(&path, "WAVE: no piezo taps (ESO FT KAL P{t}_RESP{k})"))?;
+        let opdc = o.rec.opdc()?;
+        let Some((otime, volts)) = opdc.as_ref().and_then(|t| {
+            t.piezo_dl_offset
+                .as_ref()
+                .map(|v| (t.time_us.clone(), v.clone()))
+        }) else {
+            return Err(input(
+                &path,
+                format!(
+                    "WAVE: no recorded piezo commands (OPDC PIEZO_DL_OFFSET) to give the OPD sign \
+                     of the ellipse method ({} has no commands either)",
+                    pair_path.display()
+                ),
+            ));
+        };
+        let mut xtx = vec![[Matrix3::<f64>::zeros(); N_BASE]; nk];
+        let mut xty = vec![Vector3::<f64>::zeros(); nout_all];
+        let mut q = vec![0.0; nout_all];
+        let mut used = 0usize;
+        let mut k0 = 0;
+        let mut cursor = 0usize;
+        while o.rec.read_frames(k0, BLOCK, &mut block)? > 0 {
+            for i in 0..block.len() {
+                let t = block.time_us[i];
+                while cursor < otime.len() && otime[cursor] < t {
+                    cursor += 1;
+                }
+                if cursor >= otime.len() || otime[cursor] != t || cursor < 5 {
+                    continue;
+                }
+                let mut piston = [0.0; N_TEL];
+                for (tt, pt) in piston.iter_mut().enumerate() {
+                    for kk in 0..5 {
+                        *pt += taps[tt][kk] * volts[cursor - 1 - kk][tt] as f64;
+                    }
+                }
+                outputs_e(
+                    block.frame(i, npix),
+                    &dark_mean,
+                    &bad_pixels,
+                    gain,
+                    nx,
+                    &mut q,
+                );
+                for k in 0..nk {
+                    let (j, p) = (k % nwave, k / nwave);
+                    let scale = lambda0_m / layout.wavelengths_m[j];
+                    let xb: [Vector3<f64>; N_BASE] = std::array::from_fn(|b| {
+                        let (i1, i2) = BASELINES[b];
+                        let phi = (piston[i2] - piston[i1]) * scale;
+                        Vector3::new(1.0, phi.sin(), phi.cos())
+                    });
+                    for b in 0..N_BASE {
+                        xtx[k][b] += xb[b] * xb[b].transpose();
+                    }
+                    for (r, reg) in regions.iter().enumerate() {
+                        let oi = oidx(r, j, p);
+                        xty[oi] += xb[reg.baseline] * q[oi];
+                    }
+                }
+                used += 1;
+            }
+            k0 += block.len();
+        }
+        if used < 20 {
+            return Err(input(
+                &path,
+                format!("WAVE: only {used} frames have recorded commands"),
+            ));
+        }
+        let mut out = vec![[0.0; N_OUT]; nk];
+        for k in 0..nk {
+            let (j, p) = (k % nwave, k / nwave);
+            let mut raw = [0.0; N_OUT];
+            for (r, reg) in regions.iter().enumerate() {
+                let inv = xtx[k][reg.baseline].try_inverse().ok_or_else(|| {
+                    input(
+                        &path,
+                        format!("WAVE: channel {j}: the scan does not sample the fringe phase of baseline {} (singular fit)", reg.baseline),
+                    )
+                })?;
+                let beta = inv * xty[oidx(r, j, p)];
+                raw[r] = beta[1].atan2(beta[2]);
+            }
+            for (r, reg) in regions.iter().enumerate() {
+                let a = regions
+                    .iter()
+                    .position(|g| g.baseline == reg.baseline && g.output == 0)
+                    .unwrap_or(r);
+                out[k][r] = raw[r] - raw[a];
+            }
+        }
+        Some(out)
+    } else {
+        None
+    };
+    let mut notes = vec![];
     for (bl, &(bi, bj)) in BASELINES.iter().enumerate() {
         let idx = find(&files, Role::Pair(bi + 1, bj + 1)).expect("checked");
         let o = &mut files[idx];
@@ -568,14 +702,7 @@ pub fn calibrate(paths: &[PathBuf], opts: &CalibOptions) -> Result<Calibration, 
                 .as_ref()
                 .map(|v| (t.time_us.clone(), v.clone()))
         });
-        let Some((otime, volts)) = volts else {
-            return Err(input(
-                &path,
-                "no recorded piezo commands (OPDC PIEZO_DL_OFFSET): the OPD would have to come from \
-                 the ellipse method with its sign from a WAVE file's group delay, which this version \
-                 does not implement; record the commands",
-            ));
-        };
+        let (otime, volts) = volts.unwrap_or_default();
         // Φ (rad at λ0) after each OPDC row's commands: frame at row m sees the FIR of rows < m.
         let phase_at = |m: usize| -> Option<f64> {
             if m < 5 {
@@ -588,6 +715,75 @@ pub fn calibrate(paths: &[PathBuf], opts: &CalibOptions) -> Result<Calibration, 
             }
             Some(s)
         };
+        // Without commands: Φ per frame from the ellipse method, up to its sign (fixed below
+        // from the WAVE) and an offset (irrelevant: the phases are relative to output A).
+        let ellipse: Option<Vec<f64>> = if no_commands[bl] {
+            let abcd: [usize; 4] = std::array::from_fn(|l| {
+                regions
+                    .iter()
+                    .position(|g| g.baseline == bl && g.output as usize == l)
+                    .expect("validated layout: A, B, C, D per baseline")
+            });
+            let mut xs = vec![vec![]; nk];
+            let mut ys = vec![vec![]; nk];
+            let mut q = vec![0.0; nout_all];
+            let mut k0 = 0;
+            while o.rec.read_frames(k0, BLOCK, &mut block)? > 0 {
+                for i in 0..block.len() {
+                    outputs_e(
+                        block.frame(i, npix),
+                        &dark_mean,
+                        &bad_pixels,
+                        gain,
+                        nx,
+                        &mut q,
+                    );
+                    for k in 0..nk {
+                        let (j, p) = (k % nwave, k / nwave);
+                        let v = |l: usize| q[oidx(abcd[l], j, p)];
+                        xs[k].push(v(2) - v(0));
+                        ys[k].push(v(3) - v(1));
+                    }
+                }
+                k0 += block.len();
+            }
+            // Per channel, the angle scaled to λ0 (ψ_k λ_k/λ0 = ±Φ + const), centred; the
+            // channels' signs aligned on the first usable one, then averaged.
+            let mut per: Vec<Vec<f64>> = vec![];
+            for k in 0..nk {
+                let j = k % nwave;
+                if let Some(mut a) = ellipse_angles(&xs[k], &ys[k]) {
+                    let sc = layout.wavelengths_m[j] / lambda0_m;
+                    let m = a.iter().sum::<f64>() / a.len() as f64;
+                    for x in a.iter_mut() {
+                        *x = (*x - m) * sc;
+                    }
+                    per.push(a);
+                }
+            }
+            if per.is_empty() {
+                return Err(input(
+                    &path,
+                    format!(
+                        "P2VM pair {}{}: no recorded commands and the outputs C − A, D − B trace no ellipse in any channel (ellipse method): did the scan run?",
+                        bi + 1,
+                        bj + 1
+                    ),
+                ));
+            }
+            let nf = per[0].len();
+            let mut phi = vec![0.0; nf];
+            for a in &per {
+                let c: f64 = a.iter().zip(&per[0]).map(|(x, y)| x * y).sum();
+                let sgn = if c < 0.0 { -1.0 } else { 1.0 };
+                for (f, x) in phi.iter_mut().zip(a) {
+                    *f += sgn * x / per.len() as f64;
+                }
+            }
+            Some(phi)
+        } else {
+            None
+        };
         let mut xtx = vec![Matrix3::<f64>::zeros(); nk];
         let mut xty = vec![Vector3::<f64>::zeros(); nout_all];
         let mut syy = vec![0.0f64; nout_all];
@@ -597,14 +793,19 @@ pub fn calibrate(paths: &[PathBuf], opts: &CalibOptions) -> Result<Calibration, 
         let mut cursor = 0usize;
         while o.rec.read_frames(k0, BLOCK, &mut block)? > 0 {
             for i in 0..block.len() {
-                let t = block.time_us[i];
-                while cursor < otime.len() && otime[cursor] < t {
-                    cursor += 1;
-                }
-                if cursor >= otime.len() || otime[cursor] != t {
-                    continue;
-                }
-                let Some(phi0) = phase_at(cursor) else {
+                let phi0 = if let Some(e) = &ellipse {
+                    e.get(k0 + i).copied()
+                } else {
+                    let t = block.time_us[i];
+                    while cursor < otime.len() && otime[cursor] < t {
+                        cursor += 1;
+                    }
+                    if cursor >= otime.len() || otime[cursor] != t {
+                        continue;
+                    }
+                    phase_at(cursor)
+                };
+                let Some(phi0) = phi0 else {
                     continue;
                 };
                 outputs_e(
@@ -634,9 +835,13 @@ pub fn calibrate(paths: &[PathBuf], opts: &CalibOptions) -> Result<Calibration, 
         if used < 20 {
             return Err(input(
                 &path,
-                format!(
-                    "only {used} frames have recorded commands (OPDC TIME must match the frames)"
-                ),
+                if no_commands[bl] {
+                    format!("only {used} frames (ellipse method)")
+                } else {
+                    format!(
+                        "only {used} frames have recorded commands (OPDC TIME must match the frames)"
+                    )
+                },
             ));
         }
         let mut chi2 = 0.0;
@@ -714,6 +919,49 @@ pub fn calibrate(paths: &[PathBuf], opts: &CalibOptions) -> Result<Calibration, 
                 }
             }
         }
+        if let (true, Some(wr)) = (no_commands[bl], &wave_ref) {
+            // The ellipse's sign: the output phases (relative to A) must agree with the WAVE's,
+            // fitted there against the commanded OPD; the wrong sign mirrors them (B, D).
+            let (mut score, mut n) = (0.0, 0.0);
+            for k in 0..nk {
+                for (r, reg) in regions.iter().enumerate() {
+                    if reg.baseline == bl {
+                        let ph = coefficients[k][r].phase[bl];
+                        score += (ph - wr[k][r]).cos() - (-ph - wr[k][r]).cos();
+                        n += 1.0;
+                    }
+                }
+            }
+            if score.is_nan() || score.abs() <= 0.2 * n {
+                return Err(input(
+                    &path,
+                    format!(
+                        "P2VM pair {}{}: no recorded commands, and the WAVE does not tell the OPD sign of the ellipse method (agreement {:.2} of ±2)",
+                        bi + 1,
+                        bj + 1,
+                        score / n
+                    ),
+                ));
+            }
+            if score < 0.0 {
+                for k in 0..nk {
+                    for (r, reg) in regions.iter().enumerate() {
+                        if reg.baseline == bl {
+                            let c = &mut coefficients[k][r];
+                            c.phase[bl] = (-c.phase[bl] + PI).rem_euclid(2.0 * PI) - PI;
+                        }
+                    }
+                }
+            }
+            notes.push(format!(
+                "P2VM pair {}{} {}: no recorded commands; OPD from the ellipse method, its sign from the WAVE ({} rotation; agreement {:.2}, 1 for ideal ABCD quadrature)",
+                bi + 1,
+                bj + 1,
+                path.display(),
+                if score < 0.0 { "reversed" } else { "direct" },
+                score.abs() / n
+            ));
+        }
         let contrast = contrast / ncount;
         if contrast < 0.05 {
             return Err(input(
@@ -735,7 +983,6 @@ pub fn calibrate(paths: &[PathBuf], opts: &CalibOptions) -> Result<Calibration, 
         });
     }
 
-    let mut notes = vec![];
     if dark_from_map {
         notes.push(format!(
             "DARK {}: a dark map (mean and σ used as they are)",
@@ -905,4 +1152,64 @@ pub fn calibrate(paths: &[PathBuf], opts: &CalibOptions) -> Result<Calibration, 
         files: files.iter().map(|o| (o.path.clone(), o.role)).collect(),
         header,
     })
+}
+
+/// The ellipse method (DESIGN.md §10): the points `(X, Y) = (C − A, D − B)` of one channel trace
+/// an ellipse, an affine image of the circle `(cos φ, sin φ)`, as the OPD scans. The conic
+/// `a u² + b uv + c v² + d u + e v = 1` (coordinates centred on the mean and scaled to unit RMS
+/// radius) is fitted by linear least squares; the centre, axes and tilt it gives map the ellipse
+/// onto the unit circle, on which the angle of each point is `±φ + const` exactly. Returns the
+/// angles unwrapped in time, or `None` when the points do not lie on an ellipse.
+fn ellipse_angles(x: &[f64], y: &[f64]) -> Option<Vec<f64>> {
+    let n = x.len();
+    if n < 20 || y.len() != n {
+        return None;
+    }
+    let mx = x.iter().sum::<f64>() / n as f64;
+    let my = y.iter().sum::<f64>() / n as f64;
+    let s = (x
+        .iter()
+        .zip(y)
+        .map(|(a, b)| (a - mx).powi(2) + (b - my).powi(2))
+        .sum::<f64>()
+        / n as f64)
+        .sqrt();
+    if !(s.is_finite() && s > 0.0) {
+        return None;
+    }
+    let mut ata = nalgebra::SMatrix::<f64, 5, 5>::zeros();
+    let mut atb = nalgebra::SVector::<f64, 5>::zeros();
+    for (a, b) in x.iter().zip(y) {
+        let (u, v) = ((a - mx) / s, (b - my) / s);
+        let row = nalgebra::SVector::<f64, 5>::new(u * u, u * v, v * v, u, v);
+        ata += row * row.transpose();
+        atb += row;
+    }
+    let p = ata.lu().solve(&atb)?;
+    let m = nalgebra::Matrix2::new(p[0], p[1] / 2.0, p[1] / 2.0, p[2]);
+    // Centre: 2 M p0 = −(d, e); then (w)ᵀ M w = 1 + p0ᵀ M p0 with w = point − p0.
+    let p0 = (2.0 * m)
+        .lu()
+        .solve(&nalgebra::Vector2::new(-p[3], -p[4]))?;
+    let g = 1.0 + (p0.transpose() * m * p0)[0];
+    if !(g.is_finite() && g > 0.0) {
+        return None;
+    }
+    let l = (m / g).cholesky()?.l();
+    let mut out = Vec::with_capacity(n);
+    let mut prev = 0.0;
+    let mut acc = 0.0;
+    for (i, (a, b)) in x.iter().zip(y).enumerate() {
+        let w = nalgebra::Vector2::new((a - mx) / s - p0[0], (b - my) / s - p0[1]);
+        let u = l.transpose() * w;
+        let ang = u[1].atan2(u[0]);
+        if i == 0 {
+            acc = ang;
+        } else {
+            acc += (ang - prev + PI).rem_euclid(2.0 * PI) - PI;
+        }
+        prev = ang;
+        out.push(acc);
+    }
+    Some(out)
 }

@@ -104,6 +104,11 @@ fn sim_file(
 
 /// The whole set (DARK, FLAT 1..4, six pairs), in a scrambled order.
 fn write_set(dir: &Path, cfg: &SimConfig) -> (Vec<PathBuf>, Truth) {
+    write_set_with(dir, cfg, Tamper::default())
+}
+
+/// [`write_set`] with the six pairs written under `pairs` (e.g. without their OPDC).
+fn write_set_with(dir: &Path, cfg: &SimConfig, pairs: Tamper) -> (Vec<PathBuf>, Truth) {
     let mut paths = vec![];
     let mut truth = None;
     for (n, &(i, j)) in BASELINES.iter().enumerate().rev() {
@@ -113,7 +118,7 @@ fn write_set(dir: &Path, cfg: &SimConfig) -> (Vec<PathBuf>, Truth) {
             Scenario::P2vm(i + 1, j + 1),
             cfg,
             100 + n as u64,
-            Tamper::default(),
+            pairs,
         );
         paths.push(p);
         truth = Some(t);
@@ -175,13 +180,34 @@ fn truth_rows(inst: &Instrument, m: &V2pm, absolute: bool) -> Vec<TrueRow> {
 }
 
 fn check_against_truth(label: &str, cfg: &SimConfig, with_wave: bool) {
+    check_against_truth_with(label, cfg, with_wave, false)
+}
+
+/// `no_commands`: the six P2VM scans are written without their OPDC table (the ellipse method).
+fn check_against_truth_with(label: &str, cfg: &SimConfig, with_wave: bool, no_commands: bool) {
     let dir = tmpdir(label);
-    let (mut paths, truth) = write_set(&dir, cfg);
+    let (mut paths, truth) = write_set_with(
+        &dir,
+        cfg,
+        Tamper {
+            no_opdc: no_commands,
+            ..Tamper::default()
+        },
+    );
     if with_wave {
         let (w, _) = sim_file(&dir, "wave", Scenario::Wave, cfg, 400, Tamper::default());
         paths.insert(5, w);
     }
     let cal = calibrate(&paths, &CalibOptions::default()).unwrap();
+    if no_commands {
+        let n = cal
+            .quality
+            .notes
+            .iter()
+            .filter(|n| n.contains("ellipse method"))
+            .count();
+        assert_eq!(n, N_BASE, "{:?}", cal.quality.notes);
+    }
     let inst = &cal.instrument;
     let ti = &truth.instrument;
     let nk = inst.v2pm.len();
@@ -545,4 +571,29 @@ fn eso_dark_map_is_accepted_as_the_dark() {
 #[test]
 fn calibrate_with_wave_phase_reference_is_absolute() {
     check_against_truth("wave", &config(4.0, 6, Polarization::Combined, 1), true);
+}
+
+/// Without recorded commands (no OPDC in the six P2VM scans) the OPD comes from the ellipse
+/// method, its sign from the WAVE: the V2PM is recovered within the same limits. The ellipse
+/// angle of one channel has the noise of the two differences C − A, D − B (≈ 41 e⁻ against a
+/// radius ≈ 1000 e⁻ per DIT, 0.04 rad), averaged over the channels: ≈ 0.02 rad per DIT on Φ, a
+/// regressor noise that biases the fitted amplitudes by σ²/2 ≈ 2e-4 and the phases not at all.
+#[test]
+fn calibrate_ellipse_method_without_commands() {
+    check_against_truth_with(
+        "ellipse",
+        &config(4.0, 6, Polarization::Combined, 1),
+        true,
+        true,
+    );
+}
+
+#[test]
+fn calibrate_ellipse_method_split_nx2() {
+    check_against_truth_with(
+        "ellipse-split",
+        &config(4.0, 5, Polarization::Split, 2),
+        true,
+        true,
+    );
 }

@@ -25,8 +25,9 @@ polarization. The product has the ESO P2VM_FT layout (PHASE in radians, this pro
 keyword ESO PRO P2VM PHASE CONV = 'GRAVITY-FT') plus the dark.
 
 With a WAVE (four beams scanning, commands recorded) the output-A phase of each baseline is \
-measured and taken out: the phases become absolute. Not implemented: the ellipse method for \
-scans without recorded commands (such a scan is an error).
+measured and taken out: the phases become absolute. A P2VM scan without recorded commands is \
+phased by the ellipse method (X = C - A, Y = D - B), its sign taken from the WAVE; without a WAVE \
+such a scan is an error.
 
 Example:
     gravity-ft calibrate dark.fits flat*.fits p2vm*.fits -o p2vm.fits --json";
