@@ -4,8 +4,11 @@
 //! The controller works in radians of phase per beam. The piezo contributes
 //! `Φ_piezo,n = Σ_{k=1..5} (a_k/G) u_piezo,n−k` (normalised taps of Table "tb:gain": the model
 //! `C_P x_P` of Eq. "eq:erOPD", `x_P` the last five commands). The VLTI delay lines take the slow
-//! part: `DL_n = DL_{n−1} + k_off·u_piezo,n−1`, `u_piezo,n = clip(u_n − DL_n)`, with a pure delay
-//! of `d` DIT before a delay-line move is seen in the phase. Commands are recorded in volts,
+//! part and the fringe search: `DL_n = DL_{n−1} + k_off·u_piezo,n−1 + Δu_search,n`,
+//! `u_piezo,n = clip(u_n − DL_n)`, with a pure delay of `d` DIT before a delay-line move is seen in
+//! the phase. (DESIGN.md §4 item 12 writes only the offload term; sending the search increment to
+//! the delay lines keeps the piezo within its 60 µm while the sawtooth sweeps tens of µm, as the
+//! paper's delay lines do in Fig. "fig:loss".) Commands are recorded in volts,
 //! `u_piezo / G_piezo`, and delay-line offsets in metres.
 
 use crate::config::PIEZO_TAPS;
@@ -55,6 +58,18 @@ impl ActuatorState {
         self.dl_history.copy_within(0..n - 1, 1);
         self.dl_history[0] = dl;
         dl
+    }
+
+    /// Add to this DIT's delay-line offsets (the fringe search drives the delay lines).
+    pub fn add_to_delay_lines(&mut self, delta: &[f64; N_TEL]) {
+        for t in 0..N_TEL {
+            self.dl_history[0][t] += delta[t];
+        }
+    }
+
+    /// This DIT's delay-line offsets (rad).
+    pub fn delay_lines(&self) -> [f64; N_TEL] {
+        self.dl_history[0]
     }
 
     /// Modelled actuator phase on each beam for the current DIT (rad): the piezo FIR of the past

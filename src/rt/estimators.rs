@@ -37,6 +37,7 @@ pub struct PixelModel {
     nx: usize,
     /// First pixel of each output, per (channel, polarization) `k = j + nwave·p`.
     first_pixel: Vec<[usize; N_OUT]>,
+    /// V2PMs with the static bad outputs' rows removed (the base of a per-frame mask).
     v2pm: Vec<crate::instrument::V2pm>,
     p2vm: Vec<P2vm>,
     /// Per baseline, `P2VM²[Re Γ_b, r] + P2VM²[Im Γ_b, r]`: the only part of
@@ -76,8 +77,6 @@ impl PixelModel {
             }
             first_pixel.push(idx);
         }
-        let p2vm: Vec<P2vm> = inst.v2pm.iter().map(|m| pseudo_inverse(m).0).collect();
-        let variance_rows: Vec<VarianceRows> = p2vm.iter().map(variance_rows).collect();
         let mut dispersion = Vec::with_capacity(N_BASE * nwave);
         for b in 0..N_BASE {
             for &l in &inst.wavelengths_m {
@@ -85,12 +84,39 @@ impl PixelModel {
                 dispersion.push(Complex64::from_polar(1.0, cfg.dispersion[b] * x * x));
             }
         }
-        let output_background = output_sums(&first_pixel, inst.nx, &inst.background_mean);
-        let output_background_var = output_sums(&first_pixel, inst.nx, &inst.background_var);
-        let output_static_bad = first_pixel
+        // Static bad outputs: a flagged pixel, or a background that is not a number. Their V2PM
+        // rows are removed once here, so that a bad-pixel mask costs nothing per frame.
+        let output_static_bad: Vec<[bool; N_OUT]> = first_pixel
             .iter()
-            .map(|idx| idx.map(|f| (f..f + inst.nx).any(|i| inst.bad_pixels[i])))
+            .map(|idx| {
+                idx.map(|f| {
+                    (f..f + inst.nx).any(|i| {
+                        inst.bad_pixels[i]
+                            || !inst.background_mean[i].is_finite()
+                            || !inst.background_var[i].is_finite()
+                    })
+                })
+            })
             .collect();
+        let clean = |map: &[f64]| -> Vec<f64> {
+            map.iter()
+                .map(|x| if x.is_finite() { *x } else { 0.0 })
+                .collect()
+        };
+        let output_background = output_sums(&first_pixel, inst.nx, &clean(&inst.background_mean));
+        let mut output_background_var =
+            output_sums(&first_pixel, inst.nx, &clean(&inst.background_var));
+        let mut v2pm = inst.v2pm.clone();
+        for (k, m) in v2pm.iter_mut().enumerate() {
+            for r in 0..N_OUT {
+                if output_static_bad[k][r] {
+                    m.row_mut(r).fill(0.0);
+                    output_background_var[k][r] = 0.0;
+                }
+            }
+        }
+        let p2vm: Vec<P2vm> = v2pm.iter().map(|m| pseudo_inverse(m).0).collect();
+        let variance_rows: Vec<VarianceRows> = p2vm.iter().map(variance_rows).collect();
         let w = &inst.wavelengths_m;
         let psi_conjugate = w.last() > w.first();
         PixelModel {
@@ -99,7 +125,7 @@ impl PixelModel {
             nwave,
             nx: inst.nx,
             first_pixel,
-            v2pm: inst.v2pm.clone(),
+            v2pm,
             p2vm,
             background_variance: variance_rows
                 .iter()
@@ -202,13 +228,15 @@ impl EstimatorState {
         }
     }
 
-    /// Whether the windows have the sizes this model and configuration need.
-    pub fn fits(&self, cfg: &CoreConfig, nk: usize) -> bool {
-        let a = &cfg.averaging;
-        self.coherent_5.len() == a.variance
-            && self.cophased_40.len() == a.group_delay
-            && self.cophased_40.sum().len() == N_BASE * nk
-            && self.bisp_pd_300.len() == a.closure
+    /// Whether every window has the shape of `fresh` (a state built for this core).
+    pub fn fits(&self, fresh: &EstimatorState) -> bool {
+        self.coherent_5.same_shape(&fresh.coherent_5)
+            && self.variance_5.same_shape(&fresh.variance_5)
+            && self.cophased_40.same_shape(&fresh.cophased_40)
+            && self.var_phi_40.same_shape(&fresh.var_phi_40)
+            && self.var_phi_300.same_shape(&fresh.var_phi_300)
+            && self.bisp_pd_300.same_shape(&fresh.bisp_pd_300)
+            && self.bisp_gd_300.same_shape(&fresh.bisp_gd_300)
     }
 }
 
@@ -245,7 +273,12 @@ pub fn estimate(
         for r in 0..N_OUT {
             let first = first_pixel[r];
             let mut raw_sum = 0.0;
-            let mut ok = !static_bad[r];
+            if static_bad[r] {
+                // Already out of this channel's P2VM.
+                est.excluded_pixels += model.nx as u32;
+                continue;
+            }
+            let mut ok = true;
             for &p in &pixels[first..first + model.nx] {
                 let raw = p as f64;
                 ok &= raw.is_finite() && raw < model.saturation;
@@ -317,7 +350,13 @@ pub fn estimate(
             let mean_var = state.variance_5.sum()[b] / n5;
             let denom = 2.0 * mean_gamma.norm_sqr();
             if denom > 0.0 {
-                (mean_var / denom).max(VAR_PHI_FLOOR)
+                let v = mean_var / denom;
+                // `max` would turn a NaN into the best possible S/N.
+                if v.is_nan() {
+                    f64::INFINITY
+                } else {
+                    v.max(VAR_PHI_FLOOR)
+                }
             } else {
                 f64::INFINITY
             }

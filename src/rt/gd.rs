@@ -81,7 +81,9 @@ impl GdState {
     ) -> GdOutput {
         let mut eps = Vector6::zeros();
         for b in 0..N_BASE {
-            eps[b] = wrap(ref_psi[b] - psi[b]);
+            let e = wrap(ref_psi[b] - psi[b]);
+            // A non-finite measurement (weight 0) must not reach I_GD⁶: 0·NaN = NaN.
+            eps[b] = if e.is_finite() { e } else { 0.0 };
         }
         let e1 = i_gd6 * eps;
         let mut e2 = Vector6::zeros();

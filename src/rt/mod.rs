@@ -195,6 +195,8 @@ pub struct CoreState {
     pub estimators: EstimatorState,
     /// Moving average of the mean flux (telescope loss).
     pub mean_flux: Ring<f64>,
+    /// Short average of each beam's flux (the variance window), compared with `mean_flux`.
+    pub beam_flux: Ring<f64>,
     /// Reference-vector state.
     pub reference: ReferenceState,
     /// GD integrator.
@@ -218,6 +220,7 @@ pub struct Core {
     pixels: PixelModel,
     pd_model: PdModel,
     actuators: ActuatorModel,
+    instrument: Instrument,
     state: CoreState,
     scratch: Scratch,
 }
@@ -277,6 +280,7 @@ impl Core {
             low_rank_dits: 0,
             estimators: EstimatorState::new(&config, nk),
             mean_flux: Ring::new(config.dits(config.telescope_loss.window_s), 1),
+            beam_flux: Ring::new(config.averaging.variance, N_TEL),
             reference: ReferenceState::default(),
             gd: GdState::default(),
             search: {
@@ -295,6 +299,7 @@ impl Core {
             pixels,
             pd_model,
             actuators,
+            instrument: instrument.clone(),
             state,
             scratch: Scratch::new(nk),
             config,
@@ -341,21 +346,28 @@ impl Core {
 
     /// Restore a snapshot taken from a core with the same configuration and instrument.
     pub fn restore(&mut self, state: CoreState) -> Result<(), CoreError> {
-        if !state.estimators.fits(&self.config, self.pixels.nk()) {
+        let fresh = Core::new(self.config.clone(), &self.instrument_for_checks())?.state;
+        if !state.estimators.fits(&fresh.estimators) {
             return Err(CoreError::Snapshot(
-                "estimator windows have other lengths or channel counts".into(),
+                "estimator windows have other lengths, widths or an inconsistent content".into(),
             ));
         }
-        if state.actuators.dl_history.len() != self.actuators.dl_delay + 1 {
+        if state.actuators.dl_history.len() != fresh.actuators.dl_history.len() {
             return Err(CoreError::Snapshot(
                 "delay-line history length differs".into(),
             ));
         }
-        if state.mean_flux.len() != self.config.dits(self.config.telescope_loss.window_s) {
-            return Err(CoreError::Snapshot("flux window length differs".into()));
+        if !state.mean_flux.same_shape(&fresh.mean_flux)
+            || !state.beam_flux.same_shape(&fresh.beam_flux)
+        {
+            return Err(CoreError::Snapshot("flux windows differ".into()));
         }
         self.state = state;
         Ok(())
+    }
+
+    fn instrument_for_checks(&self) -> Instrument {
+        self.instrument.clone()
     }
 
     fn enter_searching(&mut self) {
@@ -411,15 +423,17 @@ impl Core {
             };
         }
 
-        // Telescope loss: F_t < k · ⟨mean F⟩.
+        // Telescope loss: ⟨F_t⟩_5 < k · ⟨mean F⟩_window. The short average keeps single noisy DITs
+        // of a faint target from flagging a telescope; k = 0 disables the detector.
+        let finite = |x: f64| if x.is_finite() { x } else { 0.0 };
         let mean_now = est.flux.iter().sum::<f64>() / N_TEL as f64;
-        st.mean_flux
-            .push(&[if mean_now.is_finite() { mean_now } else { 0.0 }]);
+        st.mean_flux.push(&[finite(mean_now)]);
+        st.beam_flux.push(&est.flux.map(finite));
         let mean_avg = st.mean_flux.sum()[0] / st.mean_flux.count() as f64;
+        let k = cfg.telescope_loss.fraction;
         for t in 0..N_TEL {
-            // Written so that a NaN flux counts as lost.
-            let present = est.flux[t] >= cfg.telescope_loss.fraction * mean_avg && mean_avg > 0.0;
-            tm.lost[t] = !present;
+            let beam_avg = st.beam_flux.sum()[t] / st.beam_flux.count() as f64;
+            tm.lost[t] = k > 0.0 && !(beam_avg >= k * mean_avg && mean_avg > 0.0);
         }
 
         // Weights (Sect. "sec:I").
@@ -439,6 +453,7 @@ impl Core {
 
         // Reference vectors (Sect. "sc:reference").
         let refs = st.reference.update(
+            cfg.averaging.closure,
             science_reset,
             &est.var_phi_300,
             &tracked,
@@ -477,7 +492,7 @@ impl Core {
         tm.state = st.state;
 
         // Delay lines move first: DL_n depends only on the previous piezo command.
-        let dl = st.actuators.advance_delay_lines(&self.actuators);
+        st.actuators.advance_delay_lines(&self.actuators);
         let actuator_phase = st.actuators.actuator_phase(&self.actuators);
         tm.actuator_opd = pistons_to_opd(&actuator_phase);
 
@@ -497,12 +512,18 @@ impl Core {
                 tm.u_mod = gd::modulation(science_frame);
             }
             if st.state == TrackState::Searching {
+                let before = st.search.u_search;
                 st.search.step(
                     &proj.i_gd4,
                     &cfg.search.factors,
                     cfg.search.speed_rad_per_dit,
                     self.search_amplitude_step,
                 );
+                // The long-range search is the delay lines' job (Fig. "fig:loss"): its increment
+                // goes to them directly, so the piezo never carries it towards its range limit.
+                let delta: [f64; N_TEL] =
+                    std::array::from_fn(|t| st.search.u_search[t] - before[t]);
+                st.actuators.add_to_delay_lines(&delta);
             }
             tm.u_search = st.search.u_search;
             // Phase delay (Sect. "sec:control3").
@@ -522,6 +543,7 @@ impl Core {
         for t in 0..N_TEL {
             tm.u[t] = tm.u_gd[t] + tm.u_mod[t] + tm.u_search[t] + tm.u_pd[t];
         }
+        let dl = st.actuators.delay_lines();
         let (u_piezo, clipped) = st.actuators.command(&self.actuators, &tm.u);
         tm.u_piezo = u_piezo;
         tm.clipped = clipped;

@@ -73,6 +73,8 @@ impl PdState {
         for b in 0..N_BASE {
             predicted[b] = dot(&model.v[b], &self.x_hat[b]);
             let e = wrap(ref_phi[b] - phi[b] + actuator_opd[b] - predicted[b]);
+            // A non-finite measurement (weight 0) must not reach I_PD⁶: 0·NaN = NaN.
+            let e = if e.is_finite() { e } else { 0.0 };
             out.innovation[b] = e;
             eps[b] = e;
         }

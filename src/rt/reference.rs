@@ -17,6 +17,10 @@ pub struct ReferenceState {
     pub dropped: usize,
     /// Last `Θ^PD` taken while all three baselines of the triangle were above threshold.
     pub theta_pd_held: [f64; N_TRI],
+    /// Consecutive DITs each triangle has had all three baselines above threshold: its 300-DIT
+    /// bispectrum speaks for tracked frames only once this reaches the window length.
+    #[serde(default)]
+    pub tracked_run: [u64; N_TRI],
 }
 
 impl Default for ReferenceState {
@@ -25,6 +29,7 @@ impl Default for ReferenceState {
         ReferenceState {
             dropped: 3,
             theta_pd_held: [0.0; N_TRI],
+            tracked_run: [0; N_TRI],
         }
     }
 }
@@ -60,9 +65,10 @@ pub fn noisiest_triangle(var_phi_300: &[f64; N_BASE]) -> usize {
 impl ReferenceState {
     /// Update for one DIT. `science_reset` is true at the first DIT of a science frame;
     /// `tracked[b]` is true where the baseline is above `snr_gd`; the raw closures are NaN while
-    /// their window is not full.
+    /// their window is not full; `window` is the closure window length (DIT).
     pub fn update(
         &mut self,
+        window: usize,
         science_reset: bool,
         var_phi_300: &[f64; N_BASE],
         tracked: &[bool; N_BASE],
@@ -76,7 +82,12 @@ impl ReferenceState {
         let mut theta_gd = [0.0; N_TRI];
         for (t, tri) in TRIANGLE_BASELINES.iter().enumerate() {
             let all_tracked = tri.iter().all(|&b| tracked[b]);
-            if all_tracked && theta_pd_raw[t].is_finite() {
+            self.tracked_run[t] = if all_tracked {
+                self.tracked_run[t] + 1
+            } else {
+                0
+            };
+            if self.tracked_run[t] >= window as u64 && theta_pd_raw[t].is_finite() {
                 self.theta_pd_held[t] = theta_pd_raw[t];
             }
             theta_pd[t] = self.theta_pd_held[t];
@@ -116,13 +127,14 @@ mod tests {
         let all = [true; 6];
         let raw_pd = [0.1, 0.2, 0.3, 0.4];
         let raw_gd = [0.01, 0.02, 0.03, 0.04];
-        let r = s.update(true, &v, &all, &raw_pd, &raw_gd);
+        let r = s.update(1, true, &v, &all, &raw_pd, &raw_gd);
         assert_eq!(r.theta_pd, raw_pd);
         assert_eq!(r.theta_gd, raw_gd);
         // Baseline 12 lost: triangles 123 and 124 hold Θ^PD, zero Θ^GD.
         let mut tr = all;
         tr[0] = false;
         let r = s.update(
+            1,
             false,
             &v,
             &tr,
@@ -134,6 +146,7 @@ mod tests {
         // The triangle choice does not change without a science reset.
         let before = s.dropped;
         s.update(
+            1,
             false,
             &[0.01, 0.01, 0.01, 9.0, 9.0, 9.0],
             &all,
@@ -142,6 +155,7 @@ mod tests {
         );
         assert_eq!(s.dropped, before);
         s.update(
+            1,
             true,
             &[9.0, 9.0, 0.01, 9.0, 0.01, 0.01],
             &all,
@@ -149,5 +163,23 @@ mod tests {
             &raw_gd,
         );
         assert_eq!(s.dropped, 0);
+    }
+
+    /// A triangle that has just come back takes a new Θ^PD only once its whole closure window
+    /// holds tracked frames.
+    #[test]
+    fn closure_is_refreshed_only_after_a_full_tracked_window() {
+        let mut s = ReferenceState::default();
+        let v = [0.01; 6];
+        let all = [true; 6];
+        for _ in 0..2 {
+            let r = s.update(3, false, &v, &all, &[0.5; 4], &[0.0; 4]);
+            assert_eq!(
+                r.theta_pd, [0.0; 4],
+                "refreshed before the window was tracked"
+            );
+        }
+        let r = s.update(3, false, &v, &all, &[0.5; 4], &[0.0; 4]);
+        assert_eq!(r.theta_pd, [0.5; 4]);
     }
 }

@@ -104,6 +104,17 @@ where
         false
     }
 
+    /// Same window length and width as `other`, and an internally consistent content (a
+    /// deserialised snapshot may be neither).
+    pub fn same_shape(&self, other: &Ring<T>) -> bool {
+        self.len == other.len
+            && self.width == other.width
+            && self.data.len() == self.len * self.width
+            && self.sum.len() == self.width
+            && self.head < self.len
+            && self.filled <= self.len
+    }
+
     /// Forget everything.
     pub fn clear(&mut self) {
         self.data.iter_mut().for_each(|x| *x = T::default());
@@ -155,6 +166,11 @@ impl VarianceRing {
         } else {
             self.finite.sum()[k] / self.finite.len() as f64
         }
+    }
+
+    /// See [`Ring::same_shape`].
+    pub fn same_shape(&self, other: &VarianceRing) -> bool {
+        self.finite.same_shape(&other.finite) && self.infinite.same_shape(&other.infinite)
     }
 
     /// Forget everything.

@@ -111,7 +111,12 @@ pub fn projections(w: &[f64; N_BASE], snr_pd: f64) -> Projections {
             }
         }
     }
-    let pinv_gd = (l + p0).try_inverse().expect("L + P₀ is positive definite") - p0;
+    // L + P₀ is positive definite (every tracked weight is ≥ 1/(40·…) through the snr_gd
+    // threshold); should rounding ever defeat the inverse, the SVD path gives the same matrix.
+    let pinv_gd = match (l + p0).try_inverse() {
+        Some(inv) => inv - p0,
+        None => pinv_pd_from_svd(&l, rank, 0.0),
+    };
     let thr = snr_pd * snr_pd;
     let pinv_pd = if pinv_gd.trace() < 1.0 / thr {
         pinv_gd

@@ -77,7 +77,7 @@ pub struct InjectionConfig {
 pub struct Dropout {
     /// Beam 1..4.
     pub beam: usize,
-    /// Start (s from the start of the exposure).
+    /// Start (s from the acquisition start, like TIME: the warm-up counts).
     pub start_s: f64,
     /// Duration (s).
     pub duration_s: f64,

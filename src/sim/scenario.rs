@@ -667,6 +667,10 @@ pub fn run(
     core_cfg.rate_hz = cfg.rate_hz;
     core_cfg.modulation.science_dit_s = cfg.science_dit_s;
     core_cfg.pixels.excess_noise_f2 = cfg.detector.excess_noise_f2;
+    if cfg.detector.integer_pixels && core_cfg.pixels.saturation_adu.is_none() {
+        // Stored as 16-bit integers: a clipped pixel is saturated and must be excluded.
+        core_cfg.pixels.saturation_adu = Some(i16::MAX as f64);
+    }
     let closed_loop = scenario == Scenario::Observation;
     core_cfg.state_machine.start_searching = closed_loop;
     if cfg.tune_kalman {
@@ -748,7 +752,8 @@ pub fn run(
         let t_s = n as f64 / cfg.rate_hz;
         let rec = n >= warmup;
         if n == warmup {
-            truth.core_state_toml = toml::to_string(&core.snapshot()).unwrap_or_default();
+            truth.core_state_toml = toml::to_string(&core.snapshot())
+                .map_err(|e| SimError::Invalid(format!("core snapshot: {e}")))?;
         }
         // Disturbances (the internal source has neither atmosphere nor vibrations).
         let (atm_um, inj) = if internal_source {
@@ -895,7 +900,7 @@ fn validate(cfg: &SimConfig) -> Result<(), SimError> {
     if !(cfg.warmup_s.is_finite() && cfg.warmup_s >= 0.0) {
         return bad("warmup_s: must be ≥ 0");
     }
-    if cfg.duration_s * cfg.rate_hz * 1e6 / cfg.rate_hz > i32::MAX as f64 {
+    if (cfg.warmup_s + cfg.duration_s) * 1e6 > i32::MAX as f64 {
         return bad("duration_s: TIME (1J µs) would overflow; at most 35 minutes per exposure");
     }
     if !(cfg.photons().is_finite() && cfg.photons() >= 0.0) {

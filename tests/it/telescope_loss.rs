@@ -25,13 +25,18 @@ fn beam_two_dark_for_three_seconds() {
     }
     assert_eq!(steps[t_drop - 1].tm.state, TrackState::Tracking);
     assert_eq!(steps[t_drop - 1].tm.rank, 3);
-    // The three baselines of beam 2 (12, 23, 24) drop in the same DIT as the flux.
+    // The three baselines of beam 2 (12, 23, 24) drop together, within the flux average.
     let beam2 = [0usize, 3, 4];
     let others = [1usize, 2, 5];
     let drop = (t_drop - 5..t_back)
         .find(|&k| beam2.iter().any(|&b| steps[k].tm.weights[b] == 0.0))
         .expect("beam 2 baselines drop");
-    assert_eq!(drop, t_drop, "dropped at DIT {drop}, flux went at {t_drop}");
+    // The loss detector compares the 5-DIT flux average with a quarter of the mean: 800 → 0
+    // crosses it on the 4th dark DIT.
+    assert!(
+        (t_drop..t_drop + 5).contains(&drop),
+        "dropped at DIT {drop}, flux went at {t_drop}"
+    );
     for &b in &beam2 {
         assert_eq!(
             steps[drop].tm.weights[b], 0.0,
