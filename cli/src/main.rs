@@ -53,6 +53,9 @@ enum Command {
     /// V2PM and P2VM from a calibration set (DARK, 4 FLATs, 6 P2VM scans, optional WAVE).
     #[command(long_about = cmd::calibrate::LONG_ABOUT)]
     Calibrate(cmd::calibrate::CalibrateArgs),
+    /// Fit the AR(30) atmosphere model and the asymptotic Kalman gain of each baseline.
+    #[command(long_about = cmd::fit_atmosphere::LONG_ABOUT)]
+    FitAtmosphere(cmd::fit_atmosphere::FitAtmosphereArgs),
 }
 
 fn main() -> ExitCode {
@@ -64,6 +67,7 @@ fn main() -> ExitCode {
         Command::Info(args) => cmd::info::run(args, &global),
         Command::Calibrate(args) => cmd::calibrate::run(args, &global),
         Command::IdentifyPiezo(args) => cmd::identify_piezo::run(args, &global),
+        Command::FitAtmosphere(args) => cmd::fit_atmosphere::run(args, &global),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -8,6 +8,7 @@
 
 pub mod ar;
 pub mod ar_fit;
+pub mod atmosphere_fit;
 pub mod gd_loop;
 pub mod piezo;
 pub mod piezo_fit;

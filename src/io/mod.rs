@@ -7,6 +7,7 @@
 pub mod fits;
 pub mod mcap;
 pub mod recording;
+pub mod table;
 
 pub use recording::{
     DetectorRegion, DprType, FrameBlock, Header, IoError, KeyValue, Keyword, Layout, Opdc,

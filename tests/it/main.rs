@@ -7,6 +7,7 @@ mod ar_psd;
 mod bad_input;
 mod calibrate;
 mod closed_loop;
+mod fit_atmosphere;
 mod fits_io;
 mod harness;
 mod identify_piezo;
