@@ -140,3 +140,47 @@ fn unknown_dpr_type_is_an_error() {
     )))
     .is_ok());
 }
+
+/// The shipped calibration (testdata/sim/p2vm.fits, made by `calibrate` from simulated
+/// calibration files of the same instrument) turns the shipped observation's pixels into fringes:
+/// a core built from it reaches TRACKING on the recorded frames, with the S/N the simulator's own
+/// instrument gives to within 10 %.
+#[test]
+fn shipped_p2vm_calibrates_the_shipped_observation() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("testdata/sim");
+    let product = gravity_ft::calib::load_p2vm(&root.join("p2vm.fits")).unwrap();
+    let inst = product.instrument(None, None).unwrap();
+    let truth_cfg = CoreConfig::from_toml(
+        &read_text(&root.join("obs_at_good.truth.fits"), "CORE_CONFIG").unwrap(),
+    )
+    .unwrap();
+    let mut rec = FitsRecording::open(&root.join("obs_at_good.fits")).unwrap();
+    let npix = rec.layout().npix();
+    let mut calibrated = Core::new(truth_cfg.clone(), &inst).unwrap();
+    let mut block = FrameBlock::default();
+    rec.read_frames(0, rec.n_frames(), &mut block).unwrap();
+    let mut snr = 0.0;
+    let mut last = None;
+    for i in 0..block.len() {
+        let tm = calibrated
+            .step(&Frame {
+                time_s: block.time_us[i] as f64 * 1e-6,
+                pixels: block.frame(i, npix),
+            })
+            .unwrap();
+        if i >= block.len() - 909 {
+            snr += tm.snr.iter().sum::<f64>() / 6.0 / 909.0;
+        }
+        last = Some(tm);
+    }
+    assert_eq!(last.unwrap().state, gravity_ft::rt::TrackState::Tracking);
+    let truth = gravity_ft::io::fits::read_table(&root.join("obs_at_good.truth.fits"), "TRUTH_DIT")
+        .unwrap();
+    let (snr_truth, _) = truth.f64_values("SNR").unwrap();
+    let n = snr_truth.len() / 6;
+    let expect: f64 = snr_truth[(n - 909) * 6..].iter().sum::<f64>() / (909.0 * 6.0);
+    assert!(
+        (snr / expect - 1.0).abs() < 0.1,
+        "S/N with the shipped P2VM {snr:.1}, with the true V2PM {expect:.1}"
+    );
+}
