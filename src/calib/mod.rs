@@ -277,6 +277,47 @@ fn same_layout(a: &Layout, b: &Layout) -> Result<(), String> {
     Ok(())
 }
 
+/// Frames read per block.
+const BLOCK: usize = 1024;
+
+/// Visit the frames of `rec` whose TIME has an OPDC row preceded by five commands, with the
+/// pistons the piezos gave them: `Φ_t = Σ_k a_{t,k} V_{t,n−k}` (rad at λ0, the FIR of Table
+/// "tb:gain" through the header taps). Returns the number of frames visited.
+fn for_each_commanded_frame(
+    rec: &mut dyn Recording,
+    otime: &[i64],
+    volts: &[[f32; N_TEL]],
+    taps: &[[f64; 5]; N_TEL],
+    block: &mut FrameBlock,
+    mut visit: impl FnMut(&[f32], &[f64; N_TEL]),
+) -> Result<usize, CalibError> {
+    let npix = rec.layout().npix();
+    let mut used = 0;
+    let mut k0 = 0;
+    let mut cursor = 0usize;
+    while rec.read_frames(k0, BLOCK, block)? > 0 {
+        for i in 0..block.len() {
+            let t = block.time_us[i];
+            while cursor < otime.len() && otime[cursor] < t {
+                cursor += 1;
+            }
+            if cursor >= otime.len() || otime[cursor] != t || cursor < 5 {
+                continue;
+            }
+            let mut piston = [0.0; N_TEL];
+            for (tt, pt) in piston.iter_mut().enumerate() {
+                for kk in 0..5 {
+                    *pt += taps[tt][kk] * volts[cursor - 1 - kk][tt] as f64;
+                }
+            }
+            visit(block.frame(i, npix), &piston);
+            used += 1;
+        }
+        k0 += block.len();
+    }
+    Ok(used)
+}
+
 /// Output values (e⁻, nx pixels summed, bad ones replaced by the mean of the good) of one frame.
 fn outputs_e(frame: &[f32], dark: &[f64], bad: &[bool], gain: f64, nx: usize, out: &mut [f64]) {
     for (o, px) in out.iter_mut().enumerate() {
@@ -386,7 +427,6 @@ pub fn calibrate(paths: &[PathBuf], opts: &CalibOptions) -> Result<Calibration, 
         return Err(CalibError::Set(format!("detector gain {gain} must be > 0")));
     }
     let mut block = FrameBlock::default();
-    const BLOCK: usize = 1024;
 
     // 1. Dark.
     let mut dark_from_map = false;
@@ -603,31 +643,14 @@ pub fn calibrate(paths: &[PathBuf], opts: &CalibOptions) -> Result<Calibration, 
         let mut xty = vec![Vector3::<f64>::zeros(); nout_all];
         let mut q = vec![0.0; nout_all];
         let mut used = 0usize;
-        let mut k0 = 0;
-        let mut cursor = 0usize;
-        while o.rec.read_frames(k0, BLOCK, &mut block)? > 0 {
-            for i in 0..block.len() {
-                let t = block.time_us[i];
-                while cursor < otime.len() && otime[cursor] < t {
-                    cursor += 1;
-                }
-                if cursor >= otime.len() || otime[cursor] != t || cursor < 5 {
-                    continue;
-                }
-                let mut piston = [0.0; N_TEL];
-                for (tt, pt) in piston.iter_mut().enumerate() {
-                    for kk in 0..5 {
-                        *pt += taps[tt][kk] * volts[cursor - 1 - kk][tt] as f64;
-                    }
-                }
-                outputs_e(
-                    block.frame(i, npix),
-                    &dark_mean,
-                    &bad_pixels,
-                    gain,
-                    nx,
-                    &mut q,
-                );
+        used += for_each_commanded_frame(
+            &mut *o.rec,
+            &otime,
+            &volts,
+            &taps,
+            &mut block,
+            |frame, piston| {
+                outputs_e(frame, &dark_mean, &bad_pixels, gain, nx, &mut q);
                 for k in 0..nk {
                     let (j, p) = (k % nwave, k / nwave);
                     let scale = lambda0_m / layout.wavelengths_m[j];
@@ -644,10 +667,8 @@ pub fn calibrate(paths: &[PathBuf], opts: &CalibOptions) -> Result<Calibration, 
                         xty[oi] += xb[reg.baseline] * q[oi];
                     }
                 }
-                used += 1;
-            }
-            k0 += block.len();
-        }
+            },
+        )?;
         if used < 20 {
             return Err(input(
                 &path,
@@ -1032,31 +1053,14 @@ pub fn calibrate(paths: &[PathBuf], opts: &CalibOptions) -> Result<Calibration, 
         let mut acc = vec![[num_complex::Complex64::new(0.0, 0.0); N_BASE]; nk];
         let mut q = vec![0.0; nout_all];
         let mut used = 0usize;
-        let mut k0 = 0;
-        let mut cursor = 0usize;
-        while o.rec.read_frames(k0, BLOCK, &mut block)? > 0 {
-            for i in 0..block.len() {
-                let t = block.time_us[i];
-                while cursor < otime.len() && otime[cursor] < t {
-                    cursor += 1;
-                }
-                if cursor >= otime.len() || otime[cursor] != t || cursor < 5 {
-                    continue;
-                }
-                let mut piston = [0.0; N_TEL];
-                for (tt, pt) in piston.iter_mut().enumerate() {
-                    for kk in 0..5 {
-                        *pt += taps[tt][kk] * volts[cursor - 1 - kk][tt] as f64;
-                    }
-                }
-                outputs_e(
-                    block.frame(i, npix),
-                    &dark_mean,
-                    &bad_pixels,
-                    gain,
-                    nx,
-                    &mut q,
-                );
+        used += for_each_commanded_frame(
+            &mut *o.rec,
+            &otime,
+            &volts,
+            &taps,
+            &mut block,
+            |frame, piston| {
+                outputs_e(frame, &dark_mean, &bad_pixels, gain, nx, &mut q);
                 for k in 0..nk {
                     let (j, p) = (k % nwave, k / nwave);
                     let scale = lambda0_m / layout.wavelengths_m[j];
@@ -1068,10 +1072,8 @@ pub fn calibrate(paths: &[PathBuf], opts: &CalibOptions) -> Result<Calibration, 
                         acc[k][b] += g * num_complex::Complex64::from_polar(1.0, -phi);
                     }
                 }
-                used += 1;
-            }
-            k0 += block.len();
-        }
+            },
+        )?;
         if used < 20 {
             return Err(input(
                 &path,
