@@ -35,7 +35,7 @@ use crate::io::recording::{
 };
 use fitsio::sys;
 use std::ffi::CString;
-use std::os::raw::{c_char, c_int, c_long, c_short};
+use std::os::raw::{c_char, c_int, c_long};
 use std::path::{Path, PathBuf};
 use std::ptr;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -154,6 +154,27 @@ struct Fits {
 // reentrant (`--enable-reentrant` in fitsio-sys), so it may be used from another thread as long
 // as it is not used from two threads at once, which `&mut`/ownership rules guarantee (not Sync).
 unsafe impl Send for Fits {}
+
+/// Rust types cfitsio converts column values to and from, with their datatype codes.
+trait FitsNum: Copy {
+    const CODE: c_int;
+}
+
+impl FitsNum for f32 {
+    const CODE: c_int = sys::TFLOAT as c_int;
+}
+impl FitsNum for f64 {
+    const CODE: c_int = sys::TDOUBLE as c_int;
+}
+impl FitsNum for i16 {
+    const CODE: c_int = sys::TSHORT as c_int;
+}
+impl FitsNum for i32 {
+    const CODE: c_int = sys::TINT as c_int;
+}
+impl FitsNum for i64 {
+    const CODE: c_int = sys::TLONGLONG as c_int;
+}
 
 impl Drop for Fits {
     fn drop(&mut self) {
@@ -357,91 +378,26 @@ impl Fits {
             .collect())
     }
 
-    fn read_f32(&self, col: c_int, row0: usize, out: &mut [f32]) -> St<()> {
+    /// Read `out.len()` values of column `col` from row `row0` (0-based) into `out`, converted
+    /// by cfitsio to the type `T` names; undefined values are not substituted.
+    fn read_num<T: FitsNum>(&self, col: c_int, row0: usize, out: &mut [T]) -> St<()> {
         if out.is_empty() {
             return Ok(());
         }
         let mut anynul = 0;
         let mut status = 0;
-        // SAFETY: out holds nelem values.
+        // SAFETY: out holds nelem values of the type T::CODE names; a null nulval disables the
+        // substitution of undefined values, as the typed readers' 0 does.
         unsafe {
-            sys::ffgcve(
+            sys::ffgcv(
                 self.ptr,
+                T::CODE,
                 col,
                 row0 as i64 + 1,
                 1,
                 out.len() as i64,
-                0.0,
-                out.as_mut_ptr(),
-                &mut anynul,
-                &mut status,
-            )
-        };
-        check(status)
-    }
-
-    fn read_f64(&self, col: c_int, row0: usize, out: &mut [f64]) -> St<()> {
-        if out.is_empty() {
-            return Ok(());
-        }
-        let mut anynul = 0;
-        let mut status = 0;
-        // SAFETY: out holds nelem values.
-        unsafe {
-            sys::ffgcvd(
-                self.ptr,
-                col,
-                row0 as i64 + 1,
-                1,
-                out.len() as i64,
-                0.0,
-                out.as_mut_ptr(),
-                &mut anynul,
-                &mut status,
-            )
-        };
-        check(status)
-    }
-
-    fn read_i32(&self, col: c_int, row0: usize, out: &mut [i32]) -> St<()> {
-        if out.is_empty() {
-            return Ok(());
-        }
-        let mut anynul = 0;
-        let mut status = 0;
-        // SAFETY: out holds nelem values (c_int is i32).
-        unsafe {
-            sys::ffgcvk(
-                self.ptr,
-                col,
-                row0 as i64 + 1,
-                1,
-                out.len() as i64,
-                0,
-                out.as_mut_ptr() as *mut c_int,
-                &mut anynul,
-                &mut status,
-            )
-        };
-        check(status)
-    }
-
-    fn read_i64(&self, col: c_int, row0: usize, out: &mut [i64]) -> St<()> {
-        if out.is_empty() {
-            return Ok(());
-        }
-        let mut anynul = 0;
-        let mut status = 0;
-        // SAFETY: out holds nelem values.
-        unsafe {
-            sys::ffgcvjj(
-                self.ptr,
-                col,
-                row0 as i64 + 1,
-                1,
-                out.len() as i64,
-                0,
-                out.as_mut_ptr(),
+                std::ptr::null_mut(),
+                out.as_mut_ptr() as *mut std::ffi::c_void,
                 &mut anynul,
                 &mut status,
             )
@@ -587,100 +543,23 @@ impl Fits {
     // and on big-endian ones writes them as they are: the input arrays are only read, so the
     // `*mut` casts of shared slices are sound.
 
-    fn write_f32(&self, col: c_int, row0: usize, data: &[f32]) -> St<()> {
+    /// Write `data` into column `col` from row `row0` (0-based), converted by cfitsio from the
+    /// type `T` names to the column's type.
+    fn write_num<T: FitsNum>(&self, col: c_int, row0: usize, data: &[T]) -> St<()> {
         if data.is_empty() {
             return Ok(());
         }
         let mut status = 0;
-        // SAFETY: data holds nelem values, read only (see above).
+        // SAFETY: data holds nelem values of the type T::CODE names, read only (see above).
         unsafe {
-            sys::ffpcle(
+            sys::ffpcl(
                 self.ptr,
+                T::CODE,
                 col,
                 row0 as i64 + 1,
                 1,
                 data.len() as i64,
-                data.as_ptr() as *mut f32,
-                &mut status,
-            )
-        };
-        check(status)
-    }
-
-    fn write_f64(&self, col: c_int, row0: usize, data: &[f64]) -> St<()> {
-        if data.is_empty() {
-            return Ok(());
-        }
-        let mut status = 0;
-        // SAFETY: as write_f32.
-        unsafe {
-            sys::ffpcld(
-                self.ptr,
-                col,
-                row0 as i64 + 1,
-                1,
-                data.len() as i64,
-                data.as_ptr() as *mut f64,
-                &mut status,
-            )
-        };
-        check(status)
-    }
-
-    fn write_i16(&self, col: c_int, row0: usize, data: &[i16]) -> St<()> {
-        if data.is_empty() {
-            return Ok(());
-        }
-        let mut status = 0;
-        // SAFETY: as write_f32.
-        unsafe {
-            sys::ffpcli(
-                self.ptr,
-                col,
-                row0 as i64 + 1,
-                1,
-                data.len() as i64,
-                data.as_ptr() as *mut c_short,
-                &mut status,
-            )
-        };
-        check(status)
-    }
-
-    fn write_i32(&self, col: c_int, row0: usize, data: &[i32]) -> St<()> {
-        if data.is_empty() {
-            return Ok(());
-        }
-        let mut status = 0;
-        // SAFETY: as write_f32.
-        unsafe {
-            sys::ffpclk(
-                self.ptr,
-                col,
-                row0 as i64 + 1,
-                1,
-                data.len() as i64,
-                data.as_ptr() as *mut c_int,
-                &mut status,
-            )
-        };
-        check(status)
-    }
-
-    fn write_i64(&self, col: c_int, row0: usize, data: &[i64]) -> St<()> {
-        if data.is_empty() {
-            return Ok(());
-        }
-        let mut status = 0;
-        // SAFETY: as write_f32.
-        unsafe {
-            sys::ffpcljj(
-                self.ptr,
-                col,
-                row0 as i64 + 1,
-                1,
-                data.len() as i64,
-                data.as_ptr() as *mut i64,
+                data.as_ptr() as *mut std::ffi::c_void,
                 &mut status,
             )
         };
@@ -1440,10 +1319,10 @@ fn write_table_hdu(fits: &Fits, file: &Path, t: &Table) -> Result<(), IoError> {
     for (i, c) in t.columns.iter().enumerate() {
         let num = i as c_int + 1;
         let r = match &c.data {
-            ColumnData::F64 { values, .. } => fits.write_f64(num, 0, values),
-            ColumnData::F32 { values, .. } => fits.write_f32(num, 0, values),
-            ColumnData::I32 { values, .. } => fits.write_i32(num, 0, values),
-            ColumnData::I64 { values, .. } => fits.write_i64(num, 0, values),
+            ColumnData::F64 { values, .. } => fits.write_num::<f64>(num, 0, values),
+            ColumnData::F32 { values, .. } => fits.write_num::<f32>(num, 0, values),
+            ColumnData::I32 { values, .. } => fits.write_num::<i32>(num, 0, values),
+            ColumnData::I64 { values, .. } => fits.write_num::<i64>(num, 0, values),
             ColumnData::Str { values, .. } => fits.write_strings(num, values),
         };
         r.map_err(|s| ctx(Some(&c.name), s))?;
@@ -1517,7 +1396,7 @@ fn read_table_hdu(fits: &Fits, file: &Path, ext: &str) -> Result<Table, IoError>
         let data = match c.eqtype {
             TDOUBLE => {
                 let mut v = vec![0.0; n];
-                fits.read_f64(c.num, 0, &mut v).map_err(e)?;
+                fits.read_num::<f64>(c.num, 0, &mut v).map_err(e)?;
                 ColumnData::F64 {
                     values: v,
                     repeat: c.repeat,
@@ -1525,7 +1404,7 @@ fn read_table_hdu(fits: &Fits, file: &Path, ext: &str) -> Result<Table, IoError>
             }
             TFLOAT => {
                 let mut v = vec![0.0; n];
-                fits.read_f32(c.num, 0, &mut v).map_err(e)?;
+                fits.read_num::<f32>(c.num, 0, &mut v).map_err(e)?;
                 ColumnData::F32 {
                     values: v,
                     repeat: c.repeat,
@@ -1533,7 +1412,7 @@ fn read_table_hdu(fits: &Fits, file: &Path, ext: &str) -> Result<Table, IoError>
             }
             TBYTE | TSBYTE | TSHORT | TUSHORT | TINT | TLONG => {
                 let mut v = vec![0; n];
-                fits.read_i32(c.num, 0, &mut v).map_err(e)?;
+                fits.read_num::<i32>(c.num, 0, &mut v).map_err(e)?;
                 ColumnData::I32 {
                     values: v,
                     repeat: c.repeat,
@@ -1541,7 +1420,7 @@ fn read_table_hdu(fits: &Fits, file: &Path, ext: &str) -> Result<Table, IoError>
             }
             TUINT | TULONG | TLONGLONG | TULONGLONG => {
                 let mut v = vec![0; n];
-                fits.read_i64(c.num, 0, &mut v).map_err(e)?;
+                fits.read_num::<i64>(c.num, 0, &mut v).map_err(e)?;
                 ColumnData::I64 {
                     values: v,
                     repeat: c.repeat,
@@ -1910,12 +1789,12 @@ fn read_time(
     match c.typecode {
         TLONG => {
             let mut raw = vec![0i32; nrows];
-            fits.read_i32(c.num, 0, &mut raw).map_err(e)?;
+            fits.read_num::<i32>(c.num, 0, &mut raw).map_err(e)?;
             Ok(unwrap_time_1j(&raw))
         }
         TLONGLONG => {
             let mut t = vec![0i64; nrows];
-            fits.read_i64(c.num, 0, &mut t).map_err(e)?;
+            fits.read_num::<i64>(c.num, 0, &mut t).map_err(e)?;
             Ok(t)
         }
         _ => Err(IoError::content(
@@ -1968,7 +1847,7 @@ fn read_detector(fits: &Fits, file: &Path, h: &HduEntry) -> Result<Vec<DetectorR
         match c {
             Some(c) => {
                 let mut v = vec![0; n * r];
-                fits.read_i32(c.num, 0, &mut v)
+                fits.read_num::<i32>(c.num, 0, &mut v)
                     .map_err(|s| e(Some(&c.name), s))?;
                 Ok(v)
             }
@@ -1981,7 +1860,7 @@ fn read_detector(fits: &Fits, file: &Path, h: &HduEntry) -> Result<Vec<DetectorR
     let corr_v = ints(&corr, 1)?;
     let mut center_v = vec![0.0; 2 * n];
     if let Some(c) = &center {
-        fits.read_f64(c.num, 0, &mut center_v)
+        fits.read_num::<f64>(c.num, 0, &mut center_v)
             .map_err(|s| e(Some("CENTER"), s))?;
     }
     let names = fits
@@ -2013,10 +1892,10 @@ fn read_wavelengths(
     fits.move_to(h.num).map_err(|s| e(None, s))?;
     let n = fits.nrows().map_err(|s| e(None, s))?;
     let cols = fits.columns().map_err(|s| e(None, s))?;
-    let mut out = [vec![0.0; n], vec![0.0; n]];
+    let mut out = [vec![0.0f64; n], vec![0.0f64; n]];
     for (k, name) in ["EFF_WAVE", "EFF_BAND"].iter().enumerate() {
         let c = numeric_col(file, &ext, &cols, name, Some(1), true)?.expect("required");
-        fits.read_f64(c.num, 0, &mut out[k])
+        fits.read_num::<f64>(c.num, 0, &mut out[k])
             .map_err(|s| e(Some(name), s))?;
     }
     let [w, b] = out;
@@ -2403,7 +2282,7 @@ impl Recording for FitsRecording {
             .extend_from_slice(&self.times[start..start + n]);
         block.pix.resize(n * npix, 0.0);
         self.fits
-            .read_f32(self.data.pix_col, start, &mut block.pix)
+            .read_num::<f32>(self.data.pix_col, start, &mut block.pix)
             .map_err(|s| {
                 block.clear();
                 e(s)
@@ -2437,7 +2316,7 @@ fn read_opdc(fits: &Fits, file: &Path, num: c_int) -> Result<Opdc, IoError> {
             return Ok(None);
         };
         let mut v = vec![0; n];
-        fits.read_i32(c.num, 0, &mut v)
+        fits.read_num::<i32>(c.num, 0, &mut v)
             .map_err(|s| e(Some(name), s))?;
         Ok(Some(v))
     };
@@ -2455,7 +2334,7 @@ fn read_opdc(fits: &Fits, file: &Path, num: c_int) -> Result<Opdc, IoError> {
             return Ok(None);
         };
         let mut v = vec![0.0; n * r];
-        fits.read_f32(c.num, 0, &mut v)
+        fits.read_num::<f32>(c.num, 0, &mut v)
             .map_err(|s| e(Some(name), s))?;
         Ok(Some(v))
     };
@@ -2464,7 +2343,7 @@ fn read_opdc(fits: &Fits, file: &Path, num: c_int) -> Result<Opdc, IoError> {
             return Ok(None);
         };
         let mut v = vec![0.0; n * r];
-        fits.read_f64(c.num, 0, &mut v)
+        fits.read_num::<f64>(c.num, 0, &mut v)
             .map_err(|s| e(Some(name), s))?;
         Ok(Some(v))
     };
@@ -2517,7 +2396,7 @@ pub fn read_dark_map(path: &Path) -> Result<(Vec<f64>, Vec<f64>, Layout), IoErro
         fits.move_to(d.num)
             .map_err(|s| IoError::content(path, ext, None, status_text(s)))?;
         let mut v = vec![0.0; ft.layout.npix()];
-        fits.read_f64(d.pix_col, 0, &mut v)
+        fits.read_num::<f64>(d.pix_col, 0, &mut v)
             .map_err(|s| IoError::content(path, ext, Some("PIX"), status_text(s)))?;
         out.push(v);
     }
@@ -2732,11 +2611,11 @@ impl FitsWriter {
         };
         let e = |col: &str, s: c_int| IoError::content(&path, EXT_DATA, Some(col), status_text(s));
         fits.move_to(self.data_hdu).map_err(|s| e("TIME", s))?;
-        fits.write_i32(1, self.rows, &time_buf)
+        fits.write_num::<i32>(1, self.rows, &time_buf)
             .map_err(|s| e("TIME", s))?;
         match self.pixels {
             PixelType::F32 => fits
-                .write_f32(2, self.rows, &block.pix)
+                .write_num::<f32>(2, self.rows, &block.pix)
                 .map_err(|s| e("PIX", s))?,
             PixelType::I16 => {
                 self.buf_i16.clear();
@@ -2747,7 +2626,7 @@ impl FitsWriter {
                     }
                     self.buf_i16.push(r as i16);
                 }
-                fits.write_i16(2, self.rows, &self.buf_i16)
+                fits.write_num::<i16>(2, self.rows, &self.buf_i16)
                     .map_err(|s| e("PIX", s))?;
             }
             PixelType::I32 => {
@@ -2759,7 +2638,7 @@ impl FitsWriter {
                     }
                     self.buf_i32.push(r as i32);
                 }
-                fits.write_i32(2, self.rows, &self.buf_i32)
+                fits.write_num::<i32>(2, self.rows, &self.buf_i32)
                     .map_err(|s| e("PIX", s))?;
             }
         }
