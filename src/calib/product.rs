@@ -170,68 +170,16 @@ fn i32col(name: &str, values: Vec<i32>, repeat: usize) -> Column {
 pub fn product_tables(p: &P2vmProduct) -> Vec<Table> {
     let nwave = p.nwave();
     let npol = p.polarization.count();
-    let d = &p.detector;
-    let width = d.iter().map(|x| x.regname.len()).max().unwrap_or(0).max(6);
-    let mut det = Table::new("IMAGING_DETECTOR_FT")
-        .with_column(i32col("REGION", d.iter().map(|x| x.region).collect(), 1))
-        .with_column(i32col(
-            "DETECTOR",
-            d.iter().map(|x| x.detector).collect(),
-            1,
-        ))
-        .with_column(i32col("PORTS", d.iter().flat_map(|x| x.ports).collect(), 2))
-        .with_column(i32col(
-            "CORRELATION",
-            d.iter().map(|x| x.correlation).collect(),
-            1,
-        ))
-        .with_column(Column::new(
-            "REGNAME",
-            "",
-            ColumnData::Str {
-                values: d.iter().map(|x| x.regname.clone()).collect(),
-                width,
-            },
-        ))
-        .with_column(f64col(
-            "CENTER",
-            "",
-            d.iter().flat_map(|x| x.center).collect(),
-            2,
-        ));
-    det.set_keyword("MAXTEL", KeyValue::Int(4), "Number of telescopes");
-    det.set_keyword(
-        "NREGION",
-        KeyValue::Int(d.len() as i64),
-        "Number of regions",
-    );
-    let mut tables = vec![det];
-    let versions: &[(i64, &str)] = match p.polarization {
-        Polarization::Combined => &[(20, "GRAVITY_FT")],
-        Polarization::Split => &[(21, "GRAVITY_FT_P1"), (22, "GRAVITY_FT_P2")],
+    // The detector and wavelength tables are those of a recording of the same layout.
+    let layout = crate::io::Layout {
+        regions: p.detector.clone(),
+        wavelengths_m: p.wavelengths_m.clone(),
+        bandwidths_m: p.bandwidths_m.clone(),
+        nx: p.nx,
+        polarization: p.polarization,
     };
-    for &(ver, ins) in versions {
-        let mut t = Table::new("OI_WAVELENGTH")
-            .with_column(Column::new(
-                "EFF_WAVE",
-                "m",
-                ColumnData::F32 {
-                    values: p.wavelengths_m.iter().map(|&x| x as f32).collect(),
-                    repeat: 1,
-                },
-            ))
-            .with_column(Column::new(
-                "EFF_BAND",
-                "m",
-                ColumnData::F32 {
-                    values: p.bandwidths_m.iter().map(|&x| x as f32).collect(),
-                    repeat: 1,
-                },
-            ));
-        t.set_keyword("INSNAME", KeyValue::Str(ins.into()), "");
-        t.set_keyword("EXTVER", KeyValue::Int(ver), "");
-        tables.push(t);
-    }
+    let mut tables = vec![crate::io::fits::detector_table(&layout)];
+    tables.extend(crate::io::fits::wavelength_tables(&layout));
     // P2VM_FT: row ρ = r (combined) or 2r + p (split); cells with the wavelength fastest.
     let nrow = N_OUT * npol;
     let (mut tr, mut co, mut ph, mut cm) = (vec![], vec![], vec![], vec![]);
@@ -259,8 +207,14 @@ pub fn product_tables(p: &P2vmProduct) -> Vec<Table> {
             "REGNAME",
             "",
             ColumnData::Str {
-                values: d.iter().map(|x| x.regname.clone()).collect(),
-                width,
+                values: p.detector.iter().map(|x| x.regname.clone()).collect(),
+                width: p
+                    .detector
+                    .iter()
+                    .map(|x| x.regname.len())
+                    .max()
+                    .unwrap_or(0)
+                    .max(6),
             },
         ))
         .with_column(f32c("TRANSMISSION", "", tr, nwave * N_TEL))

@@ -1167,24 +1167,12 @@ impl Table {
 
     /// Set (replace or append) a keyword.
     pub fn set_keyword(&mut self, name: &str, value: KeyValue, comment: &str) {
-        if let Some(k) = self.keywords.iter_mut().find(|k| k.name == name) {
-            k.value = value;
-            k.comment = comment.to_string();
-        } else {
-            self.keywords.push(Keyword {
-                name: name.into(),
-                value,
-                comment: comment.into(),
-            });
-        }
+        crate::io::recording::set_keyword(&mut self.keywords, name, value, comment);
     }
 
     /// A keyword's value.
     pub fn keyword(&self, name: &str) -> Option<&KeyValue> {
-        self.keywords
-            .iter()
-            .find(|k| k.name == name)
-            .map(|k| &k.value)
+        crate::io::recording::find_keyword(&self.keywords, name)
     }
 
     /// The column `name` (exact name first, then ignoring case and surrounding blanks).
@@ -2687,7 +2675,8 @@ fn kw(name: &str, value: KeyValue, comment: &str) -> Keyword {
     }
 }
 
-fn detector_table(layout: &Layout) -> Table {
+/// `IMAGING_DETECTOR_FT` of a layout (recordings and products share it).
+pub fn detector_table(layout: &Layout) -> Table {
     let r = &layout.regions;
     let width = r.iter().map(|x| x.regname.len()).max().unwrap_or(0).max(6);
     let mut t = Table::new(EXT_DETECTOR)
@@ -2751,7 +2740,8 @@ fn detector_table(layout: &Layout) -> Table {
     t
 }
 
-fn wavelength_tables(layout: &Layout) -> Vec<Table> {
+/// The FT's `OI_WAVELENGTH` tables of a layout: EXTVER 20, or 21 and 22 in split polarization.
+pub fn wavelength_tables(layout: &Layout) -> Vec<Table> {
     let versions: &[(i64, &str)] = match layout.polarization {
         Polarization::Combined => &[(20, "GRAVITY_FT")],
         Polarization::Split => &[(21, "GRAVITY_FT_P1"), (22, "GRAVITY_FT_P2")],

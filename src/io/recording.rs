@@ -147,6 +147,25 @@ pub struct Keyword {
     pub comment: String,
 }
 
+/// The value of keyword `name` in a list (primary header or extension).
+pub fn find_keyword<'a>(keywords: &'a [Keyword], name: &str) -> Option<&'a KeyValue> {
+    keywords.iter().find(|k| k.name == name).map(|k| &k.value)
+}
+
+/// Replace keyword `name` in a list, or append it.
+pub fn set_keyword(keywords: &mut Vec<Keyword>, name: &str, value: KeyValue, comment: &str) {
+    if let Some(k) = keywords.iter_mut().find(|k| k.name == name) {
+        k.value = value;
+        k.comment = comment.to_string();
+    } else {
+        keywords.push(Keyword {
+            name: name.into(),
+            value,
+            comment: comment.into(),
+        });
+    }
+}
+
 /// The primary header of an exposure, in order, with typed accessors for what the tool uses.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Header {
@@ -157,24 +176,12 @@ pub struct Header {
 impl Header {
     /// The keyword `name`, if present.
     pub fn get(&self, name: &str) -> Option<&KeyValue> {
-        self.keywords
-            .iter()
-            .find(|k| k.name == name)
-            .map(|k| &k.value)
+        find_keyword(&self.keywords, name)
     }
 
     /// Set (replace or append) a keyword.
     pub fn set(&mut self, name: &str, value: KeyValue, comment: &str) {
-        if let Some(k) = self.keywords.iter_mut().find(|k| k.name == name) {
-            k.value = value;
-            k.comment = comment.to_string();
-        } else {
-            self.keywords.push(Keyword {
-                name: name.into(),
-                value,
-                comment: comment.into(),
-            });
-        }
+        set_keyword(&mut self.keywords, name, value, comment);
     }
 
     /// A string keyword.
