@@ -1,4 +1,5 @@
-//! Benchmark of `Core::step` (issue: ≤ 2.5 µs per DIT single-threaded, combined polarization).
+//! Benchmark of `Core::step` (issue: ≤ 2.5 µs per DIT single-threaded, combined polarization),
+//! with the asymptotic and the time-varying Kalman phase-delay controller.
 //!
 //! Frames are pre-computed (noisy, fringes present, the loop tracking), so the benchmark measures
 //! the core alone: estimators, projections, references, both controllers and the actuators.
@@ -27,11 +28,10 @@ fn frames(inst: &Instrument, n: usize) -> Vec<Vec<f32>> {
         .collect()
 }
 
-fn bench_mode(c: &mut Criterion, name: &str, pol: Polarization) {
+fn bench_mode(c: &mut Criterion, name: &str, pol: Polarization, cfg: CoreConfig) {
     let mut inst = Instrument::ideal(6, pol, 1);
     inst.gain_adu_per_e = 7.0;
     inst.background_var.iter_mut().for_each(|v| *v = 16.0);
-    let cfg = CoreConfig::default();
     let fr = frames(&inst, 4096);
     let mut core = Core::new(cfg.clone(), &inst).unwrap();
     let mut plant = Plant::new(cfg.piezo.taps, cfg.offload.delay_dit, 2.2);
@@ -65,8 +65,17 @@ fn bench_mode(c: &mut Criterion, name: &str, pol: Polarization) {
 }
 
 fn core_step(c: &mut Criterion) {
-    bench_mode(c, "combined_6ch", Polarization::Combined);
-    bench_mode(c, "split_6ch", Polarization::Split);
+    bench_mode(
+        c,
+        "combined_6ch",
+        Polarization::Combined,
+        CoreConfig::default(),
+    );
+    bench_mode(c, "split_6ch", Polarization::Split, CoreConfig::default());
+    // The time-varying Kalman controller (covariances propagated every DIT, `rt::pd`).
+    let mut tv = CoreConfig::default();
+    tv.pd.controller = gravity_ft::config::PdController::TimeVarying;
+    bench_mode(c, "combined_6ch_time_varying", Polarization::Combined, tv);
 }
 
 criterion_group!(benches, core_step);

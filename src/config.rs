@@ -14,7 +14,9 @@
 //! - fringe-search factors (−2.75, −1.75, 1.25, 3.25) (Sect. "sec:fringeSearch"), speed
 //!   `2π/120` rad per DIT per unit factor (≈ 17 µm/s at 909 Hz, DESIGN.md §4 item 10);
 //! - piezo taps of Table "tb:gain";
-//! - piezo range 60 µm of OPD, offload time constant 1 s (assumptions, DESIGN.md §4 item 12).
+//! - piezo range 60 µm of OPD, offload time constant 1 s (assumptions, DESIGN.md §4 item 12);
+//! - phase-delay controller `asymptotic` (the paper's); `time_varying` is the covariance-propagating
+//!   filter of the paper's conclusion, offered by `replay --controller` (DESIGN.md §4 end).
 
 use crate::geometry::{N_BASE, N_TEL};
 use serde::{Deserialize, Serialize};
@@ -184,6 +186,36 @@ pub struct PdConfig {
     /// Explicit Kalman gains (30 per baseline); `None`: the asymptotic gain from the Riccati
     /// equation with `sigma_v2` and `sigma_w2`.
     pub kalman_gain: Option<Vec<Vec<f64>>>,
+    /// Which Kalman filter runs the AR(30) states: the paper's asymptotic gain (default), or the
+    /// time-varying filter of its conclusion (Sect. "Have we reached the ultimate accuracy?") that
+    /// propagates the covariance every DIT with that DIT's measured Var Φ. Left out of the TOML
+    /// when it is the default, so that configurations written before the field existed (and the
+    /// products that embed them) are unchanged; a missing field reads as `asymptotic`.
+    #[serde(skip_serializing_if = "PdController::is_asymptotic")]
+    pub controller: PdController,
+}
+
+/// The Kalman filter of the phase-delay controller (`pd.controller` in TOML).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum PdController {
+    /// The asymptotic Kalman gain of Sect. "sec:kalFilter": `G_PD` from the algebraic Riccati
+    /// equation with the configured `sigma_v2`, `sigma_w2` (or the explicit `kalman_gain`),
+    /// fixed for the exposure. The paper's controller.
+    #[default]
+    Asymptotic,
+    /// The time-varying Kalman filter suggested in the paper's conclusion: per baseline the
+    /// prediction covariance `Σ⁻ = A_V Σ A_Vᵀ + σ_v² e₁e₁ᵀ` is propagated every DIT and the gain
+    /// `K = Σ⁻e₁ / (e₁ᵀΣ⁻e₁ + Var Φ)` uses that DIT's measured phase variance; it starts from the
+    /// asymptotic solution of `sigma_v2`, `sigma_w2` (see `rt::pd`). `kalman_gain` must be unset.
+    TimeVarying,
+}
+
+impl PdController {
+    /// True for the default, [`PdController::Asymptotic`] (serde skips it when writing).
+    pub fn is_asymptotic(&self) -> bool {
+        *self == PdController::Asymptotic
+    }
 }
 
 /// Piezo actuators (Table "tb:gain").
@@ -306,6 +338,7 @@ impl Default for PdConfig {
             sigma_v2: [0.05; N_BASE],
             sigma_w2: [0.1; N_BASE],
             kalman_gain: None,
+            controller: PdController::Asymptotic,
         }
     }
 }
@@ -469,6 +502,14 @@ impl CoreConfig {
         }
         if let Some(g) = &pd.kalman_gain {
             check_rows("pd.kalman_gain", g)?;
+            if pd.controller == PdController::TimeVarying {
+                return Err(bad(
+                    "pd.kalman_gain",
+                    "(30 per baseline)",
+                    "explicit gains are the asymptotic controller's; the time-varying controller \
+                     computes its gain every DIT (set pd.sigma_v2 and pd.sigma_w2 instead)",
+                ));
+            }
         }
         for b in 0..N_BASE {
             pos(&format!("pd.sigma_v2[{b}]"), pd.sigma_v2[b])?;

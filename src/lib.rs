@@ -9,6 +9,7 @@
 //! - [`rt`]: the pure, allocation-free real-time core, `Core::step(&Frame) -> Telemetry`;
 //! - [`ident`]: identification (Riccati / asymptotic Kalman gain, AR models, piezo FIR);
 //! - [`sensitivity`]: photons per DIT and S/N from a K magnitude;
+//! - [`replay`]: recorded frames through the core, POL and what the products are made of;
 //! - [`sim`]: the plant (true actuators) and frame synthesis shared by the simulator and tests.
 
 // The numerical code indexes parallel arrays by the paper's subscripts (beam t, baseline b,
@@ -23,6 +24,7 @@ pub mod ident;
 pub mod instrument;
 pub mod io;
 pub mod plot;
+pub mod replay;
 pub mod rt;
 pub mod sensitivity;
 pub mod sim;

@@ -1,7 +1,22 @@
 //! PNG line plots at the edge of the library (DESIGN.md §7 "Plots"): PSDs, Bode curves, time
 //! series, sweeps. `plotters` with its bitmap backend and an embedded DejaVu Sans font
-//! (`assets/fonts`), so no system font library is needed. Files are written atomically.
+//! (`assets/fonts`), so no system font library is needed. Files are written atomically (a
+//! temporary file in the same directory, then a rename; removed on failure).
+//!
+//! - [`LineChart`]: one panel of curves.
+//! - [`PanelFigure`]: stacked [`Panel`]s sharing the x axis — the PSD + reverse cumulative RMS
+//!   figure of Fig. "fig:PSDgc" ([`psd_figure`]) and the time series of PD/GD/S/N/flux/commands of
+//!   Fig. "fig:loss". Long series are decimated for drawing by [`decimate_min_max`] (first, last,
+//!   minimum and maximum per pixel column, so spikes survive): 272 700 DITs draw in a fraction of
+//!   a second.
+//! - [`ScatterChart`]: points per group with reference curves — OPD residual vs S/N of Fig.
+//!   "fig:OPDrms_snr" with [`snr_noise_curve`], `λ/(2π S/N)`.
+//!
+//! The new figures return an error (never panic) for empty data, no finite point in a panel, or a
+//! zero size.
 
+use crate::analysis::psd::{Integration, Psd};
+use plotters::coord::Shift;
 use plotters::prelude::*;
 use plotters::style::{register_font, FontStyle};
 use std::path::Path;
@@ -203,6 +218,501 @@ impl LineChart {
     }
 }
 
+/// One panel of a [`PanelFigure`]: its own y axis, curves and reference lines.
+#[derive(Debug, Clone)]
+pub struct Panel {
+    /// Label of the y axis (with units).
+    pub y_label: String,
+    /// Logarithmic y axis (non-positive values are not drawn).
+    pub log_y: bool,
+    /// Curves (non-finite points are skipped).
+    pub series: Vec<Series>,
+    /// Horizontal reference lines (value, label).
+    pub h_lines: Vec<(f64, String)>,
+}
+
+impl Panel {
+    /// An empty panel.
+    pub fn new(y_label: &str, log_y: bool) -> Panel {
+        Panel {
+            y_label: y_label.into(),
+            log_y,
+            series: vec![],
+            h_lines: vec![],
+        }
+    }
+
+    /// Adds a curve.
+    pub fn with_series(mut self, label: &str, points: Vec<(f64, f64)>) -> Panel {
+        self.series.push(Series {
+            label: label.into(),
+            points,
+        });
+        self
+    }
+}
+
+/// Stacked panels sharing one x axis (Fig. "fig:PSDgc": PSD over reverse cumulative RMS; Fig.
+/// "fig:loss": PD, GD, S/N, flux, commands over time).
+#[derive(Debug, Clone)]
+pub struct PanelFigure {
+    /// Title.
+    pub title: String,
+    /// Label of the shared x axis (with units), under the last panel.
+    pub x_label: String,
+    /// Logarithmic x axis (non-positive x not drawn).
+    pub log_x: bool,
+    /// Panels, top to bottom, of equal height.
+    pub panels: Vec<Panel>,
+    /// Size in pixels.
+    pub size: (u32, u32),
+}
+
+/// Points of several groups (one colour each) with reference curves (OPD residual vs S/N, Fig.
+/// "fig:OPDrms_snr").
+#[derive(Debug, Clone)]
+pub struct ScatterChart {
+    /// Title.
+    pub title: String,
+    /// Label of the x axis (with units).
+    pub x_label: String,
+    /// Label of the y axis (with units).
+    pub y_label: String,
+    /// Logarithmic x axis.
+    pub log_x: bool,
+    /// Logarithmic y axis.
+    pub log_y: bool,
+    /// Point groups (e.g. one per baseline); non-finite points are skipped.
+    pub groups: Vec<Series>,
+    /// Reference curves drawn as grey/black lines (e.g. [`snr_noise_curve`]).
+    pub curves: Vec<Series>,
+    /// Size in pixels.
+    pub size: (u32, u32),
+}
+
+/// Reduces a series to at most four points per pixel column of the x range `[x0, x1]` (linear or
+/// logarithmic): the first, the minimum, the maximum and the last point of each column, in their
+/// original order. A line through them covers the same pixels' vertical extent as the full series,
+/// so spikes stay visible. Non-finite points (and, with `log_x`, non-positive x) are dropped;
+/// a series of at most `4 × columns` points is returned as it is (filtered). Points are expected in
+/// increasing x (a time series); others are grouped by runs of the same column.
+pub fn decimate_min_max(
+    points: &[(f64, f64)],
+    x0: f64,
+    x1: f64,
+    log_x: bool,
+    columns: usize,
+) -> Vec<(f64, f64)> {
+    let valid = |&(x, y): &(f64, f64)| x.is_finite() && y.is_finite() && (!log_x || x > 0.0);
+    let ok_range = x0.is_finite() && x1 > x0 && (!log_x || x0 > 0.0);
+    if columns == 0 || !ok_range || points.len() <= 4 * columns {
+        return points.iter().copied().filter(valid).collect();
+    }
+    let (a, b) = if log_x { (x0.ln(), x1.ln()) } else { (x0, x1) };
+    let col = |x: f64| {
+        let u = if log_x { x.ln() } else { x };
+        let c = ((u - a) / (b - a) * columns as f64).floor();
+        c.clamp(0.0, (columns - 1) as f64) as usize
+    };
+    let mut out = Vec::with_capacity(4 * columns + 4);
+    // (column, first, min, max, last) as (index, point).
+    type Pt = (usize, (f64, f64));
+    let mut cur: Option<(usize, Pt, Pt, Pt, Pt)> = None;
+    let flush = |out: &mut Vec<(f64, f64)>, c: &(usize, Pt, Pt, Pt, Pt)| {
+        let mut four = [c.1, c.2, c.3, c.4];
+        four.sort_by_key(|p| p.0);
+        let mut last = usize::MAX;
+        for (i, p) in four {
+            if i != last {
+                out.push(p);
+                last = i;
+            }
+        }
+    };
+    for (i, &p) in points.iter().enumerate().filter(|(_, p)| valid(p)) {
+        let c = col(p.0);
+        match &mut cur {
+            Some(st) if st.0 == c => {
+                if p.1 < (st.2).1 .1 {
+                    st.2 = (i, p);
+                }
+                if p.1 > (st.3).1 .1 {
+                    st.3 = (i, p);
+                }
+                st.4 = (i, p);
+            }
+            _ => {
+                if let Some(st) = &cur {
+                    flush(&mut out, st);
+                }
+                cur = Some((c, (i, p), (i, p), (i, p), (i, p)));
+            }
+        }
+    }
+    if let Some(st) = &cur {
+        flush(&mut out, st);
+    }
+    out
+}
+
+/// The measurement-noise limit of Fig. "fig:OPDrms_snr", `λ/(2π S/N)` in nm for `λ` in µm, at 64
+/// log-spaced S/N from `snr_min` to `snr_max` (both > 0; an empty series otherwise).
+pub fn snr_noise_curve(lambda_um: f64, snr_min: f64, snr_max: f64) -> Series {
+    let label = format!("λ/(2π S/N), λ = {lambda_um} µm");
+    if !(snr_min > 0.0 && snr_max > snr_min && snr_max.is_finite() && lambda_um.is_finite()) {
+        return Series {
+            label,
+            points: vec![],
+        };
+    }
+    let n = 64;
+    let (a, b) = (snr_min.ln(), snr_max.ln());
+    let points = (0..n)
+        .map(|k| {
+            let snr = (a + (b - a) * k as f64 / (n - 1) as f64).exp();
+            (snr, 1e3 * lambda_um / (2.0 * std::f64::consts::PI * snr))
+        })
+        .collect();
+    Series { label, points }
+}
+
+/// The figure of Fig. "fig:PSDgc" for PSDs of OPD in µm: top panel the PSDs (µm²/Hz, log-log),
+/// bottom panel their reverse cumulative RMS `sqrt(∫_f^{f_max} PSD df)` (trapezoid, in nm), one
+/// curve per `(label, psd)` (e.g. `"12 POL"`, `"12 residual"`). Default size 1000 × 900.
+pub fn psd_figure(title: &str, curves: &[(String, &Psd)]) -> PanelFigure {
+    let mut top = Panel::new("PSD (µm²/Hz)", true);
+    let mut bottom = Panel::new("reverse cumulative RMS (nm)", true);
+    for (label, psd) in curves {
+        let f = &psd.frequency_hz;
+        top.series.push(Series {
+            label: label.clone(),
+            points: f.iter().copied().zip(psd.density.iter().copied()).collect(),
+        });
+        let cum = psd.reverse_cumulative_rms(Integration::Trapezoid);
+        bottom.series.push(Series {
+            label: label.clone(),
+            points: f.iter().copied().zip(cum.iter().map(|c| 1e3 * c)).collect(),
+        });
+    }
+    PanelFigure {
+        title: title.into(),
+        x_label: "frequency (Hz)".into(),
+        log_x: true,
+        panels: vec![top, bottom],
+        size: (1000, 900),
+    }
+}
+
+/// The range of the valid values, None when there is none.
+fn finite_range(values: impl Iterator<Item = f64>, log: bool) -> Option<(f64, f64)> {
+    let v: Vec<f64> = values
+        .filter(|v| v.is_finite() && (!log || *v > 0.0))
+        .collect();
+    if v.is_empty() {
+        None
+    } else {
+        Some(range(v.into_iter(), log))
+    }
+}
+
+/// Draws with `draw` into a temporary PNG next to `path`, then renames it; the temporary file is
+/// removed on failure.
+fn write_png_atomic(
+    path: &Path,
+    size: (u32, u32),
+    draw: impl FnOnce(&DrawingArea<BitMapBackend, Shift>) -> Result<(), String>,
+) -> Result<(), PlotError> {
+    register();
+    let err = |m: String| PlotError {
+        file: path.display().to_string(),
+        message: m,
+    };
+    if size.0 < 100 || size.1 < 100 {
+        return Err(err(format!(
+            "size {}×{} too small (at least 100×100 pixels)",
+            size.0, size.1
+        )));
+    }
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().to_string())
+        .unwrap_or_default();
+    let tmp = path.with_file_name(format!(".{name}.partial.png"));
+    let drawn = {
+        let root = BitMapBackend::new(&tmp, size).into_drawing_area();
+        root.fill(&WHITE)
+            .map_err(|e| e.to_string())
+            .and_then(|_| draw(&root))
+            .and_then(|_| root.present().map_err(|e| e.to_string()))
+    };
+    let done = drawn.and_then(|_| std::fs::rename(&tmp, path).map_err(|e| e.to_string()));
+    if done.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    done.map_err(err)
+}
+
+/// The drawable points of a series under the axes' log settings.
+fn drawable(points: &[(f64, f64)], log_x: bool, log_y: bool) -> Vec<(f64, f64)> {
+    points
+        .iter()
+        .copied()
+        .filter(|(x, y)| {
+            x.is_finite() && y.is_finite() && (!log_x || *x > 0.0) && (!log_y || *y > 0.0)
+        })
+        .collect()
+}
+
+impl PanelFigure {
+    /// A figure without panels, default size 1000 × 900, linear x.
+    pub fn new(title: &str, x_label: &str) -> PanelFigure {
+        PanelFigure {
+            title: title.into(),
+            x_label: x_label.into(),
+            log_x: false,
+            panels: vec![],
+            size: (1000, 900),
+        }
+    }
+
+    /// Draws into a PNG at `path` (atomically).
+    ///
+    /// # Errors
+    /// [`PlotError`] for no panel, a panel without any finite (and, on log axes, positive) point,
+    /// a size below 100 × 100, or a drawing/writing failure.
+    pub fn write_png(&self, path: &Path) -> Result<(), PlotError> {
+        let err = |m: String| PlotError {
+            file: path.display().to_string(),
+            message: m,
+        };
+        if self.panels.is_empty() {
+            return Err(err("figure has no panel".into()));
+        }
+        // Drawable points per panel and series, the shared x range, each panel's y range.
+        let mut pts: Vec<Vec<Vec<(f64, f64)>>> = Vec::with_capacity(self.panels.len());
+        for (k, p) in self.panels.iter().enumerate() {
+            let v: Vec<Vec<(f64, f64)>> = p
+                .series
+                .iter()
+                .map(|s| drawable(&s.points, self.log_x, p.log_y))
+                .collect();
+            if v.iter().all(|s| s.is_empty()) {
+                return Err(err(format!(
+                    "panel {k} ({}) has no finite{} point",
+                    p.y_label,
+                    if p.log_y || self.log_x {
+                        " positive"
+                    } else {
+                        ""
+                    }
+                )));
+            }
+            pts.push(v);
+        }
+        let (x0, x1) = finite_range(pts.iter().flatten().flatten().map(|p| p.0), self.log_x)
+            .ok_or_else(|| err("no finite x value".into()))?;
+        let columns = self.size.0 as usize;
+        let pts: Vec<Vec<Vec<(f64, f64)>>> = pts
+            .into_iter()
+            .map(|panel| {
+                panel
+                    .into_iter()
+                    .map(|s| decimate_min_max(&s, x0, x1, self.log_x, columns))
+                    .collect()
+            })
+            .collect();
+        let mut y_ranges = Vec::with_capacity(self.panels.len());
+        for (p, v) in self.panels.iter().zip(&pts) {
+            let ys = v
+                .iter()
+                .flatten()
+                .map(|q| q.1)
+                .chain(p.h_lines.iter().map(|h| h.0));
+            y_ranges.push(finite_range(ys, p.log_y).unwrap_or((1.0, 10.0)));
+        }
+        let n = self.panels.len();
+        write_png_atomic(path, self.size, |root| {
+            let root = root
+                .titled(&self.title, ("sans-serif", 22))
+                .map_err(|e| e.to_string())?;
+            let areas = root.split_evenly((n, 1));
+            for (k, ((panel, area), v)) in self.panels.iter().zip(&areas).zip(&pts).enumerate() {
+                let last = k + 1 == n;
+                let (y0, y1) = y_ranges[k];
+                let mut builder = ChartBuilder::on(area);
+                builder
+                    .margin(8)
+                    .x_label_area_size(if last { 45 } else { 25 })
+                    .y_label_area_size(80);
+                macro_rules! draw {
+                    ($chart:expr) => {{
+                        let mut chart = $chart.map_err(|e| e.to_string())?;
+                        let mut mesh = chart.configure_mesh();
+                        mesh.y_desc(&panel.y_label).label_style(("sans-serif", 13));
+                        if last {
+                            mesh.x_desc(&self.x_label);
+                        }
+                        mesh.draw().map_err(|e| e.to_string())?;
+                        for (j, (s, p)) in panel.series.iter().zip(v).enumerate() {
+                            let c = COLOURS[j % COLOURS.len()];
+                            chart
+                                .draw_series(LineSeries::new(p.iter().copied(), c.stroke_width(1)))
+                                .map_err(|e| e.to_string())?
+                                .label(s.label.clone())
+                                .legend(move |(x, y)| {
+                                    PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2))
+                                });
+                        }
+                        for (hv, label) in &panel.h_lines {
+                            let hv = *hv;
+                            if !(hv.is_finite() && (!panel.log_y || hv > 0.0)) {
+                                continue;
+                            }
+                            chart
+                                .draw_series(LineSeries::new(
+                                    vec![(x0, hv), (x1, hv)],
+                                    BLACK.mix(0.5),
+                                ))
+                                .map_err(|e| e.to_string())?
+                                .label(label.clone())
+                                .legend(|(x, y)| {
+                                    PathElement::new(vec![(x, y), (x + 20, y)], BLACK.mix(0.5))
+                                });
+                        }
+                        chart
+                            .configure_series_labels()
+                            .position(SeriesLabelPosition::UpperRight)
+                            .background_style(WHITE.mix(0.8))
+                            .border_style(BLACK)
+                            .label_font(("sans-serif", 12))
+                            .draw()
+                            .map_err(|e| e.to_string())?;
+                    }};
+                }
+                match (self.log_x, panel.log_y) {
+                    (false, false) => draw!(builder.build_cartesian_2d(x0..x1, y0..y1)),
+                    (true, false) => {
+                        draw!(builder.build_cartesian_2d((x0..x1).log_scale(), y0..y1))
+                    }
+                    (false, true) => {
+                        draw!(builder.build_cartesian_2d(x0..x1, (y0..y1).log_scale()))
+                    }
+                    (true, true) => {
+                        draw!(builder.build_cartesian_2d((x0..x1).log_scale(), (y0..y1).log_scale()))
+                    }
+                }
+            }
+            Ok(())
+        })
+    }
+}
+
+impl ScatterChart {
+    /// A log-log chart without points, default size 900 × 700.
+    pub fn new(title: &str, x_label: &str, y_label: &str) -> ScatterChart {
+        ScatterChart {
+            title: title.into(),
+            x_label: x_label.into(),
+            y_label: y_label.into(),
+            log_x: true,
+            log_y: true,
+            groups: vec![],
+            curves: vec![],
+            size: (900, 700),
+        }
+    }
+
+    /// Draws into a PNG at `path` (atomically). The axes' ranges cover the points and the
+    /// reference curves.
+    ///
+    /// # Errors
+    /// [`PlotError`] when no group has a finite (and, on log axes, positive) point, for a size
+    /// below 100 × 100, or a drawing/writing failure.
+    pub fn write_png(&self, path: &Path) -> Result<(), PlotError> {
+        let err = |m: String| PlotError {
+            file: path.display().to_string(),
+            message: m,
+        };
+        let groups: Vec<Vec<(f64, f64)>> = self
+            .groups
+            .iter()
+            .map(|g| drawable(&g.points, self.log_x, self.log_y))
+            .collect();
+        if groups.iter().all(|g| g.is_empty()) {
+            return Err(err("scatter chart has no finite point to draw".into()));
+        }
+        let curves: Vec<Vec<(f64, f64)>> = self
+            .curves
+            .iter()
+            .map(|g| drawable(&g.points, self.log_x, self.log_y))
+            .collect();
+        let all = || groups.iter().chain(&curves).flatten();
+        let (x0, x1) = finite_range(all().map(|p| p.0), self.log_x)
+            .ok_or_else(|| err("no finite x value".into()))?;
+        let (y0, y1) = finite_range(all().map(|p| p.1), self.log_y)
+            .ok_or_else(|| err("no finite y value".into()))?;
+        write_png_atomic(path, self.size, |root| {
+            let mut builder = ChartBuilder::on(root);
+            builder
+                .caption(&self.title, ("sans-serif", 22))
+                .margin(15)
+                .x_label_area_size(45)
+                .y_label_area_size(80);
+            macro_rules! draw {
+                ($chart:expr) => {{
+                    let mut chart = $chart.map_err(|e| e.to_string())?;
+                    chart
+                        .configure_mesh()
+                        .x_desc(&self.x_label)
+                        .y_desc(&self.y_label)
+                        .label_style(("sans-serif", 14))
+                        .draw()
+                        .map_err(|e| e.to_string())?;
+                    for (k, (g, p)) in self.groups.iter().zip(&groups).enumerate() {
+                        let c = COLOURS[k % COLOURS.len()];
+                        chart
+                            .draw_series(p.iter().map(|&q| Circle::new(q, 3, c.filled())))
+                            .map_err(|e| e.to_string())?
+                            .label(g.label.clone())
+                            .legend(move |(x, y)| Circle::new((x + 10, y), 3, c.filled()));
+                    }
+                    for (k, (g, p)) in self.curves.iter().zip(&curves).enumerate() {
+                        let c = if k % 2 == 0 {
+                            BLACK.mix(0.8)
+                        } else {
+                            BLACK.mix(0.4)
+                        };
+                        chart
+                            .draw_series(LineSeries::new(p.iter().copied(), c.stroke_width(2)))
+                            .map_err(|e| e.to_string())?
+                            .label(g.label.clone())
+                            .legend(move |(x, y)| {
+                                PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2))
+                            });
+                    }
+                    chart
+                        .configure_series_labels()
+                        .position(SeriesLabelPosition::UpperRight)
+                        .background_style(WHITE.mix(0.8))
+                        .border_style(BLACK)
+                        .label_font(("sans-serif", 14))
+                        .draw()
+                        .map_err(|e| e.to_string())?;
+                }};
+            }
+            match (self.log_x, self.log_y) {
+                (false, false) => draw!(builder.build_cartesian_2d(x0..x1, y0..y1)),
+                (true, false) => draw!(builder.build_cartesian_2d((x0..x1).log_scale(), y0..y1)),
+                (false, true) => draw!(builder.build_cartesian_2d(x0..x1, (y0..y1).log_scale())),
+                (true, true) => {
+                    draw!(builder.build_cartesian_2d((x0..x1).log_scale(), (y0..y1).log_scale()))
+                }
+            }
+            Ok(())
+        })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -228,5 +738,170 @@ mod tests {
         let h = u32::from_be_bytes(bytes[20..24].try_into().unwrap());
         assert_eq!((w, h), (900, 600));
         assert!(bytes.len() > 10_000, "an empty plot");
+    }
+
+    fn png_size(path: &Path) -> (u32, u32) {
+        let bytes = std::fs::read(path).unwrap();
+        assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "PNG signature");
+        assert_eq!(&bytes[12..16], b"IHDR");
+        let w = u32::from_be_bytes(bytes[16..20].try_into().unwrap());
+        let h = u32::from_be_bytes(bytes[20..24].try_into().unwrap());
+        (w, h)
+    }
+
+    fn tmp_dir(tag: &str) -> std::path::PathBuf {
+        let dir = std::env::temp_dir().join(format!("gft-plot-{tag}-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+
+    /// Fig. "fig:PSDgc", Fig. "fig:loss" (4 panels × 6 series × 272 700 DITs, decimated) and Fig.
+    /// "fig:OPDrms_snr": PNGs of the requested sizes, no temporary file left.
+    #[test]
+    fn replay_figures_are_pngs_of_the_requested_size() {
+        let dir = tmp_dir("replay");
+        let f: Vec<f64> = (0..=2048).map(|k| k as f64 * 909.0 / 4096.0).collect();
+        let pol = Psd {
+            frequency_hz: f.clone(),
+            density: f.iter().map(|&v| 1.0 / (v * v + 0.01)).collect(),
+        };
+        let res = Psd {
+            frequency_hz: f.clone(),
+            density: f
+                .iter()
+                .zip(&pol.density)
+                .map(|(&v, p)| p * v * v / (v * v + 169.0))
+                .collect(),
+        };
+        let mut fig = psd_figure(
+            "PSD",
+            &[
+                ("12 POL".to_string(), &pol),
+                ("12 residual".to_string(), &res),
+            ],
+        );
+        fig.size = (800, 700);
+        let p = dir.join("psd.png");
+        fig.write_png(&p).unwrap();
+        assert_eq!(png_size(&p), (800, 700));
+
+        let n = 272_700;
+        let t: Vec<f64> = (0..n).map(|k| k as f64 / 909.0).collect();
+        let mut ts = PanelFigure::new("time series", "time (s)");
+        for (name, scale) in [
+            ("PD (rad)", 1.0),
+            ("GD (rad)", 2.0),
+            ("S/N", 10.0),
+            ("flux", 1e3),
+        ] {
+            let mut panel = Panel::new(name, false);
+            for b in 0..6 {
+                let pts = t
+                    .iter()
+                    .enumerate()
+                    .map(|(k, &x)| (x, scale * ((k as f64 * 0.001 * (b + 1) as f64).sin())))
+                    .collect();
+                panel = panel.with_series(&format!("{}", b + 1), pts);
+            }
+            ts.panels.push(panel);
+        }
+        ts.size = (1200, 1000);
+        let p = dir.join("ts.png");
+        let t0 = std::time::Instant::now();
+        ts.write_png(&p).unwrap();
+        eprintln!(
+            "time series of 4 × 6 × {n} points drawn in {:?}",
+            t0.elapsed()
+        );
+        assert_eq!(png_size(&p), (1200, 1000));
+
+        let mut sc = ScatterChart::new("OPD residual vs S/N", "S/N", "OPD residual (nm)");
+        for b in 0..6 {
+            sc.groups.push(Series {
+                label: format!("{}", b + 1),
+                points: (1..20)
+                    .map(|k| (k as f64, 80.0 + 350.0 / k as f64 + b as f64))
+                    .chain([(f64::NAN, 1.0), (-1.0, 5.0)])
+                    .collect(),
+            });
+        }
+        sc.curves.push(snr_noise_curve(2.2, 1.0, 30.0));
+        sc.size = (640, 480);
+        let p = dir.join("snr.png");
+        sc.write_png(&p).unwrap();
+        assert_eq!(png_size(&p), (640, 480));
+        let left: Vec<_> = std::fs::read_dir(&dir)
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .filter(|e| e.file_name().to_string_lossy().contains("partial"))
+            .collect();
+        assert!(left.is_empty(), "temporary files left");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// Empty data, no finite point, no positive point on a log axis, a zero size: errors, no file.
+    #[test]
+    fn empty_or_non_finite_data_is_an_error() {
+        let dir = tmp_dir("empty");
+        let p = dir.join("x.png");
+        assert!(PanelFigure::new("t", "x").write_png(&p).is_err());
+        let mut fig = PanelFigure::new("t", "x");
+        fig.panels.push(
+            Panel::new("y", false).with_series("nan", vec![(f64::NAN, 1.0), (1.0, f64::INFINITY)]),
+        );
+        let e = fig.write_png(&p).unwrap_err();
+        assert!(e.message.contains("panel 0"), "{e}");
+        let mut fig = PanelFigure::new("t", "x");
+        fig.panels
+            .push(Panel::new("y", true).with_series("neg", vec![(0.0, -1.0), (1.0, 0.0)]));
+        assert!(fig.write_png(&p).is_err());
+        let mut fig = PanelFigure::new("t", "x");
+        fig.panels.push(Panel::new("y", false));
+        assert!(fig.write_png(&p).is_err(), "a panel without series");
+        assert!(ScatterChart::new("t", "x", "y").write_png(&p).is_err());
+        let mut sc = ScatterChart::new("t", "x", "y");
+        sc.groups.push(Series {
+            label: "neg".into(),
+            points: vec![(-1.0, 2.0), (3.0, 0.0)],
+        });
+        assert!(sc.write_png(&p).is_err(), "no positive point on log axes");
+        sc.groups[0].points.push((1.0, 1.0));
+        sc.size = (0, 0);
+        assert!(sc.write_png(&p).is_err());
+        assert!(!p.exists());
+        assert!(snr_noise_curve(2.2, 0.0, 10.0).points.is_empty());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// Min/max decimation keeps the extremes of every pixel column (spikes survive) and at most
+    /// four points per column, in their original order.
+    #[test]
+    fn decimation_keeps_spikes() {
+        let n = 272_700;
+        let mut pts: Vec<(f64, f64)> = (0..n)
+            .map(|k| (k as f64, (k as f64 * 0.01).sin()))
+            .collect();
+        pts[100_000].1 = 50.0;
+        pts[200_001].1 = -70.0;
+        pts[5].1 = f64::NAN;
+        let d = decimate_min_max(&pts, 0.0, (n - 1) as f64, false, 1000);
+        assert!(d.len() <= 4 * 1000 && d.len() > 1000, "{}", d.len());
+        assert!(d.windows(2).all(|w| w[0].0 < w[1].0), "order kept");
+        assert!(d.contains(&(100_000.0, 50.0)) && d.contains(&(200_001.0, -70.0)));
+        // Per column, the decimated extremes equal the full series' extremes.
+        for c in [0usize, 366, 733, 999] {
+            let in_col = |x: f64| ((x / (n - 1) as f64 * 1000.0).floor() as usize).min(999) == c;
+            let full: Vec<f64> = pts
+                .iter()
+                .filter(|p| p.1.is_finite() && in_col(p.0))
+                .map(|p| p.1)
+                .collect();
+            let dec: Vec<f64> = d.iter().filter(|p| in_col(p.0)).map(|p| p.1).collect();
+            let mx = |v: &[f64]| v.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+            let mn = |v: &[f64]| v.iter().cloned().fold(f64::INFINITY, f64::min);
+            assert_eq!((mx(&full), mn(&full)), (mx(&dec), mn(&dec)), "column {c}");
+        }
+        // Short series pass through (filtered).
+        assert_eq!(decimate_min_max(&pts[..10], 0.0, 9.0, false, 1000).len(), 9);
     }
 }

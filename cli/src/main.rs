@@ -5,7 +5,7 @@
 //! machine-readable summary on stdout, human-readable text always on stderr, errors with their
 //! context and a non-zero exit status, never a panic.
 //!
-//! Subcommands: `info` (what a recording contains), `simulate` (exposures and night logs with
+//! Subcommands: `replay` (the main job: recorded frames through the core, DESIGN.md §1), `info` (what a recording contains), `simulate` (exposures and night logs with
 //! truth, DESIGN.md §6), `sensitivity` (photon budget and fringe S/N, paper Sect. "sec:results",
 //! subsections "Sensitivity" and "Signal-to-noise ratio", and Sect. "sec:conclusion"). To add one:
 //! a module in `cmd/` with an `Args` struct and a `run(&Args, &Global) -> anyhow::Result<()>`, and
@@ -56,6 +56,10 @@ enum Command {
     /// Fit the AR(30) atmosphere model and the asymptotic Kalman gain of each baseline.
     #[command(long_about = cmd::fit_atmosphere::LONG_ABOUT)]
     FitAtmosphere(cmd::fit_atmosphere::FitAtmosphereArgs),
+    /// Replay a recording through the real-time core: POL, PSDs, residual tables, π-debiased
+    /// visibilities, plots.
+    #[command(long_about = cmd::replay::LONG_ABOUT)]
+    Replay(cmd::replay::ReplayArgs),
 }
 
 fn main() -> ExitCode {
@@ -68,6 +72,7 @@ fn main() -> ExitCode {
         Command::Calibrate(args) => cmd::calibrate::run(args, &global),
         Command::IdentifyPiezo(args) => cmd::identify_piezo::run(args, &global),
         Command::FitAtmosphere(args) => cmd::fit_atmosphere::run(args, &global),
+        Command::Replay(args) => cmd::replay::run(args, &global),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -728,3 +728,196 @@ fn identify_piezo_from_pixels_and_bad_input() {
     assert!(!d.join("bad.png").exists());
     let _ = std::fs::remove_dir_all(&d);
 }
+
+// ---------------------------------------------------------------------------------------------
+// replay (the main job) on the shipped sample
+// ---------------------------------------------------------------------------------------------
+
+fn root() -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+        .to_path_buf()
+}
+
+/// PNG width and height from the IHDR chunk (bytes 16..24), after checking the signature.
+fn png_size(path: &std::path::Path) -> (u32, u32) {
+    let b = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    assert!(b.len() > 1000, "{} is nearly empty", path.display());
+    assert_eq!(&b[..8], b"\x89PNG\r\n\x1a\n", "{} is not a PNG", path.display());
+    assert_eq!(&b[12..16], b"IHDR");
+    let w = u32::from_be_bytes(b[16..20].try_into().unwrap());
+    let h = u32::from_be_bytes(b[20..24].try_into().unwrap());
+    (w, h)
+}
+
+fn replay_sample(out: &std::path::Path, extra: &[&str]) -> Value {
+    let r = root();
+    let rec = r.join("testdata/sim/obs_at_good.fits");
+    let p2vm = r.join("testdata/sim/p2vm.fits");
+    let piezo = r.join("testdata/sim/piezo.fits");
+    let mut args = vec![
+        "--json",
+        "replay",
+        rec.to_str().unwrap(),
+        "--p2vm",
+        p2vm.to_str().unwrap(),
+        "--piezo",
+        piezo.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "-q",
+    ];
+    args.extend_from_slice(extra);
+    run_json(&args)
+}
+
+/// The README's first command: replay of the shipped observation with its P2VM and piezo model.
+/// Every product is there, readable by the independent readers, and the numbers are those of
+/// an at-good observation (DESIGN.md §8: 75–150 nm).
+#[test]
+fn replay_of_the_shipped_sample_writes_every_product() {
+    let dir = tmpdir("replay");
+    let out = dir.join("out");
+    let s = replay_sample(&out, &[]);
+    assert_eq!(num(&s, &["replay", "n_frames"]), 2727.0);
+    assert_eq!(num(&s, &["replay", "n_with_opdc"]), 2727.0);
+    assert_eq!(s["replay"]["pol_available"], Value::Bool(true));
+    let baselines = s["baselines"].as_array().unwrap();
+    assert_eq!(baselines.len(), 6);
+    for b in baselines {
+        let rms = b["residual_rms_nm_noise_subtracted"].as_f64().unwrap();
+        assert!((50.0..200.0).contains(&rms), "{b}");
+        assert!(b["tracking_ratio"].as_f64().unwrap() > 0.95, "{b}");
+        assert!(b["median_snr"].as_f64().unwrap() > 10.0, "{b}");
+    }
+    for f in [
+        "telemetry.parquet",
+        "pol.parquet",
+        "psd.parquet",
+        "residuals.parquet",
+        "residuals.csv",
+        "vis.oifits",
+        "summary.json",
+    ] {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+    assert_eq!(png_size(&out.join("plots/psd.png")), (1000, 900));
+    assert_eq!(png_size(&out.join("plots/timeseries.png")), (1100, 1300));
+    assert_eq!(png_size(&out.join("plots/residual_vs_snr.png")), (900, 700));
+    // summary.json on disk is what --json printed.
+    let disk: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(disk, s);
+    // Inputs with checksums.
+    assert_eq!(s["inputs"].as_array().unwrap().len(), 3);
+    assert_eq!(s["inputs"][0]["sha256"].as_str().unwrap().len(), 64);
+    // No staging directory left behind.
+    let leftovers: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+        .filter(|n| n.contains("partial"))
+        .collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
+
+    // An existing OUTDIR is not overwritten without --force.
+    let o = run(&[
+        "replay",
+        root().join("testdata/sim/obs_at_good.fits").to_str().unwrap(),
+        "--p2vm",
+        root().join("testdata/sim/p2vm.fits").to_str().unwrap(),
+        "--piezo",
+        root().join("testdata/sim/piezo.fits").to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+    ]);
+    assert_clean_failure(&o, &["exists", "--force"]);
+
+    // The independent readers (pyarrow, polars, scipy, astropy).
+    match std::env::var_os("GRAVITY_FT_PYTHON") {
+        Some(py) => {
+            let o = Command::new(py)
+                .arg(root().join("tests/python/check_replay.py"))
+                .arg(&out)
+                .output()
+                .unwrap();
+            assert!(
+                o.status.success() && String::from_utf8_lossy(&o.stdout).contains("OK"),
+                "check_replay.py: {}{}",
+                String::from_utf8_lossy(&o.stdout),
+                stderr(&o)
+            );
+        }
+        None if std::env::var_os("CI").is_some() => panic!("CI must set GRAVITY_FT_PYTHON"),
+        None => eprintln!("skipped the Python checks: GRAVITY_FT_PYTHON unset"),
+    }
+}
+
+/// `--format csv` writes the per-DIT tables as CSV, with the same values as Parquet's summary.
+#[test]
+fn replay_csv_format() {
+    let dir = tmpdir("replay-csv");
+    let out = dir.join("out");
+    let s = replay_sample(&out, &["--format", "csv", "--no-plots"]);
+    for f in ["telemetry.csv", "pol.csv", "psd.csv", "residuals.csv", "residuals.parquet"] {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+    assert!(!out.join("pol.parquet").exists());
+    let text = std::fs::read_to_string(out.join("pol.csv")).unwrap();
+    let header = text.lines().next().unwrap();
+    assert!(header.starts_with("time,pol_12,pol_13"), "{header}");
+    assert_eq!(text.lines().count(), 2728);
+    assert!(s["baselines"][0]["residual_rms_nm"].as_f64().unwrap() > 0.0);
+}
+
+/// Bad input: a P2VM of another detector layout, a piezo product that is not one, a missing
+/// recording — clear errors naming the file, nothing written.
+#[test]
+fn replay_bad_input() {
+    let dir = tmpdir("replay-bad");
+    let r = root();
+    let rec = r.join("testdata/sim/obs_at_good.fits");
+    let piezo = r.join("testdata/sim/piezo.fits");
+    // The ESO P2VM has 5 channels and the ESO region order: it does not fit the sample.
+    let eso = r.join("testdata/eso/gravi_p2vm_map.fits");
+    let out = dir.join("o1");
+    let o = run(&[
+        "replay",
+        rec.to_str().unwrap(),
+        "--p2vm",
+        eso.to_str().unwrap(),
+        "--piezo",
+        piezo.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+    ]);
+    assert_clean_failure(&o, &["gravi_p2vm_map.fits"]);
+    assert!(!out.exists());
+    // A P2VM given as piezo model.
+    let o = run(&[
+        "replay",
+        rec.to_str().unwrap(),
+        "--p2vm",
+        r.join("testdata/sim/p2vm.fits").to_str().unwrap(),
+        "--piezo",
+        r.join("testdata/sim/p2vm.fits").to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+    ]);
+    assert_clean_failure(&o, &["PIEZO_FIT"]);
+    assert!(!out.exists());
+    let o = run(&[
+        "replay",
+        dir.join("nothing.fits").to_str().unwrap(),
+        "--p2vm",
+        r.join("testdata/sim/p2vm.fits").to_str().unwrap(),
+        "--piezo",
+        piezo.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+    ]);
+    assert_clean_failure(&o, &["nothing.fits"]);
+    assert!(!out.exists());
+    let left: Vec<_> = std::fs::read_dir(&dir).unwrap().collect();
+    assert!(left.is_empty(), "{left:?}");
+}

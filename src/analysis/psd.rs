@@ -9,6 +9,11 @@
 //!   at every frequency except DC and (for even `nperseg`) Nyquist, averaged with equal weights.
 //!   Frequencies `k fs / nperseg`, `k = 0..=nperseg/2`. Units: the series' unit squared per Hz
 //!   (µm²/Hz for OPD in µm).
+//! - [`WelchStream`]: the same estimate while the series streams in, in `O(nperseg)` memory
+//!   (`replay` over a 300 s exposure, DESIGN.md §8 "Memory"); segments holding a non-finite sample
+//!   are skipped and counted.
+//! - [`rejection`] and [`cutoff_3db`]: the rejection transfer (residual PSD / POL PSD) and its
+//!   −3 dB cut-off (DESIGN.md §5 "PSD", §8 GD-loop cut-off).
 //! - [`Psd::reverse_cumulative_rms`]: `sqrt(∫_f^{f_max} PSD df)`, the curve of Fig. "fig:PSDgc".
 //! - [`Psd::fit_power_law`]: `PSD ≈ A f^α` over a band, least squares in log-log (the paper
 //!   measures `≈ 1·f⁻²` µm²/Hz below 10 Hz).
@@ -180,22 +185,37 @@ impl Welch {
         let noverlap = nperseg / 2;
         let step = nperseg - noverlap;
         let nseg = (n - noverlap) / step;
-        let nfreq = nperseg / 2 + 1;
-        let mut acc = vec![0.0; nfreq];
+        let mut acc = vec![0.0; nperseg / 2 + 1];
         for s in 0..nseg {
-            let seg = &x[s * step..s * step + nperseg];
-            let mean = seg.iter().sum::<f64>() / nperseg as f64;
-            for ((b, &v), &w) in self.buf.iter_mut().zip(seg).zip(&self.window) {
-                *b = Complex::new(w * (v - mean), 0.0);
-            }
-            self.fft
-                .process_with_scratch(&mut self.buf, &mut self.scratch);
-            for (a, c) in acc.iter_mut().zip(&self.buf) {
-                *a += c.norm_sqr();
-            }
+            self.accumulate_segment(&x[s * step..s * step + nperseg], &mut acc);
         }
+        Ok(self.density_from(&acc, nseg))
+    }
+
+    /// Adds `|FFT(w · (seg − mean seg))|²` of one segment of `nperseg` samples to `acc`
+    /// (`nperseg / 2 + 1` bins).
+    fn accumulate_segment(&mut self, seg: &[f64], acc: &mut [f64]) {
+        let nperseg = self.nperseg;
+        let mean = seg.iter().sum::<f64>() / nperseg as f64;
+        for ((b, &v), &w) in self.buf.iter_mut().zip(seg).zip(&self.window) {
+            *b = Complex::new(w * (v - mean), 0.0);
+        }
+        self.fft
+            .process_with_scratch(&mut self.buf, &mut self.scratch);
+        for (a, c) in acc.iter_mut().zip(&self.buf) {
+            *a += c.norm_sqr();
+        }
+    }
+
+    /// The one-sided density from the accumulated periodograms of `nseg ≥ 1` segments.
+    fn density_from(&self, acc: &[f64], nseg: usize) -> Psd {
+        let nfreq = self.nperseg / 2 + 1;
         // One-sided doubling: every bin except DC and, for even nperseg, Nyquist.
-        let last_doubled = if nperseg % 2 == 0 { nfreq - 1 } else { nfreq };
+        let last_doubled = if self.nperseg % 2 == 0 {
+            nfreq - 1
+        } else {
+            nfreq
+        };
         let density = acc
             .iter()
             .enumerate()
@@ -209,10 +229,10 @@ impl Welch {
                 one / nseg as f64
             })
             .collect();
-        Ok(Psd {
+        Psd {
             frequency_hz: self.frequencies(),
             density,
-        })
+        }
     }
 }
 
@@ -230,6 +250,238 @@ impl Welch {
 pub fn welch(x: &[f64], fs: f64, nperseg: usize) -> Result<Psd, PsdError> {
     let nperseg = if nperseg > x.len() { x.len() } else { nperseg };
     Welch::new(fs, nperseg)?.psd(x)
+}
+
+/// Welch's estimate computed while the series streams in, in `O(nperseg)` memory: the numbers of
+/// [`welch`] over the same samples (the same segments, in the same order, through the same
+/// arithmetic), without keeping the series.
+///
+/// Samples are kept only until the segment that needs them is complete: a buffer of `nperseg`
+/// samples; when it is full the segment is transformed and accumulated and the first
+/// `nperseg − nperseg/2` samples are dropped (50 % overlap).
+///
+/// Non-finite samples (NaN, ±∞: a POL that is unavailable, a residual of an untracked DIT) never
+/// panic and never poison the estimate: **every segment containing one is skipped** (not
+/// accumulated) and counted in [`WelchStream::skipped_segments`]; the average is over the
+/// segments kept ([`WelchStream::segments`]). Without non-finite samples the result equals
+/// [`welch`]'s. A series shorter than `nperseg` (the whole series is then still in the buffer) is
+/// estimated as [`welch`] does: with the segment shortened to the series' length.
+pub struct WelchStream {
+    welch: Welch,
+    /// The samples of the segment in progress (at most `nperseg`).
+    buf: Vec<f64>,
+    /// Accumulated periodograms (`nperseg / 2 + 1` bins).
+    acc: Vec<f64>,
+    /// Samples pushed.
+    n: usize,
+    /// Index (in the pushed series) of the first sample held in `buf`.
+    buf_start: usize,
+    /// Index of the last non-finite sample pushed.
+    last_bad: Option<usize>,
+    /// Non-finite samples pushed.
+    n_bad: usize,
+    /// Segments accumulated.
+    kept: usize,
+    /// Segments skipped for holding a non-finite sample.
+    skipped: usize,
+}
+
+impl std::fmt::Debug for WelchStream {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("WelchStream")
+            .field("fs", &self.welch.fs)
+            .field("nperseg", &self.welch.nperseg)
+            .field("samples", &self.n)
+            .field("segments", &self.kept)
+            .field("skipped_segments", &self.skipped)
+            .finish_non_exhaustive()
+    }
+}
+
+impl WelchStream {
+    /// A streaming estimator for sampling rate `fs` (Hz) and segment length `nperseg` (overlap
+    /// `nperseg / 2`).
+    ///
+    /// # Errors
+    /// [`PsdError::InvalidRate`], [`PsdError::InvalidSegment`] (`nperseg < 2`).
+    pub fn new(fs: f64, nperseg: usize) -> Result<Self, PsdError> {
+        let welch = Welch::new(fs, nperseg)?;
+        Ok(Self {
+            welch,
+            buf: Vec::with_capacity(nperseg),
+            acc: vec![0.0; nperseg / 2 + 1],
+            n: 0,
+            buf_start: 0,
+            last_bad: None,
+            n_bad: 0,
+            kept: 0,
+            skipped: 0,
+        })
+    }
+
+    /// Segment length.
+    pub fn nperseg(&self) -> usize {
+        self.welch.nperseg
+    }
+
+    /// Samples pushed so far.
+    pub fn len(&self) -> usize {
+        self.n
+    }
+
+    /// No sample pushed yet.
+    pub fn is_empty(&self) -> bool {
+        self.n == 0
+    }
+
+    /// Complete segments accumulated so far.
+    pub fn segments(&self) -> usize {
+        self.kept
+    }
+
+    /// Complete segments skipped so far because they hold a non-finite sample.
+    pub fn skipped_segments(&self) -> usize {
+        self.skipped
+    }
+
+    /// Non-finite samples pushed so far.
+    pub fn non_finite_samples(&self) -> usize {
+        self.n_bad
+    }
+
+    /// Appends one sample.
+    pub fn push(&mut self, x: f64) {
+        if !x.is_finite() {
+            self.last_bad = Some(self.n);
+            self.n_bad += 1;
+        }
+        self.buf.push(x);
+        self.n += 1;
+        let nperseg = self.welch.nperseg;
+        if self.buf.len() == nperseg {
+            if self.last_bad.is_some_and(|i| i >= self.buf_start) {
+                self.skipped += 1;
+            } else {
+                self.welch.accumulate_segment(&self.buf, &mut self.acc);
+                self.kept += 1;
+            }
+            let step = nperseg - nperseg / 2;
+            self.buf.drain(..step);
+            self.buf_start += step;
+        }
+    }
+
+    /// Appends samples in order.
+    pub fn push_slice(&mut self, xs: &[f64]) {
+        for &x in xs {
+            self.push(x);
+        }
+    }
+
+    /// The estimate from the samples pushed so far; the estimator is then empty again (same rate
+    /// and segment length, FFT plan kept).
+    ///
+    /// # Errors
+    /// As [`WelchStream::finish`].
+    pub fn finish_and_reset(&mut self) -> Result<Psd, PsdError> {
+        let out = self.estimate();
+        self.buf.clear();
+        self.acc.iter_mut().for_each(|a| *a = 0.0);
+        self.n = 0;
+        self.buf_start = 0;
+        self.last_bad = None;
+        self.n_bad = 0;
+        self.kept = 0;
+        self.skipped = 0;
+        out
+    }
+
+    /// The estimate: [`welch`]`(series, fs, nperseg)` of the pushed series when every sample is
+    /// finite; otherwise the average of the segments without a non-finite sample.
+    ///
+    /// # Errors
+    /// [`PsdError::InvalidSegment`] for fewer than 2 samples (as [`welch`]);
+    /// [`PsdError::NonFinite`] (index of the last non-finite sample) when no segment is free of
+    /// non-finite samples.
+    pub fn finish(mut self) -> Result<Psd, PsdError> {
+        self.estimate()
+    }
+
+    fn estimate(&mut self) -> Result<Psd, PsdError> {
+        let nperseg = self.welch.nperseg;
+        if self.n < nperseg {
+            // The whole series is in the buffer: shorten the segment to it, as `welch` does.
+            if let Some(index) = self.last_bad {
+                return Err(PsdError::NonFinite { index });
+            }
+            return welch(&self.buf, self.welch.fs, nperseg);
+        }
+        if self.kept == 0 {
+            return Err(PsdError::NonFinite {
+                index: self.last_bad.unwrap_or(0),
+            });
+        }
+        Ok(self.welch.density_from(&self.acc, self.kept))
+    }
+}
+
+/// The rejection transfer `residual PSD / POL PSD` at each frequency (DESIGN.md §5 "PSD"): the
+/// power rejection of the loop, `|1 / (1 + L)|²` for a linear loop of open-loop gain `L`.
+///
+/// Bins are paired by index over the shorter of the two; a bin is NaN where the two frequencies
+/// differ (by more than 1e-9 relative: estimates of different rates or segment lengths), where the
+/// POL density is not finite and positive, or where the residual density is not finite.
+pub fn rejection(residual: &Psd, pol: &Psd) -> Vec<f64> {
+    let n = residual
+        .density
+        .len()
+        .min(pol.density.len())
+        .min(residual.frequency_hz.len())
+        .min(pol.frequency_hz.len());
+    (0..n)
+        .map(|k| {
+            let (fr, fp) = (residual.frequency_hz[k], pol.frequency_hz[k]);
+            let (r, p) = (residual.density[k], pol.density[k]);
+            let same = (fr - fp).abs() <= 1e-9 * fr.abs().max(fp.abs());
+            if same && r.is_finite() && p.is_finite() && p > 0.0 {
+                r / p
+            } else {
+                f64::NAN
+            }
+        })
+        .collect()
+}
+
+/// The −3 dB cut-off of a power rejection curve: the frequency where the rejection first reaches
+/// ½ going up in frequency.
+///
+/// Definition: over the bins with `f > 0` and a finite rejection, in increasing frequency, the first
+/// bin `k` with `rejection ≥ ½` whose previous usable bin `j` has `rejection < ½`; the cut-off is
+/// interpolated linearly in `ln f` between them,
+/// `ln f_c = ln f_j + (½ − r_j)/(r_k − r_j) · (ln f_k − ln f_j)`. `None` when the rejection never
+/// reaches ½, or already is ≥ ½ at the lowest usable bin (the cut-off is below the resolution),
+/// or the two slices are empty.
+///
+/// Interpolation error: for a rejection `r(x)` smooth in `x = ln f`, the error in `ln f_c` is at
+/// most `(Δx²/8)·max|r''| / min r'` over the bracketing interval (`Δx = ln(f_k/f_j)`). For a
+/// first-order high-pass `r = f²/(f² + f_c²)` (a logistic in `x` with its inflection at `f_c`)
+/// `r'' = 2r'(1 − 2r)` vanishes at the crossing and `|1 − 2r| ≤ Δx` within the bracket, so the
+/// relative error on `f_c` is about `Δx³/4` at most: ≈ 1e-6 on a 0.22 Hz grid around 13 Hz.
+pub fn cutoff_3db(frequency_hz: &[f64], rejection: &[f64]) -> Option<f64> {
+    let mut prev: Option<(f64, f64)> = None;
+    for (&f, &r) in frequency_hz.iter().zip(rejection) {
+        if !(f > 0.0 && f.is_finite() && r.is_finite()) {
+            continue;
+        }
+        if r >= 0.5 {
+            let (fj, rj) = prev?;
+            let (xj, xk) = (fj.ln(), f.ln());
+            let t = (0.5 - rj) / (r - rj);
+            return Some((xj + t * (xk - xj)).exp());
+        }
+        prev = Some((f, r));
+    }
+    None
 }
 
 impl Psd {

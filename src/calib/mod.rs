@@ -334,6 +334,76 @@ fn outputs_e(frame: &[f32], dark: &[f64], bad: &[bool], gain: f64, nx: usize, ou
     }
 }
 
+/// Per-pixel mean and standard deviation (ADU) of the frames of a DARK (or SKY) exposure,
+/// streamed block by block.
+///
+/// # Errors
+/// Reading errors; fewer than 2 frames.
+pub fn dark_statistics(rec: &mut dyn Recording) -> Result<(Vec<f64>, Vec<f64>), CalibError> {
+    let npix = rec.layout().npix();
+    let n = rec.n_frames();
+    if n < 2 {
+        return Err(CalibError::Input {
+            file: rec.source().into(),
+            message: format!("DARK with {n} frame(s): at least 2 are needed for σ"),
+        });
+    }
+    let mut block = FrameBlock::default();
+    let mut s1 = vec![0.0f64; npix];
+    let mut s2 = vec![0.0f64; npix];
+    // Shift by the first frame for a stable variance.
+    let mut shift = vec![0.0f64; npix];
+    let mut k = 0;
+    while rec.read_frames(k, BLOCK, &mut block)? > 0 {
+        for i in 0..block.len() {
+            let f = block.frame(i, npix);
+            if k + i == 0 {
+                for p in 0..npix {
+                    shift[p] = f[p] as f64;
+                }
+            }
+            for p in 0..npix {
+                let x = f[p] as f64 - shift[p];
+                s1[p] += x;
+                s2[p] += x * x;
+            }
+        }
+        k += block.len();
+    }
+    let nf = k as f64;
+    let mean: Vec<f64> = (0..npix).map(|p| shift[p] + s1[p] / nf).collect();
+    let sigma: Vec<f64> = (0..npix)
+        .map(|p| ((s2[p] - s1[p] * s1[p] / nf) / (nf - 1.0)).max(0.0).sqrt())
+        .collect();
+    Ok((mean, sigma))
+}
+
+/// A dark for `replay --dark`: an ESO dark map (mean and σ as they are, DESIGN.md §10) or a
+/// DARK/SKY exposure (per-pixel mean and σ of its frames). Returns (mean, σ, layout).
+///
+/// # Errors
+/// Unreadable file, a recording that is neither a dark map nor a DARK/SKY exposure.
+pub fn load_dark(path: &Path) -> Result<(Vec<f64>, Vec<f64>, crate::io::Layout), CalibError> {
+    let mut rec = crate::io::open_recording(path, None)?;
+    if rec.n_frames() == 1 && rec.header().dpr_type().is_none() {
+        return Ok(read_dark_map(path)?);
+    }
+    match rec.header().dpr_type() {
+        Some(crate::io::DprType::Dark) | Some(crate::io::DprType::Sky) => {}
+        other => {
+            return Err(input(
+                path,
+                format!(
+                    "DPR TYPE {}: a dark is a DARK or SKY exposure or an ESO dark map",
+                    other.map_or("(none)", |t| t.as_str())
+                ),
+            ))
+        }
+    }
+    let (m, s) = dark_statistics(rec.as_mut())?;
+    Ok((m, s, rec.layout().clone()))
+}
+
 fn median(v: &mut [f64]) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     if v.is_empty() {
@@ -451,33 +521,7 @@ pub fn calibrate(paths: &[PathBuf], opts: &CalibOptions) -> Result<Calibration, 
                     format!("DARK with {n} frame(s): at least 2 are needed for σ"),
                 ));
             }
-            let mut s1 = vec![0.0f64; npix];
-            let mut s2 = vec![0.0f64; npix];
-            // Shift by the first frame for a stable variance.
-            let mut shift = vec![0.0f64; npix];
-            let mut k = 0;
-            while o.rec.read_frames(k, BLOCK, &mut block)? > 0 {
-                for i in 0..block.len() {
-                    let f = block.frame(i, npix);
-                    if k + i == 0 {
-                        for p in 0..npix {
-                            shift[p] = f[p] as f64;
-                        }
-                    }
-                    for p in 0..npix {
-                        let x = f[p] as f64 - shift[p];
-                        s1[p] += x;
-                        s2[p] += x * x;
-                    }
-                }
-                k += block.len();
-            }
-            let nf = k as f64;
-            let mean: Vec<f64> = (0..npix).map(|p| shift[p] + s1[p] / nf).collect();
-            let sigma: Vec<f64> = (0..npix)
-                .map(|p| ((s2[p] - s1[p] * s1[p] / nf) / (nf - 1.0)).max(0.0).sqrt())
-                .collect();
-            (mean, sigma)
+            dark_statistics(o.rec.as_mut())?
         }
     };
     let bad_pixels: Vec<bool> = {

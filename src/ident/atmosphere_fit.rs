@@ -416,3 +416,82 @@ pub fn product_table(fit: &AtmosphereFit) -> crate::io::fits::Table {
     t.set_keyword("RATE", crate::io::KeyValue::Float(fit.rate_hz), "[Hz]");
     t
 }
+/// The PD model of an `AR_FIT` product for the core: per baseline the AR(30) row `v`, the
+/// innovation variance σ_v², the measured-noise variance σ_w² and the asymptotic Kalman gain of
+/// the product's last window (the model the product recommends for what follows).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ArModel {
+    /// v_1..v_30 per baseline.
+    pub v: Vec<Vec<f64>>,
+    /// σ_v² per baseline (rad²).
+    pub sigma2: Vec<f64>,
+    /// σ_w² per baseline (rad²).
+    pub noise_var: Vec<f64>,
+    /// Kalman gain (30) per baseline.
+    pub gain: Vec<Vec<f64>>,
+}
+
+/// Read the last window of each baseline of an `AR_FIT` product (`fit-atmosphere -o`).
+///
+/// # Errors
+/// Missing table or column, a baseline without a window, a row of the wrong length, naming
+/// the file.
+pub fn load_ar(path: &std::path::Path) -> Result<ArModel, crate::io::IoError> {
+    use crate::io::IoError;
+    let t = crate::io::fits::read_table(path, "AR_FIT")?;
+    let missing = |c: &str| IoError::content(path, "AR_FIT", Some(c), "missing column");
+    let names = t
+        .column("BASELINE")
+        .and_then(|c| c.strings())
+        .ok_or_else(|| missing("BASELINE"))?
+        .to_vec();
+    let window = t.f64_values("WINDOW").ok_or_else(|| missing("WINDOW"))?.0;
+    let mut last: [Option<(f64, usize)>; N_BASE] = [None; N_BASE];
+    for (row, name) in names.iter().enumerate() {
+        let Some(b) = BASELINE_NAMES.iter().position(|n| *n == name.trim()) else {
+            return Err(IoError::content(
+                path,
+                "AR_FIT",
+                Some("BASELINE"),
+                format!("row {}: unknown baseline {name:?}", row + 1),
+            ));
+        };
+        if last[b].is_none_or(|(w, _)| window[row] >= w) {
+            last[b] = Some((window[row], row));
+        }
+    }
+    let mut m = ArModel {
+        v: vec![],
+        sigma2: vec![],
+        noise_var: vec![],
+        gain: vec![],
+    };
+    for b in 0..N_BASE {
+        let Some((_, row)) = last[b] else {
+            return Err(IoError::content(
+                path,
+                "AR_FIT",
+                Some("BASELINE"),
+                format!("no window for baseline {}", BASELINE_NAMES[b]),
+            ));
+        };
+        let get = |c: &str, len: usize| -> Result<Vec<f64>, IoError> {
+            let v = t.row_f64(c, row).ok_or_else(|| missing(c))?;
+            if v.len() != len {
+                return Err(IoError::content(
+                    path,
+                    "AR_FIT",
+                    Some(c),
+                    format!("{} values per row, expected {len}", v.len()),
+                ));
+            }
+            Ok(v)
+        };
+        m.v.push(get("V", 30)?);
+        m.gain.push(get("GAIN", 30)?);
+        m.sigma2.push(get("SIGMA2", 1)?[0]);
+        m.noise_var.push(get("NOISE_VAR", 1)?[0]);
+    }
+    Ok(m)
+}
+

@@ -893,6 +893,75 @@ pub fn product_keywords(fit: &PiezoFit, header: &mut Header) {
     );
 }
 
+/// The piezo taps (rad/V, 5 per beam) of a `PIEZO_FIT` product (`identify-piezo -o`), for the
+/// core's actuator model and the POL reconstruction.
+///
+/// # Errors
+/// Missing table or column, taps in another unit (a delay-line fit), an order other than 5,
+/// a beam missing, non-positive static gain, naming the file.
+pub fn load_piezo(path: &std::path::Path) -> Result<[[f64; 5]; N_TEL], crate::io::IoError> {
+    use crate::io::IoError;
+    let t = crate::io::fits::read_table(path, "PIEZO_FIT")?;
+    let missing = |c: &str| IoError::content(path, "PIEZO_FIT", Some(c), "missing column");
+    let beams = t.f64_values("BEAM").ok_or_else(|| missing("BEAM"))?.0;
+    let taps_col = t.column("TAPS").ok_or_else(|| missing("TAPS"))?;
+    if taps_col.unit.trim() != "rad/V" {
+        return Err(IoError::content(
+            path,
+            "PIEZO_FIT",
+            Some("TAPS"),
+            format!(
+                "taps in {:?}: a piezo model (rad/V, from a PIEZOTF) is needed, not a delay-line fit",
+                taps_col.unit
+            ),
+        ));
+    }
+    let (taps, k) = t.f64_values("TAPS").ok_or_else(|| missing("TAPS"))?;
+    if k != 5 {
+        return Err(IoError::content(
+            path,
+            "PIEZO_FIT",
+            Some("TAPS"),
+            format!("{k} taps per beam; the core's piezo model has 5 (Table \"tb:gain\")"),
+        ));
+    }
+    let mut out = [[0.0; 5]; N_TEL];
+    let mut seen = [false; N_TEL];
+    for (row, &beam) in beams.iter().enumerate() {
+        let b = beam as usize;
+        if !(1..=N_TEL).contains(&b) || beam.fract() != 0.0 {
+            return Err(IoError::content(
+                path,
+                "PIEZO_FIT",
+                Some("BEAM"),
+                format!("row {}: beam {beam} (1..4 expected)", row + 1),
+            ));
+        }
+        out[b - 1].copy_from_slice(&taps[row * 5..row * 5 + 5]);
+        seen[b - 1] = true;
+    }
+    for t in 0..N_TEL {
+        let g: f64 = out[t].iter().sum();
+        if !seen[t] {
+            return Err(IoError::content(
+                path,
+                "PIEZO_FIT",
+                Some("BEAM"),
+                format!("no row for beam {} (a piezo product for other telescopes?)", t + 1),
+            ));
+        }
+        if !(g.is_finite() && g > 0.0) {
+            return Err(IoError::content(
+                path,
+                "PIEZO_FIT",
+                Some("TAPS"),
+                format!("beam {}: static gain {g} rad/V (must be positive)", t + 1),
+            ));
+        }
+    }
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -175,6 +175,14 @@ impl FitsNum for i32 {
 impl FitsNum for i64 {
     const CODE: c_int = sys::TLONGLONG as c_int;
 }
+// `num_complex::Complex` is `#[repr(C)]` (re, im): cfitsio's `ffpclc`/`ffpclm` layout, with
+// `nelem` counting complex values.
+impl FitsNum for num_complex::Complex<f32> {
+    const CODE: c_int = TCOMPLEX;
+}
+impl FitsNum for num_complex::Complex<f64> {
+    const CODE: c_int = TDBLCOMPLEX;
+}
 
 impl Drop for Fits {
     fn drop(&mut self) {
@@ -560,6 +568,28 @@ impl Fits {
                 1,
                 data.len() as i64,
                 data.as_ptr() as *mut std::ffi::c_void,
+                &mut status,
+            )
+        };
+        check(status)
+    }
+
+    /// Write logical values (`L` column) from row 1 on.
+    fn write_logical(&self, col: c_int, data: &[bool]) -> St<()> {
+        if data.is_empty() {
+            return Ok(());
+        }
+        let mut buf: Vec<c_char> = data.iter().map(|&b| c_char::from(b)).collect();
+        let mut status = 0;
+        // SAFETY: buf holds nelem logical values (0/1), only read by cfitsio.
+        unsafe {
+            sys::ffpcll(
+                self.ptr,
+                col,
+                1,
+                1,
+                buf.len() as i64,
+                buf.as_mut_ptr(),
                 &mut status,
             )
         };
@@ -1028,6 +1058,36 @@ pub enum ColumnData {
         /// Values per row.
         repeat: usize,
     },
+    /// `rI`: 16-bit integers (what OIFITS requires of `TARGET_ID` and `STA_INDEX`; read back as
+    /// `I32`).
+    I16 {
+        /// Values, row after row.
+        values: Vec<i16>,
+        /// Values per row.
+        repeat: usize,
+    },
+    /// `rC`: single-precision complex, written as such (the reader returns C columns as
+    /// interleaved `F32` with twice the repeat, see [`read_table`]).
+    C32 {
+        /// Values, row after row.
+        values: Vec<num_complex::Complex<f32>>,
+        /// Complex values per row.
+        repeat: usize,
+    },
+    /// `rM`: double-precision complex (read back as interleaved `F64`).
+    C64 {
+        /// Values, row after row.
+        values: Vec<num_complex::Complex<f64>>,
+        /// Complex values per row.
+        repeat: usize,
+    },
+    /// `rL`: logical (read back as `I32` 0/1).
+    Bool {
+        /// Values, row after row.
+        values: Vec<bool>,
+        /// Values per row.
+        repeat: usize,
+    },
     /// `wA`: one string of at most `width` characters per row.
     Str {
         /// One string per row (trailing blanks are not significant in FITS).
@@ -1044,7 +1104,11 @@ impl ColumnData {
             ColumnData::F64 { repeat, .. }
             | ColumnData::F32 { repeat, .. }
             | ColumnData::I32 { repeat, .. }
-            | ColumnData::I64 { repeat, .. } => *repeat,
+            | ColumnData::I64 { repeat, .. }
+            | ColumnData::I16 { repeat, .. }
+            | ColumnData::C32 { repeat, .. }
+            | ColumnData::C64 { repeat, .. }
+            | ColumnData::Bool { repeat, .. } => *repeat,
             ColumnData::Str { .. } => 1,
         }
     }
@@ -1056,6 +1120,10 @@ impl ColumnData {
             ColumnData::F32 { values, .. } => values.len(),
             ColumnData::I32 { values, .. } => values.len(),
             ColumnData::I64 { values, .. } => values.len(),
+            ColumnData::I16 { values, .. } => values.len(),
+            ColumnData::C32 { values, .. } => values.len(),
+            ColumnData::C64 { values, .. } => values.len(),
+            ColumnData::Bool { values, .. } => values.len(),
             ColumnData::Str { values, .. } => values.len(),
         }
     }
@@ -1073,14 +1141,18 @@ impl ColumnData {
         }
     }
 
-    /// Numeric values as f64 (None for strings).
+    /// Real values as f64 (logical as 0/1; None for strings and complex values).
     pub fn to_f64(&self) -> Option<Vec<f64>> {
         match self {
             ColumnData::F64 { values, .. } => Some(values.clone()),
             ColumnData::F32 { values, .. } => Some(values.iter().map(|&x| x as f64).collect()),
             ColumnData::I32 { values, .. } => Some(values.iter().map(|&x| x as f64).collect()),
             ColumnData::I64 { values, .. } => Some(values.iter().map(|&x| x as f64).collect()),
-            ColumnData::Str { .. } => None,
+            ColumnData::I16 { values, .. } => Some(values.iter().map(|&x| x as f64).collect()),
+            ColumnData::Bool { values, .. } => {
+                Some(values.iter().map(|&x| f64::from(u8::from(x))).collect())
+            }
+            ColumnData::C32 { .. } | ColumnData::C64 { .. } | ColumnData::Str { .. } => None,
         }
     }
 
@@ -1091,6 +1163,10 @@ impl ColumnData {
             ColumnData::F32 { repeat, .. } => format!("{repeat}E"),
             ColumnData::I32 { repeat, .. } => format!("{repeat}J"),
             ColumnData::I64 { repeat, .. } => format!("{repeat}K"),
+            ColumnData::I16 { repeat, .. } => format!("{repeat}I"),
+            ColumnData::C32 { repeat, .. } => format!("{repeat}C"),
+            ColumnData::C64 { repeat, .. } => format!("{repeat}M"),
+            ColumnData::Bool { repeat, .. } => format!("{repeat}L"),
             ColumnData::Str { width, .. } => format!("{width}A"),
         }
     }
@@ -1122,7 +1198,7 @@ impl Column {
         self.data.repeat()
     }
 
-    /// Numeric values as f64 with the values per row (None for strings).
+    /// Numeric values as f64 with the values per row (None for strings and complex columns).
     pub fn f64_values(&self) -> Option<(Vec<f64>, usize)> {
         self.data.to_f64().map(|v| (v, self.data.repeat()))
     }
@@ -1311,6 +1387,10 @@ fn write_table_hdu(fits: &Fits, file: &Path, t: &Table) -> Result<(), IoError> {
             ColumnData::F32 { values, .. } => fits.write_num::<f32>(num, 0, values),
             ColumnData::I32 { values, .. } => fits.write_num::<i32>(num, 0, values),
             ColumnData::I64 { values, .. } => fits.write_num::<i64>(num, 0, values),
+            ColumnData::I16 { values, .. } => fits.write_num::<i16>(num, 0, values),
+            ColumnData::C32 { values, .. } => fits.write_num(num, 0, values),
+            ColumnData::C64 { values, .. } => fits.write_num(num, 0, values),
+            ColumnData::Bool { values, .. } => fits.write_logical(num, values),
             ColumnData::Str { values, .. } => fits.write_strings(num, values),
         };
         r.map_err(|s| ctx(Some(&c.name), s))?;
@@ -2146,6 +2226,8 @@ pub struct FitsRecording {
     times: Vec<i64>,
     data: DataHdu,
     opdc_hdu: Option<c_int>,
+    /// `OPDC` TIME, unwrapped, read at the first OPDC access.
+    opdc_times: Option<Vec<i64>>,
 }
 
 impl std::fmt::Debug for FitsRecording {
@@ -2205,6 +2287,7 @@ impl FitsRecording {
             times,
             data,
             opdc_hdu,
+            opdc_times: None,
         })
     }
 
@@ -2282,29 +2365,61 @@ impl Recording for FitsRecording {
         Ok(self.times.clone())
     }
 
-    fn opdc(&mut self) -> Result<Option<Opdc>, IoError> {
+    fn opdc_len(&mut self) -> Result<usize, IoError> {
+        let Some(num) = self.opdc_hdu else {
+            return Ok(0);
+        };
+        let e = |s: c_int| IoError::content(&self.path, EXT_OPDC, None, status_text(s));
+        self.fits.move_to(num).map_err(e)?;
+        self.fits.nrows().map_err(e)
+    }
+
+    fn read_opdc(&mut self, start: usize, max: usize) -> Result<Option<Opdc>, IoError> {
         let Some(num) = self.opdc_hdu else {
             return Ok(None);
         };
-        read_opdc(&self.fits, &self.path, num).map(Some)
+        // A 1J TIME unwraps from the first row: the table's times are read once and kept (as
+        // the frames' are), the other columns block by block.
+        if self.opdc_times.is_none() {
+            let e = |col: Option<&str>, s: c_int| {
+                IoError::content(&self.path, EXT_OPDC, col, status_text(s))
+            };
+            self.fits.move_to(num).map_err(|s| e(None, s))?;
+            let n = self.fits.nrows().map_err(|s| e(None, s))?;
+            let cols = self.fits.columns().map_err(|s| e(None, s))?;
+            let time = numeric_col(&self.path, EXT_OPDC, &cols, "TIME", Some(1), true)?
+                .expect("required");
+            self.opdc_times = Some(read_time(&self.fits, &self.path, EXT_OPDC, time, n)?);
+        }
+        let times = self.opdc_times.as_deref().unwrap_or_default();
+        read_opdc(&self.fits, &self.path, num, times, start, max).map(Some)
     }
 }
 
-fn read_opdc(fits: &Fits, file: &Path, num: c_int) -> Result<Opdc, IoError> {
+/// Rows `start .. start + max` (clamped to the table) of an `OPDC` table.
+fn read_opdc(
+    fits: &Fits,
+    file: &Path,
+    num: c_int,
+    times: &[i64],
+    start: usize,
+    max: usize,
+) -> Result<Opdc, IoError> {
     let ext = EXT_OPDC;
     let e = |col: Option<&str>, s: c_int| IoError::content(file, ext, col, status_text(s));
     fits.move_to(num).map_err(|s| e(None, s))?;
-    let n = fits.nrows().map_err(|s| e(None, s))?;
+    let nrows = fits.nrows().map_err(|s| e(None, s))?;
+    let start = start.min(nrows);
+    let n = max.min(nrows - start);
     let cols = fits.columns().map_err(|s| e(None, s))?;
-    let time = numeric_col(file, ext, &cols, "TIME", Some(1), true)?.expect("required");
-    let time_us = read_time(fits, file, ext, time, n)?;
+    let time_us = times[start..start + n].to_vec();
 
     let ints = |name: &str| -> Result<Option<Vec<i32>>, IoError> {
         let Some(c) = numeric_col(file, ext, &cols, name, Some(1), false)? else {
             return Ok(None);
         };
         let mut v = vec![0; n];
-        fits.read_num::<i32>(c.num, 0, &mut v)
+        fits.read_num::<i32>(c.num, start, &mut v)
             .map_err(|s| e(Some(name), s))?;
         Ok(Some(v))
     };
@@ -2322,7 +2437,7 @@ fn read_opdc(fits: &Fits, file: &Path, num: c_int) -> Result<Opdc, IoError> {
             return Ok(None);
         };
         let mut v = vec![0.0; n * r];
-        fits.read_num::<f32>(c.num, 0, &mut v)
+        fits.read_num::<f32>(c.num, start, &mut v)
             .map_err(|s| e(Some(name), s))?;
         Ok(Some(v))
     };
@@ -2331,7 +2446,7 @@ fn read_opdc(fits: &Fits, file: &Path, num: c_int) -> Result<Opdc, IoError> {
             return Ok(None);
         };
         let mut v = vec![0.0; n * r];
-        fits.read_num::<f64>(c.num, 0, &mut v)
+        fits.read_num::<f64>(c.num, start, &mut v)
             .map_err(|s| e(Some(name), s))?;
         Ok(Some(v))
     };

@@ -1898,15 +1898,22 @@ impl Recording for McapRecording {
         Ok(times)
     }
 
-    fn opdc(&mut self) -> Result<Option<Opdc>, IoError> {
-        let n = self.info.n_opdc;
-        if n == 0 {
+    fn opdc_len(&mut self) -> Result<usize, IoError> {
+        Ok(self.info.n_opdc)
+    }
+
+    fn read_opdc(&mut self, start: usize, max: usize) -> Result<Option<Opdc>, IoError> {
+        let total = self.info.n_opdc;
+        if total == 0 {
             return Ok(None);
         }
+        let start = start.min(total);
+        let end = start + max.min(total - start);
+        let n = end - start;
         let (index, path) = (self.info.index, self.path.clone());
         let mut table = Opdc::default();
         let mut row = proto::OpdcRow::default();
-        self.visit(true, 0, n, |k, data, _| {
+        self.visit(true, start, end, |k, data, _| {
             let bad = |column: Option<&str>, m: String| {
                 IoError::content(
                     &path,
@@ -1921,7 +1928,7 @@ impl Recording for McapRecording {
             if row.exposure as usize != index {
                 return Err(bad(None, format!("row carries exposure {}", row.exposure)));
             }
-            if k == 0 {
+            if k == start {
                 table.time_us.reserve(n);
                 table.state = with(row.state.is_some(), n);
                 table.opd = with(!row.opd.is_empty(), n);

@@ -4,8 +4,10 @@
 //! - [`fits`]: ESO-layout FITS exposures (read and write) and generic FITS binary tables;
 //! - [`mcap`]: night logs in MCAP with protobuf messages and embedded schemas.
 
+pub mod columnar;
 pub mod fits;
 pub mod mcap;
+pub mod oifits;
 pub mod recording;
 pub mod table;
 

@@ -563,8 +563,17 @@ pub trait Recording {
     ) -> Result<usize, IoError>;
     /// All frame times (µs) without the pixels.
     fn frame_times(&mut self) -> Result<Vec<i64>, IoError>;
-    /// The OPDC table, if the exposure has one.
-    fn opdc(&mut self) -> Result<Option<Opdc>, IoError>;
+    /// Number of rows of the OPDC table (0 when the exposure has none).
+    fn opdc_len(&mut self) -> Result<usize, IoError>;
+    /// Rows `start .. start + max` of the OPDC table (fewer at its end; `None` when the exposure
+    /// has no OPDC). A replay reads the table in such blocks, so that its memory does not grow
+    /// with the exposure.
+    fn read_opdc(&mut self, start: usize, max: usize) -> Result<Option<Opdc>, IoError>;
+    /// The whole OPDC table, if the exposure has one.
+    fn opdc(&mut self) -> Result<Option<Opdc>, IoError> {
+        let n = self.opdc_len()?;
+        self.read_opdc(0, n)
+    }
 }
 
 #[cfg(test)]

@@ -2,11 +2,14 @@
 //! column per baseline, either `12`…`34` (POL phase, rad) or replay's `pol_12`…`pol_34` (µm,
 //! converted to rad at λ0), with optional `var_12`…`var_34` (measurement-noise variance, rad²).
 //!
-//! Only CSV is read (a small hand parser: comma-separated, one header line, `#` comment lines and
-//! blank lines skipped, empty cells and `nan` read as NaN). Parquet is refused with a clear error:
-//! polars is not a dependency of this build.
+//! CSV is read by a small hand parser (comma-separated, one header line, `#` comment lines and
+//! blank lines skipped, empty cells and `nan` read as NaN). Parquet (`.parquet`/`.pq`, e.g.
+//! replay's `pol.parquet` with `time`, `pol_*`, `res_*` and maybe `var_*`) is read through
+//! [`crate::io::columnar::read_table`] (DESIGN.md §7) when the crate is built with the `parquet`
+//! feature; integer columns are converted to f64, other columns are ignored unless needed.
 
 use crate::geometry::{BASELINE_NAMES, N_BASE};
+use crate::io::columnar::{self, ColumnValues, TableFormat};
 use std::path::{Path, PathBuf};
 
 /// Why a table cannot be read.
@@ -45,23 +48,31 @@ pub struct BaselineTable {
     pub from_um: bool,
 }
 
-/// Reads `path` (CSV). `lambda0_um` converts replay's `pol_*` columns (µm) to rad.
+/// Reads `path` (CSV, or Parquet by its extension `.parquet`/`.pq`). `lambda0_um` converts
+/// replay's `pol_*` columns (µm) to rad.
 ///
 /// # Errors
-/// [`TableError::File`] for unreadable files, Parquet, malformed cells (with line and column),
+/// [`TableError::File`] for unreadable, corrupt or (without the `parquet` feature) Parquet files,
+/// malformed CSV cells (with line and column), non-numeric Parquet columns that are needed;
 /// [`TableError::MissingColumn`] naming the first missing column.
 pub fn read_baseline_table(path: &Path, lambda0_um: f64) -> Result<BaselineTable, TableError> {
     let err = |message: String| TableError::File {
         file: path.into(),
         message,
     };
-    if path
-        .extension()
-        .is_some_and(|e| e.eq_ignore_ascii_case("parquet") || e.eq_ignore_ascii_case("pq"))
-    {
-        return Err(err(
-            "Parquet is not supported by this build (no polars); convert to CSV".into(),
-        ));
+    if TableFormat::from_path(path) == Some(TableFormat::Parquet) {
+        let table = columnar::read_table(path).map_err(|e| err(e.reason()))?;
+        let names: Vec<String> = table.iter().map(|(n, _)| n.clone()).collect();
+        return assemble(path, &names, lambda0_um, |i| {
+            let (name, values) = &table[i];
+            match values {
+                ColumnValues::F64(v) => Ok(v.clone()),
+                ColumnValues::I64(v) => Ok(v.iter().map(|&x| x as f64).collect()),
+                ColumnValues::Bool(_) | ColumnValues::Str(_) => {
+                    Err(err(format!("column `{name}` is not numeric")))
+                }
+            }
+        });
     }
     let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
     let mut lines = text
@@ -100,12 +111,23 @@ pub fn read_baseline_table(path: &Path, lambda0_um: f64) -> Result<BaselineTable
             cols[c].push(v);
         }
     }
+    assemble(path, &names, lambda0_um, |i| Ok(cols[i].clone()))
+}
+
+/// Picks `time`, the six baselines and the optional `var_*` columns out of the named columns;
+/// `column(i)` gives the values of column `i` as f64.
+fn assemble(
+    path: &Path,
+    names: &[String],
+    lambda0_um: f64,
+    column: impl Fn(usize) -> Result<Vec<f64>, TableError>,
+) -> Result<BaselineTable, TableError> {
     let find = |n: &str| names.iter().position(|x| x == n);
     let missing = |column: String| TableError::MissingColumn {
         file: path.into(),
         column,
     };
-    let time_s = cols[find("time").ok_or_else(|| missing("time".into()))?].clone();
+    let time_s = column(find("time").ok_or_else(|| missing("time".into()))?)?;
     let from_um = find("12").is_none() && find("pol_12").is_some();
     let scale = if from_um {
         2.0 * std::f64::consts::PI / lambda0_um
@@ -121,16 +143,17 @@ pub fn read_baseline_table(path: &Path, lambda0_um: f64) -> Result<BaselineTable
             name.to_string()
         };
         let i = find(&col).ok_or_else(|| missing(col.clone()))?;
-        phase_rad[b] = cols[i].iter().map(|x| x * scale).collect();
+        phase_rad[b] = column(i)?.iter().map(|x| x * scale).collect();
         columns[b] = col;
     }
-    let noise_var = if BASELINE_NAMES
+    let var_cols: Vec<Option<usize>> = BASELINE_NAMES
         .iter()
-        .all(|n| find(&format!("var_{n}")).is_some())
-    {
+        .map(|n| find(&format!("var_{n}")))
+        .collect();
+    let noise_var = if var_cols.iter().all(Option::is_some) {
         let mut v: [Vec<f64>; N_BASE] = Default::default();
-        for (b, n) in BASELINE_NAMES.iter().enumerate() {
-            v[b] = cols[find(&format!("var_{n}")).unwrap_or(0)].clone();
+        for (b, i) in var_cols.iter().enumerate() {
+            v[b] = column(i.unwrap_or(0))?;
         }
         Some(v)
     } else {

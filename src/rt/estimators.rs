@@ -201,6 +201,8 @@ pub struct Scratch {
     gamma: Vec<Complex64>,
     /// Γ' e^{−iΦ} for the 40-DIT ring.
     cophased: Vec<Complex64>,
+    /// F_t per telescope and (channel, pol), index `t·nk + k` (the visibility normalisation).
+    flux: Vec<f64>,
 }
 
 impl Scratch {
@@ -209,7 +211,19 @@ impl Scratch {
         Scratch {
             gamma: vec![Complex64::default(); N_BASE * nk],
             cophased: vec![Complex64::default(); N_BASE * nk],
+            flux: vec![0.0; N_TEL * nk],
         }
+    }
+
+    /// The last DIT's coherent fluxes Γ' (after the P2VM and the dispersion correction), index
+    /// `b·nk + k` with `k = channel + nwave·pol`.
+    pub fn coherent_flux(&self) -> &[Complex64] {
+        &self.gamma
+    }
+
+    /// The last DIT's fluxes F_t per channel, index `t·nk + k`.
+    pub fn channel_flux(&self) -> &[f64] {
+        &self.flux
     }
 }
 
@@ -324,6 +338,7 @@ pub fn estimate(
         let photon_var = apply_variance_rows(rows, &photon);
         for t in 0..NT {
             est.flux[t] += x[t];
+            scratch.flux[t * nk + k] = x[t];
         }
         let j = k % model.nwave;
         for b in 0..N_BASE {

@@ -288,7 +288,7 @@ impl Core {
                 s.restart_sawtooth();
                 s
             },
-            pd: PdState::default(),
+            pd: PdState::new(&pd_model),
             actuators: ActuatorState::new(&actuators),
         };
         Ok(Core {
@@ -362,6 +362,7 @@ impl Core {
         {
             return Err(CoreError::Snapshot("flux windows differ".into()));
         }
+        state.pd.fits(&self.pd_model).map_err(CoreError::Snapshot)?;
         self.state = state;
         Ok(())
     }
@@ -533,6 +534,7 @@ impl Core {
                     &refs.ref_phi,
                     &est.phi,
                     &tm.actuator_opd,
+                    &est.var_phi,
                     &proj.i_pd6,
                 );
                 tm.pd_innovation = pd_out.innovation;
@@ -558,13 +560,32 @@ impl Core {
     fn scratch_npix(&self) -> usize {
         self.pixels.npix()
     }
+
+    /// The last DIT's coherent fluxes Γ' per baseline and (channel, pol), index `b·nk + k` with
+    /// `k = channel + nwave·pol` (Eq. "eq:P2VM" and the dispersion correction): what the
+    /// visibilities of `replay` are made of.
+    pub fn coherent_flux(&self) -> &[num_complex::Complex64] {
+        self.scratch.coherent_flux()
+    }
+
+    /// The last DIT's fluxes F_t per (channel, pol), index `t·nk + k`.
+    pub fn channel_flux(&self) -> &[f64] {
+        self.scratch.channel_flux()
+    }
 }
 
 /// The phase-delay model from the configuration: AR rows (random walk by default) and gains
-/// (explicit, or the asymptotic Kalman gain of each baseline's Riccati equation).
+/// (explicit, or the asymptotic Kalman gain of each baseline's Riccati equation); for the
+/// time-varying controller also the initial filtered covariances from the asymptotic solution.
 fn pd_model(config: &CoreConfig) -> Result<PdModel, CoreError> {
     let mut v = [[0.0; AR_ORDER]; N_BASE];
     let mut gain = [[0.0; AR_ORDER]; N_BASE];
+    let time_varying = config.pd.controller == crate::config::PdController::TimeVarying;
+    let mut initial = if time_varying {
+        Some(Box::new([[[0.0; AR_ORDER]; AR_ORDER]; N_BASE]))
+    } else {
+        None
+    };
     for b in 0..N_BASE {
         match &config.pd.ar {
             Some(rows) => v[b].copy_from_slice(&rows[b]),
@@ -579,6 +600,11 @@ fn pd_model(config: &CoreConfig) -> Result<PdModel, CoreError> {
                         source,
                     })?;
                 gain[b].copy_from_slice(&sol.gain);
+                if let Some(init) = initial.as_deref_mut() {
+                    let sigma_inf: pd::Covariance =
+                        std::array::from_fn(|i| std::array::from_fn(|j| sol.sigma[(i, j)]));
+                    init[b] = pd::filtered_from_prediction(&sigma_inf, config.pd.sigma_w2[b]);
+                }
             }
         }
     }
@@ -586,5 +612,8 @@ fn pd_model(config: &CoreConfig) -> Result<PdModel, CoreError> {
         v,
         gain,
         n_dit: config.n_dit(),
+        controller: config.pd.controller,
+        sigma_v2: config.pd.sigma_v2,
+        initial_covariance: initial,
     })
 }

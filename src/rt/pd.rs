@@ -1,11 +1,12 @@
-//! Phase-delay controller (Sect. "sec:control3"): an asymptotic Kalman filter on AR(30) states.
+//! Phase-delay controller (Sect. "sec:control3"): a Kalman filter on AR(30) states, with the
+//! paper's asymptotic gain or the time-varying gain of its conclusion.
 //!
 //! Per baseline, a state `x̂` of the last 30 values of the disturbance in companion form
 //! (`A_V` with first row `v_1..v_30`, `B_V = C_V = e_1`, Sect. "sec:eqState"). Each DIT:
 //! - predict `x̂_{n|n−1} = A_V x̂_{n−1}` (Eq. "eq:stateEstim");
 //! - innovation `ε = Ref_Φ − Φ + M C_P x_P − C_V x̂_{n|n−1}` (Eq. "eq:varpd"), wrapped to
 //!   `[−π, π)`, weighted `ε' = I_PD⁶ ε` (Eq. "eq:eI6");
-//! - update `x̂_n = A_V x̂_{n−1} + G_PD ε'` (Eq. "eq:G") with the asymptotic Kalman gain;
+//! - update `x̂_n = A_V x̂_{n−1} + G_PD ε'` (Eq. "eq:G");
 //! - command `u_PD = M† C_V A_V^{n_DIT} x̂` (Eq. "eq:ucompd").
 //!
 //! The paper's signs in the innovation and in the observation equation (Eq. "eq:erOPD",
@@ -13,22 +14,77 @@
 //! and is kept as written. Because the innovation removes the modelled actuator contribution
 //! `M C_P x_P`, the filter sees the pseudo-open-loop disturbance: GD jumps, search and modulation
 //! do not disturb it.
+//!
+//! # The gain
+//!
+//! [`PdController::Asymptotic`] (the paper's, Sect. "sec:kalFilter"): `G_PD` is the asymptotic
+//! Kalman gain of the algebraic Riccati equation with the configured `σ_v²`, `Σ_w`, fixed for the
+//! exposure (DESIGN.md §4 item 11).
+//!
+//! [`PdController::TimeVarying`] (the paper's suggested improvement, Sect. "Have we reached the
+//! ultimate accuracy?", DESIGN.md §4 end): per baseline the covariance is propagated every DIT
+//! with the equation of state and updated with that DIT's measured phase variance
+//! `σ_w² = Var Φ_b` (Eq. "eq:varPhi", the 5-DIT estimate the weights use):
+//!
+//! - `Σ⁻ = A_V Σ A_Vᵀ + σ_v² e₁e₁ᵀ` — in `O(n²)`: for a companion matrix `(A Σ Aᵀ)_{ij} =
+//!   Σ_{i−1,j−1}` for `i, j ≥ 1`, the first row is `(vᵀΣv, (Σv)_0, …, (Σv)_{n−2})`;
+//! - `K = Σ⁻e₁ / (e₁ᵀΣ⁻e₁ + σ_w²)`;
+//! - `Σ = (I − K e₁ᵀ) Σ⁻ (I − K e₁ᵀ)ᵀ + σ_w² K Kᵀ` (the Joseph form, a sum of positive
+//!   semi-definite terms), computed on the lower triangle and mirrored, so that `Σ` stays
+//!   exactly symmetric and positive semi-definite.
+//!
+//! A DIT whose `Var Φ_b` is `+∞` (start-up windows), not finite or not positive, or whose row of
+//! `I_PD⁶` is zero (rank 0, a telescope flagged lost: `ε'_b = 0` whatever was measured) brings no
+//! information: `Σ = Σ⁻`, gain 0, the state coasts on the model. (Updating `Σ` on such DITs with
+//! the baseline's finite Var Φ made the filter confident about states it had only coasted: in a
+//! re-run where the flux of all beams drops to a quarter — which flags the telescopes lost for
+//! ≈ 1 s — the time-varying filter then reached 550 nm where the asymptotic one reached 200 nm.) The filter starts from
+//! the asymptotic solution of the configured `σ_v²`, `Σ_w`: the stored (filtered) covariance is
+//! `Σ₀ = (I − G e₁ᵀ) Σ∞ (Joseph form)`, so the first prediction is `Σ∞` itself and, with
+//! `Var Φ = Σ_w` every DIT, the gain is the asymptotic gain from the first DIT on. If a model
+//! with roots outside the unit circle drives `Σ` to overflow, the baseline's covariance restarts
+//! from `Σ₀`.
+//!
+//! `I_PD⁶` still weights and projects the innovations, as in the asymptotic filter; the
+//! time-varying gain uses the baseline's own `Var Φ`, not the (smaller) variance of the projected
+//! innovation — a baseline below threshold whose error `I_PD⁶` reconstructs from the others is
+//! therefore corrected with the gain of its own S/N.
 
-use crate::config::AR_ORDER;
+use crate::config::{PdController, AR_ORDER};
 use crate::geometry::{opd_to_pistons, wrap, N_BASE, N_TEL};
 use crate::ident::ar::{dot, predict_first};
 use nalgebra::{Matrix6, Vector6};
 use serde::{Deserialize, Serialize};
+
+/// A 30 × 30 covariance matrix of one baseline's AR(30) state, row-major.
+pub type Covariance = [[f64; AR_ORDER]; AR_ORDER];
 
 /// The fixed model of the controller: AR rows, Kalman gains, prediction horizon.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PdModel {
     /// First row `v_1..v_30` of `A_V` per baseline.
     pub v: [[f64; AR_ORDER]; N_BASE],
-    /// Asymptotic Kalman gain `G_PD` per baseline.
+    /// Asymptotic Kalman gain `G_PD` per baseline (the time-varying controller starts from it).
     pub gain: [[f64; AR_ORDER]; N_BASE],
     /// Prediction horizon n_DIT.
     pub n_dit: usize,
+    /// Which gain the controller uses.
+    pub controller: PdController,
+    /// AR innovation variance σ_v² per baseline (rad²), propagated by the time-varying filter.
+    pub sigma_v2: [f64; N_BASE],
+    /// Initial filtered covariance `Σ₀` per baseline of the time-varying filter (`None` for the
+    /// asymptotic controller).
+    pub initial_covariance: Option<Box<[Covariance; N_BASE]>>,
+}
+
+/// State of the time-varying filter: the filtered covariance and the last gain, per baseline.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TimeVaryingState {
+    /// `Σ_{n|n}` per baseline, after this DIT's update.
+    pub sigma: [Covariance; N_BASE],
+    /// The gain `K` used at the last DIT (0 where that DIT's `Var Φ` was unusable). Informative:
+    /// the next DIT recomputes it from `sigma`.
+    pub gain: [[f64; AR_ORDER]; N_BASE],
 }
 
 /// State of the controller.
@@ -36,12 +92,17 @@ pub struct PdModel {
 pub struct PdState {
     /// `x̂` per baseline (newest first).
     pub x_hat: [[f64; AR_ORDER]; N_BASE],
+    /// The covariances of the time-varying controller (`None` for the asymptotic one; absent
+    /// from snapshots written by the asymptotic controller, so their text is unchanged).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time_varying: Option<Box<TimeVaryingState>>,
 }
 
 impl Default for PdState {
     fn default() -> Self {
         PdState {
             x_hat: [[0.0; AR_ORDER]; N_BASE],
+            time_varying: None,
         }
     }
 }
@@ -57,14 +118,139 @@ pub struct PdOutput {
     pub u_pd: [f64; N_TEL],
 }
 
+/// The filtered covariance `Σ₀ = (I − G e₁ᵀ) Σ∞ (I − G e₁ᵀ)ᵀ + σ_w² G Gᵀ` that makes the first
+/// prediction `A Σ₀ Aᵀ + σ_v² e₁e₁ᵀ` equal to the asymptotic `Σ∞` (the Riccati equation), with
+/// `G = Σ∞e₁ / (Σ∞₀₀ + σ_w²)`. `sigma_inf` is the prediction covariance of
+/// [`crate::ident::riccati::kalman_gain_ar`].
+pub fn filtered_from_prediction(sigma_inf: &Covariance, sigma_w2: f64) -> Covariance {
+    let mut s = *sigma_inf;
+    let mut gain = [0.0; AR_ORDER];
+    joseph_update(&mut s, sigma_w2, &mut gain);
+    s
+}
+
+/// One DIT of the time-varying Kalman covariance: `Σ ← A Σ Aᵀ + σ_v² e₁e₁ᵀ` (companion `A` of
+/// first row `v`, in `O(n²)`), then, when `sigma_w2` is finite and positive, the gain
+/// `K = Σ⁻e₁ / (Σ⁻₀₀ + σ_w²)` into `gain` and the Joseph-form update of `Σ`; otherwise `gain = 0`
+/// and `Σ = Σ⁻`. `sigma` is the filtered covariance of the previous DIT on entry and of this DIT
+/// on return. Allocation-free.
+pub fn kalman_covariance_step(
+    sigma: &mut Covariance,
+    v: &[f64; AR_ORDER],
+    sigma_v2: f64,
+    sigma_w2: f64,
+    gain: &mut [f64; AR_ORDER],
+) {
+    propagate(sigma, v, sigma_v2);
+    if sigma_w2.is_finite() && sigma_w2 > 0.0 {
+        joseph_update(sigma, sigma_w2, gain);
+    } else {
+        *gain = [0.0; AR_ORDER];
+    }
+}
+
+/// `Σ ← A Σ Aᵀ + σ_v² e₁e₁ᵀ` for the companion matrix of `v`, `Σ` symmetric.
+fn propagate(sigma: &mut Covariance, v: &[f64; AR_ORDER], sigma_v2: f64) {
+    const N: usize = AR_ORDER;
+    // r = Σ v (Σ symmetric: row i of Σ dotted with v is (Σv)_i).
+    let mut r = [0.0; N];
+    for (ri, row) in r.iter_mut().zip(sigma.iter()) {
+        *ri = dot(row, v);
+    }
+    let s = dot(&r, v);
+    // Shift down-right in place, from the bottom-right corner.
+    for i in (1..N).rev() {
+        let (upper, lower) = sigma.split_at_mut(i);
+        let src = &upper[i - 1];
+        let dst = &mut lower[0];
+        dst[1..N].copy_from_slice(&src[0..N - 1]);
+    }
+    sigma[0][0] = s + sigma_v2;
+    for j in 1..N {
+        sigma[0][j] = r[j - 1];
+        sigma[j][0] = r[j - 1];
+    }
+}
+
+/// `K = Σ⁻e₁ / (Σ⁻₀₀ + σ_w²)` and `Σ = (I − K e₁ᵀ) Σ⁻ (I − K e₁ᵀ)ᵀ + σ_w² K Kᵀ`:
+/// element-wise `Σ_ij − K_i c_j − c_i K_j + (c_0 + σ_w²) K_i K_j` with `c = Σ⁻e₁`, on the lower
+/// triangle, mirrored.
+fn joseph_update(sigma: &mut Covariance, sigma_w2: f64, gain: &mut [f64; AR_ORDER]) {
+    const N: usize = AR_ORDER;
+    let mut c = [0.0; N];
+    for (ci, row) in c.iter_mut().zip(sigma.iter()) {
+        *ci = row[0];
+    }
+    let s = c[0] + sigma_w2;
+    let inv = 1.0 / s;
+    for (g, &ci) in gain.iter_mut().zip(c.iter()) {
+        *g = ci * inv;
+    }
+    for i in 0..N {
+        let (ki, ci) = (gain[i], c[i]);
+        let ski = s * ki;
+        for j in 0..=i {
+            let x = sigma[i][j] - ki * c[j] - ci * gain[j] + ski * gain[j];
+            sigma[i][j] = x;
+            sigma[j][i] = x;
+        }
+    }
+}
+
 impl PdState {
-    /// One DIT. `actuator_opd` is `M C_P x_P`, the modelled actuator phase on each baseline.
+    /// The state a core with this model starts from: `x̂ = 0` and, for the time-varying
+    /// controller, the covariances `Σ₀` of the model.
+    pub fn new(model: &PdModel) -> PdState {
+        PdState {
+            x_hat: [[0.0; AR_ORDER]; N_BASE],
+            time_varying: model.initial_covariance.as_ref().map(|s0| {
+                Box::new(TimeVaryingState {
+                    sigma: **s0,
+                    gain: model.gain,
+                })
+            }),
+        }
+    }
+
+    /// Whether a (restored) state fits the model: the time-varying covariances are present
+    /// exactly when the controller is time-varying, finite, with a non-negative diagonal.
+    pub fn fits(&self, model: &PdModel) -> Result<(), String> {
+        match (model.controller, &self.time_varying) {
+            (PdController::Asymptotic, None) => Ok(()),
+            (PdController::Asymptotic, Some(_)) => Err(
+                "the snapshot holds time-varying Kalman covariances, the core's controller is asymptotic"
+                    .into(),
+            ),
+            (PdController::TimeVarying, None) => Err(
+                "the core's controller is time-varying, the snapshot has no Kalman covariances"
+                    .into(),
+            ),
+            (PdController::TimeVarying, Some(tv)) => {
+                for (b, s) in tv.sigma.iter().enumerate() {
+                    if s.iter().flatten().any(|x| !x.is_finite())
+                        || (0..AR_ORDER).any(|i| s[i][i] < 0.0)
+                    {
+                        return Err(format!(
+                            "Kalman covariance of baseline {} is not finite or has a negative variance",
+                            crate::geometry::BASELINE_NAMES[b]
+                        ));
+                    }
+                }
+                Ok(())
+            }
+        }
+    }
+
+    /// One DIT. `actuator_opd` is `M C_P x_P`, the modelled actuator phase on each baseline;
+    /// `var_phi` the DIT's phase variances (rad², `+∞` while invalid), used by the time-varying
+    /// controller only.
     pub fn step(
         &mut self,
         model: &PdModel,
         ref_phi: &[f64; N_BASE],
         phi: &[f64; N_BASE],
         actuator_opd: &[f64; N_BASE],
+        var_phi: &[f64; N_BASE],
         i_pd6: &Matrix6<f64>,
     ) -> PdOutput {
         let mut out = PdOutput::default();
@@ -79,11 +265,39 @@ impl PdState {
             eps[b] = e;
         }
         let e1 = i_pd6 * eps;
+        let mut tv = match model.controller {
+            PdController::TimeVarying => self.time_varying.as_deref_mut(),
+            PdController::Asymptotic => None,
+        };
         for b in 0..N_BASE {
+            let g: &[f64; AR_ORDER] = match tv.as_deref_mut() {
+                Some(tv) => {
+                    // A baseline whose row of I_PD⁶ is zero (rank 0, or a telescope flagged lost)
+                    // receives no measurement this DIT: ε'_b = 0 whatever Φ_b says. Updating Σ
+                    // with its Var Φ would make the filter confident about a state it coasted.
+                    let measured = (0..N_BASE).any(|c| i_pd6[(b, c)] != 0.0);
+                    let sigma_w2 = if measured { var_phi[b] } else { f64::INFINITY };
+                    kalman_covariance_step(
+                        &mut tv.sigma[b],
+                        &model.v[b],
+                        model.sigma_v2[b],
+                        sigma_w2,
+                        &mut tv.gain[b],
+                    );
+                    if !(tv.sigma[b][0][0].is_finite() && tv.gain[b][0].is_finite()) {
+                        // Only a model with roots outside the unit circle gets here.
+                        if let Some(s0) = &model.initial_covariance {
+                            tv.sigma[b] = s0[b];
+                        }
+                        tv.gain[b] = [0.0; AR_ORDER];
+                    }
+                    &tv.gain[b]
+                }
+                None => &model.gain[b],
+            };
             // x̂_n = A_V x̂_{n−1} + G ε': the companion shift and the update in one backward
             // pass (no memmove).
             let x = &mut self.x_hat[b];
-            let g = &model.gain[b];
             for k in (1..AR_ORDER).rev() {
                 x[k] = x[k - 1] + g[k] * e1[b];
             }

@@ -88,6 +88,15 @@ pub struct DetectorConfig {
     pub contrast: f64,
     /// RMS of the instrumental contrast.
     pub contrast_error: f64,
+    /// A constant added to every pixel of every output A (ADU), after the noise and absent from
+    /// the dark: the additive bias the π-modulation debiasing must remove (Sect. "sec:fringe").
+    /// 0 by default (and then not written into the configuration TOML).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub output_a_bias_adu: f64,
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 impl Default for DetectorConfig {
@@ -106,6 +115,7 @@ impl Default for DetectorConfig {
             transmission_error: 0.05,
             contrast: 0.93,
             contrast_error: 0.02,
+            output_a_bias_adu: 0.0,
         }
     }
 }
@@ -794,6 +804,21 @@ pub fn run(
         );
         previous_opd_rad = opd_rad;
         add_noise(&inst, cfg.detector.excess_noise_f2, &mut rng, &mut pixels);
+        if cfg.detector.output_a_bias_adu != 0.0 {
+            let bias = cfg.detector.output_a_bias_adu as f32;
+            for p in 0..inst.npol() {
+                for j in 0..inst.nwave() {
+                    for (r, region) in inst.regions.iter().enumerate() {
+                        if region.output == 0 {
+                            let first = inst.pixel_index(r, j, p);
+                            for px in &mut pixels[first..first + inst.nx] {
+                                *px += bias;
+                            }
+                        }
+                    }
+                }
+            }
+        }
         if integer {
             for p in pixels.iter_mut() {
                 *p = p.round().clamp(i16::MIN as f32, i16::MAX as f32);

@@ -276,6 +276,75 @@ pub fn truth_tables(truth: &Truth) -> Vec<Table> {
     vec![dit, v2pm, background, model, vis, ar, text]
 }
 
+/// The instrument the simulator's core ran with, from a truth file (`TRUTH_V2PM`,
+/// `TRUTH_BACKGROUND`), with the regions and wavelengths of the recording's `layout` and the
+/// detector gain `gain_adu_per_e`. Replaying a simulated recording with it (and the core's
+/// snapshot, `CORE_STATE`) reproduces the simulator's commands exactly.
+///
+/// # Errors
+/// Missing tables or columns, or shapes that do not fit the layout, naming the file.
+pub fn read_instrument(
+    path: &std::path::Path,
+    layout: &crate::io::Layout,
+    gain_adu_per_e: f64,
+) -> Result<crate::instrument::Instrument, crate::io::IoError> {
+    use crate::instrument::{Instrument, V2pm};
+    use crate::io::IoError;
+    let v2pm_table = crate::io::fits::read_table(path, "TRUTH_V2PM")?;
+    let (values, repeat) = v2pm_table
+        .f64_values("V2PM")
+        .ok_or_else(|| IoError::content(path, "TRUTH_V2PM", Some("V2PM"), "missing column"))?;
+    let nk = layout.wavelengths_m.len() * layout.polarization.count();
+    if repeat != N_OUT * N_UNK || values.len() != nk * repeat {
+        return Err(IoError::content(
+            path,
+            "TRUTH_V2PM",
+            Some("V2PM"),
+            format!(
+                "{} rows of {repeat} values, the recording needs {nk} of {}",
+                values.len() / repeat.max(1),
+                N_OUT * N_UNK
+            ),
+        ));
+    }
+    let v2pm: Vec<V2pm> = values
+        .chunks_exact(repeat)
+        .map(|c| V2pm::from_row_slice(c))
+        .collect();
+    let bg = crate::io::fits::read_table(path, "TRUTH_BACKGROUND")?;
+    let col = |name: &str| {
+        bg.f64_values(name)
+            .map(|v| v.0)
+            .ok_or_else(|| IoError::content(path, "TRUTH_BACKGROUND", Some(name), "missing column"))
+    };
+    let (mean, var) = (col("MEAN")?, col("VARIANCE")?);
+    if mean.len() != layout.npix() || var.len() != layout.npix() {
+        return Err(IoError::content(
+            path,
+            "TRUTH_BACKGROUND",
+            Some("MEAN"),
+            format!("{} pixels, the recording has {}", mean.len(), layout.npix()),
+        ));
+    }
+    let regions = layout
+        .outputs()
+        .map_err(|e| IoError::content(path, "IMAGING_DETECTOR_FT", Some("REGNAME"), e))?;
+    let inst = Instrument {
+        wavelengths_m: layout.wavelengths_m.clone(),
+        polarization: layout.polarization,
+        nx: layout.nx,
+        regions,
+        gain_adu_per_e,
+        bad_pixels: vec![false; mean.len()],
+        background_mean: mean,
+        background_var: var,
+        v2pm,
+    };
+    inst.validate()
+        .map_err(|e| IoError::content(path, "TRUTH_V2PM", None, e.to_string()))?;
+    Ok(inst)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

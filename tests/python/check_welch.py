@@ -3,11 +3,17 @@
 
     check_welch.py CASES.json
 
-CASES.json (written by the Rust test tests/it/ar_psd.rs) holds a list of cases, each with the
-series "x", the sampling rate "fs", the segment length "nperseg" and the Rust result
-("frequency_hz", "density"). For every case scipy.signal.welch(x, fs, window='hann', nperseg,
-noverlap=nperseg//2, detrend='constant', scaling='density', return_onesided=True, average='mean')
-is computed and compared element by element to 1e-9 relative. Prints one line per case with the
+CASES.json (written by the Rust tests tests/it/ar_psd.rs and tests/it/psd_stream.rs) holds a
+list of cases, each with the series "x", the sampling rate "fs", the segment length "nperseg" and
+the Rust result ("frequency_hz", "density"). For every case scipy.signal.welch(x, fs,
+window='hann', nperseg, noverlap=nperseg//2, detrend='constant', scaling='density',
+return_onesided=True, average='mean') is computed and compared element by element to 1e-9
+relative.
+
+A case with "skip_nonfinite": true (the streaming estimator's rule; null samples in "x" stand for
+NaN) is compared instead with the mean of scipy.signal.welch over each segment (one every
+nperseg - nperseg//2 samples, as many as fit) that holds no non-finite sample: one segment is one
+periodogram. Prints one line per case with the
 largest relative difference, then "OK"; exit 1 on a mismatch, 2 if numpy/scipy cannot be used.
 """
 import json
@@ -33,27 +39,45 @@ def max_rel(a, b):
     return float(rel.max()) if rel.size else 0.0
 
 
+def welch(x, fs, nperseg):
+    """scipy.signal.welch with gravity-ft's conventions."""
+    with warnings.catch_warnings():
+        # scipy warns when nperseg > len(x) and shortens the segment: the case tests that.
+        warnings.simplefilter("ignore", UserWarning)
+        return signal.welch(
+            x,
+            fs=fs,
+            window="hann",
+            nperseg=nperseg,
+            noverlap=min(nperseg, len(x)) // 2,
+            detrend="constant",
+            scaling="density",
+            return_onesided=True,
+            average="mean",
+        )
+
+
 def main():
     with open(sys.argv[1]) as fh:
         cases = json.load(fh)["cases"]
     failures = []
     for i, c in enumerate(cases):
-        x = np.asarray(c["x"], dtype=float)
+        x = np.asarray([np.nan if v is None else v for v in c["x"]], dtype=float)
         nperseg = int(c["nperseg"])
-        with warnings.catch_warnings():
-            # scipy warns when nperseg > len(x) and shortens the segment: the case tests that.
-            warnings.simplefilter("ignore", UserWarning)
-            f, p = signal.welch(
-                x,
-                fs=float(c["fs"]),
-                window="hann",
-                nperseg=nperseg,
-                noverlap=min(nperseg, len(x)) // 2,
-                detrend="constant",
-                scaling="density",
-                return_onesided=True,
-                average="mean",
-            )
+        fs = float(c["fs"])
+        if c.get("skip_nonfinite"):
+            step = nperseg - nperseg // 2
+            nseg = (len(x) - nperseg // 2) // step
+            kept = [welch(x[s * step:s * step + nperseg], fs, nperseg) for s in range(nseg)
+                    if np.all(np.isfinite(x[s * step:s * step + nperseg]))]
+            if not kept:
+                failures.append(f"case {i}: no segment free of non-finite samples")
+                continue
+            f = kept[0][0]
+            p = np.mean([k[1] for k in kept], axis=0)
+            print(f"case {i}: {nseg - len(kept)} of {nseg} segments skipped (non-finite samples)")
+        else:
+            f, p = welch(x, fs, nperseg)
         rf = np.asarray(c["frequency_hz"], dtype=float)
         rp = np.asarray(c["density"], dtype=float)
         if f.shape != rf.shape or p.shape != rp.shape:

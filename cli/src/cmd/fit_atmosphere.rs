@@ -1,7 +1,8 @@
 //! `gravity-ft fit-atmosphere`: the AR(30) atmosphere model, its innovation variance and the
 //! asymptotic Kalman gain of every baseline from a table of pseudo-open-loop phases (DESIGN.md §4,
 //! §10). The numerics are in `gravity_ft::ident::atmosphere_fit`, the table reader in
-//! `gravity_ft::io::table`.
+//! `gravity_ft::io::table`. Besides the FITS product, a Parquet (or CSV) copy of its table is
+//! written next to it, streamed and atomic through `gravity_ft::io::columnar` (DESIGN.md §7).
 
 use crate::{output, Global};
 use anyhow::{bail, Context, Result};
@@ -9,7 +10,8 @@ use clap::{Args, ValueEnum};
 use gravity_ft::geometry::BASELINE_NAMES;
 use gravity_ft::ident::ar_fit::ArMethod;
 use gravity_ft::ident::atmosphere_fit::{fit_atmosphere, product_table, AtmosphereFitConfig};
-use gravity_ft::io::fits::write_tables;
+use gravity_ft::io::columnar::{ColumnSpec, ColumnValues, TableFormat, TableWriter};
+use gravity_ft::io::fits::{write_tables, ColumnData, Table};
 use gravity_ft::io::table::read_baseline_table;
 use gravity_ft::io::{Header, KeyValue};
 use serde::Serialize;
@@ -24,12 +26,35 @@ variance Σ_w (--noise-var, or the median of the var_12…var_34 columns in each
 one-step and n_DIT-step prediction error against persistence and the model PSD against the \
 data's Welch PSD.
 
-INPUT is a CSV table with a `time` column (s) and columns 12,13,14,23,24,34 (phase, rad), or \
-replay's layout pol_12…pol_34 (µm, converted to rad at --lambda0-um). Parquet is not read by this \
-build (no polars). NaN samples split a window's series: the longest NaN-free run is fitted.
+INPUT is a table (CSV, or Parquet by the extension .parquet) with a `time` column (s) and \
+columns 12,13,14,23,24,34 (phase, rad), or replay's layout pol_12…pol_34 (µm, converted to rad \
+at --lambda0-um), e.g. replay's pol.parquet. NaN samples split a window's series: the longest \
+NaN-free run is fitted.
+
+Besides the FITS product (-o ar.fits) the same table is written as ar.parquet next to it \
+(--format csv: ar.csv), one row per window and baseline, vector cells as one column per element \
+(p_1..p_29, v_1..v_30, gain_1..gain_30, psd_band_ratio_1..); see docs/formats.md.
 
 Example:
-    gravity-ft fit-atmosphere pol.csv --noise-var 0.01 -o ar.fits";
+    gravity-ft fit-atmosphere pol.parquet --noise-var 0.01 -o ar.fits";
+
+/// `--format` of the table copy.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum FormatArg {
+    /// Apache Parquet.
+    Parquet,
+    /// Comma-separated values.
+    Csv,
+}
+
+impl From<FormatArg> for TableFormat {
+    fn from(f: FormatArg) -> TableFormat {
+        match f {
+            FormatArg::Parquet => TableFormat::Parquet,
+            FormatArg::Csv => TableFormat::Csv,
+        }
+    }
+}
 
 /// `--method`.
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -43,11 +68,14 @@ pub enum MethodArg {
 /// Flags of `gravity-ft fit-atmosphere`.
 #[derive(Debug, Args)]
 pub struct FitAtmosphereArgs {
-    /// Table of phases (CSV)
+    /// Table of phases (CSV or Parquet)
     pub input: PathBuf,
-    /// Output product (FITS)
+    /// Output product (FITS); the table copy gets the same stem
     #[arg(short, long, value_name = "FILE")]
     pub output: PathBuf,
+    /// Format of the table copy written next to the FITS product
+    #[arg(long, value_enum, default_value = "parquet")]
+    pub format: FormatArg,
     /// AR estimator
     #[arg(long, value_enum, default_value = "burg")]
     pub method: MethodArg,
@@ -93,6 +121,7 @@ struct Summary<'a> {
     command: &'static str,
     input: &'a Path,
     output: &'a Path,
+    table: &'a Path,
     rate_hz: f64,
     n_dit: usize,
     windows: usize,
@@ -109,6 +138,18 @@ pub fn run(args: &FitAtmosphereArgs, global: &Global) -> Result<()> {
     }
     if !args.force && args.output.exists() {
         bail!("{} exists; use --force to overwrite", args.output.display());
+    }
+    let format = TableFormat::from(args.format);
+    let table_path = args.output.with_extension(format.extension());
+    if table_path == args.output {
+        bail!(
+            "{}: the FITS product must not have the extension of its table copy (.{})",
+            args.output.display(),
+            format.extension()
+        );
+    }
+    if !args.force && table_path.exists() {
+        bail!("{} exists; use --force to overwrite", table_path.display());
     }
     let table = read_baseline_table(&args.input, args.lambda0_um)?;
     let cfg = AtmosphereFitConfig {
@@ -140,8 +181,14 @@ pub fn run(args: &FitAtmosphereArgs, global: &Global) -> Result<()> {
         .map(|n| n.to_string_lossy().to_string())
         .unwrap_or_default();
     ph.set("ESO PRO REC1 RAW1 NAME", s(&name), "input file");
-    write_tables(&args.output, &ph, &[product_table(&fit)], args.force)
+    let product = product_table(&fit);
+    // The copy goes to a temporary file first and appears only once the FITS product is written.
+    let (specs, values) = columnar_copy(&product);
+    let mut copy = TableWriter::create(&table_path, format, specs, args.force)?;
+    copy.write_batch(values)?;
+    write_tables(&args.output, &ph, &[product], args.force)
         .with_context(|| format!("writing {}", args.output.display()))?;
+    copy.finish()?;
 
     let last: Vec<BaselineSummary> = fit
         .last_window()
@@ -191,13 +238,19 @@ pub fn run(args: &FitAtmosphereArgs, global: &Global) -> Result<()> {
             r.psd_log_rms
         );
     }
-    let _ = writeln!(h, "  wrote {}", args.output.display());
+    let _ = writeln!(
+        h,
+        "  wrote {} and {}",
+        args.output.display(),
+        table_path.display()
+    );
     output::human(&h);
     if global.json {
         output::json(&Summary {
             command: "fit-atmosphere",
             input: &args.input,
             output: &args.output,
+            table: &table_path,
             rate_hz: fit.rate_hz,
             n_dit: fit.n_dit,
             windows: fit.n_windows,
@@ -207,4 +260,49 @@ pub fn run(args: &FitAtmosphereArgs, global: &Global) -> Result<()> {
         })?;
     }
     Ok(())
+}
+
+/// The FITS product table as flat columns: names in lower case, a cell of `k > 1` values as `k`
+/// columns `name_1`…`name_k`, 32-bit integers widened to i64 and 32-bit floats to f64.
+pub fn columnar_copy(table: &Table) -> (Vec<ColumnSpec>, Vec<ColumnValues>) {
+    let mut specs = Vec::new();
+    let mut values = Vec::new();
+    for c in &table.columns {
+        let name = c.name.to_lowercase();
+        let repeat = c.data.repeat();
+        let mut push_split = |f64s: Option<Vec<f64>>, i64s: Option<Vec<i64>>| {
+            for k in 0..repeat {
+                let col = if repeat == 1 {
+                    name.clone()
+                } else {
+                    format!("{name}_{}", k + 1)
+                };
+                let pick = |n: usize| (k..n).step_by(repeat);
+                if let Some(v) = &f64s {
+                    specs.push(ColumnSpec::f64(col));
+                    values.push(ColumnValues::F64(pick(v.len()).map(|i| v[i]).collect()));
+                } else if let Some(v) = &i64s {
+                    specs.push(ColumnSpec::i64(col));
+                    values.push(ColumnValues::I64(pick(v.len()).map(|i| v[i]).collect()));
+                }
+            }
+        };
+        match &c.data {
+            ColumnData::F64 { values: v, .. } => push_split(Some(v.clone()), None),
+            ColumnData::F32 { values: v, .. } => {
+                push_split(Some(v.iter().map(|&x| f64::from(x)).collect()), None)
+            }
+            ColumnData::I32 { values: v, .. } => {
+                push_split(None, Some(v.iter().map(|&x| i64::from(x)).collect()))
+            }
+            ColumnData::I64 { values: v, .. } => push_split(None, Some(v.clone())),
+            ColumnData::Str { values: v, .. } => {
+                specs.push(ColumnSpec::str(name));
+                values.push(ColumnValues::Str(
+                    v.iter().map(|x| x.trim_end().to_string()).collect(),
+                ));
+            }
+        }
+    }
+    (specs, values)
 }

@@ -6,3 +6,6 @@ pub mod identify_piezo;
 pub mod info;
 pub mod sensitivity;
 pub mod simulate;
+pub mod replay;
+pub mod replay_plots;
+pub mod replay_products;

@@ -1,0 +1,510 @@
+//! `gravity-ft replay`: the frames of one exposure through the real-time core, and the products
+//! made of what it saw (DESIGN.md §1 item 4, §5, §7): per-DIT telemetry, pseudo-open-loop and
+//! residual OPD, their PSDs, residual tables, π-debiased visibilities (OIFITS), plots and a
+//! summary. The numerics are in `gravity_ft::replay` and `gravity_ft::analysis`; this module
+//! loads the calibrations, builds the core's configuration, and writes OUTDIR atomically (a
+//! staging directory renamed into place at the end: nothing half-written).
+
+use super::replay_products::{Products, ProductOptions};
+use crate::{output, Global};
+use anyhow::{bail, Context, Result};
+use clap::{Args, ValueEnum};
+use gravity_ft::calib::load_dark;
+use gravity_ft::calib::product::load_p2vm;
+use gravity_ft::config::CoreConfig;
+use gravity_ft::geometry::N_BASE;
+use gravity_ft::ident::atmosphere_fit::load_ar;
+use gravity_ft::ident::piezo_fit::load_piezo;
+use gravity_ft::instrument::Instrument;
+use gravity_ft::io::columnar::TableFormat;
+use gravity_ft::io::{open_recording, Recording};
+use gravity_ft::replay::{self, DitRecord, ReplayObserver, ReplaySetup};
+use gravity_ft::rt::CoreState;
+use gravity_ft::sim::truth;
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::{Path, PathBuf};
+
+/// `--help` text of the subcommand.
+pub const LONG_ABOUT: &str = "\
+Replay the recorded SAPHIRA frames of one exposure (ESO FITS, or one exposure of an MCAP night log \
+with --exposure) through the same real-time core that `simulate` runs: estimators, references, \
+weighting, state machine, group-delay integrator, phase-delay Kalman controller. The P2VM (and its \
+dark, or --dark) turns pixels into fluxes and coherent fluxes; the piezo model (identify-piezo) \
+gives the actuator taps for the core and for the pseudo-open-loop (POL) phase, rebuilt from the \
+recorded commands PIEZO_DL_OFFSET and VLTI_DL_OFFSET (Eq. eq:atm: actuators removed first, then \
+unwrapped). The phase-delay model is --ar (fit-atmosphere) or a random walk whose innovation \
+variance comes from the first 5 s of POL.
+
+OUTDIR receives:
+  telemetry.parquet   per DIT: estimators, state, rank, weights, recomputed and recorded commands
+  pol.parquet         per DIT: time (s), pol_12..pol_34 and res_12..res_34 (µm), var_12.. (rad²)
+  psd.parquet         Welch PSDs of POL and residual (µm²/Hz), reverse cumulative RMS, rejection
+  residuals.parquet   per baseline and window (science frame, exposure): RMS, S/N, tracking, jumps...
+  residuals.csv       the same table as CSV
+  vis.oifits          raw and π-debiased visibilities and closure phases (OIFITS v2)
+  plots/              psd.png, timeseries.png, residual_vs_snr.png
+  summary.json        per-baseline figures, the effective configuration, inputs and checksums
+
+With --initial-state FILE.truth.fits (a simulated recording's truth) the core starts from the \
+simulator's snapshot and configuration, and with --p2vm FILE.truth.fits it uses the simulator's \
+own instrument: the recomputed commands then equal the recorded ones.
+
+--controller re-runs the closed loop on the reconstructed POL disturbance with another \
+phase-delay controller (the random walk or --ar model = default, an AR(30) fitted on this \
+exposure's POL = recorded-model, or a time-varying Kalman filter on that model) and reports the \
+residual it would have reached next to the default's.
+
+Example:
+    gravity-ft replay testdata/sim/obs_at_good.fits --p2vm testdata/sim/p2vm.fits \\
+        --piezo testdata/sim/piezo.fits -o replay-out";
+
+/// Alternative phase-delay controllers for the re-run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ControllerArg {
+    /// The core's model (random walk, or --ar)
+    Default,
+    /// An AR(30) fitted on this exposure's POL, asymptotic Kalman gain
+    RecordedModel,
+    /// The same model with a time-varying Kalman filter (covariance propagated every DIT)
+    TimeVaryingKalman,
+}
+
+/// Table format.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum FormatArg {
+    /// Apache Parquet
+    Parquet,
+    /// Comma-separated values
+    Csv,
+}
+
+/// Flags of `gravity-ft replay`.
+#[derive(Debug, Args)]
+pub struct ReplayArgs {
+    /// The recording (.fits, or .mcap with --exposure)
+    pub recording: PathBuf,
+    /// P2VM product (calibrate, or the ESO pipeline's P2VM map); a simulator truth file gives
+    /// the simulator's own instrument
+    #[arg(long, value_name = "FILE")]
+    pub p2vm: PathBuf,
+    /// Piezo model (identify-piezo product)
+    #[arg(long, value_name = "FILE")]
+    pub piezo: PathBuf,
+    /// AR(30) model and Kalman gains (fit-atmosphere product); default: random walk
+    #[arg(long, value_name = "FILE")]
+    pub ar: Option<PathBuf>,
+    /// Dark (ESO dark map, or a DARK/SKY exposure) instead of the P2VM's
+    #[arg(long, value_name = "FILE")]
+    pub dark: Option<PathBuf>,
+    /// Start from the core's snapshot (and configuration) in a simulator truth file
+    #[arg(long, value_name = "FILE.truth.fits")]
+    pub initial_state: Option<PathBuf>,
+    /// Output directory
+    #[arg(short, long, value_name = "OUTDIR")]
+    pub output: PathBuf,
+    /// Exposure of a night log (0-based)
+    #[arg(long, value_name = "N")]
+    pub exposure: Option<usize>,
+    /// Core configuration (TOML) over the defaults
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Detector gain (ADU/e⁻) instead of ESO INS DET3 GAIN
+    #[arg(long, value_name = "ADU_PER_E")]
+    pub gain: Option<f64>,
+    /// Welch segment length (samples; shortened to the exposure)
+    #[arg(long, value_name = "N", default_value_t = 4096)]
+    pub nperseg: usize,
+    /// Re-run the loop on the POL with this phase-delay controller
+    #[arg(long, value_enum)]
+    pub controller: Option<ControllerArg>,
+    /// Seed of the re-run's noise
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Table format of telemetry, pol, psd (residuals are written in both)
+    #[arg(long, value_enum, default_value_t = FormatArg::Parquet)]
+    pub format: FormatArg,
+    /// Do not draw the plots
+    #[arg(long)]
+    pub no_plots: bool,
+    /// Replace an existing OUTDIR
+    #[arg(long)]
+    pub force: bool,
+    /// No progress bar
+    #[arg(short, long)]
+    pub quiet: bool,
+}
+
+/// The core's configuration and instrument for this recording, and what they came from.
+pub struct Setup {
+    /// Core configuration.
+    pub config: CoreConfig,
+    /// Instrument.
+    pub instrument: Instrument,
+    /// Piezo taps (rad/V) of the POL reconstruction.
+    pub pol_taps: [[f64; 5]; 4],
+    /// Initial state.
+    pub state: Option<CoreState>,
+    /// Where the PD model came from.
+    pub pd_model_source: String,
+    /// Notes for the summary.
+    pub notes: Vec<String>,
+}
+
+/// Build the core's configuration: defaults or --config, the recording's rate and science DIT,
+/// the piezo taps, the PD model (--ar, the truth's, or a random walk tuned on the first 5 s).
+fn setup(args: &ReplayArgs, rec: &mut dyn Recording) -> Result<Setup> {
+    let header = rec.header().clone();
+    let mut notes = vec![];
+    let gain = args
+        .gain
+        .or(header.gain())
+        .context("no detector gain: the header has no ESO INS DET3 GAIN; give --gain")?;
+    // The instrument: a truth file (exact replays), or a P2VM product with its dark or --dark.
+    let is_truth = gravity_ft::io::fits::read_table(&args.p2vm, "TRUTH_V2PM").is_ok();
+    let instrument = if is_truth {
+        if args.dark.is_some() {
+            bail!("--dark cannot be combined with a truth file as --p2vm (it has its own background)");
+        }
+        notes.push("instrument: the simulator's own (truth file)".into());
+        truth::read_instrument(&args.p2vm, rec.layout(), gain)
+            .with_context(|| format!("reading the instrument of {}", args.p2vm.display()))?
+    } else {
+        let product = load_p2vm(&args.p2vm)
+            .with_context(|| format!("reading the P2VM {}", args.p2vm.display()))?;
+        let dark = match &args.dark {
+            Some(d) => {
+                let (m, s, l) =
+                    load_dark(d).with_context(|| format!("reading the dark {}", d.display()))?;
+                if l.npix() != rec.layout().npix() || l.nx != rec.layout().nx {
+                    bail!(
+                        "{}: dark of {} pixels ({} per output), the recording {} has {} ({})",
+                        d.display(),
+                        l.npix(),
+                        l.nx,
+                        rec.source(),
+                        rec.layout().npix(),
+                        rec.layout().nx
+                    );
+                }
+                Some((m, s, l.nx))
+            }
+            None => None,
+        };
+        product
+            .instrument(
+                dark.as_ref().map(|(m, s, nx)| (m.as_slice(), s.as_slice(), *nx)),
+                Some(args.gain.or(header.gain()).unwrap_or(gain)),
+            )
+            .with_context(|| format!("building the instrument from {}", args.p2vm.display()))?
+    };
+    replay::check_instrument(rec, &instrument)
+        .with_context(|| format!("the P2VM {} does not fit the recording", args.p2vm.display()))?;
+    let taps = load_piezo(&args.piezo)
+        .with_context(|| format!("reading the piezo model {}", args.piezo.display()))?;
+
+    if let Some(path) = &args.initial_state {
+        let cfg_text = truth::read_text(path, "CORE_CONFIG")
+            .with_context(|| format!("reading the core configuration of {}", path.display()))?;
+        let config = CoreConfig::from_toml(&cfg_text)
+            .with_context(|| format!("{}: CORE_CONFIG", path.display()))?;
+        let state_text = truth::read_text(path, "CORE_STATE")
+            .with_context(|| format!("reading the core snapshot of {}", path.display()))?;
+        let state: CoreState = toml::from_str(&state_text)
+            .with_context(|| format!("{}: CORE_STATE is not a core snapshot", path.display()))?;
+        if args.config.is_some() || args.ar.is_some() {
+            notes.push(
+                "--config/--ar ignored: the snapshot belongs to the truth file's configuration"
+                    .into(),
+            );
+        }
+        // The core keeps the simulator's actuator model (its snapshot's histories are in it);
+        // the POL uses the identified taps, as on real data.
+        return Ok(Setup {
+            config,
+            instrument,
+            pol_taps: taps,
+            state: Some(state),
+            pd_model_source: format!("the simulator's ({})", path.display()),
+            notes,
+        });
+    }
+
+    let mut config = match &args.config {
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("reading {}", p.display()))?;
+            CoreConfig::from_toml(&text).with_context(|| format!("{}", p.display()))?
+        }
+        None => CoreConfig::default(),
+    };
+    // The rate from TIME, checked against ESO FT RATE.
+    let mut block = gravity_ft::io::FrameBlock::default();
+    rec.read_frames(0, 1024, &mut block)?;
+    let mut steps: Vec<i64> = block.time_us.windows(2).map(|w| w[1] - w[0]).collect();
+    steps.sort_unstable();
+    if let Some(&step) = steps.get(steps.len() / 2) {
+        if step <= 0 {
+            bail!("{}: TIME does not increase", rec.source());
+        }
+        config.rate_hz = 1e6 / step as f64;
+        if let Some(p) = header.ft_period_s() {
+            let from_header = 1.0 / p;
+            if (from_header - config.rate_hz).abs() > 0.02 * config.rate_hz {
+                notes.push(format!(
+                    "rate from TIME {:.1} Hz, ESO FT RATE says {:.1} Hz: TIME used",
+                    config.rate_hz, from_header
+                ));
+            }
+        }
+    }
+    config.modulation.science_dit_s = header.science_dit_s().unwrap_or_else(|| {
+        notes.push("no ESO DET2 SEQ1 DIT: science frames of 0.5 s".into());
+        0.5
+    });
+    config.piezo.taps = taps;
+    let pd_model_source = match &args.ar {
+        Some(path) => {
+            let m = load_ar(path).with_context(|| format!("reading {}", path.display()))?;
+            config.pd.ar = Some(m.v.clone());
+            config.pd.kalman_gain = Some(m.gain.clone());
+            for b in 0..N_BASE {
+                config.pd.sigma_v2[b] = m.sigma2[b];
+                config.pd.sigma_w2[b] = m.noise_var[b];
+            }
+            format!("AR(30) of {}", path.display())
+        }
+        None => {
+            config.pd.ar = None;
+            config.pd.kalman_gain = None;
+            match random_walk_variances(&config, &instrument, rec)? {
+                Some((v2, w2)) => {
+                    config.pd.sigma_v2 = v2;
+                    config.pd.sigma_w2 = w2;
+                    "random walk, σ_v² and σ_w² from the first 5 s of POL".into()
+                }
+                None => {
+                    notes.push(
+                        "no recorded commands: the random walk keeps the default variances".into(),
+                    );
+                    "random walk, default variances".into()
+                }
+            }
+        }
+    };
+    config
+        .validate()
+        .context("the effective core configuration is invalid")?;
+    Ok(Setup {
+        config,
+        instrument,
+        pol_taps: taps,
+        state: None,
+        pd_model_source,
+        notes,
+    })
+}
+
+/// DESIGN.md §10: before any fit the PD model is a random walk with σ_v² from the first 5 s of
+/// POL. A first pass over those frames gives the variance of the POL increments and the median
+/// measured phase variance, per baseline.
+fn random_walk_variances(
+    config: &CoreConfig,
+    instrument: &Instrument,
+    rec: &mut dyn Recording,
+) -> Result<Option<([f64; N_BASE], [f64; N_BASE])>> {
+    struct Increments {
+        last: [f64; N_BASE],
+        sum2: [f64; N_BASE],
+        n: [usize; N_BASE],
+        var_phi: [Vec<f64>; N_BASE],
+    }
+    impl ReplayObserver for Increments {
+        fn dit(&mut self, d: &DitRecord) -> Result<(), String> {
+            for b in 0..N_BASE {
+                let p = d.pol.pol[b];
+                let tracked = d.telemetry.weights[b] > 0.0;
+                if p.is_finite() && self.last[b].is_finite() && tracked {
+                    let dp = p - self.last[b];
+                    self.sum2[b] += dp * dp;
+                    self.n[b] += 1;
+                }
+                self.last[b] = p;
+                if tracked && d.telemetry.var_phi[b].is_finite() {
+                    self.var_phi[b].push(d.telemetry.var_phi[b]);
+                }
+            }
+            Ok(())
+        }
+    }
+    let mut obs = Increments {
+        last: [f64::NAN; N_BASE],
+        sum2: [0.0; N_BASE],
+        n: [0; N_BASE],
+        var_phi: Default::default(),
+    };
+    let frames = (5.0 * config.rate_hz).round() as usize;
+    replay::run(
+        rec,
+        ReplaySetup {
+            config: config.clone(),
+            instrument: instrument.clone(),
+            initial_state: None,
+            frames: Some(frames),
+            pol_taps: None,
+        },
+        &mut obs,
+        &mut |_, _| {},
+    )?;
+    if obs.n.iter().any(|&n| n < 100) {
+        return Ok(None);
+    }
+    let mut v2 = [0.0; N_BASE];
+    let mut w2 = [0.0; N_BASE];
+    for b in 0..N_BASE {
+        let vp = &mut obs.var_phi[b];
+        vp.sort_by(f64::total_cmp);
+        w2[b] = vp[vp.len() / 2];
+        // The increments hold the noise twice (Δ of white noise): remove it.
+        let raw = obs.sum2[b] / obs.n[b] as f64;
+        v2[b] = (raw - 2.0 * w2[b]).max(0.05 * raw);
+    }
+    Ok(Some((v2, w2)))
+}
+
+fn progress_bar(quiet: bool, total: usize) -> ProgressBar {
+    if quiet {
+        return ProgressBar::hidden();
+    }
+    let pb = ProgressBar::new(total as u64);
+    pb.set_style(
+        ProgressStyle::with_template("{msg:>8} [{bar:40}] {pos}/{len} DIT ({per_sec}, {eta})")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    pb.set_message("replay");
+    pb
+}
+
+/// A staging directory next to OUTDIR, removed unless committed.
+struct Staging {
+    dir: PathBuf,
+    target: PathBuf,
+    done: bool,
+}
+
+impl Staging {
+    fn new(target: &Path, force: bool) -> Result<Staging> {
+        if target.exists() && !force {
+            bail!(
+                "{} exists: give --force to replace it",
+                target.display()
+            );
+        }
+        let parent = match target.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+            _ => PathBuf::from("."),
+        };
+        let name = target
+            .file_name()
+            .context("OUTDIR has no name")?
+            .to_string_lossy()
+            .to_string();
+        let dir = parent.join(format!(".{name}.partial-{}", std::process::id()));
+        if dir.exists() {
+            std::fs::remove_dir_all(&dir).ok();
+        }
+        std::fs::create_dir_all(dir.join("plots"))
+            .with_context(|| format!("creating {}", dir.display()))?;
+        Ok(Staging {
+            dir,
+            target: target.to_path_buf(),
+            done: false,
+        })
+    }
+
+    fn commit(mut self) -> Result<()> {
+        if self.target.exists() {
+            let old = self.dir.with_extension("old");
+            std::fs::rename(&self.target, &old)
+                .with_context(|| format!("moving the old {} away", self.target.display()))?;
+            std::fs::rename(&self.dir, &self.target)
+                .with_context(|| format!("moving the products to {}", self.target.display()))?;
+            std::fs::remove_dir_all(&old).ok();
+        } else {
+            std::fs::rename(&self.dir, &self.target)
+                .with_context(|| format!("moving the products to {}", self.target.display()))?;
+        }
+        self.done = true;
+        Ok(())
+    }
+}
+
+impl Drop for Staging {
+    fn drop(&mut self) {
+        if !self.done {
+            std::fs::remove_dir_all(&self.dir).ok();
+        }
+    }
+}
+
+/// Run `gravity-ft replay`.
+pub fn run(args: &ReplayArgs, global: &Global) -> Result<()> {
+    let mut rec = open_recording(&args.recording, args.exposure)
+        .with_context(|| format!("opening {}", args.recording.display()))?;
+    let staging = Staging::new(&args.output, args.force)?;
+    let setup = setup(args, rec.as_mut())?;
+    let format = match args.format {
+        FormatArg::Parquet => TableFormat::Parquet,
+        FormatArg::Csv => TableFormat::Csv,
+    };
+    let n = rec.n_frames();
+    let mut products = Products::new(ProductOptions {
+        dir: staging.dir.clone(),
+        format,
+        nperseg: args.nperseg,
+        n_frames: n,
+        config: setup.config.clone(),
+        instrument: setup.instrument.clone(),
+        header: rec.header().clone(),
+        layout: rec.layout().clone(),
+        keep_for_rerun: args.controller.is_some(),
+    })?;
+    let pb = progress_bar(args.quiet, n);
+    let stats = replay::run(
+        rec.as_mut(),
+        ReplaySetup {
+            config: setup.config.clone(),
+            instrument: setup.instrument.clone(),
+            initial_state: setup.state.clone(),
+            frames: None,
+            pol_taps: Some(setup.pol_taps),
+        },
+        &mut products,
+        &mut |done, _| pb.set_position(done as u64),
+    )
+    .with_context(|| format!("replaying {}", args.recording.display()))?;
+    pb.finish_and_clear();
+    let summary = products.finish(
+        &stats,
+        &super::replay_products::SummaryInputs {
+            recording: &args.recording,
+            exposure: args.exposure,
+            p2vm: &args.p2vm,
+            piezo: &args.piezo,
+            ar: args.ar.as_deref(),
+            dark: args.dark.as_deref(),
+            initial_state: args.initial_state.as_deref(),
+            pd_model_source: &setup.pd_model_source,
+            notes: &setup.notes,
+            controller: args.controller,
+            seed: args.seed,
+            plots: !args.no_plots,
+        },
+    )?;
+    staging.commit()?;
+    output::human(&summary.human_text(&args.output));
+    if global.json {
+        output::json(&summary)?;
+    }
+    Ok(())
+}

@@ -1,0 +1,141 @@
+//! The plots of `replay` (DESIGN.md §7 "Plots"): POL and residual PSDs with their reverse
+//! cumulative RMS (Fig. "fig:PSDgc"), time series of phase delay, group delay, S/N, flux,
+//! commands and state (Fig. "fig:loss"), and the residual of each science frame against its S/N
+//! with the measurement limit λ/(2π S/N) (Fig. "fig:OPDrms_snr").
+
+use anyhow::{Context, Result};
+use gravity_ft::analysis::psd::Psd;
+use gravity_ft::analysis::residuals::ResidualRow;
+use gravity_ft::geometry::{BASELINE_NAMES, N_BASE, N_TEL};
+use gravity_ft::plot::{psd_figure, snr_noise_curve, Panel, PanelFigure, ScatterChart, Series};
+use std::path::Path;
+
+/// The decimated per-DIT series.
+pub struct PlotSeries<'a> {
+    /// Time (s).
+    pub time_s: &'a [f64],
+    /// Φ (rad).
+    pub phi: &'a [[f64; N_BASE]],
+    /// R·Ψ as OPD (µm).
+    pub gd_um: &'a [[f64; N_BASE]],
+    /// S/N.
+    pub snr: &'a [[f64; N_BASE]],
+    /// Flux per beam (ADU).
+    pub flux: &'a [[f64; N_TEL]],
+    /// Piezo command per beam (µm of OPD).
+    pub u_um: &'a [[f64; N_TEL]],
+    /// State code (0 IDLE, 1 SEARCHING, 2 TRACKING).
+    pub state: &'a [f64],
+}
+
+fn panel<const N: usize>(
+    label: &str,
+    log_y: bool,
+    time: &[f64],
+    v: &[[f64; N]],
+    names: &[&str],
+) -> Panel {
+    let mut p = Panel::new(label, log_y);
+    for (k, name) in names.iter().enumerate().take(N) {
+        p.series.push(Series {
+            label: name.to_string(),
+            points: time.iter().zip(v).map(|(t, x)| (*t, x[k])).collect(),
+        });
+    }
+    p
+}
+
+/// Write the three figures into `dir`; returns their file names. Figures without data (no PSD,
+/// no tracked science frame) are skipped rather than drawn empty.
+pub fn write_all(
+    dir: &Path,
+    psd_pol: &[Psd],
+    psd_res: &[Psd],
+    s: &PlotSeries,
+    rows: &[ResidualRow],
+    lambda0_um: f64,
+) -> Result<Vec<String>> {
+    let mut written = vec![];
+    if psd_pol.len() == N_BASE && psd_res.len() == N_BASE {
+        let curves: Vec<(String, &Psd)> = (0..N_BASE)
+            .flat_map(|b| {
+                [
+                    (format!("{} POL", BASELINE_NAMES[b]), &psd_pol[b]),
+                    (format!("{} residual", BASELINE_NAMES[b]), &psd_res[b]),
+                ]
+            })
+            .collect();
+        let fig = psd_figure("Pseudo-open-loop and residual OPD", &curves);
+        fig.write_png(&dir.join("psd.png")).context("psd.png")?;
+        written.push("psd.png".into());
+    }
+    if !s.time_s.is_empty() {
+        let tel = ["1", "2", "3", "4"];
+        let mut fig = PanelFigure::new("Replay time series", "time (s)");
+        fig.size = (1100, 1300);
+        fig.panels.push(panel(
+            "phase delay Φ (rad)",
+            false,
+            s.time_s,
+            s.phi,
+            &BASELINE_NAMES,
+        ));
+        fig.panels.push(panel(
+            "group delay R·Ψ (µm)",
+            false,
+            s.time_s,
+            s.gd_um,
+            &BASELINE_NAMES,
+        ));
+        fig.panels
+            .push(panel("S/N per DIT", false, s.time_s, s.snr, &BASELINE_NAMES));
+        fig.panels
+            .push(panel("flux (ADU)", false, s.time_s, s.flux, &tel));
+        fig.panels.push(panel(
+            "piezo command (µm OPD)",
+            false,
+            s.time_s,
+            s.u_um,
+            &tel,
+        ));
+        fig.panels.push(Panel::new("state (0 idle, 1 search, 2 track)", false).with_series(
+            "state",
+            s.time_s.iter().copied().zip(s.state.iter().copied()).collect(),
+        ));
+        fig.write_png(&dir.join("timeseries.png"))
+            .context("timeseries.png")?;
+        written.push("timeseries.png".into());
+    }
+    let mut chart = ScatterChart::new(
+        "OPD residual per science frame vs S/N",
+        "median S/N per DIT",
+        "residual OPD RMS (nm)",
+    );
+    let mut snr_range = (f64::INFINITY, 0.0f64);
+    for b in 0..N_BASE {
+        let points: Vec<(f64, f64)> = rows
+            .iter()
+            .filter(|r| r.science_frame.is_some() && r.baseline == BASELINE_NAMES[b])
+            .map(|r| (r.median_snr, r.rms_nm))
+            .filter(|(x, y)| x.is_finite() && *x > 0.0 && y.is_finite() && *y > 0.0)
+            .collect();
+        for p in &points {
+            snr_range.0 = snr_range.0.min(p.0);
+            snr_range.1 = snr_range.1.max(p.0);
+        }
+        chart.groups.push(Series {
+            label: BASELINE_NAMES[b].into(),
+            points,
+        });
+    }
+    if snr_range.1 > 0.0 {
+        let lo = snr_range.0 / 1.5;
+        let hi = (snr_range.1 * 1.5).max(lo * 2.0);
+        chart.curves.push(snr_noise_curve(lambda0_um, lo, hi));
+        chart
+            .write_png(&dir.join("residual_vs_snr.png"))
+            .context("residual_vs_snr.png")?;
+        written.push("residual_vs_snr.png".into());
+    }
+    Ok(written)
+}

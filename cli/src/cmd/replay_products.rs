@@ -1,0 +1,976 @@
+//! What `replay` writes: the observer that turns each replayed DIT into table rows (streamed in
+//! row groups), feeds the bounded-memory accumulators (Welch PSDs, residual windows,
+//! visibilities, decimated plot series), and at the end writes the products and the summary.
+//! Memory does not grow with the exposure except for what `--controller` needs (the POL and
+//! flux per DIT for the re-run, said in the help).
+
+use super::replay::ControllerArg;
+use super::replay_plots::{self, PlotSeries};
+use anyhow::{Context, Result};
+use gravity_ft::analysis::debias::{VisAccumulator, VisResult};
+use gravity_ft::analysis::psd::{rejection, Integration, Psd, WelchStream};
+use gravity_ft::analysis::rerun::{rerun, Controller, RerunInput, RerunResult};
+use gravity_ft::analysis::residuals::{
+    DitSample, ResidualAccumulator, ResidualRow, RESIDUAL_COLUMNS,
+};
+use gravity_ft::config::CoreConfig;
+use gravity_ft::geometry::{BASELINE_NAMES, N_BASE, N_TEL, N_TRI};
+use gravity_ft::ident::ar_fit::{fit_atmosphere_model, ArMethod};
+use gravity_ft::ident::riccati::kalman_gain_ar;
+use gravity_ft::instrument::Instrument;
+use gravity_ft::io::columnar::{
+    write_table, ColumnSpec, ColumnValues, TableFormat, TableWriter,
+};
+use gravity_ft::io::oifits::{write_oifits, OifitsProduct};
+use gravity_ft::io::{Header, Layout};
+use gravity_ft::replay::{DitRecord, ReplayObserver, ReplayStats};
+use serde::Serialize;
+use std::f64::consts::PI;
+use std::path::{Path, PathBuf};
+
+/// Rows per Parquet row group.
+const BATCH: usize = 8192;
+/// Points kept per time series for the plots.
+const PLOT_POINTS: usize = 4000;
+
+const TEL: [&str; N_TEL] = ["1", "2", "3", "4"];
+const TRI: [&str; N_TRI] = ["123", "124", "134", "234"];
+
+/// Options of the products.
+pub struct ProductOptions {
+    /// Staging directory.
+    pub dir: PathBuf,
+    /// Table format of telemetry, pol and psd.
+    pub format: TableFormat,
+    /// Welch segment length.
+    pub nperseg: usize,
+    /// Frames of the exposure.
+    pub n_frames: usize,
+    /// The core's configuration.
+    pub config: CoreConfig,
+    /// The instrument.
+    pub instrument: Instrument,
+    /// The recording's primary header.
+    pub header: Header,
+    /// The recording's layout.
+    pub layout: Layout,
+    /// Keep POL and flux per DIT for `--controller`.
+    pub keep_for_rerun: bool,
+}
+
+/// Columns of a table built row by row: the same function names the columns once (`Spec`) and
+/// pushes the values of every row (`Values`), so names and values cannot disagree.
+enum Cols {
+    Spec(Vec<ColumnSpec>),
+    Values { cols: Vec<ColumnValues>, i: usize },
+}
+
+impl Cols {
+    fn f64(&mut self, prefix: &str, suffix: &str, v: f64) {
+        match self {
+            Cols::Spec(s) => s.push(ColumnSpec::f64(format!("{prefix}{suffix}"))),
+            Cols::Values { cols, i } => {
+                if let ColumnValues::F64(c) = &mut cols[*i] {
+                    c.push(v);
+                }
+                *i += 1;
+            }
+        }
+    }
+    fn i64(&mut self, name: &str, v: i64) {
+        match self {
+            Cols::Spec(s) => s.push(ColumnSpec::i64(name)),
+            Cols::Values { cols, i } => {
+                if let ColumnValues::I64(c) = &mut cols[*i] {
+                    c.push(v);
+                }
+                *i += 1;
+            }
+        }
+    }
+    fn bool(&mut self, prefix: &str, suffix: &str, v: bool) {
+        match self {
+            Cols::Spec(s) => s.push(ColumnSpec::bool(format!("{prefix}{suffix}"))),
+            Cols::Values { cols, i } => {
+                if let ColumnValues::Bool(c) = &mut cols[*i] {
+                    c.push(v);
+                }
+                *i += 1;
+            }
+        }
+    }
+    fn f64s(&mut self, prefix: &str, names: &[&str], v: &[f64]) {
+        for (n, x) in names.iter().zip(v) {
+            self.f64(prefix, n, *x);
+        }
+    }
+}
+
+/// A table written in row groups of [`BATCH`] rows.
+struct Streamed {
+    writer: TableWriter,
+    specs: Vec<ColumnSpec>,
+    cols: Vec<ColumnValues>,
+    rows: usize,
+    fill: fn(&mut Cols, &DitRecord, &RowContext),
+}
+
+/// What the row functions need besides the DIT.
+struct RowContext {
+    lambda0_um: f64,
+    r_factor: f64,
+    has_sim: bool,
+}
+
+fn empty_columns(specs: &[ColumnSpec]) -> Vec<ColumnValues> {
+    use gravity_ft::io::columnar::ColumnKind;
+    specs
+        .iter()
+        .map(|s| match s.kind {
+            ColumnKind::F64 => ColumnValues::F64(Vec::with_capacity(BATCH)),
+            ColumnKind::I64 => ColumnValues::I64(Vec::with_capacity(BATCH)),
+            ColumnKind::Bool => ColumnValues::Bool(Vec::with_capacity(BATCH)),
+            ColumnKind::Str => ColumnValues::Str(Vec::with_capacity(BATCH)),
+        })
+        .collect()
+}
+
+impl Streamed {
+    fn new(
+        path: &Path,
+        format: TableFormat,
+        fill: fn(&mut Cols, &DitRecord, &RowContext),
+        sample: &DitRecord,
+        ctx: &RowContext,
+    ) -> Result<Streamed> {
+        let mut spec = Cols::Spec(vec![]);
+        fill(&mut spec, sample, ctx);
+        let Cols::Spec(specs) = spec else {
+            unreachable!()
+        };
+        let writer = TableWriter::create(path, format, specs.clone(), false)
+            .with_context(|| format!("creating {}", path.display()))?;
+        Ok(Streamed {
+            writer,
+            cols: empty_columns(&specs),
+            specs,
+            rows: 0,
+            fill,
+        })
+    }
+
+    fn push(&mut self, d: &DitRecord, ctx: &RowContext) -> Result<(), String> {
+        let mut v = Cols::Values {
+            cols: std::mem::take(&mut self.cols),
+            i: 0,
+        };
+        (self.fill)(&mut v, d, ctx);
+        let Cols::Values { cols, .. } = v else {
+            unreachable!()
+        };
+        self.cols = cols;
+        self.rows += 1;
+        if self.rows == BATCH {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    fn flush(&mut self) -> Result<(), String> {
+        if self.rows == 0 {
+            return Ok(());
+        }
+        let cols = std::mem::replace(&mut self.cols, empty_columns(&self.specs));
+        self.rows = 0;
+        self.writer.write_batch(cols).map_err(|e| e.to_string())
+    }
+
+    fn finish(mut self) -> Result<()> {
+        self.flush().map_err(anyhow::Error::msg)?;
+        self.writer.finish()?;
+        Ok(())
+    }
+}
+
+fn telemetry_row(c: &mut Cols, d: &DitRecord, ctx: &RowContext) {
+    let tm = d.telemetry;
+    c.f64("time", "", d.time_us as f64 * 1e-6);
+    c.i64("frame", d.index as i64);
+    c.i64("science_frame", tm.science_frame as i64);
+    c.i64("state", tm.state as i64);
+    c.i64("rank", tm.rank as i64);
+    c.i64("dropped_triangle", tm.dropped_triangle as i64 + 1);
+    c.bool("psi_valid", "", tm.psi_valid);
+    c.bool("after_gap", "", d.after_gap);
+    c.i64("excluded_pixels", tm.excluded_pixels as i64);
+    c.f64s("flux_", &TEL, &tm.flux);
+    c.f64s("phi_", &BASELINE_NAMES, &tm.phi);
+    c.f64s("var_phi_", &BASELINE_NAMES, &tm.var_phi);
+    c.f64s("snr_", &BASELINE_NAMES, &tm.snr);
+    c.f64s("psi_", &BASELINE_NAMES, &tm.psi);
+    c.f64s("theta_pd_", &TRI, &tm.theta_pd);
+    c.f64s("theta_gd_", &TRI, &tm.theta_gd);
+    c.f64s("ref_phi_", &BASELINE_NAMES, &tm.ref_phi);
+    c.f64s("ref_psi_", &BASELINE_NAMES, &tm.ref_psi);
+    c.f64s("weight_", &BASELINE_NAMES, &tm.weights);
+    for t in 0..N_TEL {
+        c.bool("lost_", TEL[t], tm.lost[t]);
+    }
+    c.f64s("gd_error_", &BASELINE_NAMES, &tm.gd_error);
+    c.f64s("pd_innovation_", &BASELINE_NAMES, &tm.pd_innovation);
+    c.f64s("u_gd_", &TEL, &tm.u_gd);
+    c.f64s("u_pd_", &TEL, &tm.u_pd);
+    c.f64s("u_search_", &TEL, &tm.u_search);
+    c.f64s("u_mod_", &TEL, &tm.u_mod);
+    c.f64s("u_", &TEL, &tm.u);
+    c.f64s("u_piezo_", &TEL, &tm.u_piezo);
+    c.f64s("piezo_volts_", &TEL, &tm.piezo_volts);
+    c.f64s("dl_m_", &TEL, &tm.dl_m);
+    c.f64s("kalman_opd_", &BASELINE_NAMES, &tm.kalman_opd);
+    // Recorded OPDC (NaN / −1 where the row or the column is missing).
+    let r = d.recorded;
+    let nan4 = [f64::NAN; N_TEL];
+    let nan6 = [f64::NAN; N_BASE];
+    c.i64("rec_state", r.and_then(|r| r.state).map_or(-1, |s| s as i64));
+    c.f64s(
+        "rec_opd_",
+        &BASELINE_NAMES,
+        &r.and_then(|r| r.opd).unwrap_or(nan6),
+    );
+    c.f64s(
+        "rec_piezo_volts_",
+        &TEL,
+        &r.and_then(|r| r.piezo_volts).unwrap_or(nan4),
+    );
+    c.f64s("rec_dl_m_", &TEL, &r.and_then(|r| r.dl_m).unwrap_or(nan4));
+    c.f64s(
+        "rec_kalman_opd_",
+        &BASELINE_NAMES,
+        &r.and_then(|r| r.kalman_opd).unwrap_or(nan6),
+    );
+    c.f64s(
+        "rec_kalman_piezo_",
+        &TEL,
+        &r.and_then(|r| r.kalman_piezo).unwrap_or(nan4),
+    );
+    c.f64s("rec_steps_", &TEL, &r.and_then(|r| r.steps).unwrap_or(nan4));
+    c.i64(
+        "rec_baseline_state",
+        r.and_then(|r| r.baseline_state).map_or(-1, |s| s as i64),
+    );
+    if ctx.has_sim {
+        c.f64s(
+            "sim_u_piezo_",
+            &TEL,
+            &r.and_then(|r| r.sim_u_piezo).unwrap_or(nan4),
+        );
+    }
+}
+
+fn pol_row(c: &mut Cols, d: &DitRecord, ctx: &RowContext) {
+    let um = ctx.lambda0_um / (2.0 * PI);
+    c.f64("time", "", d.time_us as f64 * 1e-6);
+    c.f64s("pol_", &BASELINE_NAMES, &d.pol.pol.map(|p| p * um));
+    c.f64s("res_", &BASELINE_NAMES, &d.residual.map(|p| p * um));
+    c.f64s("var_", &BASELINE_NAMES, &d.telemetry.var_phi);
+    c.f64s("snr_", &BASELINE_NAMES, &d.telemetry.snr);
+    c.f64s(
+        "gd_",
+        &BASELINE_NAMES,
+        &d.telemetry.psi.map(|p| p * ctx.r_factor * um),
+    );
+    for b in 0..N_BASE {
+        c.bool("tracked_", BASELINE_NAMES[b], tracked(d, b));
+    }
+}
+
+fn tracked(d: &DitRecord, b: usize) -> bool {
+    d.telemetry.state == gravity_ft::rt::TrackState::Tracking && d.telemetry.weights[b] > 0.0
+}
+
+/// The decimated series of the time-series plot.
+#[derive(Default)]
+struct PlotBuffer {
+    every: usize,
+    time: Vec<f64>,
+    phi: Vec<[f64; N_BASE]>,
+    gd_um: Vec<[f64; N_BASE]>,
+    snr: Vec<[f64; N_BASE]>,
+    flux: Vec<[f64; N_TEL]>,
+    u_um: Vec<[f64; N_TEL]>,
+    state: Vec<f64>,
+}
+
+/// Streaming state of the products.
+pub struct Products {
+    opts: ProductOptions,
+    ctx: RowContext,
+    telemetry: Option<Streamed>,
+    pol: Option<Streamed>,
+    welch_pol: Vec<WelchStream>,
+    welch_res: Vec<WelchStream>,
+    psd_started: bool,
+    residuals: Option<ResidualAccumulator>,
+    vis: Option<VisAccumulator>,
+    plot: PlotBuffer,
+    rerun_pol: Vec<[f64; N_BASE]>,
+    rerun_flux: Vec<[f64; N_TEL]>,
+    rerun_time: Vec<f64>,
+    var_phi_sum: [f64; N_BASE],
+    var_phi_n: [usize; N_BASE],
+    error: Option<String>,
+}
+
+impl Products {
+    /// Products in `opts.dir`.
+    pub fn new(opts: ProductOptions) -> Result<Products> {
+        let c = &opts.config;
+        let residuals = ResidualAccumulator::new(
+            c.lambda0_um,
+            c.rate_hz,
+            c.modulation.science_dit_s,
+            opts.n_frames,
+        );
+        let vis = VisAccumulator::new(opts.instrument.nwave(), opts.instrument.npol())
+            .with_wavelengths(c.lambda0_um * 1e-6, &opts.instrument.wavelengths_m)
+            .context("visibility accumulator")?;
+        let r_factor = c
+            .r_factor
+            .unwrap_or_else(|| opts.instrument.r_factor(c.lambda0_um));
+        Ok(Products {
+            ctx: RowContext {
+                lambda0_um: c.lambda0_um,
+                r_factor,
+                has_sim: false,
+            },
+            telemetry: None,
+            pol: None,
+            welch_pol: vec![],
+            welch_res: vec![],
+            psd_started: false,
+            residuals: Some(residuals),
+            vis: Some(vis),
+            plot: PlotBuffer {
+                every: opts.n_frames.div_ceil(PLOT_POINTS).max(1),
+                ..PlotBuffer::default()
+            },
+            rerun_pol: vec![],
+            rerun_flux: vec![],
+            rerun_time: vec![],
+            var_phi_sum: [0.0; N_BASE],
+            var_phi_n: [0; N_BASE],
+            error: None,
+            opts,
+        })
+    }
+
+    fn path(&self, stem: &str) -> PathBuf {
+        self.opts
+            .dir
+            .join(format!("{stem}.{}", self.opts.format.extension()))
+    }
+
+    fn dit_inner(&mut self, d: &DitRecord) -> Result<(), String> {
+        if self.telemetry.is_none() {
+            self.ctx.has_sim = d.recorded.is_some_and(|r| r.sim_u_piezo.is_some());
+            let open = |stem: &str, fill: fn(&mut Cols, &DitRecord, &RowContext), s: &Self| {
+                Streamed::new(&s.path(stem), s.opts.format, fill, d, &s.ctx)
+                    .map_err(|e| format!("{e:#}"))
+            };
+            self.telemetry = Some(open("telemetry", telemetry_row, self)?);
+            self.pol = Some(open("pol", pol_row, self)?);
+        }
+        let ctx = &self.ctx;
+        if let Some(t) = &mut self.telemetry {
+            t.push(d, ctx)?;
+        }
+        if let Some(t) = &mut self.pol {
+            t.push(d, ctx)?;
+        }
+        let tm = d.telemetry;
+        let um = ctx.lambda0_um / (2.0 * PI);
+        let pol_um = d.pol.pol.map(|p| p * um);
+        let res_um = d.residual.map(|p| p * um);
+        // The PSDs start at the first DIT with a complete POL (the piezo history needs five
+        // recorded commands), with the segment length shortened to what remains.
+        if !self.psd_started && pol_um.iter().all(|p| p.is_finite()) {
+            let remaining = self.opts.n_frames - d.index;
+            let nperseg = self.opts.nperseg.min(remaining).max(2);
+            let fs = self.opts.config.rate_hz;
+            let mk = || WelchStream::new(fs, nperseg).map_err(|e| e.to_string());
+            self.welch_pol = (0..N_BASE).map(|_| mk()).collect::<Result<_, _>>()?;
+            self.welch_res = (0..N_BASE).map(|_| mk()).collect::<Result<_, _>>()?;
+            self.psd_started = true;
+        }
+        if self.psd_started {
+            for b in 0..N_BASE {
+                self.welch_pol[b].push(pol_um[b]);
+                self.welch_res[b].push(res_um[b]);
+            }
+        }
+        let tracked_b: [bool; N_BASE] = std::array::from_fn(|b| tracked(d, b));
+        for b in 0..N_BASE {
+            if tracked_b[b] && tm.var_phi[b].is_finite() {
+                self.var_phi_sum[b] += tm.var_phi[b];
+                self.var_phi_n[b] += 1;
+            }
+        }
+        if let Some(r) = &mut self.residuals {
+            r.push(
+                tm.time_s,
+                &DitSample {
+                    res_um,
+                    pol_um,
+                    snr: tm.snr,
+                    var_phi: tm.var_phi,
+                    tracked: tracked_b,
+                    lost: tm.lost,
+                    gd_jump: d.gd_jump,
+                },
+            );
+        }
+        if let Some(v) = &mut self.vis {
+            let valid = tm.state == gravity_ft::rt::TrackState::Tracking;
+            v.push(
+                tm.science_frame,
+                tm.time_s,
+                d.coherent_flux,
+                d.channel_flux,
+                &tm.u_mod,
+                valid,
+            );
+        }
+        if d.index % self.plot.every == 0 {
+            let p = &mut self.plot;
+            p.time.push(tm.time_s);
+            p.phi.push(tm.phi);
+            p.gd_um.push(tm.psi.map(|x| x * ctx.r_factor * um));
+            p.snr.push(tm.snr);
+            p.flux.push(tm.flux);
+            p.u_um.push(tm.u_piezo.map(|x| x * um));
+            p.state.push(tm.state as i32 as f64);
+        }
+        if self.opts.keep_for_rerun {
+            self.rerun_pol.push(pol_um);
+            self.rerun_flux.push(tm.flux);
+            self.rerun_time.push(tm.time_s);
+        }
+        Ok(())
+    }
+}
+
+impl ReplayObserver for Products {
+    fn dit(&mut self, d: &DitRecord) -> Result<(), String> {
+        let r = self.dit_inner(d);
+        if let Err(e) = &r {
+            self.error = Some(e.clone());
+        }
+        r
+    }
+}
+
+/// The inputs named in the summary.
+pub struct SummaryInputs<'a> {
+    /// The recording.
+    pub recording: &'a Path,
+    /// Its exposure in a night log.
+    pub exposure: Option<usize>,
+    /// P2VM.
+    pub p2vm: &'a Path,
+    /// Piezo model.
+    pub piezo: &'a Path,
+    /// AR model.
+    pub ar: Option<&'a Path>,
+    /// Dark.
+    pub dark: Option<&'a Path>,
+    /// Initial state.
+    pub initial_state: Option<&'a Path>,
+    /// The PD model in use.
+    pub pd_model_source: &'a str,
+    /// Notes of the setup.
+    pub notes: &'a [String],
+    /// Re-run controller.
+    pub controller: Option<ControllerArg>,
+    /// Re-run seed.
+    pub seed: u64,
+    /// Draw the plots.
+    pub plots: bool,
+}
+
+/// One input file.
+#[derive(Debug, Serialize)]
+pub struct InputFile {
+    /// Role.
+    pub role: String,
+    /// Path.
+    pub path: String,
+    /// SHA-256 of the file.
+    pub sha256: String,
+    /// Size in bytes.
+    pub bytes: u64,
+}
+
+/// Per-baseline figures of the exposure.
+#[derive(Debug, Serialize)]
+pub struct BaselineSummary {
+    /// Baseline.
+    pub baseline: &'static str,
+    /// Residual RMS (nm), raw.
+    pub residual_rms_nm: f64,
+    /// Residual RMS with the measurement noise subtracted (nm).
+    pub residual_rms_nm_noise_subtracted: f64,
+    /// Measurement noise (nm).
+    pub noise_nm: f64,
+    /// POL RMS (nm).
+    pub pol_rms_nm: f64,
+    /// Median S/N.
+    pub median_snr: f64,
+    /// Tracking ratio.
+    pub tracking_ratio: f64,
+    /// Fringe jumps.
+    pub fringe_jumps: u32,
+    /// Drop-outs.
+    pub dropouts: u32,
+    /// Contrast loss.
+    pub contrast_loss: f64,
+    /// POL PSD power law: exponent.
+    pub pol_psd_slope: f64,
+    /// POL PSD power law: µm²/Hz at 1 Hz.
+    pub pol_psd_amplitude: f64,
+    /// Rejection −3 dB cut-off (Hz).
+    pub cutoff_3db_hz: f64,
+}
+
+/// The re-run with another controller.
+#[derive(Debug, Serialize)]
+pub struct RerunSummary {
+    /// Controller requested.
+    pub controller: String,
+    /// Its result.
+    pub result: RerunResult,
+    /// The default controller on the same synthetic loop, for comparison.
+    pub default: RerunResult,
+}
+
+/// `summary.json`.
+#[derive(Debug, Serialize)]
+pub struct Summary {
+    /// Tool and version.
+    pub tool: String,
+    /// Input files with checksums.
+    pub inputs: Vec<InputFile>,
+    /// Exposure of a night log.
+    pub exposure: Option<usize>,
+    /// Frames, OPDC rows, gaps, command differences...
+    pub replay: ReplayStats,
+    /// The PD model in use.
+    pub pd_model: String,
+    /// Per baseline, whole exposure.
+    pub baselines: Vec<BaselineSummary>,
+    /// Exposure: mean of the six baselines' noise-subtracted residual (nm).
+    pub exposure_residual_rms_nm: f64,
+    /// Visibilities: frames, cycles, whether the exposure could be debiased.
+    pub visibilities: VisSummary,
+    /// Re-run with another controller.
+    pub rerun: Option<RerunSummary>,
+    /// Products written.
+    pub products: Vec<String>,
+    /// Notes.
+    pub notes: Vec<String>,
+    /// The effective core configuration.
+    pub config: CoreConfig,
+}
+
+/// Visibility counts.
+#[derive(Debug, Serialize)]
+pub struct VisSummary {
+    /// Science frames with raw visibilities.
+    pub frames: usize,
+    /// Debiased cycles.
+    pub cycles: usize,
+    /// Exposure debiased.
+    pub exposure_debiased: bool,
+    /// DITs skipped.
+    pub dits_skipped: usize,
+}
+
+impl Summary {
+    /// The human-readable summary.
+    pub fn human_text(&self, outdir: &Path) -> String {
+        let mut s = format!(
+            "replayed {} frames ({} with OPDC rows){}\n",
+            self.replay.n_frames,
+            self.replay.n_with_opdc,
+            if self.replay.pol_available {
+                ""
+            } else {
+                "; POL unavailable: the recording has no PIEZO_DL_OFFSET"
+            }
+        );
+        if let Some(d) = self.replay.max_command_diff_sim_rad {
+            s.push_str(&format!(
+                "recomputed commands vs SIM_U_PIEZO: max |Δ| = {d:.3e} rad\n"
+            ));
+        }
+        if let Some(d) = self.replay.max_command_diff_volts {
+            s.push_str(&format!(
+                "recomputed commands vs PIEZO_DL_OFFSET: max |Δ| = {d:.3e} V\n"
+            ));
+        }
+        s.push_str("baseline  residual nm (noise-sub.)  POL nm  S/N   tracking  jumps\n");
+        for b in &self.baselines {
+            s.push_str(&format!(
+                "{:>8}  {:>11.1} ({:>8.1})  {:>6.0}  {:>5.1}  {:>7.1} %  {:>5}\n",
+                b.baseline,
+                b.residual_rms_nm,
+                b.residual_rms_nm_noise_subtracted,
+                b.pol_rms_nm,
+                b.median_snr,
+                100.0 * b.tracking_ratio,
+                b.fringe_jumps
+            ));
+        }
+        if let Some(r) = &self.rerun {
+            s.push_str(&format!("re-run with {}:", r.controller));
+            for b in 0..N_BASE {
+                s.push_str(&format!(
+                    " {} {:.0}→{:.0} nm",
+                    BASELINE_NAMES[b],
+                    r.default.rms_nm_noise_subtracted[b],
+                    r.result.rms_nm_noise_subtracted[b]
+                ));
+            }
+            s.push('\n');
+        }
+        for n in &self.notes {
+            s.push_str(&format!("note: {n}\n"));
+        }
+        s.push_str(&format!("products in {}\n", outdir.display()));
+        s
+    }
+}
+
+fn checksum(role: &str, path: &Path) -> Result<InputFile> {
+    use sha2::{Digest, Sha256};
+    use std::io::Read;
+    let mut f =
+        std::fs::File::open(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut h = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    let mut bytes = 0u64;
+    loop {
+        let n = f
+            .read(&mut buf)
+            .with_context(|| format!("reading {}", path.display()))?;
+        if n == 0 {
+            break;
+        }
+        bytes += n as u64;
+        h.update(&buf[..n]);
+    }
+    Ok(InputFile {
+        role: role.into(),
+        path: path.display().to_string(),
+        sha256: format!("{:x}", h.finalize()),
+        bytes,
+    })
+}
+
+/// The PSD table: frequency, PSDs, reverse cumulative RMS and rejection per baseline.
+fn psd_columns(pol: &[Psd], res: &[Psd]) -> Vec<(ColumnSpec, ColumnValues)> {
+    let mut cols = vec![(
+        ColumnSpec::f64("frequency"),
+        ColumnValues::F64(pol[0].frequency_hz.clone()),
+    )];
+    for (prefix, set) in [("pol", pol), ("res", res)] {
+        for b in 0..N_BASE {
+            cols.push((
+                ColumnSpec::f64(format!("psd_{prefix}_{}", BASELINE_NAMES[b])),
+                ColumnValues::F64(set[b].density.clone()),
+            ));
+        }
+        for b in 0..N_BASE {
+            cols.push((
+                ColumnSpec::f64(format!("cumrms_{prefix}_{}", BASELINE_NAMES[b])),
+                ColumnValues::F64(set[b].reverse_cumulative_rms(Integration::Trapezoid)),
+            ));
+        }
+    }
+    for b in 0..N_BASE {
+        cols.push((
+            ColumnSpec::f64(format!("rejection_{}", BASELINE_NAMES[b])),
+            ColumnValues::F64(rejection(&res[b], &pol[b])),
+        ));
+    }
+    cols
+}
+
+fn residual_columns(rows: &[ResidualRow]) -> Vec<(ColumnSpec, ColumnValues)> {
+    let mut cols = vec![
+        (
+            ColumnSpec::str("window"),
+            ColumnValues::Str(rows.iter().map(|r| r.window.clone()).collect()),
+        ),
+        (
+            ColumnSpec::str("baseline"),
+            ColumnValues::Str(rows.iter().map(|r| r.baseline.to_string()).collect()),
+        ),
+    ];
+    let values: Vec<Vec<f64>> = rows.iter().map(|r| r.row_values()).collect();
+    for (k, name) in RESIDUAL_COLUMNS.iter().enumerate() {
+        cols.push((
+            ColumnSpec::f64(*name),
+            ColumnValues::F64(values.iter().map(|v| v[k]).collect()),
+        ));
+    }
+    cols
+}
+
+impl Products {
+    /// Close the streams and write every product; returns the summary (also written as
+    /// `summary.json`).
+    pub fn finish(mut self, stats: &ReplayStats, inputs: &SummaryInputs) -> Result<Summary> {
+        if let Some(e) = self.error.take() {
+            anyhow::bail!(e);
+        }
+        let dir = self.opts.dir.clone();
+        let mut products = vec![];
+        let mut notes: Vec<String> = inputs.notes.to_vec();
+        if !stats.pol_available {
+            notes.push(
+                "POL unavailable: the recording has no PIEZO_DL_OFFSET (estimators, states and \
+                 commands are still recomputed)"
+                    .into(),
+            );
+        }
+        if !stats.gaps.is_empty() {
+            notes.push(format!(
+                "{} gap(s) in TIME; the POL fringe order was re-anchored on the group delay",
+                stats.gaps.len()
+            ));
+        }
+        if let Some(t) = self.telemetry.take() {
+            t.finish().context("writing telemetry")?;
+            products.push(format!("telemetry.{}", self.opts.format.extension()));
+        }
+        if let Some(t) = self.pol.take() {
+            t.finish().context("writing pol")?;
+            products.push(format!("pol.{}", self.opts.format.extension()));
+        }
+        // PSDs.
+        let mut psd_pol = vec![];
+        let mut psd_res = vec![];
+        if self.psd_started {
+            for w in std::mem::take(&mut self.welch_pol) {
+                psd_pol.push(w.finish().context("POL PSD")?);
+            }
+            for w in std::mem::take(&mut self.welch_res) {
+                psd_res.push(w.finish().context("residual PSD")?);
+            }
+            let path = self.path("psd");
+            write_table(&path, self.opts.format, psd_columns(&psd_pol, &psd_res), false)
+                .with_context(|| format!("writing {}", path.display()))?;
+            products.push(format!("psd.{}", self.opts.format.extension()));
+        } else {
+            notes.push("no PSD: no DIT with a complete POL".into());
+        }
+        // Residual tables, in both formats.
+        let rows = self.residuals.take().map(|r| r.finish()).unwrap_or_default();
+        for format in [TableFormat::Parquet, TableFormat::Csv] {
+            let path = dir.join(format!("residuals.{}", format.extension()));
+            write_table(&path, format, residual_columns(&rows), false)
+                .with_context(|| format!("writing {}", path.display()))?;
+            products.push(format!("residuals.{}", format.extension()));
+        }
+        // Visibilities.
+        let vis = self.vis.take().map(|v| v.finish());
+        let vis_summary = match &vis {
+            Some(v) => VisSummary {
+                frames: v.frames.len(),
+                cycles: v.cycles.len(),
+                exposure_debiased: v.exposure.is_some(),
+                dits_skipped: v.n_skipped,
+            },
+            None => VisSummary {
+                frames: 0,
+                cycles: 0,
+                exposure_debiased: false,
+                dits_skipped: 0,
+            },
+        };
+        if let Some(v) = vis {
+            if let Some(n) = &v.exposure_note {
+                notes.push(format!("visibilities: {n}"));
+            }
+            self.write_vis(v, &dir)?;
+            products.push("vis.oifits".into());
+        }
+        let baselines: Vec<BaselineSummary> = rows
+            .iter()
+            .filter(|r| r.science_frame.is_none())
+            .map(|r| BaselineSummary {
+                baseline: r.baseline,
+                residual_rms_nm: r.rms_nm,
+                residual_rms_nm_noise_subtracted: r.rms_nm_noise_subtracted,
+                noise_nm: r.noise_nm,
+                pol_rms_nm: r.pol_rms_nm,
+                median_snr: r.median_snr,
+                tracking_ratio: r.tracking_ratio,
+                fringe_jumps: r.fringe_jumps,
+                dropouts: r.dropouts,
+                contrast_loss: r.contrast_loss,
+                pol_psd_slope: r.pol_psd_slope,
+                pol_psd_amplitude: r.pol_psd_amplitude,
+                cutoff_3db_hz: r.cutoff_3db_hz,
+            })
+            .collect();
+        let finite: Vec<f64> = baselines
+            .iter()
+            .map(|b| b.residual_rms_nm_noise_subtracted)
+            .filter(|x| x.is_finite())
+            .collect();
+        let exposure_residual_rms_nm = if finite.is_empty() {
+            f64::NAN
+        } else {
+            finite.iter().sum::<f64>() / finite.len() as f64
+        };
+        // Plots.
+        if inputs.plots {
+            let series = PlotSeries {
+                time_s: &self.plot.time,
+                phi: &self.plot.phi,
+                gd_um: &self.plot.gd_um,
+                snr: &self.plot.snr,
+                flux: &self.plot.flux,
+                u_um: &self.plot.u_um,
+                state: &self.plot.state,
+            };
+            let written = replay_plots::write_all(
+                &dir.join("plots"),
+                &psd_pol,
+                &psd_res,
+                &series,
+                &rows,
+                self.opts.config.lambda0_um,
+            )?;
+            products.extend(written.into_iter().map(|p| format!("plots/{p}")));
+        }
+        // Re-run.
+        let rerun_summary = match inputs.controller {
+            Some(c) => Some(self.rerun(c, inputs.seed)?),
+            None => None,
+        };
+        let mut files = vec![checksum("recording", inputs.recording)?];
+        files.push(checksum("p2vm", inputs.p2vm)?);
+        files.push(checksum("piezo", inputs.piezo)?);
+        if let Some(p) = inputs.ar {
+            files.push(checksum("ar", p)?);
+        }
+        if let Some(p) = inputs.dark {
+            files.push(checksum("dark", p)?);
+        }
+        if let Some(p) = inputs.initial_state {
+            files.push(checksum("initial_state", p)?);
+        }
+        products.push("summary.json".into());
+        let summary = Summary {
+            tool: format!("gravity-ft {}", env!("CARGO_PKG_VERSION")),
+            inputs: files,
+            exposure: inputs.exposure,
+            replay: stats.clone(),
+            pd_model: inputs.pd_model_source.to_string(),
+            baselines,
+            exposure_residual_rms_nm,
+            visibilities: vis_summary,
+            rerun: rerun_summary,
+            products,
+            notes,
+            config: self.opts.config.clone(),
+        };
+        let text = serde_json::to_string_pretty(&summary).context("summary.json")?;
+        std::fs::write(dir.join("summary.json"), text + "\n").context("writing summary.json")?;
+        Ok(summary)
+    }
+
+    fn write_vis(&self, vis: VisResult, dir: &Path) -> Result<()> {
+        let layout = &self.opts.layout;
+        let wavelengths = &self.opts.instrument.wavelengths_m;
+        let bandwidths = if layout.bandwidths_m.len() == wavelengths.len()
+            && layout.bandwidths_m.iter().all(|b| b.is_finite())
+        {
+            layout.bandwidths_m.clone()
+        } else {
+            vec![0.0; wavelengths.len()]
+        };
+        let product = OifitsProduct::from_header(
+            &self.opts.header,
+            wavelengths,
+            &bandwidths,
+            self.opts.instrument.polarization,
+            vis,
+            "adu",
+        );
+        let path = dir.join("vis.oifits");
+        write_oifits(&path, &product, false).with_context(|| format!("writing {}", path.display()))
+    }
+
+    fn rerun(&self, c: ControllerArg, seed: u64) -> Result<RerunSummary> {
+        let input = RerunInput {
+            pol_um: &self.rerun_pol,
+            flux: &self.rerun_flux,
+            time_s: &self.rerun_time,
+            instrument: &self.opts.instrument,
+            config: &self.opts.config,
+            seed,
+        };
+        let default = rerun(&input, &Controller::Default).context("re-run (default)")?;
+        let fitted = || -> Result<(Vec<Vec<f64>>, Vec<f64>)> {
+            let rad = 2.0 * PI / self.opts.config.lambda0_um;
+            let mut v = vec![];
+            let mut s2 = vec![];
+            for b in 0..N_BASE {
+                let series: Vec<f64> = self
+                    .rerun_pol
+                    .iter()
+                    .map(|p| p[b] * rad)
+                    .filter(|x| x.is_finite())
+                    .collect();
+                let m = fit_atmosphere_model(&series, ArMethod::Burg).with_context(|| {
+                    format!("fitting the AR(30) model of baseline {}", BASELINE_NAMES[b])
+                })?;
+                // The gain must exist for this model: check before the re-run.
+                let w2 = self.var_phi_sum[b] / self.var_phi_n[b].max(1) as f64;
+                kalman_gain_ar(&m.v, m.sigma_v2, w2.max(1e-6)).with_context(|| {
+                    format!("Kalman gain of the fitted model, baseline {}", BASELINE_NAMES[b])
+                })?;
+                v.push(m.v);
+                s2.push(m.sigma_v2);
+            }
+            Ok((v, s2))
+        };
+        let (name, result) = match c {
+            ControllerArg::Default => ("default", default.clone()),
+            ControllerArg::RecordedModel => {
+                let (v, sigma_v2) = fitted()?;
+                (
+                    "recorded-model",
+                    rerun(&input, &Controller::RecordedModel { v, sigma_v2 })
+                        .context("re-run (recorded-model)")?,
+                )
+            }
+            ControllerArg::TimeVaryingKalman => {
+                let (v, sigma_v2) = fitted()?;
+                (
+                    "time-varying-kalman",
+                    rerun(&input, &Controller::TimeVaryingKalman { v, sigma_v2 })
+                        .context("re-run (time-varying-kalman)")?,
+                )
+            }
+        };
+        Ok(RerunSummary {
+            controller: name.into(),
+            result,
+            default,
+        })
+    }
+}

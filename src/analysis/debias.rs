@@ -1,0 +1,839 @@
+//! π-modulation debiasing of the FT visibilities (DESIGN.md §5 "π-modulation debiasing", §10
+//! "Analysis"; paper Sect. "sec:fringe", Eq. "eq:seq").
+//!
+//! During each science DIT the FT adds one of the four piston patterns of Eq. "eq:seq"
+//! ([`crate::rt::gd::MODULATION_PATTERNS`]) to its command; on baseline `b = (i, j)` the pattern
+//! `k` shifts the fringe phase by `φ_{k,b} = (M u_mod,k)_b = u_mod,k[j] − u_mod,k[i]` (0 or ±π
+//! for the patterns of Eq. "eq:seq": every baseline sees two patterns at 0 and two at ±π). A
+//! coherent flux measured during pattern `k` is `Γ̂_k = Γ e^{iφ_k} + b` with `b` an additive
+//! complex bias common to the patterns (detector crosstalk, P2VM leakage of the fluxes into the
+//! coherent terms). This module averages within each pattern, de-rotates each mean by its known
+//! offset and averages the patterns with **equal weight**:
+//!
+//! `Γ = mean_k e^{−iφ_k} ⟨Γ̂⟩_k`, `V = Γ / mean_k ⟨√(F_i F_j)⟩_k`.
+//!
+//! For a 0/π pair this is `(Γ̂_0 − Γ̂_π)/2`: the bias, the same in both, cancels because
+//! `mean_k e^{−iφ_k} = 0` on every baseline. (De-rotating *and then* subtracting would bring the
+//! bias back; this module does only the de-rotation.) The weights are equal whatever the number
+//! of DITs per pattern: unequal weights would leave `b·Σ_k w_k e^{−iφ_k} ≠ 0`.
+//!
+//! # Estimators (what each number is)
+//!
+//! - **Per science frame (raw, [`FrameVis`])**: DITs are grouped by the science frame index
+//!   (`Telemetry::science_frame`); the frame's modulation phase is `M u_mod` of the DITs it
+//!   holds. If its DITs do not all share one `u_mod` (a pattern change inside a frame), the
+//!   majority pattern is the frame's pattern, the other DITs are left out of every average and
+//!   counted ([`FrameVis::n_other_pattern`]) and a note is added to [`VisResult::notes`].
+//!   `⟨Γ⟩`, `⟨F⟩`, `⟨√(F_i F_j)⟩` and `⟨F_i F_j⟩` are plain means over the frame's DITs;
+//!   raw `V = ⟨Γ⟩/⟨√(F_i F_j)⟩` (it still carries the modulation rotation `e^{iφ_k}` and the
+//!   bias); `|V|² = |⟨Γ⟩|²/⟨F_i F_j⟩`: the noise bias of `⟨|Γ|²⟩` cannot be removed here (the
+//!   per-DIT noise variance is not provided), so `|⟨Γ⟩|²` is used, which carries a positive bias
+//!   equal to the variance of the mean (it falls as `1/n_DIT`); closure phases are
+//!   `arg ⟨Γ_ij Γ_jk Γ_ik*⟩`, the bispectrum averaged per DIT (independent of the piston
+//!   modulation, whose closure is zero).
+//! - **Per cycle ([`VisResult::cycles`])**: four consecutive science frames (consecutive indices)
+//!   whose patterns are four distinct ones; cycles do not overlap (after a cycle the search
+//!   restarts at the next frame; a frame that cannot start a cycle is skipped). Each frame is one
+//!   pattern mean.
+//! - **Exposure ([`VisResult::exposure`])**: the DITs of all frames with the same pattern are
+//!   averaged together (DIT-weighted within the pattern), then the four pattern means are
+//!   de-rotated and averaged with equal weight; only when exactly four distinct patterns are
+//!   present (else `None`, and [`VisResult::exposure_note`] says why).
+//! - Debiased amplitudes are normalised by `mean_k ⟨√(F_i F_j)⟩_k` over the same frames (so a
+//!   constant `V` with a fluctuating flux is recovered exactly), `|V|² = |Γ|²/mean_k ⟨F_i F_j⟩_k`
+//!   (the same noise-bias caveat as above), debiased closure phases
+//!   `arg(V_ij V_jk V_ik*)` of the debiased visibilities.
+//! - **Errors**: from the scatter of the DITs. Per pattern mean, the variance of the mean
+//!   `σ²_k = Σ|Γ − ⟨Γ⟩|²/((n−1) n)` (both quadratures together); the debiased `σ² = Σ_k σ²_k/16`.
+//!   Amplitude and phase errors assume circular scatter: `σ_amp = √(σ²/2)/norm`,
+//!   `σ_φ = √(σ²/2)/|Γ|` (rad); `σ_|V|² = 2|Γ|√(σ²/2)/⟨F_iF_j⟩`; closure phase errors add the
+//!   three phase variances. The DIT scatter includes the residual fringe motion, so these are
+//!   conservative. With one DIT per pattern they are `NaN`.
+//! - **Invalid DITs**: a DIT with `valid == false`, any non-finite Γ or F, or arrays of the wrong
+//!   length is skipped and counted ([`FrameVis::n_skipped`], [`VisResult::n_skipped`],
+//!   [`VisResult::n_bad_length`]); it does not count towards the frame's pattern.
+//! - **Chromatic phase** ([`VisAccumulator::with_wavelengths`]): `u_mod` is in radians at λ0; the
+//!   piezo moves an OPD, so channel `c` at `λ_c` sees `φ λ0/λ_c`. By default the phase at λ0 is
+//!   used for every channel (what the core assumes); with the wavelengths the de-rotation uses
+//!   `φ λ0/λ_c`, which recovers the signal exactly but leaves `b·mean_k e^{−iφ_k λ0/λ_c}` of the
+//!   bias away from λ0. [`DebiasedVis::bias_leak`] gives `|mean_k e^{−iφ_{k,b,c}}|` per baseline
+//!   and channel: 0 means the bias cancels exactly.
+//!
+//! Memory is O(science frames): one open frame (with one accumulator per distinct `u_mod` seen
+//! in it) and the closed frames' means; nothing per DIT is kept.
+//!
+//! Layout of the arrays: `nk = nwave · npol` channels, `k = channel + nwave · pol`; per
+//! baseline `b·nk + k` (baselines 12, 13, 14, 23, 24, 34), per telescope `t·nk + k`, per
+//! triangle `tri·nk + k` (triangles 123, 124, 134, 234).
+
+use crate::geometry::{pistons_to_opd, BASELINES, N_BASE, N_TEL, N_TRI, TRIANGLE_BASELINES};
+use crate::rt::gd::MODULATION_PATTERNS;
+use num_complex::Complex64;
+
+/// Two modulation phase vectors closer than this on every baseline (rad) are one pattern.
+pub const PATTERN_TOLERANCE_RAD: f64 = 1e-3;
+
+/// Errors of the accumulator's set-up.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DebiasError {
+    /// The wavelengths do not describe the channels.
+    #[error("{got} wavelengths given for {nwave} spectral channels")]
+    Wavelengths {
+        /// Wavelengths given.
+        got: usize,
+        /// Channels of the accumulator.
+        nwave: usize,
+    },
+    /// A wavelength (or λ0) is not finite and positive.
+    #[error("wavelength {0} m is not finite and positive")]
+    BadWavelength(f64),
+}
+
+/// Running sums over the DITs of one pattern within one science frame.
+#[derive(Debug, Clone)]
+struct Sums {
+    n: u64,
+    gamma: Vec<Complex64>,
+    gamma2: Vec<f64>,
+    flux: Vec<f64>,
+    flux2: Vec<f64>,
+    sqff: Vec<f64>,
+    ff: Vec<f64>,
+    bis: Vec<Complex64>,
+    bis2: Vec<f64>,
+}
+
+impl Sums {
+    fn new(nk: usize) -> Sums {
+        Sums {
+            n: 0,
+            gamma: vec![Complex64::new(0.0, 0.0); N_BASE * nk],
+            gamma2: vec![0.0; N_BASE * nk],
+            flux: vec![0.0; N_TEL * nk],
+            flux2: vec![0.0; N_TEL * nk],
+            sqff: vec![0.0; N_BASE * nk],
+            ff: vec![0.0; N_BASE * nk],
+            bis: vec![Complex64::new(0.0, 0.0); N_TRI * nk],
+            bis2: vec![0.0; N_TRI * nk],
+        }
+    }
+
+    fn add(&mut self, nk: usize, gamma: &[Complex64], flux: &[f64]) {
+        self.n += 1;
+        for (i, &g) in gamma.iter().enumerate() {
+            self.gamma[i] += g;
+            self.gamma2[i] += g.norm_sqr();
+        }
+        for (i, &f) in flux.iter().enumerate() {
+            self.flux[i] += f;
+            self.flux2[i] += f * f;
+        }
+        for (b, &(i, j)) in BASELINES.iter().enumerate() {
+            for k in 0..nk {
+                let p = flux[i * nk + k] * flux[j * nk + k];
+                self.ff[b * nk + k] += p;
+                // A negative product (noise on a faint beam) has no square root: its sign is kept
+                // so that the mean stays unbiased around zero flux.
+                self.sqff[b * nk + k] += p.signum() * p.abs().sqrt();
+            }
+        }
+        for (t, &[ij, jk, ik]) in TRIANGLE_BASELINES.iter().enumerate() {
+            for k in 0..nk {
+                let bsp = gamma[ij * nk + k] * gamma[jk * nk + k] * gamma[ik * nk + k].conj();
+                self.bis[t * nk + k] += bsp;
+                self.bis2[t * nk + k] += bsp.norm_sqr();
+            }
+        }
+    }
+}
+
+/// The science frame being accumulated.
+#[derive(Debug, Clone)]
+struct OpenFrame {
+    science_frame: u64,
+    t_first: f64,
+    t_last: f64,
+    n_pushed: u64,
+    n_skipped: u64,
+    /// One accumulator per distinct `u_mod` seen in the frame.
+    groups: Vec<([f64; N_TEL], Sums)>,
+}
+
+/// Streaming accumulator of visibilities per science frame, cycle and exposure (see the
+/// module documentation for the estimators).
+#[derive(Debug, Clone)]
+pub struct VisAccumulator {
+    nwave: usize,
+    npol: usize,
+    /// Phase scale per channel (`λ0/λ_c`, or 1).
+    scale: Vec<f64>,
+    open: Option<OpenFrame>,
+    frames: Vec<FrameVis>,
+    notes: Vec<String>,
+    n_skipped: u64,
+    n_bad_length: u64,
+}
+
+/// Raw visibilities of one science frame (one modulation pattern).
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameVis {
+    /// Science frame index.
+    pub science_frame: u64,
+    /// Middle of the frame's DITs (s since acquisition start).
+    pub time_s: f64,
+    /// Span of the frame's DITs plus one DIT period (s); 0 for a single DIT.
+    pub int_time_s: f64,
+    /// DITs averaged.
+    pub n_dit: usize,
+    /// DITs skipped (invalid or non-finite Γ or F).
+    pub n_skipped: usize,
+    /// Valid DITs left out because their `u_mod` was not the frame's majority pattern.
+    pub n_other_pattern: usize,
+    /// The frame's modulation command (rad per beam).
+    pub u_mod: [f64; N_TEL],
+    /// Modulation phase per baseline `(M u_mod)_b` (rad at λ0).
+    pub modulation_phase: [f64; N_BASE],
+    /// Index of the pattern in [`MODULATION_PATTERNS`] (Eq. "eq:seq") when `u_mod` is one of them.
+    pub pattern: Option<usize>,
+    /// `⟨Γ⟩` per `(b, k)`.
+    pub gamma_mean: Vec<Complex64>,
+    /// Per-DIT variance of Γ, `Σ|Γ − ⟨Γ⟩|²/(n − 1)` per `(b, k)` (NaN for one DIT).
+    pub gamma_var: Vec<f64>,
+    /// `⟨F⟩` per `(t, k)`.
+    pub flux_mean: Vec<f64>,
+    /// Per-DIT variance of F per `(t, k)` (NaN for one DIT).
+    pub flux_var: Vec<f64>,
+    /// `⟨√(F_i F_j)⟩` per `(b, k)`.
+    pub norm: Vec<f64>,
+    /// `⟨F_i F_j⟩` per `(b, k)`.
+    pub ff_mean: Vec<f64>,
+    /// Raw visibility `⟨Γ⟩/⟨√(F_i F_j)⟩` per `(b, k)` (modulation rotation and bias included).
+    pub vis: Vec<Complex64>,
+    /// `|V|` per `(b, k)`.
+    pub vis_amp: Vec<f64>,
+    /// Error of `|V|`.
+    pub vis_amp_err: Vec<f64>,
+    /// `arg V` per `(b, k)` (rad).
+    pub vis_phi: Vec<f64>,
+    /// Error of `arg V` (rad).
+    pub vis_phi_err: Vec<f64>,
+    /// `|⟨Γ⟩|²/⟨F_i F_j⟩` per `(b, k)`.
+    pub vis2: Vec<f64>,
+    /// Error of `vis2`.
+    pub vis2_err: Vec<f64>,
+    /// `⟨Γ_ij Γ_jk Γ_ik*⟩` per `(triangle, k)`.
+    pub bispectrum: Vec<Complex64>,
+    /// Closure phase `arg ⟨Γ_ij Γ_jk Γ_ik*⟩` per `(triangle, k)` (rad).
+    pub t3_phi: Vec<f64>,
+    /// Error of the closure phase (rad).
+    pub t3_phi_err: Vec<f64>,
+    /// `|⟨B⟩| / (⟨√FF⟩_ij ⟨√FF⟩_jk ⟨√FF⟩_ik)` per `(triangle, k)`.
+    pub t3_amp: Vec<f64>,
+    /// Error of `t3_amp`.
+    pub t3_amp_err: Vec<f64>,
+}
+
+/// Debiased visibilities of a set of frames covering the four patterns.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DebiasedVis {
+    /// First science frame used.
+    pub first_frame: u64,
+    /// Last science frame used.
+    pub last_frame: u64,
+    /// Science frames used.
+    pub n_frames: usize,
+    /// DITs used.
+    pub n_dit: usize,
+    /// Middle of the frames' span (s since acquisition start).
+    pub time_s: f64,
+    /// Sum of the frames' integration times (s).
+    pub int_time_s: f64,
+    /// Modulation phases per baseline of the four patterns, in order of first appearance (rad).
+    pub pattern_phases: Vec<[f64; N_BASE]>,
+    /// Debiased coherent flux `mean_k e^{−iφ_k} ⟨Γ⟩_k` per `(b, k)`.
+    pub gamma: Vec<Complex64>,
+    /// Its standard error `√(Σ_k σ²_k)/4` (both quadratures).
+    pub gamma_err: Vec<f64>,
+    /// `mean_k ⟨√(F_i F_j)⟩_k` per `(b, k)`.
+    pub norm: Vec<f64>,
+    /// `mean_k ⟨F_i F_j⟩_k` per `(b, k)`.
+    pub ff_mean: Vec<f64>,
+    /// `mean_k ⟨F⟩_k` per `(t, k)`.
+    pub flux: Vec<f64>,
+    /// Its standard error.
+    pub flux_err: Vec<f64>,
+    /// Debiased visibility `Γ / norm` per `(b, k)`.
+    pub vis: Vec<Complex64>,
+    /// `|V|`.
+    pub vis_amp: Vec<f64>,
+    /// Error of `|V|`.
+    pub vis_amp_err: Vec<f64>,
+    /// `arg V` (rad).
+    pub vis_phi: Vec<f64>,
+    /// Error of `arg V` (rad).
+    pub vis_phi_err: Vec<f64>,
+    /// `|Γ|²/ff_mean`.
+    pub vis2: Vec<f64>,
+    /// Error of `vis2`.
+    pub vis2_err: Vec<f64>,
+    /// Closure phase `arg(V_ij V_jk V_ik*)` per `(triangle, k)` (rad).
+    pub t3_phi: Vec<f64>,
+    /// Its error (rad).
+    pub t3_phi_err: Vec<f64>,
+    /// `|V_ij V_jk V_ik|`.
+    pub t3_amp: Vec<f64>,
+    /// Its error.
+    pub t3_amp_err: Vec<f64>,
+    /// `|mean_k e^{−iφ_{k,b,c}}|` per `(b, k)`: the fraction of an additive bias that survives
+    /// (0 for the patterns of Eq. "eq:seq" at λ0).
+    pub bias_leak: Vec<f64>,
+}
+
+/// Everything the accumulator produced.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VisResult {
+    /// Spectral channels.
+    pub nwave: usize,
+    /// Polarizations.
+    pub npol: usize,
+    /// Raw visibilities, one per science frame with at least one valid DIT, in order (a frame
+    /// whose DITs were all skipped is left out, with a note).
+    pub frames: Vec<FrameVis>,
+    /// Debiased visibilities per complete cycle of four patterns.
+    pub cycles: Vec<DebiasedVis>,
+    /// Debiased visibilities of the whole exposure (None: see `exposure_note`).
+    pub exposure: Option<DebiasedVis>,
+    /// Why `exposure` is None.
+    pub exposure_note: Option<String>,
+    /// Notes (frames with mixed patterns, ...).
+    pub notes: Vec<String>,
+    /// DITs skipped in total (invalid, non-finite, wrong length).
+    pub n_skipped: usize,
+    /// Of those, DITs whose arrays had the wrong length.
+    pub n_bad_length: usize,
+}
+
+/// One pattern's mean over some DITs: what the de-rotation consumes.
+#[derive(Debug, Clone)]
+struct PatternMean {
+    phase: [f64; N_BASE],
+    gamma: Vec<Complex64>,
+    /// Variance of the mean (NaN when unknown).
+    gamma_var_mean: Vec<f64>,
+    norm: Vec<f64>,
+    ff: Vec<f64>,
+    flux: Vec<f64>,
+    flux_var_mean: Vec<f64>,
+}
+
+fn same_pattern(a: &[f64], b: &[f64]) -> bool {
+    a.iter()
+        .zip(b)
+        .all(|(x, y)| (x - y).abs() < PATTERN_TOLERANCE_RAD)
+}
+
+/// Variance of the mean from a per-DIT variance.
+fn var_of_mean(var: f64, n: f64) -> f64 {
+    if n >= 2.0 {
+        var / n
+    } else {
+        f64::NAN
+    }
+}
+
+impl VisAccumulator {
+    /// An accumulator for `nwave` channels and `npol` polarizations (de-rotation with the phase
+    /// at λ0 on every channel).
+    pub fn new(nwave: usize, npol: usize) -> Self {
+        VisAccumulator {
+            nwave,
+            npol,
+            scale: vec![1.0; nwave],
+            open: None,
+            frames: Vec::new(),
+            notes: Vec::new(),
+            n_skipped: 0,
+            n_bad_length: 0,
+        }
+    }
+
+    /// De-rotate channel `c` by `φ λ0/λ_c` (the modulation is an OPD; see the module
+    /// documentation for what this does to the bias).
+    pub fn with_wavelengths(
+        mut self,
+        lambda0_m: f64,
+        wavelengths_m: &[f64],
+    ) -> Result<Self, DebiasError> {
+        if wavelengths_m.len() != self.nwave {
+            return Err(DebiasError::Wavelengths {
+                got: wavelengths_m.len(),
+                nwave: self.nwave,
+            });
+        }
+        for &l in std::iter::once(&lambda0_m).chain(wavelengths_m) {
+            if !(l.is_finite() && l > 0.0) {
+                return Err(DebiasError::BadWavelength(l));
+            }
+        }
+        self.scale = wavelengths_m.iter().map(|&l| lambda0_m / l).collect();
+        Ok(self)
+    }
+
+    fn nk(&self) -> usize {
+        self.nwave * self.npol
+    }
+
+    /// One DIT. `modulation_phase[b] = (M u_mod)_b` is computed here from `u_mod`.
+    pub fn push(
+        &mut self,
+        science_frame: u64,
+        time_s: f64,
+        gamma: &[Complex64],
+        flux: &[f64],
+        u_mod: &[f64; 4],
+        valid: bool,
+    ) {
+        if self
+            .open
+            .as_ref()
+            .is_some_and(|f| f.science_frame != science_frame)
+        {
+            self.close_frame();
+        }
+        let nk = self.nk();
+        let open = self.open.get_or_insert_with(|| OpenFrame {
+            science_frame,
+            t_first: time_s,
+            t_last: time_s,
+            n_pushed: 0,
+            n_skipped: 0,
+            groups: Vec::new(),
+        });
+        if time_s.is_finite() {
+            if !open.t_first.is_finite() {
+                open.t_first = time_s;
+            }
+            open.t_last = time_s;
+        }
+        open.n_pushed += 1;
+        if gamma.len() != N_BASE * nk || flux.len() != N_TEL * nk {
+            self.n_bad_length += 1;
+            self.n_skipped += 1;
+            open.n_skipped += 1;
+            return;
+        }
+        let finite = gamma.iter().all(|g| g.re.is_finite() && g.im.is_finite())
+            && flux.iter().all(|f| f.is_finite())
+            && u_mod.iter().all(|u| u.is_finite());
+        if !valid || !finite {
+            self.n_skipped += 1;
+            open.n_skipped += 1;
+            return;
+        }
+        let i = match open.groups.iter().position(|(u, _)| same_pattern(u, u_mod)) {
+            Some(i) => i,
+            None => {
+                open.groups.push((*u_mod, Sums::new(nk)));
+                open.groups.len() - 1
+            }
+        };
+        open.groups[i].1.add(nk, gamma, flux);
+    }
+
+    /// Close the open frame into `frames`.
+    fn close_frame(&mut self) {
+        let Some(open) = self.open.take() else {
+            return;
+        };
+        let nk = self.nk();
+        let span = open.t_last - open.t_first;
+        let int_time_s = if open.n_pushed >= 2 && span.is_finite() {
+            span * open.n_pushed as f64 / (open.n_pushed - 1) as f64
+        } else {
+            0.0
+        };
+        let time_s = 0.5 * (open.t_first + open.t_last);
+        // Majority pattern (first seen wins a tie).
+        let best = open
+            .groups
+            .iter()
+            .enumerate()
+            .max_by(|a, b| a.1 .1.n.cmp(&b.1 .1.n).then(b.0.cmp(&a.0)))
+            .map(|(i, _)| i);
+        let Some(best) = best else {
+            if open.n_skipped > 0 {
+                self.notes.push(format!(
+                    "science frame {}: all {} DITs skipped (invalid or non-finite)",
+                    open.science_frame, open.n_skipped
+                ));
+            }
+            return;
+        };
+        let n_other: u64 = open
+            .groups
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| *i != best)
+            .map(|(_, g)| g.1.n)
+            .sum();
+        let (u_mod, s) = &open.groups[best];
+        if n_other > 0 {
+            self.notes.push(format!(
+                "science frame {}: {} distinct modulation patterns; the majority ({} DITs, u_mod = {:?} rad) is used, {} DITs left out",
+                open.science_frame,
+                open.groups.len(),
+                s.n,
+                u_mod,
+                n_other
+            ));
+        }
+        let n = s.n as f64;
+        let mean_c = |v: &[Complex64]| v.iter().map(|&x| x / n).collect::<Vec<_>>();
+        let mean_r = |v: &[f64]| v.iter().map(|&x| x / n).collect::<Vec<_>>();
+        let gamma_mean = mean_c(&s.gamma);
+        let flux_mean = mean_r(&s.flux);
+        let norm = mean_r(&s.sqff);
+        let ff_mean = mean_r(&s.ff);
+        let bispectrum = mean_c(&s.bis);
+        // Unbiased per-DIT variances from the sums (clamped at 0 against rounding).
+        let var = |sum2: f64, mean_sq: f64| {
+            if s.n >= 2 {
+                ((sum2 - n * mean_sq) / (n - 1.0)).max(0.0)
+            } else {
+                f64::NAN
+            }
+        };
+        let gamma_var: Vec<f64> = (0..N_BASE * nk)
+            .map(|i| var(s.gamma2[i], gamma_mean[i].norm_sqr()))
+            .collect();
+        let flux_var: Vec<f64> = (0..N_TEL * nk)
+            .map(|i| var(s.flux2[i], flux_mean[i] * flux_mean[i]))
+            .collect();
+        let bis_var: Vec<f64> = (0..N_TRI * nk)
+            .map(|i| var(s.bis2[i], bispectrum[i].norm_sqr()))
+            .collect();
+        let mut vis = Vec::with_capacity(N_BASE * nk);
+        let (mut vis_amp, mut vis_amp_err, mut vis_phi, mut vis_phi_err) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let (mut vis2, mut vis2_err) = (Vec::new(), Vec::new());
+        for i in 0..N_BASE * nk {
+            let v = gamma_mean[i] / norm[i];
+            let s1 = (var_of_mean(gamma_var[i], n) / 2.0).sqrt();
+            let g = gamma_mean[i].norm();
+            vis.push(v);
+            vis_amp.push(v.norm());
+            vis_amp_err.push(s1 / norm[i].abs());
+            vis_phi.push(v.arg());
+            vis_phi_err.push(s1 / g);
+            vis2.push(gamma_mean[i].norm_sqr() / ff_mean[i]);
+            vis2_err.push(2.0 * g * s1 / ff_mean[i].abs());
+        }
+        let (mut t3_phi, mut t3_phi_err, mut t3_amp, mut t3_amp_err) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for (t, &[ij, jk, ik]) in TRIANGLE_BASELINES.iter().enumerate() {
+            for k in 0..nk {
+                let b = bispectrum[t * nk + k];
+                let s1 = (var_of_mean(bis_var[t * nk + k], n) / 2.0).sqrt();
+                let den = norm[ij * nk + k] * norm[jk * nk + k] * norm[ik * nk + k];
+                t3_phi.push(b.arg());
+                t3_phi_err.push(s1 / b.norm());
+                t3_amp.push(b.norm() / den.abs());
+                t3_amp_err.push(s1 / den.abs());
+            }
+        }
+        let pattern = MODULATION_PATTERNS
+            .iter()
+            .position(|p| same_pattern(p, u_mod));
+        self.frames.push(FrameVis {
+            science_frame: open.science_frame,
+            time_s,
+            int_time_s,
+            n_dit: s.n as usize,
+            n_skipped: open.n_skipped as usize,
+            n_other_pattern: n_other as usize,
+            u_mod: *u_mod,
+            modulation_phase: pistons_to_opd(u_mod),
+            pattern,
+            gamma_mean,
+            gamma_var,
+            flux_mean,
+            flux_var,
+            norm,
+            ff_mean,
+            vis,
+            vis_amp,
+            vis_amp_err,
+            vis_phi,
+            vis_phi_err,
+            vis2,
+            vis2_err,
+            bispectrum,
+            t3_phi,
+            t3_phi_err,
+            t3_amp,
+            t3_amp_err,
+        });
+    }
+
+    /// Closes the current science frame, the last cycle and the exposure.
+    pub fn finish(mut self) -> VisResult {
+        self.close_frame();
+        let nk = self.nk();
+        let frames = std::mem::take(&mut self.frames);
+        let mut notes = std::mem::take(&mut self.notes);
+
+        // Cycles: four consecutive frames, four distinct patterns, no overlap.
+        let mut cycles = Vec::new();
+        let mut i = 0;
+        while i + 4 <= frames.len() {
+            let w = &frames[i..i + 4];
+            let consecutive = w
+                .windows(2)
+                .all(|p| p[1].science_frame == p[0].science_frame + 1);
+            let distinct = (0..4).all(|a| {
+                (a + 1..4).all(|b| !same_pattern(&w[a].modulation_phase, &w[b].modulation_phase))
+            });
+            if consecutive && distinct {
+                let means: Vec<PatternMean> = w.iter().map(frame_mean).collect();
+                cycles.push(self.debias(&means, w));
+                i += 4;
+            } else {
+                i += 1;
+            }
+        }
+        let complete = frames.len() / 4;
+        if cycles.len() < complete {
+            notes.push(format!(
+                "{} complete cycles of four patterns among {} frames (gaps, skipped frames or repeated patterns break cycles)",
+                cycles.len(),
+                frames.len()
+            ));
+        }
+
+        // Exposure: per pattern over all its frames.
+        let mut classes: Vec<Vec<&FrameVis>> = Vec::new();
+        for f in &frames {
+            match classes
+                .iter_mut()
+                .find(|c| same_pattern(&c[0].modulation_phase, &f.modulation_phase))
+            {
+                Some(c) => c.push(f),
+                None => classes.push(vec![f]),
+            }
+        }
+        let (exposure, exposure_note) = match classes.len() {
+            4 => {
+                let means: Vec<PatternMean> = classes.iter().map(|c| pooled_mean(c, nk)).collect();
+                (Some(self.debias(&means, &frames)), None)
+            }
+            0 => (None, Some("no valid DIT in the exposure".to_string())),
+            n if n < 4 => (
+                None,
+                Some(format!(
+                    "only {n} of the four modulation patterns are present (phases per baseline: {:?}): an additive bias cannot be cancelled",
+                    classes.iter().map(|c| c[0].modulation_phase).collect::<Vec<_>>()
+                )),
+            ),
+            n => (
+                None,
+                Some(format!(
+                    "{n} distinct modulation patterns where the debiasing expects four"
+                )),
+            ),
+        };
+        VisResult {
+            nwave: self.nwave,
+            npol: self.npol,
+            frames,
+            cycles,
+            exposure,
+            exposure_note,
+            notes,
+            n_skipped: self.n_skipped as usize,
+            n_bad_length: self.n_bad_length as usize,
+        }
+    }
+
+    /// Equal-weight de-rotated mean of pattern means (`frames`: the frames they come from, for
+    /// the time stamps).
+    fn debias(&self, means: &[PatternMean], frames: &[FrameVis]) -> DebiasedVis {
+        let nk = self.nk();
+        let m = means.len() as f64;
+        let mut gamma = vec![Complex64::new(0.0, 0.0); N_BASE * nk];
+        let mut gvar = vec![0.0; N_BASE * nk];
+        let mut leak = vec![Complex64::new(0.0, 0.0); N_BASE * nk];
+        let mut norm = vec![0.0; N_BASE * nk];
+        let mut ff = vec![0.0; N_BASE * nk];
+        let mut flux = vec![0.0; N_TEL * nk];
+        let mut fvar = vec![0.0; N_TEL * nk];
+        for p in means {
+            for b in 0..N_BASE {
+                for k in 0..nk {
+                    let i = b * nk + k;
+                    let rot = Complex64::from_polar(1.0, -p.phase[b] * self.scale[k % self.nwave]);
+                    gamma[i] += rot * p.gamma[i] / m;
+                    leak[i] += rot / m;
+                    gvar[i] += p.gamma_var_mean[i] / (m * m);
+                    norm[i] += p.norm[i] / m;
+                    ff[i] += p.ff[i] / m;
+                }
+            }
+            for i in 0..N_TEL * nk {
+                flux[i] += p.flux[i] / m;
+                fvar[i] += p.flux_var_mean[i] / (m * m);
+            }
+        }
+        let mut vis = Vec::with_capacity(N_BASE * nk);
+        let (mut vis_amp, mut vis_amp_err, mut vis_phi, mut vis_phi_err) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let (mut vis2, mut vis2_err) = (Vec::new(), Vec::new());
+        for i in 0..N_BASE * nk {
+            let v = gamma[i] / norm[i];
+            let s1 = (gvar[i] / 2.0).sqrt();
+            let g = gamma[i].norm();
+            vis.push(v);
+            vis_amp.push(v.norm());
+            vis_amp_err.push(s1 / norm[i].abs());
+            vis_phi.push(v.arg());
+            vis_phi_err.push(s1 / g);
+            vis2.push(gamma[i].norm_sqr() / ff[i]);
+            vis2_err.push(2.0 * g * s1 / ff[i].abs());
+        }
+        let (mut t3_phi, mut t3_phi_err, mut t3_amp, mut t3_amp_err) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for &[ij, jk, ik] in TRIANGLE_BASELINES.iter() {
+            for k in 0..nk {
+                let (a, b, c) = (ij * nk + k, jk * nk + k, ik * nk + k);
+                let t3 = vis[a] * vis[b] * vis[c].conj();
+                t3_phi.push(t3.arg());
+                t3_phi_err.push(
+                    (vis_phi_err[a].powi(2) + vis_phi_err[b].powi(2) + vis_phi_err[c].powi(2))
+                        .sqrt(),
+                );
+                let amp = t3.norm();
+                t3_amp.push(amp);
+                t3_amp_err.push(
+                    amp * ((vis_amp_err[a] / vis_amp[a]).powi(2)
+                        + (vis_amp_err[b] / vis_amp[b]).powi(2)
+                        + (vis_amp_err[c] / vis_amp[c]).powi(2))
+                    .sqrt(),
+                );
+            }
+        }
+        let first = frames.first();
+        let last = frames.last();
+        let t0 = first.map_or(0.0, |f| f.time_s - 0.5 * f.int_time_s);
+        let t1 = last.map_or(0.0, |f| f.time_s + 0.5 * f.int_time_s);
+        DebiasedVis {
+            first_frame: first.map_or(0, |f| f.science_frame),
+            last_frame: last.map_or(0, |f| f.science_frame),
+            n_frames: frames.len(),
+            n_dit: frames.iter().map(|f| f.n_dit).sum(),
+            time_s: 0.5 * (t0 + t1),
+            int_time_s: frames.iter().map(|f| f.int_time_s).sum(),
+            pattern_phases: means.iter().map(|p| p.phase).collect(),
+            gamma,
+            gamma_err: gvar.iter().map(|v| v.sqrt()).collect(),
+            norm,
+            ff_mean: ff,
+            flux,
+            flux_err: fvar.iter().map(|v| v.sqrt()).collect(),
+            vis,
+            vis_amp,
+            vis_amp_err,
+            vis_phi,
+            vis_phi_err,
+            vis2,
+            vis2_err,
+            t3_phi,
+            t3_phi_err,
+            t3_amp,
+            t3_amp_err,
+            bias_leak: leak.iter().map(|l| l.norm()).collect(),
+        }
+    }
+}
+
+/// One frame as a pattern mean.
+fn frame_mean(f: &FrameVis) -> PatternMean {
+    let n = f.n_dit as f64;
+    PatternMean {
+        phase: f.modulation_phase,
+        gamma: f.gamma_mean.clone(),
+        gamma_var_mean: f.gamma_var.iter().map(|&v| var_of_mean(v, n)).collect(),
+        norm: f.norm.clone(),
+        ff: f.ff_mean.clone(),
+        flux: f.flux_mean.clone(),
+        flux_var_mean: f.flux_var.iter().map(|&v| var_of_mean(v, n)).collect(),
+    }
+}
+
+/// The DIT-weighted mean of several frames of one pattern, with the pooled variance
+/// `Σ_f [(n_f − 1) s²_f + n_f |m_f − m|²] / (n − 1)` of the DITs.
+fn pooled_mean(frames: &[&FrameVis], nk: usize) -> PatternMean {
+    let n: f64 = frames.iter().map(|f| f.n_dit as f64).sum();
+    let wmean_c = |get: &dyn Fn(&FrameVis) -> &Vec<Complex64>, len: usize| -> Vec<Complex64> {
+        let mut out = vec![Complex64::new(0.0, 0.0); len];
+        for f in frames {
+            for (o, &x) in out.iter_mut().zip(get(f)) {
+                *o += x * (f.n_dit as f64 / n);
+            }
+        }
+        out
+    };
+    let wmean_r = |get: &dyn Fn(&FrameVis) -> &Vec<f64>, len: usize| -> Vec<f64> {
+        let mut out = vec![0.0; len];
+        for f in frames {
+            for (o, &x) in out.iter_mut().zip(get(f)) {
+                *o += x * (f.n_dit as f64 / n);
+            }
+        }
+        out
+    };
+    let gamma = wmean_c(&|f| &f.gamma_mean, N_BASE * nk);
+    let flux = wmean_r(&|f| &f.flux_mean, N_TEL * nk);
+    let pooled = |mean_dev: &dyn Fn(&FrameVis, usize) -> f64,
+                  var: &dyn Fn(&FrameVis, usize) -> f64,
+                  len: usize|
+     -> Vec<f64> {
+        (0..len)
+            .map(|i| {
+                if n < 2.0 {
+                    return f64::NAN;
+                }
+                let m2: f64 = frames
+                    .iter()
+                    .map(|f| {
+                        let nf = f.n_dit as f64;
+                        let within = if f.n_dit >= 2 {
+                            (nf - 1.0) * var(f, i)
+                        } else {
+                            0.0
+                        };
+                        within + nf * mean_dev(f, i)
+                    })
+                    .sum();
+                m2 / (n - 1.0) / n
+            })
+            .collect()
+    };
+    let gamma_var_mean = pooled(
+        &|f, i| (f.gamma_mean[i] - gamma[i]).norm_sqr(),
+        &|f, i| f.gamma_var[i],
+        N_BASE * nk,
+    );
+    let flux_var_mean = pooled(
+        &|f, i| (f.flux_mean[i] - flux[i]).powi(2),
+        &|f, i| f.flux_var[i],
+        N_TEL * nk,
+    );
+    PatternMean {
+        phase: frames[0].modulation_phase,
+        gamma,
+        gamma_var_mean,
+        norm: wmean_r(&|f| &f.norm, N_BASE * nk),
+        ff: wmean_r(&|f| &f.ff_mean, N_BASE * nk),
+        flux,
+        flux_var_mean,
+    }
+}

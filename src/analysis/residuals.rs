@@ -1,0 +1,600 @@
+//! Residual tables of `replay` per baseline and per window, in bounded memory (DESIGN.md §5
+//! "Residual tables", §8 last bullet, §10 "Analysis").
+//!
+//! `replay` pushes one [`DitSample`] per DIT (the core's pseudo-open-loop OPD, wrapped residual,
+//! S/N, Var Φ of Eq. "eq:varPhi", tracking and loss flags, GD 2π jumps) into a
+//! [`ResidualAccumulator`]; [`ResidualAccumulator::finish`] gives one [`ResidualRow`] per (window,
+//! baseline). Nothing grows with the exposure except the rows themselves (which
+//! [`ResidualAccumulator::drain_rows`] hands out as frames complete): running sums, a streaming
+//! Welch estimate ([`WelchStream`]) and a fixed log-spaced histogram ([`LogHistogram`]) for the
+//! medians, per baseline, for the current science frame and for the exposure.
+//!
+//! Definitions (the numbers the rows hold):
+//! - **Windows** (DESIGN.md §10): science frame `k` holds the DITs with time (s since the
+//!   acquisition start) in `[k, k+1)·DIT₂`, `DIT₂` = `ESO DET2 SEQ1 DIT` (0.5 s when absent);
+//!   then the whole exposure. A science frame with fewer than [`MIN_FRAME_DITS`] (8) DITs gets no
+//!   row of its own: its DITs are *merged into the whole exposure* (they always count there). A
+//!   DIT with a non-finite or negative time counts for the exposure only. Times are expected in
+//!   order: a DIT of another frame closes the current one.
+//! - **Tracked DITs**: the residual statistics (RMS, noise, median S/N, fringe jumps) use only the
+//!   DITs where the baseline is tracked (state TRACKING and weight > 0); untracked DITs would mix
+//!   the search sweep into the RMS. `tracking_ratio` = tracked DITs / DITs of the window. The POL
+//!   statistics use every DIT with a finite POL (the atmosphere does not depend on tracking).
+//! - **RMS** about the window mean, `sqrt(⟨(x − x̄)²⟩)` (population variance), in nm.
+//! - **Measurement noise** (DESIGN.md §8): `σ_n² = (λ0/2π)²·⟨Var Φ⟩` µm² over the tracked DITs
+//!   with a finite Var Φ (`noise_nm = σ_n`); the noise-subtracted RMS is
+//!   `sqrt(max(rms² − σ_n², 0))` (NaN when no Var Φ is finite). Truth residuals of the simulator
+//!   (noise-free) compare with the noise-subtracted figure (DESIGN.md §10).
+//! - **Contrast loss** `exp(−σ²/2)` with `σ = 2π·rms_noise_subtracted/λ0` (rad at λ0).
+//! - **Fringe jumps**: DITs with a GD-controller 2π jump on the baseline while it is tracked. On
+//!   real data there is no truth to see a sustained 2π step of the residual against; the GD
+//!   controller's 2π correction (against R·Ψ) is how a fringe jump shows (DESIGN.md §10).
+//! - **Drop-outs**: flux drop-out events, counted on the transition of "a telescope of the
+//!   baseline is lost" from false to true (a second telescope going lost while the first still is
+//!   adds none; a telescope already lost at the first DIT is no event); counted on every DIT,
+//!   tracked or not.
+//! - **Median S/N** over the tracked DITs with a finite S/N, by a [`LogHistogram`] (relative
+//!   accuracy [`LogHistogram::RELATIVE_ACCURACY`] ≈ 1.2e-3), for frames as for the exposure.
+//! - **POL PSD power law** `A f^α` below 10 Hz ([`Psd::fit_power_law`] over `0 < f ≤ 10` Hz; the
+//!   paper's `1·f⁻²` µm²/Hz) and the **−3 dB cut-off** of the rejection residual PSD / POL PSD
+//!   ([`rejection`], [`cutoff_3db`]), from streaming Welch estimates (DESIGN.md §5 "PSD"):
+//!   `nperseg = min(4096, N)` with N the exposure's DIT count from the hint (4096 when the hint is
+//!   below 2) for the exposure, `min(4096, round(DIT₂·rate))` for a frame (a frame's samples
+//!   only). The residual series given to Welch is the residual on tracked DITs and NaN elsewhere,
+//!   so Welch segments holding an untracked DIT (or an unavailable POL) are skipped
+//!   ([`WelchStream`]). `pol_psd_slope`/`pol_psd_amplitude` are NaN when fewer than 3 bins with a
+//!   positive density fall in `0 < f ≤ 10` Hz; the cut-off is NaN when not computable.
+
+use crate::analysis::psd::{cutoff_3db, rejection, Psd, WelchStream};
+use crate::geometry::{BASELINES, BASELINE_NAMES};
+
+const NB: usize = 6;
+
+/// Science frames with fewer DITs than this get no row: they are merged into the exposure
+/// (DESIGN.md §10).
+pub const MIN_FRAME_DITS: usize = 8;
+
+/// Upper band edge of the POL power-law fit (Hz).
+pub const POWER_LAW_F_MAX_HZ: f64 = 10.0;
+
+/// What the core gave for one DIT, per baseline (canonical order 12, 13, 14, 23, 24, 34) and
+/// telescope.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct DitSample {
+    /// Wrapped residual OPD against the set point, modulation removed (µm).
+    pub res_um: [f64; 6],
+    /// Pseudo-open-loop OPD (µm), NaN when unavailable.
+    pub pol_um: [f64; 6],
+    /// S/N of the baseline, 0 when invalid.
+    pub snr: [f64; 6],
+    /// Phase variance Var Φ (rad², Eq. "eq:varPhi"), +∞ when invalid.
+    pub var_phi: [f64; 6],
+    /// The baseline is tracked (state TRACKING and weight > 0).
+    pub tracked: [bool; 6],
+    /// The telescope is flagged lost.
+    pub lost: [bool; 4],
+    /// The group-delay controller made a 2π jump on the baseline this DIT.
+    pub gd_jump: [bool; 6],
+}
+
+/// One line of the residual table: one baseline over one window (module documentation for the
+/// definitions).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct ResidualRow {
+    /// `"frame K"` or `"exposure"`.
+    pub window: String,
+    /// Science frame index K (None for the exposure).
+    pub science_frame: Option<u64>,
+    /// Window start (s since acquisition start): `K·DIT₂`, or the first DIT's time.
+    pub t_start_s: f64,
+    /// Window end (s): `(K+1)·DIT₂`, or the last DIT's time plus one DIT period.
+    pub t_end_s: f64,
+    /// Baseline name, `"12"` … `"34"`.
+    pub baseline: &'static str,
+    /// DITs in the window.
+    pub n_dit: usize,
+    /// DITs where the baseline is tracked.
+    pub n_tracked: usize,
+    /// RMS of the residual OPD about its window mean over the tracked DITs (nm).
+    pub rms_nm: f64,
+    /// `sqrt(max(rms² − noise², 0))` (nm).
+    pub rms_nm_noise_subtracted: f64,
+    /// Measurement noise `(λ0/2π)·sqrt⟨Var Φ⟩` over the tracked DITs (nm).
+    pub noise_nm: f64,
+    /// Median S/N over the tracked DITs.
+    pub median_snr: f64,
+    /// Tracked DITs / DITs.
+    pub tracking_ratio: f64,
+    /// Tracked DITs with a GD 2π jump.
+    pub fringe_jumps: u32,
+    /// Flux drop-out events of the baseline's telescopes.
+    pub dropouts: u32,
+    /// `exp(−σ²/2)`, σ the noise-subtracted residual in rad at λ0.
+    pub contrast_loss: f64,
+    /// RMS of the POL about its window mean (nm).
+    pub pol_rms_nm: f64,
+    /// Exponent α of the POL PSD power law below 10 Hz.
+    pub pol_psd_slope: f64,
+    /// Amplitude A of the POL PSD power law: density at 1 Hz (µm²/Hz).
+    pub pol_psd_amplitude: f64,
+    /// −3 dB cut-off of the rejection residual PSD / POL PSD (Hz), NaN where not computable.
+    pub cutoff_3db_hz: f64,
+}
+
+/// Names of [`ResidualRow::row_values`], in order (the string fields `window` and `baseline`
+/// excluded; `science_frame` is NaN for the exposure).
+pub const RESIDUAL_COLUMNS: &[&str] = &[
+    "science_frame",
+    "t_start_s",
+    "t_end_s",
+    "n_dit",
+    "n_tracked",
+    "rms_nm",
+    "rms_nm_noise_subtracted",
+    "noise_nm",
+    "median_snr",
+    "tracking_ratio",
+    "fringe_jumps",
+    "dropouts",
+    "contrast_loss",
+    "pol_rms_nm",
+    "pol_psd_slope",
+    "pol_psd_amplitude",
+    "cutoff_3db_hz",
+];
+
+impl ResidualRow {
+    /// The numeric fields in the order of [`RESIDUAL_COLUMNS`] (counts as f64, exactly).
+    pub fn row_values(&self) -> Vec<f64> {
+        vec![
+            self.science_frame.map_or(f64::NAN, |k| k as f64),
+            self.t_start_s,
+            self.t_end_s,
+            self.n_dit as f64,
+            self.n_tracked as f64,
+            self.rms_nm,
+            self.rms_nm_noise_subtracted,
+            self.noise_nm,
+            self.median_snr,
+            self.tracking_ratio,
+            f64::from(self.fringe_jumps),
+            f64::from(self.dropouts),
+            self.contrast_loss,
+            self.pol_rms_nm,
+            self.pol_psd_slope,
+            self.pol_psd_amplitude,
+            self.cutoff_3db_hz,
+        ]
+    }
+}
+
+/// A bounded-memory median (and quantile) estimator for positive values: a fixed histogram of
+/// [`LogHistogram::BINS_PER_DECADE`] log-spaced bins per decade over
+/// [[`LogHistogram::LO`], [`LogHistogram::HI`]).
+///
+/// A quantile is returned as the geometric centre of the bin holding the order statistic, so it is
+/// within [`LogHistogram::RELATIVE_ACCURACY`] (`10^(1/2000) − 1` ≈ 1.15e-3) relative of it; the
+/// median of an even count is the mean of the two middle order statistics' estimates (within the
+/// same relative accuracy of the exact median). Values below `LO` (including 0, the S/N of an
+/// invalid DIT) count as 0, values at or above `HI` as `HI`; non-finite values are ignored.
+/// Memory: `7 × 1000` counters, whatever the number of values.
+#[derive(Debug, Clone)]
+pub struct LogHistogram {
+    counts: Vec<u32>,
+    under: u64,
+    over: u64,
+    n: u64,
+}
+
+impl Default for LogHistogram {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl LogHistogram {
+    /// Lower edge of the first bin.
+    pub const LO: f64 = 1e-3;
+    /// Upper edge of the last bin.
+    pub const HI: f64 = 1e4;
+    /// Bins per decade.
+    pub const BINS_PER_DECADE: usize = 1000;
+    /// Largest relative error of a quantile inside `[LO, HI)`: half a bin in log,
+    /// `10^(1/(2·BINS_PER_DECADE)) − 1`.
+    pub const RELATIVE_ACCURACY: f64 = 1.1519e-3;
+    const DECADES: usize = 7;
+
+    /// An empty histogram.
+    pub fn new() -> Self {
+        Self {
+            counts: vec![0; Self::DECADES * Self::BINS_PER_DECADE],
+            under: 0,
+            over: 0,
+            n: 0,
+        }
+    }
+
+    /// Empties it (keeps the memory).
+    pub fn clear(&mut self) {
+        self.counts.iter_mut().for_each(|c| *c = 0);
+        self.under = 0;
+        self.over = 0;
+        self.n = 0;
+    }
+
+    /// Values counted (the finite ones pushed).
+    pub fn len(&self) -> u64 {
+        self.n
+    }
+
+    /// No value counted.
+    pub fn is_empty(&self) -> bool {
+        self.n == 0
+    }
+
+    /// Counts one value.
+    pub fn push(&mut self, v: f64) {
+        if !v.is_finite() {
+            return;
+        }
+        self.n += 1;
+        if v < Self::LO {
+            self.under += 1;
+        } else if v >= Self::HI {
+            self.over += 1;
+        } else {
+            let b = ((v / Self::LO).log10() * Self::BINS_PER_DECADE as f64) as usize;
+            let b = b.min(self.counts.len() - 1);
+            self.counts[b] = self.counts[b].saturating_add(1);
+        }
+    }
+
+    /// The estimate of the order statistic of 0-based rank `r < len()`.
+    fn at_rank(&self, r: u64) -> f64 {
+        if r < self.under {
+            return 0.0;
+        }
+        let mut cum = self.under;
+        for (b, &c) in self.counts.iter().enumerate() {
+            cum += u64::from(c);
+            if r < cum {
+                let e = (b as f64 + 0.5) / Self::BINS_PER_DECADE as f64;
+                return Self::LO * 10f64.powf(e);
+            }
+        }
+        Self::HI
+    }
+
+    /// The median estimate, NaN when empty.
+    pub fn median(&self) -> f64 {
+        if self.n == 0 {
+            return f64::NAN;
+        }
+        let (lo, hi) = ((self.n - 1) / 2, self.n / 2);
+        if lo == hi {
+            self.at_rank(lo)
+        } else {
+            0.5 * (self.at_rank(lo) + self.at_rank(hi))
+        }
+    }
+}
+
+/// Running mean and sum of squared deviations (Welford).
+#[derive(Debug, Clone, Copy, Default)]
+struct Moments {
+    n: usize,
+    mean: f64,
+    m2: f64,
+}
+
+impl Moments {
+    fn push(&mut self, x: f64) {
+        self.n += 1;
+        let d = x - self.mean;
+        self.mean += d / self.n as f64;
+        self.m2 += d * (x - self.mean);
+    }
+
+    /// Population standard deviation, NaN when empty.
+    fn rms(&self) -> f64 {
+        if self.n == 0 {
+            f64::NAN
+        } else {
+            (self.m2 / self.n as f64).max(0.0).sqrt()
+        }
+    }
+}
+
+/// One baseline's accumulators over one window.
+#[derive(Debug)]
+struct BaselineAcc {
+    n_dit: usize,
+    n_tracked: usize,
+    res: Moments,
+    pol: Moments,
+    var_sum: f64,
+    var_n: usize,
+    snr: LogHistogram,
+    jumps: u32,
+    dropouts: u32,
+    res_psd: Option<WelchStream>,
+    pol_psd: Option<WelchStream>,
+}
+
+impl BaselineAcc {
+    fn new(rate_hz: f64, nperseg: usize) -> Self {
+        Self {
+            n_dit: 0,
+            n_tracked: 0,
+            res: Moments::default(),
+            pol: Moments::default(),
+            var_sum: 0.0,
+            var_n: 0,
+            snr: LogHistogram::new(),
+            jumps: 0,
+            dropouts: 0,
+            res_psd: WelchStream::new(rate_hz, nperseg).ok(),
+            pol_psd: WelchStream::new(rate_hz, nperseg).ok(),
+        }
+    }
+
+    fn push(&mut self, s: &DitSample, b: usize, dropout: bool) {
+        self.n_dit += 1;
+        let tracked = s.tracked[b];
+        let res = if tracked && s.res_um[b].is_finite() {
+            s.res_um[b]
+        } else {
+            f64::NAN
+        };
+        if tracked {
+            self.n_tracked += 1;
+            if res.is_finite() {
+                self.res.push(res);
+            }
+            if s.var_phi[b].is_finite() {
+                self.var_sum += s.var_phi[b];
+                self.var_n += 1;
+            }
+            self.snr.push(s.snr[b]);
+            if s.gd_jump[b] {
+                self.jumps += 1;
+            }
+        }
+        if s.pol_um[b].is_finite() {
+            self.pol.push(s.pol_um[b]);
+        }
+        if dropout {
+            self.dropouts += 1;
+        }
+        if let Some(w) = &mut self.res_psd {
+            w.push(res);
+        }
+        if let Some(w) = &mut self.pol_psd {
+            w.push(s.pol_um[b]);
+        }
+    }
+
+    /// Fills the statistics of `row` and empties the accumulators.
+    fn take_row(
+        &mut self,
+        lambda0_um: f64,
+        window: String,
+        science_frame: Option<u64>,
+        t_start_s: f64,
+        t_end_s: f64,
+        baseline: &'static str,
+    ) -> ResidualRow {
+        let rms_um = self.res.rms();
+        let noise_um2 = if self.var_n > 0 && lambda0_um.is_finite() && lambda0_um > 0.0 {
+            (lambda0_um / (2.0 * std::f64::consts::PI)).powi(2) * (self.var_sum / self.var_n as f64)
+        } else {
+            f64::NAN
+        };
+        let ns_um = (rms_um * rms_um - noise_um2).max(0.0).sqrt();
+        let ns_um = if rms_um.is_finite() && noise_um2.is_finite() {
+            ns_um
+        } else {
+            f64::NAN
+        };
+        let sigma_rad = 2.0 * std::f64::consts::PI * ns_um / lambda0_um;
+        let pol_psd: Option<Psd> = self
+            .pol_psd
+            .as_mut()
+            .and_then(|w| w.finish_and_reset().ok());
+        let res_psd: Option<Psd> = self
+            .res_psd
+            .as_mut()
+            .and_then(|w| w.finish_and_reset().ok());
+        let fit = pol_psd
+            .as_ref()
+            .and_then(|p| p.fit_power_law(0.0, POWER_LAW_F_MAX_HZ).ok())
+            .filter(|f| f.n_points >= 3);
+        let cutoff = match (&res_psd, &pol_psd) {
+            (Some(r), Some(p)) => cutoff_3db(&p.frequency_hz, &rejection(r, p)).unwrap_or(f64::NAN),
+            _ => f64::NAN,
+        };
+        let row = ResidualRow {
+            window,
+            science_frame,
+            t_start_s,
+            t_end_s,
+            baseline,
+            n_dit: self.n_dit,
+            n_tracked: self.n_tracked,
+            rms_nm: 1e3 * rms_um,
+            rms_nm_noise_subtracted: 1e3 * ns_um,
+            noise_nm: 1e3 * noise_um2.sqrt(),
+            median_snr: self.snr.median(),
+            tracking_ratio: if self.n_dit > 0 {
+                self.n_tracked as f64 / self.n_dit as f64
+            } else {
+                f64::NAN
+            },
+            fringe_jumps: self.jumps,
+            dropouts: self.dropouts,
+            contrast_loss: (-0.5 * sigma_rad * sigma_rad).exp(),
+            pol_rms_nm: 1e3 * self.pol.rms(),
+            pol_psd_slope: fit.map_or(f64::NAN, |f| f.exponent),
+            pol_psd_amplitude: fit.map_or(f64::NAN, |f| f.amplitude),
+            cutoff_3db_hz: cutoff,
+        };
+        self.clear();
+        row
+    }
+
+    /// Empties the statistics (the Welch estimators are emptied by `take_row`).
+    fn clear(&mut self) {
+        self.n_dit = 0;
+        self.n_tracked = 0;
+        self.res = Moments::default();
+        self.pol = Moments::default();
+        self.var_sum = 0.0;
+        self.var_n = 0;
+        self.snr.clear();
+        self.jumps = 0;
+        self.dropouts = 0;
+    }
+}
+
+/// Accumulates the residual tables of one exposure, DIT by DIT, in memory independent of the
+/// exposure's length (module documentation).
+#[derive(Debug)]
+pub struct ResidualAccumulator {
+    lambda0_um: f64,
+    rate_hz: f64,
+    science_dit_s: f64,
+    /// The current science frame's index and accumulators.
+    frame: Option<u64>,
+    frame_acc: Vec<BaselineAcc>,
+    exposure_acc: Vec<BaselineAcc>,
+    prev_lost: Option<[bool; 4]>,
+    t_first: f64,
+    t_last: f64,
+    rows: Vec<ResidualRow>,
+}
+
+impl ResidualAccumulator {
+    /// An accumulator for an exposure sampled at `rate_hz` (DIT rate, Hz), science frames of
+    /// `science_dit_s` (s; 0.5 when not finite and positive), about `n_frames_hint` DITs (sets the
+    /// exposure's Welch segment, `min(4096, N)`; 4096 below 2) and the wavelength `lambda0_um` of
+    /// the noise term (2.2 µm for the K band).
+    ///
+    /// An invalid rate leaves the PSD columns NaN; an invalid wavelength the noise columns.
+    pub fn new(lambda0_um: f64, rate_hz: f64, science_dit_s: f64, n_frames_hint: usize) -> Self {
+        let science_dit_s = if science_dit_s.is_finite() && science_dit_s > 0.0 {
+            science_dit_s
+        } else {
+            0.5
+        };
+        let n_exp = if n_frames_hint >= 2 {
+            n_frames_hint.min(4096)
+        } else {
+            4096
+        };
+        let per_frame = if rate_hz.is_finite() && rate_hz > 0.0 {
+            ((science_dit_s * rate_hz).round() as usize).clamp(2, 4096)
+        } else {
+            2
+        };
+        Self {
+            lambda0_um,
+            rate_hz,
+            science_dit_s,
+            frame: None,
+            frame_acc: (0..NB)
+                .map(|_| BaselineAcc::new(rate_hz, per_frame))
+                .collect(),
+            exposure_acc: (0..NB).map(|_| BaselineAcc::new(rate_hz, n_exp)).collect(),
+            prev_lost: None,
+            t_first: f64::INFINITY,
+            t_last: f64::NEG_INFINITY,
+            rows: Vec::new(),
+        }
+    }
+
+    /// The science frame of a time (s), None for a non-finite or negative one. A relative 1e-9 is
+    /// added before flooring so that a boundary time `k·DIT₂` computed in floating point starts
+    /// frame `k`.
+    fn frame_of(&self, time_s: f64) -> Option<u64> {
+        if !(time_s.is_finite() && time_s >= 0.0) {
+            return None;
+        }
+        let q = time_s / self.science_dit_s;
+        Some((q + 1e-9 * q.max(1.0)).floor() as u64)
+    }
+
+    /// Closes the current science frame: its rows (when it has at least [`MIN_FRAME_DITS`] DITs).
+    fn close_frame(&mut self) {
+        let Some(k) = self.frame.take() else { return };
+        let enough = self.frame_acc[0].n_dit >= MIN_FRAME_DITS;
+        for b in 0..NB {
+            let row = self.frame_acc[b].take_row(
+                self.lambda0_um,
+                format!("frame {k}"),
+                Some(k),
+                k as f64 * self.science_dit_s,
+                (k + 1) as f64 * self.science_dit_s,
+                BASELINE_NAMES[b],
+            );
+            if enough {
+                self.rows.push(row);
+            }
+        }
+    }
+
+    /// Adds one DIT at `time_s` (s since the acquisition start).
+    pub fn push(&mut self, time_s: f64, s: &DitSample) {
+        let frame = self.frame_of(time_s);
+        if frame.is_some() && frame != self.frame {
+            self.close_frame();
+            self.frame = frame;
+        }
+        if time_s.is_finite() {
+            self.t_first = self.t_first.min(time_s);
+            self.t_last = self.t_last.max(time_s);
+        }
+        let prev = self.prev_lost.unwrap_or(s.lost);
+        self.prev_lost = Some(s.lost);
+        for (b, &(i, j)) in BASELINES.iter().enumerate() {
+            let dropout = (s.lost[i] || s.lost[j]) && !(prev[i] || prev[j]);
+            self.exposure_acc[b].push(s, b, dropout);
+            if frame.is_some() {
+                self.frame_acc[b].push(s, b, dropout);
+            }
+        }
+    }
+
+    /// Takes the rows of the science frames completed so far (for a writer that streams them);
+    /// [`ResidualAccumulator::finish`] then returns only the rest.
+    pub fn drain_rows(&mut self) -> Vec<ResidualRow> {
+        std::mem::take(&mut self.rows)
+    }
+
+    /// The rows not yet drained: the science frames (in order, six baselines each), then the
+    /// exposure's six.
+    pub fn finish(mut self) -> Vec<ResidualRow> {
+        self.close_frame();
+        let (t0, t1) = if self.t_first <= self.t_last {
+            let dt = if self.rate_hz.is_finite() && self.rate_hz > 0.0 {
+                1.0 / self.rate_hz
+            } else {
+                0.0
+            };
+            (self.t_first, self.t_last + dt)
+        } else {
+            (f64::NAN, f64::NAN)
+        };
+        for b in 0..NB {
+            let row = self.exposure_acc[b].take_row(
+                self.lambda0_um,
+                "exposure".to_string(),
+                None,
+                t0,
+                t1,
+                BASELINE_NAMES[b],
+            );
+            self.rows.push(row);
+        }
+        self.rows
+    }
+}

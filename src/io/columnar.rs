@@ -1,0 +1,964 @@
+//! Streamed columnar tables: Parquet (default) and CSV (DESIGN.md §7 "Tables: Parquet by default,
+//! CSV on request. POL and per-DIT telemetry streamed in row groups", §9 on keeping polars out of
+//! the numerical core).
+//!
+//! A [`TableWriter`] is made with a fixed schema ([`ColumnSpec`]s) and takes the rows in batches
+//! ([`TableWriter::write_batch`]): each batch becomes one Parquet row group (or a run of CSV lines)
+//! and is written out at once, so memory does not grow with the number of batches. The writer
+//! writes a temporary file next to the product and renames it on [`TableWriter::finish`]; a writer
+//! dropped unfinished deletes its temporary file, so a half-written product never appears under
+//! its name. [`read_table`] reads either format back, choosing it from the extension.
+//!
+//! Parquet needs the cargo feature `parquet` (polars 0.55 with only `parquet` and `csv`); without
+//! it, Parquet is refused with [`ColumnarError::NoParquet`] and CSV works as before. CSV is written
+//! and read by this module in both builds, so it is identical either way:
+//!
+//! - one header line with the column names (quoted only when they hold `,`, `"` or a line break);
+//! - `f64` in Rust's shortest round-trip representation (`{:?}`: `0.1`, `1.0`, `1e-7`), so a value
+//!   read back is bit-for-bit the one written and always has a `.` or an exponent; `NaN`, `inf`,
+//!   `-inf` for the non-finite values;
+//! - `i64` as decimal integers, `bool` as `true`/`false`;
+//! - strings always in double quotes (`"` doubled inside), so `"12"` stays a string.
+//!
+//! Reading CSV, a column's kind is inferred from all its cells: any quoted cell → string; all
+//! `true`/`false` → bool; all integers → i64; all numbers (`NaN`, `inf`, empty cells as NaN) → f64;
+//! anything else → string. A table with no rows reads as f64 columns.
+
+use std::fmt::Write as _;
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+/// The container of a table.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TableFormat {
+    /// Apache Parquet (needs the `parquet` feature).
+    Parquet,
+    /// Comma-separated values.
+    Csv,
+}
+
+impl TableFormat {
+    /// File extension without the dot: `parquet` or `csv`.
+    pub fn extension(self) -> &'static str {
+        match self {
+            TableFormat::Parquet => "parquet",
+            TableFormat::Csv => "csv",
+        }
+    }
+
+    /// `parquet`/`pq` or `csv` (case-insensitive; a leading dot is allowed), else None.
+    pub fn parse(s: &str) -> Option<TableFormat> {
+        let s = s.strip_prefix('.').unwrap_or(s);
+        if s.eq_ignore_ascii_case("parquet") || s.eq_ignore_ascii_case("pq") {
+            Some(TableFormat::Parquet)
+        } else if s.eq_ignore_ascii_case("csv") {
+            Some(TableFormat::Csv)
+        } else {
+            None
+        }
+    }
+
+    /// The format a file name says by its extension.
+    pub fn from_path(path: &Path) -> Option<TableFormat> {
+        path.extension()
+            .and_then(|e| e.to_str())
+            .and_then(TableFormat::parse)
+    }
+}
+
+/// The value type of a column.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ColumnKind {
+    /// 64-bit float (Parquet DOUBLE, Arrow Float64).
+    F64,
+    /// 64-bit signed integer (Parquet INT64, Arrow Int64).
+    I64,
+    /// Boolean.
+    Bool,
+    /// UTF-8 string.
+    Str,
+}
+
+impl ColumnKind {
+    fn name(self) -> &'static str {
+        match self {
+            ColumnKind::F64 => "f64",
+            ColumnKind::I64 => "i64",
+            ColumnKind::Bool => "bool",
+            ColumnKind::Str => "str",
+        }
+    }
+}
+
+/// Name and kind of one column of a table.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ColumnSpec {
+    /// Column name (unique within the table).
+    pub name: String,
+    /// Value type.
+    pub kind: ColumnKind,
+}
+
+impl ColumnSpec {
+    /// An `f64` column.
+    pub fn f64(name: impl Into<String>) -> ColumnSpec {
+        ColumnSpec {
+            name: name.into(),
+            kind: ColumnKind::F64,
+        }
+    }
+
+    /// An `i64` column.
+    pub fn i64(name: impl Into<String>) -> ColumnSpec {
+        ColumnSpec {
+            name: name.into(),
+            kind: ColumnKind::I64,
+        }
+    }
+
+    /// A `bool` column.
+    pub fn bool(name: impl Into<String>) -> ColumnSpec {
+        ColumnSpec {
+            name: name.into(),
+            kind: ColumnKind::Bool,
+        }
+    }
+
+    /// A string column.
+    pub fn str(name: impl Into<String>) -> ColumnSpec {
+        ColumnSpec {
+            name: name.into(),
+            kind: ColumnKind::Str,
+        }
+    }
+}
+
+/// The values of one column in one batch (or a whole table read back).
+#[derive(Debug, Clone, PartialEq)]
+pub enum ColumnValues {
+    /// `f64` values.
+    F64(Vec<f64>),
+    /// `i64` values.
+    I64(Vec<i64>),
+    /// `bool` values.
+    Bool(Vec<bool>),
+    /// Strings.
+    Str(Vec<String>),
+}
+
+impl ColumnValues {
+    /// Number of values.
+    pub fn len(&self) -> usize {
+        match self {
+            ColumnValues::F64(v) => v.len(),
+            ColumnValues::I64(v) => v.len(),
+            ColumnValues::Bool(v) => v.len(),
+            ColumnValues::Str(v) => v.len(),
+        }
+    }
+
+    /// True when there is no value.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The kind of the values.
+    pub fn kind(&self) -> ColumnKind {
+        match self {
+            ColumnValues::F64(_) => ColumnKind::F64,
+            ColumnValues::I64(_) => ColumnKind::I64,
+            ColumnValues::Bool(_) => ColumnKind::Bool,
+            ColumnValues::Str(_) => ColumnKind::Str,
+        }
+    }
+
+    /// Numeric values as f64 (`i64` converted; None for bool and string columns).
+    pub fn to_f64(&self) -> Option<Vec<f64>> {
+        match self {
+            ColumnValues::F64(v) => Some(v.clone()),
+            ColumnValues::I64(v) => Some(v.iter().map(|&x| x as f64).collect()),
+            ColumnValues::Bool(_) | ColumnValues::Str(_) => None,
+        }
+    }
+}
+
+/// Why a table cannot be written or read. Every variant names the file.
+#[derive(Debug, thiserror::Error)]
+pub enum ColumnarError {
+    /// The product exists and overwriting was not asked for.
+    #[error("{file}: exists; use --force to overwrite")]
+    Exists {
+        /// The file.
+        file: PathBuf,
+    },
+    /// An operating-system error (open, write, rename, read).
+    #[error("{file}: {source}")]
+    Io {
+        /// The file.
+        file: PathBuf,
+        /// The error.
+        source: std::io::Error,
+    },
+    /// Parquet was asked of a build without the `parquet` feature.
+    #[error("{file}: this gravity-ft was built without Parquet support (cargo feature `parquet`); use CSV")]
+    NoParquet {
+        /// The file.
+        file: PathBuf,
+    },
+    /// The extension names no table format.
+    #[error("{file}: unknown table format: the extension must be .parquet or .csv")]
+    UnknownFormat {
+        /// The file.
+        file: PathBuf,
+    },
+    /// A schema or batch that does not fit: column count, names, order, kinds or lengths.
+    #[error("{file}: {message}")]
+    Schema {
+        /// The file.
+        file: PathBuf,
+        /// What does not fit.
+        message: String,
+    },
+    /// The Parquet encoder or decoder failed (corrupt or truncated file, unsupported type).
+    #[error("{file}: Parquet: {message}")]
+    Parquet {
+        /// The file.
+        file: PathBuf,
+        /// What went wrong.
+        message: String,
+    },
+    /// A malformed CSV file.
+    #[error("{file}: line {line}: {message}")]
+    Csv {
+        /// The file.
+        file: PathBuf,
+        /// 1-based line number.
+        line: usize,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+impl ColumnarError {
+    /// The file the error is about.
+    pub fn file(&self) -> &Path {
+        match self {
+            ColumnarError::Exists { file }
+            | ColumnarError::Io { file, .. }
+            | ColumnarError::NoParquet { file }
+            | ColumnarError::UnknownFormat { file }
+            | ColumnarError::Schema { file, .. }
+            | ColumnarError::Parquet { file, .. }
+            | ColumnarError::Csv { file, .. } => file,
+        }
+    }
+
+    /// What is wrong, without the file name (for callers that name the file themselves).
+    pub fn reason(&self) -> String {
+        let full = self.to_string();
+        let prefix = format!("{}: ", self.file().display());
+        full.strip_prefix(&prefix).unwrap_or(&full).to_string()
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Writer
+// ---------------------------------------------------------------------------------------------
+
+/// Where the rows go.
+enum Sink {
+    Csv(BufWriter<File>),
+    #[cfg(feature = "parquet")]
+    Parquet(parquet::ParquetSink),
+}
+
+/// A table written batch by batch (see the module documentation).
+pub struct TableWriter {
+    path: PathBuf,
+    tmp: PathBuf,
+    force: bool,
+    columns: Vec<ColumnSpec>,
+    rows: usize,
+    /// None once finished (or after a failed finish, when the temporary file is gone too).
+    sink: Option<Sink>,
+}
+
+impl std::fmt::Debug for TableWriter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TableWriter")
+            .field("path", &self.path)
+            .field("tmp", &self.tmp)
+            .field("columns", &self.columns)
+            .field("rows", &self.rows)
+            .finish()
+    }
+}
+
+/// Distinguishes the temporary files of several writers of one process.
+static TMP_COUNTER: AtomicUsize = AtomicUsize::new(0);
+
+fn tmp_path(path: &Path) -> PathBuf {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().to_string())
+        .unwrap_or_else(|| "table".into());
+    let n = TMP_COUNTER.fetch_add(1, Ordering::Relaxed);
+    path.with_file_name(format!(".{name}.tmp-{}-{n}", std::process::id()))
+}
+
+impl TableWriter {
+    /// Writes to a temporary file next to `path`; `finish` renames it (atomic). Refuses an
+    /// existing `path` unless `force`.
+    ///
+    /// # Errors
+    /// [`ColumnarError::Exists`], [`ColumnarError::NoParquet`] (Parquet without the feature),
+    /// [`ColumnarError::Schema`] (no column, an empty or repeated name),
+    /// [`ColumnarError::Io`] (the temporary file cannot be created).
+    pub fn create(
+        path: &Path,
+        format: TableFormat,
+        columns: Vec<ColumnSpec>,
+        force: bool,
+    ) -> Result<TableWriter, ColumnarError> {
+        let schema_err = |message: String| ColumnarError::Schema {
+            file: path.into(),
+            message,
+        };
+        if columns.is_empty() {
+            return Err(schema_err("a table needs at least one column".into()));
+        }
+        for (i, c) in columns.iter().enumerate() {
+            if c.name.is_empty() {
+                return Err(schema_err(format!("column {i} has an empty name")));
+            }
+            if columns[..i].iter().any(|d| d.name == c.name) {
+                return Err(schema_err(format!("column `{}` appears twice", c.name)));
+            }
+        }
+        if !force && path.exists() {
+            return Err(ColumnarError::Exists { file: path.into() });
+        }
+        #[cfg(not(feature = "parquet"))]
+        if format == TableFormat::Parquet {
+            return Err(ColumnarError::NoParquet { file: path.into() });
+        }
+        let tmp = tmp_path(path);
+        let file = std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&tmp)
+            .map_err(|source| ColumnarError::Io {
+                file: path.into(),
+                source,
+            })?;
+        let sink = match format {
+            TableFormat::Csv => {
+                let mut w = BufWriter::new(file);
+                let head: Vec<String> = columns.iter().map(|c| csv_name(&c.name)).collect();
+                let r = writeln!(w, "{}", head.join(","));
+                let sink = Sink::Csv(w);
+                if let Err(source) = r {
+                    drop(sink);
+                    let _ = std::fs::remove_file(&tmp);
+                    return Err(ColumnarError::Io {
+                        file: path.into(),
+                        source,
+                    });
+                }
+                sink
+            }
+            #[cfg(feature = "parquet")]
+            TableFormat::Parquet => match parquet::ParquetSink::new(file, &columns) {
+                Ok(s) => Sink::Parquet(s),
+                Err(message) => {
+                    let _ = std::fs::remove_file(&tmp);
+                    return Err(ColumnarError::Parquet {
+                        file: path.into(),
+                        message,
+                    });
+                }
+            },
+            #[cfg(not(feature = "parquet"))]
+            TableFormat::Parquet => {
+                drop(file);
+                let _ = std::fs::remove_file(&tmp);
+                return Err(ColumnarError::NoParquet { file: path.into() });
+            }
+        };
+        Ok(TableWriter {
+            path: path.into(),
+            tmp,
+            force,
+            columns,
+            rows: 0,
+            sink: Some(sink),
+        })
+    }
+
+    /// The product's path (where `finish` puts the table).
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The column specs.
+    pub fn columns(&self) -> &[ColumnSpec] {
+        &self.columns
+    }
+
+    /// One batch = one Parquet row group (or CSV rows). Checks count, order, kinds and equal
+    /// lengths of the columns against the specs. An empty batch writes nothing (no row group).
+    ///
+    /// # Errors
+    /// [`ColumnarError::Schema`] for a batch that does not fit (nothing is written then);
+    /// [`ColumnarError::Io`] / [`ColumnarError::Parquet`] when writing fails.
+    pub fn write_batch(&mut self, columns: Vec<ColumnValues>) -> Result<(), ColumnarError> {
+        let schema_err = |message: String| ColumnarError::Schema {
+            file: self.path.clone(),
+            message,
+        };
+        if columns.len() != self.columns.len() {
+            return Err(schema_err(format!(
+                "batch has {} columns, the table has {}",
+                columns.len(),
+                self.columns.len()
+            )));
+        }
+        for (spec, values) in self.columns.iter().zip(&columns) {
+            if values.kind() != spec.kind {
+                return Err(schema_err(format!(
+                    "column `{}` is {}, the batch gives {}",
+                    spec.name,
+                    spec.kind.name(),
+                    values.kind().name()
+                )));
+            }
+        }
+        let n = columns[0].len();
+        if let Some((spec, values)) = self
+            .columns
+            .iter()
+            .zip(&columns)
+            .find(|(_, v)| v.len() != n)
+        {
+            return Err(schema_err(format!(
+                "column `{}` has {} values in this batch, column `{}` has {n}",
+                spec.name,
+                values.len(),
+                self.columns[0].name
+            )));
+        }
+        if n == 0 {
+            return Ok(());
+        }
+        let Some(sink) = self.sink.as_mut() else {
+            return Err(schema_err("the table is already finished".into()));
+        };
+        match sink {
+            Sink::Csv(w) => write_csv_rows(w, &columns, n).map_err(|source| ColumnarError::Io {
+                file: self.path.clone(),
+                source,
+            })?,
+            #[cfg(feature = "parquet")]
+            Sink::Parquet(p) => {
+                p.write_batch(&self.columns, columns)
+                    .map_err(|message| ColumnarError::Parquet {
+                        file: self.path.clone(),
+                        message,
+                    })?
+            }
+        }
+        self.rows += n;
+        Ok(())
+    }
+
+    /// Rows written so far.
+    pub fn rows_written(&self) -> usize {
+        self.rows
+    }
+
+    /// Completes the file (Parquet footer), flushes it to disk and renames it to the product's
+    /// path. On error the temporary file is deleted and the product is not created.
+    ///
+    /// # Errors
+    /// [`ColumnarError::Exists`] when the product appeared meanwhile (without `force`),
+    /// [`ColumnarError::Io`], [`ColumnarError::Parquet`].
+    pub fn finish(mut self) -> Result<(), ColumnarError> {
+        let r = self.finish_inner();
+        if r.is_err() {
+            let _ = std::fs::remove_file(&self.tmp);
+        }
+        r
+    }
+
+    fn finish_inner(&mut self) -> Result<(), ColumnarError> {
+        let io = |source: std::io::Error| ColumnarError::Io {
+            file: self.path.clone(),
+            source,
+        };
+        let Some(sink) = self.sink.take() else {
+            return Ok(());
+        };
+        let file = match sink {
+            Sink::Csv(w) => w.into_inner().map_err(|e| io(e.into_error()))?,
+            #[cfg(feature = "parquet")]
+            Sink::Parquet(p) => p.finish().map_err(|e| match e {
+                parquet::FinishError::Io(source) => io(source),
+                parquet::FinishError::Polars(message) => ColumnarError::Parquet {
+                    file: self.path.clone(),
+                    message,
+                },
+            })?,
+        };
+        file.sync_all().map_err(io)?;
+        drop(file);
+        if !self.force && self.path.exists() {
+            return Err(ColumnarError::Exists {
+                file: self.path.clone(),
+            });
+        }
+        std::fs::rename(&self.tmp, &self.path).map_err(io)
+    }
+}
+
+impl Drop for TableWriter {
+    fn drop(&mut self) {
+        if let Some(sink) = self.sink.take() {
+            drop(sink);
+            let _ = std::fs::remove_file(&self.tmp);
+        }
+    }
+}
+
+/// Writes a whole table as one batch (one row group).
+///
+/// # Errors
+/// As [`TableWriter::create`], [`TableWriter::write_batch`] and [`TableWriter::finish`].
+pub fn write_table(
+    path: &Path,
+    format: TableFormat,
+    columns: Vec<(ColumnSpec, ColumnValues)>,
+    force: bool,
+) -> Result<(), ColumnarError> {
+    let (specs, values): (Vec<ColumnSpec>, Vec<ColumnValues>) = columns.into_iter().unzip();
+    let mut w = TableWriter::create(path, format, specs, force)?;
+    w.write_batch(values)?;
+    w.finish()
+}
+
+/// Reads a table; the format comes from the extension (`.parquet`/`.pq` or `.csv`).
+///
+/// # Errors
+/// [`ColumnarError::UnknownFormat`], [`ColumnarError::NoParquet`], [`ColumnarError::Io`] for a
+/// missing file, [`ColumnarError::Parquet`] for a corrupt or truncated Parquet file or a column
+/// type other than float, integer, boolean or string (or nulls in a non-float column),
+/// [`ColumnarError::Csv`] for malformed CSV.
+pub fn read_table(path: &Path) -> Result<Vec<(String, ColumnValues)>, ColumnarError> {
+    let format = TableFormat::from_path(path)
+        .ok_or_else(|| ColumnarError::UnknownFormat { file: path.into() })?;
+    match format {
+        TableFormat::Csv => {
+            let text = std::fs::read_to_string(path).map_err(|source| ColumnarError::Io {
+                file: path.into(),
+                source,
+            })?;
+            parse_csv(&text).map_err(|(line, message)| ColumnarError::Csv {
+                file: path.into(),
+                line,
+                message,
+            })
+        }
+        #[cfg(feature = "parquet")]
+        TableFormat::Parquet => parquet::read(path),
+        #[cfg(not(feature = "parquet"))]
+        TableFormat::Parquet => Err(ColumnarError::NoParquet { file: path.into() }),
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// CSV
+// ---------------------------------------------------------------------------------------------
+
+/// A header name, quoted when it must be.
+fn csv_name(name: &str) -> String {
+    if name.contains([',', '"', '\n', '\r']) {
+        csv_quote(name)
+    } else {
+        name.to_string()
+    }
+}
+
+fn csv_quote(s: &str) -> String {
+    format!("\"{}\"", s.replace('"', "\"\""))
+}
+
+/// Shortest round-trip representation with a `.` or an exponent (`NaN`, `inf`, `-inf`).
+fn fmt_f64(out: &mut String, x: f64) {
+    let _ = write!(out, "{x:?}");
+}
+
+fn write_csv_rows(
+    w: &mut BufWriter<File>,
+    columns: &[ColumnValues],
+    n: usize,
+) -> std::io::Result<()> {
+    let mut line = String::new();
+    for r in 0..n {
+        line.clear();
+        for (c, col) in columns.iter().enumerate() {
+            if c > 0 {
+                line.push(',');
+            }
+            match col {
+                ColumnValues::F64(v) => fmt_f64(&mut line, v[r]),
+                ColumnValues::I64(v) => {
+                    let _ = write!(line, "{}", v[r]);
+                }
+                ColumnValues::Bool(v) => line.push_str(if v[r] { "true" } else { "false" }),
+                ColumnValues::Str(v) => line.push_str(&csv_quote(&v[r])),
+            }
+        }
+        line.push('\n');
+        w.write_all(line.as_bytes())?;
+    }
+    Ok(())
+}
+
+/// One cell: its text and whether it was quoted.
+type Cell = (String, bool);
+
+/// Splits CSV text into records (RFC 4180 quoting; quoted cells may span lines). Returns each
+/// record with the 1-based line it starts on. Blank lines are skipped.
+fn csv_records(text: &str) -> Result<Vec<(usize, Vec<Cell>)>, (usize, String)> {
+    let mut records = Vec::new();
+    let mut chars = text.chars().peekable();
+    let mut line = 1usize;
+    loop {
+        // Skip blank lines between records.
+        while let Some(&c) = chars.peek() {
+            if c == '\n' {
+                line += 1;
+                chars.next();
+            } else if c == '\r' {
+                chars.next();
+            } else {
+                break;
+            }
+        }
+        if chars.peek().is_none() {
+            break;
+        }
+        let start = line;
+        let mut cells: Vec<Cell> = Vec::new();
+        let mut cell = String::new();
+        let mut quoted = false;
+        loop {
+            match chars.next() {
+                None => {
+                    cells.push((std::mem::take(&mut cell), quoted));
+                    break;
+                }
+                Some('"') if cell.is_empty() && !quoted => {
+                    quoted = true;
+                    loop {
+                        match chars.next() {
+                            None => return Err((start, "unterminated quoted cell".into())),
+                            Some('"') if chars.peek() == Some(&'"') => {
+                                chars.next();
+                                cell.push('"');
+                            }
+                            Some('"') => break,
+                            Some(c) => {
+                                if c == '\n' {
+                                    line += 1;
+                                }
+                                cell.push(c);
+                            }
+                        }
+                    }
+                    match chars.peek() {
+                        None | Some(',') | Some('\n') | Some('\r') => {}
+                        Some(c) => {
+                            return Err((line, format!("`{c}` after a closing quote")));
+                        }
+                    }
+                }
+                Some(',') => {
+                    cells.push((std::mem::take(&mut cell), quoted));
+                    quoted = false;
+                }
+                Some('\r') => {}
+                Some('\n') => {
+                    line += 1;
+                    cells.push((std::mem::take(&mut cell), quoted));
+                    break;
+                }
+                Some(c) => {
+                    if quoted {
+                        return Err((line, "text after a closing quote".into()));
+                    }
+                    cell.push(c);
+                }
+            }
+        }
+        records.push((start, cells));
+    }
+    Ok(records)
+}
+
+fn parse_f64_cell(s: &str) -> Option<f64> {
+    let t = s.trim();
+    if t.is_empty() || t.eq_ignore_ascii_case("nan") {
+        Some(f64::NAN)
+    } else {
+        t.parse::<f64>().ok()
+    }
+}
+
+fn parse_csv(text: &str) -> Result<Vec<(String, ColumnValues)>, (usize, String)> {
+    let records = csv_records(text)?;
+    let mut it = records.into_iter();
+    let Some((_, head)) = it.next() else {
+        return Err((1, "empty file: no header line".into()));
+    };
+    let names: Vec<String> = head.into_iter().map(|(s, _)| s).collect();
+    let mut cells: Vec<Vec<Cell>> = vec![Vec::new(); names.len()];
+    for (line, rec) in it {
+        if rec.len() != names.len() {
+            return Err((
+                line,
+                format!("{} cells, the header has {}", rec.len(), names.len()),
+            ));
+        }
+        for (c, cell) in rec.into_iter().enumerate() {
+            cells[c].push(cell);
+        }
+    }
+    Ok(names
+        .into_iter()
+        .zip(cells)
+        .map(|(name, col)| (name, infer_column(col)))
+        .collect())
+}
+
+fn infer_column(col: Vec<Cell>) -> ColumnValues {
+    let strings = |col: Vec<Cell>| ColumnValues::Str(col.into_iter().map(|(s, _)| s).collect());
+    if col.iter().any(|(_, q)| *q) {
+        return strings(col);
+    }
+    if !col.is_empty() && col.iter().all(|(s, _)| s == "true" || s == "false") {
+        return ColumnValues::Bool(col.iter().map(|(s, _)| s == "true").collect());
+    }
+    if !col.is_empty() {
+        let ints: Option<Vec<i64>> = col
+            .iter()
+            .map(|(s, _)| s.trim().parse::<i64>().ok())
+            .collect();
+        if let Some(v) = ints {
+            return ColumnValues::I64(v);
+        }
+    }
+    let floats: Option<Vec<f64>> = col.iter().map(|(s, _)| parse_f64_cell(s)).collect();
+    match floats {
+        Some(v) => ColumnValues::F64(v),
+        None => strings(col),
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Parquet (polars)
+// ---------------------------------------------------------------------------------------------
+
+#[cfg(feature = "parquet")]
+mod parquet {
+    //! The polars side: a batched Parquet writer over a shared buffered file, and the reader.
+
+    use super::{ColumnKind, ColumnSpec, ColumnValues, ColumnarError};
+    use polars::prelude as pl;
+    use polars::prelude::SerReader as _;
+    use std::fs::File;
+    use std::io::{BufWriter, Write};
+    use std::path::Path;
+    use std::sync::{Arc, Mutex};
+
+    /// The buffered file, shared between polars' writer and the sink so that the sink can flush
+    /// and sync it after the footer (polars keeps its writer inside a private mutex).
+    #[derive(Clone)]
+    pub(super) struct SharedFile(Arc<Mutex<Option<BufWriter<File>>>>);
+
+    impl Write for SharedFile {
+        fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+            let mut g = self
+                .0
+                .lock()
+                .map_err(|_| std::io::Error::other("poisoned table writer"))?;
+            match g.as_mut() {
+                Some(w) => w.write(buf),
+                None => Err(std::io::Error::other("table writer closed")),
+            }
+        }
+
+        fn flush(&mut self) -> std::io::Result<()> {
+            let mut g = self
+                .0
+                .lock()
+                .map_err(|_| std::io::Error::other("poisoned table writer"))?;
+            match g.as_mut() {
+                Some(w) => w.flush(),
+                None => Ok(()),
+            }
+        }
+    }
+
+    /// Why finishing failed.
+    pub(super) enum FinishError {
+        Io(std::io::Error),
+        Polars(String),
+    }
+
+    pub(super) struct ParquetSink {
+        writer: pl::BatchedWriter<SharedFile>,
+        file: SharedFile,
+    }
+
+    fn dtype(kind: ColumnKind) -> pl::DataType {
+        match kind {
+            ColumnKind::F64 => pl::DataType::Float64,
+            ColumnKind::I64 => pl::DataType::Int64,
+            ColumnKind::Bool => pl::DataType::Boolean,
+            ColumnKind::Str => pl::DataType::String,
+        }
+    }
+
+    impl ParquetSink {
+        pub(super) fn new(file: File, columns: &[ColumnSpec]) -> Result<ParquetSink, String> {
+            let shared = SharedFile(Arc::new(Mutex::new(Some(BufWriter::new(file)))));
+            let schema: pl::Schema = columns
+                .iter()
+                .map(|c| pl::Field::new(c.name.as_str().into(), dtype(c.kind)))
+                .collect();
+            let writer = pl::ParquetWriter::new(shared.clone())
+                .with_compression(pl::ParquetCompression::Zstd(None))
+                .set_parallel(false)
+                .batched(&schema)
+                .map_err(|e| e.to_string())?;
+            Ok(ParquetSink {
+                writer,
+                file: shared,
+            })
+        }
+
+        pub(super) fn write_batch(
+            &mut self,
+            specs: &[ColumnSpec],
+            columns: Vec<ColumnValues>,
+        ) -> Result<(), String> {
+            let height = columns.first().map_or(0, ColumnValues::len);
+            let cols: Vec<pl::Column> = specs
+                .iter()
+                .zip(columns)
+                .map(|(s, v)| {
+                    let name: pl::PlSmallStr = s.name.as_str().into();
+                    match v {
+                        ColumnValues::F64(v) => pl::Column::new(name, v),
+                        ColumnValues::I64(v) => pl::Column::new(name, v),
+                        ColumnValues::Bool(v) => pl::Column::new(name, v),
+                        ColumnValues::Str(v) => pl::Column::new(name, v),
+                    }
+                })
+                .collect();
+            let df = pl::DataFrame::new(height, cols).map_err(|e| e.to_string())?;
+            self.writer.write_batch(&df).map_err(|e| e.to_string())
+        }
+
+        pub(super) fn finish(self) -> Result<File, FinishError> {
+            self.writer
+                .finish()
+                .map_err(|e| FinishError::Polars(e.to_string()))?;
+            drop(self.writer);
+            let w = self
+                .file
+                .0
+                .lock()
+                .map_err(|_| FinishError::Polars("poisoned table writer".into()))?
+                .take();
+            match w {
+                Some(w) => w.into_inner().map_err(|e| FinishError::Io(e.into_error())),
+                None => Err(FinishError::Polars("table writer closed".into())),
+            }
+        }
+    }
+
+    /// Reads a Parquet file into columns of the four kinds.
+    pub(super) fn read(path: &Path) -> Result<Vec<(String, ColumnValues)>, ColumnarError> {
+        let perr = |message: String| ColumnarError::Parquet {
+            file: path.into(),
+            message,
+        };
+        let file = File::open(path).map_err(|source| ColumnarError::Io {
+            file: path.into(),
+            source,
+        })?;
+        // A corrupt file must give an error, not a panic in the decoder.
+        let df = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            pl::ParquetReader::new(file).finish()
+        }))
+        .map_err(|_| perr("the decoder failed (corrupt file)".into()))?
+        .map_err(|e| perr(e.to_string()))?;
+        df.columns()
+            .iter()
+            .map(|c| {
+                let name = c.name().to_string();
+                convert(c)
+                    .map(|v| (name.clone(), v))
+                    .map_err(|m| perr(format!("column `{name}`: {m}")))
+            })
+            .collect()
+    }
+
+    fn no_nulls<T>(v: Vec<Option<T>>) -> Result<Vec<T>, String> {
+        v.into_iter()
+            .enumerate()
+            .map(|(i, x)| x.ok_or_else(|| format!("null in row {i}")))
+            .collect()
+    }
+
+    fn convert(c: &pl::Column) -> Result<ColumnValues, String> {
+        use pl::DataType as D;
+        let e = |x: pl::PolarsError| x.to_string();
+        Ok(match c.dtype() {
+            D::Float64 | D::Float32 => {
+                let c = c.cast(&D::Float64).map_err(e)?;
+                ColumnValues::F64(
+                    c.f64()
+                        .map_err(e)?
+                        .into_iter()
+                        .map(|x| x.unwrap_or(f64::NAN))
+                        .collect(),
+                )
+            }
+            D::Int64 | D::Int32 | D::Int16 | D::Int8 | D::UInt32 | D::UInt16 | D::UInt8 => {
+                let c = c.cast(&D::Int64).map_err(e)?;
+                ColumnValues::I64(no_nulls(c.i64().map_err(e)?.into_iter().collect())?)
+            }
+            D::UInt64 => {
+                let v = no_nulls(c.u64().map_err(e)?.into_iter().collect())?;
+                ColumnValues::I64(
+                    v.into_iter()
+                        .map(|x| i64::try_from(x).map_err(|_| format!("{x} exceeds i64")))
+                        .collect::<Result<_, _>>()?,
+                )
+            }
+            D::Boolean => ColumnValues::Bool(no_nulls(c.bool().map_err(e)?.into_iter().collect())?),
+            D::String => ColumnValues::Str(no_nulls(
+                c.str()
+                    .map_err(e)?
+                    .into_iter()
+                    .map(|x| x.map(str::to_string))
+                    .collect(),
+            )?),
+            other => return Err(format!("unsupported type {other}")),
+        })
+    }
+}

@@ -1,0 +1,443 @@
+//! Replay: recorded SAPHIRA frames through the real-time core (DESIGN.md §1 item 4, §5).
+//!
+//! The frames of one exposure are streamed block by block through the same [`Core`] that
+//! `simulate` runs in closed loop. For each DIT the core recomputes the estimators, the state
+//! machine and the commands; the recorded OPDC row of the same `TIME` (when the exposure has one)
+//! gives the commands the real-time computer actually sent, from which the pseudo-open-loop
+//! phase is rebuilt ([`crate::analysis::pol`], Eq. "eq:atm"). What to do with each DIT —
+//! tables, spectra, visibilities — is the [`ReplayObserver`]'s business: this module holds no
+//! per-DIT history, so its memory does not depend on the length of the exposure.
+//!
+//! OPDC rows are matched to frames by `TIME` (within a quarter of the frame period); a frame
+//! without a row has no recorded commands (its POL is NaN until five new rows have refilled the
+//! piezo history). Gaps in `TIME` (a step longer than 1.5× the median, DESIGN.md §7) are flagged
+//! and make the POL re-anchor its fringe order with the group delay.
+
+use crate::analysis::pol::{residual_phase, ActuatorPhaseModel, PolInput, PolOutput, PolReconstructor};
+use crate::config::CoreConfig;
+use crate::geometry::{pistons_to_opd, N_BASE, N_TEL};
+use crate::instrument::Instrument;
+use crate::io::recording::{decode_steps, FrameBlock, IoError, Opdc, Recording};
+use crate::rt::{Core, CoreError, CoreState, Frame, Telemetry};
+use num_complex::Complex64;
+use std::f64::consts::PI;
+
+/// Frames read per block.
+pub const BLOCK_FRAMES: usize = 1024;
+
+/// Errors of a replay.
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    /// Reading the recording.
+    #[error(transparent)]
+    Io(#[from] IoError),
+    /// The core refused the configuration, the instrument, the snapshot or a frame.
+    #[error("{source}: {context}")]
+    Core {
+        /// Where.
+        context: String,
+        /// The core's error.
+        source: CoreError,
+    },
+    /// The recording does not fit the calibration.
+    #[error("{0}")]
+    Mismatch(String),
+    /// An observer failed (writing a product).
+    #[error("{0}")]
+    Observer(String),
+}
+
+/// What a replay needs besides the recording.
+#[derive(Debug, Clone)]
+pub struct ReplaySetup {
+    /// The core's configuration (rate, piezo taps, PD model...).
+    pub config: CoreConfig,
+    /// The instrument (P2VM, dark, regions) the frames are reduced with.
+    pub instrument: Instrument,
+    /// Start from this snapshot instead of a fresh core (e.g. the simulator's state at the first
+    /// recorded frame, `--initial-state`).
+    pub initial_state: Option<CoreState>,
+    /// Replay only the first frames (`None`: all).
+    pub frames: Option<usize>,
+    /// Piezo taps (rad/V) of the POL reconstruction when they differ from the core's
+    /// (`None`: the core's `config.piezo.taps`).
+    pub pol_taps: Option<[[f64; crate::config::PIEZO_TAPS]; N_TEL]>,
+}
+
+/// One recorded OPDC row, in double precision.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct RecordedRow {
+    /// `STATE`.
+    pub state: Option<i32>,
+    /// `OPD` (rad).
+    pub opd: Option<[f64; N_BASE]>,
+    /// `PIEZO_DL_OFFSET` (V).
+    pub piezo_volts: Option<[f64; N_TEL]>,
+    /// `VLTI_DL_OFFSET` (m).
+    pub dl_m: Option<[f64; N_TEL]>,
+    /// `KALMAN_OPD` (rad).
+    pub kalman_opd: Option<[f64; N_BASE]>,
+    /// `KALMAN_PIEZO` (rad).
+    pub kalman_piezo: Option<[f64; N_TEL]>,
+    /// `STEPS` decoded (rad per beam, in [0, 2π)).
+    pub steps: Option<[f64; N_TEL]>,
+    /// `BASELINE_STATE`.
+    pub baseline_state: Option<i32>,
+    /// `SIM_U_PIEZO` (rad; simulated recordings only).
+    pub sim_u_piezo: Option<[f64; N_TEL]>,
+    /// `SIM_DL` (m; simulated recordings only).
+    pub sim_dl: Option<[f64; N_TEL]>,
+}
+
+/// Everything known about one replayed DIT.
+#[derive(Debug, Clone, Copy)]
+pub struct DitRecord<'a> {
+    /// Index of the frame in the exposure.
+    pub index: usize,
+    /// `TIME` (µs since `ESO PCR ACQ START`).
+    pub time_us: i64,
+    /// What the core recomputed.
+    pub telemetry: &'a Telemetry,
+    /// The recorded OPDC row of this frame, if any.
+    pub recorded: Option<&'a RecordedRow>,
+    /// Pseudo-open-loop phase (rad; NaN where unavailable).
+    pub pol: &'a PolOutput,
+    /// Residual phase against the set point (rad, wrapped).
+    pub residual: [f64; N_BASE],
+    /// The group-delay controller moved this baseline by a multiple of 2π this DIT.
+    pub gd_jump: [bool; N_BASE],
+    /// A gap in TIME precedes this frame.
+    pub after_gap: bool,
+    /// Coherent fluxes Γ' per baseline and (channel, pol), index `b·nk + k`.
+    pub coherent_flux: &'a [Complex64],
+    /// Fluxes per telescope and (channel, pol), index `t·nk + k`.
+    pub channel_flux: &'a [f64],
+}
+
+/// Receives the replayed DITs in order.
+pub trait ReplayObserver {
+    /// One DIT.
+    ///
+    /// # Errors
+    /// A message saying what could not be done (it stops the replay).
+    fn dit(&mut self, d: &DitRecord) -> Result<(), String>;
+}
+
+/// What the replay saw, for the summary.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct ReplayStats {
+    /// Frames replayed.
+    pub n_frames: usize,
+    /// Frames with a recorded OPDC row.
+    pub n_with_opdc: usize,
+    /// OPDC columns present.
+    pub opdc_columns: Vec<String>,
+    /// Gaps in TIME: (frame index after the gap, gap length in µs).
+    pub gaps: Vec<(usize, i64)>,
+    /// Whether POL could be computed (the recording has `PIEZO_DL_OFFSET`).
+    pub pol_available: bool,
+    /// Largest |recomputed − recorded| piezo command in rad, against `SIM_U_PIEZO` (double
+    /// precision, simulated files).
+    pub max_command_diff_sim_rad: Option<f64>,
+    /// Largest |recomputed − recorded| piezo command in V against `PIEZO_DL_OFFSET` (float32).
+    pub max_command_diff_volts: Option<f64>,
+    /// Largest |recomputed − recorded| delay-line offset (m) against `VLTI_DL_OFFSET`.
+    pub max_dl_diff_m: Option<f64>,
+    /// Frames where the recomputed `STATE` differs from the recorded one.
+    pub state_mismatches: usize,
+    /// Pixels excluded (NaN, saturated, bad), summed over the frames.
+    pub excluded_pixels: u64,
+    /// Frames with at least one excluded pixel beyond the static bad pixels.
+    pub frames_with_excluded_pixels: usize,
+    /// Re-anchorings of the POL fringe order with the group delay, per baseline.
+    pub pol_reanchors: [u32; N_BASE],
+    /// DITs per state (IDLE, SEARCHING, TRACKING) as recomputed.
+    pub state_counts: [usize; 3],
+}
+
+/// Check that the calibration's instrument describes the recording's detector.
+///
+/// # Errors
+/// [`ReplayError::Mismatch`] naming what differs (wavelengths, polarization, regions, pixels).
+pub fn check_instrument(rec: &dyn Recording, inst: &Instrument) -> Result<(), ReplayError> {
+    let layout = rec.layout();
+    let src = rec.source();
+    if layout.polarization != inst.polarization {
+        return Err(ReplayError::Mismatch(format!(
+            "{src}: polarization {:?}, the P2VM is {:?}",
+            layout.polarization, inst.polarization
+        )));
+    }
+    if layout.wavelengths_m.len() != inst.wavelengths_m.len() {
+        return Err(ReplayError::Mismatch(format!(
+            "{src}: {} spectral channels, the P2VM has {}",
+            layout.wavelengths_m.len(),
+            inst.wavelengths_m.len()
+        )));
+    }
+    for (j, (a, b)) in layout
+        .wavelengths_m
+        .iter()
+        .zip(&inst.wavelengths_m)
+        .enumerate()
+    {
+        // Recordings without OI_WAVELENGTH carry NaN: the P2VM's wavelengths are then used.
+        if a.is_finite() && (a - b).abs() > 1e-3 * b.abs() {
+            return Err(ReplayError::Mismatch(format!(
+                "{src}: OI_WAVELENGTH channel {j} is {:.4} µm, the P2VM's {:.4} µm",
+                a * 1e6,
+                b * 1e6
+            )));
+        }
+    }
+    if layout.nx != inst.nx {
+        return Err(ReplayError::Mismatch(format!(
+            "{src}: {} pixels per output, the P2VM/dark {}",
+            layout.nx, inst.nx
+        )));
+    }
+    let outputs = layout
+        .outputs()
+        .map_err(|e| ReplayError::Mismatch(format!("{src}: IMAGING_DETECTOR_FT: {e}")))?;
+    if outputs != inst.regions {
+        let first = outputs
+            .iter()
+            .zip(&inst.regions)
+            .position(|(a, b)| a != b)
+            .unwrap_or(0);
+        return Err(ReplayError::Mismatch(format!(
+            "{src}: IMAGING_DETECTOR_FT region {} is {:?}, the P2VM's is {:?}",
+            first + 1,
+            outputs.get(first),
+            inst.regions.get(first)
+        )));
+    }
+    Ok(())
+}
+
+/// Streams the OPDC rows in blocks and matches them to frame times.
+struct OpdcCursor {
+    total: usize,
+    block: Opdc,
+    block_start: usize,
+    next: usize,
+    tolerance_us: i64,
+}
+
+impl OpdcCursor {
+    fn new(rec: &mut dyn Recording, tolerance_us: i64) -> Result<OpdcCursor, IoError> {
+        Ok(OpdcCursor {
+            total: rec.opdc_len()?,
+            block: Opdc::default(),
+            block_start: 0,
+            next: 0,
+            tolerance_us,
+        })
+    }
+
+    /// The row whose TIME matches `t` (µs), if any.
+    fn row_at(&mut self, rec: &mut dyn Recording, t: i64) -> Result<Option<RecordedRow>, IoError> {
+        loop {
+            if self.next >= self.total {
+                return Ok(None);
+            }
+            if self.next >= self.block_start + self.block.len() {
+                self.block_start = self.next;
+                self.block = rec.read_opdc(self.next, BLOCK_FRAMES)?.unwrap_or_default();
+                if self.block.is_empty() {
+                    self.total = self.next;
+                    return Ok(None);
+                }
+            }
+            let i = self.next - self.block_start;
+            let rt = self.block.time_us[i];
+            if rt < t - self.tolerance_us {
+                self.next += 1;
+                continue;
+            }
+            if rt > t + self.tolerance_us {
+                return Ok(None);
+            }
+            self.next += 1;
+            return Ok(Some(row(&self.block, i)));
+        }
+    }
+}
+
+fn row(o: &Opdc, i: usize) -> RecordedRow {
+    fn f<const N: usize>(c: &Option<Vec<[f32; N]>>, i: usize) -> Option<[f64; N]> {
+        c.as_ref().map(|v| v[i].map(|x| x as f64))
+    }
+    RecordedRow {
+        state: o.state.as_ref().map(|v| v[i]),
+        opd: f(&o.opd, i),
+        piezo_volts: f(&o.piezo_dl_offset, i),
+        dl_m: f(&o.vlti_dl_offset, i),
+        kalman_opd: f(&o.kalman_opd, i),
+        kalman_piezo: f(&o.kalman_piezo, i),
+        steps: o.steps.as_ref().map(|v| decode_steps(v[i])),
+        baseline_state: o.baseline_state.as_ref().map(|v| v[i]),
+        sim_u_piezo: o.sim_u_piezo.as_ref().map(|v| v[i]),
+        sim_dl: o.sim_dl.as_ref().map(|v| v[i]),
+    }
+}
+
+fn max_abs(acc: &mut Option<f64>, a: &[f64], b: &[f64]) {
+    let d = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max);
+    *acc = Some(acc.map_or(d, |m: f64| m.max(d)));
+}
+
+/// Replay an exposure through the core. `progress(done, total)` is called every block.
+///
+/// # Errors
+/// Reading errors, a calibration that does not fit the recording, a snapshot that does not fit
+/// the core, an observer's error.
+pub fn run(
+    rec: &mut dyn Recording,
+    setup: ReplaySetup,
+    observer: &mut dyn ReplayObserver,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<ReplayStats, ReplayError> {
+    check_instrument(rec, &setup.instrument)?;
+    let src = rec.source();
+    let core_err = |context: String| move |source: CoreError| ReplayError::Core { context, source };
+    let mut core = Core::new(setup.config.clone(), &setup.instrument)
+        .map_err(core_err(format!("{src}: setting up the core")))?;
+    match setup.initial_state {
+        Some(state) => core
+            .restore(state)
+            .map_err(core_err(format!("{src}: initial state")))?,
+        None => core.start(),
+    }
+    let cfg = setup.config;
+    let mut pol = PolReconstructor::new(
+        ActuatorPhaseModel {
+            piezo_taps: setup.pol_taps.unwrap_or(cfg.piezo.taps),
+            dl_delay: cfg.offload.delay_dit,
+            lambda0_um: cfg.lambda0_um,
+        },
+        core.r_factor(),
+        cfg.snr_gd,
+        cfg.averaging.group_delay,
+    );
+
+    let n = setup.frames.map_or(rec.n_frames(), |f| f.min(rec.n_frames()));
+    let mut stats = ReplayStats {
+        n_frames: n,
+        ..ReplayStats::default()
+    };
+    // The frame period: the median TIME step of the first block (a whole-exposure median
+    // would need every time in memory).
+    let mut block = FrameBlock::default();
+    rec.read_frames(0, BLOCK_FRAMES, &mut block)?;
+    let median_step = {
+        let mut s: Vec<i64> = block.time_us.windows(2).map(|w| w[1] - w[0]).collect();
+        s.sort_unstable();
+        s.get(s.len() / 2).copied().unwrap_or(1100).max(1)
+    };
+    let mut cursor = OpdcCursor::new(rec, (median_step / 4).max(1))?;
+    if cursor.total > 0 {
+        let first = rec.read_opdc(0, 1)?.unwrap_or_default();
+        stats.opdc_columns = first
+            .columns_present()
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+    }
+    stats.pol_available = stats.opdc_columns.iter().any(|c| c == "PIEZO_DL_OFFSET");
+    let mut prev_time: Option<i64> = None;
+
+    let npix = rec.layout().npix();
+    let mut start = 0;
+    let mut prev_u_gd: Option<[f64; N_TEL]> = None;
+    let static_bad = setup.instrument.bad_pixels.iter().filter(|b| **b).count() as u32;
+    while start < n {
+        let got = rec.read_frames(start, BLOCK_FRAMES.min(n - start), &mut block)?;
+        if got == 0 {
+            return Err(ReplayError::Mismatch(format!(
+                "{src}: frames end at {start}, the exposure says {n}"
+            )));
+        }
+        for i in 0..got {
+            let index = start + i;
+            let time_us = block.time_us[i];
+            let tm = core
+                .step(&Frame {
+                    time_s: time_us as f64 * 1e-6,
+                    pixels: block.frame(i, npix),
+                })
+                .map_err(core_err(format!("{src}: frame {index}")))?;
+            let recorded = cursor.row_at(rec, time_us)?;
+            let after_gap = prev_time
+                .is_some_and(|p| (time_us - p) as f64 > 1.5 * median_step as f64);
+            if after_gap {
+                stats.gaps.push((index, time_us - prev_time.unwrap_or(time_us)));
+            }
+            prev_time = Some(time_us);
+            let pol_out = pol.push(&PolInput {
+                phi: tm.phi,
+                ref_phi: tm.ref_phi,
+                psi: tm.psi,
+                psi_valid: tm.psi_valid,
+                snr: tm.snr,
+                piezo_volts: recorded.and_then(|r| r.piezo_volts),
+                dl_m: recorded.and_then(|r| r.dl_m).unwrap_or([0.0; N_TEL]),
+                after_gap,
+                flux: tm.flux,
+            });
+            let residual = residual_phase(&tm.phi, &tm.ref_phi, &tm.u_mod, &tm.u_search);
+            let mut gd_jump = [false; N_BASE];
+            if let Some(prev) = prev_u_gd {
+                let du: [f64; N_TEL] = std::array::from_fn(|t| tm.u_gd[t] - prev[t]);
+                let d = pistons_to_opd(&du);
+                for b in 0..N_BASE {
+                    gd_jump[b] = d[b].abs() > PI;
+                }
+            }
+            prev_u_gd = Some(tm.u_gd);
+
+            stats.state_counts[tm.state as usize] += 1;
+            stats.excluded_pixels += tm.excluded_pixels as u64;
+            if tm.excluded_pixels > static_bad * setup.instrument.nx as u32 {
+                stats.frames_with_excluded_pixels += 1;
+            }
+            if let Some(r) = &recorded {
+                stats.n_with_opdc += 1;
+                if let Some(u) = &r.sim_u_piezo {
+                    max_abs(&mut stats.max_command_diff_sim_rad, &tm.u_piezo, u);
+                }
+                if let Some(v) = &r.piezo_volts {
+                    max_abs(&mut stats.max_command_diff_volts, &tm.piezo_volts, v);
+                }
+                if let Some(d) = &r.dl_m {
+                    max_abs(&mut stats.max_dl_diff_m, &tm.dl_m, d);
+                }
+                if r.state.is_some_and(|s| s != tm.state as i32) {
+                    stats.state_mismatches += 1;
+                }
+            }
+            observer
+                .dit(&DitRecord {
+                    index,
+                    time_us,
+                    telemetry: &tm,
+                    recorded: recorded.as_ref(),
+                    pol: &pol_out,
+                    residual,
+                    gd_jump,
+                    after_gap,
+                    coherent_flux: core.coherent_flux(),
+                    channel_flux: core.channel_flux(),
+                })
+                .map_err(ReplayError::Observer)?;
+        }
+        start += got;
+        progress(start, n);
+    }
+    stats.pol_reanchors = pol.reanchors();
+    Ok(stats)
+}

@@ -1,0 +1,449 @@
+//! Streamed tables (`gravity_ft::io::columnar`, DESIGN.md §7): round trips of every column kind
+//! through CSV and Parquet in several batches (bit-for-bit), atomic and refusing writers, bad
+//! batches and corrupt files, independent readers (pyarrow and polars in Python, through
+//! tests/python/check_parquet.py), and fit-atmosphere on a Parquet POL table.
+
+use gravity_ft::geometry::BASELINE_NAMES;
+use gravity_ft::ident::atmosphere_fit::{fit_atmosphere, AtmosphereFitConfig};
+use gravity_ft::io::columnar::{
+    read_table, write_table, ColumnSpec, ColumnValues, ColumnarError, TableFormat, TableWriter,
+};
+use gravity_ft::io::table::read_baseline_table;
+use std::path::{Path, PathBuf};
+
+fn dir(name: &str) -> PathBuf {
+    let d = Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join("columnar")
+        .join(format!("{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn specs() -> Vec<ColumnSpec> {
+    vec![
+        ColumnSpec::f64("x"),
+        ColumnSpec::i64("n"),
+        ColumnSpec::bool("flag"),
+        ColumnSpec::str("name"),
+    ]
+}
+
+/// Rows `k0..k0+len` of the table tests/python/check_parquet.py expects (same formulas there).
+fn rows(k0: usize, len: usize) -> Vec<ColumnValues> {
+    let ks = k0..k0 + len;
+    vec![
+        ColumnValues::F64(
+            ks.clone()
+                .map(|k| {
+                    if k % 5 == 0 {
+                        f64::NAN
+                    } else {
+                        k as f64 / 7.0 - 3.0
+                    }
+                })
+                .collect(),
+        ),
+        ColumnValues::I64(
+            ks.clone()
+                .map(|k| match k {
+                    1 => i64::MIN,
+                    2 => i64::MAX,
+                    _ => (k * k) as i64 - 1000,
+                })
+                .collect(),
+        ),
+        ColumnValues::Bool(ks.clone().map(|k| k % 3 == 0).collect()),
+        ColumnValues::Str(
+            ks.map(|k| match k {
+                0 => "12".to_string(),
+                1 => "a,\"b\"".to_string(),
+                2 => String::new(),
+                _ => format!("s{k}"),
+            })
+            .collect(),
+        ),
+    ]
+}
+
+/// Writes batches of `sizes` rows (consecutive k).
+fn write_batches(path: &Path, format: TableFormat, sizes: &[usize]) {
+    let mut w = TableWriter::create(path, format, specs(), false).unwrap();
+    let mut k = 0;
+    for &s in sizes {
+        w.write_batch(rows(k, s)).unwrap();
+        k += s;
+        assert_eq!(w.rows_written(), k);
+    }
+    w.finish().unwrap();
+}
+
+/// Values equal bit for bit (NaN payload included) and names in order.
+fn assert_same(got: &[(String, ColumnValues)], want: &[ColumnValues]) {
+    let names: Vec<&str> = got.iter().map(|(n, _)| n.as_str()).collect();
+    assert_eq!(names, ["x", "n", "flag", "name"]);
+    for ((name, g), w) in got.iter().zip(want) {
+        match (g, w) {
+            (ColumnValues::F64(a), ColumnValues::F64(b)) => {
+                let a: Vec<u64> = a.iter().map(|x| x.to_bits()).collect();
+                let b: Vec<u64> = b.iter().map(|x| x.to_bits()).collect();
+                assert_eq!(a, b, "column {name}");
+            }
+            _ => assert_eq!(g, w, "column {name}"),
+        }
+    }
+}
+
+const SIZES: [usize; 4] = [7, 0, 13, 1];
+
+#[test]
+fn csv_round_trip_in_batches_is_exact() {
+    let d = dir("csv");
+    let path = d.join("t.csv");
+    write_batches(&path, TableFormat::Csv, &SIZES);
+    let back = read_table(&path).unwrap();
+    assert_same(&back, &rows(0, 21));
+    // The text itself: header, shortest floats with a `.`, NaN, extreme integers, quoted strings.
+    let text = std::fs::read_to_string(&path).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines.len(), 1 + 21);
+    assert_eq!(lines[0], "x,n,flag,name");
+    assert_eq!(lines[1], "NaN,-1000,true,\"12\"");
+    assert_eq!(
+        lines[2],
+        format!("{:?},{},false,\"a,\"\"b\"\"\"", 1.0 / 7.0 - 3.0, i64::MIN)
+    );
+    assert_eq!(
+        lines[3],
+        format!("{:?},{},false,\"\"", 2.0 / 7.0 - 3.0, i64::MAX)
+    );
+    // k = 7: 7/7 - 3 = -2 exactly, written with a `.` so it reads back as f64.
+    assert_eq!(lines[8], "-2.0,-951,false,\"s7\"");
+}
+
+#[test]
+fn csv_special_floats_and_kind_inference() {
+    let d = dir("csv-special");
+    let path = d.join("t.csv");
+    let xs = vec![
+        0.1,
+        -0.0,
+        f64::MIN_POSITIVE / 4.0, // subnormal
+        f64::MAX,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        1e-300,
+        12.0,
+    ];
+    write_table(
+        &path,
+        TableFormat::Csv,
+        vec![
+            (ColumnSpec::f64("x"), ColumnValues::F64(xs.clone())),
+            (
+                ColumnSpec::str("s"),
+                ColumnValues::Str((0..8).map(|i| format!("{i}")).collect()),
+            ),
+        ],
+        false,
+    )
+    .unwrap();
+    let back = read_table(&path).unwrap();
+    let ColumnValues::F64(got) = &back[0].1 else {
+        panic!("x read as {:?}", back[0].1)
+    };
+    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(got), bits(&xs));
+    // Quoted digits stay strings.
+    assert_eq!(
+        back[1].1,
+        ColumnValues::Str((0..8).map(|i| format!("{i}")).collect())
+    );
+}
+
+#[test]
+fn unfinished_writer_leaves_no_file() {
+    let d = dir("unfinished");
+    for format in [TableFormat::Csv, TableFormat::Parquet] {
+        let path = d.join(format!("t.{}", format.extension()));
+        match TableWriter::create(&path, format, specs(), false) {
+            Ok(mut w) => {
+                w.write_batch(rows(0, 10)).unwrap();
+                assert_eq!(w.rows_written(), 10);
+                // A temporary file exists while writing, in the product's directory.
+                assert_eq!(std::fs::read_dir(&d).unwrap().count(), 1);
+                drop(w);
+            }
+            Err(e) => {
+                assert!(cfg!(not(feature = "parquet")) && format == TableFormat::Parquet);
+                assert!(matches!(e, ColumnarError::NoParquet { .. }), "{e}");
+            }
+        }
+        assert!(!path.exists());
+        let left: Vec<_> = std::fs::read_dir(&d).unwrap().collect();
+        assert!(left.is_empty(), "left behind: {left:?}");
+    }
+}
+
+#[test]
+fn existing_file_needs_force() {
+    let d = dir("force");
+    let path = d.join("t.csv");
+    std::fs::write(&path, "old\n").unwrap();
+    let e = TableWriter::create(&path, TableFormat::Csv, specs(), false).unwrap_err();
+    assert!(matches!(e, ColumnarError::Exists { .. }));
+    assert!(
+        e.to_string().contains("t.csv") && e.to_string().contains("--force"),
+        "{e}"
+    );
+    assert_eq!(std::fs::read_to_string(&path).unwrap(), "old\n");
+    let mut w = TableWriter::create(&path, TableFormat::Csv, specs(), true).unwrap();
+    // The old file stays until finish.
+    w.write_batch(rows(0, 3)).unwrap();
+    assert_eq!(std::fs::read_to_string(&path).unwrap(), "old\n");
+    w.finish().unwrap();
+    assert_same(&read_table(&path).unwrap(), &rows(0, 3));
+}
+
+#[test]
+fn bad_batches_are_rejected_and_write_nothing() {
+    let d = dir("bad-batch");
+    let path = d.join("t.csv");
+    let mut w = TableWriter::create(&path, TableFormat::Csv, specs(), false).unwrap();
+    w.write_batch(rows(0, 2)).unwrap();
+    // Too few columns.
+    let mut short = rows(2, 2);
+    short.pop();
+    let e = w.write_batch(short).unwrap_err();
+    assert!(e.to_string().contains("3 columns, the table has 4"), "{e}");
+    // Wrong kind (order swapped).
+    let mut swapped = rows(2, 2);
+    swapped.swap(0, 1);
+    let e = w.write_batch(swapped).unwrap_err();
+    assert!(e.to_string().contains("column `x` is f64"), "{e}");
+    // Unequal lengths.
+    let mut uneven = rows(2, 2);
+    uneven[2] = ColumnValues::Bool(vec![true]);
+    let e = w.write_batch(uneven).unwrap_err();
+    assert!(e.to_string().contains("column `flag` has 1 values"), "{e}");
+    assert!(matches!(e, ColumnarError::Schema { ref file, .. } if file == &path));
+    assert_eq!(w.rows_written(), 2);
+    w.write_batch(rows(2, 3)).unwrap();
+    w.finish().unwrap();
+    assert_same(&read_table(&path).unwrap(), &rows(0, 5));
+    // Bad schemas.
+    let e = TableWriter::create(
+        &d.join("u.csv"),
+        TableFormat::Csv,
+        vec![ColumnSpec::f64("a"), ColumnSpec::i64("a")],
+        false,
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("`a` appears twice"), "{e}");
+    assert!(TableWriter::create(&d.join("v.csv"), TableFormat::Csv, vec![], false).is_err());
+}
+
+#[test]
+fn missing_and_malformed_files_are_errors_naming_them() {
+    let d = dir("malformed");
+    let e = read_table(&d.join("none.csv")).unwrap_err();
+    assert!(e.to_string().contains("none.csv"), "{e}");
+    let e = read_table(&d.join("t.xlsx")).unwrap_err();
+    assert!(matches!(e, ColumnarError::UnknownFormat { .. }));
+    let p = d.join("ragged.csv");
+    std::fs::write(&p, "a,b\n1,2\n3\n").unwrap();
+    let e = read_table(&p).unwrap_err();
+    assert!(
+        e.to_string()
+            .contains("ragged.csv: line 3: 1 cells, the header has 2"),
+        "{e}"
+    );
+    assert_eq!(TableFormat::parse("PARQUET"), Some(TableFormat::Parquet));
+    assert_eq!(TableFormat::parse(".csv"), Some(TableFormat::Csv));
+    assert_eq!(TableFormat::parse("fits"), None);
+}
+
+#[cfg(not(feature = "parquet"))]
+#[test]
+fn parquet_needs_the_feature() {
+    let d = dir("no-parquet");
+    let p = d.join("t.parquet");
+    let e = TableWriter::create(&p, TableFormat::Parquet, specs(), false).unwrap_err();
+    assert!(
+        e.to_string().contains("t.parquet") && e.to_string().contains("without Parquet support"),
+        "{e}"
+    );
+    std::fs::write(&p, b"PAR1").unwrap();
+    let e = read_table(&p).unwrap_err();
+    assert!(matches!(e, ColumnarError::NoParquet { .. }));
+    let e = read_baseline_table(&p, 2.2).unwrap_err();
+    assert!(e.to_string().contains("without Parquet support"), "{e}");
+}
+
+#[cfg(feature = "parquet")]
+mod parquet {
+    use super::*;
+
+    #[test]
+    fn parquet_round_trip_in_batches_is_exact() {
+        let d = dir("parquet");
+        let path = d.join("t.parquet");
+        write_batches(&path, TableFormat::Parquet, &SIZES);
+        let back = read_table(&path).unwrap();
+        assert_same(&back, &rows(0, 21));
+        // Many batches: the file holds every row (streamed, one row group per batch).
+        let p2 = d.join("many.parquet");
+        let sizes = vec![50; 200];
+        write_batches(&p2, TableFormat::Parquet, &sizes);
+        assert_same(&read_table(&p2).unwrap(), &rows(0, 10_000));
+    }
+
+    #[test]
+    fn corrupt_or_truncated_parquet_is_an_error_naming_the_file() {
+        let d = dir("corrupt");
+        let good = d.join("good.parquet");
+        write_batches(&good, TableFormat::Parquet, &[100, 100]);
+        let bytes = std::fs::read(&good).unwrap();
+        assert_eq!(&bytes[..4], b"PAR1");
+        let cases: [(&str, Vec<u8>); 4] = [
+            ("truncated.parquet", bytes[..bytes.len() / 2].to_vec()),
+            ("nofooter.parquet", bytes[..bytes.len() - 4].to_vec()),
+            (
+                "garbage.parquet",
+                b"this is not a parquet file at all".to_vec(),
+            ),
+            ("empty.parquet", Vec::new()),
+        ];
+        for (name, content) in cases {
+            let p = d.join(name);
+            std::fs::write(&p, content).unwrap();
+            let e = read_table(&p).unwrap_err();
+            assert!(e.to_string().contains(name), "{e}");
+            let e = read_baseline_table(&p, 2.2).unwrap_err();
+            assert!(e.to_string().contains(name), "{e}");
+        }
+        let e = read_table(&d.join("missing.parquet")).unwrap_err();
+        assert!(matches!(e, ColumnarError::Io { .. }) && e.to_string().contains("missing.parquet"));
+    }
+
+    #[test]
+    fn pyarrow_and_polars_read_what_we_write() {
+        let Some(py) = crate::python_fits::python() else {
+            return;
+        };
+        let d = dir("python");
+        let path = d.join("t.parquet");
+        write_batches(&path, TableFormat::Parquet, &SIZES);
+        let sizes: Vec<String> = SIZES.iter().map(|s| s.to_string()).collect();
+        let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/check_parquet.py");
+        let out = std::process::Command::new(py)
+            .arg(script)
+            .arg(&path)
+            .arg(sizes.join(","))
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            out.status.success(),
+            "{stdout}\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        // 21 rows in 3 row groups: the empty batch wrote none.
+        assert!(stdout.starts_with("OK 21 rows, 3 row groups"), "{stdout}");
+    }
+
+    /// Replay's `pol.parquet` layout: time, pol_* (µm), res_* (µm), var_* (rad²).
+    fn pol_columns(n: usize) -> (Vec<ColumnSpec>, Vec<ColumnValues>) {
+        let mut specs = vec![ColumnSpec::f64("time")];
+        let mut values = vec![ColumnValues::F64(
+            (0..n).map(|k| k as f64 / 1000.0).collect(),
+        )];
+        let mut state: u64 = 99;
+        let mut noise = move || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        for (b, name) in BASELINE_NAMES.iter().enumerate() {
+            let (mut d, mut x) = (0.0, 0.0);
+            let pol: Vec<f64> = (0..n)
+                .map(|_| {
+                    d = 0.8 * d + 0.01 * noise();
+                    x += d;
+                    x
+                })
+                .collect();
+            specs.push(ColumnSpec::f64(format!("pol_{name}")));
+            values.push(ColumnValues::F64(pol));
+            specs.push(ColumnSpec::f64(format!("res_{name}")));
+            values.push(ColumnValues::F64((0..n).map(|_| 0.001 * noise()).collect()));
+            specs.push(ColumnSpec::f64(format!("var_{name}")));
+            values.push(ColumnValues::F64(vec![1e-3 * (b + 1) as f64; n]));
+        }
+        (specs, values)
+    }
+
+    #[test]
+    fn fit_atmosphere_reads_parquet_like_csv() {
+        let d = dir("pol");
+        let n = 5000;
+        let (specs, values) = pol_columns(n);
+        // Parquet in 5 row groups, CSV in one batch.
+        let pq = d.join("pol.parquet");
+        let mut w = TableWriter::create(&pq, TableFormat::Parquet, specs.clone(), false).unwrap();
+        for b in 0..5 {
+            let part: Vec<ColumnValues> = values
+                .iter()
+                .map(|v| match v {
+                    ColumnValues::F64(x) => ColumnValues::F64(x[b * 1000..(b + 1) * 1000].to_vec()),
+                    _ => unreachable!(),
+                })
+                .collect();
+            w.write_batch(part).unwrap();
+        }
+        w.finish().unwrap();
+        let csv = d.join("pol.csv");
+        write_table(
+            &csv,
+            TableFormat::Csv,
+            specs.into_iter().zip(values.clone()).collect(),
+            false,
+        )
+        .unwrap();
+        let tp = read_baseline_table(&pq, 2.2).unwrap();
+        let tc = read_baseline_table(&csv, 2.2).unwrap();
+        assert!(tp.from_um && tc.from_um);
+        assert_eq!(tp.time_s.len(), n);
+        // The µm → rad conversion: phase = 2π/λ0 · pol.
+        let ColumnValues::F64(pol12) = &values[1] else {
+            unreachable!()
+        };
+        let scale = 2.0 * std::f64::consts::PI / 2.2;
+        for k in [0, 1234, n - 1] {
+            assert_eq!(tp.phase_rad[0][k], pol12[k] * scale);
+        }
+        let nv = tp.noise_var.as_ref().unwrap();
+        assert_eq!(nv[5][17], 6e-3);
+        assert_eq!(tp, tc);
+        let cfg = AtmosphereFitConfig {
+            window_s: 2.0,
+            step_s: 1.0,
+            ..Default::default()
+        };
+        let fp = fit_atmosphere(&tp.time_s, &tp.phase_rad, tp.noise_var.as_ref(), &cfg).unwrap();
+        let fc = fit_atmosphere(&tc.time_s, &tc.phase_rad, tc.noise_var.as_ref(), &cfg).unwrap();
+        assert_eq!(fp.n_windows, 4);
+        assert_eq!(fp.rows.len(), fc.rows.len());
+        for (a, b) in fp.rows.iter().zip(&fc.rows) {
+            for (x, y) in a.v.iter().zip(&b.v).chain(a.gain.iter().zip(&b.gain)) {
+                assert!((x - y).abs() <= 1e-12, "{x} vs {y}");
+            }
+            assert!((a.sigma2 - b.sigma2).abs() <= 1e-12 * b.sigma2.abs());
+            assert_eq!(a.noise_var, b.noise_var);
+        }
+        // Replay's Parquet with the var_* columns: Σ_w is the median of each window.
+        assert_eq!(fp.rows[0].noise_var, 1e-3);
+        assert_eq!(fp.rows[5].noise_var, 6e-3);
+    }
+}

@@ -1,0 +1,376 @@
+//! OIFITS v2 product (DESIGN.md §7, §10): the file holds what was computed, astropy reads every
+//! required table and column (tests/python/check_oifits.py), fitsverify finds no error, and an
+//! existing file is not overwritten without force.
+
+use gravity_ft::analysis::debias::{VisAccumulator, VisResult};
+use gravity_ft::geometry::{pistons_to_opd, BASELINES, N_BASE, N_TEL};
+use gravity_ft::instrument::Polarization;
+use gravity_ft::io::fits::{read_primary_header, read_table_version, ColumnData};
+use gravity_ft::io::oifits::{write_oifits, OifitsProduct};
+use gravity_ft::io::{Header, KeyValue};
+use gravity_ft::rt::gd::modulation;
+use num_complex::Complex64;
+use serde_json::{json, Value};
+use std::path::PathBuf;
+
+const NWAVE: usize = 5;
+const MJD: f64 = 60000.25;
+
+fn tmpdir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("gft-oifits-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Eight science frames (two cycles) of 6 DITs with a bias and a small deterministic jitter.
+fn result(npol: usize) -> VisResult {
+    let nk = NWAVE * npol;
+    let mut acc = VisAccumulator::new(NWAVE, npol);
+    for f in 0..8u64 {
+        let u = modulation(f);
+        let ph = pistons_to_opd(&u);
+        for n in 0..6 {
+            let d = (f * 6 + n) as f64;
+            let mut g = Vec::new();
+            for (b, _) in BASELINES.iter().enumerate() {
+                for k in 0..nk {
+                    let v = Complex64::from_polar(
+                        0.5 + 0.02 * k as f64,
+                        0.3 * b as f64 - 0.1 * k as f64,
+                    );
+                    let jitter =
+                        Complex64::new((d * 1.7 + k as f64).sin(), (d * 0.9 + b as f64).cos());
+                    g.push(
+                        v * 1000.0 * Complex64::from_polar(1.0, ph[b])
+                            + Complex64::new(25.0, -12.0)
+                            + jitter,
+                    );
+                }
+            }
+            let fl: Vec<f64> = (0..N_TEL * nk)
+                .map(|i| 1000.0 + (d + i as f64).sin())
+                .collect();
+            acc.push(f, f as f64 * 0.5 + n as f64 * 0.01, &g, &fl, &u, true);
+        }
+    }
+    acc.finish()
+}
+
+fn header() -> Header {
+    let mut h = Header::default();
+    h.set("OBJECT", KeyValue::Str("HD 12345".into()), "");
+    h.set("MJD-OBS", KeyValue::Float(MJD), "");
+    for (n, (s, t)) in [("U1", "UT1"), ("U2", "UT2"), ("U3", "UT3"), ("U4", "UT4")]
+        .iter()
+        .enumerate()
+    {
+        h.set(
+            &format!("ESO ISS CONF STATION{}", n + 1),
+            KeyValue::Str(s.to_string()),
+            "",
+        );
+        h.set(
+            &format!("ESO ISS CONF T{}NAME", n + 1),
+            KeyValue::Str(t.to_string()),
+            "",
+        );
+    }
+    h
+}
+
+fn product(pol: Polarization) -> OifitsProduct {
+    let wl: Vec<f64> = (0..NWAVE).map(|i| 2.0e-6 + 0.09e-6 * i as f64).collect();
+    let bw = vec![0.09e-6; NWAVE];
+    OifitsProduct::from_header(&header(), &wl, &bw, pol, result(pol.count()), "e")
+}
+
+fn f64_col(t: &gravity_ft::io::fits::Table, name: &str) -> Vec<f64> {
+    t.f64_values(name)
+        .unwrap_or_else(|| panic!("column {name}"))
+        .0
+}
+
+fn deg(v: &[f64]) -> Vec<f64> {
+    v.iter().map(|x| x.to_degrees()).collect()
+}
+
+/// Per-row channel values of per-`(item, k)` data for polarization `pol`, items in order.
+fn rows(v: &[f64], nitems: usize, npol: usize, pol: usize) -> Vec<f64> {
+    let nk = NWAVE * npol;
+    (0..nitems)
+        .flat_map(|x| v[x * nk + pol * NWAVE..x * nk + pol * NWAVE + NWAVE].to_vec())
+        .collect()
+}
+
+#[test]
+fn written_values_read_back() {
+    let dir = tmpdir("values");
+    let path = dir.join("vis.fits");
+    let p = product(Polarization::Combined);
+    write_oifits(&path, &p, false).unwrap();
+    let e = p.vis.exposure.as_ref().unwrap();
+
+    let vis = read_table_version(&path, "OI_VIS", 20).unwrap();
+    assert_eq!(vis.nrows(), N_BASE);
+    assert_eq!(
+        vis.keyword("INSNAME"),
+        Some(&KeyValue::Str("GRAVITY_FT".into()))
+    );
+    assert_eq!(vis.keyword("OI_REVN"), Some(&KeyValue::Int(2)));
+    assert_eq!(
+        vis.keyword("VISKIND"),
+        Some(&KeyValue::Str("DEBIASED_EXPOSURE".into()))
+    );
+    assert_eq!(f64_col(&vis, "VISPHI"), deg(&e.vis_phi));
+    assert_eq!(f64_col(&vis, "VISAMP"), e.vis_amp);
+    assert_eq!(
+        f64_col(&vis, "STA_INDEX"),
+        vec![100., 101., 100., 102., 100., 103., 101., 102., 101., 103., 102., 103.]
+    );
+    // VISDATA (complex, single precision) holds the debiased coherent flux.
+    let vd = f64_col(&vis, "VISDATA");
+    for (i, g) in e.gamma.iter().enumerate() {
+        assert!(
+            (vd[2 * i] - g.re).abs() <= 1e-6 * g.norm()
+                && (vd[2 * i + 1] - g.im).abs() <= 1e-6 * g.norm()
+        );
+    }
+    // MJD of the exposure: start + mid time.
+    let mjd = f64_col(&vis, "MJD");
+    assert!((mjd[0] - (MJD + e.time_s / 86400.0)).abs() < 1e-12);
+    let time = f64_col(&vis, "TIME");
+    assert!((time[0] - (0.25 * 86400.0 + e.time_s)).abs() < 1e-9);
+
+    let raw = read_table_version(&path, "OI_VIS", 220).unwrap();
+    assert_eq!(raw.nrows(), 8 * N_BASE);
+    let mut want = Vec::new();
+    let mut modp = Vec::new();
+    for f in &p.vis.frames {
+        want.extend(deg(&f.vis_phi));
+        modp.extend(deg(&f.modulation_phase));
+    }
+    assert_eq!(f64_col(&raw, "VISPHI"), want);
+    assert_eq!(f64_col(&raw, "MOD_PHASE"), modp);
+    let cyc = read_table_version(&path, "OI_VIS2", 120).unwrap();
+    assert_eq!(cyc.nrows(), 2 * N_BASE);
+    let want: Vec<f64> = p.vis.cycles.iter().flat_map(|c| c.vis2.clone()).collect();
+    assert_eq!(f64_col(&cyc, "VIS2DATA"), want);
+    assert_eq!(
+        f64_col(&cyc, "SCI_FRAME"),
+        [0.0; 6].into_iter().chain([4.0; 6]).collect::<Vec<_>>()
+    );
+    let t3 = read_table_version(&path, "OI_T3", 20).unwrap();
+    assert_eq!(f64_col(&t3, "T3PHI"), deg(&e.t3_phi));
+    let flux = read_table_version(&path, "OI_FLUX", 20).unwrap();
+    assert_eq!(flux.keyword("OI_REVN"), Some(&KeyValue::Int(1)));
+    assert_eq!(f64_col(&flux, "FLUXDATA"), e.flux);
+    // FLAG: nothing flagged here (every value finite).
+    match &read_table_version(&path, "OI_VIS", 20)
+        .unwrap()
+        .column("FLAG")
+        .unwrap()
+        .data
+    {
+        ColumnData::I32 { values, repeat } => {
+            assert_eq!(*repeat, NWAVE);
+            assert!(values.iter().all(|&v| v == 0));
+        }
+        d => panic!("FLAG read as {d:?}"),
+    }
+    let h = read_primary_header(&path).unwrap();
+    assert_eq!(h.string("CONTENT"), Some("OIFITS2"));
+    assert_eq!(h.string("DATE-OBS"), Some("2023-02-25T06:00:00.000"));
+    assert_eq!(h.string("OBJECT"), Some("HD 12345"));
+    // Positions are not in the header: zeros, and a note in the file.
+    assert!(p.notes.iter().any(|n| n.contains("positions unknown")));
+    assert!(h.keywords.iter().any(|k| k.name == "HISTORY"
+        && matches!(&k.value, KeyValue::Str(s) if s.contains("positions unknown"))));
+    let arr = gravity_ft::io::fits::read_table(&path, "OI_ARRAY").unwrap();
+    let names: Vec<&str> = arr
+        .column("STA_NAME")
+        .unwrap()
+        .strings()
+        .unwrap()
+        .iter()
+        .map(|s| s.trim())
+        .collect();
+    assert_eq!(names, vec!["U1", "U2", "U3", "U4"]);
+    assert_eq!(f64_col(&arr, "STAXYZ"), vec![0.0; 12]);
+    assert_eq!(f64_col(&arr, "DIAMETER"), vec![8.0; 4]);
+}
+
+#[test]
+fn refuses_to_overwrite_without_force() {
+    let dir = tmpdir("force");
+    let path = dir.join("vis.fits");
+    let p = product(Polarization::Combined);
+    write_oifits(&path, &p, false).unwrap();
+    let before = std::fs::read(&path).unwrap();
+    let err = write_oifits(&path, &p, false).unwrap_err().to_string();
+    assert!(err.contains("vis.fits"), "{err}");
+    assert_eq!(std::fs::read(&path).unwrap(), before);
+    write_oifits(&path, &p, true).unwrap();
+}
+
+#[test]
+fn bad_products_are_refused() {
+    let dir = tmpdir("bad");
+    let path = dir.join("vis.fits");
+    let mut p = product(Polarization::Combined);
+    p.wavelengths_m.pop();
+    let err = write_oifits(&path, &p, false).unwrap_err().to_string();
+    assert!(err.contains("OI_WAVELENGTH"), "{err}");
+    // Split mode with one-polarization visibilities.
+    let mut p = product(Polarization::Combined);
+    p.polarization = Polarization::Split;
+    assert!(write_oifits(&path, &p, false).is_err());
+    assert!(!path.exists());
+}
+
+#[test]
+fn split_polarization_uses_extver_21_22() {
+    let dir = tmpdir("split");
+    let path = dir.join("vis.fits");
+    let p = product(Polarization::Split);
+    write_oifits(&path, &p, false).unwrap();
+    let e = p.vis.exposure.as_ref().unwrap();
+    for (pol, ver, ins) in [(0, 21, "GRAVITY_FT_P1"), (1, 22, "GRAVITY_FT_P2")] {
+        let w = read_table_version(&path, "OI_WAVELENGTH", ver).unwrap();
+        assert_eq!(w.keyword("INSNAME"), Some(&KeyValue::Str(ins.into())));
+        let v = read_table_version(&path, "OI_VIS", ver).unwrap();
+        assert_eq!(v.keyword("INSNAME"), Some(&KeyValue::Str(ins.into())));
+        assert_eq!(f64_col(&v, "VISAMP"), rows(&e.vis_amp, N_BASE, 2, pol));
+        let raw = read_table_version(&path, "OI_VIS2", 200 + ver).unwrap();
+        assert_eq!(raw.nrows(), 8 * N_BASE);
+    }
+}
+
+/// The expectations handed to the Python checker.
+fn expect(p: &OifitsProduct) -> Value {
+    let npol = p.polarization.count();
+    let e = p.vis.exposure.as_ref().unwrap();
+    let (ins, off): (Vec<&str>, Vec<i64>) = match p.polarization {
+        Polarization::Combined => (vec!["GRAVITY_FT"], vec![0]),
+        Polarization::Split => (vec!["GRAVITY_FT_P1", "GRAVITY_FT_P2"], vec![1, 2]),
+    };
+    let mut tables = Vec::new();
+    for (pol, &o) in off.iter().enumerate() {
+        let r = |v: &[f64], n: usize| rows(v, n, npol, pol);
+        let gam: Vec<f64> = {
+            let re: Vec<f64> = e.gamma.iter().map(|g| g.re).collect();
+            let im: Vec<f64> = e.gamma.iter().map(|g| g.im).collect();
+            let (re, im) = (r(&re, N_BASE), r(&im, N_BASE));
+            re.iter().zip(&im).flat_map(|(a, b)| [*a, *b]).collect()
+        };
+        tables.push(
+            json!({"extname": "OI_VIS", "extver": 20 + o, "nrows": N_BASE,
+            "keywords": {"INSNAME": ins[pol], "OI_REVN": 2, "VISKIND": "DEBIASED_EXPOSURE"},
+            "columns": {"VISAMP": r(&e.vis_amp, N_BASE), "VISAMPERR": r(&e.vis_amp_err, N_BASE),
+                "VISPHI": deg(&r(&e.vis_phi, N_BASE)), "VISPHIERR": deg(&r(&e.vis_phi_err, N_BASE)),
+                "VISDATA": gam}}),
+        );
+        tables.push(
+            json!({"extname": "OI_VIS2", "extver": 20 + o, "nrows": N_BASE,
+            "columns": {"VIS2DATA": r(&e.vis2, N_BASE), "VIS2ERR": r(&e.vis2_err, N_BASE)}}),
+        );
+        tables.push(json!({"extname": "OI_T3", "extver": 20 + o, "nrows": 4,
+            "columns": {"T3PHI": deg(&r(&e.t3_phi, 4)), "T3AMP": r(&e.t3_amp, 4),
+                "STA_INDEX": [100, 101, 102, 100, 101, 103, 100, 102, 103, 101, 102, 103]}}));
+        tables.push(
+            json!({"extname": "OI_FLUX", "extver": 20 + o, "nrows": N_TEL,
+            "keywords": {"CALSTAT": "U", "OI_REVN": 1},
+            "columns": {"FLUXDATA": r(&e.flux, N_TEL), "FLUXERR": r(&e.flux_err, N_TEL),
+                "STA_INDEX": [100, 101, 102, 103]}}),
+        );
+        let raw_phi: Vec<f64> = p
+            .vis
+            .frames
+            .iter()
+            .flat_map(|f| deg(&r(&f.vis_phi, N_BASE)))
+            .collect();
+        let raw_mjd: Vec<f64> = p
+            .vis
+            .frames
+            .iter()
+            .flat_map(|f| [MJD + f.time_s / 86400.0; N_BASE])
+            .collect();
+        tables.push(
+            json!({"extname": "OI_VIS", "extver": 220 + o, "nrows": 8 * N_BASE,
+            "keywords": {"VISKIND": "RAW_FRAME"},
+            "columns": {"VISPHI": raw_phi, "MJD": raw_mjd}}),
+        );
+        let cyc_t3: Vec<f64> = p
+            .vis
+            .cycles
+            .iter()
+            .flat_map(|c| deg(&r(&c.t3_phi, 4)))
+            .collect();
+        tables.push(
+            json!({"extname": "OI_T3", "extver": 120 + o, "nrows": 2 * 4,
+            "keywords": {"VISKIND": "DEBIASED_CYCLE"}, "columns": {"T3PHI": cyc_t3}}),
+        );
+        tables.push(
+            json!({"extname": "OI_WAVELENGTH", "extver": 20 + o, "nrows": NWAVE,
+            "keywords": {"INSNAME": ins[pol]},
+            "columns": {"EFF_WAVE": p.wavelengths_m, "EFF_BAND": p.bandwidths_m}}),
+        );
+    }
+    json!({"nwave": NWAVE, "flux_unit": p.flux_unit, "insnames": ins,
+        "primary": {"CONTENT": "OIFITS2", "OBJECT": "HD 12345", "DATE-OBS": "2023-02-25T06:00:00.000",
+            "INSTRUME": "GRAVITY", "MJD-OBS": MJD},
+        "tables": tables})
+}
+
+#[test]
+fn astropy_reads_every_required_table_and_column() {
+    let Some(py) = crate::python_fits::python() else {
+        return;
+    };
+    let dir = tmpdir("astropy");
+    for pol in [Polarization::Combined, Polarization::Split] {
+        let path = dir.join(format!("{pol:?}.fits"));
+        let p = product(pol);
+        write_oifits(&path, &p, false).unwrap();
+        let exp = dir.join(format!("{pol:?}.json"));
+        std::fs::write(&exp, serde_json::to_string(&expect(&p)).unwrap()).unwrap();
+        let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/python/check_oifits.py");
+        let out = std::process::Command::new(&py)
+            .arg(script)
+            .arg(&path)
+            .arg(&exp)
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout).to_string()
+            + &String::from_utf8_lossy(&out.stderr);
+        assert!(
+            out.status.success() && text.contains("OK"),
+            "{pol:?}: {text}"
+        );
+        eprintln!("{pol:?}: {}", text.trim());
+    }
+}
+
+/// fitsverify (HEASARC) finds no error and no warning; skipped with a note when absent.
+#[test]
+fn written_file_passes_fitsverify() {
+    if std::process::Command::new("fitsverify")
+        .arg("-h")
+        .output()
+        .is_err()
+    {
+        eprintln!("NOTE: fitsverify not installed (apt-get install -y fitsverify): check skipped");
+        return;
+    }
+    let dir = tmpdir("verify");
+    for pol in [Polarization::Combined, Polarization::Split] {
+        let path = dir.join(format!("{pol:?}.fits"));
+        write_oifits(&path, &product(pol), false).unwrap();
+        let out = std::process::Command::new("fitsverify")
+            .arg(&path)
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout).to_string();
+        assert!(text.contains("0 warning(s) and 0 error(s)"), "{text}");
+    }
+}

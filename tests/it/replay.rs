@@ -1,0 +1,371 @@
+//! `replay` against the simulator's truth: exact commands from the snapshot, and the
+//! pseudo-open-loop phase against the true atmosphere through a telescope loss, a fringe search,
+//! re-acquisition, the π modulation and the delay-line offload (issue "replay", DESIGN.md §5, §8).
+
+use gravity_ft::config::CoreConfig;
+use gravity_ft::geometry::{pistons_to_opd, N_BASE, N_TEL};
+use gravity_ft::io::fits::{write_tables, FitsRecording, FitsWriter, PixelType};
+use gravity_ft::io::{FrameBlock, IoError, Recording};
+use gravity_ft::replay::{run, DitRecord, ReplayObserver, ReplaySetup};
+use gravity_ft::rt::{CoreState, TrackState};
+use gravity_ft::sim::scenario::{self, FrameSink, Scenario, SimConfig, Truth};
+use gravity_ft::sim::truth::{read_instrument, read_text, truth_tables};
+use std::f64::consts::PI;
+use std::path::PathBuf;
+
+struct Sink<'a>(&'a mut FitsWriter);
+
+impl FrameSink for Sink<'_> {
+    fn frames(&mut self, block: &FrameBlock) -> Result<(), IoError> {
+        self.0.write_frames(block)
+    }
+}
+
+/// Simulate `cfg` into a temporary recording and truth file.
+fn simulate(name: &str, cfg: &SimConfig, seed: u64) -> (PathBuf, PathBuf, Truth) {
+    let dir = std::env::temp_dir().join(format!("gft-replay-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let rec_path = dir.join("obs.fits");
+    let truth_path = dir.join("obs.truth.fits");
+    let inst = scenario::simulated_instrument(cfg, 1);
+    let layout = scenario::exposure_layout(&inst);
+    let header = scenario::exposure_header(Scenario::Observation, cfg, 0);
+    let mut w = FitsWriter::create(&rec_path, &header, &layout, PixelType::F32, false).unwrap();
+    let (_h, _l, opdc, truth) = scenario::run(
+        Scenario::Observation,
+        cfg,
+        seed,
+        1,
+        &mut Sink(&mut w),
+        &mut |_, _| {},
+    )
+    .unwrap();
+    w.finish(Some(&opdc), &[]).unwrap();
+    write_tables(&truth_path, &header, &truth_tables(&truth), false).unwrap();
+    (rec_path, truth_path, truth)
+}
+
+/// What the tests look at, per DIT.
+#[derive(Default)]
+struct Collect {
+    pol: Vec<[f64; N_BASE]>,
+    snr: Vec<[f64; N_BASE]>,
+    state: Vec<TrackState>,
+    u_piezo: Vec<[f64; N_TEL]>,
+    gd_jumps: [usize; N_BASE],
+    u_search_moved: bool,
+}
+
+impl ReplayObserver for Collect {
+    fn dit(&mut self, d: &DitRecord) -> Result<(), String> {
+        self.pol.push(d.pol.pol);
+        self.snr.push(d.telemetry.snr);
+
+        self.state.push(d.telemetry.state);
+        self.u_piezo.push(d.telemetry.u_piezo);
+        for b in 0..N_BASE {
+            self.gd_jumps[b] += d.gd_jump[b] as usize;
+        }
+        self.u_search_moved |= d.telemetry.u_search.iter().any(|u| u.abs() > 1.0);
+        Ok(())
+    }
+}
+
+/// The replay from the truth's snapshot, configuration and instrument reproduces the simulator's
+/// double-precision commands to 1e-9 rad at every DIT, and the float32 OPDC to its precision.
+#[test]
+fn replay_from_the_snapshot_reproduces_the_commands() {
+    let mut cfg = SimConfig::preset("at-good").unwrap();
+    cfg.duration_s = 2.0;
+    let (rec_path, truth_path, truth) = simulate("exact", &cfg, 5);
+    let mut rec = FitsRecording::open(&rec_path).unwrap();
+    let gain = rec.header().gain().unwrap();
+    let instrument = read_instrument(&truth_path, rec.layout(), gain).unwrap();
+    assert_eq!(instrument.v2pm, truth.instrument.v2pm);
+    assert_eq!(instrument.background_mean, truth.instrument.background_mean);
+    let config = CoreConfig::from_toml(&read_text(&truth_path, "CORE_CONFIG").unwrap()).unwrap();
+    let state: CoreState = toml::from_str(&read_text(&truth_path, "CORE_STATE").unwrap()).unwrap();
+    let mut c = Collect::default();
+    let stats = run(
+        &mut rec,
+        ReplaySetup {
+            config,
+            instrument,
+            initial_state: Some(state),
+            frames: None,
+            pol_taps: None,
+        },
+        &mut c,
+        &mut |_, _| {},
+    )
+    .unwrap();
+    assert_eq!(stats.n_frames, truth.time_us.len());
+    assert_eq!(stats.n_with_opdc, truth.time_us.len());
+    let worst = (0..c.u_piezo.len())
+        .flat_map(|n| (0..N_TEL).map(move |t| (n, t)))
+        .map(|(n, t)| (c.u_piezo[n][t] - truth.u_piezo[n][t]).abs())
+        .fold(0.0, f64::max);
+    assert!(worst < 1e-9, "commands differ by {worst} rad");
+    assert!(stats.max_command_diff_sim_rad.unwrap() < 1e-9);
+    // float32 volts: a relative 6e-8 of commands of a few volts.
+    assert!(
+        stats.max_command_diff_volts.unwrap() < 1e-6,
+        "{:?}",
+        stats.max_command_diff_volts
+    );
+    assert!(stats.max_dl_diff_m.unwrap() < 1e-12);
+    assert_eq!(stats.state_mismatches, 0);
+    assert!(stats.gaps.is_empty());
+}
+
+/// POL against the truth atmosphere: per baseline, the OPD of the true pistons; the POL may sit
+/// a constant number of fringes away (its start is arbitrary), nothing else. Over the DITs with
+/// S/N ≥ 20 the difference, its mean removed, stays within 1.3·λ0/(2π·S/N) + 10 nm RMS
+/// (DESIGN.md §8), through the loss of beam 2 (4–7 s), the fringe search it starts, the
+/// re-acquisition, the modulation and the offload; and no DIT is a fringe off.
+#[test]
+fn pol_matches_the_truth_atmosphere_through_a_telescope_loss() {
+    let mut cfg = SimConfig::preset("telescope-loss").unwrap();
+    // Bright enough that S/N ≥ 20 (where the bound applies) covers most of the exposure.
+    cfg.photons_per_dit = 8000.0;
+    let (rec_path, truth_path, truth) = simulate("pol", &cfg, 7);
+    let mut rec = FitsRecording::open(&rec_path).unwrap();
+    let gain = rec.header().gain().unwrap();
+    let instrument = read_instrument(&truth_path, rec.layout(), gain).unwrap();
+    let config = CoreConfig::from_toml(&read_text(&truth_path, "CORE_CONFIG").unwrap()).unwrap();
+    let state: CoreState = toml::from_str(&read_text(&truth_path, "CORE_STATE").unwrap()).unwrap();
+    let mut c = Collect::default();
+    let stats = run(
+        &mut rec,
+        ReplaySetup {
+            config: config.clone(),
+            instrument,
+            initial_state: Some(state),
+            frames: None,
+            // The plant's true taps: this test checks the reconstruction, not the identification.
+            pol_taps: Some(truth.piezo_taps),
+        },
+        &mut c,
+        &mut |_, _| {},
+    )
+    .unwrap();
+    assert!(stats.pol_available);
+    // The scenario does what the test claims to cross.
+    assert!(c.state.contains(&TrackState::Searching), "no fringe search");
+    assert!(c.u_search_moved, "the search did not move the delay lines");
+    let dark: Vec<usize> = (0..truth.flux.len())
+        .filter(|&n| truth.flux[n][1] < 1.0)
+        .collect();
+    assert!(dark.len() > 2000, "beam 2 dark for {} DITs", dark.len());
+    // Baseline 12 has no fringes while beam 2 is dark (after the 5-DIT variance window).
+    assert!(dark[10..].iter().all(|&n| c.snr[n][0] < 2.0));
+    let rad_per_um = 2.0 * PI / config.lambda0_um;
+    let lambda0_nm = config.lambda0_um * 1e3;
+    let mut checked = 0;
+    for b in 0..N_BASE {
+        let mut d = vec![];
+        let mut snr = vec![];
+        for n in 0..c.pol.len() {
+            if c.snr[n][b] >= 20.0 && c.pol[n][b].is_finite() {
+                let t = pistons_to_opd(&truth.atmosphere_um[n])[b] * rad_per_um;
+                d.push((n, c.pol[n][b] - t));
+                snr.push(c.snr[n][b]);
+            }
+        }
+        assert!(d.len() > 5000, "baseline {b}: {} DITs at S/N ≥ 20", d.len());
+        // The constant offset is a whole number of fringes.
+        let mean = d.iter().map(|x| x.1).sum::<f64>() / d.len() as f64;
+        let k = mean / (2.0 * PI);
+        assert!(
+            (k - k.round()).abs() < 0.05,
+            "baseline {b}: offset {k} fringes"
+        );
+        let worst = d
+            .iter()
+            .map(|x| (x.1 - mean).abs())
+            .fold(0.0, f64::max);
+        if worst >= PI / 2.0 {
+            let (wn, _) = d.iter().copied().max_by(|a, b| (a.1 - mean).abs().total_cmp(&(b.1 - mean).abs())).unwrap();
+            for n in wn.saturating_sub(8)..wn + 4 {
+                let t = pistons_to_opd(&truth.atmosphere_um[n])[b] * rad_per_um;
+                eprintln!("DEBUG n={n} pol-t={:.3} snr={:.1} state={:?} flux={:?}", c.pol[n][b] - t - mean, c.snr[n][b], c.state[n], truth.flux[n]);
+            }
+        }
+        assert!(worst < PI / 2.0, "baseline {b}: a DIT {worst} rad away (a fringe slip)");
+        let rms_nm = (d.iter().map(|x| (x.1 - mean).powi(2)).sum::<f64>() / d.len() as f64).sqrt()
+            / rad_per_um
+            * 1e3;
+        snr.sort_by(f64::total_cmp);
+        let snr_med = snr[snr.len() / 2];
+        let bound = 1.3 * lambda0_nm / (2.0 * PI * snr_med) + 10.0;
+        assert!(
+            rms_nm <= bound,
+            "baseline {b}: POL − truth = {rms_nm:.1} nm RMS at S/N {snr_med:.1} (bound {bound:.1})"
+        );
+        checked += 1;
+    }
+    assert_eq!(checked, N_BASE);
+    assert!(
+        stats.pol_reanchors[0] >= 1,
+        "baseline 12 never re-anchored: {:?}",
+        stats.pol_reanchors
+    );
+}
+
+/// A recording without OPDC still replays: estimators and states are recomputed, POL is NaN
+/// and said to be unavailable.
+#[test]
+fn replay_without_opdc_has_no_pol() {
+    let mut cfg = SimConfig::preset("at-good").unwrap();
+    cfg.duration_s = 1.0;
+    let dir = std::env::temp_dir().join(format!("gft-replay-noopdc-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("obs.fits");
+    let inst = scenario::simulated_instrument(&cfg, 1);
+    let layout = scenario::exposure_layout(&inst);
+    let header = scenario::exposure_header(Scenario::Observation, &cfg, 0);
+    let mut w = FitsWriter::create(&path, &header, &layout, PixelType::F32, false).unwrap();
+    let (_h, _l, _opdc, truth) = scenario::run(
+        Scenario::Observation,
+        &cfg,
+        3,
+        1,
+        &mut Sink(&mut w),
+        &mut |_, _| {},
+    )
+    .unwrap();
+    w.finish(None, &[]).unwrap();
+    let mut rec = FitsRecording::open(&path).unwrap();
+    let mut c = Collect::default();
+    let stats = run(
+        &mut rec,
+        ReplaySetup {
+            config: CoreConfig::from_toml(&truth.core_config_toml).unwrap(),
+            instrument: truth.instrument.clone(),
+            initial_state: Some(toml::from_str(&truth.core_state_toml).unwrap()),
+            frames: None,
+            pol_taps: None,
+        },
+        &mut c,
+        &mut |_, _| {},
+    )
+    .unwrap();
+    assert!(!stats.pol_available);
+    assert_eq!(stats.n_with_opdc, 0);
+    assert!(c.pol.iter().all(|p| p.iter().all(|x| x.is_nan())));
+    assert!(c.state.iter().all(|s| *s == TrackState::Tracking));
+}
+
+/// Residual table against the truth (issue "replay", DESIGN.md §8): for `at-good`,
+/// `ut-vibrations` and `bad-seeing`, the whole-exposure RMS of each baseline with the
+/// measurement noise subtracted agrees within 10 % with the RMS of the true residual (the true
+/// OPD against the controller's set point, over the same tracked DITs; the truth has no noise).
+#[test]
+fn residual_table_agrees_with_the_truth() {
+    use gravity_ft::analysis::residuals::{DitSample, ResidualAccumulator};
+    use gravity_ft::geometry::wrap;
+
+    struct Res {
+        acc: Option<ResidualAccumulator>,
+        truth_opd_um: Vec<[f64; N_BASE]>,
+        lambda0_um: f64,
+        sum: [f64; N_BASE],
+        sum2: [f64; N_BASE],
+        n: [usize; N_BASE],
+    }
+    impl ReplayObserver for Res {
+        fn dit(&mut self, d: &DitRecord) -> Result<(), String> {
+            let tm = d.telemetry;
+            let um = self.lambda0_um / (2.0 * PI);
+            let tracked: [bool; N_BASE] = std::array::from_fn(|b| {
+                tm.state == TrackState::Tracking && tm.weights[b] > 0.0
+            });
+            self.acc.as_mut().unwrap().push(
+                tm.time_s,
+                &DitSample {
+                    res_um: d.residual.map(|r| r * um),
+                    pol_um: d.pol.pol.map(|p| p * um),
+                    snr: tm.snr,
+                    var_phi: tm.var_phi,
+                    tracked,
+                    lost: tm.lost,
+                    gd_jump: d.gd_jump,
+                },
+            );
+            let offsets: [f64; N_TEL] = std::array::from_fn(|t| tm.u_mod[t] + tm.u_search[t]);
+            let m = pistons_to_opd(&offsets);
+            for b in 0..N_BASE {
+                if tracked[b] {
+                    let r = wrap(self.truth_opd_um[d.index][b] / um - m[b] - tm.ref_phi[b]);
+                    self.sum[b] += r;
+                    self.sum2[b] += r * r;
+                    self.n[b] += 1;
+                }
+            }
+            Ok(())
+        }
+    }
+
+    for (preset, seed) in [("at-good", 11), ("ut-vibrations", 12), ("bad-seeing", 13)] {
+        let mut cfg = SimConfig::preset(preset).unwrap();
+        cfg.duration_s = 10.0;
+        let (rec_path, truth_path, truth) = simulate(preset, &cfg, seed);
+        let mut rec = FitsRecording::open(&rec_path).unwrap();
+        let gain = rec.header().gain().unwrap();
+        let instrument = read_instrument(&truth_path, rec.layout(), gain).unwrap();
+        let config =
+            CoreConfig::from_toml(&read_text(&truth_path, "CORE_CONFIG").unwrap()).unwrap();
+        let state: CoreState =
+            toml::from_str(&read_text(&truth_path, "CORE_STATE").unwrap()).unwrap();
+        let mut obs = Res {
+            acc: Some(ResidualAccumulator::new(
+                config.lambda0_um,
+                config.rate_hz,
+                config.modulation.science_dit_s,
+                truth.time_us.len(),
+            )),
+            truth_opd_um: truth.opd_um.clone(),
+            lambda0_um: config.lambda0_um,
+            sum: [0.0; N_BASE],
+            sum2: [0.0; N_BASE],
+            n: [0; N_BASE],
+        };
+        run(
+            &mut rec,
+            ReplaySetup {
+                config: config.clone(),
+                instrument,
+                initial_state: Some(state),
+                frames: None,
+                pol_taps: Some(truth.piezo_taps),
+            },
+            &mut obs,
+            &mut |_, _| {},
+        )
+        .unwrap();
+        let rows = obs.acc.take().unwrap().finish();
+        for b in 0..N_BASE {
+            let row = rows
+                .iter()
+                .find(|r| r.science_frame.is_none() && r.baseline == gravity_ft::geometry::BASELINE_NAMES[b])
+                .expect("an exposure row per baseline");
+            // The truth about its mean, as the table's RMS is.
+            let nb = obs.n[b] as f64;
+            let mean = obs.sum[b] / nb;
+            let truth_rms_nm = (obs.sum2[b] / nb - mean * mean).sqrt() * config.lambda0_um
+                / (2.0 * PI)
+                * 1e3;
+            let rel = row.rms_nm_noise_subtracted / truth_rms_nm - 1.0;
+            assert!(
+                rel.abs() < 0.10,
+                "{preset} baseline {}: table {:.1} nm (raw {:.1}, noise {:.1}) vs truth {truth_rms_nm:.1} nm",
+                row.baseline,
+                row.rms_nm_noise_subtracted,
+                row.rms_nm,
+                row.noise_nm
+            );
+        }
+    }
+}
