@@ -106,7 +106,7 @@ impl Controller {
 }
 
 /// The residual a controller reaches on the re-run disturbance.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct RerunResult {
     /// [`Controller::name`].
     pub controller: String,

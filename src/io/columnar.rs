@@ -818,7 +818,7 @@ mod parquet {
     }
 
     pub(super) struct ParquetSink {
-        writer: pl::BatchedWriter<SharedFile>,
+        writer: polars::io::parquet::write::BatchedWriter<SharedFile>,
         file: SharedFile,
     }
 
@@ -933,28 +933,28 @@ mod parquet {
                 ColumnValues::F64(
                     c.f64()
                         .map_err(e)?
-                        .into_iter()
+                        .iter()
                         .map(|x| x.unwrap_or(f64::NAN))
                         .collect(),
                 )
             }
             D::Int64 | D::Int32 | D::Int16 | D::Int8 | D::UInt32 | D::UInt16 | D::UInt8 => {
                 let c = c.cast(&D::Int64).map_err(e)?;
-                ColumnValues::I64(no_nulls(c.i64().map_err(e)?.into_iter().collect())?)
+                ColumnValues::I64(no_nulls(c.i64().map_err(e)?.iter().collect())?)
             }
             D::UInt64 => {
-                let v = no_nulls(c.u64().map_err(e)?.into_iter().collect())?;
+                let v = no_nulls(c.u64().map_err(e)?.iter().collect())?;
                 ColumnValues::I64(
                     v.into_iter()
                         .map(|x| i64::try_from(x).map_err(|_| format!("{x} exceeds i64")))
                         .collect::<Result<_, _>>()?,
                 )
             }
-            D::Boolean => ColumnValues::Bool(no_nulls(c.bool().map_err(e)?.into_iter().collect())?),
+            D::Boolean => ColumnValues::Bool(no_nulls(c.bool().map_err(e)?.iter().collect())?),
             D::String => ColumnValues::Str(no_nulls(
                 c.str()
                     .map_err(e)?
-                    .into_iter()
+                    .iter()
                     .map(|x| x.map(str::to_string))
                     .collect(),
             )?),

@@ -3,8 +3,6 @@
 //! batches and corrupt files, independent readers (pyarrow and polars in Python, through
 //! tests/python/check_parquet.py), and fit-atmosphere on a Parquet POL table.
 
-use gravity_ft::geometry::BASELINE_NAMES;
-use gravity_ft::ident::atmosphere_fit::{fit_atmosphere, AtmosphereFitConfig};
 use gravity_ft::io::columnar::{
     read_table, write_table, ColumnSpec, ColumnValues, ColumnarError, TableFormat, TableWriter,
 };
@@ -283,6 +281,8 @@ fn parquet_needs_the_feature() {
 #[cfg(feature = "parquet")]
 mod parquet {
     use super::*;
+    use gravity_ft::geometry::BASELINE_NAMES;
+    use gravity_ft::ident::atmosphere_fit::{fit_atmosphere, AtmosphereFitConfig};
 
     #[test]
     fn parquet_round_trip_in_batches_is_exact() {

@@ -369,3 +369,72 @@ fn residual_table_agrees_with_the_truth() {
         }
     }
 }
+
+/// π-modulation debiasing on a replay (Sect. "sec:fringe", DESIGN.md §5): the same observation
+/// simulated with and without an additive bias on every output A (ADU not in the dark). Raw
+/// per-frame visibilities move by the bias; the debiased ones (the exposure, equal-weight mean of
+/// the four de-rotated patterns) do not, within the noise of the two loops.
+#[test]
+fn debiasing_removes_an_additive_bias_on_output_a() {
+    use gravity_ft::analysis::debias::{VisAccumulator, VisResult};
+
+    struct Vis(Option<VisAccumulator>);
+    impl ReplayObserver for Vis {
+        fn dit(&mut self, d: &DitRecord) -> Result<(), String> {
+            let tm = d.telemetry;
+            self.0.as_mut().unwrap().push(
+                tm.science_frame,
+                tm.time_s,
+                d.coherent_flux,
+                d.channel_flux,
+                &tm.u_mod,
+                tm.state == TrackState::Tracking,
+            );
+            Ok(())
+        }
+    }
+    let replay = |bias: f64| -> VisResult {
+        let mut cfg = SimConfig::preset("at-good").unwrap();
+        cfg.duration_s = 8.0;
+        cfg.detector.output_a_bias_adu = bias;
+        let (rec_path, truth_path, truth) = simulate(&format!("bias{bias}"), &cfg, 21);
+        let mut rec = FitsRecording::open(&rec_path).unwrap();
+        let gain = rec.header().gain().unwrap();
+        let instrument = read_instrument(&truth_path, rec.layout(), gain).unwrap();
+        let mut v = Vis(Some(VisAccumulator::new(instrument.nwave(), instrument.npol())));
+        run(
+            &mut rec,
+            ReplaySetup {
+                config: CoreConfig::from_toml(&truth.core_config_toml).unwrap(),
+                instrument,
+                initial_state: Some(toml::from_str(&truth.core_state_toml).unwrap()),
+                frames: None,
+                pol_taps: None,
+            },
+            &mut v,
+            &mut |_, _| {},
+        )
+        .unwrap();
+        v.0.take().unwrap().finish()
+    };
+    let clean = replay(0.0);
+    let biased = replay(400.0);
+    let (ec, eb) = (clean.exposure.as_ref().unwrap(), biased.exposure.as_ref().unwrap());
+    let n = ec.vis.len();
+    // Raw: the mean |ΔV| over the frames and channels.
+    let mut raw = 0.0;
+    let mut count = 0;
+    for (fc, fb) in clean.frames.iter().zip(&biased.frames) {
+        for k in 0..n {
+            raw += (fc.vis[k] - fb.vis[k]).norm();
+            count += 1;
+        }
+    }
+    raw /= count as f64;
+    let deb = (0..n).map(|k| (ec.vis[k] - eb.vis[k]).norm()).sum::<f64>() / n as f64;
+    let err = (0..n).map(|k| ec.vis_amp_err[k].hypot(eb.vis_amp_err[k])).sum::<f64>() / n as f64;
+    eprintln!("raw |ΔV| {raw:.4}, debiased |ΔV| {deb:.4}, expected noise {err:.4}");
+    assert!(raw > 0.05, "the bias did not bias the raw visibilities ({raw})");
+    assert!(deb < raw / 5.0, "debiased {deb} vs raw {raw}");
+    assert!(deb < 4.0 * err + 0.01, "debiased differ by {deb}, noise {err}");
+}

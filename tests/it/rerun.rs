@@ -306,14 +306,6 @@ fn time_varying_snapshot_restore_round_trip() {
     ));
 }
 
-struct Discard;
-
-impl gravity_ft::sim::scenario::FrameSink for Discard {
-    fn frames(&mut self, _: &FrameBlock) -> Result<(), gravity_ft::io::IoError> {
-        Ok(())
-    }
-}
-
 /// RMS (nm) of the harness residual over the tracked DITs.
 fn tracked_rms_nm(opd_rad: &[[f64; N_BASE]], tms: &[Telemetry]) -> [f64; N_BASE] {
     let mut sum = [0.0; N_BASE];

@@ -263,46 +263,79 @@ pub fn run(args: &FitAtmosphereArgs, global: &Global) -> Result<()> {
 }
 
 /// The FITS product table as flat columns: names in lower case, a cell of `k > 1` values as `k`
-/// columns `name_1`…`name_k`, 32-bit integers widened to i64 and 32-bit floats to f64.
+/// columns `name_1`…`name_k`; integers (16 to 64 bits) as i64, floats as f64, logicals as bool,
+/// complex values as two f64 columns `name_re`/`name_im` (split the same way).
 pub fn columnar_copy(table: &Table) -> (Vec<ColumnSpec>, Vec<ColumnValues>) {
     let mut specs = Vec::new();
     let mut values = Vec::new();
     for c in &table.columns {
         let name = c.name.to_lowercase();
         let repeat = c.data.repeat();
-        let mut push_split = |f64s: Option<Vec<f64>>, i64s: Option<Vec<i64>>| {
-            for k in 0..repeat {
-                let col = if repeat == 1 {
-                    name.clone()
-                } else {
-                    format!("{name}_{}", k + 1)
-                };
-                let pick = |n: usize| (k..n).step_by(repeat);
-                if let Some(v) = &f64s {
-                    specs.push(ColumnSpec::f64(col));
-                    values.push(ColumnValues::F64(pick(v.len()).map(|i| v[i]).collect()));
-                } else if let Some(v) = &i64s {
-                    specs.push(ColumnSpec::i64(col));
-                    values.push(ColumnValues::I64(pick(v.len()).map(|i| v[i]).collect()));
-                }
-            }
+        let ints = |v: Vec<i64>| vec![(name.clone(), ColumnValues::I64(v))];
+        let floats = |v: Vec<f64>| vec![(name.clone(), ColumnValues::F64(v))];
+        let complex = |re: Vec<f64>, im: Vec<f64>| {
+            vec![
+                (format!("{name}_re"), ColumnValues::F64(re)),
+                (format!("{name}_im"), ColumnValues::F64(im)),
+            ]
         };
-        match &c.data {
-            ColumnData::F64 { values: v, .. } => push_split(Some(v.clone()), None),
-            ColumnData::F32 { values: v, .. } => {
-                push_split(Some(v.iter().map(|&x| f64::from(x)).collect()), None)
+        let flat: Vec<(String, ColumnValues)> = match &c.data {
+            ColumnData::F64 { values: v, .. } => floats(v.clone()),
+            ColumnData::F32 { values: v, .. } => floats(v.iter().map(|&x| f64::from(x)).collect()),
+            ColumnData::I16 { values: v, .. } => ints(v.iter().map(|&x| i64::from(x)).collect()),
+            ColumnData::I32 { values: v, .. } => ints(v.iter().map(|&x| i64::from(x)).collect()),
+            ColumnData::I64 { values: v, .. } => ints(v.clone()),
+            ColumnData::Bool { values: v, .. } => {
+                vec![(name.clone(), ColumnValues::Bool(v.clone()))]
             }
-            ColumnData::I32 { values: v, .. } => {
-                push_split(None, Some(v.iter().map(|&x| i64::from(x)).collect()))
+            ColumnData::C32 { values: v, .. } => complex(
+                v.iter().map(|z| f64::from(z.re)).collect(),
+                v.iter().map(|z| f64::from(z.im)).collect(),
+            ),
+            ColumnData::C64 { values: v, .. } => complex(
+                v.iter().map(|z| z.re).collect(),
+                v.iter().map(|z| z.im).collect(),
+            ),
+            ColumnData::Str { values: v, .. } => vec![(
+                name.clone(),
+                ColumnValues::Str(v.iter().map(|x| x.trim_end().to_string()).collect()),
+            )],
+        };
+        for (base, all) in flat {
+            if repeat == 1 {
+                specs.push(spec_like(&base, &all));
+                values.push(all);
+                continue;
             }
-            ColumnData::I64 { values: v, .. } => push_split(None, Some(v.clone())),
-            ColumnData::Str { values: v, .. } => {
-                specs.push(ColumnSpec::str(name));
-                values.push(ColumnValues::Str(
-                    v.iter().map(|x| x.trim_end().to_string()).collect(),
-                ));
+            for k in 0..repeat {
+                let pick = |n: usize| (k..n).step_by(repeat);
+                let part = match &all {
+                    ColumnValues::F64(v) => {
+                        ColumnValues::F64(pick(v.len()).map(|i| v[i]).collect())
+                    }
+                    ColumnValues::I64(v) => {
+                        ColumnValues::I64(pick(v.len()).map(|i| v[i]).collect())
+                    }
+                    ColumnValues::Bool(v) => {
+                        ColumnValues::Bool(pick(v.len()).map(|i| v[i]).collect())
+                    }
+                    ColumnValues::Str(v) => {
+                        ColumnValues::Str(pick(v.len()).map(|i| v[i].clone()).collect())
+                    }
+                };
+                let col = format!("{base}_{}", k + 1);
+                specs.push(spec_like(&col, &part));
+                values.push(part);
             }
         }
     }
     (specs, values)
+}
+
+/// The spec of a column named `name` holding `v`.
+fn spec_like(name: &str, v: &ColumnValues) -> ColumnSpec {
+    ColumnSpec {
+        name: name.to_string(),
+        kind: v.kind(),
+    }
 }

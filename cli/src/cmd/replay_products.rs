@@ -9,14 +9,13 @@ use super::replay_plots::{self, PlotSeries};
 use anyhow::{Context, Result};
 use gravity_ft::analysis::debias::{VisAccumulator, VisResult};
 use gravity_ft::analysis::psd::{rejection, Integration, Psd, WelchStream};
-use gravity_ft::analysis::rerun::{rerun, Controller, RerunInput, RerunResult};
+use gravity_ft::analysis::rerun::{rerun_all, Controller, RerunInput, RerunResult};
 use gravity_ft::analysis::residuals::{
     DitSample, ResidualAccumulator, ResidualRow, RESIDUAL_COLUMNS,
 };
 use gravity_ft::config::CoreConfig;
 use gravity_ft::geometry::{BASELINE_NAMES, N_BASE, N_TEL, N_TRI};
 use gravity_ft::ident::ar_fit::{fit_atmosphere_model, ArMethod};
-use gravity_ft::ident::riccati::kalman_gain_ar;
 use gravity_ft::instrument::Instrument;
 use gravity_ft::io::columnar::{
     write_table, ColumnSpec, ColumnValues, TableFormat, TableWriter,
@@ -316,8 +315,6 @@ pub struct Products {
     rerun_pol: Vec<[f64; N_BASE]>,
     rerun_flux: Vec<[f64; N_TEL]>,
     rerun_time: Vec<f64>,
-    var_phi_sum: [f64; N_BASE],
-    var_phi_n: [usize; N_BASE],
     error: Option<String>,
 }
 
@@ -331,9 +328,10 @@ impl Products {
             c.modulation.science_dit_s,
             opts.n_frames,
         );
-        let vis = VisAccumulator::new(opts.instrument.nwave(), opts.instrument.npol())
-            .with_wavelengths(c.lambda0_um * 1e-6, &opts.instrument.wavelengths_m)
-            .context("visibility accumulator")?;
+        // De-rotation by the modulation phase at λ0 on every channel (DESIGN.md §5): an additive
+        // bias then cancels exactly; the signal's per-channel phase λ0/λ costs < 2 % of
+        // amplitude at the band edges (gravity_ft::analysis::debias).
+        let vis = VisAccumulator::new(opts.instrument.nwave(), opts.instrument.npol());
         let r_factor = c
             .r_factor
             .unwrap_or_else(|| opts.instrument.r_factor(c.lambda0_um));
@@ -357,8 +355,6 @@ impl Products {
             rerun_pol: vec![],
             rerun_flux: vec![],
             rerun_time: vec![],
-            var_phi_sum: [0.0; N_BASE],
-            var_phi_n: [0; N_BASE],
             error: None,
             opts,
         })
@@ -409,12 +405,6 @@ impl Products {
             }
         }
         let tracked_b: [bool; N_BASE] = std::array::from_fn(|b| tracked(d, b));
-        for b in 0..N_BASE {
-            if tracked_b[b] && tm.var_phi[b].is_finite() {
-                self.var_phi_sum[b] += tm.var_phi[b];
-                self.var_phi_n[b] += 1;
-            }
-        }
         if let Some(r) = &mut self.residuals {
             r.push(
                 tm.time_s,
@@ -923,7 +913,6 @@ impl Products {
             config: &self.opts.config,
             seed,
         };
-        let default = rerun(&input, &Controller::Default).context("re-run (default)")?;
         let fitted = || -> Result<(Vec<Vec<f64>>, Vec<f64>)> {
             let rad = 2.0 * PI / self.opts.config.lambda0_um;
             let mut v = vec![];
@@ -938,37 +927,29 @@ impl Products {
                 let m = fit_atmosphere_model(&series, ArMethod::Burg).with_context(|| {
                     format!("fitting the AR(30) model of baseline {}", BASELINE_NAMES[b])
                 })?;
-                // The gain must exist for this model: check before the re-run.
-                let w2 = self.var_phi_sum[b] / self.var_phi_n[b].max(1) as f64;
-                kalman_gain_ar(&m.v, m.sigma_v2, w2.max(1e-6)).with_context(|| {
-                    format!("Kalman gain of the fitted model, baseline {}", BASELINE_NAMES[b])
-                })?;
                 v.push(m.v);
                 s2.push(m.sigma_v2);
             }
             Ok((v, s2))
         };
-        let (name, result) = match c {
-            ControllerArg::Default => ("default", default.clone()),
+        let chosen = match c {
+            ControllerArg::Default => Controller::Default,
             ControllerArg::RecordedModel => {
                 let (v, sigma_v2) = fitted()?;
-                (
-                    "recorded-model",
-                    rerun(&input, &Controller::RecordedModel { v, sigma_v2 })
-                        .context("re-run (recorded-model)")?,
-                )
+                Controller::RecordedModel { v, sigma_v2 }
             }
             ControllerArg::TimeVaryingKalman => {
                 let (v, sigma_v2) = fitted()?;
-                (
-                    "time-varying-kalman",
-                    rerun(&input, &Controller::TimeVaryingKalman { v, sigma_v2 })
-                        .context("re-run (time-varying-kalman)")?,
-                )
+                Controller::TimeVaryingKalman { v, sigma_v2 }
             }
         };
+        let name = chosen.name().to_string();
+        let mut results = rerun_all(&input, &[Controller::Default, chosen])
+            .with_context(|| format!("re-running the loop with the {name} controller"))?;
+        let result = results.pop().context("re-run result")?;
+        let default = results.pop().context("re-run result")?;
         Ok(RerunSummary {
-            controller: name.into(),
+            controller: name,
             result,
             default,
         })
