@@ -13,7 +13,9 @@
 //! piezo history). Gaps in `TIME` (a step longer than 1.5× the median, DESIGN.md §7) are flagged
 //! and make the POL re-anchor its fringe order with the group delay.
 
-use crate::analysis::pol::{residual_phase, ActuatorPhaseModel, PolInput, PolOutput, PolReconstructor};
+use crate::analysis::pol::{
+    residual_phase, ActuatorPhaseModel, PolInput, PolOutput, PolReconstructor,
+};
 use crate::config::CoreConfig;
 use crate::geometry::{pistons_to_opd, N_BASE, N_TEL};
 use crate::instrument::Instrument;
@@ -325,7 +327,9 @@ pub fn run(
         cfg.averaging.group_delay,
     );
 
-    let n = setup.frames.map_or(rec.n_frames(), |f| f.min(rec.n_frames()));
+    let n = setup
+        .frames
+        .map_or(rec.n_frames(), |f| f.min(rec.n_frames()));
     let mut stats = ReplayStats {
         n_frames: n,
         ..ReplayStats::default()
@@ -372,10 +376,12 @@ pub fn run(
                 })
                 .map_err(core_err(format!("{src}: frame {index}")))?;
             let recorded = cursor.row_at(rec, time_us)?;
-            let after_gap = prev_time
-                .is_some_and(|p| (time_us - p) as f64 > 1.5 * median_step as f64);
+            let after_gap =
+                prev_time.is_some_and(|p| (time_us - p) as f64 > 1.5 * median_step as f64);
             if after_gap {
-                stats.gaps.push((index, time_us - prev_time.unwrap_or(time_us)));
+                stats
+                    .gaps
+                    .push((index, time_us - prev_time.unwrap_or(time_us)));
             }
             prev_time = Some(time_us);
             let pol_out = pol.push(&PolInput {

@@ -744,7 +744,12 @@ fn root() -> std::path::PathBuf {
 fn png_size(path: &std::path::Path) -> (u32, u32) {
     let b = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     assert!(b.len() > 1000, "{} is nearly empty", path.display());
-    assert_eq!(&b[..8], b"\x89PNG\r\n\x1a\n", "{} is not a PNG", path.display());
+    assert_eq!(
+        &b[..8],
+        b"\x89PNG\r\n\x1a\n",
+        "{} is not a PNG",
+        path.display()
+    );
     assert_eq!(&b[12..16], b"IHDR");
     let w = u32::from_be_bytes(b[16..20].try_into().unwrap());
     let h = u32::from_be_bytes(b[20..24].try_into().unwrap());
@@ -823,7 +828,10 @@ fn replay_of_the_shipped_sample_writes_every_product() {
     // An existing OUTDIR is not overwritten without --force.
     let o = run(&[
         "replay",
-        root().join("testdata/sim/obs_at_good.fits").to_str().unwrap(),
+        root()
+            .join("testdata/sim/obs_at_good.fits")
+            .to_str()
+            .unwrap(),
         "--p2vm",
         root().join("testdata/sim/p2vm.fits").to_str().unwrap(),
         "--piezo",
@@ -859,7 +867,13 @@ fn replay_csv_format() {
     let dir = tmpdir("replay-csv");
     let out = dir.join("out");
     let s = replay_sample(&out, &["--format", "csv", "--no-plots"]);
-    for f in ["telemetry.csv", "pol.csv", "psd.csv", "residuals.csv", "residuals.parquet"] {
+    for f in [
+        "telemetry.csv",
+        "pol.csv",
+        "psd.csv",
+        "residuals.csv",
+        "residuals.parquet",
+    ] {
         assert!(out.join(f).is_file(), "{f} missing");
     }
     assert!(!out.join("pol.parquet").exists());
@@ -920,4 +934,61 @@ fn replay_bad_input() {
     assert!(!out.exists());
     let left: Vec<_> = std::fs::read_dir(&dir).unwrap().collect();
     assert!(left.is_empty(), "{left:?}");
+}
+
+/// `fit-atmosphere` on a recording computes the POL through the core as `replay` does: the fit
+/// equals the one of replay's `pol.parquet` of the same recording (the table holds µm, the
+/// conversion back to rad is exact to rounding).
+#[test]
+fn fit_atmosphere_on_a_recording_equals_the_fit_of_replays_pol() {
+    let dir = tmpdir("fit-rec");
+    let out = dir.join("replay");
+    replay_sample(&out, &["--no-plots"]);
+    let r = root();
+    let rec = r.join("testdata/sim/obs_at_good.fits");
+    let a = run_json(&[
+        "--json",
+        "fit-atmosphere",
+        rec.to_str().unwrap(),
+        "--p2vm",
+        r.join("testdata/sim/p2vm.fits").to_str().unwrap(),
+        "--piezo",
+        r.join("testdata/sim/piezo.fits").to_str().unwrap(),
+        "--window",
+        "0",
+        "-o",
+        dir.join("a.fits").to_str().unwrap(),
+    ]);
+    let b = run_json(&[
+        "--json",
+        "fit-atmosphere",
+        out.join("pol.parquet").to_str().unwrap(),
+        "--window",
+        "0",
+        "-o",
+        dir.join("b.fits").to_str().unwrap(),
+    ]);
+    let (la, lb) = (a["baselines"].as_array(), b["baselines"].as_array());
+    let (la, lb) = (la.expect("baselines"), lb.expect("baselines"));
+    assert_eq!(la.len(), 6);
+    for (x, y) in la.iter().zip(lb) {
+        let s2 = (x["sigma2"].as_f64().unwrap(), y["sigma2"].as_f64().unwrap());
+        assert!(rel(s2.0, s2.1) < 1e-9, "σ² {s2:?}");
+        for (p, q) in x["v"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .zip(y["v"].as_array().unwrap())
+        {
+            assert!((p.as_f64().unwrap() - q.as_f64().unwrap()).abs() < 1e-8);
+        }
+    }
+    // A recording without --p2vm is a clear error.
+    let o = run(&[
+        "fit-atmosphere",
+        rec.to_str().unwrap(),
+        "-o",
+        dir.join("c.fits").to_str().unwrap(),
+    ]);
+    assert_clean_failure(&o, &["--p2vm"]);
 }

@@ -9,8 +9,8 @@
 //! - [`rerun`]: the closed loop re-run on the reconstructed POL disturbance with another
 //!   phase-delay controller (`replay --controller`), and the residual it reaches.
 
-pub mod pol;
 pub mod debias;
+pub mod pol;
 pub mod psd;
 pub mod rerun;
 pub mod residuals;

@@ -403,7 +403,10 @@ mod tests {
         x.psi = [true_phase / 23.5 + 0.02; N_BASE];
         x.after_gap = true;
         let out = rec.push(&x);
-        assert!(out.pol.iter().all(|p| p.is_nan()), "order unknown right after the gap");
+        assert!(
+            out.pol.iter().all(|p| p.is_nan()),
+            "order unknown right after the gap"
+        );
         x.after_gap = false;
         let mut last = [f64::NAN; N_BASE];
         for _ in 0..40 {

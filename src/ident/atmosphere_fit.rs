@@ -494,4 +494,3 @@ pub fn load_ar(path: &std::path::Path) -> Result<ArModel, crate::io::IoError> {
     }
     Ok(m)
 }
-

@@ -947,7 +947,10 @@ pub fn load_piezo(path: &std::path::Path) -> Result<[[f64; 5]; N_TEL], crate::io
                 path,
                 "PIEZO_FIT",
                 Some("BEAM"),
-                format!("no row for beam {} (a piezo product for other telescopes?)", t + 1),
+                format!(
+                    "no row for beam {} (a piezo product for other telescopes?)",
+                    t + 1
+                ),
             ));
         }
         if !(g.is_finite() && g > 0.0) {

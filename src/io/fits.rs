@@ -2387,8 +2387,8 @@ impl Recording for FitsRecording {
             self.fits.move_to(num).map_err(|s| e(None, s))?;
             let n = self.fits.nrows().map_err(|s| e(None, s))?;
             let cols = self.fits.columns().map_err(|s| e(None, s))?;
-            let time = numeric_col(&self.path, EXT_OPDC, &cols, "TIME", Some(1), true)?
-                .expect("required");
+            let time =
+                numeric_col(&self.path, EXT_OPDC, &cols, "TIME", Some(1), true)?.expect("required");
             self.opdc_times = Some(read_time(&self.fits, &self.path, EXT_OPDC, time, n)?);
         }
         let times = self.opdc_times.as_deref().unwrap_or_default();

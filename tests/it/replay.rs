@@ -181,18 +181,28 @@ fn pol_matches_the_truth_atmosphere_through_a_telescope_loss() {
             (k - k.round()).abs() < 0.05,
             "baseline {b}: offset {k} fringes"
         );
-        let worst = d
-            .iter()
-            .map(|x| (x.1 - mean).abs())
-            .fold(0.0, f64::max);
+        let worst = d.iter().map(|x| (x.1 - mean).abs()).fold(0.0, f64::max);
         if worst >= PI / 2.0 {
-            let (wn, _) = d.iter().copied().max_by(|a, b| (a.1 - mean).abs().total_cmp(&(b.1 - mean).abs())).unwrap();
+            let (wn, _) = d
+                .iter()
+                .copied()
+                .max_by(|a, b| (a.1 - mean).abs().total_cmp(&(b.1 - mean).abs()))
+                .unwrap();
             for n in wn.saturating_sub(8)..wn + 4 {
                 let t = pistons_to_opd(&truth.atmosphere_um[n])[b] * rad_per_um;
-                eprintln!("DEBUG n={n} pol-t={:.3} snr={:.1} state={:?} flux={:?}", c.pol[n][b] - t - mean, c.snr[n][b], c.state[n], truth.flux[n]);
+                eprintln!(
+                    "DEBUG n={n} pol-t={:.3} snr={:.1} state={:?} flux={:?}",
+                    c.pol[n][b] - t - mean,
+                    c.snr[n][b],
+                    c.state[n],
+                    truth.flux[n]
+                );
             }
         }
-        assert!(worst < PI / 2.0, "baseline {b}: a DIT {worst} rad away (a fringe slip)");
+        assert!(
+            worst < PI / 2.0,
+            "baseline {b}: a DIT {worst} rad away (a fringe slip)"
+        );
         let rms_nm = (d.iter().map(|x| (x.1 - mean).powi(2)).sum::<f64>() / d.len() as f64).sqrt()
             / rad_per_um
             * 1e3;
@@ -279,9 +289,8 @@ fn residual_table_agrees_with_the_truth() {
         fn dit(&mut self, d: &DitRecord) -> Result<(), String> {
             let tm = d.telemetry;
             let um = self.lambda0_um / (2.0 * PI);
-            let tracked: [bool; N_BASE] = std::array::from_fn(|b| {
-                tm.state == TrackState::Tracking && tm.weights[b] > 0.0
-            });
+            let tracked: [bool; N_BASE] =
+                std::array::from_fn(|b| tm.state == TrackState::Tracking && tm.weights[b] > 0.0);
             self.acc.as_mut().unwrap().push(
                 tm.time_s,
                 &DitSample {
@@ -349,14 +358,16 @@ fn residual_table_agrees_with_the_truth() {
         for b in 0..N_BASE {
             let row = rows
                 .iter()
-                .find(|r| r.science_frame.is_none() && r.baseline == gravity_ft::geometry::BASELINE_NAMES[b])
+                .find(|r| {
+                    r.science_frame.is_none()
+                        && r.baseline == gravity_ft::geometry::BASELINE_NAMES[b]
+                })
                 .expect("an exposure row per baseline");
             // The truth about its mean, as the table's RMS is.
             let nb = obs.n[b] as f64;
             let mean = obs.sum[b] / nb;
-            let truth_rms_nm = (obs.sum2[b] / nb - mean * mean).sqrt() * config.lambda0_um
-                / (2.0 * PI)
-                * 1e3;
+            let truth_rms_nm =
+                (obs.sum2[b] / nb - mean * mean).sqrt() * config.lambda0_um / (2.0 * PI) * 1e3;
             let rel = row.rms_nm_noise_subtracted / truth_rms_nm - 1.0;
             assert!(
                 rel.abs() < 0.10,
@@ -401,7 +412,10 @@ fn debiasing_removes_an_additive_bias_on_output_a() {
         let mut rec = FitsRecording::open(&rec_path).unwrap();
         let gain = rec.header().gain().unwrap();
         let instrument = read_instrument(&truth_path, rec.layout(), gain).unwrap();
-        let mut v = Vis(Some(VisAccumulator::new(instrument.nwave(), instrument.npol())));
+        let mut v = Vis(Some(VisAccumulator::new(
+            instrument.nwave(),
+            instrument.npol(),
+        )));
         run(
             &mut rec,
             ReplaySetup {
@@ -419,7 +433,10 @@ fn debiasing_removes_an_additive_bias_on_output_a() {
     };
     let clean = replay(0.0);
     let biased = replay(400.0);
-    let (ec, eb) = (clean.exposure.as_ref().unwrap(), biased.exposure.as_ref().unwrap());
+    let (ec, eb) = (
+        clean.exposure.as_ref().unwrap(),
+        biased.exposure.as_ref().unwrap(),
+    );
     let n = ec.vis.len();
     // Raw: the mean |ΔV| over the frames and channels.
     let mut raw = 0.0;
@@ -432,9 +449,18 @@ fn debiasing_removes_an_additive_bias_on_output_a() {
     }
     raw /= count as f64;
     let deb = (0..n).map(|k| (ec.vis[k] - eb.vis[k]).norm()).sum::<f64>() / n as f64;
-    let err = (0..n).map(|k| ec.vis_amp_err[k].hypot(eb.vis_amp_err[k])).sum::<f64>() / n as f64;
+    let err = (0..n)
+        .map(|k| ec.vis_amp_err[k].hypot(eb.vis_amp_err[k]))
+        .sum::<f64>()
+        / n as f64;
     eprintln!("raw |ΔV| {raw:.4}, debiased |ΔV| {deb:.4}, expected noise {err:.4}");
-    assert!(raw > 0.05, "the bias did not bias the raw visibilities ({raw})");
+    assert!(
+        raw > 0.05,
+        "the bias did not bias the raw visibilities ({raw})"
+    );
     assert!(deb < raw / 5.0, "debiased {deb} vs raw {raw}");
-    assert!(deb < 4.0 * err + 0.01, "debiased differ by {deb}, noise {err}");
+    assert!(
+        deb < 4.0 * err + 0.01,
+        "debiased differ by {deb}, noise {err}"
+    );
 }

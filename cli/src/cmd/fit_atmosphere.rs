@@ -68,8 +68,21 @@ pub enum MethodArg {
 /// Flags of `gravity-ft fit-atmosphere`.
 #[derive(Debug, Args)]
 pub struct FitAtmosphereArgs {
-    /// Table of phases (CSV or Parquet)
+    /// Table of phases (CSV or Parquet, e.g. replay's pol.parquet), or a recording (.fits,
+    /// .mcap) whose POL is computed through the core (needs --p2vm and --piezo)
     pub input: PathBuf,
+    /// P2VM product, for a recording as INPUT
+    #[arg(long, value_name = "FILE")]
+    pub p2vm: Option<PathBuf>,
+    /// Piezo model (identify-piezo), for a recording as INPUT
+    #[arg(long, value_name = "FILE")]
+    pub piezo: Option<PathBuf>,
+    /// Dark instead of the P2VM's, for a recording as INPUT
+    #[arg(long, value_name = "FILE")]
+    pub dark: Option<PathBuf>,
+    /// Exposure of a night log (0-based)
+    #[arg(long, value_name = "N")]
+    pub exposure: Option<usize>,
     /// Output product (FITS); the table copy gets the same stem
     #[arg(short, long, value_name = "FILE")]
     pub output: PathBuf,
@@ -151,7 +164,11 @@ pub fn run(args: &FitAtmosphereArgs, global: &Global) -> Result<()> {
     if !args.force && table_path.exists() {
         bail!("{} exists; use --force to overwrite", table_path.display());
     }
-    let table = read_baseline_table(&args.input, args.lambda0_um)?;
+    let table = if is_recording(&args.input) {
+        recording_pol(args)?
+    } else {
+        read_baseline_table(&args.input, args.lambda0_um)?
+    };
     let cfg = AtmosphereFitConfig {
         method: match args.method {
             MethodArg::Burg => ArMethod::Burg,
@@ -338,4 +355,85 @@ fn spec_like(name: &str, v: &ColumnValues) -> ColumnSpec {
         name: name.to_string(),
         kind: v.kind(),
     }
+}
+
+/// A FITS exposure or an MCAP night log (rather than a table).
+fn is_recording(path: &Path) -> bool {
+    let name = path.to_string_lossy().to_ascii_lowercase();
+    [".fits", ".fit", ".mcap"].iter().any(|e| name.ends_with(e))
+}
+
+/// POL (rad) and measured phase variance of a recording, through the core as `replay` computes
+/// them (gravity_ft::replay, Eq. "eq:atm").
+fn recording_pol(args: &FitAtmosphereArgs) -> Result<gravity_ft::io::table::BaselineTable> {
+    use gravity_ft::geometry::N_BASE;
+    use gravity_ft::replay::{run, DitRecord, ReplayObserver, ReplaySetup};
+    let (Some(p2vm), Some(piezo)) = (&args.p2vm, &args.piezo) else {
+        bail!(
+            "{} is a recording: its POL needs --p2vm and --piezo (or give replay's pol.parquet)",
+            args.input.display()
+        );
+    };
+    let mut rec = gravity_ft::io::open_recording(&args.input, args.exposure)
+        .with_context(|| format!("opening {}", args.input.display()))?;
+    let setup = super::replay::setup(
+        &super::replay::CoreInputs {
+            p2vm,
+            piezo,
+            ar: None,
+            dark: args.dark.as_deref(),
+            initial_state: None,
+            config: None,
+            gain: None,
+        },
+        rec.as_mut(),
+    )?;
+    struct Collect {
+        time: Vec<f64>,
+        pol: [Vec<f64>; N_BASE],
+        var: [Vec<f64>; N_BASE],
+    }
+    impl ReplayObserver for Collect {
+        fn dit(&mut self, d: &DitRecord) -> Result<(), String> {
+            self.time.push(d.time_us as f64 * 1e-6);
+            for b in 0..N_BASE {
+                self.pol[b].push(d.pol.pol[b]);
+                self.var[b].push(d.telemetry.var_phi[b]);
+            }
+            Ok(())
+        }
+    }
+    let mut c = Collect {
+        time: vec![],
+        pol: Default::default(),
+        var: Default::default(),
+    };
+    let stats = run(
+        rec.as_mut(),
+        ReplaySetup {
+            config: setup.config,
+            instrument: setup.instrument,
+            initial_state: None,
+            frames: None,
+            pol_taps: Some(setup.pol_taps),
+        },
+        &mut c,
+        &mut |_, _| {},
+    )
+    .with_context(|| format!("computing the POL of {}", args.input.display()))?;
+    if !stats.pol_available {
+        bail!(
+            "{}: no PIEZO_DL_OFFSET in OPDC, the POL cannot be computed",
+            args.input.display()
+        );
+    }
+    Ok(gravity_ft::io::table::BaselineTable {
+        time_s: c.time,
+        phase_rad: c.pol,
+        noise_var: Some(c.var),
+        columns: std::array::from_fn(|b| {
+            format!("pol_{}", gravity_ft::geometry::BASELINE_NAMES[b])
+        }),
+        from_um: false,
+    })
 }

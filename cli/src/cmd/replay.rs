@@ -5,7 +5,7 @@
 //! loads the calibrations, builds the core's configuration, and writes OUTDIR atomically (a
 //! staging directory renamed into place at the end: nothing half-written).
 
-use super::replay_products::{Products, ProductOptions};
+use super::replay_products::{ProductOptions, Products};
 use crate::{output, Global};
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
@@ -150,9 +150,28 @@ pub struct Setup {
     pub notes: Vec<String>,
 }
 
+/// The calibrations and options a core needs for a recording (shared by `replay` and
+/// `fit-atmosphere` on a recording).
+pub struct CoreInputs<'a> {
+    /// P2VM product or truth file.
+    pub p2vm: &'a Path,
+    /// Piezo model.
+    pub piezo: &'a Path,
+    /// AR model.
+    pub ar: Option<&'a Path>,
+    /// Dark.
+    pub dark: Option<&'a Path>,
+    /// Truth file with the initial state.
+    pub initial_state: Option<&'a Path>,
+    /// Core configuration (TOML).
+    pub config: Option<&'a Path>,
+    /// Detector gain.
+    pub gain: Option<f64>,
+}
+
 /// Build the core's configuration: defaults or --config, the recording's rate and science DIT,
 /// the piezo taps, the PD model (--ar, the truth's, or a random walk tuned on the first 5 s).
-fn setup(args: &ReplayArgs, rec: &mut dyn Recording) -> Result<Setup> {
+pub fn setup(args: &CoreInputs, rec: &mut dyn Recording) -> Result<Setup> {
     let header = rec.header().clone();
     let mut notes = vec![];
     let gain = args
@@ -160,18 +179,20 @@ fn setup(args: &ReplayArgs, rec: &mut dyn Recording) -> Result<Setup> {
         .or(header.gain())
         .context("no detector gain: the header has no ESO INS DET3 GAIN; give --gain")?;
     // The instrument: a truth file (exact replays), or a P2VM product with its dark or --dark.
-    let is_truth = gravity_ft::io::fits::read_table(&args.p2vm, "TRUTH_V2PM").is_ok();
+    let is_truth = gravity_ft::io::fits::read_table(args.p2vm, "TRUTH_V2PM").is_ok();
     let instrument = if is_truth {
         if args.dark.is_some() {
-            bail!("--dark cannot be combined with a truth file as --p2vm (it has its own background)");
+            bail!(
+                "--dark cannot be combined with a truth file as --p2vm (it has its own background)"
+            );
         }
         notes.push("instrument: the simulator's own (truth file)".into());
-        truth::read_instrument(&args.p2vm, rec.layout(), gain)
+        truth::read_instrument(args.p2vm, rec.layout(), gain)
             .with_context(|| format!("reading the instrument of {}", args.p2vm.display()))?
     } else {
-        let product = load_p2vm(&args.p2vm)
+        let product = load_p2vm(args.p2vm)
             .with_context(|| format!("reading the P2VM {}", args.p2vm.display()))?;
-        let dark = match &args.dark {
+        let dark = match args.dark {
             Some(d) => {
                 let (m, s, l) =
                     load_dark(d).with_context(|| format!("reading the dark {}", d.display()))?;
@@ -192,17 +213,22 @@ fn setup(args: &ReplayArgs, rec: &mut dyn Recording) -> Result<Setup> {
         };
         product
             .instrument(
-                dark.as_ref().map(|(m, s, nx)| (m.as_slice(), s.as_slice(), *nx)),
+                dark.as_ref()
+                    .map(|(m, s, nx)| (m.as_slice(), s.as_slice(), *nx)),
                 Some(args.gain.or(header.gain()).unwrap_or(gain)),
             )
             .with_context(|| format!("building the instrument from {}", args.p2vm.display()))?
     };
-    replay::check_instrument(rec, &instrument)
-        .with_context(|| format!("the P2VM {} does not fit the recording", args.p2vm.display()))?;
-    let taps = load_piezo(&args.piezo)
+    replay::check_instrument(rec, &instrument).with_context(|| {
+        format!(
+            "the P2VM {} does not fit the recording",
+            args.p2vm.display()
+        )
+    })?;
+    let taps = load_piezo(args.piezo)
         .with_context(|| format!("reading the piezo model {}", args.piezo.display()))?;
 
-    if let Some(path) = &args.initial_state {
+    if let Some(path) = args.initial_state {
         let cfg_text = truth::read_text(path, "CORE_CONFIG")
             .with_context(|| format!("reading the core configuration of {}", path.display()))?;
         let config = CoreConfig::from_toml(&cfg_text)
@@ -229,10 +255,10 @@ fn setup(args: &ReplayArgs, rec: &mut dyn Recording) -> Result<Setup> {
         });
     }
 
-    let mut config = match &args.config {
+    let mut config = match args.config {
         Some(p) => {
-            let text = std::fs::read_to_string(p)
-                .with_context(|| format!("reading {}", p.display()))?;
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
             CoreConfig::from_toml(&text).with_context(|| format!("{}", p.display()))?
         }
         None => CoreConfig::default(),
@@ -262,7 +288,7 @@ fn setup(args: &ReplayArgs, rec: &mut dyn Recording) -> Result<Setup> {
         0.5
     });
     config.piezo.taps = taps;
-    let pd_model_source = match &args.ar {
+    let pd_model_source = match args.ar {
         Some(path) => {
             let m = load_ar(path).with_context(|| format!("reading {}", path.display()))?;
             config.pd.ar = Some(m.v.clone());
@@ -395,10 +421,7 @@ struct Staging {
 impl Staging {
     fn new(target: &Path, force: bool) -> Result<Staging> {
         if target.exists() && !force {
-            bail!(
-                "{} exists: give --force to replace it",
-                target.display()
-            );
+            bail!("{} exists: give --force to replace it", target.display());
         }
         let parent = match target.parent() {
             Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
@@ -452,7 +475,18 @@ pub fn run(args: &ReplayArgs, global: &Global) -> Result<()> {
     let mut rec = open_recording(&args.recording, args.exposure)
         .with_context(|| format!("opening {}", args.recording.display()))?;
     let staging = Staging::new(&args.output, args.force)?;
-    let setup = setup(args, rec.as_mut())?;
+    let setup = setup(
+        &CoreInputs {
+            p2vm: &args.p2vm,
+            piezo: &args.piezo,
+            ar: args.ar.as_deref(),
+            dark: args.dark.as_deref(),
+            initial_state: args.initial_state.as_deref(),
+            config: args.config.as_deref(),
+            gain: args.gain,
+        },
+        rec.as_mut(),
+    )?;
     let format = match args.format {
         FormatArg::Parquet => TableFormat::Parquet,
         FormatArg::Csv => TableFormat::Csv,

@@ -87,8 +87,13 @@ pub fn write_all(
             s.gd_um,
             &BASELINE_NAMES,
         ));
-        fig.panels
-            .push(panel("S/N per DIT", false, s.time_s, s.snr, &BASELINE_NAMES));
+        fig.panels.push(panel(
+            "S/N per DIT",
+            false,
+            s.time_s,
+            s.snr,
+            &BASELINE_NAMES,
+        ));
         fig.panels
             .push(panel("flux (ADU)", false, s.time_s, s.flux, &tel));
         fig.panels.push(panel(
@@ -98,10 +103,16 @@ pub fn write_all(
             s.u_um,
             &tel,
         ));
-        fig.panels.push(Panel::new("state (0 idle, 1 search, 2 track)", false).with_series(
-            "state",
-            s.time_s.iter().copied().zip(s.state.iter().copied()).collect(),
-        ));
+        fig.panels.push(
+            Panel::new("state (0 idle, 1 search, 2 track)", false).with_series(
+                "state",
+                s.time_s
+                    .iter()
+                    .copied()
+                    .zip(s.state.iter().copied())
+                    .collect(),
+            ),
+        );
         fig.write_png(&dir.join("timeseries.png"))
             .context("timeseries.png")?;
         written.push("timeseries.png".into());

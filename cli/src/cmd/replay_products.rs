@@ -17,9 +17,7 @@ use gravity_ft::config::CoreConfig;
 use gravity_ft::geometry::{BASELINE_NAMES, N_BASE, N_TEL, N_TRI};
 use gravity_ft::ident::ar_fit::{fit_atmosphere_model, ArMethod};
 use gravity_ft::instrument::Instrument;
-use gravity_ft::io::columnar::{
-    write_table, ColumnSpec, ColumnValues, TableFormat, TableWriter,
-};
+use gravity_ft::io::columnar::{write_table, ColumnSpec, ColumnValues, TableFormat, TableWriter};
 use gravity_ft::io::oifits::{write_oifits, OifitsProduct};
 use gravity_ft::io::{Header, Layout};
 use gravity_ft::replay::{DitRecord, ReplayObserver, ReplayStats};
@@ -230,7 +228,10 @@ fn telemetry_row(c: &mut Cols, d: &DitRecord, ctx: &RowContext) {
     let r = d.recorded;
     let nan4 = [f64::NAN; N_TEL];
     let nan6 = [f64::NAN; N_BASE];
-    c.i64("rec_state", r.and_then(|r| r.state).map_or(-1, |s| s as i64));
+    c.i64(
+        "rec_state",
+        r.and_then(|r| r.state).map_or(-1, |s| s as i64),
+    );
     c.f64s(
         "rec_opd_",
         &BASELINE_NAMES,
@@ -643,8 +644,7 @@ impl Summary {
 fn checksum(role: &str, path: &Path) -> Result<InputFile> {
     use sha2::{Digest, Sha256};
     use std::io::Read;
-    let mut f =
-        std::fs::File::open(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut f = std::fs::File::open(path).with_context(|| format!("reading {}", path.display()))?;
     let mut h = Sha256::new();
     let mut buf = vec![0u8; 1 << 20];
     let mut bytes = 0u64;
@@ -758,14 +758,23 @@ impl Products {
                 psd_res.push(w.finish().context("residual PSD")?);
             }
             let path = self.path("psd");
-            write_table(&path, self.opts.format, psd_columns(&psd_pol, &psd_res), false)
-                .with_context(|| format!("writing {}", path.display()))?;
+            write_table(
+                &path,
+                self.opts.format,
+                psd_columns(&psd_pol, &psd_res),
+                false,
+            )
+            .with_context(|| format!("writing {}", path.display()))?;
             products.push(format!("psd.{}", self.opts.format.extension()));
         } else {
             notes.push("no PSD: no DIT with a complete POL".into());
         }
         // Residual tables, in both formats.
-        let rows = self.residuals.take().map(|r| r.finish()).unwrap_or_default();
+        let rows = self
+            .residuals
+            .take()
+            .map(|r| r.finish())
+            .unwrap_or_default();
         for format in [TableFormat::Parquet, TableFormat::Csv] {
             let path = dir.join(format!("residuals.{}", format.extension()));
             write_table(&path, format, residual_columns(&rows), false)
