@@ -381,37 +381,43 @@ fn residual_table_agrees_with_the_truth() {
     }
 }
 
-/// π-modulation debiasing on a replay (Sect. "sec:fringe", DESIGN.md §5): the same observation
-/// simulated with and without an additive bias on every output A (ADU not in the dark). Raw
-/// per-frame visibilities move by the bias; the debiased ones (the exposure, equal-weight mean of
-/// the four de-rotated patterns) do not, within the noise of the two loops.
+/// π-modulation debiasing on a replay (Sect. "sec:fringe", DESIGN.md §5). One observation is
+/// simulated with an additive bias on every output A (400 ADU per pixel, not in the dark), and
+/// replayed twice over the same frames: once with the simulator's dark (the bias stays in the
+/// coherent fluxes) and once with the bias added to the dark (it is removed). The physical
+/// fringes are the same in both, so the closed form holds exactly: the raw per-frame coherent
+/// fluxes differ by the bias, the debiased ones (per cycle of four patterns and for the exposure)
+/// are equal. In closed loop the tracker of the biased recording locks the biased phase on each
+/// pattern's set point, which changes the fringes themselves at second order in the bias; that is
+/// a property of the recording, not of the debiasing, and is why both replays share one.
 #[test]
 fn debiasing_removes_an_additive_bias_on_output_a() {
     use gravity_ft::analysis::debias::{VisAccumulator, VisResult};
+    use gravity_ft::instrument::Instrument;
 
     struct Vis(Option<VisAccumulator>);
     impl ReplayObserver for Vis {
         fn dit(&mut self, d: &DitRecord) -> Result<(), String> {
             let tm = d.telemetry;
+            // Every DIT counts, whatever the replayed state: both replays use the same DITs.
             self.0.as_mut().unwrap().push(
                 tm.science_frame,
                 tm.time_s,
                 d.coherent_flux,
                 d.channel_flux,
                 &tm.u_mod,
-                tm.state == TrackState::Tracking,
+                true,
             );
             Ok(())
         }
     }
-    let replay = |bias: f64| -> VisResult {
-        let mut cfg = SimConfig::preset("at-good").unwrap();
-        cfg.duration_s = 8.0;
-        cfg.detector.output_a_bias_adu = bias;
-        let (rec_path, truth_path, truth) = simulate(&format!("bias{bias}"), &cfg, 21);
+    let bias = 400.0;
+    let mut cfg = SimConfig::preset("at-good").unwrap();
+    cfg.duration_s = 6.0;
+    cfg.detector.output_a_bias_adu = bias;
+    let (rec_path, truth_path, truth) = simulate("bias", &cfg, 21);
+    let replay = |instrument: Instrument| -> VisResult {
         let mut rec = FitsRecording::open(&rec_path).unwrap();
-        let gain = rec.header().gain().unwrap();
-        let instrument = read_instrument(&truth_path, rec.layout(), gain).unwrap();
         let mut v = Vis(Some(VisAccumulator::new(
             instrument.nwave(),
             instrument.npol(),
@@ -431,36 +437,50 @@ fn debiasing_removes_an_additive_bias_on_output_a() {
         .unwrap();
         v.0.take().unwrap().finish()
     };
-    let clean = replay(0.0);
-    let biased = replay(400.0);
-    let (ec, eb) = (
-        clean.exposure.as_ref().unwrap(),
-        biased.exposure.as_ref().unwrap(),
-    );
-    let n = ec.vis.len();
-    // Raw: the mean |ΔV| over the frames and channels.
+    let gain = FitsRecording::open(&rec_path).unwrap().header().gain().unwrap();
+    let layout = FitsRecording::open(&rec_path).unwrap().layout().clone();
+    let plain = read_instrument(&truth_path, &layout, gain).unwrap();
+    let mut corrected = plain.clone();
+    for p in 0..corrected.npol() {
+        for j in 0..corrected.nwave() {
+            for r in 0..corrected.regions.len() {
+                if corrected.regions[r].output == 0 {
+                    let first = corrected.pixel_index(r, j, p);
+                    for px in first..first + corrected.nx {
+                        corrected.background_mean[px] += bias;
+                    }
+                }
+            }
+        }
+    }
+    let biased = replay(plain);
+    let clean = replay(corrected);
+    assert_eq!(biased.frames.len(), clean.frames.len());
+    // Raw: the per-frame coherent fluxes differ by the bias, relative to the fringe.
+    let n = clean.frames[0].gamma_mean.len();
     let mut raw = 0.0;
     let mut count = 0;
     for (fc, fb) in clean.frames.iter().zip(&biased.frames) {
         for k in 0..n {
-            raw += (fc.vis[k] - fb.vis[k]).norm();
+            raw += (fc.gamma_mean[k] - fb.gamma_mean[k]).norm() / fc.gamma_mean[k].norm();
             count += 1;
         }
     }
     raw /= count as f64;
-    let deb = (0..n).map(|k| (ec.vis[k] - eb.vis[k]).norm()).sum::<f64>() / n as f64;
-    let err = (0..n)
-        .map(|k| ec.vis_amp_err[k].hypot(eb.vis_amp_err[k]))
-        .sum::<f64>()
-        / n as f64;
-    eprintln!("raw |ΔV| {raw:.4}, debiased |ΔV| {deb:.4}, expected noise {err:.4}");
-    assert!(
-        raw > 0.05,
-        "the bias did not bias the raw visibilities ({raw})"
-    );
-    assert!(deb < raw / 5.0, "debiased {deb} vs raw {raw}");
-    assert!(
-        deb < 4.0 * err + 0.01,
-        "debiased differ by {deb}, noise {err}"
-    );
+    assert!(raw > 0.05, "the bias did not bias the raw coherent fluxes ({raw})");
+    // Debiased: equal to rounding, per cycle and for the exposure.
+    let worst = |a: &[num_complex::Complex64], b: &[num_complex::Complex64]| {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).norm() / x.norm())
+            .fold(0.0, f64::max)
+    };
+    let (ec, eb) = (clean.exposure.as_ref().unwrap(), biased.exposure.as_ref().unwrap());
+    let e = worst(&ec.gamma, &eb.gamma);
+    assert!(e < 1e-6, "exposure: debiased coherent fluxes differ by {e} (raw {raw})");
+    assert!(!clean.cycles.is_empty() && clean.cycles.len() == biased.cycles.len());
+    for (cc, cb) in clean.cycles.iter().zip(&biased.cycles) {
+        let e = worst(&cc.gamma, &cb.gamma);
+        assert!(e < 1e-6, "cycle {}: {e}", cc.first_frame);
+    }
 }
