@@ -437,7 +437,11 @@ fn debiasing_removes_an_additive_bias_on_output_a() {
         .unwrap();
         v.0.take().unwrap().finish()
     };
-    let gain = FitsRecording::open(&rec_path).unwrap().header().gain().unwrap();
+    let gain = FitsRecording::open(&rec_path)
+        .unwrap()
+        .header()
+        .gain()
+        .unwrap();
     let layout = FitsRecording::open(&rec_path).unwrap().layout().clone();
     let plain = read_instrument(&truth_path, &layout, gain).unwrap();
     let mut corrected = plain.clone();
@@ -467,7 +471,10 @@ fn debiasing_removes_an_additive_bias_on_output_a() {
         }
     }
     raw /= count as f64;
-    assert!(raw > 0.05, "the bias did not bias the raw coherent fluxes ({raw})");
+    assert!(
+        raw > 0.05,
+        "the bias did not bias the raw coherent fluxes ({raw})"
+    );
     // Debiased: equal to rounding, per cycle and for the exposure.
     let worst = |a: &[num_complex::Complex64], b: &[num_complex::Complex64]| {
         a.iter()
@@ -475,9 +482,15 @@ fn debiasing_removes_an_additive_bias_on_output_a() {
             .map(|(x, y)| (x - y).norm() / x.norm())
             .fold(0.0, f64::max)
     };
-    let (ec, eb) = (clean.exposure.as_ref().unwrap(), biased.exposure.as_ref().unwrap());
+    let (ec, eb) = (
+        clean.exposure.as_ref().unwrap(),
+        biased.exposure.as_ref().unwrap(),
+    );
     let e = worst(&ec.gamma, &eb.gamma);
-    assert!(e < 1e-6, "exposure: debiased coherent fluxes differ by {e} (raw {raw})");
+    assert!(
+        e < 1e-6,
+        "exposure: debiased coherent fluxes differ by {e} (raw {raw})"
+    );
     assert!(!clean.cycles.is_empty() && clean.cycles.len() == biased.cycles.len());
     for (cc, cb) in clean.cycles.iter().zip(&biased.cycles) {
         let e = worst(&cc.gamma, &cb.gamma);

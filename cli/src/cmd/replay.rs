@@ -503,6 +503,21 @@ pub fn run(args: &ReplayArgs, global: &Global) -> Result<()> {
         layout: rec.layout().clone(),
         keep_for_rerun: args.controller.is_some(),
     })?;
+    let mut files = vec![
+        ("recording", args.recording.clone()),
+        ("p2vm", args.p2vm.clone()),
+        ("piezo", args.piezo.clone()),
+    ];
+    for (role, p) in [
+        ("ar", &args.ar),
+        ("dark", &args.dark),
+        ("initial_state", &args.initial_state),
+    ] {
+        if let Some(p) = p {
+            files.push((role, p.clone()));
+        }
+    }
+    let checksums = std::thread::spawn(move || super::replay_products::checksums(files));
     let pb = progress_bar(args.quiet, n);
     let stats = replay::run(
         rec.as_mut(),
@@ -520,19 +535,14 @@ pub fn run(args: &ReplayArgs, global: &Global) -> Result<()> {
     pb.finish_and_clear();
     let summary = products.finish(
         &stats,
-        &super::replay_products::SummaryInputs {
-            recording: &args.recording,
+        super::replay_products::SummaryInputs {
             exposure: args.exposure,
-            p2vm: &args.p2vm,
-            piezo: &args.piezo,
-            ar: args.ar.as_deref(),
-            dark: args.dark.as_deref(),
-            initial_state: args.initial_state.as_deref(),
             pd_model_source: &setup.pd_model_source,
             notes: &setup.notes,
             controller: args.controller,
             seed: args.seed,
             plots: !args.no_plots,
+            checksums,
         },
     )?;
     staging.commit()?;

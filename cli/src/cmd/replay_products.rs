@@ -103,9 +103,14 @@ impl Cols {
     }
 }
 
-/// A table written in row groups of [`BATCH`] rows.
+/// A table written in row groups of [`BATCH`] rows. The encoding (Parquet compression) runs on
+/// a writer thread fed through a bounded channel, so that it overlaps the core on a second CPU
+/// while memory stays at two batches in flight.
 struct Streamed {
-    writer: TableWriter,
+    /// Batches to write; `None` asks the writer to finish (a closed channel without it drops
+    /// the writer, which deletes its temporary file).
+    tx: Option<std::sync::mpsc::SyncSender<Option<Vec<ColumnValues>>>>,
+    writer: Option<std::thread::JoinHandle<Result<(), String>>>,
     specs: Vec<ColumnSpec>,
     cols: Vec<ColumnValues>,
     rows: usize,
@@ -145,10 +150,21 @@ impl Streamed {
         let Cols::Spec(specs) = spec else {
             unreachable!()
         };
-        let writer = TableWriter::create(path, format, specs.clone(), false)
+        let mut writer = TableWriter::create(path, format, specs.clone(), false)
             .with_context(|| format!("creating {}", path.display()))?;
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Option<Vec<ColumnValues>>>(1);
+        let handle = std::thread::spawn(move || -> Result<(), String> {
+            for batch in rx {
+                match batch {
+                    Some(b) => writer.write_batch(b).map_err(|e| e.to_string())?,
+                    None => return writer.finish().map_err(|e| e.to_string()),
+                }
+            }
+            Err("the replay stopped before the table was complete".into())
+        });
         Ok(Streamed {
-            writer,
+            tx: Some(tx),
+            writer: Some(handle),
             cols: empty_columns(&specs),
             specs,
             rows: 0,
@@ -179,13 +195,36 @@ impl Streamed {
         }
         let cols = std::mem::replace(&mut self.cols, empty_columns(&self.specs));
         self.rows = 0;
-        self.writer.write_batch(cols).map_err(|e| e.to_string())
+        let sent = self
+            .tx
+            .as_ref()
+            .is_some_and(|tx| tx.send(Some(cols)).is_ok());
+        if !sent {
+            // The writer thread stopped: its error says why.
+            return Err(self
+                .join()
+                .err()
+                .unwrap_or_else(|| "table writer stopped".into()));
+        }
+        Ok(())
+    }
+
+    fn join(&mut self) -> Result<(), String> {
+        self.tx = None;
+        match self.writer.take() {
+            Some(h) => h
+                .join()
+                .map_err(|_| "the table writer panicked".to_string())?,
+            None => Ok(()),
+        }
     }
 
     fn finish(mut self) -> Result<()> {
         self.flush().map_err(anyhow::Error::msg)?;
-        self.writer.finish()?;
-        Ok(())
+        if let Some(tx) = &self.tx {
+            tx.send(None).ok();
+        }
+        self.join().map_err(anyhow::Error::msg)
     }
 }
 
@@ -462,20 +501,8 @@ impl ReplayObserver for Products {
 
 /// The inputs named in the summary.
 pub struct SummaryInputs<'a> {
-    /// The recording.
-    pub recording: &'a Path,
     /// Its exposure in a night log.
     pub exposure: Option<usize>,
-    /// P2VM.
-    pub p2vm: &'a Path,
-    /// Piezo model.
-    pub piezo: &'a Path,
-    /// AR model.
-    pub ar: Option<&'a Path>,
-    /// Dark.
-    pub dark: Option<&'a Path>,
-    /// Initial state.
-    pub initial_state: Option<&'a Path>,
     /// The PD model in use.
     pub pd_model_source: &'a str,
     /// Notes of the setup.
@@ -486,6 +513,8 @@ pub struct SummaryInputs<'a> {
     pub seed: u64,
     /// Draw the plots.
     pub plots: bool,
+    /// The inputs' checksums, computed on another thread while the replay runs.
+    pub checksums: std::thread::JoinHandle<Result<Vec<InputFile>>>,
 }
 
 /// One input file.
@@ -641,6 +670,11 @@ impl Summary {
     }
 }
 
+/// SHA-256 of each (role, file).
+pub fn checksums(files: Vec<(&'static str, PathBuf)>) -> Result<Vec<InputFile>> {
+    files.iter().map(|(role, p)| checksum(role, p)).collect()
+}
+
 fn checksum(role: &str, path: &Path) -> Result<InputFile> {
     use sha2::{Digest, Sha256};
     use std::io::Read;
@@ -719,7 +753,7 @@ fn residual_columns(rows: &[ResidualRow]) -> Vec<(ColumnSpec, ColumnValues)> {
 impl Products {
     /// Close the streams and write every product; returns the summary (also written as
     /// `summary.json`).
-    pub fn finish(mut self, stats: &ReplayStats, inputs: &SummaryInputs) -> Result<Summary> {
+    pub fn finish(mut self, stats: &ReplayStats, inputs: SummaryInputs) -> Result<Summary> {
         if let Some(e) = self.error.take() {
             anyhow::bail!(e);
         }
@@ -859,18 +893,10 @@ impl Products {
             Some(c) => Some(self.rerun(c, inputs.seed)?),
             None => None,
         };
-        let mut files = vec![checksum("recording", inputs.recording)?];
-        files.push(checksum("p2vm", inputs.p2vm)?);
-        files.push(checksum("piezo", inputs.piezo)?);
-        if let Some(p) = inputs.ar {
-            files.push(checksum("ar", p)?);
-        }
-        if let Some(p) = inputs.dark {
-            files.push(checksum("dark", p)?);
-        }
-        if let Some(p) = inputs.initial_state {
-            files.push(checksum("initial_state", p)?);
-        }
+        let files = inputs
+            .checksums
+            .join()
+            .map_err(|_| anyhow::anyhow!("the checksum thread panicked"))??;
         products.push("summary.json".into());
         let summary = Summary {
             tool: format!("gravity-ft {}", env!("CARGO_PKG_VERSION")),
