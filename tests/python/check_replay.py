@@ -28,7 +28,7 @@ assert str(tel.schema.field("psi_valid").type) == "bool"
 
 pol = pl.read_parquet(f"{out}/pol.parquet")
 assert pol.height == tel.num_rows
-psd = pq.read_table(f"{out}/psd.parquet").to_pandas()
+psd = pl.read_parquet(f"{out}/psd.parquet")
 
 # The PSD starts at the first row where every POL is finite; scipy on the same samples.
 P = np.column_stack([pol[f"pol_{b}"].to_numpy() for b in baselines])
@@ -66,7 +66,10 @@ with fits.open(f"{out}/vis.oifits") as h:
         assert t in names, (t, names)
     for x in h[1:]:
         if x.name.startswith("OI_"):
-            assert x.header["OI_REVN"] == 2, x.name
+            # OIFITS v2 (Duvert et al. 2017): revision 2 of the v1 tables; OI_FLUX is new in v2,
+            # at its revision 1.
+            want = 1 if x.name == "OI_FLUX" else 2
+            assert x.header["OI_REVN"] == want, (x.name, x.header["OI_REVN"])
     vis = [x for x in h if x.name == "OI_VIS"]
     for c in ["TIME", "MJD", "INT_TIME", "VISAMP", "VISAMPERR", "VISPHI", "VISPHIERR", "UCOORD", "VCOORD", "STA_INDEX", "FLAG"]:
         assert c in vis[0].columns.names, c
