@@ -11,6 +11,9 @@
 //! a module in `cmd/` with an `Args` struct and a `run(&Args, &Global) -> anyhow::Result<()>`, and
 //! a variant of [`Command`].
 
+// As in the library: products index parallel per-baseline arrays by the paper's subscripts.
+#![allow(clippy::needless_range_loop)]
+
 mod cmd;
 mod output;
 

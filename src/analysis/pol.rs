@@ -180,7 +180,8 @@ impl PolReconstructor {
         for t in 0..N_TEL {
             let f = x.flux[t];
             match self.mean_flux[t] {
-                Some(m) if !(f >= FLUX_DROP_FRACTION * m) => beam_ok[t] = false,
+                // A NaN flux counts as a drop.
+                Some(m) if f.is_nan() || f < FLUX_DROP_FRACTION * m => beam_ok[t] = false,
                 Some(m) => self.mean_flux[t] = Some(m + FLUX_EMA_WEIGHT * (f - m)),
                 None if f.is_finite() && f > 0.0 => self.mean_flux[t] = Some(f),
                 None => beam_ok[t] = false,
@@ -289,7 +290,7 @@ mod tests {
         let g = 17.5;
         let mut volts = [0.0; N_TEL];
         let mut hist = [[0.0; PIEZO_TAPS]; N_TEL];
-        let mut dl_hist = vec![[0.0; N_TEL]; 3];
+        let mut dl_hist = [[0.0; N_TEL]; 3];
         let mut dl = [0.0; N_TEL];
         let rad_per_m = 2.0 * PI / 2.2e-6;
         let mut offset: Option<[f64; N_BASE]> = None;

@@ -270,8 +270,9 @@ impl ColumnarError {
 /// Where the rows go.
 enum Sink {
     Csv(BufWriter<File>),
+    /// Boxed: the polars writer is ~700 bytes, the CSV one 32.
     #[cfg(feature = "parquet")]
-    Parquet(parquet::ParquetSink),
+    Parquet(Box<parquet::ParquetSink>),
 }
 
 /// A table written batch by batch (see the module documentation).
@@ -371,7 +372,7 @@ impl TableWriter {
             }
             #[cfg(feature = "parquet")]
             TableFormat::Parquet => match parquet::ParquetSink::new(file, &columns) {
-                Ok(s) => Sink::Parquet(s),
+                Ok(s) => Sink::Parquet(Box::new(s)),
                 Err(message) => {
                     let _ = std::fs::remove_file(&tmp);
                     return Err(ColumnarError::Parquet {
@@ -503,7 +504,7 @@ impl TableWriter {
         let file = match sink {
             Sink::Csv(w) => w.into_inner().map_err(|e| io(e.into_error()))?,
             #[cfg(feature = "parquet")]
-            Sink::Parquet(p) => p.finish().map_err(|e| match e {
+            Sink::Parquet(p) => (*p).finish().map_err(|e| match e {
                 parquet::FinishError::Io(source) => io(source),
                 parquet::FinishError::Polars(message) => ColumnarError::Parquet {
                     file: self.path.clone(),
@@ -630,7 +631,10 @@ type Cell = (String, bool);
 
 /// Splits CSV text into records (RFC 4180 quoting; quoted cells may span lines). Returns each
 /// record with the 1-based line it starts on. Blank lines are skipped.
-fn csv_records(text: &str) -> Result<Vec<(usize, Vec<Cell>)>, (usize, String)> {
+/// CSV records: (line number, cells).
+type Records = Vec<(usize, Vec<Cell>)>;
+
+fn csv_records(text: &str) -> Result<Records, (usize, String)> {
     let mut records = Vec::new();
     let mut chars = text.chars().peekable();
     let mut line = 1usize;

@@ -309,7 +309,7 @@ pub fn read_instrument(
     }
     let v2pm: Vec<V2pm> = values
         .chunks_exact(repeat)
-        .map(|c| V2pm::from_row_slice(c))
+        .map(V2pm::from_row_slice)
         .collect();
     let bg = crate::io::fits::read_table(path, "TRUTH_BACKGROUND")?;
     let col = |name: &str| {

@@ -470,7 +470,7 @@ impl Products {
                 valid,
             );
         }
-        if d.index % self.plot.every == 0 {
+        if d.index.is_multiple_of(self.plot.every) {
             let p = &mut self.plot;
             p.time.push(tm.time_s);
             p.phi.push(tm.phi);
