@@ -992,3 +992,29 @@ fn fit_atmosphere_on_a_recording_equals_the_fit_of_replays_pol() {
     ]);
     assert_clean_failure(&o, &["--p2vm"]);
 }
+
+/// `--controller` re-runs the loop on the reconstructed POL: the summary reports the chosen
+/// controller and the default on the same synthetic loop, per baseline. The default's re-run
+/// residual is of the order of the replay's own (the re-run keeps only the piston part of the
+/// POL and draws new noise: within a factor 2; tests/it/rerun.rs holds the 10 % comparison with a
+/// direct simulation).
+#[test]
+fn replay_rerun_with_another_controller() {
+    let dir = tmpdir("replay-rerun");
+    let out = dir.join("out");
+    let s = replay_sample(&out, &["--no-plots", "--controller", "recorded-model"]);
+    let r = &s["rerun"];
+    assert_eq!(r["controller"], "recorded-model");
+    for b in 0..6 {
+        let measured = s["baselines"][b]["residual_rms_nm_noise_subtracted"]
+            .as_f64()
+            .unwrap();
+        let default = r["default"]["rms_nm_noise_subtracted"][b].as_f64().unwrap();
+        let chosen = r["result"]["rms_nm_noise_subtracted"][b].as_f64().unwrap();
+        assert!(chosen.is_finite() && chosen > 0.0, "{r}");
+        assert!(
+            default > 0.5 * measured && default < 2.0 * measured,
+            "baseline {b}: re-run {default} nm vs replay {measured} nm"
+        );
+    }
+}
