@@ -36,12 +36,13 @@
 //! on this exposure's POL (`fit-atmosphere`) with its asymptotic Kalman gain; or the same model in
 //! the time-varying Kalman filter of [`crate::rt::pd`]. The model controllers solve
 //! [`kalman_gain_ar`] with `σ_w²` = the median Var Φ that the core measured in the re-run with the
-//! default controller (same frames' noise model, tracked DITs; a log-spaced histogram of 0.3 % bins
-//! keeps the memory flat), so [`rerun_all`] runs the default first and reuses it.
+//! default controller (same frames' noise model, tracked DITs; the residual tables' bounded
+//! [`LogHistogram`], over 1e-10..1e4 rad², keeps the memory flat), so [`rerun_all`] runs the default first and reuses it.
 //!
 //! Memory does not grow with the exposure: the input slices are read in place, the re-run keeps
 //! one frame of pixels and running sums.
 
+use crate::analysis::residuals::LogHistogram;
 use crate::config::{CoreConfig, PdController, AR_ORDER};
 use crate::geometry::{opd_to_pistons, pistons_to_opd, wrap, BASELINE_NAMES, N_BASE, N_TEL};
 use crate::ident::riccati::{kalman_gain_ar, RiccatiError};
@@ -389,67 +390,6 @@ impl Prepared {
     }
 }
 
-/// A median of positive values in bounded memory: a histogram of log10 over [1e-10, 1e4) in
-/// 0.003-decade bins (0.7 % wide), linear within the bin.
-#[derive(Clone)]
-struct LogHistogram {
-    bins: Vec<u64>,
-    below: u64,
-    above: u64,
-    count: u64,
-}
-
-const HIST_LO: f64 = -10.0;
-const HIST_HI: f64 = 4.0;
-const HIST_BINS: usize = 4667;
-
-impl LogHistogram {
-    fn new() -> LogHistogram {
-        LogHistogram {
-            bins: vec![0; HIST_BINS],
-            below: 0,
-            above: 0,
-            count: 0,
-        }
-    }
-
-    fn push(&mut self, x: f64) {
-        if !(x.is_finite() && x > 0.0) {
-            return;
-        }
-        self.count += 1;
-        let pos = (x.log10() - HIST_LO) / (HIST_HI - HIST_LO) * HIST_BINS as f64;
-        if pos < 0.0 {
-            self.below += 1;
-        } else if pos >= HIST_BINS as f64 {
-            self.above += 1;
-        } else {
-            self.bins[pos as usize] += 1;
-        }
-    }
-
-    fn median(&self) -> f64 {
-        if self.count == 0 {
-            return f64::NAN;
-        }
-        let half = self.count as f64 / 2.0;
-        let mut acc = self.below as f64;
-        if acc >= half {
-            return 10f64.powf(HIST_LO);
-        }
-        let width = (HIST_HI - HIST_LO) / HIST_BINS as f64;
-        for (i, &c) in self.bins.iter().enumerate() {
-            let c = c as f64;
-            if c > 0.0 && acc + c >= half {
-                let frac = (half - acc) / c;
-                return 10f64.powf(HIST_LO + width * (i as f64 + frac));
-            }
-            acc += c;
-        }
-        10f64.powf(HIST_HI)
-    }
-}
-
 /// One closed loop from the beginning of the input with configuration `cfg`.
 fn run_loop(
     input: &RerunInput,
@@ -483,7 +423,8 @@ fn run_loop(
     let mut sum_true = [0.0; N_BASE];
     let mut sum_meas = [0.0; N_BASE];
     let mut sum_var = [0.0; N_BASE];
-    let mut hist: Vec<LogHistogram> = vec![LogHistogram::new(); N_BASE];
+    // Phase variances reach far below the S/N histogram's 1e-3: 1e-10..1e4 rad².
+    let mut hist: Vec<LogHistogram> = vec![LogHistogram::with_range(1e-10, 14); N_BASE];
 
     let n = input.pol_um.len();
     for k in 0..n {
@@ -605,12 +546,12 @@ mod tests {
         let xs: Vec<f64> = (0..10_001)
             .map(|i| 10f64.powf(-3.0 + 2.0 * ((i * 7919) % 10_001) as f64 / 10_000.0))
             .collect();
-        let mut h = LogHistogram::new();
+        let mut h = LogHistogram::with_range(1e-10, 14);
         xs.iter().for_each(|&x| h.push(x));
         let mut s = xs.clone();
         s.sort_by(f64::total_cmp);
         let exact = s[s.len() / 2];
-        // Linear interpolation within a 0.7 % bin: well within 0.7 %.
+        // The shared histogram on the variance range: within its 0.12 % accuracy, so within 0.7 %.
         assert!(
             (h.median() / exact - 1.0).abs() < 7e-3,
             "{} vs {exact}",

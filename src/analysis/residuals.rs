@@ -180,6 +180,8 @@ impl ResidualRow {
 /// Memory: `7 × 1000` counters, whatever the number of values.
 #[derive(Debug, Clone)]
 pub struct LogHistogram {
+    /// Lower edge of the first bin ([`LogHistogram::LO`] by default).
+    lo: f64,
     counts: Vec<u32>,
     under: u64,
     over: u64,
@@ -204,10 +206,17 @@ impl LogHistogram {
     pub const RELATIVE_ACCURACY: f64 = 1.1519e-3;
     const DECADES: usize = 7;
 
-    /// An empty histogram.
+    /// An empty histogram over [`LogHistogram::LO`, `LogHistogram::HI`).
     pub fn new() -> Self {
+        Self::with_range(Self::LO, Self::DECADES)
+    }
+
+    /// An empty histogram over `[lo, lo·10^decades)` with the same bins per decade (and so the
+    /// same relative accuracy), e.g. phase variances in rad² reach far below 1e-3.
+    pub fn with_range(lo: f64, decades: usize) -> Self {
         Self {
-            counts: vec![0; Self::DECADES * Self::BINS_PER_DECADE],
+            lo,
+            counts: vec![0; decades.max(1) * Self::BINS_PER_DECADE],
             under: 0,
             over: 0,
             n: 0,
@@ -238,12 +247,12 @@ impl LogHistogram {
             return;
         }
         self.n += 1;
-        if v < Self::LO {
+        if v < self.lo {
             self.under += 1;
-        } else if v >= Self::HI {
+        } else if v >= self.hi() {
             self.over += 1;
         } else {
-            let b = ((v / Self::LO).log10() * Self::BINS_PER_DECADE as f64) as usize;
+            let b = ((v / self.lo).log10() * Self::BINS_PER_DECADE as f64) as usize;
             let b = b.min(self.counts.len() - 1);
             self.counts[b] = self.counts[b].saturating_add(1);
         }
@@ -259,10 +268,15 @@ impl LogHistogram {
             cum += u64::from(c);
             if r < cum {
                 let e = (b as f64 + 0.5) / Self::BINS_PER_DECADE as f64;
-                return Self::LO * 10f64.powf(e);
+                return self.lo * 10f64.powf(e);
             }
         }
-        Self::HI
+        self.hi()
+    }
+
+    /// Upper edge of the last bin.
+    fn hi(&self) -> f64 {
+        self.lo * 10f64.powi((self.counts.len() / Self::BINS_PER_DECADE) as i32)
     }
 
     /// The median estimate, NaN when empty.
