@@ -337,7 +337,8 @@ pub fn run(
     // The frame period: the median TIME step of the first block (a whole-exposure median
     // would need every time in memory).
     let mut block = FrameBlock::default();
-    rec.read_frames(0, BLOCK_FRAMES, &mut block)?;
+    // This first block is also the first one replayed (not read twice).
+    let mut preread = rec.read_frames(0, BLOCK_FRAMES.min(n), &mut block)?;
     let median_step = {
         let mut s: Vec<i64> = block.time_us.windows(2).map(|w| w[1] - w[0]).collect();
         s.sort_unstable();
@@ -360,7 +361,10 @@ pub fn run(
     let mut prev_u_gd: Option<[f64; N_TEL]> = None;
     let static_bad = setup.instrument.bad_pixels.iter().filter(|b| **b).count() as u32;
     while start < n {
-        let got = rec.read_frames(start, BLOCK_FRAMES.min(n - start), &mut block)?;
+        let got = match std::mem::take(&mut preread) {
+            0 => rec.read_frames(start, BLOCK_FRAMES.min(n - start), &mut block)?,
+            got => got,
+        };
         if got == 0 {
             return Err(ReplayError::Mismatch(format!(
                 "{src}: frames end at {start}, the exposure says {n}"
