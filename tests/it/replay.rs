@@ -7,7 +7,7 @@ use gravity_ft::geometry::{pistons_to_opd, N_BASE, N_TEL};
 use gravity_ft::io::fits::{write_tables, FitsRecording, FitsWriter, PixelType};
 use gravity_ft::io::{FrameBlock, IoError, Recording};
 use gravity_ft::replay::{run, DitRecord, ReplayObserver, ReplaySetup};
-use gravity_ft::rt::{CoreState, TrackState};
+use gravity_ft::rt::TrackState;
 use gravity_ft::sim::scenario::{self, FrameSink, Scenario, SimConfig, Truth};
 use gravity_ft::sim::truth::{read_instrument, read_text, truth_tables};
 use std::f64::consts::PI;
@@ -46,6 +46,23 @@ fn simulate(name: &str, cfg: &SimConfig, seed: u64) -> (PathBuf, PathBuf, Truth)
     (rec_path, truth_path, truth)
 }
 
+/// The replay set-up a truth file gives: the simulator's configuration, its core's snapshot at
+/// the first recorded frame, and its instrument (true V2PM and background).
+fn truth_setup(
+    rec: &FitsRecording,
+    truth_path: &std::path::Path,
+    pol_taps: Option<[[f64; 5]; N_TEL]>,
+) -> ReplaySetup {
+    let gain = rec.header().gain().unwrap();
+    ReplaySetup {
+        config: CoreConfig::from_toml(&read_text(truth_path, "CORE_CONFIG").unwrap()).unwrap(),
+        instrument: read_instrument(truth_path, rec.layout(), gain).unwrap(),
+        initial_state: Some(toml::from_str(&read_text(truth_path, "CORE_STATE").unwrap()).unwrap()),
+        frames: None,
+        pol_taps,
+    }
+}
+
 /// What the tests look at, per DIT.
 #[derive(Default)]
 struct Collect {
@@ -80,26 +97,14 @@ fn replay_from_the_snapshot_reproduces_the_commands() {
     cfg.duration_s = 2.0;
     let (rec_path, truth_path, truth) = simulate("exact", &cfg, 5);
     let mut rec = FitsRecording::open(&rec_path).unwrap();
-    let gain = rec.header().gain().unwrap();
-    let instrument = read_instrument(&truth_path, rec.layout(), gain).unwrap();
-    assert_eq!(instrument.v2pm, truth.instrument.v2pm);
-    assert_eq!(instrument.background_mean, truth.instrument.background_mean);
-    let config = CoreConfig::from_toml(&read_text(&truth_path, "CORE_CONFIG").unwrap()).unwrap();
-    let state: CoreState = toml::from_str(&read_text(&truth_path, "CORE_STATE").unwrap()).unwrap();
+    let setup = truth_setup(&rec, &truth_path, None);
+    assert_eq!(setup.instrument.v2pm, truth.instrument.v2pm);
+    assert_eq!(
+        setup.instrument.background_mean,
+        truth.instrument.background_mean
+    );
     let mut c = Collect::default();
-    let stats = run(
-        &mut rec,
-        ReplaySetup {
-            config,
-            instrument,
-            initial_state: Some(state),
-            frames: None,
-            pol_taps: None,
-        },
-        &mut c,
-        &mut |_, _| {},
-    )
-    .unwrap();
+    let stats = run(&mut rec, setup, &mut c, &mut |_, _| {}).unwrap();
     assert_eq!(stats.n_frames, truth.time_us.len());
     assert_eq!(stats.n_with_opdc, truth.time_us.len());
     let worst = (0..c.u_piezo.len())
@@ -131,25 +136,11 @@ fn pol_matches_the_truth_atmosphere_through_a_telescope_loss() {
     cfg.photons_per_dit = 8000.0;
     let (rec_path, truth_path, truth) = simulate("pol", &cfg, 7);
     let mut rec = FitsRecording::open(&rec_path).unwrap();
-    let gain = rec.header().gain().unwrap();
-    let instrument = read_instrument(&truth_path, rec.layout(), gain).unwrap();
-    let config = CoreConfig::from_toml(&read_text(&truth_path, "CORE_CONFIG").unwrap()).unwrap();
-    let state: CoreState = toml::from_str(&read_text(&truth_path, "CORE_STATE").unwrap()).unwrap();
+    // The plant's true taps: this test checks the reconstruction, not the identification.
+    let setup = truth_setup(&rec, &truth_path, Some(truth.piezo_taps));
+    let config = setup.config.clone();
     let mut c = Collect::default();
-    let stats = run(
-        &mut rec,
-        ReplaySetup {
-            config: config.clone(),
-            instrument,
-            initial_state: Some(state),
-            frames: None,
-            // The plant's true taps: this test checks the reconstruction, not the identification.
-            pol_taps: Some(truth.piezo_taps),
-        },
-        &mut c,
-        &mut |_, _| {},
-    )
-    .unwrap();
+    let stats = run(&mut rec, setup, &mut c, &mut |_, _| {}).unwrap();
     assert!(stats.pol_available);
     // The scenario does what the test claims to cross.
     assert!(c.state.contains(&TrackState::Searching), "no fringe search");
@@ -322,12 +313,8 @@ fn residual_table_agrees_with_the_truth() {
         cfg.duration_s = 10.0;
         let (rec_path, truth_path, truth) = simulate(preset, &cfg, seed);
         let mut rec = FitsRecording::open(&rec_path).unwrap();
-        let gain = rec.header().gain().unwrap();
-        let instrument = read_instrument(&truth_path, rec.layout(), gain).unwrap();
-        let config =
-            CoreConfig::from_toml(&read_text(&truth_path, "CORE_CONFIG").unwrap()).unwrap();
-        let state: CoreState =
-            toml::from_str(&read_text(&truth_path, "CORE_STATE").unwrap()).unwrap();
+        let setup = truth_setup(&rec, &truth_path, Some(truth.piezo_taps));
+        let config = setup.config.clone();
         let mut obs = Res {
             acc: Some(ResidualAccumulator::new(
                 config.lambda0_um,
@@ -341,19 +328,7 @@ fn residual_table_agrees_with_the_truth() {
             sum2: [0.0; N_BASE],
             n: [0; N_BASE],
         };
-        run(
-            &mut rec,
-            ReplaySetup {
-                config: config.clone(),
-                instrument,
-                initial_state: Some(state),
-                frames: None,
-                pol_taps: Some(truth.piezo_taps),
-            },
-            &mut obs,
-            &mut |_, _| {},
-        )
-        .unwrap();
+        run(&mut rec, setup, &mut obs, &mut |_, _| {}).unwrap();
         let rows = obs.acc.take().unwrap().finish();
         for b in 0..N_BASE {
             let row = rows
