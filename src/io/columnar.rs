@@ -1,5 +1,5 @@
 //! Streamed columnar tables: Parquet (default) and CSV (DESIGN.md §7 "Tables: Parquet by default,
-//! CSV on request. POL and per-DIT telemetry streamed in row groups", §9 on keeping polars out of
+//! CSV on request. POL and per-DIT telemetry streamed in row groups", §9 on keeping the table library out of
 //! the numerical core).
 //!
 //! A [`TableWriter`] is made with a fixed schema ([`ColumnSpec`]s) and takes the rows in batches
@@ -9,7 +9,7 @@
 //! dropped unfinished deletes its temporary file, so a half-written product never appears under
 //! its name. [`read_table`] reads either format back, choosing it from the extension.
 //!
-//! Parquet needs the cargo feature `parquet` (polars 0.55 with only `parquet` and `csv`); without
+//! Parquet needs the cargo feature `parquet` (the Apache `parquet` crate, without Arrow); without
 //! it, Parquet is refused with [`ColumnarError::NoParquet`] and CSV works as before. CSV is written
 //! and read by this module in both builds, so it is identical either way:
 //!
@@ -270,7 +270,7 @@ impl ColumnarError {
 /// Where the rows go.
 enum Sink {
     Csv(BufWriter<File>),
-    /// Boxed: the polars writer is ~700 bytes, the CSV one 32.
+    /// Boxed: the Parquet writer is much larger than the CSV one.
     #[cfg(feature = "parquet")]
     Parquet(Box<parquet::ParquetSink>),
 }
@@ -506,7 +506,7 @@ impl TableWriter {
             #[cfg(feature = "parquet")]
             Sink::Parquet(p) => (*p).finish().map_err(|e| match e {
                 parquet::FinishError::Io(source) => io(source),
-                parquet::FinishError::Polars(message) => ColumnarError::Parquet {
+                parquet::FinishError::Parquet(message) => ColumnarError::Parquet {
                     file: self.path.clone(),
                     message,
                 },
@@ -771,86 +771,85 @@ fn infer_column(col: Vec<Cell>) -> ColumnValues {
 }
 
 // ---------------------------------------------------------------------------------------------
-// Parquet (polars)
+// Parquet
 // ---------------------------------------------------------------------------------------------
 
 #[cfg(feature = "parquet")]
 mod parquet {
-    //! The polars side: a batched Parquet writer over a shared buffered file, and the reader.
+    //! The Parquet side, on the Apache `parquet` crate's column writers and readers (no Arrow).
+    //!
+    //! Encodings are chosen for telemetry: floating-point columns are noisy measurements, for
+    //! which a dictionary never pays, so they are written PLAIN (no cardinality estimate, no
+    //! dictionary attempt) and compressed with zstd at level 1; integer and boolean columns keep
+    //! the dictionary (states, ranks and flags are nearly constant and shrink to a few bytes per
+    //! page). Statistics (min/max) are kept per column chunk, not per page.
 
     use super::{ColumnKind, ColumnSpec, ColumnValues, ColumnarError};
-    use polars::prelude as pl;
-    use polars::prelude::SerReader as _;
+    use parquet::basic::{Compression, ConvertedType, LogicalType, Repetition, Type as Physical};
+    use parquet::column::reader::ColumnReader;
+    use parquet::data_type::{BoolType, ByteArray, ByteArrayType, DoubleType, Int64Type};
+    use parquet::file::properties::{EnabledStatistics, WriterProperties};
+    use parquet::file::reader::{FileReader, SerializedFileReader};
+    use parquet::file::writer::SerializedFileWriter;
+    use parquet::schema::types::{ColumnPath, Type};
     use std::fs::File;
-    use std::io::{BufWriter, Write};
+    use std::io::BufWriter;
     use std::path::Path;
-    use std::sync::{Arc, Mutex};
-
-    /// The buffered file, shared between polars' writer and the sink so that the sink can flush
-    /// and sync it after the footer (polars keeps its writer inside a private mutex).
-    #[derive(Clone)]
-    pub(super) struct SharedFile(Arc<Mutex<Option<BufWriter<File>>>>);
-
-    impl Write for SharedFile {
-        fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
-            let mut g = self
-                .0
-                .lock()
-                .map_err(|_| std::io::Error::other("poisoned table writer"))?;
-            match g.as_mut() {
-                Some(w) => w.write(buf),
-                None => Err(std::io::Error::other("table writer closed")),
-            }
-        }
-
-        fn flush(&mut self) -> std::io::Result<()> {
-            let mut g = self
-                .0
-                .lock()
-                .map_err(|_| std::io::Error::other("poisoned table writer"))?;
-            match g.as_mut() {
-                Some(w) => w.flush(),
-                None => Ok(()),
-            }
-        }
-    }
+    use std::sync::Arc;
 
     /// Why finishing failed.
     pub(super) enum FinishError {
         Io(std::io::Error),
-        Polars(String),
+        Parquet(String),
     }
 
     pub(super) struct ParquetSink {
-        writer: polars::io::parquet::write::BatchedWriter<SharedFile>,
-        file: SharedFile,
+        writer: SerializedFileWriter<BufWriter<File>>,
     }
 
-    fn dtype(kind: ColumnKind) -> pl::DataType {
-        match kind {
-            ColumnKind::F64 => pl::DataType::Float64,
-            ColumnKind::I64 => pl::DataType::Int64,
-            ColumnKind::Bool => pl::DataType::Boolean,
-            ColumnKind::Str => pl::DataType::String,
-        }
+    fn column_type(c: &ColumnSpec) -> Result<Arc<Type>, String> {
+        let (physical, logical) = match c.kind {
+            ColumnKind::F64 => (Physical::DOUBLE, None),
+            ColumnKind::I64 => (Physical::INT64, None),
+            ColumnKind::Bool => (Physical::BOOLEAN, None),
+            ColumnKind::Str => (Physical::BYTE_ARRAY, Some(LogicalType::String)),
+        };
+        Type::primitive_type_builder(&c.name, physical)
+            .with_repetition(Repetition::REQUIRED)
+            .with_logical_type(logical)
+            .build()
+            .map(Arc::new)
+            .map_err(|e| e.to_string())
     }
 
     impl ParquetSink {
         pub(super) fn new(file: File, columns: &[ColumnSpec]) -> Result<ParquetSink, String> {
-            let shared = SharedFile(Arc::new(Mutex::new(Some(BufWriter::new(file)))));
-            let schema: pl::Schema = columns
+            let fields = columns
                 .iter()
-                .map(|c| pl::Field::new(c.name.as_str().into(), dtype(c.kind)))
-                .collect();
-            let writer = pl::ParquetWriter::new(shared.clone())
-                .with_compression(pl::ParquetCompression::Zstd(None))
-                .set_parallel(false)
-                .batched(&schema)
+                .map(column_type)
+                .collect::<Result<Vec<_>, _>>()?;
+            let schema = Type::group_type_builder("schema")
+                .with_fields(fields)
+                .build()
                 .map_err(|e| e.to_string())?;
-            Ok(ParquetSink {
-                writer,
-                file: shared,
-            })
+            let level1 = parquet::basic::ZstdLevel::try_new(1).map_err(|e| e.to_string())?;
+            let mut props = WriterProperties::builder()
+                .set_created_by(format!("gravity-ft {}", env!("CARGO_PKG_VERSION")))
+                .set_compression(Compression::ZSTD(level1))
+                .set_statistics_enabled(EnabledStatistics::Chunk)
+                // One row group per batch: the caller decides where they end.
+                .set_max_row_group_row_count(None);
+            for c in columns.iter().filter(|c| c.kind == ColumnKind::F64) {
+                props =
+                    props.set_column_dictionary_enabled(ColumnPath::from(c.name.as_str()), false);
+            }
+            let writer = SerializedFileWriter::new(
+                BufWriter::new(file),
+                Arc::new(schema),
+                Arc::new(props.build()),
+            )
+            .map_err(|e| e.to_string())?;
+            Ok(ParquetSink { writer })
         }
 
         pub(super) fn write_batch(
@@ -858,43 +857,41 @@ mod parquet {
             specs: &[ColumnSpec],
             columns: Vec<ColumnValues>,
         ) -> Result<(), String> {
-            let height = columns.first().map_or(0, ColumnValues::len);
-            let cols: Vec<pl::Column> = specs
-                .iter()
-                .zip(columns)
-                .map(|(s, v)| {
-                    let name: pl::PlSmallStr = s.name.as_str().into();
-                    match v {
-                        ColumnValues::F64(v) => pl::Column::new(name, v),
-                        ColumnValues::I64(v) => pl::Column::new(name, v),
-                        ColumnValues::Bool(v) => pl::Column::new(name, v),
-                        ColumnValues::Str(v) => pl::Column::new(name, v),
+            let e = |x: parquet::errors::ParquetError| x.to_string();
+            let mut rg = self.writer.next_row_group().map_err(e)?;
+            for (spec, values) in specs.iter().zip(&columns) {
+                let mut col = rg
+                    .next_column()
+                    .map_err(e)?
+                    .ok_or_else(|| format!("no column `{}` in the schema", spec.name))?;
+                match values {
+                    ColumnValues::F64(v) => col.typed::<DoubleType>().write_batch(v, None, None),
+                    ColumnValues::I64(v) => col.typed::<Int64Type>().write_batch(v, None, None),
+                    ColumnValues::Bool(v) => col.typed::<BoolType>().write_batch(v, None, None),
+                    ColumnValues::Str(v) => {
+                        let b: Vec<ByteArray> = v.iter().map(|s| s.as_str().into()).collect();
+                        col.typed::<ByteArrayType>().write_batch(&b, None, None)
                     }
-                })
-                .collect();
-            let df = pl::DataFrame::new(height, cols).map_err(|e| e.to_string())?;
-            self.writer.write_batch(&df).map_err(|e| e.to_string())
+                }
+                .map_err(e)?;
+                col.close().map_err(e)?;
+            }
+            rg.close().map_err(e)?;
+            Ok(())
         }
 
         pub(super) fn finish(self) -> Result<File, FinishError> {
-            self.writer
-                .finish()
-                .map_err(|e| FinishError::Polars(e.to_string()))?;
-            drop(self.writer);
             let w = self
-                .file
-                .0
-                .lock()
-                .map_err(|_| FinishError::Polars("poisoned table writer".into()))?
-                .take();
-            match w {
-                Some(w) => w.into_inner().map_err(|e| FinishError::Io(e.into_error())),
-                None => Err(FinishError::Polars("table writer closed".into())),
-            }
+                .writer
+                .into_inner()
+                .map_err(|e| FinishError::Parquet(e.to_string()))?;
+            w.into_inner().map_err(|e| FinishError::Io(e.into_error()))
         }
     }
 
-    /// Reads a Parquet file into columns of the four kinds.
+    /// Reads a Parquet file into columns of the four kinds: every top-level primitive column
+    /// (DOUBLE/FLOAT → f64 with nulls as NaN; INT32/INT64, signed or unsigned → i64; BOOLEAN;
+    /// UTF-8 strings), whatever its encoding and compression (zstd, snappy, lz4, uncompressed).
     pub(super) fn read(path: &Path) -> Result<Vec<(String, ColumnValues)>, ColumnarError> {
         let perr = |message: String| ColumnarError::Parquet {
             file: path.into(),
@@ -905,64 +902,147 @@ mod parquet {
             source,
         })?;
         // A corrupt file must give an error, not a panic in the decoder.
-        let df = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            pl::ParquetReader::new(file).finish()
-        }))
-        .map_err(|_| perr("the decoder failed (corrupt file)".into()))?
-        .map_err(|e| perr(e.to_string()))?;
-        df.columns()
-            .iter()
-            .map(|c| {
-                let name = c.name().to_string();
-                convert(c)
-                    .map(|v| (name.clone(), v))
-                    .map_err(|m| perr(format!("column `{name}`: {m}")))
+        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| read_file(file)))
+            .map_err(|_| perr("the decoder failed (corrupt file)".into()))?
+            .map_err(perr)
+    }
+
+    fn read_file(file: File) -> Result<Vec<(String, ColumnValues)>, String> {
+        let reader = SerializedFileReader::new(file).map_err(|e| e.to_string())?;
+        let meta = reader.metadata();
+        let schema = meta.file_metadata().schema_descr();
+        let mut out = Vec::with_capacity(schema.num_columns());
+        for (ci, descr) in schema.columns().iter().enumerate() {
+            let name = descr.path().string();
+            let ctx = |m: String| format!("column `{name}`: {m}");
+            if descr.path().parts().len() != 1 || descr.max_rep_level() > 0 {
+                return Err(ctx("nested columns are not supported".into()));
+            }
+            let unsigned = matches!(
+                descr.converted_type(),
+                ConvertedType::UINT_8
+                    | ConvertedType::UINT_16
+                    | ConvertedType::UINT_32
+                    | ConvertedType::UINT_64
+            ) || matches!(
+                descr.logical_type_ref(),
+                Some(LogicalType::Integer(i)) if !i.is_signed
+            );
+            let mut col = match descr.physical_type() {
+                Physical::DOUBLE | Physical::FLOAT => ColumnValues::F64(vec![]),
+                Physical::INT32 | Physical::INT64 => ColumnValues::I64(vec![]),
+                Physical::BOOLEAN => ColumnValues::Bool(vec![]),
+                Physical::BYTE_ARRAY
+                    if matches!(descr.logical_type_ref(), Some(LogicalType::String))
+                        || descr.converted_type() == ConvertedType::UTF8 =>
+                {
+                    ColumnValues::Str(vec![])
+                }
+                other => return Err(ctx(format!("unsupported type {other}"))),
+            };
+            for rgi in 0..reader.num_row_groups() {
+                let rg = reader.get_row_group(rgi).map_err(|e| ctx(e.to_string()))?;
+                let rows = rg.metadata().num_rows().max(0) as usize;
+                let cr = rg.get_column_reader(ci).map_err(|e| ctx(e.to_string()))?;
+                read_chunk(cr, rows, descr.max_def_level() > 0, unsigned, &mut col).map_err(ctx)?;
+            }
+            out.push((name, col));
+        }
+        Ok(out)
+    }
+
+    /// Values and definition levels of one column chunk of `rows` rows.
+    fn levels<T: Default + Clone>(
+        r: &mut parquet::column::reader::ColumnReaderImpl<impl parquet::data_type::DataType<T = T>>,
+        rows: usize,
+        nullable: bool,
+    ) -> Result<(Vec<T>, Option<Vec<i16>>), String> {
+        let mut values = Vec::with_capacity(rows);
+        let mut def = nullable.then(|| Vec::with_capacity(rows));
+        let mut read = 0;
+        while read < rows {
+            let (n, _, _) = r
+                .read_records(rows - read, def.as_mut(), None, &mut values)
+                .map_err(|e| e.to_string())?;
+            if n == 0 {
+                return Err(format!(
+                    "{read} of {rows} rows in a row group (truncated file?)"
+                ));
+            }
+            read += n;
+        }
+        Ok((values, def))
+    }
+
+    /// Spreads the non-null `values` over the rows (`def` level 1 = present), or says where the
+    /// first null is when `fill` is `None`.
+    fn spread<T: Copy>(
+        values: Vec<T>,
+        def: Option<Vec<i16>>,
+        fill: Option<T>,
+    ) -> Result<Vec<T>, String> {
+        let Some(def) = def else { return Ok(values) };
+        let mut it = values.into_iter();
+        def.iter()
+            .enumerate()
+            .map(|(i, d)| {
+                if *d > 0 {
+                    it.next()
+                        .ok_or_else(|| "fewer values than levels".to_string())
+                } else {
+                    fill.ok_or_else(|| format!("null in row {i}"))
+                }
             })
             .collect()
     }
 
-    fn no_nulls<T>(v: Vec<Option<T>>) -> Result<Vec<T>, String> {
-        v.into_iter()
-            .enumerate()
-            .map(|(i, x)| x.ok_or_else(|| format!("null in row {i}")))
-            .collect()
-    }
-
-    fn convert(c: &pl::Column) -> Result<ColumnValues, String> {
-        use pl::DataType as D;
-        let e = |x: pl::PolarsError| x.to_string();
-        Ok(match c.dtype() {
-            D::Float64 | D::Float32 => {
-                let c = c.cast(&D::Float64).map_err(e)?;
-                ColumnValues::F64(
-                    c.f64()
-                        .map_err(e)?
-                        .iter()
-                        .map(|x| x.unwrap_or(f64::NAN))
-                        .collect(),
-                )
+    fn read_chunk(
+        cr: ColumnReader,
+        rows: usize,
+        nullable: bool,
+        unsigned: bool,
+        out: &mut ColumnValues,
+    ) -> Result<(), String> {
+        let to_i64 = |x: u64| i64::try_from(x).map_err(|_| format!("{x} exceeds i64"));
+        match (cr, out) {
+            (ColumnReader::DoubleColumnReader(mut r), ColumnValues::F64(o)) => {
+                let (v, d) = levels(&mut r, rows, nullable)?;
+                o.extend(spread(v, d, Some(f64::NAN))?);
             }
-            D::Int64 | D::Int32 | D::Int16 | D::Int8 | D::UInt32 | D::UInt16 | D::UInt8 => {
-                let c = c.cast(&D::Int64).map_err(e)?;
-                ColumnValues::I64(no_nulls(c.i64().map_err(e)?.iter().collect())?)
+            (ColumnReader::FloatColumnReader(mut r), ColumnValues::F64(o)) => {
+                let (v, d) = levels(&mut r, rows, nullable)?;
+                o.extend(spread(v, d, Some(f32::NAN))?.into_iter().map(f64::from));
             }
-            D::UInt64 => {
-                let v = no_nulls(c.u64().map_err(e)?.iter().collect())?;
-                ColumnValues::I64(
-                    v.into_iter()
-                        .map(|x| i64::try_from(x).map_err(|_| format!("{x} exceeds i64")))
-                        .collect::<Result<_, _>>()?,
-                )
+            (ColumnReader::Int64ColumnReader(mut r), ColumnValues::I64(o)) => {
+                let (v, d) = levels(&mut r, rows, nullable)?;
+                for x in spread(v, d, None)? {
+                    o.push(if unsigned { to_i64(x as u64)? } else { x });
+                }
             }
-            D::Boolean => ColumnValues::Bool(no_nulls(c.bool().map_err(e)?.iter().collect())?),
-            D::String => ColumnValues::Str(no_nulls(
-                c.str()
-                    .map_err(e)?
-                    .iter()
-                    .map(|x| x.map(str::to_string))
-                    .collect(),
-            )?),
-            other => return Err(format!("unsupported type {other}")),
-        })
+            (ColumnReader::Int32ColumnReader(mut r), ColumnValues::I64(o)) => {
+                let (v, d) = levels(&mut r, rows, nullable)?;
+                o.extend(spread(v, d, None)?.into_iter().map(|x| {
+                    if unsigned {
+                        x as u32 as i64
+                    } else {
+                        x as i64
+                    }
+                }));
+            }
+            (ColumnReader::BoolColumnReader(mut r), ColumnValues::Bool(o)) => {
+                let (v, d) = levels(&mut r, rows, nullable)?;
+                o.extend(spread(v, d, None)?);
+            }
+            (ColumnReader::ByteArrayColumnReader(mut r), ColumnValues::Str(o)) => {
+                let (v, d) = levels(&mut r, rows, nullable)?;
+                let idx: Vec<usize> = spread((0..v.len()).collect(), d, None)?;
+                for i in idx {
+                    let s = v[i].as_utf8().map_err(|e| e.to_string())?;
+                    o.push(s.to_string());
+                }
+            }
+            _ => return Err("the column's type changed between row groups".into()),
+        }
+        Ok(())
     }
 }
