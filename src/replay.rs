@@ -451,3 +451,144 @@ pub fn run(
     stats.pol_reanchors = pol.reanchors();
     Ok(stats)
 }
+
+/// DITs handed to the observer thread at a time: large enough that the channel costs nothing
+/// per DIT, small enough (≈ 0.7 MB) to stay in cache.
+const HANDOFF_DITS: usize = 256;
+
+/// A [`DitRecord`] with its own storage, for the hand-off between threads.
+#[derive(Clone, Copy)]
+struct OwnedDit {
+    index: usize,
+    time_us: i64,
+    telemetry: Telemetry,
+    recorded: Option<RecordedRow>,
+    pol: PolOutput,
+    residual: [f64; N_BASE],
+    gd_jump: [bool; N_BASE],
+    after_gap: bool,
+}
+
+/// DITs in transit, with their coherent and channel fluxes flattened (`nc`, `nf` per DIT).
+#[derive(Default)]
+struct Handoff {
+    dits: Vec<OwnedDit>,
+    coherent: Vec<Complex64>,
+    channel: Vec<f64>,
+}
+
+/// Runs an observer on a thread of its own, so that the products (tables, spectra,
+/// visibilities) are computed while the core steps through the next frames on the caller's
+/// thread: `run(rec, setup, &mut ThreadedObserver::spawn(products), ..)`, then
+/// [`ThreadedObserver::finish`] gives the observer back. DITs cross in batches through a bounded
+/// channel (two in flight) and the batches are recycled, so memory stays constant.
+pub struct ThreadedObserver<O> {
+    current: Handoff,
+    tx: Option<std::sync::mpsc::SyncSender<Handoff>>,
+    back: std::sync::mpsc::Receiver<Handoff>,
+    worker: Option<std::thread::JoinHandle<Result<O, String>>>,
+}
+
+impl<O: ReplayObserver + Send + 'static> ThreadedObserver<O> {
+    /// Start the observer's thread.
+    pub fn spawn(mut observer: O) -> ThreadedObserver<O> {
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Handoff>(2);
+        let (back_tx, back) = std::sync::mpsc::channel::<Handoff>();
+        let worker = std::thread::spawn(move || -> Result<O, String> {
+            for mut h in rx {
+                let nc = h.coherent.len() / h.dits.len().max(1);
+                let nf = h.channel.len() / h.dits.len().max(1);
+                for (i, d) in h.dits.iter().enumerate() {
+                    observer.dit(&DitRecord {
+                        index: d.index,
+                        time_us: d.time_us,
+                        telemetry: &d.telemetry,
+                        recorded: d.recorded.as_ref(),
+                        pol: &d.pol,
+                        residual: d.residual,
+                        gd_jump: d.gd_jump,
+                        after_gap: d.after_gap,
+                        coherent_flux: &h.coherent[i * nc..(i + 1) * nc],
+                        channel_flux: &h.channel[i * nf..(i + 1) * nf],
+                    })?;
+                }
+                h.dits.clear();
+                h.coherent.clear();
+                h.channel.clear();
+                // The replay may have finished already: a batch not taken back is just freed.
+                let _ = back_tx.send(h);
+            }
+            Ok(observer)
+        });
+        ThreadedObserver {
+            current: Handoff::default(),
+            tx: Some(tx),
+            back,
+            worker: Some(worker),
+        }
+    }
+
+    fn send(&mut self) -> Result<(), String> {
+        if self.current.dits.is_empty() {
+            return Ok(());
+        }
+        let next = self.back.try_recv().unwrap_or_default();
+        let full = std::mem::replace(&mut self.current, next);
+        let sent = self.tx.as_ref().is_some_and(|tx| tx.send(full).is_ok());
+        if sent {
+            Ok(())
+        } else {
+            // The observer stopped: its error says why.
+            Err(self
+                .join()
+                .err()
+                .unwrap_or_else(|| "the observer stopped".into()))
+        }
+    }
+
+    fn join(&mut self) -> Result<O, String> {
+        self.tx = None;
+        match self.worker.take() {
+            Some(w) => w
+                .join()
+                .map_err(|_| "the observer thread panicked".to_string())?,
+            None => Err("the observer already stopped".into()),
+        }
+    }
+
+    /// Hand over the last DITs, wait for the observer to take them all, and give it back.
+    ///
+    /// # Errors
+    /// The observer's error, if it failed on some DIT.
+    pub fn finish(mut self) -> Result<O, String> {
+        self.send()?;
+        self.join()
+    }
+}
+
+impl<O: ReplayObserver + Send + 'static> ReplayObserver for ThreadedObserver<O> {
+    fn dit(&mut self, d: &DitRecord) -> Result<(), String> {
+        let h = &mut self.current;
+        if h.dits.capacity() == 0 {
+            h.dits.reserve(HANDOFF_DITS);
+            h.coherent.reserve(HANDOFF_DITS * d.coherent_flux.len());
+            h.channel.reserve(HANDOFF_DITS * d.channel_flux.len());
+        }
+        h.dits.push(OwnedDit {
+            index: d.index,
+            time_us: d.time_us,
+            telemetry: *d.telemetry,
+            recorded: d.recorded.copied(),
+            pol: *d.pol,
+            residual: d.residual,
+            gd_jump: d.gd_jump,
+            after_gap: d.after_gap,
+        });
+        h.coherent.extend_from_slice(d.coherent_flux);
+        h.channel.extend_from_slice(d.channel_flux);
+        if h.dits.len() == HANDOFF_DITS {
+            self.send()?;
+        }
+        Ok(())
+    }
+}

@@ -211,7 +211,7 @@ impl Welch {
     fn density_from(&self, acc: &[f64], nseg: usize) -> Psd {
         let nfreq = self.nperseg / 2 + 1;
         // One-sided doubling: every bin except DC and, for even nperseg, Nyquist.
-        let last_doubled = if self.nperseg % 2 == 0 {
+        let last_doubled = if self.nperseg.is_multiple_of(2) {
             nfreq - 1
         } else {
             nfreq

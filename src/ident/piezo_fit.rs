@@ -498,7 +498,7 @@ pub fn fit_fir(
             "order {k}: between 1 and 50 taps"
         )));
     }
-    if len < 3 || len % 2 == 0 {
+    if len < 3 || len.is_multiple_of(2) {
         return Err(PiezoFitError::Config(format!(
             "high-pass length {len}: an odd number ≥ 3"
         )));

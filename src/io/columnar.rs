@@ -414,7 +414,7 @@ impl TableWriter {
     /// # Errors
     /// [`ColumnarError::Schema`] for a batch that does not fit (nothing is written then);
     /// [`ColumnarError::Io`] / [`ColumnarError::Parquet`] when writing fails.
-    pub fn write_batch(&mut self, columns: Vec<ColumnValues>) -> Result<(), ColumnarError> {
+    pub fn write_batch(&mut self, columns: &[ColumnValues]) -> Result<(), ColumnarError> {
         let schema_err = |message: String| ColumnarError::Schema {
             file: self.path.clone(),
             message,
@@ -426,7 +426,7 @@ impl TableWriter {
                 self.columns.len()
             )));
         }
-        for (spec, values) in self.columns.iter().zip(&columns) {
+        for (spec, values) in self.columns.iter().zip(columns) {
             if values.kind() != spec.kind {
                 return Err(schema_err(format!(
                     "column `{}` is {}, the batch gives {}",
@@ -437,12 +437,7 @@ impl TableWriter {
             }
         }
         let n = columns[0].len();
-        if let Some((spec, values)) = self
-            .columns
-            .iter()
-            .zip(&columns)
-            .find(|(_, v)| v.len() != n)
-        {
+        if let Some((spec, values)) = self.columns.iter().zip(columns).find(|(_, v)| v.len() != n) {
             return Err(schema_err(format!(
                 "column `{}` has {} values in this batch, column `{}` has {n}",
                 spec.name,
@@ -457,7 +452,7 @@ impl TableWriter {
             return Err(schema_err("the table is already finished".into()));
         };
         match sink {
-            Sink::Csv(w) => write_csv_rows(w, &columns, n).map_err(|source| ColumnarError::Io {
+            Sink::Csv(w) => write_csv_rows(w, columns, n).map_err(|source| ColumnarError::Io {
                 file: self.path.clone(),
                 source,
             })?,
@@ -479,7 +474,7 @@ impl TableWriter {
         self.rows
     }
 
-    /// Completes the file (Parquet footer), flushes it to disk and renames it to the product's
+    /// Completes the file (Parquet footer), flushes it and renames it to the product's
     /// path. On error the temporary file is deleted and the product is not created.
     ///
     /// # Errors
@@ -512,7 +507,6 @@ impl TableWriter {
                 },
             })?,
         };
-        file.sync_all().map_err(io)?;
         drop(file);
         if !self.force && self.path.exists() {
             return Err(ColumnarError::Exists {
@@ -544,7 +538,7 @@ pub fn write_table(
 ) -> Result<(), ColumnarError> {
     let (specs, values): (Vec<ColumnSpec>, Vec<ColumnValues>) = columns.into_iter().unzip();
     let mut w = TableWriter::create(path, format, specs, force)?;
-    w.write_batch(values)?;
+    w.write_batch(&values)?;
     w.finish()
 }
 
@@ -778,11 +772,18 @@ fn infer_column(col: Vec<Cell>) -> ColumnValues {
 mod parquet {
     //! The Parquet side, on the Apache `parquet` crate's column writers and readers (no Arrow).
     //!
-    //! Encodings are chosen for telemetry: floating-point columns are noisy measurements, for
-    //! which a dictionary never pays, so they are written PLAIN (no cardinality estimate, no
-    //! dictionary attempt) and compressed with zstd at level 1; integer and boolean columns keep
-    //! the dictionary (states, ranks and flags are nearly constant and shrink to a few bytes per
-    //! page). Statistics (min/max) are kept per column chunk, not per page.
+    //! Encodings are chosen for replay's per-DIT telemetry (about 150 columns × 909 rows per
+    //! second), where encoding costs as much as the core itself: floating-point columns are
+    //! noisy measurements, for which a dictionary never pays, so they are written PLAIN (no
+    //! cardinality estimate, no dictionary attempt) without min/max statistics, except the
+    //! `time` and `frequency` axes that readers filter on; integer and boolean columns keep the
+    //! dictionary (states, ranks and flags are nearly constant and shrink to a few bytes per
+    //! page) and chunk statistics. Pages are compressed with LZ4 (`LZ4_RAW`, read by pyarrow,
+    //! polars and Spark): measured on a 300 s exposure, zstd level 1 made the telemetry 12 %
+    //! smaller (210 against 239 MB) for 0.45 s more CPU, a fifth of the whole replay.
+    //!
+    //! No `fsync`: the rename makes the product appear whole or not at all to other processes,
+    //! and the kernel writes it back on its own (forcing 240 MB to disk took 0.2 s).
 
     use super::{ColumnKind, ColumnSpec, ColumnValues, ColumnarError};
     use parquet::basic::{Compression, ConvertedType, LogicalType, Repetition, Type as Physical};
@@ -832,10 +833,9 @@ mod parquet {
                 .with_fields(fields)
                 .build()
                 .map_err(|e| e.to_string())?;
-            let level1 = parquet::basic::ZstdLevel::try_new(1).map_err(|e| e.to_string())?;
             let mut props = WriterProperties::builder()
                 .set_created_by(format!("gravity-ft {}", env!("CARGO_PKG_VERSION")))
-                .set_compression(Compression::ZSTD(level1))
+                .set_compression(Compression::LZ4_RAW)
                 .set_statistics_enabled(EnabledStatistics::Chunk)
                 // One row group per batch: the caller decides where they end.
                 .set_max_row_group_row_count(None);
@@ -855,11 +855,11 @@ mod parquet {
         pub(super) fn write_batch(
             &mut self,
             specs: &[ColumnSpec],
-            columns: Vec<ColumnValues>,
+            columns: &[ColumnValues],
         ) -> Result<(), String> {
             let e = |x: parquet::errors::ParquetError| x.to_string();
             let mut rg = self.writer.next_row_group().map_err(e)?;
-            for (spec, values) in specs.iter().zip(&columns) {
+            for (spec, values) in specs.iter().zip(columns) {
                 let mut col = rg
                     .next_column()
                     .map_err(e)?

@@ -30,8 +30,8 @@
 
 use crate::instrument::{Polarization, N_OUT};
 use crate::io::recording::{
-    unwrap_time_1j, DetectorRegion, FrameBlock, Header, IoError, KeyValue, Keyword, Layout, Opdc,
-    Recording,
+    DetectorRegion, FrameBlock, Header, IoError, KeyValue, Keyword, Layout, Opdc, Recording,
+    TimeUnwrap,
 };
 use fitsio::sys;
 use std::ffi::CString;
@@ -1845,36 +1845,142 @@ fn numeric_col<'a>(
     Ok(Some(c))
 }
 
-/// Read a `TIME` column (1J unwrapped, or 1K).
-fn read_time(
-    fits: &Fits,
-    file: &Path,
-    ext: &str,
-    c: &ColInfo,
-    nrows: usize,
-) -> Result<Vec<i64>, IoError> {
-    let e = |s: c_int| IoError::content(file, ext, Some("TIME"), status_text(s));
-    match c.typecode {
-        TLONG => {
-            let mut raw = vec![0i32; nrows];
-            fits.read_num::<i32>(c.num, 0, &mut raw).map_err(e)?;
-            Ok(unwrap_time_1j(&raw))
+/// A `TIME` column (1J or 1K, µs) read block by block instead of kept in memory: a 1J value
+/// wraps after 2³¹ µs (35.8 min), so only the rows where the unwrapping adds 2³² are kept — a few
+/// per night — and any range of rows can be read and unwrapped on its own.
+#[derive(Debug, Clone)]
+struct TimeColumn {
+    hdu: c_int,
+    col: c_int,
+    /// 1K: no unwrapping.
+    wide: bool,
+    rows: usize,
+    /// Rows from which one more 2³² is added (increasing).
+    wraps: Vec<usize>,
+}
+
+/// Rows of TIME read at a time while scanning.
+const TIME_SCAN_ROWS: usize = 65536;
+
+impl TimeColumn {
+    /// Scans the column once (in blocks, memory independent of its length) for its wraps; with
+    /// `increasing`, a TIME that does not increase is an error naming the row.
+    fn scan(
+        fits: &Fits,
+        file: &Path,
+        ext: &str,
+        hdu: c_int,
+        c: &ColInfo,
+        rows: usize,
+        increasing: bool,
+    ) -> Result<TimeColumn, IoError> {
+        let wide = match c.typecode {
+            TLONG => false,
+            TLONGLONG => true,
+            _ => {
+                return Err(IoError::content(
+                    file,
+                    ext,
+                    Some("TIME"),
+                    format!(
+                        "type {}{}, expected 1J or 1K (µs)",
+                        c.repeat,
+                        c.tform_letter()
+                    ),
+                ))
+            }
+        };
+        let mut column = TimeColumn {
+            hdu,
+            col: c.num,
+            wide,
+            rows,
+            wraps: vec![],
+        };
+        let mut prev: Option<i64> = None;
+        let mut unwrap = TimeUnwrap::default();
+        let mut start = 0;
+        let mut raw = vec![];
+        while start < rows {
+            let n = TIME_SCAN_ROWS.min(rows - start);
+            column.read_raw(fits, file, ext, start, n, &mut raw)?;
+            for (i, &r) in raw.iter().enumerate() {
+                let t = if wide {
+                    r
+                } else {
+                    let (t, wrapped) = unwrap.push(r);
+                    if wrapped {
+                        column.wraps.push(start + i);
+                    }
+                    t
+                };
+                if let Some(p) = prev {
+                    if increasing && t <= p {
+                        return Err(IoError::content(
+                            file,
+                            ext,
+                            Some("TIME"),
+                            format!(
+                                "not increasing at row {} (1-based): {t} µs after {p} µs",
+                                start + i + 1
+                            ),
+                        ));
+                    }
+                }
+                prev = Some(t);
+            }
+            start += n;
         }
-        TLONGLONG => {
-            let mut t = vec![0i64; nrows];
-            fits.read_num::<i64>(c.num, 0, &mut t).map_err(e)?;
-            Ok(t)
+        Ok(column)
+    }
+
+    /// The stored values of rows `start .. start + n`, as i64.
+    fn read_raw(
+        &self,
+        fits: &Fits,
+        file: &Path,
+        ext: &str,
+        start: usize,
+        n: usize,
+        out: &mut Vec<i64>,
+    ) -> Result<(), IoError> {
+        let e = |s: c_int| IoError::content(file, ext, Some("TIME"), status_text(s));
+        fits.move_to(self.hdu).map_err(e)?;
+        out.clear();
+        out.resize(n, 0);
+        if self.wide {
+            fits.read_num::<i64>(self.col, start, out).map_err(e)
+        } else {
+            let mut raw = vec![0i32; n];
+            fits.read_num::<i32>(self.col, start, &mut raw).map_err(e)?;
+            for (o, r) in out.iter_mut().zip(raw) {
+                *o = r as i64;
+            }
+            Ok(())
         }
-        _ => Err(IoError::content(
-            file,
-            ext,
-            Some("TIME"),
-            format!(
-                "type {}{}, expected 1J or 1K (µs)",
-                c.repeat,
-                c.tform_letter()
-            ),
-        )),
+    }
+
+    /// Rows `start .. start + n`, unwrapped (µs), appended to `out`.
+    fn read(
+        &self,
+        fits: &Fits,
+        file: &Path,
+        ext: &str,
+        start: usize,
+        n: usize,
+        out: &mut Vec<i64>,
+    ) -> Result<(), IoError> {
+        let mut raw = vec![];
+        self.read_raw(fits, file, ext, start, n, &mut raw)?;
+        let mut w = self.wraps.partition_point(|&k| k <= start);
+        out.reserve(n);
+        for (i, r) in raw.into_iter().enumerate() {
+            while w < self.wraps.len() && self.wraps[w] <= start + i {
+                w += 1;
+            }
+            out.push(r + ((w as i64) << 32));
+        }
+        Ok(())
     }
 }
 
@@ -2223,18 +2329,18 @@ pub struct FitsRecording {
     header: Header,
     layout: Layout,
     wavelengths_known: bool,
-    times: Vec<i64>,
+    times: TimeColumn,
     data: DataHdu,
     opdc_hdu: Option<c_int>,
-    /// `OPDC` TIME, unwrapped, read at the first OPDC access.
-    opdc_times: Option<Vec<i64>>,
+    /// `OPDC` TIME, scanned at the first OPDC access.
+    opdc_times: Option<TimeColumn>,
 }
 
 impl std::fmt::Debug for FitsRecording {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("FitsRecording")
             .field("path", &self.path)
-            .field("frames", &self.times.len())
+            .field("frames", &self.times.rows)
             .field("nx", &self.layout.nx)
             .field("channels", &self.layout.wavelengths_m.len())
             .field("polarization", &self.layout.polarization)
@@ -2260,20 +2366,7 @@ impl FitsRecording {
         let (ft, data, time_col) = read_ft_layout(&fits, path, &hdus, &header, EXT_DATA)?;
         fits.move_to(data.num)
             .map_err(|s| IoError::content(path, EXT_DATA, None, status_text(s)))?;
-        let times = read_time(&fits, path, EXT_DATA, &time_col, data.nrows)?;
-        if let Some(k) = (1..times.len()).find(|&k| times[k] <= times[k - 1]) {
-            return Err(IoError::content(
-                path,
-                EXT_DATA,
-                Some("TIME"),
-                format!(
-                    "not increasing at row {} (1-based): {} µs after {} µs",
-                    k + 1,
-                    times[k],
-                    times[k - 1]
-                ),
-            ));
-        }
+        let times = TimeColumn::scan(&fits, path, EXT_DATA, data.num, &time_col, data.nrows, true)?;
         let opdc_hdu = hdus
             .iter()
             .find(|h| h.is_table && h.extname.eq_ignore_ascii_case(EXT_OPDC))
@@ -2323,7 +2416,7 @@ impl Recording for FitsRecording {
     }
 
     fn n_frames(&self) -> usize {
-        self.times.len()
+        self.times.rows
     }
 
     fn read_frames(
@@ -2333,7 +2426,7 @@ impl Recording for FitsRecording {
         block: &mut FrameBlock,
     ) -> Result<usize, IoError> {
         block.clear();
-        let total = self.times.len();
+        let total = self.times.rows;
         if start >= total || max == 0 {
             return Ok(0);
         }
@@ -2347,10 +2440,15 @@ impl Recording for FitsRecording {
                 format!("rows {}..{}: {}", start + 1, start + n, status_text(s)),
             )
         };
+        self.times.read(
+            &self.fits,
+            &self.path,
+            EXT_DATA,
+            start,
+            n,
+            &mut block.time_us,
+        )?;
         self.fits.move_to(self.data.num).map_err(e)?;
-        block
-            .time_us
-            .extend_from_slice(&self.times[start..start + n]);
         block.pix.resize(n * npix, 0.0);
         self.fits
             .read_num::<f32>(self.data.pix_col, start, &mut block.pix)
@@ -2362,7 +2460,10 @@ impl Recording for FitsRecording {
     }
 
     fn frame_times(&mut self) -> Result<Vec<i64>, IoError> {
-        Ok(self.times.clone())
+        let mut t = vec![];
+        self.times
+            .read(&self.fits, &self.path, EXT_DATA, 0, self.times.rows, &mut t)?;
+        Ok(t)
     }
 
     fn opdc_len(&mut self) -> Result<usize, IoError> {
@@ -2378,8 +2479,7 @@ impl Recording for FitsRecording {
         let Some(num) = self.opdc_hdu else {
             return Ok(None);
         };
-        // A 1J TIME unwraps from the first row: the table's times are read once and kept (as
-        // the frames' are), the other columns block by block.
+        // A 1J TIME unwraps from the first row: the column is scanned once for its wraps.
         if self.opdc_times.is_none() {
             let e = |col: Option<&str>, s: c_int| {
                 IoError::content(&self.path, EXT_OPDC, col, status_text(s))
@@ -2389,9 +2489,13 @@ impl Recording for FitsRecording {
             let cols = self.fits.columns().map_err(|s| e(None, s))?;
             let time =
                 numeric_col(&self.path, EXT_OPDC, &cols, "TIME", Some(1), true)?.expect("required");
-            self.opdc_times = Some(read_time(&self.fits, &self.path, EXT_OPDC, time, n)?);
+            self.opdc_times = Some(TimeColumn::scan(
+                &self.fits, &self.path, EXT_OPDC, num, time, n, false,
+            )?);
         }
-        let times = self.opdc_times.as_deref().unwrap_or_default();
+        let Some(times) = &self.opdc_times else {
+            return Ok(None);
+        };
         read_opdc(&self.fits, &self.path, num, times, start, max).map(Some)
     }
 }
@@ -2401,7 +2505,7 @@ fn read_opdc(
     fits: &Fits,
     file: &Path,
     num: c_int,
-    times: &[i64],
+    times: &TimeColumn,
     start: usize,
     max: usize,
 ) -> Result<Opdc, IoError> {
@@ -2411,8 +2515,10 @@ fn read_opdc(
     let nrows = fits.nrows().map_err(|s| e(None, s))?;
     let start = start.min(nrows);
     let n = max.min(nrows - start);
+    let mut time_us = Vec::with_capacity(n);
+    times.read(fits, file, ext, start, n, &mut time_us)?;
+    fits.move_to(num).map_err(|s| e(None, s))?;
     let cols = fits.columns().map_err(|s| e(None, s))?;
-    let time_us = times[start..start + n].to_vec();
 
     let ints = |name: &str| -> Result<Option<Vec<i32>>, IoError> {
         let Some(c) = numeric_col(file, ext, &cols, name, Some(1), false)? else {

@@ -1301,7 +1301,7 @@ fn count_from_message_index(file: &mut File, offset: u64, channel: u16) -> Resul
     let record_len = u64::from_le_bytes([h[1], h[2], h[3], h[4], h[5], h[6], h[7], h[8]]);
     let ch = u16::from_le_bytes([h[9], h[10]]);
     let entries = u32::from_le_bytes([h[11], h[12], h[13], h[14]]) as u64;
-    if h[0] != 0x07 || ch != channel || entries % 16 != 0 || record_len != 6 + entries {
+    if h[0] != 0x07 || ch != channel || !entries.is_multiple_of(16) || record_len != 6 + entries {
         return Err(format!("bad message index record at byte {offset}"));
     }
     Ok((entries / 16) as usize)

@@ -525,21 +525,32 @@ pub fn time_gaps(time_us: &[i64]) -> Vec<(usize, i64)> {
 /// Unwrap a 32-bit `TIME` that wrapped (1J µs wraps after 35.8 min): a step backwards by more
 /// than half the range is a wrap.
 pub fn unwrap_time_1j(raw: &[i32]) -> Vec<i64> {
-    let mut out = Vec::with_capacity(raw.len());
-    let mut offset = 0i64;
-    let mut prev: Option<i64> = None;
-    for &r in raw {
-        let mut t = r as i64 + offset;
-        if let Some(p) = prev {
+    let mut u = TimeUnwrap::default();
+    raw.iter().map(|&r| u.push(r as i64).0).collect()
+}
+
+/// The rule of [`unwrap_time_1j`], one value at a time, for readers that unwrap block by block.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct TimeUnwrap {
+    prev: Option<i64>,
+    offset: i64,
+}
+
+impl TimeUnwrap {
+    /// The next stored value → (unwrapped time, whether 2³² was added from this value on).
+    pub fn push(&mut self, raw: i64) -> (i64, bool) {
+        let mut t = raw + self.offset;
+        let mut wrapped = false;
+        if let Some(p) = self.prev {
             if p - t > (1i64 << 31) {
-                offset += 1i64 << 32;
+                self.offset += 1i64 << 32;
                 t += 1i64 << 32;
+                wrapped = true;
             }
         }
-        out.push(t);
-        prev = Some(t);
+        self.prev = Some(t);
+        (t, wrapped)
     }
-    out
 }
 
 /// A readable exposure, whatever its container. Frames are read in blocks so that memory does

@@ -417,7 +417,7 @@ fn naive_welch(x: &[f64], fs: f64, nperseg: usize) -> (Vec<f64>, Vec<f64>) {
                 re += v * ang.cos();
                 im += v * ang.sin();
             }
-            let one_sided = if k == 0 || (nperseg % 2 == 0 && k == nperseg / 2) {
+            let one_sided = if k == 0 || (nperseg.is_multiple_of(2) && k == nperseg / 2) {
                 1.0
             } else {
                 2.0

@@ -69,7 +69,7 @@ fn write_batches(path: &Path, format: TableFormat, sizes: &[usize]) {
     let mut w = TableWriter::create(path, format, specs(), false).unwrap();
     let mut k = 0;
     for &s in sizes {
-        w.write_batch(rows(k, s)).unwrap();
+        w.write_batch(&rows(k, s)).unwrap();
         k += s;
         assert_eq!(w.rows_written(), k);
     }
@@ -166,7 +166,7 @@ fn unfinished_writer_leaves_no_file() {
         let path = d.join(format!("t.{}", format.extension()));
         match TableWriter::create(&path, format, specs(), false) {
             Ok(mut w) => {
-                w.write_batch(rows(0, 10)).unwrap();
+                w.write_batch(&rows(0, 10)).unwrap();
                 assert_eq!(w.rows_written(), 10);
                 // A temporary file exists while writing, in the product's directory.
                 assert_eq!(std::fs::read_dir(&d).unwrap().count(), 1);
@@ -197,7 +197,7 @@ fn existing_file_needs_force() {
     assert_eq!(std::fs::read_to_string(&path).unwrap(), "old\n");
     let mut w = TableWriter::create(&path, TableFormat::Csv, specs(), true).unwrap();
     // The old file stays until finish.
-    w.write_batch(rows(0, 3)).unwrap();
+    w.write_batch(&rows(0, 3)).unwrap();
     assert_eq!(std::fs::read_to_string(&path).unwrap(), "old\n");
     w.finish().unwrap();
     assert_same(&read_table(&path).unwrap(), &rows(0, 3));
@@ -208,25 +208,25 @@ fn bad_batches_are_rejected_and_write_nothing() {
     let d = dir("bad-batch");
     let path = d.join("t.csv");
     let mut w = TableWriter::create(&path, TableFormat::Csv, specs(), false).unwrap();
-    w.write_batch(rows(0, 2)).unwrap();
+    w.write_batch(&rows(0, 2)).unwrap();
     // Too few columns.
     let mut short = rows(2, 2);
     short.pop();
-    let e = w.write_batch(short).unwrap_err();
+    let e = w.write_batch(&short).unwrap_err();
     assert!(e.to_string().contains("3 columns, the table has 4"), "{e}");
     // Wrong kind (order swapped).
     let mut swapped = rows(2, 2);
     swapped.swap(0, 1);
-    let e = w.write_batch(swapped).unwrap_err();
+    let e = w.write_batch(&swapped).unwrap_err();
     assert!(e.to_string().contains("column `x` is f64"), "{e}");
     // Unequal lengths.
     let mut uneven = rows(2, 2);
     uneven[2] = ColumnValues::Bool(vec![true]);
-    let e = w.write_batch(uneven).unwrap_err();
+    let e = w.write_batch(&uneven).unwrap_err();
     assert!(e.to_string().contains("column `flag` has 1 values"), "{e}");
     assert!(matches!(e, ColumnarError::Schema { ref file, .. } if file == &path));
     assert_eq!(w.rows_written(), 2);
-    w.write_batch(rows(2, 3)).unwrap();
+    w.write_batch(&rows(2, 3)).unwrap();
     w.finish().unwrap();
     assert_same(&read_table(&path).unwrap(), &rows(0, 5));
     // Bad schemas.
@@ -400,7 +400,7 @@ mod parquet {
                     _ => unreachable!(),
                 })
                 .collect();
-            w.write_batch(part).unwrap();
+            w.write_batch(&part).unwrap();
         }
         w.finish().unwrap();
         let csv = d.join("pol.csv");

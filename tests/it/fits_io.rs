@@ -1099,3 +1099,43 @@ fn written_files_pass_fitsverify() {
         eprintln!("fitsverify {}: {}", f.display(), text.trim());
     }
 }
+
+/// A 1J TIME wraps after 2³¹ µs (35.8 min): the reader keeps only where it wraps, and every
+/// block, wherever it starts (before, across or after the wrap), reads the unwrapped times — of
+/// the frames and of the OPDC rows alike.
+#[test]
+fn a_1j_time_that_wraps_is_unwrapped_in_every_block() {
+    let dir = TempDir::new("wrap");
+    let l = layout(5, 1, Polarization::Combined);
+    let h = header(Polarization::Combined);
+    let n = 3000usize;
+    let t0 = (1i64 << 31) - 1_000_000;
+    let want: Vec<i64> = (0..n as i64).map(|i| t0 + 1100 * i).collect();
+    // What a 32-bit counter stores: the low 32 bits, as a signed integer.
+    let stored: Vec<i32> = want.iter().map(|&t| t as u32 as i32).collect();
+    assert!(
+        stored[0] > 0 && stored[n - 1] < 0,
+        "the test must cross the wrap"
+    );
+    let mut tables = eso_tables(&l, stored.clone(), "(24,5)", 120);
+    tables.push(Table::new("OPDC").with_column(Column::new(
+        "TIME",
+        "usec",
+        ColumnData::I32 {
+            values: stored,
+            repeat: 1,
+        },
+    )));
+    let p = dir.file("wrap.fits");
+    write_tables(&p, &h, &tables, false).unwrap();
+    let mut r = FitsRecording::open(&p).unwrap();
+    assert_eq!(r.n_frames(), n);
+    assert_eq!(r.frame_times().unwrap(), want);
+    let mut b = FrameBlock::default();
+    for start in [0, 500, 850, 909, 910, 2000, 2900] {
+        let got = r.read_frames(start, 300, &mut b).unwrap();
+        assert_eq!(b.time_us, want[start..start + got], "frames from {start}");
+        let o = r.read_opdc(start, 300).unwrap().unwrap();
+        assert_eq!(o.time_us, want[start..start + got], "OPDC from {start}");
+    }
+}

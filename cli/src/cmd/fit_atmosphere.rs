@@ -202,7 +202,7 @@ pub fn run(args: &FitAtmosphereArgs, global: &Global) -> Result<()> {
     // The copy goes to a temporary file first and appears only once the FITS product is written.
     let (specs, values) = columnar_copy(&product);
     let mut copy = TableWriter::create(&table_path, format, specs, args.force)?;
-    copy.write_batch(values)?;
+    copy.write_batch(&values)?;
     write_tables(&args.output, &ph, &[product], args.force)
         .with_context(|| format!("writing {}", args.output.display()))?;
     copy.finish()?;

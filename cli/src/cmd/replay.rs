@@ -492,7 +492,7 @@ pub fn run(args: &ReplayArgs, global: &Global) -> Result<()> {
         FormatArg::Csv => TableFormat::Csv,
     };
     let n = rec.n_frames();
-    let mut products = Products::new(ProductOptions {
+    let products = Products::new(ProductOptions {
         dir: staging.dir.clone(),
         format,
         nperseg: args.nperseg,
@@ -519,6 +519,8 @@ pub fn run(args: &ReplayArgs, global: &Global) -> Result<()> {
     }
     let checksums = std::thread::spawn(move || super::replay_products::checksums(files));
     let pb = progress_bar(args.quiet, n);
+    // The products are computed on a second thread while the core steps through the frames.
+    let mut observer = replay::ThreadedObserver::spawn(products);
     let stats = replay::run(
         rec.as_mut(),
         ReplaySetup {
@@ -528,10 +530,14 @@ pub fn run(args: &ReplayArgs, global: &Global) -> Result<()> {
             frames: None,
             pol_taps: Some(setup.pol_taps),
         },
-        &mut products,
+        &mut observer,
         &mut |done, _| pb.set_position(done as u64),
     )
     .with_context(|| format!("replaying {}", args.recording.display()))?;
+    let products = observer
+        .finish()
+        .map_err(anyhow::Error::msg)
+        .with_context(|| format!("replaying {}", args.recording.display()))?;
     pb.finish_and_clear();
     let summary = products.finish(
         &stats,

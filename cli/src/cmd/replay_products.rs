@@ -56,64 +56,58 @@ pub struct ProductOptions {
 }
 
 /// Columns of a table built row by row: the same function names the columns once (`Spec`) and
-/// pushes the values of every row (`Values`), so names and values cannot disagree.
-enum Cols {
+/// pushes the values of every row (`Values`), so names and values cannot disagree. Values go
+/// into one row-major buffer of `f64` (integers below 2⁵³ and booleans as 0/1 are exact), which
+/// costs one store per value on the replay's thread; the writer thread transposes the batch
+/// into typed columns.
+enum Cols<'a> {
     Spec(Vec<ColumnSpec>),
-    Values { cols: Vec<ColumnValues>, i: usize },
+    Values(&'a mut Vec<f64>),
 }
 
-impl Cols {
+impl Cols<'_> {
     fn f64(&mut self, prefix: &str, suffix: &str, v: f64) {
         match self {
             Cols::Spec(s) => s.push(ColumnSpec::f64(format!("{prefix}{suffix}"))),
-            Cols::Values { cols, i } => {
-                if let ColumnValues::F64(c) = &mut cols[*i] {
-                    c.push(v);
-                }
-                *i += 1;
-            }
+            Cols::Values(row) => row.push(v),
         }
     }
     fn i64(&mut self, name: &str, v: i64) {
         match self {
             Cols::Spec(s) => s.push(ColumnSpec::i64(name)),
-            Cols::Values { cols, i } => {
-                if let ColumnValues::I64(c) = &mut cols[*i] {
-                    c.push(v);
-                }
-                *i += 1;
-            }
+            Cols::Values(row) => row.push(v as f64),
         }
     }
     fn bool(&mut self, prefix: &str, suffix: &str, v: bool) {
         match self {
             Cols::Spec(s) => s.push(ColumnSpec::bool(format!("{prefix}{suffix}"))),
-            Cols::Values { cols, i } => {
-                if let ColumnValues::Bool(c) = &mut cols[*i] {
-                    c.push(v);
-                }
-                *i += 1;
-            }
+            Cols::Values(row) => row.push(if v { 1.0 } else { 0.0 }),
         }
     }
     fn f64s(&mut self, prefix: &str, names: &[&str], v: &[f64]) {
-        for (n, x) in names.iter().zip(v) {
-            self.f64(prefix, n, *x);
+        match self {
+            Cols::Spec(_) => {
+                for n in names {
+                    self.f64(prefix, n, 0.0);
+                }
+            }
+            Cols::Values(row) => row.extend_from_slice(&v[..names.len()]),
         }
     }
 }
 
-/// A table written in row groups of [`BATCH`] rows. The encoding (Parquet compression) runs on
-/// a writer thread fed through a bounded channel, so that it overlaps the core on a second CPU
-/// while memory stays at two batches in flight.
+/// A table written in row groups of [`BATCH`] rows. Transposing and encoding (Parquet
+/// compression) run on a writer thread fed through a bounded channel, so that they overlap the
+/// replay; the row buffers come back through a second channel and are reused, so memory stays at
+/// two batches in flight and no page is faulted in twice.
 struct Streamed {
-    /// Batches to write; `None` asks the writer to finish (a closed channel without it drops
-    /// the writer, which deletes its temporary file).
-    tx: Option<std::sync::mpsc::SyncSender<Option<Vec<ColumnValues>>>>,
+    /// Row-major batches to write; `None` asks the writer to finish (a closed channel without
+    /// it drops the writer, which deletes its temporary file).
+    tx: Option<std::sync::mpsc::SyncSender<Option<Vec<f64>>>>,
+    back: std::sync::mpsc::Receiver<Vec<f64>>,
     writer: Option<std::thread::JoinHandle<Result<(), String>>>,
-    specs: Vec<ColumnSpec>,
-    cols: Vec<ColumnValues>,
-    rows: usize,
+    width: usize,
+    rows: Vec<f64>,
     fill: fn(&mut Cols, &DitRecord, &RowContext),
 }
 
@@ -124,17 +118,39 @@ struct RowContext {
     has_sim: bool,
 }
 
-fn empty_columns(specs: &[ColumnSpec]) -> Vec<ColumnValues> {
+/// Typed columns of a row-major batch of `specs.len()` values per row (reusing `cols`).
+fn transpose(rows: &[f64], specs: &[ColumnSpec], cols: &mut Vec<ColumnValues>) {
     use gravity_ft::io::columnar::ColumnKind;
-    specs
-        .iter()
-        .map(|s| match s.kind {
-            ColumnKind::F64 => ColumnValues::F64(Vec::with_capacity(BATCH)),
-            ColumnKind::I64 => ColumnValues::I64(Vec::with_capacity(BATCH)),
-            ColumnKind::Bool => ColumnValues::Bool(Vec::with_capacity(BATCH)),
-            ColumnKind::Str => ColumnValues::Str(Vec::with_capacity(BATCH)),
-        })
-        .collect()
+    let w = specs.len();
+    if cols.len() != w {
+        *cols = specs
+            .iter()
+            .map(|s| match s.kind {
+                ColumnKind::I64 => ColumnValues::I64(vec![]),
+                ColumnKind::Bool => ColumnValues::Bool(vec![]),
+                ColumnKind::F64 | ColumnKind::Str => ColumnValues::F64(vec![]),
+            })
+            .collect();
+    }
+    let n = rows.len() / w;
+    for (j, c) in cols.iter_mut().enumerate() {
+        let column = (0..n).map(|r| rows[r * w + j]);
+        match c {
+            ColumnValues::F64(v) => {
+                v.clear();
+                v.extend(column);
+            }
+            ColumnValues::I64(v) => {
+                v.clear();
+                v.extend(column.map(|x| x as i64));
+            }
+            ColumnValues::Bool(v) => {
+                v.clear();
+                v.extend(column.map(|x| x != 0.0));
+            }
+            ColumnValues::Str(_) => unreachable!("replay tables have no string column"),
+        }
+    }
 }
 
 impl Streamed {
@@ -150,13 +166,21 @@ impl Streamed {
         let Cols::Spec(specs) = spec else {
             unreachable!()
         };
+        let width = specs.len();
         let mut writer = TableWriter::create(path, format, specs.clone(), false)
             .with_context(|| format!("creating {}", path.display()))?;
-        let (tx, rx) = std::sync::mpsc::sync_channel::<Option<Vec<ColumnValues>>>(1);
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Option<Vec<f64>>>(1);
+        let (back_tx, back) = std::sync::mpsc::channel::<Vec<f64>>();
         let handle = std::thread::spawn(move || -> Result<(), String> {
+            let mut cols = vec![];
             for batch in rx {
                 match batch {
-                    Some(b) => writer.write_batch(b).map_err(|e| e.to_string())?,
+                    Some(mut rows) => {
+                        transpose(&rows, &specs, &mut cols);
+                        writer.write_batch(&cols).map_err(|e| e.to_string())?;
+                        rows.clear();
+                        let _ = back_tx.send(rows);
+                    }
                     None => return writer.finish().map_err(|e| e.to_string()),
                 }
             }
@@ -164,41 +188,37 @@ impl Streamed {
         });
         Ok(Streamed {
             tx: Some(tx),
+            back,
             writer: Some(handle),
-            cols: empty_columns(&specs),
-            specs,
-            rows: 0,
+            width,
+            rows: Vec::with_capacity(BATCH * width),
             fill,
         })
     }
 
     fn push(&mut self, d: &DitRecord, ctx: &RowContext) -> Result<(), String> {
-        let mut v = Cols::Values {
-            cols: std::mem::take(&mut self.cols),
-            i: 0,
-        };
-        (self.fill)(&mut v, d, ctx);
-        let Cols::Values { cols, .. } = v else {
-            unreachable!()
-        };
-        self.cols = cols;
-        self.rows += 1;
-        if self.rows == BATCH {
+        let before = self.rows.len();
+        (self.fill)(&mut Cols::Values(&mut self.rows), d, ctx);
+        debug_assert_eq!(self.rows.len() - before, self.width);
+        if self.rows.len() == BATCH * self.width {
             self.flush()?;
         }
         Ok(())
     }
 
     fn flush(&mut self) -> Result<(), String> {
-        if self.rows == 0 {
+        if self.rows.is_empty() {
             return Ok(());
         }
-        let cols = std::mem::replace(&mut self.cols, empty_columns(&self.specs));
-        self.rows = 0;
+        let next = self
+            .back
+            .try_recv()
+            .unwrap_or_else(|_| Vec::with_capacity(BATCH * self.width));
+        let rows = std::mem::replace(&mut self.rows, next);
         let sent = self
             .tx
             .as_ref()
-            .is_some_and(|tx| tx.send(Some(cols)).is_ok());
+            .is_some_and(|tx| tx.send(Some(rows)).is_ok());
         if !sent {
             // The writer thread stopped: its error says why.
             return Err(self
