@@ -59,8 +59,11 @@
 //!   bias away from λ0. [`DebiasedVis::bias_leak`] gives `|mean_k e^{−iφ_{k,b,c}}|` per baseline
 //!   and channel: 0 means the bias cancels exactly.
 //!
-//! Memory is O(science frames): one open frame (with one accumulator per distinct `u_mod` seen
-//! in it) and the closed frames' means; nothing per DIT is kept.
+//! Memory: one open frame (with one accumulator per distinct `u_mod` seen in it), the last four
+//! closed frames (the next cycle's candidates), one pool per pattern for the exposure, and the
+//! results per cycle; nothing per DIT is kept. The closed frames themselves wait for
+//! [`VisAccumulator::take_frames`] (replay writes them to disk as they come, [`FrameVis::encode`])
+//! or [`VisAccumulator::finish`].
 //!
 //! Layout of the arrays: `nk = nwave · npol` channels, `k = channel + nwave · pol`; per
 //! baseline `b·nk + k` (baselines 12, 13, 14, 23, 24, 34), per telescope `t·nk + k`, per
@@ -168,10 +171,141 @@ pub struct VisAccumulator {
     /// Phase scale per channel (`λ0/λ_c`, or 1).
     scale: Vec<f64>,
     open: Option<OpenFrame>,
+    /// Closed frames not yet taken by [`VisAccumulator::take_frames`].
     frames: Vec<FrameVis>,
+    /// Closed frames so far (taken or not).
+    n_frames: usize,
+    /// The last (up to four) frames, the candidates for the next cycle.
+    window: Vec<FrameVis>,
+    cycles: Vec<DebiasedVis>,
+    /// The exposure's frames pooled per pattern, in order of first appearance.
+    pools: Vec<PatternPool>,
+    exposure_span: Option<FrameSpan>,
     notes: Vec<String>,
     n_skipped: u64,
     n_bad_length: u64,
+}
+
+/// What a debiased result says of the frames it comes from.
+#[derive(Debug, Clone, Copy)]
+struct FrameSpan {
+    first_frame: u64,
+    last_frame: u64,
+    /// Start of the first frame and end of the last (s).
+    t0: f64,
+    t1: f64,
+    n_frames: usize,
+    n_dit: usize,
+    int_time_s: f64,
+}
+
+impl FrameSpan {
+    fn of(f: &FrameVis) -> FrameSpan {
+        FrameSpan {
+            first_frame: f.science_frame,
+            last_frame: f.science_frame,
+            t0: f.time_s - 0.5 * f.int_time_s,
+            t1: f.time_s + 0.5 * f.int_time_s,
+            n_frames: 1,
+            n_dit: f.n_dit,
+            int_time_s: f.int_time_s,
+        }
+    }
+
+    /// `self` followed by `f`.
+    fn then(self, f: &FrameVis) -> FrameSpan {
+        let g = FrameSpan::of(f);
+        FrameSpan {
+            last_frame: g.last_frame,
+            t1: g.t1,
+            n_frames: self.n_frames + 1,
+            n_dit: self.n_dit + g.n_dit,
+            int_time_s: self.int_time_s + g.int_time_s,
+            ..self
+        }
+    }
+
+    fn of_frames(frames: &[FrameVis]) -> FrameSpan {
+        let (first, rest) = frames.split_first().expect("a span has frames");
+        rest.iter().fold(FrameSpan::of(first), |s, f| s.then(f))
+    }
+}
+
+/// The frames of one pattern merged one at a time: DIT-weighted means, and the DITs' pooled sum
+/// of squared deviations `Σ_f [(n_f − 1) s²_f + n_f |m_f − m|²]`, merged with Chan et al.'s
+/// update `M2 = M2_a + M2_b + |m_b − m_a|² n_a n_b / n` so that no frame is kept.
+#[derive(Debug, Clone)]
+struct PatternPool {
+    phase: [f64; N_BASE],
+    n: f64,
+    gamma: Vec<Complex64>,
+    gamma_m2: Vec<f64>,
+    flux: Vec<f64>,
+    flux_m2: Vec<f64>,
+    norm: Vec<f64>,
+    ff: Vec<f64>,
+}
+
+impl PatternPool {
+    fn new(f: &FrameVis) -> PatternPool {
+        let z = |v: &Vec<f64>| vec![0.0; v.len()];
+        let mut p = PatternPool {
+            phase: f.modulation_phase,
+            n: 0.0,
+            gamma: vec![Complex64::new(0.0, 0.0); f.gamma_mean.len()],
+            gamma_m2: z(&f.gamma_var),
+            flux: z(&f.flux_mean),
+            flux_m2: z(&f.flux_var),
+            norm: z(&f.norm),
+            ff: z(&f.ff_mean),
+        };
+        p.add(f);
+        p
+    }
+
+    fn add(&mut self, f: &FrameVis) {
+        let nb = f.n_dit as f64;
+        let n = self.n + nb;
+        if nb == 0.0 {
+            return;
+        }
+        let (wa, wb) = (self.n / n, nb / n);
+        let cross = self.n * nb / n;
+        let within = |var: f64| if f.n_dit >= 2 { (nb - 1.0) * var } else { 0.0 };
+        for i in 0..self.gamma.len() {
+            let d = f.gamma_mean[i] - self.gamma[i];
+            self.gamma_m2[i] += within(f.gamma_var[i]) + d.norm_sqr() * cross;
+            self.gamma[i] = self.gamma[i] * wa + f.gamma_mean[i] * wb;
+            self.norm[i] = self.norm[i] * wa + f.norm[i] * wb;
+            self.ff[i] = self.ff[i] * wa + f.ff_mean[i] * wb;
+        }
+        for i in 0..self.flux.len() {
+            let d = f.flux_mean[i] - self.flux[i];
+            self.flux_m2[i] += within(f.flux_var[i]) + d * d * cross;
+            self.flux[i] = self.flux[i] * wa + f.flux_mean[i] * wb;
+        }
+        self.n = n;
+    }
+
+    fn mean(&self) -> PatternMean {
+        let n = self.n;
+        let var_mean = |m2: &f64| {
+            if n < 2.0 {
+                f64::NAN
+            } else {
+                m2 / (n - 1.0) / n
+            }
+        };
+        PatternMean {
+            phase: self.phase,
+            gamma: self.gamma.clone(),
+            gamma_var_mean: self.gamma_m2.iter().map(var_mean).collect(),
+            norm: self.norm.clone(),
+            ff: self.ff.clone(),
+            flux: self.flux.clone(),
+            flux_var_mean: self.flux_m2.iter().map(var_mean).collect(),
+        }
+    }
 }
 
 /// Raw visibilities of one science frame (one modulation pattern).
@@ -231,6 +365,135 @@ pub struct FrameVis {
     pub t3_amp: Vec<f64>,
     /// Error of `t3_amp`.
     pub t3_amp_err: Vec<f64>,
+}
+
+impl FrameVis {
+    /// Appends the frame to `out` in a private binary form (native-endian, for a scratch file
+    /// read back by the same program with [`FrameVis::decode`]).
+    pub fn encode(&self, out: &mut Vec<u8>) {
+        let u = |out: &mut Vec<u8>, x: u64| out.extend_from_slice(&x.to_ne_bytes());
+        let f = |out: &mut Vec<u8>, v: &[f64]| {
+            u(out, v.len() as u64);
+            for x in v {
+                out.extend_from_slice(&x.to_ne_bytes());
+            }
+        };
+        let c = |out: &mut Vec<u8>, v: &[Complex64]| {
+            u(out, v.len() as u64);
+            for x in v {
+                out.extend_from_slice(&x.re.to_ne_bytes());
+                out.extend_from_slice(&x.im.to_ne_bytes());
+            }
+        };
+        u(out, self.science_frame);
+        f(out, &[self.time_s, self.int_time_s]);
+        u(out, self.n_dit as u64);
+        u(out, self.n_skipped as u64);
+        u(out, self.n_other_pattern as u64);
+        f(out, &self.u_mod);
+        f(out, &self.modulation_phase);
+        u(out, self.pattern.map_or(u64::MAX, |p| p as u64));
+        c(out, &self.gamma_mean);
+        for v in [
+            &self.gamma_var,
+            &self.flux_mean,
+            &self.flux_var,
+            &self.norm,
+            &self.ff_mean,
+        ] {
+            f(out, v);
+        }
+        c(out, &self.vis);
+        for v in [
+            &self.vis_amp,
+            &self.vis_amp_err,
+            &self.vis_phi,
+            &self.vis_phi_err,
+            &self.vis2,
+            &self.vis2_err,
+        ] {
+            f(out, v);
+        }
+        c(out, &self.bispectrum);
+        for v in [
+            &self.t3_phi,
+            &self.t3_phi_err,
+            &self.t3_amp,
+            &self.t3_amp_err,
+        ] {
+            f(out, v);
+        }
+    }
+
+    /// Reads one frame written by [`FrameVis::encode`] from the front of `bytes` (advancing
+    /// it); `None` when `bytes` is empty or does not hold a whole frame.
+    pub fn decode(bytes: &mut &[u8]) -> Option<FrameVis> {
+        fn take<const N: usize>(b: &mut &[u8]) -> Option<[u8; N]> {
+            let (h, t) = b.split_first_chunk::<N>()?;
+            *b = t;
+            Some(*h)
+        }
+        let u = |b: &mut &[u8]| take::<8>(b).map(u64::from_ne_bytes);
+        let x = |b: &mut &[u8]| take::<8>(b).map(f64::from_ne_bytes);
+        let f = |b: &mut &[u8]| -> Option<Vec<f64>> {
+            let n = usize::try_from(u(b)?).ok()?;
+            if b.len() < n.checked_mul(8)? {
+                return None;
+            }
+            (0..n).map(|_| x(b)).collect()
+        };
+        let c = |b: &mut &[u8]| -> Option<Vec<Complex64>> {
+            let n = usize::try_from(u(b)?).ok()?;
+            if b.len() < n.checked_mul(16)? {
+                return None;
+            }
+            (0..n).map(|_| Some(Complex64::new(x(b)?, x(b)?))).collect()
+        };
+        let arr = |b: &mut &[u8]| -> Option<[f64; N_BASE]> { f(b)?.try_into().ok() };
+        let science_frame = u(bytes)?;
+        let times = f(bytes)?;
+        let [time_s, int_time_s] = times[..] else {
+            return None;
+        };
+        let n_dit = u(bytes)? as usize;
+        let n_skipped = u(bytes)? as usize;
+        let n_other_pattern = u(bytes)? as usize;
+        let u_mod: [f64; N_TEL] = f(bytes)?.try_into().ok()?;
+        let modulation_phase = arr(bytes)?;
+        let pattern = match u(bytes)? {
+            u64::MAX => None,
+            p => Some(p as usize),
+        };
+        Some(FrameVis {
+            science_frame,
+            time_s,
+            int_time_s,
+            n_dit,
+            n_skipped,
+            n_other_pattern,
+            u_mod,
+            modulation_phase,
+            pattern,
+            gamma_mean: c(bytes)?,
+            gamma_var: f(bytes)?,
+            flux_mean: f(bytes)?,
+            flux_var: f(bytes)?,
+            norm: f(bytes)?,
+            ff_mean: f(bytes)?,
+            vis: c(bytes)?,
+            vis_amp: f(bytes)?,
+            vis_amp_err: f(bytes)?,
+            vis_phi: f(bytes)?,
+            vis_phi_err: f(bytes)?,
+            vis2: f(bytes)?,
+            vis2_err: f(bytes)?,
+            bispectrum: c(bytes)?,
+            t3_phi: f(bytes)?,
+            t3_phi_err: f(bytes)?,
+            t3_amp: f(bytes)?,
+            t3_amp_err: f(bytes)?,
+        })
+    }
 }
 
 /// Debiased visibilities of a set of frames covering the four patterns.
@@ -351,6 +614,11 @@ impl VisAccumulator {
             scale: vec![1.0; nwave],
             open: None,
             frames: Vec::new(),
+            n_frames: 0,
+            window: Vec::with_capacity(4),
+            cycles: Vec::new(),
+            pools: Vec::new(),
+            exposure_span: None,
             notes: Vec::new(),
             n_skipped: 0,
             n_bad_length: 0,
@@ -544,7 +812,7 @@ impl VisAccumulator {
         let pattern = MODULATION_PATTERNS
             .iter()
             .position(|p| same_pattern(p, u_mod));
-        self.frames.push(FrameVis {
+        self.closed(FrameVis {
             science_frame: open.science_frame,
             time_s,
             int_time_s,
@@ -575,18 +843,15 @@ impl VisAccumulator {
         });
     }
 
-    /// Closes the current science frame, the last cycle and the exposure.
-    pub fn finish(mut self) -> VisResult {
-        self.close_frame();
-        let nk = self.nk();
-        let frames = std::mem::take(&mut self.frames);
-        let mut notes = std::mem::take(&mut self.notes);
-
-        // Cycles: four consecutive frames, four distinct patterns, no overlap.
-        let mut cycles = Vec::new();
-        let mut i = 0;
-        while i + 4 <= frames.len() {
-            let w = &frames[i..i + 4];
+    /// A frame has closed: it joins the cycle window and its pattern's pool, and waits in
+    /// `frames` for [`VisAccumulator::take_frames`] or [`VisAccumulator::finish`].
+    fn closed(&mut self, f: FrameVis) {
+        self.n_frames += 1;
+        // Cycles: four consecutive frames, four distinct patterns, no overlap (a window that
+        // does not make a cycle slides by one frame).
+        self.window.push(f.clone());
+        if self.window.len() == 4 {
+            let w = &self.window;
             let consecutive = w
                 .windows(2)
                 .all(|p| p[1].science_frame == p[0].science_frame + 1);
@@ -595,46 +860,64 @@ impl VisAccumulator {
             });
             if consecutive && distinct {
                 let means: Vec<PatternMean> = w.iter().map(frame_mean).collect();
-                cycles.push(self.debias(&means, w));
-                i += 4;
+                let cycle = self.debias(&means, FrameSpan::of_frames(w));
+                self.cycles.push(cycle);
+                self.window.clear();
             } else {
-                i += 1;
+                self.window.remove(0);
             }
         }
-        let complete = frames.len() / 4;
+        // Exposure: per pattern over all its frames.
+        match self
+            .pools
+            .iter_mut()
+            .find(|p| same_pattern(&p.phase, &f.modulation_phase))
+        {
+            Some(p) => p.add(&f),
+            None => self.pools.push(PatternPool::new(&f)),
+        }
+        self.exposure_span = Some(match self.exposure_span {
+            Some(s) => s.then(&f),
+            None => FrameSpan::of(&f),
+        });
+        self.frames.push(f);
+    }
+
+    /// The frames closed since the last call, in order: a caller that writes them out as they
+    /// come (replay spills them to disk) keeps the accumulator's memory independent of the
+    /// exposure's length. They are then absent from [`VisResult::frames`].
+    pub fn take_frames(&mut self) -> Vec<FrameVis> {
+        std::mem::take(&mut self.frames)
+    }
+
+    /// Closes the current science frame, the last cycle and the exposure.
+    pub fn finish(mut self) -> VisResult {
+        self.close_frame();
+        let frames = std::mem::take(&mut self.frames);
+        let mut notes = std::mem::take(&mut self.notes);
+        let cycles = std::mem::take(&mut self.cycles);
+        let complete = self.n_frames / 4;
         if cycles.len() < complete {
             notes.push(format!(
                 "{} complete cycles of four patterns among {} frames (gaps, skipped frames or repeated patterns break cycles)",
                 cycles.len(),
-                frames.len()
+                self.n_frames
             ));
         }
-
-        // Exposure: per pattern over all its frames.
-        let mut classes: Vec<Vec<&FrameVis>> = Vec::new();
-        for f in &frames {
-            match classes
-                .iter_mut()
-                .find(|c| same_pattern(&c[0].modulation_phase, &f.modulation_phase))
-            {
-                Some(c) => c.push(f),
-                None => classes.push(vec![f]),
+        let (exposure, exposure_note) = match (self.pools.len(), self.exposure_span) {
+            (4, Some(span)) => {
+                let means: Vec<PatternMean> = self.pools.iter().map(PatternPool::mean).collect();
+                (Some(self.debias(&means, span)), None)
             }
-        }
-        let (exposure, exposure_note) = match classes.len() {
-            4 => {
-                let means: Vec<PatternMean> = classes.iter().map(|c| pooled_mean(c, nk)).collect();
-                (Some(self.debias(&means, &frames)), None)
-            }
-            0 => (None, Some("no valid DIT in the exposure".to_string())),
-            n if n < 4 => (
+            (0, _) | (_, None) => (None, Some("no valid DIT in the exposure".to_string())),
+            (n, _) if n < 4 => (
                 None,
                 Some(format!(
                     "only {n} of the four modulation patterns are present (phases per baseline: {:?}): an additive bias cannot be cancelled",
-                    classes.iter().map(|c| c[0].modulation_phase).collect::<Vec<_>>()
+                    self.pools.iter().map(|p| p.phase).collect::<Vec<_>>()
                 )),
             ),
-            n => (
+            (n, _) => (
                 None,
                 Some(format!(
                     "{n} distinct modulation patterns where the debiasing expects four"
@@ -654,9 +937,8 @@ impl VisAccumulator {
         }
     }
 
-    /// Equal-weight de-rotated mean of pattern means (`frames`: the frames they come from, for
-    /// the time stamps).
-    fn debias(&self, means: &[PatternMean], frames: &[FrameVis]) -> DebiasedVis {
+    /// Equal-weight de-rotated mean of pattern means (`span`: the frames they come from).
+    fn debias(&self, means: &[PatternMean], span: FrameSpan) -> DebiasedVis {
         let nk = self.nk();
         let m = means.len() as f64;
         let mut gamma = vec![Complex64::new(0.0, 0.0); N_BASE * nk];
@@ -720,17 +1002,13 @@ impl VisAccumulator {
                 );
             }
         }
-        let first = frames.first();
-        let last = frames.last();
-        let t0 = first.map_or(0.0, |f| f.time_s - 0.5 * f.int_time_s);
-        let t1 = last.map_or(0.0, |f| f.time_s + 0.5 * f.int_time_s);
         DebiasedVis {
-            first_frame: first.map_or(0, |f| f.science_frame),
-            last_frame: last.map_or(0, |f| f.science_frame),
-            n_frames: frames.len(),
-            n_dit: frames.iter().map(|f| f.n_dit).sum(),
-            time_s: 0.5 * (t0 + t1),
-            int_time_s: frames.iter().map(|f| f.int_time_s).sum(),
+            first_frame: span.first_frame,
+            last_frame: span.last_frame,
+            n_frames: span.n_frames,
+            n_dit: span.n_dit,
+            time_s: 0.5 * (span.t0 + span.t1),
+            int_time_s: span.int_time_s,
             pattern_phases: means.iter().map(|p| p.phase).collect(),
             gamma,
             gamma_err: gvar.iter().map(|v| v.sqrt()).collect(),
@@ -765,75 +1043,5 @@ fn frame_mean(f: &FrameVis) -> PatternMean {
         ff: f.ff_mean.clone(),
         flux: f.flux_mean.clone(),
         flux_var_mean: f.flux_var.iter().map(|&v| var_of_mean(v, n)).collect(),
-    }
-}
-
-/// The DIT-weighted mean of several frames of one pattern, with the pooled variance
-/// `Σ_f [(n_f − 1) s²_f + n_f |m_f − m|²] / (n − 1)` of the DITs.
-fn pooled_mean(frames: &[&FrameVis], nk: usize) -> PatternMean {
-    let n: f64 = frames.iter().map(|f| f.n_dit as f64).sum();
-    let wmean_c = |get: &dyn Fn(&FrameVis) -> &Vec<Complex64>, len: usize| -> Vec<Complex64> {
-        let mut out = vec![Complex64::new(0.0, 0.0); len];
-        for f in frames {
-            for (o, &x) in out.iter_mut().zip(get(f)) {
-                *o += x * (f.n_dit as f64 / n);
-            }
-        }
-        out
-    };
-    let wmean_r = |get: &dyn Fn(&FrameVis) -> &Vec<f64>, len: usize| -> Vec<f64> {
-        let mut out = vec![0.0; len];
-        for f in frames {
-            for (o, &x) in out.iter_mut().zip(get(f)) {
-                *o += x * (f.n_dit as f64 / n);
-            }
-        }
-        out
-    };
-    let gamma = wmean_c(&|f| &f.gamma_mean, N_BASE * nk);
-    let flux = wmean_r(&|f| &f.flux_mean, N_TEL * nk);
-    let pooled = |mean_dev: &dyn Fn(&FrameVis, usize) -> f64,
-                  var: &dyn Fn(&FrameVis, usize) -> f64,
-                  len: usize|
-     -> Vec<f64> {
-        (0..len)
-            .map(|i| {
-                if n < 2.0 {
-                    return f64::NAN;
-                }
-                let m2: f64 = frames
-                    .iter()
-                    .map(|f| {
-                        let nf = f.n_dit as f64;
-                        let within = if f.n_dit >= 2 {
-                            (nf - 1.0) * var(f, i)
-                        } else {
-                            0.0
-                        };
-                        within + nf * mean_dev(f, i)
-                    })
-                    .sum();
-                m2 / (n - 1.0) / n
-            })
-            .collect()
-    };
-    let gamma_var_mean = pooled(
-        &|f, i| (f.gamma_mean[i] - gamma[i]).norm_sqr(),
-        &|f, i| f.gamma_var[i],
-        N_BASE * nk,
-    );
-    let flux_var_mean = pooled(
-        &|f, i| (f.flux_mean[i] - flux[i]).powi(2),
-        &|f, i| f.flux_var[i],
-        N_TEL * nk,
-    );
-    PatternMean {
-        phase: frames[0].modulation_phase,
-        gamma,
-        gamma_var_mean,
-        norm: wmean_r(&|f| &f.norm, N_BASE * nk),
-        ff: wmean_r(&|f| &f.ff_mean, N_BASE * nk),
-        flux,
-        flux_var_mean,
     }
 }

@@ -837,6 +837,10 @@ mod parquet {
                 .set_created_by(format!("gravity-ft {}", env!("CARGO_PKG_VERSION")))
                 .set_compression(Compression::LZ4_RAW)
                 .set_statistics_enabled(EnabledStatistics::Chunk)
+                // One page per column chunk (a batch is far below the page size): an offset
+                // index would only repeat the chunk's offset, and it is kept in memory until the
+                // footer is written.
+                .set_offset_index_disabled(true)
                 // One row group per batch: the caller decides where they end.
                 .set_max_row_group_row_count(None);
             for c in columns.iter().filter(|c| c.kind == ColumnKind::F64) {

@@ -2,7 +2,7 @@
 //! with a known visibility, the modulation patterns the core applies and an additive bias,
 //! against closed forms.
 
-use gravity_ft::analysis::debias::{VisAccumulator, VisResult};
+use gravity_ft::analysis::debias::{FrameVis, VisAccumulator, VisResult};
 use gravity_ft::geometry::{pistons_to_opd, BASELINES, N_BASE, N_TEL, TRIANGLE_BASELINES};
 use gravity_ft::rt::gd::{modulation, MODULATION_PATTERNS};
 use num_complex::Complex64;
@@ -498,4 +498,89 @@ fn chromatic_derotation_and_bias_leak() {
     assert!(VisAccumulator::new(NWAVE, 1)
         .with_wavelengths(-1.0, &lam)
         .is_err());
+}
+
+/// Taking the closed frames as they come (what replay does, to spill them to disk) leaves the
+/// cycles and the exposure unchanged, and the exposure's pooled error — merged frame by frame —
+/// equals the two-pass variance of all DITs of each pattern computed here from the Γ values.
+#[test]
+fn taking_frames_as_they_close_changes_nothing_and_pooling_is_exact() {
+    let sc = scene(0.2, 25.0);
+    // Uneven frames (7 DITs), 3 cycles and a broken one, with noise: the pooled variance has
+    // within-frame and between-frame parts.
+    let patterns = [0, 1, 2, 3, 0, 1, 2, 3, 2, 0, 1, 2, 3];
+    let (ndit, seed) = (7, 11);
+    let mut whole = VisAccumulator::new(NWAVE, 1);
+    run(&sc, &mut whole, &patterns, ndit, seed);
+    let whole = whole.finish();
+
+    let mut streamed = VisAccumulator::new(NWAVE, 1);
+    let mut taken = vec![];
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut d = 0;
+    for (f, &p) in patterns.iter().enumerate() {
+        let u = MODULATION_PATTERNS[p];
+        for n in 0..ndit {
+            let t = f as f64 * 0.5 + n as f64 * 0.001;
+            streamed.push(
+                f as u64,
+                t,
+                &sc.gamma(d, &u, &mut rng),
+                &sc.flux(d),
+                &u,
+                true,
+            );
+            taken.extend(streamed.take_frames());
+            d += 1;
+        }
+    }
+    let mut streamed = streamed.finish();
+    taken.append(&mut streamed.frames);
+    assert_eq!(taken, whole.frames);
+    // The scratch encoding gives the frames back bit for bit, and a cut one is refused.
+    let mut bytes = vec![];
+    for f in &taken {
+        f.encode(&mut bytes);
+    }
+    let mut rest = &bytes[..];
+    let back: Vec<FrameVis> = std::iter::from_fn(|| FrameVis::decode(&mut rest)).collect();
+    assert!(rest.is_empty());
+    assert_eq!(back, taken);
+    assert_eq!(
+        FrameVis::decode(&mut &bytes[..bytes.len() / taken.len() - 8]),
+        None
+    );
+    assert_eq!(streamed.cycles, whole.cycles);
+    assert_eq!(streamed.exposure, whole.exposure);
+    assert_eq!(whole.cycles.len(), 3);
+
+    // Two-pass variance of the mean per pattern, over every DIT of the pattern.
+    let exposure = whole.exposure.expect("four patterns");
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut per_pattern: Vec<Vec<Vec<Complex64>>> = vec![vec![]; 4];
+    let mut d = 0;
+    for &p in &patterns {
+        let u = MODULATION_PATTERNS[p];
+        for _ in 0..ndit {
+            per_pattern[p].push(sc.gamma(d, &u, &mut rng));
+            d += 1;
+        }
+    }
+    for i in 0..N_BASE * NWAVE {
+        // The exposure's Γ error: √(Σ_p Var(mean_p) / 16), Var(mean_p) = s²_p / n_p.
+        let var_sum: f64 = per_pattern
+            .iter()
+            .map(|g| {
+                let n = g.len() as f64;
+                let m = g.iter().map(|x| x[i]).sum::<Complex64>() / n;
+                g.iter().map(|x| (x[i] - m).norm_sqr()).sum::<f64>() / (n - 1.0) / n
+            })
+            .sum();
+        let expect = (var_sum / 16.0).sqrt();
+        let got = exposure.gamma_err[i];
+        assert!(
+            (got - expect).abs() < 1e-9 * expect,
+            "Γ error {i}: {got} vs {expect}"
+        );
+    }
 }

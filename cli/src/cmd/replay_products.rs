@@ -201,19 +201,23 @@ impl Streamed {
         (self.fill)(&mut Cols::Values(&mut self.rows), d, ctx);
         debug_assert_eq!(self.rows.len() - before, self.width);
         if self.rows.len() == BATCH * self.width {
-            self.flush()?;
+            self.flush(false)?;
         }
         Ok(())
     }
 
-    fn flush(&mut self) -> Result<(), String> {
+    /// Sends the rows so far; `last`: no more rows follow (no buffer to take their place).
+    fn flush(&mut self, last: bool) -> Result<(), String> {
         if self.rows.is_empty() {
             return Ok(());
         }
-        let next = self
-            .back
-            .try_recv()
-            .unwrap_or_else(|_| Vec::with_capacity(BATCH * self.width));
+        let next = if last {
+            vec![]
+        } else {
+            self.back
+                .try_recv()
+                .unwrap_or_else(|_| Vec::with_capacity(BATCH * self.width))
+        };
         let rows = std::mem::replace(&mut self.rows, next);
         let sent = self
             .tx
@@ -240,7 +244,7 @@ impl Streamed {
     }
 
     fn finish(mut self) -> Result<()> {
-        self.flush().map_err(anyhow::Error::msg)?;
+        self.flush(true).map_err(anyhow::Error::msg)?;
         if let Some(tx) = &self.tx {
             tx.send(None).ok();
         }
@@ -371,6 +375,9 @@ pub struct Products {
     psd_started: bool,
     residuals: Option<ResidualAccumulator>,
     vis: Option<VisAccumulator>,
+    /// The closed science frames' raw visibilities, written out as they come so that memory
+    /// does not grow with the exposure; read back for the OIFITS at the end.
+    vis_spill: Option<std::io::BufWriter<std::fs::File>>,
     plot: PlotBuffer,
     rerun_pol: Vec<[f64; N_BASE]>,
     rerun_flux: Vec<[f64; N_TEL]>,
@@ -408,6 +415,7 @@ impl Products {
             psd_started: false,
             residuals: Some(residuals),
             vis: Some(vis),
+            vis_spill: None,
             plot: PlotBuffer {
                 every: opts.n_frames.div_ceil(PLOT_POINTS).max(1),
                 ..PlotBuffer::default()
@@ -479,6 +487,7 @@ impl Products {
                 },
             );
         }
+        let mut closed = vec![];
         if let Some(v) = &mut self.vis {
             let valid = tm.state == gravity_ft::rt::TrackState::Tracking;
             v.push(
@@ -489,6 +498,7 @@ impl Products {
                 &tm.u_mod,
                 valid,
             );
+            closed = v.take_frames();
         }
         if d.index.is_multiple_of(self.plot.every) {
             let p = &mut self.plot;
@@ -505,6 +515,60 @@ impl Products {
             self.rerun_flux.push(tm.flux);
             self.rerun_time.push(tm.time_s);
         }
+        if !closed.is_empty() {
+            self.spill_frames(&closed)?;
+        }
+        Ok(())
+    }
+}
+
+const VIS_SPILL: &str = ".vis-frames.scratch";
+
+impl Products {
+    fn spill_frames(
+        &mut self,
+        frames: &[gravity_ft::analysis::debias::FrameVis],
+    ) -> Result<(), String> {
+        use std::io::Write as _;
+        let path = self.opts.dir.join(VIS_SPILL);
+        let err = |e: std::io::Error| format!("{}: {e}", path.display());
+        if self.vis_spill.is_none() {
+            self.vis_spill = Some(std::io::BufWriter::new(
+                std::fs::File::create(&path).map_err(err)?,
+            ));
+        }
+        let mut bytes = vec![];
+        for f in frames {
+            f.encode(&mut bytes);
+        }
+        let w = self.vis_spill.as_mut().expect("opened above");
+        w.write_all(&bytes).map_err(err)
+    }
+
+    /// The spilled frames, in order, before the ones still in `vis` (the scratch file is
+    /// removed).
+    fn unspill_frames(&mut self, vis: &mut VisResult) -> Result<()> {
+        let Some(w) = self.vis_spill.take() else {
+            return Ok(());
+        };
+        let path = self.opts.dir.join(VIS_SPILL);
+        w.into_inner()
+            .map_err(|e| e.into_error())
+            .with_context(|| format!("writing {}", path.display()))?;
+        let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
+        std::fs::remove_file(&path).with_context(|| format!("removing {}", path.display()))?;
+        let mut rest = &bytes[..];
+        let mut frames: Vec<_> =
+            std::iter::from_fn(|| gravity_ft::analysis::debias::FrameVis::decode(&mut rest))
+                .collect();
+        anyhow::ensure!(
+            rest.is_empty(),
+            "{}: {} bytes after the last frame",
+            path.display(),
+            rest.len()
+        );
+        frames.append(&mut vis.frames);
+        vis.frames = frames;
         Ok(())
     }
 }
@@ -836,7 +900,10 @@ impl Products {
             products.push(format!("residuals.{}", format.extension()));
         }
         // Visibilities.
-        let vis = self.vis.take().map(|v| v.finish());
+        let mut vis = self.vis.take().map(|v| v.finish());
+        if let Some(v) = &mut vis {
+            self.unspill_frames(v)?;
+        }
         let vis_summary = match &vis {
             Some(v) => VisSummary {
                 frames: v.frames.len(),
