@@ -284,6 +284,63 @@ fn row(o: &Opdc, i: usize) -> RecordedRow {
     }
 }
 
+/// A block of frames with the OPDC row of each frame (`None`: no row at that TIME).
+struct ReadBlock {
+    frames: FrameBlock,
+    rows: Vec<Option<RecordedRow>>,
+}
+
+/// The reader thread: sends block after block of frames `0..n` (the first one, `first` with
+/// `first_len` frames, already read), each with its matched OPDC rows, until the end, an error,
+/// or the replay stops listening.
+fn read_ahead(
+    rec: &mut dyn Recording,
+    mut first: ReadBlock,
+    first_len: usize,
+    n: usize,
+    cursor: &mut OpdcCursor,
+    tx: &std::sync::mpsc::SyncSender<Result<ReadBlock, ReplayError>>,
+    back: &std::sync::mpsc::Receiver<ReadBlock>,
+) {
+    let mut start = 0;
+    let mut pending = Some((first_len, {
+        first.rows.clear();
+        first
+    }));
+    while start < n {
+        let (got, mut b) = match pending.take() {
+            Some(p) => p,
+            None => {
+                let mut b = back.try_recv().unwrap_or(ReadBlock {
+                    frames: FrameBlock::default(),
+                    rows: vec![],
+                });
+                match rec.read_frames(start, BLOCK_FRAMES.min(n - start), &mut b.frames) {
+                    Ok(got) => (got, b),
+                    Err(e) => {
+                        let _ = tx.send(Err(e.into()));
+                        return;
+                    }
+                }
+            }
+        };
+        b.rows.clear();
+        for &t in &b.frames.time_us[..got] {
+            match cursor.row_at(rec, t) {
+                Ok(r) => b.rows.push(r),
+                Err(e) => {
+                    let _ = tx.send(Err(e.into()));
+                    return;
+                }
+            }
+        }
+        if tx.send(Ok(b)).is_err() || got == 0 {
+            return;
+        }
+        start += got;
+    }
+}
+
 fn max_abs(acc: &mut Option<f64>, a: &[f64], b: &[f64]) {
     let d = a
         .iter()
@@ -338,7 +395,7 @@ pub fn run(
     // would need every time in memory).
     let mut block = FrameBlock::default();
     // This first block is also the first one replayed (not read twice).
-    let mut preread = rec.read_frames(0, BLOCK_FRAMES.min(n), &mut block)?;
+    let preread = rec.read_frames(0, BLOCK_FRAMES.min(n), &mut block)?;
     let median_step = {
         let mut s: Vec<i64> = block.time_us.windows(2).map(|w| w[1] - w[0]).collect();
         s.sort_unstable();
@@ -357,97 +414,117 @@ pub fn run(
     let mut prev_time: Option<i64> = None;
 
     let npix = rec.layout().npix();
-    let mut start = 0;
     let mut prev_u_gd: Option<[f64; N_TEL]> = None;
     let static_bad = setup.instrument.bad_pixels.iter().filter(|b| **b).count() as u32;
-    while start < n {
-        let got = match std::mem::take(&mut preread) {
-            0 => rec.read_frames(start, BLOCK_FRAMES.min(n - start), &mut block)?,
-            got => got,
-        };
-        if got == 0 {
-            return Err(ReplayError::Mismatch(format!(
-                "{src}: frames end at {start}, the exposure says {n}"
-            )));
-        }
-        for i in 0..got {
-            let index = start + i;
-            let time_us = block.time_us[i];
-            let tm = core
-                .step(&Frame {
-                    time_s: time_us as f64 * 1e-6,
-                    pixels: block.frame(i, npix),
-                })
-                .map_err(core_err(format!("{src}: frame {index}")))?;
-            let recorded = cursor.row_at(rec, time_us)?;
-            let after_gap =
-                prev_time.is_some_and(|p| (time_us - p) as f64 > 1.5 * median_step as f64);
-            if after_gap {
-                stats
-                    .gaps
-                    .push((index, time_us - prev_time.unwrap_or(time_us)));
+    // Frames and their OPDC rows are read (and matched) on a thread of their own, a block
+    // ahead of the core; blocks come back to be refilled.
+    let (tx, rx) = std::sync::mpsc::sync_channel::<Result<ReadBlock, ReplayError>>(2);
+    let (back_tx, back_rx) = std::sync::mpsc::channel::<ReadBlock>();
+    let first = ReadBlock {
+        frames: block,
+        rows: vec![],
+    };
+    std::thread::scope(|scope| -> Result<(), ReplayError> {
+        // Owned by this closure, so that an early return drops it and unblocks the reader
+        // (the scope waits for the reader before returning).
+        let rx = rx;
+        scope.spawn(move || read_ahead(rec, first, preread, n, &mut cursor, &tx, &back_rx));
+        let mut start = 0;
+        while start < n {
+            let Ok(got) = rx.recv() else {
+                return Err(ReplayError::Mismatch(format!(
+                    "{src}: the reader stopped at frame {start} of {n}"
+                )));
+            };
+            let got = got?;
+            let count = got.frames.len();
+            if count == 0 {
+                return Err(ReplayError::Mismatch(format!(
+                    "{src}: frames end at {start}, the exposure says {n}"
+                )));
             }
-            prev_time = Some(time_us);
-            let pol_out = pol.push(&PolInput {
-                phi: tm.phi,
-                ref_phi: tm.ref_phi,
-                psi: tm.psi,
-                psi_valid: tm.psi_valid,
-                snr: tm.snr,
-                piezo_volts: recorded.and_then(|r| r.piezo_volts),
-                dl_m: recorded.and_then(|r| r.dl_m).unwrap_or([0.0; N_TEL]),
-                after_gap,
-                flux: tm.flux,
-            });
-            let residual = residual_phase(&tm.phi, &tm.ref_phi, &tm.u_mod, &tm.u_search);
-            let mut gd_jump = [false; N_BASE];
-            if let Some(prev) = prev_u_gd {
-                let du: [f64; N_TEL] = std::array::from_fn(|t| tm.u_gd[t] - prev[t]);
-                let d = pistons_to_opd(&du);
-                for b in 0..N_BASE {
-                    gd_jump[b] = d[b].abs() > PI;
+            for i in 0..count {
+                let index = start + i;
+                let time_us = got.frames.time_us[i];
+                let tm = core
+                    .step(&Frame {
+                        time_s: time_us as f64 * 1e-6,
+                        pixels: got.frames.frame(i, npix),
+                    })
+                    .map_err(core_err(format!("{src}: frame {index}")))?;
+                let recorded = got.rows[i];
+                let after_gap =
+                    prev_time.is_some_and(|p| (time_us - p) as f64 > 1.5 * median_step as f64);
+                if after_gap {
+                    stats
+                        .gaps
+                        .push((index, time_us - prev_time.unwrap_or(time_us)));
                 }
-            }
-            prev_u_gd = Some(tm.u_gd);
-
-            stats.state_counts[tm.state as usize] += 1;
-            stats.excluded_pixels += tm.excluded_pixels as u64;
-            if tm.excluded_pixels > static_bad * setup.instrument.nx as u32 {
-                stats.frames_with_excluded_pixels += 1;
-            }
-            if let Some(r) = &recorded {
-                stats.n_with_opdc += 1;
-                if let Some(u) = &r.sim_u_piezo {
-                    max_abs(&mut stats.max_command_diff_sim_rad, &tm.u_piezo, u);
-                }
-                if let Some(v) = &r.piezo_volts {
-                    max_abs(&mut stats.max_command_diff_volts, &tm.piezo_volts, v);
-                }
-                if let Some(d) = &r.dl_m {
-                    max_abs(&mut stats.max_dl_diff_m, &tm.dl_m, d);
-                }
-                if r.state.is_some_and(|s| s != tm.state as i32) {
-                    stats.state_mismatches += 1;
-                }
-            }
-            observer
-                .dit(&DitRecord {
-                    index,
-                    time_us,
-                    telemetry: &tm,
-                    recorded: recorded.as_ref(),
-                    pol: &pol_out,
-                    residual,
-                    gd_jump,
+                prev_time = Some(time_us);
+                let pol_out = pol.push(&PolInput {
+                    phi: tm.phi,
+                    ref_phi: tm.ref_phi,
+                    psi: tm.psi,
+                    psi_valid: tm.psi_valid,
+                    snr: tm.snr,
+                    piezo_volts: recorded.and_then(|r| r.piezo_volts),
+                    dl_m: recorded.and_then(|r| r.dl_m).unwrap_or([0.0; N_TEL]),
                     after_gap,
-                    coherent_flux: core.coherent_flux(),
-                    channel_flux: core.channel_flux(),
-                })
-                .map_err(ReplayError::Observer)?;
+                    flux: tm.flux,
+                });
+                let residual = residual_phase(&tm.phi, &tm.ref_phi, &tm.u_mod, &tm.u_search);
+                let mut gd_jump = [false; N_BASE];
+                if let Some(prev) = prev_u_gd {
+                    let du: [f64; N_TEL] = std::array::from_fn(|t| tm.u_gd[t] - prev[t]);
+                    let d = pistons_to_opd(&du);
+                    for b in 0..N_BASE {
+                        gd_jump[b] = d[b].abs() > PI;
+                    }
+                }
+                prev_u_gd = Some(tm.u_gd);
+
+                stats.state_counts[tm.state as usize] += 1;
+                stats.excluded_pixels += tm.excluded_pixels as u64;
+                if tm.excluded_pixels > static_bad * setup.instrument.nx as u32 {
+                    stats.frames_with_excluded_pixels += 1;
+                }
+                if let Some(r) = &recorded {
+                    stats.n_with_opdc += 1;
+                    if let Some(u) = &r.sim_u_piezo {
+                        max_abs(&mut stats.max_command_diff_sim_rad, &tm.u_piezo, u);
+                    }
+                    if let Some(v) = &r.piezo_volts {
+                        max_abs(&mut stats.max_command_diff_volts, &tm.piezo_volts, v);
+                    }
+                    if let Some(d) = &r.dl_m {
+                        max_abs(&mut stats.max_dl_diff_m, &tm.dl_m, d);
+                    }
+                    if r.state.is_some_and(|s| s != tm.state as i32) {
+                        stats.state_mismatches += 1;
+                    }
+                }
+                observer
+                    .dit(&DitRecord {
+                        index,
+                        time_us,
+                        telemetry: &tm,
+                        recorded: recorded.as_ref(),
+                        pol: &pol_out,
+                        residual,
+                        gd_jump,
+                        after_gap,
+                        coherent_flux: core.coherent_flux(),
+                        channel_flux: core.channel_flux(),
+                    })
+                    .map_err(ReplayError::Observer)?;
+            }
+            start += count;
+            progress(start, n);
+            // The reader may have stopped (end of the exposure): the block is then dropped.
+            let _ = back_tx.send(got);
         }
-        start += got;
-        progress(start, n);
-    }
+        Ok(())
+    })?;
     stats.pol_reanchors = pol.reanchors();
     Ok(stats)
 }

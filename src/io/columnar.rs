@@ -469,6 +469,60 @@ impl TableWriter {
         Ok(())
     }
 
+    /// One batch given row by row: `rows` holds the values of `n` rows, `columns` values each,
+    /// all as `f64` (an I64 column must hold integers, exact up to 2⁵³; a Bool column 0 or 1).
+    /// For tables built a row at a time, as replay's per-DIT telemetry: the values are
+    /// transposed here, a few columns at a time, instead of into a second copy of the batch.
+    ///
+    /// # Errors
+    /// [`ColumnarError::Schema`] for a table with a string column or a length that is not a
+    /// whole number of rows; [`ColumnarError::Io`] / [`ColumnarError::Parquet`] when writing
+    /// fails.
+    pub fn write_rows(&mut self, rows: &[f64]) -> Result<(), ColumnarError> {
+        let schema_err = |message: String| ColumnarError::Schema {
+            file: self.path.clone(),
+            message,
+        };
+        let w = self.columns.len();
+        if let Some(c) = self.columns.iter().find(|c| c.kind == ColumnKind::Str) {
+            return Err(schema_err(format!(
+                "column `{}` is a string: the table cannot be written row-major",
+                c.name
+            )));
+        }
+        if rows.len() % w != 0 {
+            return Err(schema_err(format!(
+                "{} values are not a whole number of rows of {w} columns",
+                rows.len()
+            )));
+        }
+        let n = rows.len() / w;
+        if n == 0 {
+            return Ok(());
+        }
+        let Some(sink) = self.sink.as_mut() else {
+            return Err(schema_err("the table is already finished".into()));
+        };
+        match sink {
+            Sink::Csv(out) => write_csv_row_major(out, &self.columns, rows).map_err(|source| {
+                ColumnarError::Io {
+                    file: self.path.clone(),
+                    source,
+                }
+            })?,
+            #[cfg(feature = "parquet")]
+            Sink::Parquet(p) => {
+                p.write_rows(&self.columns, rows, n)
+                    .map_err(|message| ColumnarError::Parquet {
+                        file: self.path.clone(),
+                        message,
+                    })?
+            }
+        }
+        self.rows += n;
+        Ok(())
+    }
+
     /// Rows written so far.
     pub fn rows_written(&self) -> usize {
         self.rows
@@ -612,6 +666,33 @@ fn write_csv_rows(
                 }
                 ColumnValues::Bool(v) => line.push_str(if v[r] { "true" } else { "false" }),
                 ColumnValues::Str(v) => line.push_str(&csv_quote(&v[r])),
+            }
+        }
+        line.push('\n');
+        w.write_all(line.as_bytes())?;
+    }
+    Ok(())
+}
+
+fn write_csv_row_major(
+    w: &mut BufWriter<File>,
+    columns: &[ColumnSpec],
+    rows: &[f64],
+) -> std::io::Result<()> {
+    let mut line = String::new();
+    for row in rows.chunks_exact(columns.len()) {
+        line.clear();
+        for (c, (spec, &x)) in columns.iter().zip(row).enumerate() {
+            if c > 0 {
+                line.push(',');
+            }
+            match spec.kind {
+                ColumnKind::F64 => fmt_f64(&mut line, x),
+                ColumnKind::I64 => {
+                    let _ = write!(line, "{}", x as i64);
+                }
+                ColumnKind::Bool => line.push_str(if x != 0.0 { "true" } else { "false" }),
+                ColumnKind::Str => unreachable!("refused by write_rows"),
             }
         }
         line.push('\n');
@@ -775,10 +856,9 @@ mod parquet {
     //! Encodings are chosen for replay's per-DIT telemetry (about 150 columns × 909 rows per
     //! second), where encoding costs as much as the core itself: floating-point columns are
     //! noisy measurements, for which a dictionary never pays, so they are written PLAIN (no
-    //! cardinality estimate, no dictionary attempt) without min/max statistics, except the
-    //! `time` and `frequency` axes that readers filter on; integer and boolean columns keep the
-    //! dictionary (states, ranks and flags are nearly constant and shrink to a few bytes per
-    //! page) and chunk statistics. Pages are compressed with LZ4 (`LZ4_RAW`, read by pyarrow,
+    //! cardinality estimate, no dictionary attempt) and without min/max statistics; integer and
+    //! boolean columns keep the dictionary (states, ranks and flags are nearly constant and
+    //! shrink to a few bytes per page) and chunk statistics. Pages are compressed with LZ4 (`LZ4_RAW`, read by pyarrow,
     //! polars and Spark): measured on a 300 s exposure, zstd level 1 made the telemetry 12 %
     //! smaller (210 against 239 MB) for 0.45 s more CPU, a fifth of the whole replay.
     //!
@@ -806,6 +886,8 @@ mod parquet {
 
     pub(super) struct ParquetSink {
         writer: SerializedFileWriter<BufWriter<File>>,
+        /// Columns of one group of a row-major batch, reused from batch to batch.
+        scratch: Vec<ColumnValues>,
     }
 
     fn column_type(c: &ColumnSpec) -> Result<Arc<Type>, String> {
@@ -844,8 +926,9 @@ mod parquet {
                 // One row group per batch: the caller decides where they end.
                 .set_max_row_group_row_count(None);
             for c in columns.iter().filter(|c| c.kind == ColumnKind::F64) {
-                props =
-                    props.set_column_dictionary_enabled(ColumnPath::from(c.name.as_str()), false);
+                let path = || ColumnPath::from(c.name.as_str());
+                props = props.set_column_dictionary_enabled(path(), false);
+                props = props.set_column_statistics_enabled(path(), EnabledStatistics::None);
             }
             let writer = SerializedFileWriter::new(
                 BufWriter::new(file),
@@ -853,7 +936,10 @@ mod parquet {
                 Arc::new(props.build()),
             )
             .map_err(|e| e.to_string())?;
-            Ok(ParquetSink { writer })
+            Ok(ParquetSink {
+                writer,
+                scratch: vec![],
+            })
         }
 
         pub(super) fn write_batch(
@@ -864,21 +950,57 @@ mod parquet {
             let e = |x: parquet::errors::ParquetError| x.to_string();
             let mut rg = self.writer.next_row_group().map_err(e)?;
             for (spec, values) in specs.iter().zip(columns) {
-                let mut col = rg
-                    .next_column()
-                    .map_err(e)?
-                    .ok_or_else(|| format!("no column `{}` in the schema", spec.name))?;
-                match values {
-                    ColumnValues::F64(v) => col.typed::<DoubleType>().write_batch(v, None, None),
-                    ColumnValues::I64(v) => col.typed::<Int64Type>().write_batch(v, None, None),
-                    ColumnValues::Bool(v) => col.typed::<BoolType>().write_batch(v, None, None),
-                    ColumnValues::Str(v) => {
-                        let b: Vec<ByteArray> = v.iter().map(|s| s.as_str().into()).collect();
-                        col.typed::<ByteArrayType>().write_batch(&b, None, None)
+                write_column(&mut rg, spec, values)?;
+            }
+            rg.close().map_err(e)?;
+            Ok(())
+        }
+
+        /// A row-major batch (see [`super::TableWriter::write_rows`]), transposed `GROUP`
+        /// columns at a time (the scratch columns then hold a third of a telemetry batch, not
+        /// a second copy of it) and in tiles of rows that stay in cache.
+        pub(super) fn write_rows(
+            &mut self,
+            specs: &[ColumnSpec],
+            rows: &[f64],
+            n: usize,
+        ) -> Result<(), String> {
+            const GROUP: usize = 48;
+            const TILE_ROWS: usize = 64;
+            let e = |x: parquet::errors::ParquetError| x.to_string();
+            let w = specs.len();
+            let mut rg = self.writer.next_row_group().map_err(e)?;
+            for j0 in (0..w).step_by(GROUP) {
+                let group = &specs[j0..(j0 + GROUP).min(w)];
+                self.scratch
+                    .resize_with(GROUP, || ColumnValues::F64(Vec::with_capacity(n)));
+                let cols = &mut self.scratch[..group.len()];
+                for (c, s) in cols.iter_mut().zip(group) {
+                    match (s.kind, &mut *c) {
+                        (ColumnKind::F64, ColumnValues::F64(v)) => v.clear(),
+                        (ColumnKind::I64, ColumnValues::I64(v)) => v.clear(),
+                        (ColumnKind::Bool, ColumnValues::Bool(v)) => v.clear(),
+                        (ColumnKind::I64, _) => *c = ColumnValues::I64(Vec::with_capacity(n)),
+                        (ColumnKind::Bool, _) => *c = ColumnValues::Bool(Vec::with_capacity(n)),
+                        _ => *c = ColumnValues::F64(Vec::with_capacity(n)),
                     }
                 }
-                .map_err(e)?;
-                col.close().map_err(e)?;
+                // Tiles of rows that stay in cache while each column of the group takes its
+                // values from them.
+                for tile in rows.chunks(TILE_ROWS * w) {
+                    for (k, c) in cols.iter_mut().enumerate() {
+                        let column = tile.iter().skip(j0 + k).step_by(w).copied();
+                        match c {
+                            ColumnValues::F64(v) => v.extend(column),
+                            ColumnValues::I64(v) => v.extend(column.map(|x| x as i64)),
+                            ColumnValues::Bool(v) => v.extend(column.map(|x| x != 0.0)),
+                            ColumnValues::Str(_) => unreachable!("refused by write_rows"),
+                        }
+                    }
+                }
+                for (spec, values) in group.iter().zip(cols.iter()) {
+                    write_column(&mut rg, spec, values)?;
+                }
             }
             rg.close().map_err(e)?;
             Ok(())
@@ -891,6 +1013,30 @@ mod parquet {
                 .map_err(|e| FinishError::Parquet(e.to_string()))?;
             w.into_inner().map_err(|e| FinishError::Io(e.into_error()))
         }
+    }
+
+    /// The next column chunk of the row group.
+    fn write_column(
+        rg: &mut parquet::file::writer::SerializedRowGroupWriter<'_, BufWriter<File>>,
+        spec: &ColumnSpec,
+        values: &ColumnValues,
+    ) -> Result<(), String> {
+        let e = |x: parquet::errors::ParquetError| x.to_string();
+        let mut col = rg
+            .next_column()
+            .map_err(e)?
+            .ok_or_else(|| format!("no column `{}` in the schema", spec.name))?;
+        match values {
+            ColumnValues::F64(v) => col.typed::<DoubleType>().write_batch(v, None, None),
+            ColumnValues::I64(v) => col.typed::<Int64Type>().write_batch(v, None, None),
+            ColumnValues::Bool(v) => col.typed::<BoolType>().write_batch(v, None, None),
+            ColumnValues::Str(v) => {
+                let b: Vec<ByteArray> = v.iter().map(|s| s.as_str().into()).collect();
+                col.typed::<ByteArrayType>().write_batch(&b, None, None)
+            }
+        }
+        .map_err(e)?;
+        col.close().map_err(e)
     }
 
     /// Reads a Parquet file into columns of the four kinds: every top-level primitive column

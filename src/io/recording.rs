@@ -555,7 +555,7 @@ impl TimeUnwrap {
 
 /// A readable exposure, whatever its container. Frames are read in blocks so that memory does
 /// not grow with the exposure.
-pub trait Recording {
+pub trait Recording: Send {
     /// Where it comes from (file, or file#exposure for a night log).
     fn source(&self) -> String;
     /// Primary header.

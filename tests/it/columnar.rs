@@ -447,3 +447,79 @@ mod parquet {
         assert_eq!(fp.rows[5].noise_var, 6e-3);
     }
 }
+
+/// A batch given row-major (replay's telemetry) reads back as the same batch given by columns:
+/// more columns than one transposition group (48), several batches, integers up to 2⁵³ and
+/// NaN kept bit for bit, in both formats; a string column or a cut row is refused.
+#[test]
+fn row_major_batches_equal_column_batches() {
+    let d = dir("rows");
+    let ncol = 101;
+    let wide: Vec<ColumnSpec> = (0..ncol)
+        .map(|j| match j % 3 {
+            0 => ColumnSpec::f64(format!("f{j}")),
+            1 => ColumnSpec::i64(format!("i{j}")),
+            _ => ColumnSpec::bool(format!("b{j}")),
+        })
+        .collect();
+    let value = |r: usize, j: usize| -> f64 {
+        match j % 3 {
+            0 if (r + j) % 11 == 0 => f64::NAN,
+            0 => (r * ncol + j) as f64 / 3.0 - 50.0,
+            1 if r == 1 => (1i64 << 53) as f64,
+            1 => (r as i64 * 1000 - j as i64) as f64,
+            _ => ((r + j) % 2) as f64,
+        }
+    };
+    let batches = [200usize, 1, 70];
+    for format in [TableFormat::Parquet, TableFormat::Csv] {
+        let by_rows = d.join(format!("rows.{}", format.extension()));
+        let mut w = TableWriter::create(&by_rows, format, wide.clone(), false).unwrap();
+        let mut r0 = 0;
+        let mut want: Vec<ColumnValues> = wide
+            .iter()
+            .map(|s| match s.kind {
+                gravity_ft::io::columnar::ColumnKind::I64 => ColumnValues::I64(vec![]),
+                gravity_ft::io::columnar::ColumnKind::Bool => ColumnValues::Bool(vec![]),
+                _ => ColumnValues::F64(vec![]),
+            })
+            .collect();
+        for &n in &batches {
+            let rows: Vec<f64> = (r0..r0 + n)
+                .flat_map(|r| (0..ncol).map(move |j| value(r, j)))
+                .collect();
+            w.write_rows(&rows).unwrap();
+            for (j, c) in want.iter_mut().enumerate() {
+                for r in r0..r0 + n {
+                    match c {
+                        ColumnValues::F64(v) => v.push(value(r, j)),
+                        ColumnValues::I64(v) => v.push(value(r, j) as i64),
+                        ColumnValues::Bool(v) => v.push(value(r, j) != 0.0),
+                        ColumnValues::Str(_) => unreachable!(),
+                    }
+                }
+            }
+            r0 += n;
+        }
+        assert_eq!(w.rows_written(), r0);
+        let e = w.write_rows(&[1.0; 100]).unwrap_err().to_string();
+        assert!(e.contains("not a whole number of rows"), "{e}");
+        w.finish().unwrap();
+        let got = read_table(&by_rows).unwrap();
+        assert_eq!(got.len(), ncol);
+        for ((name, g), (s, w)) in got.iter().zip(wide.iter().zip(&want)) {
+            assert_eq!(name, &s.name);
+            match (g, w) {
+                (ColumnValues::F64(a), ColumnValues::F64(b)) => {
+                    let a: Vec<u64> = a.iter().map(|x| x.to_bits()).collect();
+                    let b: Vec<u64> = b.iter().map(|x| x.to_bits()).collect();
+                    assert_eq!(a, b, "{format:?} column {name}");
+                }
+                _ => assert_eq!(g, w, "{format:?} column {name}"),
+            }
+        }
+    }
+    let mut w = TableWriter::create(&d.join("s.csv"), TableFormat::Csv, specs(), false).unwrap();
+    let e = w.write_rows(&[0.0; 4]).unwrap_err().to_string();
+    assert!(e.contains("column `name` is a string"), "{e}");
+}

@@ -25,8 +25,10 @@ use serde::Serialize;
 use std::f64::consts::PI;
 use std::path::{Path, PathBuf};
 
-/// Rows per Parquet row group.
-const BATCH: usize = 8192;
+/// Rows per Parquet row group (18 s at 909 Hz): the Parquet footer keeps about 0.5 kB per
+/// column and row group in memory until the table is finished, so this sets how that part of
+/// the memory grows with the exposure; the two row buffers cost 8 B per value.
+const BATCH: usize = 16384;
 /// Points kept per time series for the plots.
 const PLOT_POINTS: usize = 4000;
 
@@ -58,8 +60,8 @@ pub struct ProductOptions {
 /// Columns of a table built row by row: the same function names the columns once (`Spec`) and
 /// pushes the values of every row (`Values`), so names and values cannot disagree. Values go
 /// into one row-major buffer of `f64` (integers below 2⁵³ and booleans as 0/1 are exact), which
-/// costs one store per value on the replay's thread; the writer thread transposes the batch
-/// into typed columns.
+/// costs one store per value on the replay's thread; the writer thread hands the batch to
+/// [`TableWriter::write_rows`], which transposes it.
 enum Cols<'a> {
     Spec(Vec<ColumnSpec>),
     Values(&'a mut Vec<f64>),
@@ -97,9 +99,9 @@ impl Cols<'_> {
 }
 
 /// A table written in row groups of [`BATCH`] rows. Transposing and encoding (Parquet
-/// compression) run on a writer thread fed through a bounded channel, so that they overlap the
-/// replay; the row buffers come back through a second channel and are reused, so memory stays at
-/// two batches in flight and no page is faulted in twice.
+/// compression) run on a writer thread, so that they overlap the replay; the two row buffers
+/// go back and forth between the threads, so memory stays at two batches and no page is faulted
+/// in twice.
 struct Streamed {
     /// Row-major batches to write; `None` asks the writer to finish (a closed channel without
     /// it drops the writer, which deletes its temporary file).
@@ -108,6 +110,8 @@ struct Streamed {
     writer: Option<std::thread::JoinHandle<Result<(), String>>>,
     width: usize,
     rows: Vec<f64>,
+    /// Row buffers allocated (at most two).
+    buffers: usize,
     fill: fn(&mut Cols, &DitRecord, &RowContext),
 }
 
@@ -116,41 +120,6 @@ struct RowContext {
     lambda0_um: f64,
     r_factor: f64,
     has_sim: bool,
-}
-
-/// Typed columns of a row-major batch of `specs.len()` values per row (reusing `cols`).
-fn transpose(rows: &[f64], specs: &[ColumnSpec], cols: &mut Vec<ColumnValues>) {
-    use gravity_ft::io::columnar::ColumnKind;
-    let w = specs.len();
-    if cols.len() != w {
-        *cols = specs
-            .iter()
-            .map(|s| match s.kind {
-                ColumnKind::I64 => ColumnValues::I64(vec![]),
-                ColumnKind::Bool => ColumnValues::Bool(vec![]),
-                ColumnKind::F64 | ColumnKind::Str => ColumnValues::F64(vec![]),
-            })
-            .collect();
-    }
-    let n = rows.len() / w;
-    for (j, c) in cols.iter_mut().enumerate() {
-        let column = (0..n).map(|r| rows[r * w + j]);
-        match c {
-            ColumnValues::F64(v) => {
-                v.clear();
-                v.extend(column);
-            }
-            ColumnValues::I64(v) => {
-                v.clear();
-                v.extend(column.map(|x| x as i64));
-            }
-            ColumnValues::Bool(v) => {
-                v.clear();
-                v.extend(column.map(|x| x != 0.0));
-            }
-            ColumnValues::Str(_) => unreachable!("replay tables have no string column"),
-        }
-    }
 }
 
 impl Streamed {
@@ -167,17 +136,15 @@ impl Streamed {
             unreachable!()
         };
         let width = specs.len();
-        let mut writer = TableWriter::create(path, format, specs.clone(), false)
+        let mut writer = TableWriter::create(path, format, specs, false)
             .with_context(|| format!("creating {}", path.display()))?;
         let (tx, rx) = std::sync::mpsc::sync_channel::<Option<Vec<f64>>>(1);
         let (back_tx, back) = std::sync::mpsc::channel::<Vec<f64>>();
         let handle = std::thread::spawn(move || -> Result<(), String> {
-            let mut cols = vec![];
             for batch in rx {
                 match batch {
                     Some(mut rows) => {
-                        transpose(&rows, &specs, &mut cols);
-                        writer.write_batch(&cols).map_err(|e| e.to_string())?;
+                        writer.write_rows(&rows).map_err(|e| e.to_string())?;
                         rows.clear();
                         let _ = back_tx.send(rows);
                     }
@@ -192,6 +159,7 @@ impl Streamed {
             writer: Some(handle),
             width,
             rows: Vec::with_capacity(BATCH * width),
+            buffers: 1,
             fill,
         })
     }
@@ -207,16 +175,28 @@ impl Streamed {
     }
 
     /// Sends the rows so far; `last`: no more rows follow (no buffer to take their place).
+    /// Double buffering: while the writer encodes one batch the next one is filled, and the
+    /// replay waits for the writer's buffer rather than allocate a third (memory would then
+    /// depend on how the threads happen to race).
     fn flush(&mut self, last: bool) -> Result<(), String> {
         if self.rows.is_empty() {
             return Ok(());
         }
         let next = if last {
             vec![]
+        } else if self.buffers < 2 {
+            self.buffers += 1;
+            Vec::with_capacity(BATCH * self.width)
         } else {
-            self.back
-                .try_recv()
-                .unwrap_or_else(|_| Vec::with_capacity(BATCH * self.width))
+            match self.back.recv() {
+                Ok(b) => b,
+                Err(_) => {
+                    return Err(self
+                        .join()
+                        .err()
+                        .unwrap_or_else(|| "table writer stopped".into()))
+                }
+            }
         };
         let rows = std::mem::replace(&mut self.rows, next);
         let sent = self
