@@ -448,25 +448,12 @@ impl TableWriter {
         if n == 0 {
             return Ok(());
         }
-        let Some(sink) = self.sink.as_mut() else {
-            return Err(schema_err("the table is already finished".into()));
-        };
-        match sink {
-            Sink::Csv(w) => write_csv_rows(w, columns, n).map_err(|source| ColumnarError::Io {
-                file: self.path.clone(),
-                source,
-            })?,
+        self.write_to_sink(
+            n,
+            |w, _| write_csv_rows(w, columns, n),
             #[cfg(feature = "parquet")]
-            Sink::Parquet(p) => {
-                p.write_batch(&self.columns, columns)
-                    .map_err(|message| ColumnarError::Parquet {
-                        file: self.path.clone(),
-                        message,
-                    })?
-            }
-        }
-        self.rows += n;
-        Ok(())
+            |p, specs| p.write_batch(specs, columns),
+        )
     }
 
     /// One batch given row by row: `rows` holds the values of `n` rows, `columns` values each,
@@ -490,7 +477,7 @@ impl TableWriter {
                 c.name
             )));
         }
-        if rows.len() % w != 0 {
+        if !rows.len().is_multiple_of(w) {
             return Err(schema_err(format!(
                 "{} values are not a whole number of rows of {w} columns",
                 rows.len()
@@ -500,24 +487,38 @@ impl TableWriter {
         if n == 0 {
             return Ok(());
         }
-        let Some(sink) = self.sink.as_mut() else {
-            return Err(schema_err("the table is already finished".into()));
-        };
-        match sink {
-            Sink::Csv(out) => write_csv_row_major(out, &self.columns, rows).map_err(|source| {
-                ColumnarError::Io {
-                    file: self.path.clone(),
-                    source,
-                }
-            })?,
+        self.write_to_sink(
+            n,
+            |w, specs| write_csv_row_major(w, specs, rows),
             #[cfg(feature = "parquet")]
-            Sink::Parquet(p) => {
-                p.write_rows(&self.columns, rows, n)
-                    .map_err(|message| ColumnarError::Parquet {
-                        file: self.path.clone(),
-                        message,
-                    })?
+            |p, specs| p.write_rows(specs, rows, n),
+        )
+    }
+
+    /// `n` rows to whichever sink the table has, with the errors naming the file.
+    fn write_to_sink(
+        &mut self,
+        n: usize,
+        csv: impl FnOnce(&mut BufWriter<File>, &[ColumnSpec]) -> std::io::Result<()>,
+        #[cfg(feature = "parquet")] parquet: impl FnOnce(
+            &mut parquet::ParquetSink,
+            &[ColumnSpec],
+        ) -> Result<(), String>,
+    ) -> Result<(), ColumnarError> {
+        let file = self.path.clone();
+        match self.sink.as_mut() {
+            None => {
+                return Err(ColumnarError::Schema {
+                    file,
+                    message: "the table is already finished".into(),
+                })
             }
+            Some(Sink::Csv(w)) => {
+                csv(w, &self.columns).map_err(|source| ColumnarError::Io { file, source })?
+            }
+            #[cfg(feature = "parquet")]
+            Some(Sink::Parquet(p)) => parquet(p, &self.columns)
+                .map_err(|message| ColumnarError::Parquet { file, message })?,
         }
         self.rows += n;
         Ok(())

@@ -464,7 +464,7 @@ fn row_major_batches_equal_column_batches() {
         .collect();
     let value = |r: usize, j: usize| -> f64 {
         match j % 3 {
-            0 if (r + j) % 11 == 0 => f64::NAN,
+            0 if (r + j).is_multiple_of(11) => f64::NAN,
             0 => (r * ncol + j) as f64 / 3.0 - 50.0,
             1 if r == 1 => (1i64 << 53) as f64,
             1 => (r as i64 * 1000 - j as i64) as f64,
