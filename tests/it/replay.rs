@@ -472,3 +472,79 @@ fn debiasing_removes_an_additive_bias_on_output_a() {
         assert!(e < 1e-6, "cycle {}: {e}", cc.first_frame);
     }
 }
+
+/// Everything a DIT hands over, to compare a threaded with a direct replay.
+#[derive(Default, PartialEq, Debug)]
+struct Everything {
+    index: Vec<usize>,
+    time_us: Vec<i64>,
+    telemetry: Vec<gravity_ft::rt::Telemetry>,
+    recorded: Vec<Option<gravity_ft::replay::RecordedRow>>,
+    pol_bits: Vec<[u64; N_BASE]>,
+    residual: Vec<[f64; N_BASE]>,
+    coherent_flux: Vec<num_complex::Complex64>,
+    channel_flux: Vec<f64>,
+    /// Fail at this DIT.
+    fail_at: Option<usize>,
+}
+
+impl ReplayObserver for Everything {
+    fn dit(&mut self, d: &DitRecord) -> Result<(), String> {
+        if self.fail_at == Some(d.index) {
+            return Err(format!("stopped at DIT {}", d.index));
+        }
+        self.index.push(d.index);
+        self.time_us.push(d.time_us);
+        self.telemetry.push(*d.telemetry);
+        self.recorded.push(d.recorded.copied());
+        // POL is NaN at the start: compare bits.
+        self.pol_bits.push(d.pol.pol.map(f64::to_bits));
+        self.residual.push(d.residual);
+        self.coherent_flux.extend_from_slice(d.coherent_flux);
+        self.channel_flux.extend_from_slice(d.channel_flux);
+        Ok(())
+    }
+}
+
+/// The products observer runs on a thread of its own (`ThreadedObserver`) and the frames are
+/// read on another: it must see exactly the DITs, in order, that a direct observer sees —
+/// across several hand-off batches and frame blocks — and an observer that fails part-way
+/// stops the replay with its error (no hang, no partial success).
+#[test]
+fn threaded_observer_sees_what_a_direct_one_sees() {
+    use gravity_ft::replay::{ReplayError, ThreadedObserver};
+    let mut cfg = SimConfig::preset("at-good").unwrap();
+    cfg.duration_s = 2.5; // 2273 DITs: 9 hand-off batches, 3 frame blocks
+    let (rec_path, truth_path, truth) = simulate("threaded", &cfg, 8);
+    let open = || {
+        let rec = FitsRecording::open(&rec_path).unwrap();
+        let setup = truth_setup(&rec, &truth_path, None);
+        (rec, setup)
+    };
+    let (mut rec, setup) = open();
+    let mut direct = Everything::default();
+    run(&mut rec, setup, &mut direct, &mut |_, _| {}).unwrap();
+    let n = truth.time_us.len();
+    assert!(n > 2048, "{n} DITs: too few for several blocks");
+    assert!(
+        direct.index == (0..n).collect::<Vec<_>>(),
+        "direct run: DITs out of order"
+    );
+
+    let (mut rec, setup) = open();
+    let mut threaded = ThreadedObserver::spawn(Everything::default());
+    run(&mut rec, setup, &mut threaded, &mut |_, _| {}).unwrap();
+    let threaded = threaded.finish().unwrap();
+    assert!(threaded == direct, "the threaded observer saw other DITs");
+
+    let (mut rec, setup) = open();
+    let mut failing = ThreadedObserver::spawn(Everything {
+        fail_at: Some(1000),
+        ..Everything::default()
+    });
+    let r = run(&mut rec, setup, &mut failing, &mut |_, _| {});
+    match r {
+        Err(ReplayError::Observer(m)) => assert_eq!(m, "stopped at DIT 1000"),
+        other => panic!("expected the observer's error, got {other:?}"),
+    }
+}
