@@ -478,6 +478,43 @@ fn night_log_lists_its_exposures() {
     assert_eq!(types.iter().filter(|t| **t == "OBJECT").count(), 2);
     assert_eq!(types.iter().filter(|t| **t == "WAVE").count(), 1);
     assert_eq!(ex[14]["frames"], 909);
+
+    // Replay of one exposure of the night log (`--exposure N`), as of a FITS exposure; an
+    // exposure that is not there is a clear error that writes nothing.
+    let r = root();
+    let (p2vm, piezo) = (r.join("testdata/sim/p2vm.fits"), r.join("testdata/sim/piezo.fits"));
+    let out = d.join("replay14");
+    let replay = |exposure: &str, out: &std::path::Path| {
+        vec![
+            "replay".to_string(),
+            n.display().to_string(),
+            "--exposure".into(),
+            exposure.into(),
+            "--p2vm".into(),
+            p2vm.display().to_string(),
+            "--piezo".into(),
+            piezo.display().to_string(),
+            "-o".into(),
+            out.display().to_string(),
+            "-q".into(),
+        ]
+    };
+    let mut args = vec!["--json".to_string()];
+    args.extend(replay("14", &out));
+    let s = run_json(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    assert_eq!(s["exposure"], 14);
+    assert_eq!(num(&s, &["replay", "n_frames"]), 909.0);
+    assert_eq!(num(&s, &["replay", "n_with_opdc"]), 909.0);
+    assert_eq!(s["replay"]["pol_available"], Value::Bool(true));
+    assert!(s["inputs"][0]["path"].as_str().unwrap().ends_with("night.mcap"));
+    for f in ["telemetry.parquet", "pol.parquet", "vis.oifits", "summary.json"] {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+    let missing = d.join("replay99");
+    let args = replay("99", &missing);
+    let o = run(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    assert_clean_failure(&o, &["night.mcap", "99"]);
+    assert!(!missing.exists());
 }
 
 /// The shipped sample is what the documented command produces (testdata/README.md).
