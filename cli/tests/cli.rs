@@ -482,7 +482,10 @@ fn night_log_lists_its_exposures() {
     // Replay of one exposure of the night log (`--exposure N`), as of a FITS exposure; an
     // exposure that is not there is a clear error that writes nothing.
     let r = root();
-    let (p2vm, piezo) = (r.join("testdata/sim/p2vm.fits"), r.join("testdata/sim/piezo.fits"));
+    let (p2vm, piezo) = (
+        r.join("testdata/sim/p2vm.fits"),
+        r.join("testdata/sim/piezo.fits"),
+    );
     let out = d.join("replay14");
     let replay = |exposure: &str, out: &std::path::Path| {
         vec![
@@ -506,8 +509,16 @@ fn night_log_lists_its_exposures() {
     assert_eq!(num(&s, &["replay", "n_frames"]), 909.0);
     assert_eq!(num(&s, &["replay", "n_with_opdc"]), 909.0);
     assert_eq!(s["replay"]["pol_available"], Value::Bool(true));
-    assert!(s["inputs"][0]["path"].as_str().unwrap().ends_with("night.mcap"));
-    for f in ["telemetry.parquet", "pol.parquet", "vis.oifits", "summary.json"] {
+    assert!(s["inputs"][0]["path"]
+        .as_str()
+        .unwrap()
+        .ends_with("night.mcap"));
+    for f in [
+        "telemetry.parquet",
+        "pol.parquet",
+        "vis.oifits",
+        "summary.json",
+    ] {
         assert!(out.join(f).is_file(), "{f} missing");
     }
     let missing = d.join("replay99");
