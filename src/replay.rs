@@ -8,6 +8,10 @@
 //! tables, spectra, visibilities — is the [`ReplayObserver`]'s business: this module holds no
 //! per-DIT history, so its memory does not depend on the length of the exposure.
 //!
+//! The frames and their OPDC rows are read on a thread of their own, a block ahead of the core;
+//! [`ThreadedObserver`] puts an observer on another, so that reading, the core and the products
+//! share the machine's cores. The core itself runs on the caller's thread.
+//!
 //! OPDC rows are matched to frames by `TIME` (within a quarter of the frame period); a frame
 //! without a row has no recorded commands (its POL is NaN until five new rows have refilled the
 //! piezo history). Gaps in `TIME` (a step longer than 1.5× the median, DESIGN.md §7) are flagged
@@ -295,7 +299,7 @@ struct ReadBlock {
 /// or the replay stops listening.
 fn read_ahead(
     rec: &mut dyn Recording,
-    mut first: ReadBlock,
+    first: ReadBlock,
     first_len: usize,
     n: usize,
     cursor: &mut OpdcCursor,
@@ -303,10 +307,7 @@ fn read_ahead(
     back: &std::sync::mpsc::Receiver<ReadBlock>,
 ) {
     let mut start = 0;
-    let mut pending = Some((first_len, {
-        first.rows.clear();
-        first
-    }));
+    let mut pending = Some((first_len, first));
     while start < n {
         let (got, mut b) = match pending.take() {
             Some(p) => p,
