@@ -1,0 +1,49 @@
+#!/usr/bin/env bash
+# End-to-end benchmark of `gravity-ft replay` (issue #5): throughput on a 300 s at-good exposure
+# (272 700 DITs at 909 Hz) and peak memory for 1 min against 10 min of the same preset.
+#
+#   scripts/bench-replay.sh [RUNS]        (default 5 runs of each; needs GNU /usr/bin/time)
+#
+# Builds the release binary, simulates the exposures once into $BENCH_DIR (default
+# /tmp/gravity-ft-bench, about 650 MB), reads each one so that it is in the page cache, then
+# replays each RUNS times with `sync` before every run (the previous run's products would
+# otherwise be written back to disk during the next one). Prints every run, the best and median
+# wall clock with DIT/s, and the ratio of the peak RSS for 10 min over 1 min.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+runs="${1:-5}"
+dir="${BENCH_DIR:-/tmp/gravity-ft-bench}"
+mkdir -p "$dir"
+cargo build --release -q -p gravity-ft-cli
+bin="${CARGO_TARGET_DIR:-target}/release/gravity-ft"
+for s in 60 300 600; do
+  f="$dir/obs$s.fits"
+  [ -f "$f" ] || "$bin" simulate observation --preset at-good --duration "$s" --seed 1 \
+    --instrument-seed 1 -q -o "$f"
+  cat "$f" > /dev/null
+done
+
+# RUNS replays of obs$1.fits, one "wall user sys peak_rss_kB" line each, into $dir/times$1.
+measure() {
+  : > "$dir/times$1"
+  for _ in $(seq "$runs"); do
+    sync
+    /usr/bin/time -o "$dir/time.tmp" -f "%e %U %S %M" "$bin" replay "$dir/obs$1.fits" \
+      --p2vm testdata/sim/p2vm.fits --piezo testdata/sim/piezo.fits -o "$dir/r$1" -q --force \
+      > /dev/null 2> /dev/null
+    tail -n 1 "$dir/time.tmp" >> "$dir/times$1"
+  done
+  sort -n "$dir/times$1" | awk -v s="$1" -v n="$2" '
+    { w[NR] = $1; printf "  %4s s: wall %.2f s, user %.2f s, sys %.2f s, peak RSS %d kB\n", s, $1, $2, $3, $4 }
+    END { m = w[int((NR + 1) / 2)]
+          printf "  %4s s: best %.2f s (%.0f DIT/s), median %.2f s (%.0f DIT/s)\n", s, w[1], n / w[1], m, n / m }'
+}
+peak() { sort -n -k4 "$dir/times$1" | tail -n 1 | awk '{ print $4 }'; }
+
+echo "throughput:"
+measure 300 272700
+echo "memory, 1 min against 10 min:"
+measure 60 54540
+measure 600 545400
+awk -v a="$(peak 60)" -v b="$(peak 600)" \
+  'BEGIN { printf "  highest peak RSS: %d kB (1 min), %d kB (10 min): %+.1f %%\n", a, b, 100 * (b / a - 1) }'
