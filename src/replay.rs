@@ -644,6 +644,18 @@ impl<O: ReplayObserver + Send + 'static> ThreadedObserver<O> {
     }
 }
 
+impl<O> Drop for ThreadedObserver<O> {
+    /// Dropped without [`ThreadedObserver::finish`] (the replay failed): the channel closes, the
+    /// observer takes the DITs already handed over and is dropped on its thread, and this waits
+    /// for it, so that nothing it owns (files being written) outlives the replay.
+    fn drop(&mut self) {
+        self.tx = None;
+        if let Some(w) = self.worker.take() {
+            let _ = w.join();
+        }
+    }
+}
+
 impl<O: ReplayObserver + Send + 'static> ReplayObserver for ThreadedObserver<O> {
     fn dit(&mut self, d: &DitRecord) -> Result<(), String> {
         let h = &mut self.current;

@@ -1081,7 +1081,37 @@ mod parquet {
             );
             let mut col = match descr.physical_type() {
                 Physical::DOUBLE | Physical::FLOAT => ColumnValues::F64(vec![]),
-                Physical::INT32 | Physical::INT64 => ColumnValues::I64(vec![]),
+                // Dates, times, timestamps and decimals are INT32/INT64 too: refused rather
+                // than read as bare integers.
+                Physical::INT32 | Physical::INT64
+                    if matches!(
+                        descr.logical_type_ref(),
+                        None | Some(LogicalType::Integer(_))
+                    ) && matches!(
+                        descr.converted_type(),
+                        ConvertedType::NONE
+                            | ConvertedType::INT_8
+                            | ConvertedType::INT_16
+                            | ConvertedType::INT_32
+                            | ConvertedType::INT_64
+                            | ConvertedType::UINT_8
+                            | ConvertedType::UINT_16
+                            | ConvertedType::UINT_32
+                            | ConvertedType::UINT_64
+                    ) =>
+                {
+                    ColumnValues::I64(vec![])
+                }
+                Physical::INT32 | Physical::INT64 => {
+                    return Err(ctx(format!(
+                        "unsupported type {:?} (an integer column must be a plain integer)",
+                        descr
+                            .logical_type_ref()
+                            .map_or(format!("{:?}", descr.converted_type()), |l| format!(
+                                "{l:?}"
+                            ))
+                    )))
+                }
                 Physical::BOOLEAN => ColumnValues::Bool(vec![]),
                 Physical::BYTE_ARRAY
                     if matches!(descr.logical_type_ref(), Some(LogicalType::String))
@@ -1091,11 +1121,14 @@ mod parquet {
                 }
                 other => return Err(ctx(format!("unsupported type {other}"))),
             };
+            let mut first_row = 0;
             for rgi in 0..reader.num_row_groups() {
                 let rg = reader.get_row_group(rgi).map_err(|e| ctx(e.to_string()))?;
                 let rows = rg.metadata().num_rows().max(0) as usize;
                 let cr = rg.get_column_reader(ci).map_err(|e| ctx(e.to_string()))?;
-                read_chunk(cr, rows, descr.max_def_level() > 0, unsigned, &mut col).map_err(ctx)?;
+                let nullable = descr.max_def_level() > 0;
+                read_chunk(cr, rows, nullable, unsigned, first_row, &mut col).map_err(ctx)?;
+                first_row += rows;
             }
             out.push((name, col));
         }
@@ -1131,6 +1164,7 @@ mod parquet {
         values: Vec<T>,
         def: Option<Vec<i16>>,
         fill: Option<T>,
+        first_row: usize,
     ) -> Result<Vec<T>, String> {
         let Some(def) = def else { return Ok(values) };
         let mut it = values.into_iter();
@@ -1141,7 +1175,7 @@ mod parquet {
                     it.next()
                         .ok_or_else(|| "fewer values than levels".to_string())
                 } else {
-                    fill.ok_or_else(|| format!("null in row {i}"))
+                    fill.ok_or_else(|| format!("null in row {} (1-based)", first_row + i + 1))
                 }
             })
             .collect()
@@ -1152,27 +1186,32 @@ mod parquet {
         rows: usize,
         nullable: bool,
         unsigned: bool,
+        first_row: usize,
         out: &mut ColumnValues,
     ) -> Result<(), String> {
         let to_i64 = |x: u64| i64::try_from(x).map_err(|_| format!("{x} exceeds i64"));
         match (cr, out) {
             (ColumnReader::DoubleColumnReader(mut r), ColumnValues::F64(o)) => {
                 let (v, d) = levels(&mut r, rows, nullable)?;
-                o.extend(spread(v, d, Some(f64::NAN))?);
+                o.extend(spread(v, d, Some(f64::NAN), first_row)?);
             }
             (ColumnReader::FloatColumnReader(mut r), ColumnValues::F64(o)) => {
                 let (v, d) = levels(&mut r, rows, nullable)?;
-                o.extend(spread(v, d, Some(f32::NAN))?.into_iter().map(f64::from));
+                o.extend(
+                    spread(v, d, Some(f32::NAN), first_row)?
+                        .into_iter()
+                        .map(f64::from),
+                );
             }
             (ColumnReader::Int64ColumnReader(mut r), ColumnValues::I64(o)) => {
                 let (v, d) = levels(&mut r, rows, nullable)?;
-                for x in spread(v, d, None)? {
+                for x in spread(v, d, None, first_row)? {
                     o.push(if unsigned { to_i64(x as u64)? } else { x });
                 }
             }
             (ColumnReader::Int32ColumnReader(mut r), ColumnValues::I64(o)) => {
                 let (v, d) = levels(&mut r, rows, nullable)?;
-                o.extend(spread(v, d, None)?.into_iter().map(|x| {
+                o.extend(spread(v, d, None, first_row)?.into_iter().map(|x| {
                     if unsigned {
                         x as u32 as i64
                     } else {
@@ -1182,11 +1221,11 @@ mod parquet {
             }
             (ColumnReader::BoolColumnReader(mut r), ColumnValues::Bool(o)) => {
                 let (v, d) = levels(&mut r, rows, nullable)?;
-                o.extend(spread(v, d, None)?);
+                o.extend(spread(v, d, None, first_row)?);
             }
             (ColumnReader::ByteArrayColumnReader(mut r), ColumnValues::Str(o)) => {
                 let (v, d) = levels(&mut r, rows, nullable)?;
-                let idx: Vec<usize> = spread((0..v.len()).collect(), d, None)?;
+                let idx: Vec<usize> = spread((0..v.len()).collect(), d, None, first_row)?;
                 for i in idx {
                     let s = v[i].as_utf8().map_err(|e| e.to_string())?;
                     o.push(s.to_string());

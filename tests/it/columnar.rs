@@ -352,6 +352,64 @@ mod parquet {
         assert!(stdout.starts_with("OK 21 rows, 3 row groups"), "{stdout}");
     }
 
+    /// Files written by pyarrow, as users' own tables are (snappy, nullable columns, int32,
+    /// uint32, float32, several row groups; zstd as polars writes): read with nulls as NaN in
+    /// float columns; a null integer is an error naming its row in the file, and a date column
+    /// is refused rather than read as bare integers.
+    #[test]
+    fn reads_what_pyarrow_writes() {
+        let Some(py) = crate::python_fits::python() else {
+            return;
+        };
+        let d = dir("foreign");
+        let script =
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/write_foreign_parquet.py");
+        let out = std::process::Command::new(py)
+            .arg(script)
+            .arg(&d)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let t = read_table(&d.join("ok.parquet")).unwrap();
+        let names: Vec<&str> = t.iter().map(|(n, _)| n.as_str()).collect();
+        assert_eq!(names, ["x", "y", "n", "u", "b", "s"]);
+        let ColumnValues::F64(x) = &t[0].1 else {
+            panic!("x: {:?}", t[0].1)
+        };
+        assert_eq!(x[..4], [0.5, 1.5, 2.5, 3.5]);
+        assert!(x[4].is_nan() && x[5] == 5.5);
+        assert_eq!(
+            t[1].1,
+            ColumnValues::F64(vec![0.25, -1.0, 2.0, 3.0, 4.0, 1e-3f32 as f64])
+        );
+        assert_eq!(t[2].1, ColumnValues::I64(vec![1, -2, 3, 4, 5, 2147483647]));
+        assert_eq!(t[3].1, ColumnValues::I64(vec![0, 1, 2, 3, 4, 4294967295]));
+        assert_eq!(
+            t[4].1,
+            ColumnValues::Bool(vec![true, false, true, true, false, false])
+        );
+        let strings = ["a", "b,c", "", "d", "e", "f"].map(String::from).to_vec();
+        assert_eq!(t[5].1, ColumnValues::Str(strings));
+        let e = read_table(&d.join("null_int.parquet"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("column `k`") && e.contains("null in row 4"),
+            "{e}"
+        );
+        let e = read_table(&d.join("date.parquet")).unwrap_err().to_string();
+        assert!(
+            e.contains("column `day`") && e.contains("unsupported type"),
+            "{e}"
+        );
+        let z = read_table(&d.join("zstd.parquet")).unwrap();
+        assert_eq!(z[0].1, ColumnValues::F64(vec![1.0, 2.0]));
+    }
+
     /// Replay's `pol.parquet` layout: time, pol_* (µm), res_* (µm), var_* (rad²).
     fn pol_columns(n: usize) -> (Vec<ColumnSpec>, Vec<ColumnValues>) {
         let mut specs = vec![ColumnSpec::f64("time")];

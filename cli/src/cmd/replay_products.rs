@@ -122,6 +122,15 @@ struct RowContext {
     has_sim: bool,
 }
 
+impl Drop for Streamed {
+    /// An unfinished table (the replay failed): closing the channel makes the writer drop its
+    /// temporary file; waiting for it means no thread still writes into OUTDIR's staging
+    /// directory while it is removed.
+    fn drop(&mut self) {
+        let _ = self.join();
+    }
+}
+
 impl Streamed {
     fn new(
         path: &Path,
@@ -167,7 +176,14 @@ impl Streamed {
     fn push(&mut self, d: &DitRecord, ctx: &RowContext) -> Result<(), String> {
         let before = self.rows.len();
         (self.fill)(&mut Cols::Values(&mut self.rows), d, ctx);
-        debug_assert_eq!(self.rows.len() - before, self.width);
+        if self.rows.len() - before != self.width {
+            // A row of another width would shift every later column: refuse it.
+            return Err(format!(
+                "internal error: a table row has {} values, the table {} columns",
+                self.rows.len() - before,
+                self.width
+            ));
+        }
         if self.rows.len() == BATCH * self.width {
             self.flush(false)?;
         }
@@ -535,17 +551,40 @@ impl Products {
         w.into_inner()
             .map_err(|e| e.into_error())
             .with_context(|| format!("writing {}", path.display()))?;
-        let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
+        // Read in chunks, so that the file's bytes and the decoded frames are not both whole
+        // in memory.
+        use std::io::Read as _;
+        let reading = |e: std::io::Error| anyhow::anyhow!("reading {}: {e}", path.display());
+        let mut file = std::fs::File::open(&path).map_err(reading)?;
+        let mut frames = vec![];
+        let mut buf: Vec<u8> = vec![];
+        let mut chunk = vec![0u8; 1 << 20];
+        loop {
+            let got = file.read(&mut chunk).map_err(reading)?;
+            buf.extend_from_slice(&chunk[..got]);
+            let mut used = 0;
+            loop {
+                let mut rest = &buf[used..];
+                match gravity_ft::analysis::debias::FrameVis::decode(&mut rest) {
+                    Some(f) => {
+                        frames.push(f);
+                        used = buf.len() - rest.len();
+                    }
+                    None => break,
+                }
+            }
+            buf.drain(..used);
+            if got == 0 {
+                break;
+            }
+        }
+        drop(file);
         std::fs::remove_file(&path).with_context(|| format!("removing {}", path.display()))?;
-        let mut rest = &bytes[..];
-        let mut frames: Vec<_> =
-            std::iter::from_fn(|| gravity_ft::analysis::debias::FrameVis::decode(&mut rest))
-                .collect();
         anyhow::ensure!(
-            rest.is_empty(),
+            buf.is_empty(),
             "{}: {} bytes after the last frame",
             path.display(),
-            rest.len()
+            buf.len()
         );
         frames.append(&mut vis.frames);
         vis.frames = frames;
