@@ -86,6 +86,18 @@ fn run(
     ndit: usize,
     seed: u64,
 ) -> Vec<std::ops::Range<usize>> {
+    run_then(sc, acc, patterns, ndit, seed, &mut |_| {})
+}
+
+/// [`run`], calling `after` on the accumulator after every DIT.
+fn run_then(
+    sc: &Scene,
+    acc: &mut VisAccumulator,
+    patterns: &[usize],
+    ndit: usize,
+    seed: u64,
+    after: &mut dyn FnMut(&mut VisAccumulator),
+) -> Vec<std::ops::Range<usize>> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut d = 0;
     let mut ranges = Vec::new();
@@ -102,6 +114,7 @@ fn run(
                 &u,
                 true,
             );
+            after(acc);
             d += 1;
         }
         ranges.push(start..d);
@@ -516,24 +529,9 @@ fn taking_frames_as_they_close_changes_nothing_and_pooling_is_exact() {
 
     let mut streamed = VisAccumulator::new(NWAVE, 1);
     let mut taken = vec![];
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut d = 0;
-    for (f, &p) in patterns.iter().enumerate() {
-        let u = MODULATION_PATTERNS[p];
-        for n in 0..ndit {
-            let t = f as f64 * 0.5 + n as f64 * 0.001;
-            streamed.push(
-                f as u64,
-                t,
-                &sc.gamma(d, &u, &mut rng),
-                &sc.flux(d),
-                &u,
-                true,
-            );
-            taken.extend(streamed.take_frames());
-            d += 1;
-        }
-    }
+    run_then(&sc, &mut streamed, &patterns, ndit, seed, &mut |acc| {
+        taken.extend(acc.take_frames())
+    });
     let mut streamed = streamed.finish();
     taken.append(&mut streamed.frames);
     assert_eq!(taken, whole.frames);
