@@ -472,6 +472,7 @@ impl Drop for Staging {
 
 /// Run `gravity-ft replay`.
 pub fn run(args: &ReplayArgs, global: &Global) -> Result<()> {
+    let started = std::time::Instant::now();
     let mut rec = open_recording(&args.recording, args.exposure)
         .with_context(|| format!("opening {}", args.recording.display()))?;
     let staging = Staging::new(&args.output, args.force)?;
@@ -553,6 +554,12 @@ pub fn run(args: &ReplayArgs, global: &Global) -> Result<()> {
     )?;
     staging.commit()?;
     output::human(&summary.human_text(&args.output));
+    // On stderr only: summary.json stays the same from run to run.
+    let seconds = started.elapsed().as_secs_f64();
+    output::human(&format!(
+        "took {seconds:.1} s ({:.0} DITs per second)\n",
+        summary.replay.n_frames as f64 / seconds.max(1e-9)
+    ));
     if global.json {
         output::json(&summary)?;
     }
