@@ -268,6 +268,11 @@ pub fn welch(x: &[f64], fs: f64, nperseg: usize) -> Result<Psd, PsdError> {
 /// estimated as [`welch`] does: with the segment shortened to the series' length.
 pub struct WelchStream {
     welch: Welch,
+    /// The estimator of the last series shorter than `nperseg` (its segment is the series'
+    /// length), kept for the next one of the same length: replay estimates one per science
+    /// frame and baseline, and planning an FFT of such a length each time cost more than the
+    /// transform.
+    short: Option<Welch>,
     /// The samples of the segment in progress (at most `nperseg`).
     buf: Vec<f64>,
     /// Accumulated periodograms (`nperseg / 2 + 1` bins).
@@ -308,6 +313,7 @@ impl WelchStream {
         let welch = Welch::new(fs, nperseg)?;
         Ok(Self {
             welch,
+            short: None,
             buf: Vec::with_capacity(nperseg),
             acc: vec![0.0; nperseg / 2 + 1],
             n: 0,
@@ -414,7 +420,11 @@ impl WelchStream {
             if let Some(index) = self.last_bad {
                 return Err(PsdError::NonFinite { index });
             }
-            return welch(&self.buf, self.welch.fs, nperseg);
+            let len = self.buf.len();
+            if self.short.as_ref().is_none_or(|w| w.nperseg != len) {
+                self.short = Some(Welch::new(self.welch.fs, len)?);
+            }
+            return self.short.as_mut().expect("set above").psd(&self.buf);
         }
         if self.kept == 0 {
             return Err(PsdError::NonFinite {
