@@ -38,8 +38,9 @@
 //! Values: phases in degrees; `VISAMP`, `VIS2DATA`, `T3AMP` normalised by the fluxes (see
 //! [`crate::analysis::debias`]); `OI_FLUX` holds the uncalibrated fluxes per telescope
 //! (`CALSTAT = 'U'`, `FLUXDATA`/`FLUXERR`). `FLAG` is true where a value is not finite (one DIT
-//! per frame gives NaN errors: those are flagged too). `MJD = MJD-OBS + t/86400` with `t` the
-//! time since the acquisition start; `TIME` (kept by v2 for compatibility) is in seconds since
+//! per frame gives NaN errors: those are flagged too). `MJD = MJD₀ + t/86400` with `t` the
+//! time since the acquisition start and MJD₀ that start (`ESO PCR ACQ START`, which `TIME`
+//! counts from; else `MJD-OBS`); `TIME` (kept by v2 for compatibility) is in seconds since
 //! 0h UTC of the day of `DATE-OBS`. `UCOORD`/`VCOORD` (and `U1COORD`…) are 0: the projected
 //! baselines need the target's coordinates and the sidereal time, which the FT replay does not
 //! use (a `HISTORY` card says so). `OI_REVN` is 2 in every table except `OI_FLUX`, which is new in
@@ -164,11 +165,19 @@ impl OifitsProduct {
                 "station positions unknown (ESO ISS CONF T1X..T4Z missing): STAXYZ = 0".into(),
             );
         }
-        let mjd_start = match header.float("MJD-OBS") {
-            Some(m) if m.is_finite() && m > 0.0 => m,
+        // TIME counts from `ESO PCR ACQ START`, so that is the MJD of t = 0; MJD-OBS (the
+        // exposure's start, close to it) when it is absent.
+        let acq_start = header
+            .string("ESO PCR ACQ START")
+            .and_then(|s| iso_to_mjd(&s));
+        let mjd_start = match (acq_start, header.float("MJD-OBS")) {
+            (Some(m), _) => m,
+            (None, Some(m)) if m.is_finite() && m > 0.0 => m,
             _ => {
                 notes.push(
-                    "MJD of the acquisition start unknown (no MJD-OBS): MJD counts from 0".into(),
+                    "MJD of the acquisition start unknown (no ESO PCR ACQ START or MJD-OBS): MJD \
+                     counts from 0"
+                        .into(),
                 );
                 0.0
             }
@@ -1013,9 +1022,63 @@ pub fn mjd_to_iso(mjd: f64) -> String {
     format!("{y:04}-{m:02}-{d:02}T{hh:02}:{mm:02}:{ss:02}.{mss:03}")
 }
 
+/// MJD of an ISO-8601 UTC date `YYYY-MM-DD[Thh:mm:ss[.fff…]]` (the form of `DATE-OBS` and
+/// `ESO PCR ACQ START`); `None` for anything else.
+pub fn iso_to_mjd(iso: &str) -> Option<f64> {
+    let iso = iso.trim();
+    let (date, time) = iso.split_once('T').unwrap_or((iso, "00:00:00"));
+    let mut d = date.splitn(3, '-');
+    let y: i64 = d.next()?.parse().ok()?;
+    let m: i64 = d.next()?.parse().ok()?;
+    let day: i64 = d.next()?.parse().ok()?;
+    if !(1..=12).contains(&m) || !(1..=31).contains(&day) {
+        return None;
+    }
+    let mut t = time.splitn(3, ':');
+    let hh: f64 = t.next()?.parse().ok()?;
+    let mm: f64 = t.next()?.parse().ok()?;
+    let ss: f64 = t.next().unwrap_or("0").parse().ok()?;
+    if !(0.0..24.0).contains(&hh) || !(0.0..60.0).contains(&mm) || !(0.0..61.0).contains(&ss) {
+        return None;
+    }
+    // Days since 1970-01-01 of a proleptic Gregorian date (the inverse of `mjd_to_iso`).
+    let y = if m <= 2 { y - 1 } else { y };
+    let era = y.div_euclid(400);
+    let yoe = y.rem_euclid(400);
+    let mp = (m + 9) % 12;
+    let doy = (153 * mp + 2) / 5 + day - 1;
+    let doe = yoe * 365 + yoe / 4 - yoe / 100 + doy;
+    let days = era * 146_097 + doe - 719_468;
+    Some((days + 40587) as f64 + (hh * 3600.0 + mm * 60.0 + ss) / 86_400.0)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn iso_dates_to_mjd_and_back() {
+        assert_eq!(iso_to_mjd("1858-11-17T00:00:00"), Some(0.0));
+        assert_eq!(iso_to_mjd("1970-01-01"), Some(40587.0));
+        assert_eq!(iso_to_mjd("2000-01-01T12:00:00.000"), Some(51544.5));
+        assert_eq!(iso_to_mjd("2000-03-01T00:00:00"), Some(51604.0));
+        // The ESO product's DATE-OBS 2016-01-09T10:48:25 ↔ MJD-OBS 57396.45029487 (to 1 ms).
+        let m = iso_to_mjd("2016-01-09T10:48:25.4768").unwrap();
+        assert!((m - 57396.45029487).abs() * 86400.0 < 1e-3, "{m}");
+        for mjd in [0.0, 40587.25, 51544.5, 60658.0, 61388.999] {
+            let back = iso_to_mjd(&mjd_to_iso(mjd)).unwrap();
+            assert!((back - mjd).abs() * 86400.0 < 1e-3, "{mjd} -> {back}");
+        }
+        for bad in [
+            "",
+            "2026-13-01",
+            "2026-12-15T25:00:00",
+            "yesterday",
+            "2026-12",
+        ] {
+            assert_eq!(iso_to_mjd(bad), None, "{bad}");
+        }
+    }
 
     #[test]
     fn mjd_dates() {

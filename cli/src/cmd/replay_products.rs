@@ -937,11 +937,10 @@ impl Products {
                 dits_skipped: 0,
             },
         };
-        if let Some(v) = vis {
-            if let Some(n) = &v.exposure_note {
-                notes.push(format!("visibilities: {n}"));
-            }
-            self.write_vis(v, &dir)?;
+        if let Some(n) = vis.as_ref().and_then(|v| v.exposure_note.as_ref()) {
+            notes.push(format!("visibilities: {n}"));
+        }
+        if vis.is_some() {
             products.push("vis.oifits".into());
         }
         let baselines: Vec<BaselineSummary> = rows
@@ -973,27 +972,35 @@ impl Products {
         } else {
             finite.iter().sum::<f64>() / finite.len() as f64
         };
-        // Plots.
-        if inputs.plots {
-            let series = PlotSeries {
-                time_s: &self.plot.time,
-                phi: &self.plot.phi,
-                gd_um: &self.plot.gd_um,
-                snr: &self.plot.snr,
-                flux: &self.plot.flux,
-                u_um: &self.plot.u_um,
-                state: &self.plot.state,
-            };
-            let written = replay_plots::write_all(
-                &dir.join("plots"),
-                &psd_pol,
-                &psd_res,
-                &series,
-                &rows,
-                self.opts.config.lambda0_um,
-            )?;
-            products.extend(written.into_iter().map(|p| format!("plots/{p}")));
-        }
+        // Plots, while the OIFITS is written on another thread.
+        std::thread::scope(|scope| -> Result<()> {
+            let oifits = vis.map(|v| scope.spawn(|| Self::write_vis(&self.opts, v, &dir)));
+            if inputs.plots {
+                let series = PlotSeries {
+                    time_s: &self.plot.time,
+                    phi: &self.plot.phi,
+                    gd_um: &self.plot.gd_um,
+                    snr: &self.plot.snr,
+                    flux: &self.plot.flux,
+                    u_um: &self.plot.u_um,
+                    state: &self.plot.state,
+                };
+                let written = replay_plots::write_all(
+                    &dir.join("plots"),
+                    &psd_pol,
+                    &psd_res,
+                    &series,
+                    &rows,
+                    self.opts.config.lambda0_um,
+                )?;
+                products.extend(written.into_iter().map(|p| format!("plots/{p}")));
+            }
+            match oifits.map(|h| h.join()) {
+                Some(Err(_)) => anyhow::bail!("the OIFITS writer panicked"),
+                Some(Ok(r)) => r,
+                None => Ok(()),
+            }
+        })?;
         // Re-run.
         let rerun_summary = match inputs.controller {
             Some(c) => Some(self.rerun(c, inputs.seed)?),
@@ -1023,9 +1030,9 @@ impl Products {
         Ok(summary)
     }
 
-    fn write_vis(&self, vis: VisResult, dir: &Path) -> Result<()> {
-        let layout = &self.opts.layout;
-        let wavelengths = &self.opts.instrument.wavelengths_m;
+    fn write_vis(opts: &ProductOptions, vis: VisResult, dir: &Path) -> Result<()> {
+        let layout = &opts.layout;
+        let wavelengths = &opts.instrument.wavelengths_m;
         let bandwidths = if layout.bandwidths_m.len() == wavelengths.len()
             && layout.bandwidths_m.iter().all(|b| b.is_finite())
         {
@@ -1034,10 +1041,10 @@ impl Products {
             vec![0.0; wavelengths.len()]
         };
         let product = OifitsProduct::from_header(
-            &self.opts.header,
+            &opts.header,
             wavelengths,
             &bandwidths,
-            self.opts.instrument.polarization,
+            opts.instrument.polarization,
             vis,
             "adu",
         );
