@@ -169,7 +169,7 @@ impl OifitsProduct {
         // exposure's start, close to it) when it is absent.
         let acq_start = header
             .string("ESO PCR ACQ START")
-            .and_then(|s| iso_to_mjd(&s));
+            .and_then(|s| iso_to_mjd(s));
         let mjd_start = match (acq_start, header.float("MJD-OBS")) {
             (Some(m), _) => m,
             (None, Some(m)) if m.is_finite() && m > 0.0 => m,
