@@ -167,9 +167,7 @@ impl OifitsProduct {
         }
         // TIME counts from `ESO PCR ACQ START`, so that is the MJD of t = 0; MJD-OBS (the
         // exposure's start, close to it) when it is absent.
-        let acq_start = header
-            .string("ESO PCR ACQ START")
-            .and_then(|s| iso_to_mjd(s));
+        let acq_start = header.string("ESO PCR ACQ START").and_then(iso_to_mjd);
         let mjd_start = match (acq_start, header.float("MJD-OBS")) {
             (Some(m), _) => m,
             (None, Some(m)) if m.is_finite() && m > 0.0 => m,
