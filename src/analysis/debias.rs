@@ -175,8 +175,9 @@ pub struct VisAccumulator {
     frames: Vec<FrameVis>,
     /// Closed frames so far (taken or not).
     n_frames: usize,
-    /// The last (up to four) frames, the candidates for the next cycle.
-    window: Vec<FrameVis>,
+    /// The last (up to four) frames, as pattern means and spans: the candidates for the next
+    /// cycle.
+    window: Vec<(PatternMean, FrameSpan)>,
     cycles: Vec<DebiasedVis>,
     /// The exposure's frames pooled per pattern, in order of first appearance.
     pools: Vec<PatternPool>,
@@ -212,22 +213,16 @@ impl FrameSpan {
         }
     }
 
-    /// `self` followed by `f`.
-    fn then(self, f: &FrameVis) -> FrameSpan {
-        let g = FrameSpan::of(f);
+    /// `self` followed by `g`.
+    fn then(self, g: FrameSpan) -> FrameSpan {
         FrameSpan {
             last_frame: g.last_frame,
             t1: g.t1,
-            n_frames: self.n_frames + 1,
+            n_frames: self.n_frames + g.n_frames,
             n_dit: self.n_dit + g.n_dit,
             int_time_s: self.int_time_s + g.int_time_s,
             ..self
         }
-    }
-
-    fn of_frames(frames: &[FrameVis]) -> FrameSpan {
-        let (first, rest) = frames.split_first().expect("a span has frames");
-        rest.iter().fold(FrameSpan::of(first), |s, f| s.then(f))
     }
 }
 
@@ -849,20 +844,19 @@ impl VisAccumulator {
         self.n_frames += 1;
         // Cycles: four consecutive frames, four distinct patterns, no overlap (a window that
         // does not make a cycle slides by one frame).
-        self.window.push(f.clone());
+        self.window.push((frame_mean(&f), FrameSpan::of(&f)));
         if self.window.len() == 4 {
             let w = &self.window;
             let consecutive = w
                 .windows(2)
-                .all(|p| p[1].science_frame == p[0].science_frame + 1);
-            let distinct = (0..4).all(|a| {
-                (a + 1..4).all(|b| !same_pattern(&w[a].modulation_phase, &w[b].modulation_phase))
-            });
+                .all(|p| p[1].1.first_frame == p[0].1.first_frame + 1);
+            let distinct =
+                (0..4).all(|a| (a + 1..4).all(|b| !same_pattern(&w[a].0.phase, &w[b].0.phase)));
             if consecutive && distinct {
-                let means: Vec<PatternMean> = w.iter().map(frame_mean).collect();
-                let cycle = self.debias(&means, FrameSpan::of_frames(w));
+                let span = w[1..].iter().fold(w[0].1, |s, (_, next)| s.then(*next));
+                let means: Vec<PatternMean> = self.window.drain(..).map(|(m, _)| m).collect();
+                let cycle = self.debias(&means, span);
                 self.cycles.push(cycle);
-                self.window.clear();
             } else {
                 self.window.remove(0);
             }
@@ -876,10 +870,8 @@ impl VisAccumulator {
             Some(p) => p.add(&f),
             None => self.pools.push(PatternPool::new(&f)),
         }
-        self.exposure_span = Some(match self.exposure_span {
-            Some(s) => s.then(&f),
-            None => FrameSpan::of(&f),
-        });
+        let span = FrameSpan::of(&f);
+        self.exposure_span = Some(self.exposure_span.map_or(span, |s| s.then(span)));
         self.frames.push(f);
     }
 
