@@ -4,7 +4,8 @@
 //!
 //! A [`TableWriter`] is made with a fixed schema ([`ColumnSpec`]s) and takes the rows in batches
 //! ([`TableWriter::write_batch`]): each batch becomes one Parquet row group (or a run of CSV lines)
-//! and is written out at once, so memory does not grow with the number of batches. The writer
+//! and is written out at once, so memory does not grow with the number of batches; rows given
+//! row-major ([`TableWriter::write_rows`]) fill row groups of 16384 rows. The writer
 //! writes a temporary file next to the product and renames it on [`TableWriter::finish`]; a writer
 //! dropped unfinished deletes its temporary file, so a half-written product never appears under
 //! its name. [`read_table`] reads either format back, choosing it from the extension.
@@ -73,6 +74,11 @@ impl TableFormat {
 pub enum ColumnKind {
     /// 64-bit float (Parquet DOUBLE, Arrow Float64).
     F64,
+    /// A float stored in single precision (Parquet FLOAT, Arrow Float32), for quantities that
+    /// were recorded in single precision (the OPDC columns): their values are kept exactly in
+    /// half the space. Given as `f64` ([`ColumnValues::F64`], rounded to the nearest `f32` when
+    /// written) and read back as `f64`.
+    F32,
     /// 64-bit signed integer (Parquet INT64, Arrow Int64).
     I64,
     /// Boolean.
@@ -85,9 +91,18 @@ impl ColumnKind {
     fn name(self) -> &'static str {
         match self {
             ColumnKind::F64 => "f64",
+            ColumnKind::F32 => "f32",
             ColumnKind::I64 => "i64",
             ColumnKind::Bool => "bool",
             ColumnKind::Str => "str",
+        }
+    }
+
+    /// The kind of [`ColumnValues`] a column of this kind takes.
+    pub fn values_kind(self) -> ColumnKind {
+        match self {
+            ColumnKind::F32 => ColumnKind::F64,
+            k => k,
         }
     }
 }
@@ -107,6 +122,14 @@ impl ColumnSpec {
         ColumnSpec {
             name: name.into(),
             kind: ColumnKind::F64,
+        }
+    }
+
+    /// A float column stored in single precision (see [`ColumnKind::F32`]).
+    pub fn f32(name: impl Into<String>) -> ColumnSpec {
+        ColumnSpec {
+            name: name.into(),
+            kind: ColumnKind::F32,
         }
     }
 
@@ -427,7 +450,7 @@ impl TableWriter {
             )));
         }
         for (spec, values) in self.columns.iter().zip(columns) {
-            if values.kind() != spec.kind {
+            if values.kind() != spec.kind.values_kind() {
                 return Err(schema_err(format!(
                     "column `{}` is {}, the batch gives {}",
                     spec.name,
@@ -450,16 +473,18 @@ impl TableWriter {
         }
         self.write_to_sink(
             n,
-            |w, _| write_csv_rows(w, columns, n),
+            |w, specs| write_csv_rows(w, specs, columns, n),
             #[cfg(feature = "parquet")]
             |p, specs| p.write_batch(specs, columns),
         )
     }
 
-    /// One batch given row by row: `rows` holds the values of `n` rows, `columns` values each,
-    /// all as `f64` (an I64 column must hold integers, exact up to 2⁵³; a Bool column 0 or 1).
-    /// For tables built a row at a time, as replay's per-DIT telemetry: the values are
-    /// transposed here, a few columns at a time, instead of into a second copy of the batch.
+    /// Rows given row-major: `rows` holds the values of `n` rows, `columns` values each, all as
+    /// `f64` (an I64 column must hold integers, exact up to 2⁵³; a Bool column 0 or 1). For
+    /// tables built a row at a time, as replay's per-DIT telemetry. Unlike
+    /// [`write_batch`](Self::write_batch), the rows are not a row group of their own: they are
+    /// appended to the one being filled, which is written every 16384 rows (and by
+    /// [`finish`](Self::finish)), so small chunks of rows can be handed over as they are made.
     ///
     /// # Errors
     /// [`ColumnarError::Schema`] for a table with a string column or a length that is not a
@@ -554,7 +579,7 @@ impl TableWriter {
         let file = match sink {
             Sink::Csv(w) => w.into_inner().map_err(|e| io(e.into_error()))?,
             #[cfg(feature = "parquet")]
-            Sink::Parquet(p) => (*p).finish().map_err(|e| match e {
+            Sink::Parquet(p) => (*p).finish(&self.columns).map_err(|e| match e {
                 parquet::FinishError::Io(source) => io(source),
                 parquet::FinishError::Parquet(message) => ColumnarError::Parquet {
                     file: self.path.clone(),
@@ -648,19 +673,27 @@ fn fmt_f64(out: &mut String, x: f64) {
     let _ = write!(out, "{x:?}");
 }
 
+/// The shortest representation of the nearest `f32`, the value an `f32` column holds (`0.1`,
+/// not `0.10000000149011612`).
+fn fmt_f32(out: &mut String, x: f64) {
+    let _ = write!(out, "{:?}", x as f32);
+}
+
 fn write_csv_rows(
     w: &mut BufWriter<File>,
+    specs: &[ColumnSpec],
     columns: &[ColumnValues],
     n: usize,
 ) -> std::io::Result<()> {
     let mut line = String::new();
     for r in 0..n {
         line.clear();
-        for (c, col) in columns.iter().enumerate() {
+        for (c, (spec, col)) in specs.iter().zip(columns).enumerate() {
             if c > 0 {
                 line.push(',');
             }
             match col {
+                ColumnValues::F64(v) if spec.kind == ColumnKind::F32 => fmt_f32(&mut line, v[r]),
                 ColumnValues::F64(v) => fmt_f64(&mut line, v[r]),
                 ColumnValues::I64(v) => {
                     let _ = write!(line, "{}", v[r]);
@@ -689,6 +722,7 @@ fn write_csv_row_major(
             }
             match spec.kind {
                 ColumnKind::F64 => fmt_f64(&mut line, x),
+                ColumnKind::F32 => fmt_f32(&mut line, x),
                 ColumnKind::I64 => {
                     let _ = write!(line, "{}", x as i64);
                 }
@@ -855,13 +889,24 @@ mod parquet {
     //! The Parquet side, on the Apache `parquet` crate's column writers and readers (no Arrow).
     //!
     //! Encodings are chosen for replay's per-DIT telemetry (about 150 columns × 909 rows per
-    //! second), where encoding costs as much as the core itself: floating-point columns are
-    //! noisy measurements, for which a dictionary never pays, so they are written PLAIN (no
-    //! cardinality estimate, no dictionary attempt) and without min/max statistics; integer and
-    //! boolean columns keep the dictionary (states, ranks and flags are nearly constant and
-    //! shrink to a few bytes per page) and chunk statistics. Pages are compressed with LZ4 (`LZ4_RAW`, read by pyarrow,
-    //! polars and Spark): measured on a 300 s exposure, zstd level 1 made the telemetry 12 %
-    //! smaller (210 against 239 MB) for 0.45 s more CPU, a fifth of the whole replay.
+    //! second), where encoding costs as much as the core itself:
+    //!
+    //! - Floating-point columns are written PLAIN (no cardinality estimate, no dictionary
+    //!   attempt) and without min/max statistics: they are mostly noisy measurements, for which
+    //!   a dictionary never pays.
+    //! - Integer and boolean columns keep the dictionary (states, ranks and flags are nearly
+    //!   constant and shrink to a few bytes per page) and chunk statistics.
+    //! - Compression (`LZ4_RAW`, read by pyarrow, polars and Spark) is chosen per column when
+    //!   the first row group is written: a float column is compressed when at least a quarter
+    //!   of its values repeat the one before (commands held between steps, references kept
+    //!   while a baseline is faint), and stored uncompressed otherwise. LZ4 finds nothing in
+    //!   noise: on a 300 s exposure it left 100 of the 120 float columns as large as before and
+    //!   spent 5 % of the replay doing so. Integer, boolean and string columns are always
+    //!   compressed. zstd level 1 was measured too: 12 % smaller for a fifth more CPU.
+    //!
+    //! Row-major rows ([`ParquetSink::write_rows`]) are transposed as they arrive, a tile of
+    //! rows at a time for all columns (the tile is read from memory once), into the columns of
+    //! the row group being filled.
     //!
     //! No `fsync`: the rename makes the product appear whole or not at all to other processes,
     //! and the kernel writes it back on its own (forcing 240 MB to disk took 0.2 s).
@@ -869,7 +914,9 @@ mod parquet {
     use super::{ColumnKind, ColumnSpec, ColumnValues, ColumnarError};
     use parquet::basic::{Compression, ConvertedType, LogicalType, Repetition, Type as Physical};
     use parquet::column::reader::ColumnReader;
-    use parquet::data_type::{BoolType, ByteArray, ByteArrayType, DoubleType, Int64Type};
+    use parquet::data_type::{
+        BoolType, ByteArray, ByteArrayType, DoubleType, FloatType, Int64Type,
+    };
     use parquet::file::properties::{EnabledStatistics, WriterProperties};
     use parquet::file::reader::{FileReader, SerializedFileReader};
     use parquet::file::writer::SerializedFileWriter;
@@ -879,21 +926,49 @@ mod parquet {
     use std::path::Path;
     use std::sync::Arc;
 
+    /// Rows per row group of a table written row by row (18 s of telemetry at 909 Hz).
+    pub(super) const ROW_GROUP_ROWS: usize = 16384;
+    /// Distance between the pending columns: one cache line more than a row group, so that
+    /// the same row of consecutive columns falls in different cache sets (with a stride of a
+    /// power of two, the transposition's stores all compete for one set).
+    const PENDING_STRIDE: usize = ROW_GROUP_ROWS + 8;
+
     /// Why finishing failed.
     pub(super) enum FinishError {
         Io(std::io::Error),
         Parquet(String),
     }
 
+    /// The file writer, made when the first row group is written (its properties, the
+    /// compression of each column, depend on the values).
+    enum State {
+        Waiting(File),
+        Writing(Box<SerializedFileWriter<BufWriter<File>>>),
+    }
+
     pub(super) struct ParquetSink {
-        writer: SerializedFileWriter<BufWriter<File>>,
-        /// Columns of one group of a row-major batch, reused from batch to batch.
-        scratch: Vec<ColumnValues>,
+        /// None only while the writer is being made.
+        state: Option<State>,
+        schema: Arc<Type>,
+        /// Row-major rows transposed so far, until a row group is full: column `j` at
+        /// `j·PENDING_STRIDE`, `filled` values each.
+        pending: Vec<f64>,
+        filled: usize,
+        /// Conversions of a float column to the stored type, reused.
+        scratch: Scratch,
+    }
+
+    #[derive(Default)]
+    struct Scratch {
+        f32s: Vec<f32>,
+        i64s: Vec<i64>,
+        bools: Vec<bool>,
     }
 
     fn column_type(c: &ColumnSpec) -> Result<Arc<Type>, String> {
         let (physical, logical) = match c.kind {
             ColumnKind::F64 => (Physical::DOUBLE, None),
+            ColumnKind::F32 => (Physical::FLOAT, None),
             ColumnKind::I64 => (Physical::INT64, None),
             ColumnKind::Bool => (Physical::BOOLEAN, None),
             ColumnKind::Str => (Physical::BYTE_ARRAY, Some(LogicalType::String)),
@@ -906,6 +981,16 @@ mod parquet {
             .map_err(|e| e.to_string())
     }
 
+    /// Whether LZ4 is worth running on a float column, judged from its first row group: at
+    /// least a quarter of the values equal (bit for bit) the value before.
+    fn repeats_enough(values: &[f64]) -> bool {
+        let repeats = values
+            .windows(2)
+            .filter(|w| w[0].to_bits() == w[1].to_bits())
+            .count();
+        repeats * 4 >= values.len()
+    }
+
     impl ParquetSink {
         pub(super) fn new(file: File, columns: &[ColumnSpec]) -> Result<ParquetSink, String> {
             let fields = columns
@@ -916,124 +1001,216 @@ mod parquet {
                 .with_fields(fields)
                 .build()
                 .map_err(|e| e.to_string())?;
-            let mut props = WriterProperties::builder()
-                .set_created_by(format!("gravity-ft {}", env!("CARGO_PKG_VERSION")))
-                .set_compression(Compression::LZ4_RAW)
-                .set_statistics_enabled(EnabledStatistics::Chunk)
-                // One page per column chunk (a batch is far below the page size): an offset
-                // index would only repeat the chunk's offset, and it is kept in memory until the
-                // footer is written.
-                .set_offset_index_disabled(true)
-                // One row group per batch: the caller decides where they end.
-                .set_max_row_group_row_count(None);
-            for c in columns.iter().filter(|c| c.kind == ColumnKind::F64) {
-                let path = || ColumnPath::from(c.name.as_str());
-                props = props.set_column_dictionary_enabled(path(), false);
-                props = props.set_column_statistics_enabled(path(), EnabledStatistics::None);
-            }
-            let writer = SerializedFileWriter::new(
-                BufWriter::new(file),
-                Arc::new(schema),
-                Arc::new(props.build()),
-            )
-            .map_err(|e| e.to_string())?;
             Ok(ParquetSink {
-                writer,
-                scratch: vec![],
+                state: Some(State::Waiting(file)),
+                schema: Arc::new(schema),
+                pending: vec![],
+                filled: 0,
+                scratch: Scratch::default(),
             })
         }
 
+        /// The file writer; made on first use, with each float column's compression chosen
+        /// by `compress(column)` (see the module documentation).
+        fn writer<'a>(
+            state: &'a mut Option<State>,
+            schema: &Arc<Type>,
+            specs: &[ColumnSpec],
+            compress: impl Fn(usize) -> bool,
+        ) -> Result<&'a mut SerializedFileWriter<BufWriter<File>>, String> {
+            if let Some(State::Waiting(_)) = state {
+                let Some(State::Waiting(file)) = state.take() else {
+                    unreachable!()
+                };
+                let mut props = WriterProperties::builder()
+                    .set_created_by(format!("gravity-ft {}", env!("CARGO_PKG_VERSION")))
+                    .set_compression(Compression::LZ4_RAW)
+                    .set_statistics_enabled(EnabledStatistics::Chunk)
+                    // One page per column chunk (a row group is far below the page size): an
+                    // offset index would only repeat the chunk's offset, and it is kept in
+                    // memory until the footer is written.
+                    .set_offset_index_disabled(true)
+                    // The row groups end where this module says.
+                    .set_max_row_group_row_count(None);
+                for (j, c) in specs.iter().enumerate() {
+                    if matches!(c.kind, ColumnKind::F64 | ColumnKind::F32) {
+                        let path = || ColumnPath::from(c.name.as_str());
+                        props = props.set_column_dictionary_enabled(path(), false);
+                        props =
+                            props.set_column_statistics_enabled(path(), EnabledStatistics::None);
+                        if !compress(j) {
+                            props = props.set_column_compression(path(), Compression::UNCOMPRESSED);
+                        }
+                    }
+                }
+                let writer = SerializedFileWriter::new(
+                    BufWriter::new(file),
+                    schema.clone(),
+                    Arc::new(props.build()),
+                )
+                .map_err(|e| e.to_string())?;
+                *state = Some(State::Writing(Box::new(writer)));
+            }
+            match state.as_mut() {
+                Some(State::Writing(w)) => Ok(w),
+                _ => Err("the Parquet writer failed earlier".into()),
+            }
+        }
+
+        /// One batch of columns = one row group (after the rows given row-major so far).
         pub(super) fn write_batch(
             &mut self,
             specs: &[ColumnSpec],
             columns: &[ColumnValues],
         ) -> Result<(), String> {
+            self.flush_pending(specs)?;
+            let compress = |j: usize| match &columns[j] {
+                ColumnValues::F64(v) => repeats_enough(v),
+                _ => true,
+            };
             let e = |x: parquet::errors::ParquetError| x.to_string();
-            let mut rg = self.writer.next_row_group().map_err(e)?;
+            let mut rg = Self::writer(&mut self.state, &self.schema, specs, compress)?
+                .next_row_group()
+                .map_err(e)?;
             for (spec, values) in specs.iter().zip(columns) {
-                write_column(&mut rg, spec, values)?;
+                let f = match values {
+                    ColumnValues::F64(v) => Values::Floats(v),
+                    other => Values::Other(other),
+                };
+                write_column(&mut rg, spec, f, &mut self.scratch)?;
             }
             rg.close().map_err(e)?;
             Ok(())
         }
 
-        /// A row-major batch (see [`super::TableWriter::write_rows`]), transposed `GROUP`
-        /// columns at a time (the scratch columns then hold a third of a telemetry batch, not
-        /// a second copy of it) and in tiles of rows that stay in cache.
+        /// `n` rows of `specs.len()` values, appended to the row group being filled; each full
+        /// row group ([`ROW_GROUP_ROWS`]) is written at once.
         pub(super) fn write_rows(
             &mut self,
             specs: &[ColumnSpec],
             rows: &[f64],
             n: usize,
         ) -> Result<(), String> {
-            const GROUP: usize = 48;
+            // Rows per tile: 64 telemetry rows (77 kB) stay in cache while every column takes
+            // its values from them.
             const TILE_ROWS: usize = 64;
-            let e = |x: parquet::errors::ParquetError| x.to_string();
             let w = specs.len();
-            let mut rg = self.writer.next_row_group().map_err(e)?;
-            for j0 in (0..w).step_by(GROUP) {
-                let group = &specs[j0..(j0 + GROUP).min(w)];
-                self.scratch
-                    .resize_with(GROUP, || ColumnValues::F64(Vec::with_capacity(n)));
-                let cols = &mut self.scratch[..group.len()];
-                for (c, s) in cols.iter_mut().zip(group) {
-                    match (s.kind, &mut *c) {
-                        (ColumnKind::F64, ColumnValues::F64(v)) => v.clear(),
-                        (ColumnKind::I64, ColumnValues::I64(v)) => v.clear(),
-                        (ColumnKind::Bool, ColumnValues::Bool(v)) => v.clear(),
-                        (ColumnKind::I64, _) => *c = ColumnValues::I64(Vec::with_capacity(n)),
-                        (ColumnKind::Bool, _) => *c = ColumnValues::Bool(Vec::with_capacity(n)),
-                        _ => *c = ColumnValues::F64(Vec::with_capacity(n)),
-                    }
-                }
-                // Tiles of rows that stay in cache while each column of the group takes its
-                // values from them.
-                for tile in rows.chunks(TILE_ROWS * w) {
-                    for (k, c) in cols.iter_mut().enumerate() {
-                        let column = tile.iter().skip(j0 + k).step_by(w).copied();
-                        match c {
-                            ColumnValues::F64(v) => v.extend(column),
-                            ColumnValues::I64(v) => v.extend(column.map(|x| x as i64)),
-                            ColumnValues::Bool(v) => v.extend(column.map(|x| x != 0.0)),
-                            ColumnValues::Str(_) => unreachable!("refused by write_rows"),
+            if self.pending.len() != w * PENDING_STRIDE {
+                self.pending = vec![0.0; w * PENDING_STRIDE];
+            }
+            let mut rows = &rows[..n * w];
+            while !rows.is_empty() {
+                let take = (ROW_GROUP_ROWS - self.filled).min(rows.len() / w);
+                let (now, rest) = rows.split_at(take * w);
+                for tile in now.chunks(TILE_ROWS * w) {
+                    let m = tile.len() / w;
+                    for j in 0..w {
+                        let column = &mut self.pending[j * PENDING_STRIDE + self.filled..][..m];
+                        for (d, s) in column.iter_mut().zip(tile[j..].iter().step_by(w)) {
+                            *d = *s;
                         }
                     }
+                    self.filled += m;
                 }
-                for (spec, values) in group.iter().zip(cols.iter()) {
-                    write_column(&mut rg, spec, values)?;
+                rows = rest;
+                if self.filled == ROW_GROUP_ROWS {
+                    self.flush_pending(specs)?;
                 }
+            }
+            Ok(())
+        }
+
+        /// Writes the rows given row-major so far as a row group.
+        fn flush_pending(&mut self, specs: &[ColumnSpec]) -> Result<(), String> {
+            let n = std::mem::take(&mut self.filled);
+            if n == 0 {
+                return Ok(());
+            }
+            let e = |x: parquet::errors::ParquetError| x.to_string();
+            let column = |j: usize| &self.pending[j * PENDING_STRIDE..][..n];
+            let mut rg = Self::writer(&mut self.state, &self.schema, specs, |j| {
+                repeats_enough(column(j))
+            })?
+            .next_row_group()
+            .map_err(e)?;
+            for (j, spec) in specs.iter().enumerate() {
+                write_column(&mut rg, spec, Values::Floats(column(j)), &mut self.scratch)?;
             }
             rg.close().map_err(e)?;
             Ok(())
         }
 
-        pub(super) fn finish(self) -> Result<File, FinishError> {
-            let w = self
-                .writer
+        pub(super) fn finish(mut self, specs: &[ColumnSpec]) -> Result<File, FinishError> {
+            self.flush_pending(specs).map_err(FinishError::Parquet)?;
+            Self::writer(&mut self.state, &self.schema, specs, |_| true)
+                .map_err(FinishError::Parquet)?;
+            let Some(State::Writing(writer)) = self.state.take() else {
+                unreachable!("made by writer()")
+            };
+            let w = writer
                 .into_inner()
                 .map_err(|e| FinishError::Parquet(e.to_string()))?;
             w.into_inner().map_err(|e| FinishError::Io(e.into_error()))
         }
     }
 
+    /// A column's values: floats (for every kind of a row-major table, and F64/F32 columns of
+    /// a batch), or the batch's own values.
+    enum Values<'a> {
+        Floats(&'a [f64]),
+        Other(&'a ColumnValues),
+    }
+
     /// The next column chunk of the row group.
     fn write_column(
         rg: &mut parquet::file::writer::SerializedRowGroupWriter<'_, BufWriter<File>>,
         spec: &ColumnSpec,
-        values: &ColumnValues,
+        values: Values<'_>,
+        scratch: &mut Scratch,
     ) -> Result<(), String> {
         let e = |x: parquet::errors::ParquetError| x.to_string();
         let mut col = rg
             .next_column()
             .map_err(e)?
             .ok_or_else(|| format!("no column `{}` in the schema", spec.name))?;
-        match values {
-            ColumnValues::F64(v) => col.typed::<DoubleType>().write_batch(v, None, None),
-            ColumnValues::I64(v) => col.typed::<Int64Type>().write_batch(v, None, None),
-            ColumnValues::Bool(v) => col.typed::<BoolType>().write_batch(v, None, None),
-            ColumnValues::Str(v) => {
+        match (spec.kind, values) {
+            (ColumnKind::F64, Values::Floats(v)) => {
+                col.typed::<DoubleType>().write_batch(v, None, None)
+            }
+            (ColumnKind::F32, Values::Floats(v)) => {
+                scratch.f32s.clear();
+                scratch.f32s.extend(v.iter().map(|&x| x as f32));
+                col.typed::<FloatType>()
+                    .write_batch(&scratch.f32s, None, None)
+            }
+            (ColumnKind::I64, Values::Floats(v)) => {
+                scratch.i64s.clear();
+                scratch.i64s.extend(v.iter().map(|&x| x as i64));
+                col.typed::<Int64Type>()
+                    .write_batch(&scratch.i64s, None, None)
+            }
+            (ColumnKind::Bool, Values::Floats(v)) => {
+                scratch.bools.clear();
+                scratch.bools.extend(v.iter().map(|&x| x != 0.0));
+                col.typed::<BoolType>()
+                    .write_batch(&scratch.bools, None, None)
+            }
+            (_, Values::Other(ColumnValues::I64(v))) => {
+                col.typed::<Int64Type>().write_batch(v, None, None)
+            }
+            (_, Values::Other(ColumnValues::Bool(v))) => {
+                col.typed::<BoolType>().write_batch(v, None, None)
+            }
+            (_, Values::Other(ColumnValues::Str(v))) => {
                 let b: Vec<ByteArray> = v.iter().map(|s| s.as_str().into()).collect();
                 col.typed::<ByteArrayType>().write_batch(&b, None, None)
+            }
+            (kind, _) => {
+                return Err(format!(
+                    "internal error: column `{}` ({}) given values of another kind",
+                    spec.name,
+                    kind.name()
+                ))
             }
         }
         .map_err(e)?;

@@ -40,6 +40,9 @@ use std::path::{Path, PathBuf};
 use std::ptr;
 use std::sync::atomic::{AtomicU64, Ordering};
 
+mod mapped;
+use mapped::MappedColumn;
+
 // cfitsio constants (fitsio.h).
 const READONLY: c_int = 0;
 const BINARY_TBL: c_int = 2;
@@ -307,6 +310,51 @@ impl Fits {
             KEY_NO_EXIST => Ok(None),
             s => Err(s),
         }
+    }
+
+    fn key_f64(&self, name: &str) -> St<Option<f64>> {
+        let c = cstring(name);
+        let mut v = 0.0;
+        let mut status = 0;
+        // SAFETY: valid out-pointer; comment not requested.
+        unsafe { sys::ffgkyd(self.ptr, c.as_ptr(), &mut v, ptr::null_mut(), &mut status) };
+        match status {
+            0 => Ok(Some(v)),
+            KEY_NO_EXIST => Ok(None),
+            s => Err(s),
+        }
+    }
+
+    /// Column `c` of the current HDU (a binary table) in the memory map of its file, when
+    /// the table's layout allows (see [`mapped`]); None keeps the cfitsio path.
+    fn mapped_column(
+        &self,
+        map: Option<&std::sync::Arc<memmap2::Mmap>>,
+        c: &ColInfo,
+    ) -> Option<MappedColumn> {
+        let map = map?;
+        let (_, data_start, _) = self.addresses().ok()?;
+        let row_bytes = self.key_long("NAXIS1").ok()??;
+        let rows = self.key_long("NAXIS2").ok()??;
+        let fields = self.key_long("TFIELDS").ok()??;
+        let tforms = (1..=fields)
+            .map(|n| self.key_str(&format!("TFORM{n}")).ok().flatten())
+            .collect::<Option<Vec<String>>>()?;
+        let n = c.num;
+        let scale = self.key_f64(&format!("TSCAL{n}")).ok()?.unwrap_or(1.0);
+        let zero = self.key_f64(&format!("TZERO{n}")).ok()?.unwrap_or(0.0);
+        MappedColumn::new(
+            map,
+            mapped::TableRows {
+                data_start: usize::try_from(data_start).ok()?,
+                row_bytes: usize::try_from(row_bytes).ok()?,
+                rows: usize::try_from(rows).ok()?,
+            },
+            &tforms,
+            usize::try_from(n - 1).ok()?,
+            scale,
+            zero,
+        )
     }
 
     fn n_cards(&self) -> St<c_int> {
@@ -1857,22 +1905,22 @@ struct TimeColumn {
     rows: usize,
     /// Rows from which one more 2³² is added (increasing).
     wraps: Vec<usize>,
+    /// The column in the file's memory map, when it can be read so.
+    mapped: Option<MappedColumn>,
 }
 
 /// Rows of TIME read at a time while scanning.
 const TIME_SCAN_ROWS: usize = 65536;
 
 impl TimeColumn {
-    /// Scans the column once (in blocks, memory independent of its length) for its wraps; with
-    /// `increasing`, a TIME that does not increase is an error naming the row.
-    fn scan(
-        fits: &Fits,
+    /// The `TIME` column `c` of HDU `hdu` (1J or 1K), not scanned yet.
+    fn new(
         file: &Path,
         ext: &str,
         hdu: c_int,
         c: &ColInfo,
         rows: usize,
-        increasing: bool,
+        mapped: Option<MappedColumn>,
     ) -> Result<TimeColumn, IoError> {
         let wide = match c.typecode {
             TLONG => false,
@@ -1890,27 +1938,40 @@ impl TimeColumn {
                 ))
             }
         };
-        let mut column = TimeColumn {
+        Ok(TimeColumn {
             hdu,
             col: c.num,
             wide,
             rows,
             wraps: vec![],
-        };
+            mapped,
+        })
+    }
+
+    /// Scans the column once (in blocks, memory independent of its length) for its wraps; with
+    /// `increasing`, a TIME that does not increase is an error naming the row.
+    fn scan(
+        mut self,
+        fits: &Fits,
+        file: &Path,
+        ext: &str,
+        increasing: bool,
+    ) -> Result<TimeColumn, IoError> {
+        let (rows, wide) = (self.rows, self.wide);
         let mut prev: Option<i64> = None;
         let mut unwrap = TimeUnwrap::default();
         let mut start = 0;
         let mut raw = vec![];
         while start < rows {
             let n = TIME_SCAN_ROWS.min(rows - start);
-            column.read_raw(fits, file, ext, start, n, &mut raw)?;
+            self.read_raw(fits, file, ext, start, n, &mut raw)?;
             for (i, &r) in raw.iter().enumerate() {
                 let t = if wide {
                     r
                 } else {
                     let (t, wrapped) = unwrap.push(r);
                     if wrapped {
-                        column.wraps.push(start + i);
+                        self.wraps.push(start + i);
                     }
                     t
                 };
@@ -1931,7 +1992,7 @@ impl TimeColumn {
             }
             start += n;
         }
-        Ok(column)
+        Ok(self)
     }
 
     /// The stored values of rows `start .. start + n`, as i64.
@@ -1945,9 +2006,15 @@ impl TimeColumn {
         out: &mut Vec<i64>,
     ) -> Result<(), IoError> {
         let e = |s: c_int| IoError::content(file, ext, Some("TIME"), status_text(s));
-        fits.move_to(self.hdu).map_err(e)?;
         out.clear();
         out.resize(n, 0);
+        if let Some(m) = &self.mapped {
+            if start + n <= self.rows && m.read_i64(start, out).is_some() {
+                m.release(start, n);
+                return Ok(());
+            }
+        }
+        fits.move_to(self.hdu).map_err(e)?;
         if self.wide {
             fits.read_num::<i64>(self.col, start, out).map_err(e)
         } else {
@@ -2334,6 +2401,10 @@ pub struct FitsRecording {
     opdc_hdu: Option<c_int>,
     /// `OPDC` TIME, scanned at the first OPDC access.
     opdc_times: Option<TimeColumn>,
+    /// The file's memory map, when it is an uncompressed FITS file (see [`mapped`]).
+    map: Option<std::sync::Arc<memmap2::Mmap>>,
+    /// `PIX` in the map, when its layout allows.
+    pix_mapped: Option<MappedColumn>,
 }
 
 impl std::fmt::Debug for FitsRecording {
@@ -2352,7 +2423,20 @@ impl FitsRecording {
     /// Open an exposure: read the primary header, the layout and the frame times, and check
     /// them (TDIM against the regions and the wavelengths, TIME increasing, no truncation).
     /// `ESO DPR TYPE` may be missing or unknown (see [`Header::dpr_type`]).
+    ///
+    /// `TIME` and `PIX` are read from a memory map of the file where its layout allows (see
+    /// [`mapped`]), otherwise through cfitsio; both give the same values.
     pub fn open(path: &Path) -> Result<FitsRecording, IoError> {
+        Self::open_with(path, true)
+    }
+
+    /// As [`open`](Self::open), but every value is read through cfitsio (no memory map): for a
+    /// file that may be truncated while it is read, and to compare the two readers.
+    pub fn open_unmapped(path: &Path) -> Result<FitsRecording, IoError> {
+        Self::open_with(path, false)
+    }
+
+    fn open_with(path: &Path, map: bool) -> Result<FitsRecording, IoError> {
         let (fits, hdus) = open_scanned(path)?;
         fits.move_to(1)
             .map_err(|s| IoError::content(path, PRIMARY, None, status_text(s)))?;
@@ -2366,7 +2450,16 @@ impl FitsRecording {
         let (ft, data, time_col) = read_ft_layout(&fits, path, &hdus, &header, EXT_DATA)?;
         fits.move_to(data.num)
             .map_err(|s| IoError::content(path, EXT_DATA, None, status_text(s)))?;
-        let times = TimeColumn::scan(&fits, path, EXT_DATA, data.num, &time_col, data.nrows, true)?;
+        let map = if map { mapped::map_file(path) } else { None };
+        let time_mapped = fits.mapped_column(map.as_ref(), &time_col);
+        let pix_mapped = fits
+            .columns()
+            .ok()
+            .and_then(|cols| cols.into_iter().find(|c| c.num == data.pix_col))
+            .and_then(|c| fits.mapped_column(map.as_ref(), &c))
+            .filter(|m| m.repeat() == ft.layout.npix());
+        let times = TimeColumn::new(path, EXT_DATA, data.num, &time_col, data.nrows, time_mapped)?
+            .scan(&fits, path, EXT_DATA, true)?;
         let opdc_hdu = hdus
             .iter()
             .find(|h| h.is_table && h.extname.eq_ignore_ascii_case(EXT_OPDC))
@@ -2381,6 +2474,8 @@ impl FitsRecording {
             data,
             opdc_hdu,
             opdc_times: None,
+            map,
+            pix_mapped,
         })
     }
 
@@ -2394,6 +2489,12 @@ impl FitsRecording {
     /// [`Layout::validate`] fails until they are taken from a calibration.
     pub fn wavelengths_known(&self) -> bool {
         self.wavelengths_known
+    }
+
+    /// True when the frames' `PIX` (and `TIME`) are read from the file's memory map rather
+    /// than through cfitsio (see [`open`](Self::open)).
+    pub fn reads_mapped(&self) -> bool {
+        self.pix_mapped.is_some() && self.times.mapped.is_some()
     }
 
     /// True when the file has an `OPDC` table.
@@ -2448,8 +2549,13 @@ impl Recording for FitsRecording {
             n,
             &mut block.time_us,
         )?;
-        self.fits.move_to(self.data.num).map_err(e)?;
         block.pix.resize(n * npix, 0.0);
+        if let Some(m) = &self.pix_mapped {
+            m.read_f32(start, &mut block.pix);
+            m.release(start, n);
+            return Ok(n);
+        }
+        self.fits.move_to(self.data.num).map_err(e)?;
         self.fits
             .read_num::<f32>(self.data.pix_col, start, &mut block.pix)
             .map_err(|s| {
@@ -2489,9 +2595,11 @@ impl Recording for FitsRecording {
             let cols = self.fits.columns().map_err(|s| e(None, s))?;
             let time =
                 numeric_col(&self.path, EXT_OPDC, &cols, "TIME", Some(1), true)?.expect("required");
-            self.opdc_times = Some(TimeColumn::scan(
-                &self.fits, &self.path, EXT_OPDC, num, time, n, false,
-            )?);
+            let mapped = self.fits.mapped_column(self.map.as_ref(), time);
+            self.opdc_times = Some(
+                TimeColumn::new(&self.path, EXT_OPDC, num, time, n, mapped)?
+                    .scan(&self.fits, &self.path, EXT_OPDC, false)?,
+            );
         }
         let Some(times) = &self.opdc_times else {
             return Ok(None);

@@ -511,25 +511,31 @@ mod parquet {
 /// NaN kept bit for bit, in both formats; a string column or a cut row is refused.
 #[test]
 fn row_major_batches_equal_column_batches() {
+    use gravity_ft::io::columnar::ColumnKind;
     let d = dir("rows");
     let ncol = 101;
     let wide: Vec<ColumnSpec> = (0..ncol)
-        .map(|j| match j % 3 {
+        .map(|j| match j % 4 {
             0 => ColumnSpec::f64(format!("f{j}")),
             1 => ColumnSpec::i64(format!("i{j}")),
-            _ => ColumnSpec::bool(format!("b{j}")),
+            2 => ColumnSpec::bool(format!("b{j}")),
+            _ => ColumnSpec::f32(format!("s{j}")),
         })
         .collect();
     let value = |r: usize, j: usize| -> f64 {
-        match j % 3 {
+        match j % 4 {
             0 if (r + j).is_multiple_of(11) => f64::NAN,
             0 => (r * ncol + j) as f64 / 3.0 - 50.0,
             1 if r == 1 => (1i64 << 53) as f64,
             1 => (r as i64 * 1000 - j as i64) as f64,
-            _ => ((r + j) % 2) as f64,
+            2 => ((r + j) % 2) as f64,
+            // A single-precision column is given doubles and keeps their nearest f32.
+            _ if r == 2 => f64::INFINITY,
+            _ => (r * ncol + j) as f64 / 7.0,
         }
     };
-    let batches = [200usize, 1, 70];
+    // The last batch crosses the end of the first row group (16384 rows).
+    let batches = [200usize, 1, 70, 20000];
     for format in [TableFormat::Parquet, TableFormat::Csv] {
         let by_rows = d.join(format!("rows.{}", format.extension()));
         let mut w = TableWriter::create(&by_rows, format, wide.clone(), false).unwrap();
@@ -550,6 +556,9 @@ fn row_major_batches_equal_column_batches() {
             for (j, c) in want.iter_mut().enumerate() {
                 for r in r0..r0 + n {
                     match c {
+                        ColumnValues::F64(v) if wide[j].kind == ColumnKind::F32 => {
+                            v.push(value(r, j) as f32 as f64)
+                        }
                         ColumnValues::F64(v) => v.push(value(r, j)),
                         ColumnValues::I64(v) => v.push(value(r, j) as i64),
                         ColumnValues::Bool(v) => v.push(value(r, j) != 0.0),
@@ -568,6 +577,13 @@ fn row_major_batches_equal_column_batches() {
         for ((name, g), (s, w)) in got.iter().zip(wide.iter().zip(&want)) {
             assert_eq!(name, &s.name);
             match (g, w) {
+                (ColumnValues::F64(a), ColumnValues::F64(b)) if s.kind == ColumnKind::F32 => {
+                    // CSV holds the f32's shortest decimal, which reads back as the f64
+                    // nearest to it: the f32 is what is kept.
+                    let a: Vec<u32> = a.iter().map(|&x| (x as f32).to_bits()).collect();
+                    let b: Vec<u32> = b.iter().map(|&x| (x as f32).to_bits()).collect();
+                    assert_eq!(a, b, "{format:?} column {name}");
+                }
                 (ColumnValues::F64(a), ColumnValues::F64(b)) => {
                     let a: Vec<u64> = a.iter().map(|x| x.to_bits()).collect();
                     let b: Vec<u64> = b.iter().map(|x| x.to_bits()).collect();
@@ -580,4 +596,68 @@ fn row_major_batches_equal_column_batches() {
     let mut w = TableWriter::create(&d.join("s.csv"), TableFormat::Csv, specs(), false).unwrap();
     let e = w.write_rows(&[0.0; 4]).unwrap_err().to_string();
     assert!(e.contains("column `name` is a string"), "{e}");
+}
+
+/// Floating-point columns are compressed only where LZ4 finds something: at least a quarter of
+/// the first row group's values repeating the one before (held commands, references).
+#[cfg(feature = "parquet")]
+#[test]
+fn only_float_columns_that_repeat_are_compressed() {
+    use ::parquet::basic::Compression;
+    use ::parquet::file::reader::{FileReader, SerializedFileReader};
+    let d = dir("lz4");
+    let path = d.join("t.parquet");
+    let specs = vec![
+        ColumnSpec::f64("noise"),
+        ColumnSpec::f64("held"),
+        ColumnSpec::f64("few_repeats"),
+        ColumnSpec::f32("noise32"),
+        ColumnSpec::i64("count"),
+    ];
+    let n = 5000;
+    let mut w = TableWriter::create(&path, TableFormat::Parquet, specs, false).unwrap();
+    let mut rows = vec![];
+    for r in 0..n {
+        let x = ((r * 7919) % 10007) as f64 * 1.37e-3;
+        rows.extend([
+            x,
+            (r / 10) as f64,
+            // one value in five repeats the one before: below a quarter
+            if r % 5 == 1 {
+                ((r - 1) * 3) as f64
+            } else {
+                (r * 3) as f64
+            },
+            x,
+            (r % 3) as f64,
+        ]);
+    }
+    w.write_rows(&rows).unwrap();
+    w.finish().unwrap();
+    let reader = SerializedFileReader::new(std::fs::File::open(&path).unwrap()).unwrap();
+    let rg = reader.metadata().row_group(0);
+    let got: Vec<(String, Compression)> = (0..rg.num_columns())
+        .map(|i| {
+            (
+                rg.column(i).column_path().string(),
+                rg.column(i).compression(),
+            )
+        })
+        .collect();
+    let want = [
+        ("noise", Compression::UNCOMPRESSED),
+        ("held", Compression::LZ4_RAW),
+        ("few_repeats", Compression::UNCOMPRESSED),
+        ("noise32", Compression::UNCOMPRESSED),
+        ("count", Compression::LZ4_RAW),
+    ];
+    for ((name, c), (wn, wc)) in got.iter().zip(want) {
+        assert_eq!((name.as_str(), *c), (wn, wc));
+    }
+    // and the values are all there
+    let t = read_table(&path).unwrap();
+    assert_eq!(
+        t[1].1,
+        ColumnValues::F64((0..n).map(|r| (r / 10) as f64).collect())
+    );
 }

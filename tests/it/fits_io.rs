@@ -328,6 +328,16 @@ fn recordings_round_trip_in_every_layout_and_pixel_type() {
                 }
                 assert_eq!(b, want, "{pol:?} nx={nx} {pixels:?}");
                 assert_eq!(r.frame_times().unwrap(), want.time_us);
+                // The memory-mapped reader and cfitsio's agree, from any first row.
+                assert!(r.reads_mapped());
+                let mut u = FitsRecording::open_unmapped(&path).unwrap();
+                assert!(!u.reads_mapped());
+                let mut c = FrameBlock::default();
+                for start in [0, 1, 37, 89] {
+                    r.read_frames(start, 40, &mut b).unwrap();
+                    u.read_frames(start, 40, &mut c).unwrap();
+                    assert_eq!(b, c, "{pol:?} nx={nx} {pixels:?} from {start}");
+                }
                 assert!(r.opdc().unwrap().is_none());
                 // Split polarization: OI_WAVELENGTH 21 and 22 share the channels.
                 if pol == Polarization::Split {
@@ -1128,14 +1138,96 @@ fn a_1j_time_that_wraps_is_unwrapped_in_every_block() {
     )));
     let p = dir.file("wrap.fits");
     write_tables(&p, &h, &tables, false).unwrap();
-    let mut r = FitsRecording::open(&p).unwrap();
-    assert_eq!(r.n_frames(), n);
-    assert_eq!(r.frame_times().unwrap(), want);
-    let mut b = FrameBlock::default();
-    for start in [0, 500, 850, 909, 910, 2000, 2900] {
-        let got = r.read_frames(start, 300, &mut b).unwrap();
-        assert_eq!(b.time_us, want[start..start + got], "frames from {start}");
-        let o = r.read_opdc(start, 300).unwrap().unwrap();
-        assert_eq!(o.time_us, want[start..start + got], "OPDC from {start}");
+    for mut r in [
+        FitsRecording::open(&p).unwrap(),
+        FitsRecording::open_unmapped(&p).unwrap(),
+    ] {
+        assert_eq!(r.n_frames(), n);
+        assert_eq!(r.frame_times().unwrap(), want);
+        let mut b = FrameBlock::default();
+        for start in [0, 500, 850, 909, 910, 2000, 2900] {
+            let got = r.read_frames(start, 300, &mut b).unwrap();
+            assert_eq!(b.time_us, want[start..start + got], "frames from {start}");
+            let o = r.read_opdc(start, 300).unwrap().unwrap();
+            assert_eq!(o.time_us, want[start..start + got], "OPDC from {start}");
+        }
     }
+}
+
+/// Pixels as cfitsio gives them: the memory-mapped reader applies `TSCAL`/`TZERO` as cfitsio
+/// does and keeps NaN and infinities of float pixels bit for bit.
+#[test]
+fn mapped_pixels_are_cfitsio_pixels() {
+    let dir = TempDir::new("mapped");
+    let l = layout(6, 1, Polarization::Combined);
+    let n = 50;
+
+    // Float pixels with the values a night gives: NaN, ±inf, subnormals, −0.
+    let path = dir.file("float.fits");
+    let mut w =
+        FitsWriter::create(&path, &header(l.polarization), &l, PixelType::F32, false).unwrap();
+    let mut f = frames(&l, 0, n, 0.25);
+    let specials = [
+        f32::NAN,
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        f32::from_bits(1),
+        -0.0,
+    ];
+    for (i, x) in specials.iter().enumerate() {
+        f.pix[7 * i + 3] = *x;
+    }
+    w.write_frames(&f).unwrap();
+    w.finish(None, &[]).unwrap();
+    let bits = |b: &FrameBlock| b.pix.iter().map(|x| x.to_bits()).collect::<Vec<u32>>();
+    let (mut a, mut c) = (FrameBlock::default(), FrameBlock::default());
+    let mut r = FitsRecording::open(&path).unwrap();
+    assert!(r.reads_mapped());
+    r.read_frames(0, n, &mut a).unwrap();
+    FitsRecording::open_unmapped(&path)
+        .unwrap()
+        .read_frames(0, n, &mut c)
+        .unwrap();
+    assert_eq!(bits(&a), bits(&f), "as written");
+    assert_eq!(bits(&a), bits(&c), "mapped against cfitsio");
+
+    // 16-bit pixels with a scale and an offset added to the header afterwards.
+    let path = dir.file("scaled.fits");
+    write_recording(&path, &l, PixelType::I16, n, None, 0.0);
+    let mut raw = FrameBlock::default();
+    FitsRecording::open(&path)
+        .unwrap()
+        .read_frames(0, n, &mut raw)
+        .unwrap();
+    {
+        let mut file = fitsio::FitsFile::edit(&path).unwrap();
+        let hdu = file.hdu("IMAGING_DATA_FT").unwrap();
+        let pix = (1..=2)
+            .find(|i| {
+                hdu.read_key::<String>(&mut file, &format!("TTYPE{i}"))
+                    .unwrap()
+                    .trim()
+                    == "PIX"
+            })
+            .unwrap();
+        hdu.write_key(&mut file, &format!("TSCAL{pix}"), 0.3)
+            .unwrap();
+        hdu.write_key(&mut file, &format!("TZERO{pix}"), 32768.0)
+            .unwrap();
+    }
+    let mut r = FitsRecording::open(&path).unwrap();
+    assert!(r.reads_mapped(), "a scaled column is mapped too");
+    r.read_frames(0, n, &mut a).unwrap();
+    FitsRecording::open_unmapped(&path)
+        .unwrap()
+        .read_frames(0, n, &mut c)
+        .unwrap();
+    let want: Vec<u32> = raw
+        .pix
+        .iter()
+        .map(|&q| ((q as f64) * 0.3 + 32768.0) as f32)
+        .map(f32::to_bits)
+        .collect();
+    assert_eq!(bits(&c), want, "cfitsio applies TSCAL and TZERO");
+    assert_eq!(bits(&a), want, "and so does the mapped reader");
 }

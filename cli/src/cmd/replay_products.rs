@@ -25,10 +25,9 @@ use serde::Serialize;
 use std::f64::consts::PI;
 use std::path::{Path, PathBuf};
 
-/// Rows per Parquet row group (18 s at 909 Hz): the Parquet footer keeps about 0.5 kB per
-/// column and row group in memory until the table is finished, so this sets how that part of
-/// the memory grows with the exposure; the two row buffers cost 8 B per value.
-const BATCH: usize = 16384;
+/// Rows handed to a table's writer thread at a time: 1.2 MB of telemetry, which the writer
+/// transposes while it is still in cache (the writer makes row groups of 16384 rows).
+const CHUNK: usize = 1024;
 /// Points kept per time series for the plots.
 const PLOT_POINTS: usize = 4000;
 
@@ -96,12 +95,23 @@ impl Cols<'_> {
             Cols::Values(row) => row.extend_from_slice(&v[..names.len()]),
         }
     }
+    /// Values recorded in single precision (the OPDC columns), stored as such.
+    fn f32s(&mut self, prefix: &str, names: &[&str], v: &[f64]) {
+        match self {
+            Cols::Spec(s) => {
+                for n in names {
+                    s.push(ColumnSpec::f32(format!("{prefix}{n}")));
+                }
+            }
+            Cols::Values(row) => row.extend_from_slice(&v[..names.len()]),
+        }
+    }
 }
 
-/// A table written in row groups of [`BATCH`] rows. Transposing and encoding (Parquet
-/// compression) run on a writer thread, so that they overlap the replay; the two row buffers
-/// go back and forth between the threads, so memory stays at two batches and no page is faulted
-/// in twice.
+/// A table streamed to a writer thread in chunks of [`CHUNK`] rows. Transposing and encoding
+/// run on that thread, so that they overlap the replay; the two row buffers go back and forth
+/// between the threads, so memory stays at two chunks (and the writer's row group) and no page
+/// is faulted in twice.
 struct Streamed {
     /// Row-major batches to write; `None` asks the writer to finish (a closed channel without
     /// it drops the writer, which deletes its temporary file).
@@ -167,7 +177,7 @@ impl Streamed {
             back,
             writer: Some(handle),
             width,
-            rows: Vec::with_capacity(BATCH * width),
+            rows: Vec::with_capacity(CHUNK * width),
             buffers: 1,
             fill,
         })
@@ -184,7 +194,7 @@ impl Streamed {
                 self.width
             ));
         }
-        if self.rows.len() == BATCH * self.width {
+        if self.rows.len() == CHUNK * self.width {
             self.flush(false)?;
         }
         Ok(())
@@ -202,7 +212,7 @@ impl Streamed {
             vec![]
         } else if self.buffers < 2 {
             self.buffers += 1;
-            Vec::with_capacity(BATCH * self.width)
+            Vec::with_capacity(CHUNK * self.width)
         } else {
             match self.back.recv() {
                 Ok(b) => b,
@@ -291,23 +301,23 @@ fn telemetry_row(c: &mut Cols, d: &DitRecord, ctx: &RowContext) {
         "rec_state",
         r.and_then(|r| r.state).map_or(-1, |s| s as i64),
     );
-    c.f64s(
+    c.f32s(
         "rec_opd_",
         &BASELINE_NAMES,
         &r.and_then(|r| r.opd).unwrap_or(nan6),
     );
-    c.f64s(
+    c.f32s(
         "rec_piezo_volts_",
         &TEL,
         &r.and_then(|r| r.piezo_volts).unwrap_or(nan4),
     );
-    c.f64s("rec_dl_m_", &TEL, &r.and_then(|r| r.dl_m).unwrap_or(nan4));
-    c.f64s(
+    c.f32s("rec_dl_m_", &TEL, &r.and_then(|r| r.dl_m).unwrap_or(nan4));
+    c.f32s(
         "rec_kalman_opd_",
         &BASELINE_NAMES,
         &r.and_then(|r| r.kalman_opd).unwrap_or(nan6),
     );
-    c.f64s(
+    c.f32s(
         "rec_kalman_piezo_",
         &TEL,
         &r.and_then(|r| r.kalman_piezo).unwrap_or(nan4),

@@ -1,0 +1,277 @@
+//! Fixed-width binary-table columns read straight from a memory map of the file.
+//!
+//! cfitsio reads a column through its own buffers of 2880-byte records: every value of a
+//! column crosses two copies (kernel → cfitsio → caller), and reading `TIME` and then `PIX` of
+//! the same rows reads those rows from the kernel twice. For the columns replay streams
+//! (`IMAGING_DATA_FT`'s `TIME` and `PIX`), the values are instead converted from the mapped
+//! pages of the page cache, exactly as cfitsio converts them (big-endian, then `TSCAL`/`TZERO`
+//! in double precision, then to the output type), so the two paths give the same bits.
+//!
+//! Only an uncompressed file whose table layout is fully understood is mapped: each `TFORMn`
+//! of a fixed width (no variable-length `P`/`Q` arrays), their widths adding up to `NAXIS1`,
+//! and the whole table inside the file. Anything else keeps the cfitsio path.
+//!
+//! The map assumes the file is not truncated while it is read: a recording is an input, but
+//! if another process cuts it short during a replay, reading the lost pages ends the process
+//! (`SIGBUS`) instead of giving an error.
+
+use memmap2::Mmap;
+use std::fs::File;
+use std::path::Path;
+use std::sync::Arc;
+
+/// The stored type of a mapped column.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Stored {
+    U8,
+    I16,
+    I32,
+    I64,
+    F32,
+    F64,
+}
+
+impl Stored {
+    fn from_letter(c: char) -> Option<Stored> {
+        Some(match c {
+            'B' => Stored::U8,
+            'I' => Stored::I16,
+            'J' => Stored::I32,
+            'K' => Stored::I64,
+            'E' => Stored::F32,
+            'D' => Stored::F64,
+            _ => return None,
+        })
+    }
+
+    fn bytes(self) -> usize {
+        match self {
+            Stored::U8 => 1,
+            Stored::I16 => 2,
+            Stored::I32 | Stored::F32 => 4,
+            Stored::I64 | Stored::F64 => 8,
+        }
+    }
+}
+
+/// Bytes one cell of a column takes in a row, from its `TFORMn` (FITS 4.0 §7.3.1); None for a
+/// form this module does not know.
+pub(super) fn tform_bytes(tform: &str) -> Option<(usize, char)> {
+    let t = tform.trim();
+    let digits = t.chars().take_while(|c| c.is_ascii_digit()).count();
+    let repeat: usize = if digits == 0 {
+        1
+    } else {
+        t[..digits].parse().ok()?
+    };
+    let letter = t[digits..].chars().next()?.to_ascii_uppercase();
+    let width = match letter {
+        'L' | 'B' | 'A' => repeat,
+        'X' => repeat.div_ceil(8),
+        'I' => 2 * repeat,
+        'J' | 'E' => 4 * repeat,
+        'K' | 'D' | 'C' => 8 * repeat,
+        'M' => 16 * repeat,
+        'P' => 8 * repeat,
+        'Q' => 16 * repeat,
+        _ => return None,
+    };
+    Some((width, letter))
+}
+
+/// The map of a whole file, shared by its columns.
+pub(super) fn map_file(path: &Path) -> Option<Arc<Mmap>> {
+    let file = File::open(path).ok()?;
+    // SAFETY: the file is only read, and is not expected to change while it is read (see the
+    // module documentation for what a truncation by another process does).
+    let map = unsafe { Mmap::map(&file) }.ok()?;
+    // A compressed file (cfitsio opens .gz transparently) does not start with the FITS card.
+    if !map.starts_with(b"SIMPLE  =") {
+        return None;
+    }
+    #[cfg(unix)]
+    let _ = map.advise(memmap2::Advice::Sequential);
+    Some(Arc::new(map))
+}
+
+/// A table's rows in the map: where they start and how long each is.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct TableRows {
+    pub data_start: usize,
+    pub row_bytes: usize,
+    pub rows: usize,
+}
+
+/// One column of a mapped table.
+#[derive(Clone)]
+pub(super) struct MappedColumn {
+    map: Arc<Mmap>,
+    /// Byte of the column's first value in the file.
+    first: usize,
+    row_bytes: usize,
+    rows: usize,
+    repeat: usize,
+    stored: Stored,
+    scale: f64,
+    zero: f64,
+}
+
+impl std::fmt::Debug for MappedColumn {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("MappedColumn")
+            .field("first", &self.first)
+            .field("row_bytes", &self.row_bytes)
+            .field("stored", &self.stored)
+            .finish()
+    }
+}
+
+impl MappedColumn {
+    /// Column `index` (0-based) of a table whose `TFORMn` are `tforms`; None when the layout
+    /// is not one this module reads (see the module documentation).
+    pub(super) fn new(
+        map: &Arc<Mmap>,
+        table: TableRows,
+        tforms: &[String],
+        index: usize,
+        scale: f64,
+        zero: f64,
+    ) -> Option<MappedColumn> {
+        let mut offset = 0;
+        let mut mine = None;
+        for (i, t) in tforms.iter().enumerate() {
+            let (width, letter) = tform_bytes(t)?;
+            if i == index {
+                mine = Some((offset, width, letter));
+            }
+            offset += width;
+        }
+        let (col_offset, width, letter) = mine?;
+        let stored = Stored::from_letter(letter)?;
+        let end = table
+            .rows
+            .checked_mul(table.row_bytes)?
+            .checked_add(table.data_start)?;
+        if offset != table.row_bytes || end > map.len() || !scale.is_finite() || !zero.is_finite() {
+            return None;
+        }
+        Some(MappedColumn {
+            map: map.clone(),
+            first: table.data_start + col_offset,
+            row_bytes: table.row_bytes,
+            rows: table.rows,
+            repeat: width / stored.bytes(),
+            stored,
+            scale,
+            zero,
+        })
+    }
+
+    /// Values per cell.
+    pub(super) fn repeat(&self) -> usize {
+        self.repeat
+    }
+
+    /// Takes the pages of rows `start .. start + n` out of this process's memory once they are
+    /// read: they stay in the page cache and are mapped again if read again, but the resident
+    /// size of a replay then does not grow with the length of the recording. The 2 MiB before
+    /// the rows go too: the page cache holds a file in folios of up to 2 MiB, and the first
+    /// read of these rows maps the whole folio it falls in, the end of the rows before
+    /// included (measured: without it, a few pages more stayed mapped at every block).
+    pub(super) fn release(&self, start: usize, n: usize) {
+        const FOLIO_MAX: usize = 2 << 20;
+        let start = start.min(self.rows);
+        let end = self.first + (start + n.min(self.rows - start)) * self.row_bytes;
+        let from = (self.first + start * self.row_bytes).saturating_sub(FOLIO_MAX);
+        let len = end - from;
+        // SAFETY: the map is a read-only shared mapping of a file: MADV_DONTNEED only removes
+        // the page-table entries, and a later read maps the same bytes of the file again. No
+        // slice of the map is alive during the call (the map is read by one thread at a time).
+        let _ = unsafe {
+            self.map
+                .unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, from, len)
+        };
+    }
+
+    /// The cells of row `r`, as stored.
+    fn cell(&self, r: usize) -> &[u8] {
+        let at = self.first + r * self.row_bytes;
+        &self.map[at..at + self.repeat * self.stored.bytes()]
+    }
+
+    /// Rows `start .. start + out.len() / repeat` as `f32` (cfitsio's conversion to TFLOAT).
+    pub(super) fn read_f32(&self, start: usize, out: &mut [f32]) {
+        let n = out.len() / self.repeat;
+        assert!(start + n <= self.rows, "rows checked by the caller");
+        let identity = self.scale == 1.0 && self.zero == 0.0;
+        let (s, z) = (self.scale, self.zero);
+        for (r, dst) in out.chunks_exact_mut(self.repeat).enumerate() {
+            let cell = self.cell(start + r);
+            macro_rules! convert {
+                ($t:ty, $w:expr) => {{
+                    for (d, b) in dst.iter_mut().zip(cell.chunks_exact($w)) {
+                        let v = <$t>::from_be_bytes(b.try_into().unwrap());
+                        *d = if identity {
+                            v as f32
+                        } else {
+                            (v as f64 * s + z) as f32
+                        };
+                    }
+                }};
+            }
+            match self.stored {
+                Stored::U8 => {
+                    for (d, &v) in dst.iter_mut().zip(cell) {
+                        *d = if identity {
+                            v as f32
+                        } else {
+                            (v as f64 * s + z) as f32
+                        };
+                    }
+                }
+                Stored::I16 => convert!(i16, 2),
+                Stored::I32 => convert!(i32, 4),
+                Stored::I64 => convert!(i64, 8),
+                Stored::F32 => convert!(f32, 4),
+                Stored::F64 => convert!(f64, 8),
+            }
+        }
+    }
+
+    /// Rows `start .. start + out.len()` of a one-value integer column without scaling, as
+    /// `i64`; None for any other column.
+    pub(super) fn read_i64(&self, start: usize, out: &mut [i64]) -> Option<()> {
+        if self.repeat != 1 || self.scale != 1.0 || self.zero != 0.0 {
+            return None;
+        }
+        assert!(start + out.len() <= self.rows, "rows checked by the caller");
+        for (r, o) in out.iter_mut().enumerate() {
+            let c = self.cell(start + r);
+            *o = match self.stored {
+                Stored::I32 => i32::from_be_bytes(c.try_into().unwrap()) as i64,
+                Stored::I64 => i64::from_be_bytes(c.try_into().unwrap()),
+                _ => return None,
+            };
+        }
+        Some(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tform_widths_follow_the_standard() {
+        assert_eq!(tform_bytes("1J"), Some((4, 'J')));
+        assert_eq!(tform_bytes("J"), Some((4, 'J')));
+        assert_eq!(tform_bytes("144E"), Some((576, 'E')));
+        assert_eq!(tform_bytes("6A"), Some((6, 'A')));
+        assert_eq!(tform_bytes("11X"), Some((2, 'X')));
+        assert_eq!(tform_bytes("2M"), Some((32, 'M')));
+        assert_eq!(tform_bytes("1PE(100)"), Some((8, 'P')));
+        assert_eq!(tform_bytes("0D"), Some((0, 'D')));
+        assert_eq!(tform_bytes("Z"), None);
+        assert_eq!(tform_bytes(""), None);
+    }
+}
