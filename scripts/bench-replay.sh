@@ -7,8 +7,11 @@
 # Builds the release binary, simulates the exposures once into $BENCH_DIR (default
 # /tmp/gravity-ft-bench, about 650 MB), reads each one so that it is in the page cache, then
 # replays each RUNS times with `sync` before every run (the previous run's products would
-# otherwise be written back to disk during the next one). Prints every run, the best and median
-# wall clock with DIT/s, and the ratio of the peak RSS for 10 min over 1 min.
+# otherwise be written back to disk during the next one) and into an output directory that does
+# not exist yet: the previous run's products are deleted before the clock starts (with --force,
+# replay itself deletes them after writing the new ones, 70 ms of kernel time for 300 MB that
+# is not part of replaying). Prints every run, the best and median wall clock with DIT/s, and
+# the ratio of the peak RSS for 10 min over 1 min.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 runs="${1:-5}"
@@ -27,9 +30,10 @@ done
 measure() {
   : > "$dir/times$1"
   for _ in $(seq "$runs"); do
+    rm -rf "$dir/r$1"
     sync
     /usr/bin/time -o "$dir/time.tmp" -f "%e %U %S %M" "$bin" replay "$dir/obs$1.fits" \
-      --p2vm testdata/sim/p2vm.fits --piezo testdata/sim/piezo.fits -o "$dir/r$1" -q --force \
+      --p2vm testdata/sim/p2vm.fits --piezo testdata/sim/piezo.fits -o "$dir/r$1" -q \
       > /dev/null 2> /dev/null
     tail -n 1 "$dir/time.tmp" >> "$dir/times$1"
   done

@@ -2399,8 +2399,8 @@ pub struct FitsRecording {
     times: TimeColumn,
     data: DataHdu,
     opdc_hdu: Option<c_int>,
-    /// `OPDC` TIME, scanned at the first OPDC access.
-    opdc_times: Option<TimeColumn>,
+    /// `OPDC` TIME, scanned at the first OPDC access, and the table's columns.
+    opdc_times: Option<(TimeColumn, OpdcColumns)>,
     /// The file's memory map, when it is an uncompressed FITS file (see [`mapped`]).
     map: Option<std::sync::Arc<memmap2::Mmap>>,
     /// `PIX` in the map, when its layout allows.
@@ -2549,12 +2549,12 @@ impl Recording for FitsRecording {
             n,
             &mut block.time_us,
         )?;
-        block.pix.resize(n * npix, 0.0);
         if let Some(m) = &self.pix_mapped {
-            m.read_f32(start, &mut block.pix);
+            m.read_f32(start, n, &mut block.pix);
             m.release(start, n);
             return Ok(n);
         }
+        block.pix.resize(n * npix, 0.0);
         self.fits.move_to(self.data.num).map_err(e)?;
         self.fits
             .read_num::<f32>(self.data.pix_col, start, &mut block.pix)
@@ -2596,15 +2596,38 @@ impl Recording for FitsRecording {
             let time =
                 numeric_col(&self.path, EXT_OPDC, &cols, "TIME", Some(1), true)?.expect("required");
             let mapped = self.fits.mapped_column(self.map.as_ref(), time);
-            self.opdc_times = Some(
-                TimeColumn::new(&self.path, EXT_OPDC, num, time, n, mapped)?
-                    .scan(&self.fits, &self.path, EXT_OPDC, false)?,
-            );
+            let times = TimeColumn::new(&self.path, EXT_OPDC, num, time, n, mapped)?
+                .scan(&self.fits, &self.path, EXT_OPDC, false)?;
+            self.fits.move_to(num).map_err(|s| e(None, s))?;
+            let columns = OpdcColumns {
+                mapped: cols
+                    .iter()
+                    .map(|c| self.fits.mapped_column(self.map.as_ref(), c))
+                    .collect(),
+                cols,
+                rows: n,
+            };
+            self.opdc_times = Some((times, columns));
         }
-        let Some(times) = &self.opdc_times else {
+        let Some((times, columns)) = &self.opdc_times else {
             return Ok(None);
         };
-        read_opdc(&self.fits, &self.path, num, times, start, max).map(Some)
+        read_opdc(&self.fits, &self.path, num, times, columns, start, max).map(Some)
+    }
+}
+
+/// The columns of an `OPDC` table, listed once, with those that can be read from the file's
+/// memory map (see [`mapped`]).
+struct OpdcColumns {
+    cols: Vec<ColInfo>,
+    mapped: Vec<Option<MappedColumn>>,
+    rows: usize,
+}
+
+impl OpdcColumns {
+    fn mapped(&self, c: &ColInfo) -> Option<&MappedColumn> {
+        let i = self.cols.iter().position(|x| x.num == c.num)?;
+        self.mapped[i].as_ref()
     }
 }
 
@@ -2614,25 +2637,36 @@ fn read_opdc(
     file: &Path,
     num: c_int,
     times: &TimeColumn,
+    columns: &OpdcColumns,
     start: usize,
     max: usize,
 ) -> Result<Opdc, IoError> {
     let ext = EXT_OPDC;
     let e = |col: Option<&str>, s: c_int| IoError::content(file, ext, col, status_text(s));
-    fits.move_to(num).map_err(|s| e(None, s))?;
-    let nrows = fits.nrows().map_err(|s| e(None, s))?;
+    let nrows = columns.rows;
     let start = start.min(nrows);
     let n = max.min(nrows - start);
     let mut time_us = Vec::with_capacity(n);
     times.read(fits, file, ext, start, n, &mut time_us)?;
-    fits.move_to(num).map_err(|s| e(None, s))?;
-    let cols = fits.columns().map_err(|s| e(None, s))?;
+    let cols = &columns.cols;
+    // cfitsio reads the columns that are not mapped (moving to the table costs nothing once there).
+    let at_table = || fits.move_to(num).map_err(|s| e(None, s));
 
     let ints = |name: &str| -> Result<Option<Vec<i32>>, IoError> {
-        let Some(c) = numeric_col(file, ext, &cols, name, Some(1), false)? else {
+        let Some(c) = numeric_col(file, ext, cols, name, Some(1), false)? else {
             return Ok(None);
         };
         let mut v = vec![0; n];
+        if let Some(m) = columns.mapped(c) {
+            let mut wide = vec![0i64; n];
+            if m.read_i64(start, &mut wide).is_some() {
+                if let Ok(v) = wide.iter().map(|&x| i32::try_from(x)).collect() {
+                    m.release(start, n);
+                    return Ok(Some(v));
+                }
+            }
+        }
+        at_table()?;
         fits.read_num::<i32>(c.num, start, &mut v)
             .map_err(|s| e(Some(name), s))?;
         Ok(Some(v))
@@ -2647,19 +2681,33 @@ fn read_opdc(
             .collect()
     }
     let f32s = |name: &str, r: usize| -> Result<Option<Vec<f32>>, IoError> {
-        let Some(c) = numeric_col(file, ext, &cols, name, Some(r), false)? else {
+        let Some(c) = numeric_col(file, ext, cols, name, Some(r), false)? else {
             return Ok(None);
         };
-        let mut v = vec![0.0; n * r];
+        let mut v = vec![];
+        if let Some(m) = columns.mapped(c) {
+            m.read_f32(start, n, &mut v);
+            m.release(start, n);
+            return Ok(Some(v));
+        }
+        v.resize(n * r, 0.0);
+        at_table()?;
         fits.read_num::<f32>(c.num, start, &mut v)
             .map_err(|s| e(Some(name), s))?;
         Ok(Some(v))
     };
     let f64s = |name: &str, r: usize| -> Result<Option<Vec<f64>>, IoError> {
-        let Some(c) = numeric_col(file, ext, &cols, name, Some(r), false)? else {
+        let Some(c) = numeric_col(file, ext, cols, name, Some(r), false)? else {
             return Ok(None);
         };
-        let mut v = vec![0.0; n * r];
+        let mut v = vec![];
+        if let Some(m) = columns.mapped(c) {
+            m.read_f64(start, n, &mut v);
+            m.release(start, n);
+            return Ok(Some(v));
+        }
+        v.resize(n * r, 0.0);
+        at_table()?;
         fits.read_num::<f64>(c.num, start, &mut v)
             .map_err(|s| e(Some(name), s))?;
         Ok(Some(v))

@@ -397,6 +397,15 @@ fn opdc_round_trips_with_all_and_with_some_columns() {
         let back = r.opdc().unwrap().unwrap();
         assert_eq!(&back, o, "{name}");
         assert_eq!(back.columns_present(), o.columns_present());
+        // The same from the memory map and through cfitsio, from any row.
+        let mut u = FitsRecording::open_unmapped(&path).unwrap();
+        for start in [0, 1, 17, 49] {
+            assert_eq!(
+                r.read_opdc(start, 20).unwrap(),
+                u.read_opdc(start, 20).unwrap(),
+                "{name} from {start}"
+            );
+        }
     }
     // The double-precision columns are exact.
     let path = dir.file("full.fits");

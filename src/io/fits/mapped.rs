@@ -16,6 +16,7 @@
 //! (`SIGBUS`) instead of giving an error.
 
 use memmap2::Mmap;
+use std::cell::Cell;
 use std::fs::File;
 use std::path::Path;
 use std::sync::Arc;
@@ -114,6 +115,8 @@ pub(super) struct MappedColumn {
     stored: Stored,
     scale: f64,
     zero: f64,
+    /// Rows read since the last release, still mapped (see [`MappedColumn::release`]).
+    unreleased: Cell<Option<(usize, usize)>>,
 }
 
 impl std::fmt::Debug for MappedColumn {
@@ -164,6 +167,7 @@ impl MappedColumn {
             stored,
             scale,
             zero,
+            unreleased: Cell::new(None),
         })
     }
 
@@ -172,18 +176,40 @@ impl MappedColumn {
         self.repeat
     }
 
-    /// Takes the pages of rows `start .. start + n` out of this process's memory once they are
-    /// read: they stay in the page cache and are mapped again if read again, but the resident
-    /// size of a replay then does not grow with the length of the recording. The 2 MiB before
-    /// the rows go too: the page cache holds a file in folios of up to 2 MiB, and the first
-    /// read of these rows maps the whole folio it falls in, the end of the rows before
-    /// included (measured: without it, a few pages more stayed mapped at every block).
+    /// Says that rows `start .. start + n` have been read: their pages are taken out of this
+    /// process's memory once 8 MiB of read rows have gathered (each release interrupts the
+    /// other cores to flush their TLBs, so it is not done per block). The pages stay in the
+    /// page cache and are mapped again if read again, but the resident size of a replay does
+    /// not grow with the length of the recording.
     pub(super) fn release(&self, start: usize, n: usize) {
-        const FOLIO_MAX: usize = 2 << 20;
+        const BATCH_BYTES: usize = 8 << 20;
         let start = start.min(self.rows);
-        let end = self.first + (start + n.min(self.rows - start)) * self.row_bytes;
-        let from = (self.first + start * self.row_bytes).saturating_sub(FOLIO_MAX);
-        let len = end - from;
+        let end = start + n.min(self.rows - start);
+        let (a, b) = match self.unreleased.get() {
+            // Contiguous with (or inside) what is pending: one range.
+            Some((a, b)) if start <= b && end >= a => (a.min(start), b.max(end)),
+            Some(other) => {
+                self.drop_pages(other);
+                (start, end)
+            }
+            None => (start, end),
+        };
+        if (b - a) * self.row_bytes >= BATCH_BYTES {
+            self.drop_pages((a, b));
+            self.unreleased.set(None);
+        } else {
+            self.unreleased.set(Some((a, b)));
+        }
+    }
+
+    /// Unmaps the pages of rows `a .. b` and of the 2 MiB before them: the page cache holds a
+    /// file in folios of up to 2 MiB, and the first read of these rows maps the whole folio it
+    /// falls in, the end of the rows before included (measured: without it, a few pages more
+    /// stayed mapped at every block).
+    fn drop_pages(&self, (a, b): (usize, usize)) {
+        const FOLIO_MAX: usize = 2 << 20;
+        let from = (self.first + a * self.row_bytes).saturating_sub(FOLIO_MAX);
+        let len = self.first + b * self.row_bytes - from;
         // SAFETY: the map is a read-only shared mapping of a file: MADV_DONTNEED only removes
         // the page-table entries, and a later read maps the same bytes of the file again. No
         // slice of the map is alive during the call (the map is read by one thread at a time).
@@ -199,36 +225,70 @@ impl MappedColumn {
         &self.map[at..at + self.repeat * self.stored.bytes()]
     }
 
-    /// Rows `start .. start + out.len() / repeat` as `f32` (cfitsio's conversion to TFLOAT).
-    pub(super) fn read_f32(&self, start: usize, out: &mut [f32]) {
-        let n = out.len() / self.repeat;
+    /// Rows `start .. start + n` as `f32` (cfitsio's conversion to TFLOAT), in place of what
+    /// `out` held (appended to the cleared vector, so nothing is zeroed first).
+    pub(super) fn read_f32(&self, start: usize, n: usize, out: &mut Vec<f32>) {
         assert!(start + n <= self.rows, "rows checked by the caller");
+        out.clear();
+        out.reserve(n * self.repeat);
         let identity = self.scale == 1.0 && self.zero == 0.0;
         let (s, z) = (self.scale, self.zero);
-        for (r, dst) in out.chunks_exact_mut(self.repeat).enumerate() {
-            let cell = self.cell(start + r);
+        let scaled = |v: f64| {
+            if identity {
+                v as f32
+            } else {
+                (v * s + z) as f32
+            }
+        };
+        for r in start..start + n {
+            let cell = self.cell(r);
             macro_rules! convert {
-                ($t:ty, $w:expr) => {{
-                    for (d, b) in dst.iter_mut().zip(cell.chunks_exact($w)) {
-                        let v = <$t>::from_be_bytes(b.try_into().unwrap());
-                        *d = if identity {
+                ($t:ty, $w:expr) => {
+                    out.extend(cell.chunks_exact($w).map(|b| {
+                        let v = <$t>::from_be_bytes(b.try_into().expect("chunks of the width"));
+                        // An f32 cell without scaling is copied bit for bit (a NaN's payload
+                        // too), as cfitsio does.
+                        if identity {
                             v as f32
                         } else {
-                            (v as f64 * s + z) as f32
-                        };
-                    }
-                }};
+                            scaled(v as f64)
+                        }
+                    }))
+                };
             }
             match self.stored {
-                Stored::U8 => {
-                    for (d, &v) in dst.iter_mut().zip(cell) {
-                        *d = if identity {
-                            v as f32
-                        } else {
-                            (v as f64 * s + z) as f32
-                        };
-                    }
-                }
+                Stored::U8 => out.extend(cell.iter().map(|&v| scaled(v as f64))),
+                Stored::I16 => convert!(i16, 2),
+                Stored::I32 => convert!(i32, 4),
+                Stored::I64 => convert!(i64, 8),
+                Stored::F32 => convert!(f32, 4),
+                Stored::F64 => convert!(f64, 8),
+            }
+        }
+    }
+
+    /// Rows `start .. start + n` as `f64` (cfitsio's conversion to TDOUBLE), in place of what
+    /// `out` held.
+    pub(super) fn read_f64(&self, start: usize, n: usize, out: &mut Vec<f64>) {
+        assert!(start + n <= self.rows, "rows checked by the caller");
+        out.clear();
+        out.reserve(n * self.repeat);
+        let identity = self.scale == 1.0 && self.zero == 0.0;
+        let (s, z) = (self.scale, self.zero);
+        let scaled = |v: f64| if identity { v } else { v * s + z };
+        for r in start..start + n {
+            let cell = self.cell(r);
+            macro_rules! convert {
+                ($t:ty, $w:expr) => {
+                    out.extend(cell.chunks_exact($w).map(|b| {
+                        scaled(
+                            <$t>::from_be_bytes(b.try_into().expect("chunks of the width")) as f64,
+                        )
+                    }))
+                };
+            }
+            match self.stored {
+                Stored::U8 => out.extend(cell.iter().map(|&v| scaled(v as f64))),
                 Stored::I16 => convert!(i16, 2),
                 Stored::I32 => convert!(i32, 4),
                 Stored::I64 => convert!(i64, 8),
