@@ -52,6 +52,8 @@ pub struct PixelModel {
     output_background_var: Vec<[f64; N_OUT]>,
     /// An output with a pixel of the static bad-pixel mask.
     output_static_bad: Vec<[bool; N_OUT]>,
+    /// A channel with such an output (the frame's fast path is for channels without).
+    channel_static_bad: Vec<bool>,
     gamma_adu: f64,
     excess_noise_f2: f64,
     saturation: f64,
@@ -136,6 +138,10 @@ impl PixelModel {
             npix: inst.npix(),
             output_background,
             output_background_var,
+            channel_static_bad: output_static_bad
+                .iter()
+                .map(|o| o.contains(&true))
+                .collect(),
             output_static_bad,
             gamma_adu: inst.gain_adu_per_e,
             excess_noise_f2: cfg.pixels.excess_noise_f2,
@@ -272,6 +278,16 @@ pub fn estimate(
     let mut est = Estimates::default();
     let nk = model.nk;
     let mut sum_var = [0.0; N_BASE];
+    // Nights are mostly clean: one branch-free pass over the frame says whether any pixel is
+    // NaN, infinite or saturated, and a clean frame skips the per-pixel tests below.
+    let unusable = pixels
+        .iter()
+        .map(|&p| {
+            let raw = p as f64;
+            // `raw < saturation` is false for NaN; with `> −∞` it is `is_finite() && < sat`.
+            u32::from(!(raw < model.saturation && raw > f64::NEG_INFINITY))
+        })
+        .sum::<u32>();
     for k in 0..nk {
         let mut q = [0.0f64; N_OUT];
         // Var(q) = σ_sky² + F²·γ·max(q, 0): the σ_sky² part is propagated once in `new`.
@@ -284,7 +300,19 @@ pub fn estimate(
             &model.output_background_var[k],
             &model.output_static_bad[k],
         );
+        let fast = unusable == 0 && !model.channel_static_bad[k];
         for r in 0..N_OUT {
+            if fast {
+                // The same sums as below, without the tests.
+                let first = first_pixel[r];
+                let raw_sum: f64 = pixels[first..first + model.nx]
+                    .iter()
+                    .fold(0.0, |s, &p| s + p as f64);
+                let qr = raw_sum - bg[r];
+                q[r] = qr;
+                photon[r] = qr.max(0.0);
+                continue;
+            }
             let first = first_pixel[r];
             let mut raw_sum = 0.0;
             if static_bad[r] {
@@ -443,24 +471,37 @@ pub fn estimate(
     est
 }
 
-/// Variance rows of a P2VM (see `PixelModel::variance_rows`).
-type VarianceRows = [[f64; N_OUT]; N_BASE];
+/// Variance rows of a P2VM (see `PixelModel::variance_rows`), stored by output: entry `[r][b]`
+/// is `P2VM²[Re Γ_b, r] + P2VM²[Im Γ_b, r]`.
+type VarianceRows = [[f64; N_BASE]; N_OUT];
 
 fn variance_rows(p: &P2vm) -> VarianceRows {
-    let mut w = [[0.0; N_OUT]; N_BASE];
-    for (b, row) in w.iter_mut().enumerate() {
-        for (r, x) in row.iter_mut().enumerate() {
+    let mut w = [[0.0; N_BASE]; N_OUT];
+    for (r, col) in w.iter_mut().enumerate() {
+        for (b, x) in col.iter_mut().enumerate() {
             *x = p[(NT + b, r)].powi(2) + p[(NT + N_BASE + b, r)].powi(2);
         }
     }
     w
 }
 
+/// `Σ_r w[r][b] v[r]` for the six baselines at once. The sums are those of
+/// [`crate::ident::ar::dot`] over each baseline's row, bit for bit: four partial sums over the
+/// outputs `r ≡ 0, 1, 2, 3 (mod 4)`, then `(s₀ + s₁) + (s₂ + s₃)`; stored by output, the six
+/// baselines are neighbours and the products vectorise across them.
 #[inline]
 fn apply_variance_rows(w: &VarianceRows, v: &[f64; N_OUT]) -> [f64; N_BASE] {
+    const _: () = assert!(N_OUT.is_multiple_of(4), "no tail in the four partial sums");
+    let mut acc = [[0.0f64; N_BASE]; 4];
+    for (r, (col, &x)) in w.iter().zip(v).enumerate() {
+        let a = &mut acc[r % 4];
+        for b in 0..N_BASE {
+            a[b] += col[b] * x;
+        }
+    }
     let mut out = [0.0; N_BASE];
-    for (o, row) in out.iter_mut().zip(w) {
-        *o = crate::ident::ar::dot(row, v);
+    for (b, o) in out.iter_mut().enumerate() {
+        *o = (acc[0][b] + acc[1][b]) + (acc[2][b] + acc[3][b]);
     }
     out
 }
