@@ -207,6 +207,29 @@ impl Welch {
         }
     }
 
+    /// Adds the periodograms of two segments at once, as two calls of
+    /// [`accumulate_segment`](Self::accumulate_segment) would, with one complex FFT: `z = a + i·b`
+    /// (each windowed, mean removed), and since both are real, `A_k = (Z_k + Z*_{N−k})/2` and
+    /// `B_k = (Z_k − Z*_{N−k})/(2i)`. Rounding: each spectrum gets an error of about one ulp of
+    /// the larger of the two (≈ 1e-16·|A_k|/|B_k| relative on `B`), far below the 1e-9 to which
+    /// the densities are checked against scipy even where the residual is 10⁴ below the POL.
+    fn accumulate_pair(&mut self, a: &[f64], b: &[f64], acc_a: &mut [f64], acc_b: &mut [f64]) {
+        let n = self.nperseg;
+        let mean_a = a.iter().sum::<f64>() / n as f64;
+        let mean_b = b.iter().sum::<f64>() / n as f64;
+        for (((z, &x), &y), &w) in self.buf.iter_mut().zip(a).zip(b).zip(&self.window) {
+            *z = Complex::new(w * (x - mean_a), w * (y - mean_b));
+        }
+        self.fft
+            .process_with_scratch(&mut self.buf, &mut self.scratch);
+        for (k, (pa, pb)) in acc_a.iter_mut().zip(acc_b.iter_mut()).enumerate() {
+            let z = self.buf[k];
+            let zc = self.buf[(n - k) % n].conj();
+            *pa += 0.25 * (z + zc).norm_sqr();
+            *pb += 0.25 * (z - zc).norm_sqr();
+        }
+    }
+
     /// The one-sided density from the accumulated periodograms of `nseg ≥ 1` segments.
     fn density_from(&self, acc: &[f64], nseg: usize) -> Psd {
         let nfreq = self.nperseg / 2 + 1;
@@ -357,24 +380,43 @@ impl WelchStream {
 
     /// Appends one sample.
     pub fn push(&mut self, x: f64) {
+        if self.append(x) {
+            let ok = self.segment_ok();
+            if ok {
+                self.welch.accumulate_segment(&self.buf, &mut self.acc);
+            }
+            self.advance(ok);
+        }
+    }
+
+    /// Appends one sample to the buffer; true when it completes a segment.
+    #[inline]
+    fn append(&mut self, x: f64) -> bool {
         if !x.is_finite() {
             self.last_bad = Some(self.n);
             self.n_bad += 1;
         }
         self.buf.push(x);
         self.n += 1;
-        let nperseg = self.welch.nperseg;
-        if self.buf.len() == nperseg {
-            if self.last_bad.is_some_and(|i| i >= self.buf_start) {
-                self.skipped += 1;
-            } else {
-                self.welch.accumulate_segment(&self.buf, &mut self.acc);
-                self.kept += 1;
-            }
-            let step = nperseg - nperseg / 2;
-            self.buf.drain(..step);
-            self.buf_start += step;
+        self.buf.len() == self.welch.nperseg
+    }
+
+    /// The complete segment in the buffer holds no non-finite sample.
+    fn segment_ok(&self) -> bool {
+        self.last_bad.is_none_or(|i| i < self.buf_start)
+    }
+
+    /// Counts the complete segment (kept or skipped) and drops the samples no later segment uses.
+    fn advance(&mut self, kept: bool) {
+        if kept {
+            self.kept += 1;
+        } else {
+            self.skipped += 1;
         }
+        let nperseg = self.welch.nperseg;
+        let step = nperseg - nperseg / 2;
+        self.buf.drain(..step);
+        self.buf_start += step;
     }
 
     /// Appends samples in order.
@@ -390,7 +432,12 @@ impl WelchStream {
     /// # Errors
     /// As [`WelchStream::finish`].
     pub fn finish_and_reset(&mut self) -> Result<Psd, PsdError> {
-        let out = self.estimate();
+        self.finish_and_reset_after(Self::estimate)
+    }
+
+    /// `take(self)`, then the stream is emptied (same rate and segment length, plans kept).
+    fn finish_and_reset_after<T>(&mut self, take: impl FnOnce(&mut Self) -> T) -> T {
+        let out = take(self);
         self.buf.clear();
         self.acc.iter_mut().for_each(|a| *a = 0.0);
         self.n = 0;
@@ -432,6 +479,96 @@ impl WelchStream {
             });
         }
         Ok(self.welch.density_from(&self.acc, self.kept))
+    }
+}
+
+/// Two series sampled together (the POL and the residual of one baseline), each estimated
+/// exactly as a [`WelchStream`] of its own would (same segments, same non-finite rule, same
+/// short-series rule), but with one complex FFT for each pair of segments where both are
+/// usable (see `Welch::accumulate_pair`): replay transforms twelve series per science frame
+/// and for the exposure, and this halves the FFTs.
+pub struct WelchPair {
+    a: WelchStream,
+    b: WelchStream,
+}
+
+impl std::fmt::Debug for WelchPair {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("WelchPair")
+            .field("a", &self.a)
+            .field("b", &self.b)
+            .finish()
+    }
+}
+
+impl WelchPair {
+    /// Two streaming estimators (see [`WelchStream::new`]).
+    ///
+    /// # Errors
+    /// As [`WelchStream::new`].
+    pub fn new(fs: f64, nperseg: usize) -> Result<Self, PsdError> {
+        Ok(Self {
+            a: WelchStream::new(fs, nperseg)?,
+            b: WelchStream::new(fs, nperseg)?,
+        })
+    }
+
+    /// Appends one sample of each series.
+    pub fn push(&mut self, xa: f64, xb: f64) {
+        let full = self.a.append(xa);
+        self.b.append(xb);
+        if full {
+            let (ok_a, ok_b) = (self.a.segment_ok(), self.b.segment_ok());
+            let WelchStream {
+                welch, buf, acc, ..
+            } = &mut self.a;
+            match (ok_a, ok_b) {
+                (true, true) => welch.accumulate_pair(buf, &self.b.buf, acc, &mut self.b.acc),
+                (true, false) => welch.accumulate_segment(buf, acc),
+                (false, true) => self
+                    .b
+                    .welch
+                    .accumulate_segment(&self.b.buf, &mut self.b.acc),
+                (false, false) => {}
+            }
+            self.a.advance(ok_a);
+            self.b.advance(ok_b);
+        }
+    }
+
+    /// The two estimates (as [`WelchStream::finish`] each).
+    pub fn finish(mut self) -> (Result<Psd, PsdError>, Result<Psd, PsdError>) {
+        self.estimate()
+    }
+
+    /// The two estimates, then empty again (as [`WelchStream::finish_and_reset`] each).
+    pub fn finish_and_reset(&mut self) -> (Result<Psd, PsdError>, Result<Psd, PsdError>) {
+        let out = self.estimate();
+        // The estimates are taken: resetting each stream only empties it.
+        self.a.finish_and_reset_after(|_| ());
+        self.b.finish_and_reset_after(|_| ());
+        out
+    }
+
+    fn estimate(&mut self) -> (Result<Psd, PsdError>, Result<Psd, PsdError>) {
+        let len = self.a.buf.len();
+        let short = self.a.n < self.a.welch.nperseg && self.a.n == self.b.n;
+        if short && len >= 2 && self.a.last_bad.is_none() && self.b.last_bad.is_none() {
+            // Both whole series are in the buffers: one segment of their length each.
+            let fs = self.a.welch.fs;
+            if self.a.short.as_ref().is_none_or(|w| w.nperseg != len) {
+                match Welch::new(fs, len) {
+                    Ok(w) => self.a.short = Some(w),
+                    Err(e) => return (Err(e.clone()), Err(e)),
+                }
+            }
+            let w = self.a.short.as_mut().expect("set above");
+            let mut acc_a = vec![0.0; len / 2 + 1];
+            let mut acc_b = vec![0.0; len / 2 + 1];
+            w.accumulate_pair(&self.a.buf, &self.b.buf, &mut acc_a, &mut acc_b);
+            return (Ok(w.density_from(&acc_a, 1)), Ok(w.density_from(&acc_b, 1)));
+        }
+        (self.a.estimate(), self.b.estimate())
     }
 }
 

@@ -45,7 +45,7 @@
 //!   ([`WelchStream`]). `pol_psd_slope`/`pol_psd_amplitude` are NaN when fewer than 3 bins with a
 //!   positive density fall in `0 < f ≤ 10` Hz; the cut-off is NaN when not computable.
 
-use crate::analysis::psd::{cutoff_3db, rejection, Psd, WelchStream};
+use crate::analysis::psd::{cutoff_3db, rejection, Psd, WelchPair};
 use crate::geometry::{BASELINES, BASELINE_NAMES};
 
 const NB: usize = 6;
@@ -331,8 +331,8 @@ struct BaselineAcc {
     snr: LogHistogram,
     jumps: u32,
     dropouts: u32,
-    res_psd: Option<WelchStream>,
-    pol_psd: Option<WelchStream>,
+    /// POL (first) and residual (second) spectra.
+    psd: Option<WelchPair>,
 }
 
 impl BaselineAcc {
@@ -347,8 +347,7 @@ impl BaselineAcc {
             snr: LogHistogram::new(),
             jumps: 0,
             dropouts: 0,
-            res_psd: WelchStream::new(rate_hz, nperseg).ok(),
-            pol_psd: WelchStream::new(rate_hz, nperseg).ok(),
+            psd: WelchPair::new(rate_hz, nperseg).ok(),
         }
     }
 
@@ -380,11 +379,8 @@ impl BaselineAcc {
         if dropout {
             self.dropouts += 1;
         }
-        if let Some(w) = &mut self.res_psd {
-            w.push(res);
-        }
-        if let Some(w) = &mut self.pol_psd {
-            w.push(s.pol_um[b]);
+        if let Some(w) = &mut self.psd {
+            w.push(s.pol_um[b], res);
         }
     }
 
@@ -411,14 +407,13 @@ impl BaselineAcc {
             f64::NAN
         };
         let sigma_rad = 2.0 * std::f64::consts::PI * ns_um / lambda0_um;
-        let pol_psd: Option<Psd> = self
-            .pol_psd
-            .as_mut()
-            .and_then(|w| w.finish_and_reset().ok());
-        let res_psd: Option<Psd> = self
-            .res_psd
-            .as_mut()
-            .and_then(|w| w.finish_and_reset().ok());
+        let (pol_psd, res_psd): (Option<Psd>, Option<Psd>) = match self.psd.as_mut() {
+            Some(w) => {
+                let (p, r) = w.finish_and_reset();
+                (p.ok(), r.ok())
+            }
+            None => (None, None),
+        };
         let fit = pol_psd
             .as_ref()
             .and_then(|p| p.fit_power_law(0.0, POWER_LAW_F_MAX_HZ).ok())

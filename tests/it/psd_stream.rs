@@ -1,7 +1,9 @@
 //! Streaming Welch (`WelchStream`) against the batch `welch` and scipy, and the rejection
 //! transfer's −3 dB cut-off against a closed form (DESIGN.md §5 "PSD").
 
-use gravity_ft::analysis::psd::{cutoff_3db, rejection, welch, Psd, PsdError, WelchStream};
+use gravity_ft::analysis::psd::{
+    cutoff_3db, rejection, welch, Psd, PsdError, WelchPair, WelchStream,
+};
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 use std::path::Path;
@@ -311,4 +313,70 @@ fn cutoff_of_a_first_order_high_pass() {
     assert_eq!(r[0], 0.5);
     assert!(r[1].is_nan());
     assert_eq!(r[2], 0.25);
+}
+
+/// A pair of series through one complex FFT per pair of segments equals two separate streams:
+/// several segments, a series 10⁴ below the other in power (as a residual below its POL), NaN in
+/// one series only (its segments skipped, the other's kept), in both, and series shorter than
+/// the segment (with and without a NaN). The error allowed, 1e-10 of each bin's value plus
+/// 1e-14 of the larger series' peak, is what packing costs (one ulp of the larger spectrum in
+/// each bin); the check against scipy asks for 1e-9.
+#[test]
+fn pair_equals_two_streams() {
+    let fs = 909.0;
+    let cases: Vec<(usize, usize, Vec<usize>, Vec<usize>)> = vec![
+        (20_000, 4096, vec![], vec![]),
+        (20_000, 4096, vec![5000], vec![]),
+        (20_000, 4096, vec![], vec![12_345, 12_346]),
+        (20_000, 4096, vec![100], vec![19_000]),
+        (455, 4096, vec![], vec![]),
+        (455, 4096, vec![], vec![200]),
+        (1, 4096, vec![], vec![]),
+    ];
+    for (n, nperseg, bad_a, bad_b) in cases {
+        let mut a = series(n, 3);
+        let mut b: Vec<f64> = white(n, 0.01, 4);
+        for &i in &bad_a {
+            a[i] = f64::NAN;
+        }
+        for &i in &bad_b {
+            b[i] = f64::INFINITY;
+        }
+        let mut pair = WelchPair::new(fs, nperseg).unwrap();
+        for (&x, &y) in a.iter().zip(&b) {
+            pair.push(x, y);
+        }
+        let (pa, pb) = pair.finish();
+        for (got, x, name) in [(pa, &a, "a"), (pb, &b, "b")] {
+            let want = stream(x, fs, nperseg);
+            match (got, want) {
+                (Ok(g), Ok(w)) => {
+                    assert_eq!(g.frequency_hz, w.frequency_hz);
+                    let peak = w.density.iter().fold(0.0f64, |m, v| m.max(*v));
+                    let scale = peak.max(1e-300);
+                    for (k, (x, y)) in g.density.iter().zip(&w.density).enumerate() {
+                        let tol = 1e-10 * y.abs() + 1e-14 * scale;
+                        assert!(
+                            (x - y).abs() <= tol,
+                            "n={n} {name} bin {k}: {x} vs {y} (bad {bad_a:?} {bad_b:?})"
+                        );
+                    }
+                }
+                (Err(g), Err(w)) => assert_eq!(g.to_string(), w.to_string(), "n={n} {name}"),
+                (g, w) => panic!("n={n} {name}: {g:?} against {w:?}"),
+            }
+        }
+    }
+    // Reset between windows, as the residual table does per science frame.
+    let mut pair = WelchPair::new(fs, 4096).unwrap();
+    let (a, b) = (series(455, 5), white(455, 1.0, 6));
+    for _ in 0..2 {
+        for (&x, &y) in a.iter().zip(&b) {
+            pair.push(x, y);
+        }
+        let (pa, pb) = pair.finish_and_reset();
+        let (wa, wb) = (stream(&a, fs, 4096).unwrap(), stream(&b, fs, 4096).unwrap());
+        assert!(max_rel(&pa.unwrap().density, &wa.density) < 1e-9);
+        assert!(max_rel(&pb.unwrap().density, &wb.density) < 1e-9);
+    }
 }

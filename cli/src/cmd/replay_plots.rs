@@ -55,7 +55,23 @@ pub fn write_all(
     rows: &[ResidualRow],
     lambda0_um: f64,
 ) -> Result<Vec<String>> {
-    let mut written = vec![];
+    // The time series, the largest figure, is drawn on a second thread while the others are.
+    std::thread::scope(|scope| {
+        let timeseries = scope.spawn(|| write_timeseries(dir, s));
+        let mut written = vec![];
+        let psd = write_psd(dir, psd_pol, psd_res)?;
+        written.extend(psd);
+        let ts = timeseries
+            .join()
+            .map_err(|_| anyhow::anyhow!("the plot thread panicked"))??;
+        written.extend(ts);
+        written.extend(write_residual_vs_snr(dir, rows, lambda0_um)?);
+        Ok(written)
+    })
+}
+
+/// `psd.png`, when every baseline has both spectra.
+fn write_psd(dir: &Path, psd_pol: &[Psd], psd_res: &[Psd]) -> Result<Option<String>> {
     if psd_pol.len() == N_BASE && psd_res.len() == N_BASE {
         let curves: Vec<(String, &Psd)> = (0..N_BASE)
             .flat_map(|b| {
@@ -67,8 +83,13 @@ pub fn write_all(
             .collect();
         let fig = psd_figure("Pseudo-open-loop and residual OPD", &curves);
         fig.write_png(&dir.join("psd.png")).context("psd.png")?;
-        written.push("psd.png".into());
+        return Ok(Some("psd.png".into()));
     }
+    Ok(None)
+}
+
+/// `timeseries.png`, when there are DITs.
+fn write_timeseries(dir: &Path, s: &PlotSeries) -> Result<Option<String>> {
     if !s.time_s.is_empty() {
         let tel = ["1", "2", "3", "4"];
         let mut fig = PanelFigure::new("Replay time series", "time (s)");
@@ -115,8 +136,17 @@ pub fn write_all(
         );
         fig.write_png(&dir.join("timeseries.png"))
             .context("timeseries.png")?;
-        written.push("timeseries.png".into());
+        return Ok(Some("timeseries.png".into()));
     }
+    Ok(None)
+}
+
+/// `residual_vs_snr.png`, when some science frame has a finite residual.
+fn write_residual_vs_snr(
+    dir: &Path,
+    rows: &[ResidualRow],
+    lambda0_um: f64,
+) -> Result<Option<String>> {
     let mut chart = ScatterChart::new(
         "OPD residual per science frame vs S/N",
         "median S/N per DIT",
@@ -146,7 +176,7 @@ pub fn write_all(
         chart
             .write_png(&dir.join("residual_vs_snr.png"))
             .context("residual_vs_snr.png")?;
-        written.push("residual_vs_snr.png".into());
+        return Ok(Some("residual_vs_snr.png".into()));
     }
-    Ok(written)
+    Ok(None)
 }

@@ -8,7 +8,7 @@ use super::replay::ControllerArg;
 use super::replay_plots::{self, PlotSeries};
 use anyhow::{Context, Result};
 use gravity_ft::analysis::debias::{VisAccumulator, VisResult};
-use gravity_ft::analysis::psd::{rejection, Integration, Psd, WelchStream};
+use gravity_ft::analysis::psd::{rejection, Integration, Psd, WelchPair};
 use gravity_ft::analysis::rerun::{rerun_all, Controller, RerunInput, RerunResult};
 use gravity_ft::analysis::residuals::{
     DitSample, ResidualAccumulator, ResidualRow, RESIDUAL_COLUMNS,
@@ -376,8 +376,8 @@ pub struct Products {
     ctx: RowContext,
     telemetry: Option<Streamed>,
     pol: Option<Streamed>,
-    welch_pol: Vec<WelchStream>,
-    welch_res: Vec<WelchStream>,
+    /// POL and residual spectra per baseline.
+    welch: Vec<WelchPair>,
     psd_started: bool,
     residuals: Option<ResidualAccumulator>,
     vis: Option<VisAccumulator>,
@@ -416,8 +416,7 @@ impl Products {
             },
             telemetry: None,
             pol: None,
-            welch_pol: vec![],
-            welch_res: vec![],
+            welch: vec![],
             psd_started: false,
             residuals: Some(residuals),
             vis: Some(vis),
@@ -467,15 +466,13 @@ impl Products {
             let remaining = self.opts.n_frames - d.index;
             let nperseg = self.opts.nperseg.min(remaining).max(2);
             let fs = self.opts.config.rate_hz;
-            let mk = || WelchStream::new(fs, nperseg).map_err(|e| e.to_string());
-            self.welch_pol = (0..N_BASE).map(|_| mk()).collect::<Result<_, _>>()?;
-            self.welch_res = (0..N_BASE).map(|_| mk()).collect::<Result<_, _>>()?;
+            let mk = || WelchPair::new(fs, nperseg).map_err(|e| e.to_string());
+            self.welch = (0..N_BASE).map(|_| mk()).collect::<Result<_, _>>()?;
             self.psd_started = true;
         }
         if self.psd_started {
             for b in 0..N_BASE {
-                self.welch_pol[b].push(pol_um[b]);
-                self.welch_res[b].push(res_um[b]);
+                self.welch[b].push(pol_um[b], res_um[b]);
             }
         }
         let tracked_b: [bool; N_BASE] = std::array::from_fn(|b| tracked(d, b));
@@ -790,21 +787,9 @@ pub fn checksums(files: Vec<(&'static str, PathBuf)>) -> Result<Vec<InputFile>> 
 
 fn checksum(role: &str, path: &Path) -> Result<InputFile> {
     use sha2::{Digest, Sha256};
-    use std::io::Read;
-    let mut f = std::fs::File::open(path).with_context(|| format!("reading {}", path.display()))?;
     let mut h = Sha256::new();
-    let mut buf = vec![0u8; 1 << 20];
-    let mut bytes = 0u64;
-    loop {
-        let n = f
-            .read(&mut buf)
-            .with_context(|| format!("reading {}", path.display()))?;
-        if n == 0 {
-            break;
-        }
-        bytes += n as u64;
-        h.update(&buf[..n]);
-    }
+    let bytes = gravity_ft::io::for_each_piece(path, &mut |piece| h.update(piece))
+        .with_context(|| format!("reading {}", path.display()))?;
     Ok(InputFile {
         role: role.into(),
         path: path.display().to_string(),
@@ -898,11 +883,10 @@ impl Products {
         let mut psd_pol = vec![];
         let mut psd_res = vec![];
         if self.psd_started {
-            for w in std::mem::take(&mut self.welch_pol) {
-                psd_pol.push(w.finish().context("POL PSD")?);
-            }
-            for w in std::mem::take(&mut self.welch_res) {
-                psd_res.push(w.finish().context("residual PSD")?);
+            for w in std::mem::take(&mut self.welch) {
+                let (pol, res) = w.finish();
+                psd_pol.push(pol.context("POL PSD")?);
+                psd_res.push(res.context("residual PSD")?);
             }
             let path = self.path("psd");
             write_table(
