@@ -2550,7 +2550,7 @@ impl Recording for FitsRecording {
             &mut block.time_us,
         )?;
         if let Some(m) = &self.pix_mapped {
-            m.read_f32(start, n, &mut block.pix);
+            m.read_floats(start, n, &mut block.pix);
             m.release(start, n);
             return Ok(n);
         }
@@ -2686,7 +2686,7 @@ fn read_opdc(
         };
         let mut v = vec![];
         if let Some(m) = columns.mapped(c) {
-            m.read_f32(start, n, &mut v);
+            m.read_floats(start, n, &mut v);
             m.release(start, n);
             return Ok(Some(v));
         }
@@ -2702,7 +2702,7 @@ fn read_opdc(
         };
         let mut v = vec![];
         if let Some(m) = columns.mapped(c) {
-            m.read_f64(start, n, &mut v);
+            m.read_floats(start, n, &mut v);
             m.release(start, n);
             return Ok(Some(v));
         }

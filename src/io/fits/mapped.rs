@@ -80,6 +80,38 @@ pub(super) fn tform_bytes(tform: &str) -> Option<(usize, char)> {
     Some((width, letter))
 }
 
+/// The output types of [`MappedColumn::read_floats`], converted from each stored type as C casts
+/// them (`u8`, `i16`, `i32` are exact in `f64`, so going through it rounds once).
+pub(super) trait Sample: Copy {
+    fn from_f64(v: f64) -> Self;
+    fn from_f32(v: f32) -> Self;
+    fn from_i64(v: i64) -> Self;
+}
+
+impl Sample for f32 {
+    fn from_f64(v: f64) -> f32 {
+        v as f32
+    }
+    fn from_f32(v: f32) -> f32 {
+        v
+    }
+    fn from_i64(v: i64) -> f32 {
+        v as f32
+    }
+}
+
+impl Sample for f64 {
+    fn from_f64(v: f64) -> f64 {
+        v
+    }
+    fn from_f32(v: f32) -> f64 {
+        v as f64
+    }
+    fn from_i64(v: i64) -> f64 {
+        v as f64
+    }
+}
+
 /// The map of a whole file, shared by its columns.
 pub(super) fn map_file(path: &Path) -> Option<Arc<Mmap>> {
     let file = File::open(path).ok()?;
@@ -225,31 +257,24 @@ impl MappedColumn {
         &self.map[at..at + self.repeat * self.stored.bytes()]
     }
 
-    /// Rows `start .. start + n` as `f32` (cfitsio's conversion to TFLOAT), in place of what
-    /// `out` held (appended to the cleared vector, so nothing is zeroed first).
-    pub(super) fn read_f32(&self, start: usize, n: usize, out: &mut Vec<f32>) {
+    /// Rows `start .. start + n` as `f32` or `f64` (cfitsio's conversion to TFLOAT or TDOUBLE),
+    /// in place of what `out` held (appended to the cleared vector, nothing zeroed first).
+    pub(super) fn read_floats<T: Sample>(&self, start: usize, n: usize, out: &mut Vec<T>) {
         assert!(start + n <= self.rows, "rows checked by the caller");
         out.clear();
         out.reserve(n * self.repeat);
         let identity = self.scale == 1.0 && self.zero == 0.0;
         let (s, z) = (self.scale, self.zero);
-        let scaled = |v: f64| {
-            if identity {
-                v as f32
-            } else {
-                (v * s + z) as f32
-            }
-        };
+        // With a scale, cfitsio computes `v·TSCAL + TZERO` in double precision, then casts.
+        let scaled = |v: f64| T::from_f64(v * s + z);
         for r in start..start + n {
             let cell = self.cell(r);
             macro_rules! convert {
-                ($t:ty, $w:expr) => {
+                ($t:ty, $w:expr, $exact:expr) => {
                     out.extend(cell.chunks_exact($w).map(|b| {
                         let v = <$t>::from_be_bytes(b.try_into().expect("chunks of the width"));
-                        // An f32 cell without scaling is copied bit for bit (a NaN's payload
-                        // too), as cfitsio does.
                         if identity {
-                            v as f32
+                            $exact(v)
                         } else {
                             scaled(v as f64)
                         }
@@ -257,43 +282,13 @@ impl MappedColumn {
                 };
             }
             match self.stored {
-                Stored::U8 => out.extend(cell.iter().map(|&v| scaled(v as f64))),
-                Stored::I16 => convert!(i16, 2),
-                Stored::I32 => convert!(i32, 4),
-                Stored::I64 => convert!(i64, 8),
-                Stored::F32 => convert!(f32, 4),
-                Stored::F64 => convert!(f64, 8),
-            }
-        }
-    }
-
-    /// Rows `start .. start + n` as `f64` (cfitsio's conversion to TDOUBLE), in place of what
-    /// `out` held.
-    pub(super) fn read_f64(&self, start: usize, n: usize, out: &mut Vec<f64>) {
-        assert!(start + n <= self.rows, "rows checked by the caller");
-        out.clear();
-        out.reserve(n * self.repeat);
-        let identity = self.scale == 1.0 && self.zero == 0.0;
-        let (s, z) = (self.scale, self.zero);
-        let scaled = |v: f64| if identity { v } else { v * s + z };
-        for r in start..start + n {
-            let cell = self.cell(r);
-            macro_rules! convert {
-                ($t:ty, $w:expr) => {
-                    out.extend(cell.chunks_exact($w).map(|b| {
-                        scaled(
-                            <$t>::from_be_bytes(b.try_into().expect("chunks of the width")) as f64,
-                        )
-                    }))
-                };
-            }
-            match self.stored {
-                Stored::U8 => out.extend(cell.iter().map(|&v| scaled(v as f64))),
-                Stored::I16 => convert!(i16, 2),
-                Stored::I32 => convert!(i32, 4),
-                Stored::I64 => convert!(i64, 8),
-                Stored::F32 => convert!(f32, 4),
-                Stored::F64 => convert!(f64, 8),
+                Stored::U8 => convert!(u8, 1, |v: u8| T::from_f64(v as f64)),
+                Stored::I16 => convert!(i16, 2, |v: i16| T::from_f64(v as f64)),
+                Stored::I32 => convert!(i32, 4, |v: i32| T::from_f64(v as f64)),
+                Stored::I64 => convert!(i64, 8, T::from_i64),
+                // Copied bit for bit (a NaN's payload too) into f32, as cfitsio does.
+                Stored::F32 => convert!(f32, 4, T::from_f32),
+                Stored::F64 => convert!(f64, 8, T::from_f64),
             }
         }
     }
