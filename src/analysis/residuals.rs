@@ -6,7 +6,8 @@
 //! [`ResidualAccumulator`]; [`ResidualAccumulator::finish`] gives one [`ResidualRow`] per (window,
 //! baseline). Nothing grows with the exposure except the rows themselves (which
 //! [`ResidualAccumulator::drain_rows`] hands out as frames complete): running sums, a streaming
-//! Welch estimate ([`WelchStream`]) and a fixed log-spaced histogram ([`LogHistogram`]) for the
+//! Welch estimate of the POL and the residual together ([`WelchPair`]) and a fixed log-spaced
+//! histogram ([`LogHistogram`]) for the
 //! medians, per baseline, for the current science frame and for the exposure.
 //!
 //! Definitions (the numbers the rows hold):
@@ -42,7 +43,7 @@
 //!   below 2) for the exposure, `min(4096, round(DIT₂·rate))` for a frame (a frame's samples
 //!   only). The residual series given to Welch is the residual on tracked DITs and NaN elsewhere,
 //!   so Welch segments holding an untracked DIT (or an unavailable POL) are skipped
-//!   ([`WelchStream`]). `pol_psd_slope`/`pol_psd_amplitude` are NaN when fewer than 3 bins with a
+//!   ([`WelchPair`], as [`crate::analysis::psd::WelchStream`] does). `pol_psd_slope`/`pol_psd_amplitude` are NaN when fewer than 3 bins with a
 //!   positive density fall in `0 < f ≤ 10` Hz; the cut-off is NaN when not computable.
 
 use crate::analysis::psd::{cutoff_3db, rejection, Psd, WelchPair};

@@ -326,7 +326,7 @@ impl Fits {
     }
 
     /// Column `c` of the current HDU (a binary table) in the memory map of its file, when
-    /// the table's layout allows (see [`mapped`]); None keeps the cfitsio path.
+    /// the table's layout allows (see `src/io/fits/mapped.rs`); None keeps the cfitsio path.
     fn mapped_column(
         &self,
         map: Option<&std::sync::Arc<memmap2::Mmap>>,
@@ -2401,7 +2401,7 @@ pub struct FitsRecording {
     opdc_hdu: Option<c_int>,
     /// `OPDC` TIME, scanned at the first OPDC access, and the table's columns.
     opdc_times: Option<(TimeColumn, OpdcColumns)>,
-    /// The file's memory map, when it is an uncompressed FITS file (see [`mapped`]).
+    /// The file's memory map, when it is an uncompressed FITS file (see `src/io/fits/mapped.rs`).
     map: Option<std::sync::Arc<memmap2::Mmap>>,
     /// `PIX` in the map, when its layout allows.
     pix_mapped: Option<MappedColumn>,
@@ -2425,7 +2425,7 @@ impl FitsRecording {
     /// `ESO DPR TYPE` may be missing or unknown (see [`Header::dpr_type`]).
     ///
     /// `TIME` and `PIX` are read from a memory map of the file where its layout allows (see
-    /// [`mapped`]), otherwise through cfitsio; both give the same values.
+    /// `src/io/fits/mapped.rs`), otherwise through cfitsio; both give the same values.
     pub fn open(path: &Path) -> Result<FitsRecording, IoError> {
         Self::open_with(path, true)
     }
@@ -2617,7 +2617,7 @@ impl Recording for FitsRecording {
 }
 
 /// The columns of an `OPDC` table, listed once, with those that can be read from the file's
-/// memory map (see [`mapped`]).
+/// memory map (see `src/io/fits/mapped.rs`).
 struct OpdcColumns {
     cols: Vec<ColInfo>,
     mapped: Vec<Option<MappedColumn>>,
