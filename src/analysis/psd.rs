@@ -210,9 +210,11 @@ impl Welch {
     /// Adds the periodograms of two segments at once, as two calls of
     /// [`accumulate_segment`](Self::accumulate_segment) would, with one complex FFT: `z = a + i·b`
     /// (each windowed, mean removed), and since both are real, `A_k = (Z_k + Z*_{N−k})/2` and
-    /// `B_k = (Z_k − Z*_{N−k})/(2i)`. Rounding: each spectrum gets an error of about one ulp of
-    /// the larger of the two (≈ 1e-16·|A_k|/|B_k| relative on `B`), far below the 1e-9 to which
-    /// the densities are checked against scipy even where the residual is 10⁴ below the POL.
+    /// `B_k = (Z_k − Z*_{N−k})/(2i)`. Rounding: the FFT's errors scale with the energy of both
+    /// series, so each spectrum gets an absolute error of order `1e-16·log₂N·‖a + ib‖` per bin
+    /// instead of `‖b‖`: measured on replays at most 1.7e-13 relative, far below the 1e-9 to
+    /// which the densities are checked against scipy. A constant segment would get this
+    /// rounding noise instead of exact zeros, so [`WelchPair`] transforms such a pair apart.
     fn accumulate_pair(&mut self, a: &[f64], b: &[f64], acc_a: &mut [f64], acc_b: &mut [f64]) {
         let n = self.nperseg;
         let mean_a = a.iter().sum::<f64>() / n as f64;
@@ -501,6 +503,11 @@ impl std::fmt::Debug for WelchPair {
     }
 }
 
+/// Not a constant: a constant segment is transformed on its own, to keep its exact zeros.
+fn varies(x: &[f64]) -> bool {
+    x.first().is_some_and(|&f| x.iter().any(|&v| v != f))
+}
+
 impl WelchPair {
     /// Two streaming estimators (see [`WelchStream::new`]).
     ///
@@ -522,14 +529,17 @@ impl WelchPair {
             let WelchStream {
                 welch, buf, acc, ..
             } = &mut self.a;
-            match (ok_a, ok_b) {
-                (true, true) => welch.accumulate_pair(buf, &self.b.buf, acc, &mut self.b.acc),
-                (true, false) => welch.accumulate_segment(buf, acc),
-                (false, true) => self
-                    .b
-                    .welch
-                    .accumulate_segment(&self.b.buf, &mut self.b.acc),
-                (false, false) => {}
+            if ok_a && ok_b && varies(buf) && varies(&self.b.buf) {
+                welch.accumulate_pair(buf, &self.b.buf, acc, &mut self.b.acc);
+            } else {
+                if ok_a {
+                    welch.accumulate_segment(buf, acc);
+                }
+                if ok_b {
+                    self.b
+                        .welch
+                        .accumulate_segment(&self.b.buf, &mut self.b.acc);
+                }
             }
             self.a.advance(ok_a);
             self.b.advance(ok_b);
@@ -553,7 +563,8 @@ impl WelchPair {
     fn estimate(&mut self) -> (Result<Psd, PsdError>, Result<Psd, PsdError>) {
         let len = self.a.buf.len();
         let short = self.a.n < self.a.welch.nperseg && self.a.n == self.b.n;
-        if short && len >= 2 && self.a.last_bad.is_none() && self.b.last_bad.is_none() {
+        let clean = self.a.last_bad.is_none() && self.b.last_bad.is_none();
+        if short && len >= 2 && clean && varies(&self.a.buf) && varies(&self.b.buf) {
             // Both whole series are in the buffers: one segment of their length each.
             let fs = self.a.welch.fs;
             if self.a.short.as_ref().is_none_or(|w| w.nperseg != len) {

@@ -982,8 +982,12 @@ mod parquet {
     }
 
     /// Whether LZ4 is worth running on a float column, judged from its first row group: at
-    /// least a quarter of the values equal (bit for bit) the value before.
+    /// least a quarter of the values equal (bit for bit) the value before. A first row group of
+    /// fewer than two values says nothing: compressed, the default.
     fn repeats_enough(values: &[f64]) -> bool {
+        if values.len() < 2 {
+            return true;
+        }
         let repeats = values
             .windows(2)
             .filter(|w| w[0].to_bits() == w[1].to_bits())

@@ -73,7 +73,7 @@ pub fn for_each_piece(path: &Path, f: &mut dyn FnMut(&[u8])) -> std::io::Result<
     if let Some(map) = map {
         #[cfg(unix)]
         let _ = map.advise(memmap2::Advice::Sequential);
-        for (i, piece) in map.chunks(PIECE).enumerate() {
+        for (_i, piece) in map.chunks(PIECE).enumerate() {
             f(piece);
             // SAFETY: a read-only shared file mapping; the piece is no longer borrowed, and
             // MADV_DONTNEED only unmaps its pages (a later read would map the file again).
@@ -81,7 +81,7 @@ pub fn for_each_piece(path: &Path, f: &mut dyn FnMut(&[u8])) -> std::io::Result<
             let _ = unsafe {
                 map.unchecked_advise_range(
                     memmap2::UncheckedAdvice::DontNeed,
-                    i * PIECE,
+                    _i * PIECE,
                     piece.len(),
                 )
             };

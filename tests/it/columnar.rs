@@ -506,9 +506,10 @@ mod parquet {
     }
 }
 
-/// A batch given row-major (replay's telemetry) reads back as the same batch given by columns:
-/// more columns than one transposition group (48), several batches, integers up to 2⁵³ and
-/// NaN kept bit for bit, in both formats; a string column or a cut row is refused.
+/// Rows given row-major (replay's telemetry) read back as the same rows given by columns: 101
+/// columns of four kinds (f32 keeping the nearest float32), chunks of rows across the end of a
+/// row group (16384 rows), integers up to 2⁵³ and NaN kept bit for bit, in both formats; a
+/// string column or a cut row is refused.
 #[test]
 fn row_major_batches_equal_column_batches() {
     use gravity_ft::io::columnar::ColumnKind;
@@ -660,4 +661,43 @@ fn only_float_columns_that_repeat_are_compressed() {
         t[1].1,
         ColumnValues::F64((0..n).map(|r| (r / 10) as f64).collect())
     );
+}
+
+/// Rows given row-major and batches given by columns may be mixed: the pending rows become a
+/// row group before the batch, and `finish` writes the last ones, so every row is there, in
+/// order, in row groups of at most 16384 rows.
+#[cfg(feature = "parquet")]
+#[test]
+fn rows_and_batches_mix_in_order() {
+    use ::parquet::file::reader::{FileReader, SerializedFileReader};
+    let d = dir("mix");
+    let path = d.join("m.parquet");
+    let specs = vec![ColumnSpec::f64("x"), ColumnSpec::i64("k")];
+    let mut w = TableWriter::create(&path, TableFormat::Parquet, specs, false).unwrap();
+    let rows = |a: usize, b: usize| -> Vec<f64> {
+        (a..b).flat_map(|r| [r as f64 * 0.5, r as f64]).collect()
+    };
+    w.write_rows(&rows(0, 20_000)).unwrap();
+    w.write_batch(&[
+        ColumnValues::F64((20_000..20_010).map(|r| r as f64 * 0.5).collect()),
+        ColumnValues::I64((20_000..20_010).collect()),
+    ])
+    .unwrap();
+    w.write_rows(&rows(20_010, 20_013)).unwrap();
+    assert_eq!(w.rows_written(), 20_013);
+    w.finish().unwrap();
+    let t = read_table(&path).unwrap();
+    assert_eq!(t[1].1, ColumnValues::I64((0..20_013).collect()));
+    assert_eq!(
+        t[0].1,
+        ColumnValues::F64((0..20_013).map(|r| r as f64 * 0.5).collect())
+    );
+    let reader = SerializedFileReader::new(std::fs::File::open(&path).unwrap()).unwrap();
+    let groups: Vec<i64> = reader
+        .metadata()
+        .row_groups()
+        .iter()
+        .map(|g| g.num_rows())
+        .collect();
+    assert_eq!(groups, vec![16384, 3616, 10, 3]);
 }

@@ -367,6 +367,22 @@ fn pair_equals_two_streams() {
             }
         }
     }
+    // A constant series (a POL that is zero) keeps its exact zeros beside a varying one.
+    for n in [455, 20_000] {
+        let mut pair = WelchPair::new(fs, 4096).unwrap();
+        let b = series(n, 7);
+        for &y in &b {
+            pair.push(0.0, y);
+        }
+        let (pa, pb) = pair.finish();
+        assert!(pa.unwrap().density.iter().all(|&d| d == 0.0), "n={n}");
+        let want = stream(&b, fs, 4096).unwrap();
+        assert_eq!(
+            pb.unwrap().density,
+            want.density,
+            "n={n}: transformed alone"
+        );
+    }
     // Reset between windows, as the residual table does per science frame.
     let mut pair = WelchPair::new(fs, 4096).unwrap();
     let (a, b) = (series(455, 5), white(455, 1.0, 6));

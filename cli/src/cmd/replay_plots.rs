@@ -58,15 +58,14 @@ pub fn write_all(
     // The time series, the largest figure, is drawn on a second thread while the others are.
     std::thread::scope(|scope| {
         let timeseries = scope.spawn(|| write_timeseries(dir, s));
-        let mut written = vec![];
-        let psd = write_psd(dir, psd_pol, psd_res)?;
-        written.extend(psd);
+        let psd = write_psd(dir, psd_pol, psd_res);
+        let scatter = write_residual_vs_snr(dir, rows, lambda0_um);
+        // Joined before any error is passed on: a scope left with a panicked thread unjoined
+        // would panic itself.
         let ts = timeseries
             .join()
-            .map_err(|_| anyhow::anyhow!("the plot thread panicked"))??;
-        written.extend(ts);
-        written.extend(write_residual_vs_snr(dir, rows, lambda0_um)?);
-        Ok(written)
+            .map_err(|_| anyhow::anyhow!("the plot thread panicked"))?;
+        Ok([psd?, ts?, scatter?].into_iter().flatten().collect())
     })
 }
 

@@ -7,9 +7,12 @@
 //! pages of the page cache, exactly as cfitsio converts them (big-endian, then `TSCAL`/`TZERO`
 //! in double precision, then to the output type), so the two paths give the same bits.
 //!
-//! Only an uncompressed file whose table layout is fully understood is mapped: each `TFORMn`
-//! of a fixed width (no variable-length `P`/`Q` arrays), their widths adding up to `NAXIS1`,
-//! and the whole table inside the file. Anything else keeps the cfitsio path.
+//! Only a column of a table whose layout is fully understood is mapped: every `TFORMn` of a
+//! known width (a variable-length `P`/`Q` column takes its descriptor's 8 or 16 bytes in the
+//! row), the widths adding up to `NAXIS1`, the whole table inside the file, and the column
+//! itself of fixed-width numbers (`B`, `I`, `J`, `K` without scaling, `E`, `D`). Anything else
+//! keeps the cfitsio path (a `K` column with `TZERO`, i.e. unsigned 64-bit, among them: cfitsio
+//! converts it with a special case this module does not copy).
 //!
 //! The map assumes the file is not truncated while it is read: a recording is an input, but
 //! if another process cuts it short during a replay, reading the lost pages ends the process
@@ -66,18 +69,34 @@ pub(super) fn tform_bytes(tform: &str) -> Option<(usize, char)> {
         t[..digits].parse().ok()?
     };
     let letter = t[digits..].chars().next()?.to_ascii_uppercase();
-    let width = match letter {
-        'L' | 'B' | 'A' => repeat,
-        'X' => repeat.div_ceil(8),
-        'I' => 2 * repeat,
-        'J' | 'E' => 4 * repeat,
-        'K' | 'D' | 'C' => 8 * repeat,
-        'M' => 16 * repeat,
-        'P' => 8 * repeat,
-        'Q' => 16 * repeat,
+    let bytes: usize = match letter {
+        'L' | 'B' | 'A' => 1,
+        'X' => return Some((repeat.div_ceil(8), letter)),
+        'I' => 2,
+        'J' | 'E' => 4,
+        'K' | 'D' | 'C' | 'P' => 8,
+        'M' | 'Q' => 16,
         _ => return None,
     };
-    Some((width, letter))
+    Some((repeat.checked_mul(bytes)?, letter))
+}
+
+/// The bytes `(from, len)` to unmap for rows `a .. b` of a table starting at `data_start`:
+/// whole rows (so the range ends inside the table, and never past `map_len`: madvise rounds the
+/// length up to a page, and past the map's last page it would reach whatever the process has
+/// mapped next), and the 2 MiB before them (see [`MappedColumn::release`]). None when empty.
+fn release_range(
+    data_start: usize,
+    row_bytes: usize,
+    (a, b): (usize, usize),
+    map_len: usize,
+) -> Option<(usize, usize)> {
+    const FOLIO_MAX: usize = 2 << 20;
+    let end = data_start
+        .checked_add(b.checked_mul(row_bytes)?)?
+        .min(map_len);
+    let from = (data_start + a * row_bytes).saturating_sub(FOLIO_MAX);
+    (from < end).then(|| (from, end - from))
 }
 
 /// The output types of [`MappedColumn::read_floats`], converted from each stored type as C casts
@@ -141,6 +160,8 @@ pub(super) struct MappedColumn {
     map: Arc<Mmap>,
     /// Byte of the column's first value in the file.
     first: usize,
+    /// Byte of the table's first row in the file.
+    data_start: usize,
     row_bytes: usize,
     rows: usize,
     repeat: usize,
@@ -172,17 +193,20 @@ impl MappedColumn {
         scale: f64,
         zero: f64,
     ) -> Option<MappedColumn> {
-        let mut offset = 0;
+        let mut offset: usize = 0;
         let mut mine = None;
         for (i, t) in tforms.iter().enumerate() {
             let (width, letter) = tform_bytes(t)?;
             if i == index {
                 mine = Some((offset, width, letter));
             }
-            offset += width;
+            offset = offset.checked_add(width)?;
         }
         let (col_offset, width, letter) = mine?;
         let stored = Stored::from_letter(letter)?;
+        if stored == Stored::I64 && (scale != 1.0 || zero != 0.0) {
+            return None;
+        }
         let end = table
             .rows
             .checked_mul(table.row_bytes)?
@@ -193,6 +217,7 @@ impl MappedColumn {
         Some(MappedColumn {
             map: map.clone(),
             first: table.data_start + col_offset,
+            data_start: table.data_start,
             row_bytes: table.row_bytes,
             rows: table.rows,
             repeat: width / stored.bytes(),
@@ -239,12 +264,14 @@ impl MappedColumn {
     /// falls in, the end of the rows before included (measured: without it, a few pages more
     /// stayed mapped at every block).
     fn drop_pages(&self, (a, b): (usize, usize)) {
-        const FOLIO_MAX: usize = 2 << 20;
-        let from = (self.first + a * self.row_bytes).saturating_sub(FOLIO_MAX);
-        let len = self.first + b * self.row_bytes - from;
-        // SAFETY: the map is a read-only shared mapping of a file: MADV_DONTNEED only removes
-        // the page-table entries, and a later read maps the same bytes of the file again. No
-        // slice of the map is alive during the call (the map is read by one thread at a time).
+        let Some((from, len)) =
+            release_range(self.data_start, self.row_bytes, (a, b), self.map.len())
+        else {
+            return;
+        };
+        // SAFETY: the range lies inside the map (above), which is a read-only shared mapping of
+        // a file: MADV_DONTNEED only removes the page-table entries, and a later read maps the
+        // same bytes of the file again, so no value anyone reads changes.
         let _ = unsafe {
             self.map
                 .unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, from, len)
@@ -317,6 +344,32 @@ mod tests {
     use super::*;
 
     #[test]
+    fn released_pages_stay_inside_the_table_and_the_map() {
+        // A table of 1000 rows of 580 B at 8640: the last rows end at 588_640.
+        let (start, rb) = (8640, 580);
+        assert_eq!(
+            release_range(start, rb, (0, 1000), 600_000),
+            Some((0, 588_640))
+        );
+        // Rows far into the table: from 2 MiB before them, to their end.
+        let big = 10_000_000;
+        assert_eq!(
+            release_range(start, rb, (9000, 10_000), big),
+            Some((start + 9000 * rb - (2 << 20), (2 << 20) + 1000 * rb))
+        );
+        // A map shorter than the rows (never made by `new`, but never past it).
+        assert_eq!(
+            release_range(start, rb, (0, 1000), 100_000),
+            Some((0, 100_000))
+        );
+        assert_eq!(
+            release_range(start, rb, (5, 5), big),
+            Some((0, start + 5 * rb))
+        );
+        assert_eq!(release_range(start, rb, (0, 0), 0), None);
+    }
+
+    #[test]
     fn tform_widths_follow_the_standard() {
         assert_eq!(tform_bytes("1J"), Some((4, 'J')));
         assert_eq!(tform_bytes("J"), Some((4, 'J')));
@@ -327,6 +380,9 @@ mod tests {
         assert_eq!(tform_bytes("1PE(100)"), Some((8, 'P')));
         assert_eq!(tform_bytes("0D"), Some((0, 'D')));
         assert_eq!(tform_bytes("Z"), None);
+        // A repeat count that does not fit in memory is not a layout to map.
+        assert_eq!(tform_bytes("99999999999999999999E"), None);
+        assert_eq!(tform_bytes(&format!("{}D", usize::MAX / 4)), None);
         assert_eq!(tform_bytes(""), None);
     }
 }
