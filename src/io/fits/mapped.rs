@@ -294,6 +294,16 @@ impl MappedColumn {
         let (s, z) = (self.scale, self.zero);
         // With a scale, cfitsio computes `v·TSCAL + TZERO` in double precision, then casts.
         let scaled = |v: f64| T::from_f64(v * s + z);
+        if identity && self.stored == Stored::F32 {
+            // The common case (float pixels, float OPDC columns) as its own loop, without the
+            // per-value choice, so that the byte swaps vectorise.
+            for r in start..start + n {
+                out.extend(self.cell(r).chunks_exact(4).map(|b| {
+                    T::from_f32(f32::from_bits(u32::from_be_bytes([b[0], b[1], b[2], b[3]])))
+                }));
+            }
+            return;
+        }
         for r in start..start + n {
             let cell = self.cell(r);
             macro_rules! convert {
