@@ -2631,6 +2631,44 @@ impl OpdcColumns {
     }
 }
 
+/// Rows `start .. start + n` of an `OPDC` table, for reading its columns.
+struct OpdcRows<'a> {
+    fits: &'a Fits,
+    file: &'a Path,
+    num: c_int,
+    columns: &'a OpdcColumns,
+    start: usize,
+    n: usize,
+}
+
+impl OpdcRows<'_> {
+    /// Column `name` of `r` floats per row, from the memory map or through cfitsio; None when
+    /// the table has no such column.
+    fn floats<T: mapped::Sample + FitsNum + Default + Clone>(
+        &self,
+        name: &str,
+        r: usize,
+    ) -> Result<Option<Vec<T>>, IoError> {
+        let (file, ext) = (self.file, EXT_OPDC);
+        let Some(c) = numeric_col(file, ext, &self.columns.cols, name, Some(r), false)? else {
+            return Ok(None);
+        };
+        let mut v = vec![];
+        if let Some(m) = self.columns.mapped(c) {
+            m.read_floats(self.start, self.n, &mut v);
+            m.release(self.start, self.n);
+            return Ok(Some(v));
+        }
+        v.resize(self.n * r, T::default());
+        let e = |col: Option<&str>, s: c_int| IoError::content(file, ext, col, status_text(s));
+        self.fits.move_to(self.num).map_err(|s| e(None, s))?;
+        self.fits
+            .read_num::<T>(c.num, self.start, &mut v)
+            .map_err(|s| e(Some(name), s))?;
+        Ok(Some(v))
+    }
+}
+
 /// Rows `start .. start + max` (clamped to the table) of an `OPDC` table.
 fn read_opdc(
     fits: &Fits,
@@ -2680,38 +2718,16 @@ fn read_opdc(
             })
             .collect()
     }
-    let f32s = |name: &str, r: usize| -> Result<Option<Vec<f32>>, IoError> {
-        let Some(c) = numeric_col(file, ext, cols, name, Some(r), false)? else {
-            return Ok(None);
-        };
-        let mut v = vec![];
-        if let Some(m) = columns.mapped(c) {
-            m.read_floats(start, n, &mut v);
-            m.release(start, n);
-            return Ok(Some(v));
-        }
-        v.resize(n * r, 0.0);
-        at_table()?;
-        fits.read_num::<f32>(c.num, start, &mut v)
-            .map_err(|s| e(Some(name), s))?;
-        Ok(Some(v))
+    let rows = OpdcRows {
+        fits,
+        file,
+        num,
+        columns,
+        start,
+        n,
     };
-    let f64s = |name: &str, r: usize| -> Result<Option<Vec<f64>>, IoError> {
-        let Some(c) = numeric_col(file, ext, cols, name, Some(r), false)? else {
-            return Ok(None);
-        };
-        let mut v = vec![];
-        if let Some(m) = columns.mapped(c) {
-            m.read_floats(start, n, &mut v);
-            m.release(start, n);
-            return Ok(Some(v));
-        }
-        v.resize(n * r, 0.0);
-        at_table()?;
-        fits.read_num::<f64>(c.num, start, &mut v)
-            .map_err(|s| e(Some(name), s))?;
-        Ok(Some(v))
-    };
+    let f32s = |name: &str, r: usize| rows.floats::<f32>(name, r);
+    let f64s = |name: &str, r: usize| rows.floats::<f64>(name, r);
     Ok(Opdc {
         time_us,
         state: ints("STATE")?,
