@@ -1701,6 +1701,19 @@ fn open_scanned(path: &Path) -> Result<(Fits, Vec<HduEntry>), IoError> {
         return Err(file_err(path, "not a regular file"));
     }
     let len = meta.len() as i64;
+    // cfitsio would open a gzip-compressed file in memory, but every size check here is against
+    // the file on disk: say what it is rather than call it truncated.
+    let mut magic = [0u8; 2];
+    if std::fs::File::open(path)
+        .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut magic))
+        .is_ok()
+        && magic == [0x1f, 0x8b]
+    {
+        return Err(file_err(
+            path,
+            "a gzip-compressed file: decompress it first (gunzip)",
+        ));
+    }
     let fits = Fits::open(path).map_err(|s| {
         file_err(
             path,

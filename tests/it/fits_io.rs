@@ -728,6 +728,13 @@ fn a_truncated_file_is_a_clear_error() {
     assert!(m.contains("junk.fits") && m.contains("FITS"), "{m}");
     let m = err_text(FitsRecording::open(&dir.file("absent.fits")));
     assert!(m.contains("absent.fits"), "{m}");
+    // A gzip-compressed file (its magic bytes) is named as such, not called truncated.
+    let gz = dir.file("obs.fits.gz");
+    let mut g = vec![0x1f, 0x8b, 0x08, 0x00];
+    g.extend_from_slice(&bytes[..4096]);
+    std::fs::write(&gz, &g).unwrap();
+    let m = err_text(FitsRecording::open(&gz));
+    assert!(m.contains("obs.fits.gz") && m.contains("gzip"), "{m}");
 }
 
 /// A file in the ESO layout built from generic tables, to make inconsistent ones.
