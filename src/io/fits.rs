@@ -325,13 +325,12 @@ impl Fits {
         }
     }
 
-    /// Column `c` of the current HDU (a binary table) in the memory map of its file, when
-    /// the table's layout allows (see `src/io/fits/mapped.rs`); None keeps the cfitsio path.
-    fn mapped_column(
+    /// The current HDU (a binary table) in the memory map of its file, when its layout allows
+    /// (see `src/io/fits/mapped.rs`); None keeps the cfitsio path.
+    fn mapped_table(
         &self,
         map: Option<&std::sync::Arc<memmap2::Mmap>>,
-        c: &ColInfo,
-    ) -> Option<MappedColumn> {
+    ) -> Option<mapped::MappedTable> {
         let map = map?;
         let (_, data_start, _) = self.addresses().ok()?;
         let row_bytes = self.key_long("NAXIS1").ok()??;
@@ -340,10 +339,7 @@ impl Fits {
         let tforms = (1..=fields)
             .map(|n| self.key_str(&format!("TFORM{n}")).ok().flatten())
             .collect::<Option<Vec<String>>>()?;
-        let n = c.num;
-        let scale = self.key_f64(&format!("TSCAL{n}")).ok()?.unwrap_or(1.0);
-        let zero = self.key_f64(&format!("TZERO{n}")).ok()?.unwrap_or(0.0);
-        MappedColumn::new(
+        mapped::MappedTable::new(
             map,
             mapped::TableRows {
                 data_start: usize::try_from(data_start).ok()?,
@@ -351,10 +347,19 @@ impl Fits {
                 rows: usize::try_from(rows).ok()?,
             },
             &tforms,
-            usize::try_from(n - 1).ok()?,
-            scale,
-            zero,
         )
+    }
+
+    /// Column `num` (1-based) of `table`, the current HDU mapped, with its `TSCAL`/`TZERO`.
+    fn mapped_column(
+        &self,
+        table: Option<&mapped::MappedTable>,
+        num: c_int,
+    ) -> Option<MappedColumn> {
+        let table = table?;
+        let scale = self.key_f64(&format!("TSCAL{num}")).ok()?.unwrap_or(1.0);
+        let zero = self.key_f64(&format!("TZERO{num}")).ok()?.unwrap_or(0.0);
+        table.column(usize::try_from(num - 1).ok()?, scale, zero)
     }
 
     fn n_cards(&self) -> St<c_int> {
@@ -2464,12 +2469,10 @@ impl FitsRecording {
         fits.move_to(data.num)
             .map_err(|s| IoError::content(path, EXT_DATA, None, status_text(s)))?;
         let map = if map { mapped::map_file(path) } else { None };
-        let time_mapped = fits.mapped_column(map.as_ref(), &time_col);
+        let table = fits.mapped_table(map.as_ref());
+        let time_mapped = fits.mapped_column(table.as_ref(), time_col.num);
         let pix_mapped = fits
-            .columns()
-            .ok()
-            .and_then(|cols| cols.into_iter().find(|c| c.num == data.pix_col))
-            .and_then(|c| fits.mapped_column(map.as_ref(), &c))
+            .mapped_column(table.as_ref(), data.pix_col)
             .filter(|m| m.repeat() == ft.layout.npix());
         let times = TimeColumn::new(path, EXT_DATA, data.num, &time_col, data.nrows, time_mapped)?
             .scan(&fits, path, EXT_DATA, true)?;
@@ -2608,14 +2611,15 @@ impl Recording for FitsRecording {
             let cols = self.fits.columns().map_err(|s| e(None, s))?;
             let time =
                 numeric_col(&self.path, EXT_OPDC, &cols, "TIME", Some(1), true)?.expect("required");
-            let mapped = self.fits.mapped_column(self.map.as_ref(), time);
+            let table = self.fits.mapped_table(self.map.as_ref());
+            let mapped = self.fits.mapped_column(table.as_ref(), time.num);
             let times = TimeColumn::new(&self.path, EXT_OPDC, num, time, n, mapped)?
                 .scan(&self.fits, &self.path, EXT_OPDC, false)?;
             self.fits.move_to(num).map_err(|s| e(None, s))?;
             let columns = OpdcColumns {
                 mapped: cols
                     .iter()
-                    .map(|c| self.fits.mapped_column(self.map.as_ref(), c))
+                    .map(|c| self.fits.mapped_column(table.as_ref(), c.num))
                     .collect(),
                 cols,
                 rows: n,

@@ -182,40 +182,55 @@ impl std::fmt::Debug for MappedColumn {
     }
 }
 
-impl MappedColumn {
-    /// Column `index` (0-based) of a table whose `TFORMn` are `tforms`; None when the layout
-    /// is not one this module reads (see the module documentation).
-    pub(super) fn new(
-        map: &Arc<Mmap>,
-        table: TableRows,
-        tforms: &[String],
-        index: usize,
-        scale: f64,
-        zero: f64,
-    ) -> Option<MappedColumn> {
+/// A table in the map whose layout this module reads: every column's place in the row, found
+/// once from the `TFORMn`, for [`MappedTable::column`].
+#[derive(Debug, Clone)]
+pub(super) struct MappedTable {
+    map: Arc<Mmap>,
+    rows: TableRows,
+    /// Per column: offset in the row, bytes, `TFORM` letter.
+    columns: Vec<(usize, usize, char)>,
+}
+
+impl MappedTable {
+    /// The table with these rows and `TFORMn`; None when the layout is not one this module
+    /// reads (see the module documentation).
+    pub(super) fn new(map: &Arc<Mmap>, rows: TableRows, tforms: &[String]) -> Option<MappedTable> {
         let mut offset: usize = 0;
-        let mut mine = None;
-        for (i, t) in tforms.iter().enumerate() {
+        let mut columns = Vec::with_capacity(tforms.len());
+        for t in tforms {
             let (width, letter) = tform_bytes(t)?;
-            if i == index {
-                mine = Some((offset, width, letter));
-            }
+            columns.push((offset, width, letter));
             offset = offset.checked_add(width)?;
         }
-        let (col_offset, width, letter) = mine?;
+        let end = rows
+            .rows
+            .checked_mul(rows.row_bytes)?
+            .checked_add(rows.data_start)?;
+        if offset != rows.row_bytes || end > map.len() {
+            return None;
+        }
+        Some(MappedTable {
+            map: map.clone(),
+            rows,
+            columns,
+        })
+    }
+
+    /// Column `index` (0-based) with its `TSCAL`/`TZERO`; None for a column this module does
+    /// not read.
+    pub(super) fn column(&self, index: usize, scale: f64, zero: f64) -> Option<MappedColumn> {
+        let &(col_offset, width, letter) = self.columns.get(index)?;
         let stored = Stored::from_letter(letter)?;
         if stored == Stored::I64 && (scale != 1.0 || zero != 0.0) {
             return None;
         }
-        let end = table
-            .rows
-            .checked_mul(table.row_bytes)?
-            .checked_add(table.data_start)?;
-        if offset != table.row_bytes || end > map.len() || !scale.is_finite() || !zero.is_finite() {
+        if !scale.is_finite() || !zero.is_finite() {
             return None;
         }
+        let table = self.rows;
         Some(MappedColumn {
-            map: map.clone(),
+            map: self.map.clone(),
             first: table.data_start + col_offset,
             data_start: table.data_start,
             row_bytes: table.row_bytes,
@@ -227,7 +242,9 @@ impl MappedColumn {
             unreleased: Cell::new(None),
         })
     }
+}
 
+impl MappedColumn {
     /// Values per cell.
     pub(super) fn repeat(&self) -> usize {
         self.repeat
