@@ -628,7 +628,7 @@ impl Fits {
     }
 
     /// Write logical values (`L` column) from row 1 on.
-    fn write_logical(&self, col: c_int, data: &[bool]) -> St<()> {
+    fn write_logical(&self, col: c_int, row0: usize, data: &[bool]) -> St<()> {
         if data.is_empty() {
             return Ok(());
         }
@@ -639,7 +639,7 @@ impl Fits {
             sys::ffpcll(
                 self.ptr,
                 col,
-                1,
+                row0 as i64 + 1,
                 1,
                 buf.len() as i64,
                 buf.as_mut_ptr(),
@@ -649,7 +649,7 @@ impl Fits {
         check(status)
     }
 
-    fn write_strings(&self, col: c_int, data: &[String]) -> St<()> {
+    fn write_strings(&self, col: c_int, row0: usize, data: &[String]) -> St<()> {
         if data.is_empty() {
             return Ok(());
         }
@@ -661,7 +661,7 @@ impl Fits {
             sys::ffpcls(
                 self.ptr,
                 col,
-                1,
+                row0 as i64 + 1,
                 1,
                 data.len() as i64,
                 ptrs.as_mut_ptr(),
@@ -1166,6 +1166,20 @@ impl ColumnData {
         }
     }
 
+    /// Bytes of one row of this column in a binary table.
+    fn row_bytes(&self) -> usize {
+        let (r, each) = match self {
+            ColumnData::F64 { repeat, .. } | ColumnData::I64 { repeat, .. } => (*repeat, 8),
+            ColumnData::F32 { repeat, .. } | ColumnData::I32 { repeat, .. } => (*repeat, 4),
+            ColumnData::I16 { repeat, .. } => (*repeat, 2),
+            ColumnData::C32 { repeat, .. } => (*repeat, 8),
+            ColumnData::C64 { repeat, .. } => (*repeat, 16),
+            ColumnData::Bool { repeat, .. } => (*repeat, 1),
+            ColumnData::Str { width, .. } => (*width, 1),
+        };
+        r * each
+    }
+
     /// Number of values (or strings).
     pub fn len(&self) -> usize {
         match self {
@@ -1370,6 +1384,9 @@ fn parse_tdim(s: &str) -> Option<Vec<usize>> {
 }
 
 /// Write one table as a new HDU.
+/// Bytes of table rows written per block: half of cfitsio's record buffers (40 of 2880 bytes).
+const WRITE_BLOCK_BYTES: usize = 20 * 2880;
+
 fn write_table_hdu(fits: &Fits, file: &Path, t: &Table) -> Result<(), IoError> {
     let ext = t.extname.as_str();
     if ext.trim().is_empty() || !printable_ascii(ext) {
@@ -1433,20 +1450,31 @@ fn write_table_hdu(fits: &Fits, file: &Path, t: &Table) -> Result<(), IoError> {
         .collect();
     let ctx = |col: Option<&str>, s: c_int| IoError::content(file, ext, col, status_text(s));
     fits.create_table(ext, &defs).map_err(|s| ctx(None, s))?;
-    for (i, c) in t.columns.iter().enumerate() {
-        let num = i as c_int + 1;
-        let r = match &c.data {
-            ColumnData::F64 { values, .. } => fits.write_num::<f64>(num, 0, values),
-            ColumnData::F32 { values, .. } => fits.write_num::<f32>(num, 0, values),
-            ColumnData::I32 { values, .. } => fits.write_num::<i32>(num, 0, values),
-            ColumnData::I64 { values, .. } => fits.write_num::<i64>(num, 0, values),
-            ColumnData::I16 { values, .. } => fits.write_num::<i16>(num, 0, values),
-            ColumnData::C32 { values, .. } => fits.write_num(num, 0, values),
-            ColumnData::C64 { values, .. } => fits.write_num(num, 0, values),
-            ColumnData::Bool { values, .. } => fits.write_logical(num, values),
-            ColumnData::Str { values, .. } => fits.write_strings(num, values),
-        };
-        r.map_err(|s| ctx(Some(&c.name), s))?;
+    // The table is row after row in the file, and cfitsio keeps only a few of its 2880-byte
+    // records in memory: writing it column after column would read and write every record
+    // again for each column (for a table of a few MB, hundreds of MB through the kernel).
+    // Blocks of rows that fit in its buffers are written column after column instead.
+    let row_bytes: usize = t.columns.iter().map(|c| c.data.row_bytes()).sum();
+    let block = (WRITE_BLOCK_BYTES / row_bytes.max(1)).max(1);
+    let nrows = nrows.unwrap_or(0);
+    for row0 in (0..nrows).step_by(block) {
+        let rows = block.min(nrows - row0);
+        for (i, c) in t.columns.iter().enumerate() {
+            let num = i as c_int + 1;
+            let (a, b) = (row0 * c.data.repeat(), (row0 + rows) * c.data.repeat());
+            let r = match &c.data {
+                ColumnData::F64 { values, .. } => fits.write_num::<f64>(num, row0, &values[a..b]),
+                ColumnData::F32 { values, .. } => fits.write_num::<f32>(num, row0, &values[a..b]),
+                ColumnData::I32 { values, .. } => fits.write_num::<i32>(num, row0, &values[a..b]),
+                ColumnData::I64 { values, .. } => fits.write_num::<i64>(num, row0, &values[a..b]),
+                ColumnData::I16 { values, .. } => fits.write_num::<i16>(num, row0, &values[a..b]),
+                ColumnData::C32 { values, .. } => fits.write_num(num, row0, &values[a..b]),
+                ColumnData::C64 { values, .. } => fits.write_num(num, row0, &values[a..b]),
+                ColumnData::Bool { values, .. } => fits.write_logical(num, row0, &values[a..b]),
+                ColumnData::Str { values, .. } => fits.write_strings(num, row0, &values[a..b]),
+            };
+            r.map_err(|s| ctx(Some(&c.name), s))?;
+        }
     }
     // Cell shapes.
     for k in &t.keywords {

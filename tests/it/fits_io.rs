@@ -597,6 +597,149 @@ fn generic_tables_round_trip_every_column_type() {
     assert_eq!(dir.entries(), vec!["t.fits"]);
 }
 
+/// A table of many cfitsio record buffers (it is written in blocks of rows, each column after
+/// the other within a block) reads back value for value, in every column type, across the
+/// block boundaries.
+#[test]
+fn tables_larger_than_the_write_buffers_round_trip() {
+    let dir = TempDir::new("big-table");
+    let path = dir.file("big.fits");
+    // 171 bytes per row: blocks of 336 rows; 5000 rows make 15 blocks, the last one short.
+    let n = 5000;
+    let f64s: Vec<f64> = (0..3 * n).map(|i| i as f64 * 0.25 - 1e5).collect();
+    let f32s: Vec<f32> = (0..n).map(|i| -(i as f32) / 7.0).collect();
+    let i32s: Vec<i32> = (0..2 * n).map(|i| (i as i32 - 4000) * 977).collect();
+    let i64s: Vec<i64> = (0..n).map(|i| (i as i64) << 33).collect();
+    let i16s: Vec<i16> = (0..4 * n).map(|i| (i % 60000) as i16).collect();
+    let c64s: Vec<num_complex::Complex64> = (0..3 * n)
+        .map(|i| num_complex::Complex64::new(i as f64, -(i as f64) * 0.5))
+        .collect();
+    let bools: Vec<bool> = (0..3 * n).map(|i| i % 3 == 1).collect();
+    let strs: Vec<String> = (0..n).map(|i| format!("row{i}")).collect();
+    let t = Table::new("BIG")
+        .with_column(Column::new(
+            "A",
+            "",
+            ColumnData::F64 {
+                values: f64s.clone(),
+                repeat: 3,
+            },
+        ))
+        .with_column(Column::new(
+            "B",
+            "",
+            ColumnData::F32 {
+                values: f32s.clone(),
+                repeat: 1,
+            },
+        ))
+        .with_column(Column::new(
+            "C",
+            "",
+            ColumnData::I32 {
+                values: i32s.clone(),
+                repeat: 2,
+            },
+        ))
+        .with_column(Column::new(
+            "D",
+            "",
+            ColumnData::I64 {
+                values: i64s.clone(),
+                repeat: 1,
+            },
+        ))
+        .with_column(Column::new(
+            "E",
+            "",
+            ColumnData::I16 {
+                values: i16s.clone(),
+                repeat: 4,
+            },
+        ))
+        .with_column(Column::new(
+            "F",
+            "",
+            ColumnData::C64 {
+                values: c64s.clone(),
+                repeat: 3,
+            },
+        ))
+        .with_column(Column::new(
+            "G",
+            "",
+            ColumnData::Bool {
+                values: bools.clone(),
+                repeat: 3,
+            },
+        ))
+        .with_column(Column::new(
+            "H",
+            "",
+            ColumnData::Str {
+                values: strs.clone(),
+                width: 8,
+            },
+        ));
+    write_tables(&path, &Header::default(), &[t], false).unwrap();
+    let back = read_table(&path, "BIG").unwrap();
+    assert_eq!(back.nrows(), n);
+    let col = |name: &str| back.column(name).unwrap().data.clone();
+    assert_eq!(
+        col("A"),
+        ColumnData::F64 {
+            values: f64s,
+            repeat: 3
+        }
+    );
+    assert_eq!(
+        col("B"),
+        ColumnData::F32 {
+            values: f32s,
+            repeat: 1
+        }
+    );
+    assert_eq!(
+        col("C"),
+        ColumnData::I32 {
+            values: i32s,
+            repeat: 2
+        }
+    );
+    assert_eq!(
+        col("D"),
+        ColumnData::I64 {
+            values: i64s,
+            repeat: 1
+        }
+    );
+    let e: Vec<i32> = i16s.iter().map(|&x| x as i32).collect();
+    assert_eq!(
+        col("E"),
+        ColumnData::I32 {
+            values: e,
+            repeat: 4
+        }
+    );
+    let f: Vec<f64> = c64s.iter().flat_map(|c| [c.re, c.im]).collect();
+    assert_eq!(
+        col("F"),
+        ColumnData::F64 {
+            values: f,
+            repeat: 6
+        }
+    );
+    let g: Vec<i32> = bools.iter().map(|&b| b as i32).collect();
+    assert_eq!(
+        col("G"),
+        ColumnData::I32 {
+            values: g,
+            repeat: 3
+        }
+    );
+    assert_eq!(back.column("H").unwrap().strings().unwrap(), &strs[..]);
+}
+
 #[test]
 fn reads_the_eso_dark_map() {
     let path = Path::new(ESO).join("gravi_dark_map.fits");
