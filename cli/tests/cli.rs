@@ -862,9 +862,10 @@ fn replay_of_the_shipped_sample_writes_every_product() {
     let disk: Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(disk, s);
-    // Inputs with checksums.
+    // Inputs with their BLAKE3 (checked against the Python package in check_replay.py).
     assert_eq!(s["inputs"].as_array().unwrap().len(), 3);
-    assert_eq!(s["inputs"][0]["sha256"].as_str().unwrap().len(), 64);
+    assert_eq!(s["inputs"][0]["blake3"].as_str().unwrap().len(), 64);
+    assert!(s["inputs"][0].get("sha256").is_none());
     // No staging directory left behind.
     let leftovers: Vec<_> = std::fs::read_dir(&dir)
         .unwrap()
@@ -909,12 +910,26 @@ fn replay_of_the_shipped_sample_writes_every_product() {
     }
 }
 
-/// `--format csv` writes the per-DIT tables as CSV, with the same values as Parquet's summary.
+/// `--format csv` writes the per-DIT tables as CSV, with the same values as Parquet's summary;
+/// `--checksum sha256` gives the inputs' SHA-256 instead of their BLAKE3.
 #[test]
 fn replay_csv_format() {
     let dir = tmpdir("replay-csv");
     let out = dir.join("out");
-    let s = replay_sample(&out, &["--format", "csv", "--no-plots"]);
+    let s = replay_sample(
+        &out,
+        &["--format", "csv", "--no-plots", "--checksum", "sha256"],
+    );
+    // --checksum sha256: what coreutils' sha256sum says of each input.
+    for f in s["inputs"].as_array().unwrap() {
+        let o = Command::new("sha256sum")
+            .arg(f["path"].as_str().unwrap())
+            .output()
+            .unwrap();
+        let want = String::from_utf8_lossy(&o.stdout);
+        assert_eq!(f["sha256"].as_str(), want.split_whitespace().next(), "{f}");
+        assert!(f.get("blake3").is_none());
+    }
     for f in [
         "telemetry.csv",
         "pol.csv",

@@ -1,6 +1,7 @@
 """Independent checks of a `gravity-ft replay` OUTDIR (issue "replay"): pyarrow and polars read
 the Parquet tables, scipy.signal.welch on pol.parquet reproduces psd.parquet, the CSV residual
-table equals the Parquet one, astropy reads vis.oifits as OIFITS v2.
+table equals the Parquet one, astropy reads vis.oifits as OIFITS v2, and the Python `blake3`
+package gives the input checksums of summary.json.
 
 usage: check_replay.py OUTDIR
 Prints OK, or raises.
@@ -8,6 +9,7 @@ Prints OK, or raises.
 import json
 import sys
 
+import blake3
 import numpy as np
 import polars as pl
 import pyarrow.parquet as pq
@@ -18,6 +20,11 @@ out = sys.argv[1]
 summary = json.load(open(f"{out}/summary.json"))
 fs = summary["config"]["rate_hz"]
 baselines = ["12", "13", "14", "23", "24", "34"]
+
+for f in summary["inputs"]:
+    data = open(f["path"], "rb").read()
+    assert f["bytes"] == len(data), f
+    assert f["blake3"] == blake3.blake3(data).hexdigest(), f
 
 tel = pq.read_table(f"{out}/telemetry.parquet")
 assert tel.num_rows == summary["replay"]["n_frames"], (tel.num_rows, summary["replay"])

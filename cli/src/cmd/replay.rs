@@ -69,6 +69,15 @@ pub enum ControllerArg {
     TimeVaryingKalman,
 }
 
+/// Checksum of the input files in `summary.json`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ChecksumArg {
+    /// BLAKE3 (`b3sum`, Python `blake3`): about 5 GB/s here, 4× faster than SHA-256
+    Blake3,
+    /// SHA-256 (`sha256sum`, Python `hashlib`)
+    Sha256,
+}
+
 /// Table format.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum FormatArg {
@@ -126,6 +135,9 @@ pub struct ReplayArgs {
     /// Do not draw the plots
     #[arg(long)]
     pub no_plots: bool,
+    /// Checksum of the input files written into summary.json
+    #[arg(long, value_enum, default_value_t = ChecksumArg::Blake3)]
+    pub checksum: ChecksumArg,
     /// Replace an existing OUTDIR
     #[arg(long)]
     pub force: bool,
@@ -518,7 +530,8 @@ pub fn run(args: &ReplayArgs, global: &Global) -> Result<()> {
             files.push((role, p.clone()));
         }
     }
-    let checksums = std::thread::spawn(move || super::replay_products::checksums(files));
+    let algorithm = args.checksum;
+    let checksums = std::thread::spawn(move || super::replay_products::checksums(files, algorithm));
     let pb = progress_bar(args.quiet, n);
     // The products are computed on a second thread while the core steps through the frames.
     let mut observer = replay::ThreadedObserver::spawn(products);

@@ -4,7 +4,7 @@
 //! Memory does not grow with the exposure except for what `--controller` needs (the POL and
 //! flux per DIT for the re-run, said in the help).
 
-use super::replay::ControllerArg;
+use super::replay::{ChecksumArg, ControllerArg};
 use super::replay_plots::{self, PlotSeries};
 use anyhow::{Context, Result};
 use gravity_ft::analysis::debias::{VisAccumulator, VisResult};
@@ -634,8 +634,12 @@ pub struct InputFile {
     pub role: String,
     /// Path.
     pub path: String,
-    /// SHA-256 of the file.
-    pub sha256: String,
+    /// BLAKE3 of the file (`--checksum blake3`, the default), as `b3sum` prints it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub blake3: Option<String>,
+    /// SHA-256 of the file (`--checksum sha256`), as `sha256sum` prints it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sha256: Option<String>,
     /// Size in bytes.
     pub bytes: u64,
 }
@@ -780,20 +784,41 @@ impl Summary {
     }
 }
 
-/// SHA-256 of each (role, file).
-pub fn checksums(files: Vec<(&'static str, PathBuf)>) -> Result<Vec<InputFile>> {
-    files.iter().map(|(role, p)| checksum(role, p)).collect()
+/// The checksum of each (role, file).
+pub fn checksums(
+    files: Vec<(&'static str, PathBuf)>,
+    algorithm: ChecksumArg,
+) -> Result<Vec<InputFile>> {
+    files
+        .iter()
+        .map(|(role, p)| checksum(role, p, algorithm))
+        .collect()
 }
 
-fn checksum(role: &str, path: &Path) -> Result<InputFile> {
-    use sha2::{Digest, Sha256};
-    let mut h = Sha256::new();
-    let bytes = gravity_ft::io::for_each_piece(path, &mut |piece| h.update(piece))
-        .with_context(|| format!("reading {}", path.display()))?;
+fn checksum(role: &str, path: &Path, algorithm: ChecksumArg) -> Result<InputFile> {
+    use sha2::Digest;
+    let context = || format!("reading {}", path.display());
+    let (bytes, blake3, sha256) = match algorithm {
+        ChecksumArg::Blake3 => {
+            let mut h = blake3::Hasher::new();
+            let bytes = gravity_ft::io::for_each_piece(path, &mut |piece| {
+                h.update(piece);
+            })
+            .with_context(context)?;
+            (bytes, Some(h.finalize().to_hex().to_string()), None)
+        }
+        ChecksumArg::Sha256 => {
+            let mut h = sha2::Sha256::new();
+            let bytes = gravity_ft::io::for_each_piece(path, &mut |piece| h.update(piece))
+                .with_context(context)?;
+            (bytes, None, Some(format!("{:x}", h.finalize())))
+        }
+    };
     Ok(InputFile {
         role: role.into(),
         path: path.display().to_string(),
-        sha256: format!("{:x}", h.finalize()),
+        blake3,
+        sha256,
         bytes,
     })
 }
@@ -1095,5 +1120,52 @@ impl Products {
             result,
             default,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The published BLAKE3 and SHA-256 digests of "" and "abc", and those of a 9 MiB + 17 B
+    /// file (which crosses the 8 MiB pieces of `for_each_piece`) as the Python `blake3` package
+    /// and `hashlib` give them.
+    #[test]
+    fn checksums_are_the_reference_digests() {
+        let dir = std::env::temp_dir().join(format!("gft-checksum-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let big: Vec<u8> = (0..9 * 1024 * 1024 + 17).map(|i| (i % 251) as u8).collect();
+        let cases: [(&[u8], &str, &str); 3] = [
+            (
+                b"",
+                "af1349b9f5f9a1a6a0404dea36dcc9499bcb25c9adc112b7cc9a93cae41f3262",
+                "e3b0c44298fc1c149afbf4c8996fb92427ae41e4649b934ca495991b7852b855",
+            ),
+            (
+                b"abc",
+                "6437b3ac38465133ffb63b75273a8db548c558465d79db03fd359c6cd5bd9d85",
+                "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad",
+            ),
+            (
+                &big,
+                "55acc923d408c025dbb36dba475f23915c686c9c0573142caaeb5812ca10b636",
+                "7a88b1ac357414486b71109c482bd2e0c417844061a925f04c93205e5ed9372d",
+            ),
+        ];
+        for (i, (data, b3, sha)) in cases.iter().enumerate() {
+            let path = dir.join(format!("f{i}"));
+            std::fs::write(&path, data).unwrap();
+            let files = vec![("recording", path.clone())];
+            let got = checksums(files.clone(), ChecksumArg::Blake3).unwrap();
+            assert_eq!(got[0].blake3.as_deref(), Some(*b3));
+            assert_eq!(got[0].sha256, None);
+            assert_eq!(got[0].bytes, data.len() as u64);
+            let got = checksums(files, ChecksumArg::Sha256).unwrap();
+            assert_eq!(got[0].sha256.as_deref(), Some(*sha));
+            assert_eq!(got[0].blake3, None);
+        }
+        let e = checksums(vec![("p2vm", dir.join("missing"))], ChecksumArg::Blake3).unwrap_err();
+        assert!(format!("{e:#}").contains("missing"), "{e:#}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
