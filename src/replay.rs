@@ -8,9 +8,11 @@
 //! tables, spectra, visibilities — is the [`ReplayObserver`]'s business: this module holds no
 //! per-DIT history, so its memory does not depend on the length of the exposure.
 //!
-//! The frames and their OPDC rows are read on a thread of their own, a block ahead of the core;
-//! [`ThreadedObserver`] puts an observer on another, so that reading, the core and the products
-//! share the machine's cores. The core itself runs on the caller's thread.
+//! The frames and their OPDC rows are read on a thread of their own, a block ahead, and the
+//! core's [`Estimator`] runs there on them (it depends on the frames only, [`Core::split`]); the
+//! [`crate::rt::Controller`] and the POL run on the caller's thread; [`ThreadedObserver`] puts
+//! an observer on a third, so that reading, the core and the products share the machine's cores.
+//! The two halves give what `Core::step` gives, bit for bit.
 //!
 //! OPDC rows are matched to frames by `TIME` (within a quarter of the frame period); a frame
 //! without a row has no recorded commands (its POL is NaN until five new rows have refilled the
@@ -24,7 +26,8 @@ use crate::config::CoreConfig;
 use crate::geometry::{pistons_to_opd, N_BASE, N_TEL};
 use crate::instrument::Instrument;
 use crate::io::recording::{decode_steps, FrameBlock, IoError, Opdc, Recording};
-use crate::rt::{Core, CoreError, CoreState, Frame, Telemetry};
+use crate::rt::estimators::{Estimates, Estimator};
+use crate::rt::{Core, CoreError, CoreState, Telemetry};
 use num_complex::Complex64;
 use std::f64::consts::PI;
 
@@ -288,17 +291,54 @@ fn row(o: &Opdc, i: usize) -> RecordedRow {
     }
 }
 
-/// A block of frames with the OPDC row of each frame (`None`: no row at that TIME).
+/// A block of frames with the OPDC row of each frame (`None`: no row at that TIME) and their
+/// estimates, with the coherent and channel fluxes of each frame flattened (`nc`, `nf` values
+/// per frame).
+#[derive(Default)]
 struct ReadBlock {
     frames: FrameBlock,
     rows: Vec<Option<RecordedRow>>,
+    estimates: Vec<Estimates>,
+    coherent: Vec<Complex64>,
+    channel: Vec<f64>,
+}
+
+impl ReadBlock {
+    /// Runs the estimators on the first `got` frames.
+    fn estimate(
+        &mut self,
+        estimator: &mut Estimator,
+        got: usize,
+        npix: usize,
+        first_index: usize,
+        src: &str,
+    ) -> Result<(), ReplayError> {
+        self.estimates.clear();
+        self.coherent.clear();
+        self.channel.clear();
+        for i in 0..got {
+            let est = estimator
+                .estimate(self.frames.frame(i, npix))
+                .map_err(|source| ReplayError::Core {
+                    context: format!("{src}: frame {}", first_index + i),
+                    source,
+                })?;
+            self.estimates.push(est);
+            self.coherent.extend_from_slice(estimator.coherent_flux());
+            self.channel.extend_from_slice(estimator.channel_flux());
+        }
+        Ok(())
+    }
 }
 
 /// The reader thread: sends block after block of frames `0..n` (the first one, `first` with
-/// `first_len` frames, already read), each with its matched OPDC rows, until the end, an error,
-/// or the replay stops listening.
+/// `first_len` frames, already read), each with its matched OPDC rows and its estimates (the
+/// estimators depend on the frames only, so they run here, a block ahead of the controllers),
+/// until the end, an error, or the replay stops listening.
+#[allow(clippy::too_many_arguments)]
 fn read_ahead(
     rec: &mut dyn Recording,
+    estimator: &mut Estimator,
     first: ReadBlock,
     first_len: usize,
     n: usize,
@@ -306,16 +346,15 @@ fn read_ahead(
     tx: &std::sync::mpsc::SyncSender<Result<ReadBlock, ReplayError>>,
     back: &std::sync::mpsc::Receiver<ReadBlock>,
 ) {
+    let src = rec.source();
+    let npix = rec.layout().npix();
     let mut start = 0;
     let mut pending = Some((first_len, first));
     while start < n {
         let (got, mut b) = match pending.take() {
             Some(p) => p,
             None => {
-                let mut b = back.try_recv().unwrap_or(ReadBlock {
-                    frames: FrameBlock::default(),
-                    rows: vec![],
-                });
+                let mut b = back.try_recv().unwrap_or_default();
                 match rec.read_frames(start, BLOCK_FRAMES.min(n - start), &mut b.frames) {
                     Ok(got) => (got, b),
                     Err(e) => {
@@ -334,6 +373,10 @@ fn read_ahead(
                     return;
                 }
             }
+        }
+        if let Err(e) = b.estimate(estimator, got, npix, start, &src) {
+            let _ = tx.send(Err(e));
+            return;
         }
         if tx.send(Ok(b)).is_err() || got == 0 {
             return;
@@ -373,6 +416,7 @@ pub fn run(
             .map_err(core_err(format!("{src}: initial state")))?,
         None => core.start(),
     }
+    let (mut estimator, mut controller) = core.split();
     let cfg = setup.config;
     let mut pol = PolReconstructor::new(
         ActuatorPhaseModel {
@@ -380,7 +424,7 @@ pub fn run(
             dl_delay: cfg.offload.delay_dit,
             lambda0_um: cfg.lambda0_um,
         },
-        core.r_factor(),
+        controller.r_factor(),
         cfg.snr_gd,
         cfg.averaging.group_delay,
     );
@@ -414,7 +458,6 @@ pub fn run(
     stats.pol_available = stats.opdc_columns.iter().any(|c| c == "PIEZO_DL_OFFSET");
     let mut prev_time: Option<i64> = None;
 
-    let npix = rec.layout().npix();
     let mut prev_u_gd: Option<[f64; N_TEL]> = None;
     let static_bad = setup.instrument.bad_pixels.iter().filter(|b| **b).count() as u32;
     // Frames and their OPDC rows are read (and matched) on a thread of their own, a block
@@ -423,13 +466,28 @@ pub fn run(
     let (back_tx, back_rx) = std::sync::mpsc::channel::<ReadBlock>();
     let first = ReadBlock {
         frames: block,
-        rows: vec![],
+        ..ReadBlock::default()
     };
+    let (nc, nf) = (
+        estimator.coherent_flux().len(),
+        estimator.channel_flux().len(),
+    );
     std::thread::scope(|scope| -> Result<(), ReplayError> {
         // Owned by this closure, so that an early return drops it and unblocks the reader
         // (the scope waits for the reader before returning).
         let rx = rx;
-        scope.spawn(move || read_ahead(rec, first, preread, n, &mut cursor, &tx, &back_rx));
+        scope.spawn(move || {
+            read_ahead(
+                rec,
+                &mut estimator,
+                first,
+                preread,
+                n,
+                &mut cursor,
+                &tx,
+                &back_rx,
+            )
+        });
         let mut start = 0;
         while start < n {
             let Ok(got) = rx.recv() else {
@@ -447,12 +505,7 @@ pub fn run(
             for i in 0..count {
                 let index = start + i;
                 let time_us = got.frames.time_us[i];
-                let tm = core
-                    .step(&Frame {
-                        time_s: time_us as f64 * 1e-6,
-                        pixels: got.frames.frame(i, npix),
-                    })
-                    .map_err(core_err(format!("{src}: frame {index}")))?;
+                let tm = controller.control(time_us as f64 * 1e-6, &got.estimates[i]);
                 let recorded = got.rows[i];
                 let after_gap =
                     prev_time.is_some_and(|p| (time_us - p) as f64 > 1.5 * median_step as f64);
@@ -514,8 +567,8 @@ pub fn run(
                         residual,
                         gd_jump,
                         after_gap,
-                        coherent_flux: core.coherent_flux(),
-                        channel_flux: core.channel_flux(),
+                        coherent_flux: &got.coherent[i * nc..(i + 1) * nc],
+                        channel_flux: &got.channel[i * nf..(i + 1) * nf],
                     })
                     .map_err(ReplayError::Observer)?;
             }

@@ -260,6 +260,65 @@ impl EstimatorState {
     }
 }
 
+/// The estimators of one core: the instrument's [`PixelModel`], the windows
+/// ([`EstimatorState`]) and the buffers. Pixels in, [`Estimates`] out; nothing here depends on
+/// the commands, which is what lets [`super::Core::split`] run it ahead of the controllers.
+#[derive(Debug, Clone)]
+pub struct Estimator {
+    model: PixelModel,
+    pub(super) state: EstimatorState,
+    scratch: Scratch,
+}
+
+impl Estimator {
+    /// Empty windows for this instrument and configuration.
+    pub fn new(inst: &Instrument, cfg: &CoreConfig) -> Estimator {
+        let model = PixelModel::new(inst, cfg);
+        let nk = model.nk();
+        Estimator {
+            state: EstimatorState::new(cfg, nk),
+            scratch: Scratch::new(nk),
+            model,
+        }
+    }
+
+    /// The estimates of one frame of pixels (ADU, frame layout of
+    /// [`Instrument::pixel_index`]).
+    ///
+    /// # Errors
+    /// [`super::CoreError::FrameSize`] for a frame with another number of pixels than the
+    /// instrument's (the windows are then left as they were).
+    pub fn estimate(&mut self, pixels: &[f32]) -> Result<Estimates, super::CoreError> {
+        if pixels.len() != self.model.npix() {
+            return Err(super::CoreError::FrameSize {
+                expected: self.model.npix(),
+                got: pixels.len(),
+            });
+        }
+        Ok(estimate(
+            &self.model,
+            &mut self.state,
+            &mut self.scratch,
+            pixels,
+        ))
+    }
+
+    /// Number of (channel, polarization) pairs.
+    pub fn nk(&self) -> usize {
+        self.model.nk()
+    }
+
+    /// The last frame's coherent fluxes Γ', see [`Scratch::coherent_flux`].
+    pub fn coherent_flux(&self) -> &[Complex64] {
+        self.scratch.coherent_flux()
+    }
+
+    /// The last frame's fluxes per channel, see [`Scratch::channel_flux`].
+    pub fn channel_flux(&self) -> &[f64] {
+        self.scratch.channel_flux()
+    }
+}
+
 /// Sum a per-pixel map over the pixels of each output.
 fn output_sums(first_pixel: &[[usize; N_OUT]], nx: usize, map: &[f64]) -> Vec<[f64; N_OUT]> {
     first_pixel

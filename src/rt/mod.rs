@@ -30,7 +30,7 @@ use crate::geometry::{pistons_to_opd, BASELINES, N_BASE, N_TEL, N_TRI};
 use crate::ident::riccati::{kalman_gain_ar, RiccatiError};
 use crate::instrument::{Instrument, InstrumentError};
 use actuators::{ActuatorModel, ActuatorState};
-use estimators::{EstimatorState, PixelModel, Scratch};
+use estimators::{Estimates, Estimator, EstimatorState};
 use gd::{GdState, SearchState};
 use pd::{PdModel, PdState};
 use reference::ReferenceState;
@@ -209,20 +209,85 @@ pub struct CoreState {
     pub actuators: ActuatorState,
 }
 
-/// The real-time core.
+/// The evolving part of the control half: [`CoreState`] without the estimator windows.
+#[derive(Debug, Clone, PartialEq)]
+struct ControlState {
+    frame: u64,
+    science_frame: Option<u64>,
+    state: TrackState,
+    low_rank_dits: u64,
+    mean_flux: Ring<f64>,
+    beam_flux: Ring<f64>,
+    reference: ReferenceState,
+    gd: GdState,
+    search: SearchState,
+    pd: PdState,
+    actuators: ActuatorState,
+}
+
+impl CoreState {
+    fn from_parts(estimators: &EstimatorState, c: &ControlState) -> CoreState {
+        CoreState {
+            frame: c.frame,
+            science_frame: c.science_frame,
+            state: c.state,
+            low_rank_dits: c.low_rank_dits,
+            estimators: estimators.clone(),
+            mean_flux: c.mean_flux.clone(),
+            beam_flux: c.beam_flux.clone(),
+            reference: c.reference.clone(),
+            gd: c.gd.clone(),
+            search: c.search.clone(),
+            pd: c.pd.clone(),
+            actuators: c.actuators.clone(),
+        }
+    }
+
+    fn into_parts(self) -> (EstimatorState, ControlState) {
+        (
+            self.estimators,
+            ControlState {
+                frame: self.frame,
+                science_frame: self.science_frame,
+                state: self.state,
+                low_rank_dits: self.low_rank_dits,
+                mean_flux: self.mean_flux,
+                beam_flux: self.beam_flux,
+                reference: self.reference,
+                gd: self.gd,
+                search: self.search,
+                pd: self.pd,
+                actuators: self.actuators,
+            },
+        )
+    }
+}
+
+/// The control half of the core: everything [`Core::step`] does after the estimators —
+/// telescope loss, weights, references, state machine, group-delay and phase-delay
+/// controllers, command and offload — from one DIT's [`Estimates`].
+///
+/// The estimators depend on the frames only, never on the commands, so the two halves can run
+/// as a pipeline ([`Core::split`]): `replay` runs the [`Estimator`] a block of frames ahead, on
+/// its reader thread, and this half on its own.
 #[derive(Debug, Clone)]
-pub struct Core {
+pub struct Controller {
     config: CoreConfig,
     r: f64,
     dead_zone: f64,
     searching_delay: u64,
     search_amplitude_step: f64,
-    pixels: PixelModel,
     pd_model: PdModel,
     actuators: ActuatorModel,
+    state: ControlState,
+}
+
+/// The real-time core: an [`Estimator`] and a [`Controller`], stepped together.
+#[derive(Debug, Clone)]
+pub struct Core {
+    estimator: Estimator,
+    controller: Controller,
     instrument: Instrument,
-    state: CoreState,
-    scratch: Scratch,
 }
 
 impl Core {
@@ -267,9 +332,8 @@ impl Core {
             },
             dl_delay: config.offload.delay_dit,
         };
-        let pixels = PixelModel::new(instrument, &config);
-        let nk = pixels.nk();
-        let state = CoreState {
+        let estimator = Estimator::new(instrument, &config);
+        let state = ControlState {
             frame: 0,
             science_frame: None,
             state: if config.state_machine.start_searching {
@@ -278,7 +342,6 @@ impl Core {
                 TrackState::Idle
             },
             low_rank_dits: 0,
-            estimators: EstimatorState::new(&config, nk),
             mean_flux: Ring::new(config.dits(config.telescope_loss.window_s), 1),
             beam_flux: Ring::new(config.averaging.variance, N_TEL),
             reference: ReferenceState::default(),
@@ -292,61 +355,64 @@ impl Core {
             actuators: ActuatorState::new(&actuators),
         };
         Ok(Core {
-            dead_zone: config.gd.dead_zone * 2.0 * PI / r,
-            searching_delay: config.dits(config.state_machine.searching_delay_s) as u64,
-            search_amplitude_step: config.search.amplitude_step_um * rad_per_um,
-            r,
-            pixels,
-            pd_model,
-            actuators,
+            estimator,
+            controller: Controller {
+                dead_zone: config.gd.dead_zone * 2.0 * PI / r,
+                searching_delay: config.dits(config.state_machine.searching_delay_s) as u64,
+                search_amplitude_step: config.search.amplitude_step_um * rad_per_um,
+                r,
+                pd_model,
+                actuators,
+                state,
+                config,
+            },
             instrument: instrument.clone(),
-            state,
-            scratch: Scratch::new(nk),
-            config,
         })
     }
 
     /// The configuration in effect.
     pub fn config(&self) -> &CoreConfig {
-        &self.config
+        &self.controller.config
     }
 
     /// The ratio R between phase delay and group delay in use.
     pub fn r_factor(&self) -> f64 {
-        self.r
+        self.controller.r
     }
 
     /// The phase-delay model in use (AR rows, Kalman gains, n_DIT).
     pub fn pd_model(&self) -> &PdModel {
-        &self.pd_model
+        &self.controller.pd_model
     }
 
     /// Current state machine state.
     pub fn track_state(&self) -> TrackState {
-        self.state.state
+        self.controller.state.state
     }
 
     /// Operator command: start the fringe tracker (IDLE → SEARCHING).
     pub fn start(&mut self) {
-        if self.state.state == TrackState::Idle {
-            self.enter_searching();
+        let st = &mut self.controller.state;
+        if st.state == TrackState::Idle {
+            st.enter_searching();
         }
     }
 
     /// Operator command: stop (→ IDLE). The search offsets are reset; the integrators are kept.
     pub fn stop(&mut self) {
-        self.state.state = TrackState::Idle;
-        self.state.search.reset();
+        let st = &mut self.controller.state;
+        st.state = TrackState::Idle;
+        st.search.reset();
     }
 
     /// A copy of every evolving quantity.
     pub fn snapshot(&self) -> CoreState {
-        self.state.clone()
+        CoreState::from_parts(&self.estimator.state, &self.controller.state)
     }
 
     /// Restore a snapshot taken from a core with the same configuration and instrument.
     pub fn restore(&mut self, state: CoreState) -> Result<(), CoreError> {
-        let fresh = Core::new(self.config.clone(), &self.instrument_for_checks())?.state;
+        let fresh = Core::new(self.controller.config.clone(), &self.instrument)?.snapshot();
         if !state.estimators.fits(&fresh.estimators) {
             return Err(CoreError::Snapshot(
                 "estimator windows have other lengths, widths or an inconsistent content".into(),
@@ -362,54 +428,73 @@ impl Core {
         {
             return Err(CoreError::Snapshot("flux windows differ".into()));
         }
-        state.pd.fits(&self.pd_model).map_err(CoreError::Snapshot)?;
-        self.state = state;
+        state
+            .pd
+            .fits(&self.controller.pd_model)
+            .map_err(CoreError::Snapshot)?;
+        let (estimators, control) = state.into_parts();
+        self.estimator.state = estimators;
+        self.controller.state = control;
         Ok(())
     }
 
-    fn instrument_for_checks(&self) -> Instrument {
-        self.instrument.clone()
-    }
-
-    fn enter_searching(&mut self) {
-        self.state.state = TrackState::Searching;
-        self.state.low_rank_dits = 0;
-        self.state.search.restart_sawtooth();
-    }
-
-    /// Process one DIT.
+    /// Process one DIT: the estimators, then the control half.
     pub fn step(&mut self, frame: &Frame) -> Result<Telemetry, CoreError> {
-        let npix = self.scratch_npix();
-        if frame.pixels.len() != npix {
-            return Err(CoreError::FrameSize {
-                expected: npix,
-                got: frame.pixels.len(),
-            });
-        }
+        let est = self.estimator.estimate(frame.pixels)?;
+        Ok(self.controller.control(frame.time_s, &est))
+    }
+
+    /// The two halves, for a pipeline: `e.estimate(pixels)` then `c.control(time_s, &est)` on
+    /// each frame in order gives what [`Core::step`] gives, bit for bit.
+    pub fn split(self) -> (Estimator, Controller) {
+        (self.estimator, self.controller)
+    }
+
+    /// The last DIT's coherent fluxes Γ' per baseline and (channel, pol), index `b·nk + k` with
+    /// `k = channel + nwave·pol` (Eq. "eq:P2VM" and the dispersion correction): what the
+    /// visibilities of `replay` are made of.
+    pub fn coherent_flux(&self) -> &[num_complex::Complex64] {
+        self.estimator.coherent_flux()
+    }
+
+    /// The last DIT's fluxes F_t per (channel, pol), index `t·nk + k`.
+    pub fn channel_flux(&self) -> &[f64] {
+        self.estimator.channel_flux()
+    }
+}
+
+impl ControlState {
+    fn enter_searching(&mut self) {
+        self.state = TrackState::Searching;
+        self.low_rank_dits = 0;
+        self.search.restart_sawtooth();
+    }
+}
+
+impl Controller {
+    /// The ratio R between phase delay and group delay in use.
+    pub fn r_factor(&self) -> f64 {
+        self.r
+    }
+
+    /// Everything after the estimators, for the DIT at `time_s` (s since the acquisition start)
+    /// whose estimates are `est`.
+    pub fn control(&mut self, time_s: f64, est: &Estimates) -> Telemetry {
         let cfg = &self.config;
         let st = &mut self.state;
         let mut tm = Telemetry {
             frame: st.frame,
-            time_s: frame.time_s,
+            time_s,
             ..Telemetry::default()
         };
         st.frame += 1;
 
         // Science frame and detector reset.
-        let science_frame = (frame.time_s / cfg.modulation.science_dit_s)
-            .floor()
-            .max(0.0) as u64;
+        let science_frame = (time_s / cfg.modulation.science_dit_s).floor().max(0.0) as u64;
         let science_reset = st.science_frame != Some(science_frame);
         st.science_frame = Some(science_frame);
         tm.science_frame = science_frame;
 
-        // Estimators.
-        let est = estimators::estimate(
-            &self.pixels,
-            &mut st.estimators,
-            &mut self.scratch,
-            frame.pixels,
-        );
         tm.flux = est.flux;
         tm.phi = est.phi;
         tm.var_phi = est.var_phi;
@@ -554,23 +639,7 @@ impl Core {
             tm.piezo_volts[t] = u_piezo[t] / self.actuators.gain[t];
             tm.dl_m[t] = dl[t] * m_per_rad;
         }
-        Ok(tm)
-    }
-
-    fn scratch_npix(&self) -> usize {
-        self.pixels.npix()
-    }
-
-    /// The last DIT's coherent fluxes Γ' per baseline and (channel, pol), index `b·nk + k` with
-    /// `k = channel + nwave·pol` (Eq. "eq:P2VM" and the dispersion correction): what the
-    /// visibilities of `replay` are made of.
-    pub fn coherent_flux(&self) -> &[num_complex::Complex64] {
-        self.scratch.coherent_flux()
-    }
-
-    /// The last DIT's fluxes F_t per (channel, pol), index `t·nk + k`.
-    pub fn channel_flux(&self) -> &[f64] {
-        self.scratch.channel_flux()
+        tm
     }
 }
 
