@@ -1942,6 +1942,11 @@ fn numeric_col<'a>(
 /// A `TIME` column (1J or 1K, µs) read block by block instead of kept in memory: a 1J value
 /// wraps after 2³¹ µs (35.8 min), so only the rows where the unwrapping adds 2³² are kept — a few
 /// per night — and any range of rows can be read and unwrapped on its own.
+///
+/// The column is checked (increasing, for the frames) and its wraps are found as it is read,
+/// from the first row on: reading the rows in order costs nothing more, and a read further on
+/// first goes through the rows before it. Opening a recording therefore does not read the whole
+/// column, which on a memory-mapped file would touch every page of the table.
 #[derive(Debug, Clone)]
 struct TimeColumn {
     hdu: c_int,
@@ -1949,23 +1954,32 @@ struct TimeColumn {
     /// 1K: no unwrapping.
     wide: bool,
     rows: usize,
-    /// Rows from which one more 2³² is added (increasing).
+    /// A TIME that does not increase is an error (the frames; OPDC rows are only unwrapped).
+    increasing: bool,
+    /// Rows from which one more 2³² is added (increasing), among the rows checked.
     wraps: Vec<usize>,
+    /// Rows `0..checked` have been checked and unwrapped.
+    checked: usize,
+    unwrap: TimeUnwrap,
+    /// The last checked time (µs, unwrapped).
+    last: Option<i64>,
     /// The column in the file's memory map, when it can be read so.
     mapped: Option<MappedColumn>,
 }
 
-/// Rows of TIME read at a time while scanning.
+/// Rows of TIME read at a time while checking rows ahead of a read.
 const TIME_SCAN_ROWS: usize = 65536;
 
 impl TimeColumn {
-    /// The `TIME` column `c` of HDU `hdu` (1J or 1K), not scanned yet.
+    /// The `TIME` column `c` of HDU `hdu` (1J or 1K); with `increasing`, a TIME that does not
+    /// increase is an error when its row is read.
     fn new(
         file: &Path,
         ext: &str,
         hdu: c_int,
         c: &ColInfo,
         rows: usize,
+        increasing: bool,
         mapped: Option<MappedColumn>,
     ) -> Result<TimeColumn, IoError> {
         let wide = match c.typecode {
@@ -1989,56 +2003,47 @@ impl TimeColumn {
             col: c.num,
             wide,
             rows,
+            increasing,
             wraps: vec![],
+            checked: 0,
+            unwrap: TimeUnwrap::default(),
+            last: None,
             mapped,
         })
     }
 
-    /// Scans the column once (in blocks, memory independent of its length) for its wraps; with
-    /// `increasing`, a TIME that does not increase is an error naming the row.
-    fn scan(
-        mut self,
-        fits: &Fits,
-        file: &Path,
-        ext: &str,
-        increasing: bool,
-    ) -> Result<TimeColumn, IoError> {
-        let (rows, wide) = (self.rows, self.wide);
-        let mut prev: Option<i64> = None;
-        let mut unwrap = TimeUnwrap::default();
-        let mut start = 0;
-        let mut raw = vec![];
-        while start < rows {
-            let n = TIME_SCAN_ROWS.min(rows - start);
-            self.read_raw(fits, file, ext, start, n, &mut raw)?;
-            for (i, &r) in raw.iter().enumerate() {
-                let t = if wide {
-                    r
-                } else {
-                    let (t, wrapped) = unwrap.push(r);
-                    if wrapped {
-                        self.wraps.push(start + i);
-                    }
-                    t
-                };
-                if let Some(p) = prev {
-                    if increasing && t <= p {
-                        return Err(IoError::content(
-                            file,
-                            ext,
-                            Some("TIME"),
-                            format!(
-                                "not increasing at row {} (1-based): {t} µs after {p} µs",
-                                start + i + 1
-                            ),
-                        ));
-                    }
+    /// Checks and unwraps the stored values `raw` of rows `first ..`, from the first row not
+    /// checked yet (rows before it were checked by an earlier read).
+    fn check(&mut self, file: &Path, ext: &str, first: usize, raw: &[i64]) -> Result<(), IoError> {
+        let skip = self.checked.saturating_sub(first);
+        for (i, &r) in raw.iter().enumerate().skip(skip) {
+            let row = first + i;
+            let t = if self.wide {
+                r
+            } else {
+                let (t, wrapped) = self.unwrap.push(r);
+                if wrapped {
+                    self.wraps.push(row);
                 }
-                prev = Some(t);
+                t
+            };
+            if let Some(p) = self.last {
+                if self.increasing && t <= p {
+                    return Err(IoError::content(
+                        file,
+                        ext,
+                        Some("TIME"),
+                        format!(
+                            "not increasing at row {} (1-based): {t} µs after {p} µs",
+                            row + 1
+                        ),
+                    ));
+                }
             }
-            start += n;
+            self.last = Some(t);
+            self.checked = row + 1;
         }
-        Ok(self)
+        Ok(())
     }
 
     /// The stored values of rows `start .. start + n`, as i64.
@@ -2073,9 +2078,9 @@ impl TimeColumn {
         }
     }
 
-    /// Rows `start .. start + n`, unwrapped (µs), appended to `out`.
+    /// Rows `start .. start + n`, checked and unwrapped (µs), appended to `out`.
     fn read(
-        &self,
+        &mut self,
         fits: &Fits,
         file: &Path,
         ext: &str,
@@ -2084,7 +2089,15 @@ impl TimeColumn {
         out: &mut Vec<i64>,
     ) -> Result<(), IoError> {
         let mut raw = vec![];
+        // The rows between the last one checked and this read.
+        while self.checked < start {
+            let first = self.checked;
+            let m = TIME_SCAN_ROWS.min(start - first);
+            self.read_raw(fits, file, ext, first, m, &mut raw)?;
+            self.check(file, ext, first, &raw)?;
+        }
         self.read_raw(fits, file, ext, start, n, &mut raw)?;
+        self.check(file, ext, start, &raw)?;
         let mut w = self.wraps.partition_point(|&k| k <= start);
         out.reserve(n);
         for (i, r) in raw.into_iter().enumerate() {
@@ -2466,9 +2479,11 @@ impl std::fmt::Debug for FitsRecording {
 }
 
 impl FitsRecording {
-    /// Open an exposure: read the primary header, the layout and the frame times, and check
-    /// them (TDIM against the regions and the wavelengths, TIME increasing, no truncation).
-    /// `ESO DPR TYPE` may be missing or unknown (see [`Header::dpr_type`]).
+    /// Open an exposure: read the primary header and the layout, and check them (TDIM against
+    /// the regions and the wavelengths, no truncation). `TIME` is checked (increasing) and
+    /// unwrapped as it is read: a `TIME` that does not increase is an error of the read that
+    /// reaches its row, naming it. `ESO DPR TYPE` may be missing or unknown (see
+    /// [`Header::dpr_type`]).
     ///
     /// `TIME` and `PIX` are read from a memory map of the file where its layout allows (see
     /// `src/io/fits/mapped.rs`), otherwise through cfitsio; both give the same values.
@@ -2502,8 +2517,15 @@ impl FitsRecording {
         let pix_mapped = fits
             .mapped_column(table.as_ref(), data.pix_col)
             .filter(|m| m.repeat() == ft.layout.npix());
-        let times = TimeColumn::new(path, EXT_DATA, data.num, &time_col, data.nrows, time_mapped)?
-            .scan(&fits, path, EXT_DATA, true)?;
+        let times = TimeColumn::new(
+            path,
+            EXT_DATA,
+            data.num,
+            &time_col,
+            data.nrows,
+            true,
+            time_mapped,
+        )?;
         let opdc_hdu = hdus
             .iter()
             .find(|h| h.is_table && h.extname.eq_ignore_ascii_case(EXT_OPDC))
@@ -2629,7 +2651,6 @@ impl Recording for FitsRecording {
         let Some(num) = self.opdc_hdu else {
             return Ok(None);
         };
-        // A 1J TIME unwraps from the first row: the column is scanned once for its wraps.
         if self.opdc_times.is_none() {
             let e = |col: Option<&str>, s: c_int| {
                 IoError::content(&self.path, EXT_OPDC, col, status_text(s))
@@ -2641,8 +2662,7 @@ impl Recording for FitsRecording {
                 numeric_col(&self.path, EXT_OPDC, &cols, "TIME", Some(1), true)?.expect("required");
             let table = self.fits.mapped_table(self.map.as_ref());
             let mapped = self.fits.mapped_column(table.as_ref(), time.num);
-            let times = TimeColumn::new(&self.path, EXT_OPDC, num, time, n, mapped)?
-                .scan(&self.fits, &self.path, EXT_OPDC, false)?;
+            let times = TimeColumn::new(&self.path, EXT_OPDC, num, time, n, false, mapped)?;
             self.fits.move_to(num).map_err(|s| e(None, s))?;
             let columns = OpdcColumns {
                 mapped: cols
@@ -2654,7 +2674,7 @@ impl Recording for FitsRecording {
             };
             self.opdc_times = Some((times, columns));
         }
-        let Some((times, columns)) = &self.opdc_times else {
+        let Some((times, columns)) = &mut self.opdc_times else {
             return Ok(None);
         };
         read_opdc(&self.fits, &self.path, num, times, columns, start, max).map(Some)
@@ -2719,7 +2739,7 @@ fn read_opdc(
     fits: &Fits,
     file: &Path,
     num: c_int,
-    times: &TimeColumn,
+    times: &mut TimeColumn,
     columns: &OpdcColumns,
     start: usize,
     max: usize,

@@ -1006,7 +1006,8 @@ fn inconsistent_files_are_clear_errors() {
         "{m}"
     );
 
-    // TIME not increasing.
+    // TIME not increasing: the read that reaches row 3 fails, naming it, whether it starts
+    // before it or after it (the rows before a read are checked first); so does every later one.
     let p = dir.file("time.fits");
     write_tables(
         &p,
@@ -1015,14 +1016,24 @@ fn inconsistent_files_are_clear_errors() {
         false,
     )
     .unwrap();
-    let m = err_text(FitsRecording::open(&p));
-    assert!(
+    let time_error = |m: &str| {
         m.contains("time.fits")
             && m.contains("IMAGING_DATA_FT")
             && m.contains("column TIME")
-            && m.contains("row 3"),
-        "{m}"
-    );
+            && m.contains("row 3")
+    };
+    for open in [FitsRecording::open, FitsRecording::open_unmapped] {
+        let mut r = open(&p).unwrap();
+        let mut b = FrameBlock::default();
+        assert_eq!(r.read_frames(0, 2, &mut b).unwrap(), 2);
+        let m = err_text(r.read_frames(2, 2, &mut b));
+        assert!(time_error(&m), "{m}");
+        let m = err_text(r.frame_times());
+        assert!(time_error(&m), "{m}");
+        let mut r = open(&p).unwrap();
+        let m = err_text(r.read_frames(3, 1, &mut b));
+        assert!(time_error(&m), "{m}");
+    }
 
     // A 1J TIME that wrapped after 35.8 min is unwrapped, not an error.
     let p = dir.file("wrap.fits");

@@ -259,6 +259,73 @@ fn replay_without_opdc_has_no_pol() {
     assert!(c.state.iter().all(|s| *s == TrackState::Tracking));
 }
 
+/// A `TIME` that stops increasing in the middle of the exposure: the replay stops with an error
+/// naming the file, the column and the row, after the blocks before it (TIME is checked as the
+/// frames are read, not at opening).
+#[test]
+fn replay_stops_at_a_time_that_does_not_increase() {
+    let mut cfg = SimConfig::preset("at-good").unwrap();
+    cfg.duration_s = 3.0;
+    let dir = std::env::temp_dir().join(format!("gft-replay-time-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("obs.fits");
+    let inst = scenario::simulated_instrument(&cfg, 1);
+    let layout = scenario::exposure_layout(&inst);
+    let header = scenario::exposure_header(Scenario::Observation, &cfg, 0);
+    let mut w = FitsWriter::create(&path, &header, &layout, PixelType::F32, false).unwrap();
+    let (_h, _l, opdc, truth) = scenario::run(
+        Scenario::Observation,
+        &cfg,
+        3,
+        1,
+        &mut Sink(&mut w),
+        &mut |_, _| {},
+    )
+    .unwrap();
+    w.finish(Some(&opdc), &[]).unwrap();
+    // The writer refuses such a TIME: row 2001's big-endian 1J value is overwritten in the file
+    // with row 2000's, found as the pair of values one table row (TIME + PIX) apart.
+    let times = FitsRecording::open(&path).unwrap().frame_times().unwrap();
+    let mut bytes = std::fs::read(&path).unwrap();
+    let row_bytes = 4 + 4 * layout.npix();
+    let (prev, bad) = (
+        (times[1999] as i32).to_be_bytes(),
+        (times[2000] as i32).to_be_bytes(),
+    );
+    let at: Vec<usize> = (0..bytes.len() - row_bytes - 4)
+        .filter(|&o| bytes[o..o + 4] == prev && bytes[o + row_bytes..o + row_bytes + 4] == bad)
+        .collect();
+    assert_eq!(at.len(), 1, "{at:?}");
+    let o = at[0] + row_bytes;
+    bytes[o..o + 4].copy_from_slice(&prev);
+    std::fs::write(&path, &bytes).unwrap();
+    let mut rec = FitsRecording::open(&path).unwrap();
+    assert_eq!(rec.n_frames(), 2727);
+    let mut c = Collect::default();
+    let e = run(
+        &mut rec,
+        ReplaySetup {
+            config: CoreConfig::from_toml(&truth.core_config_toml).unwrap(),
+            instrument: truth.instrument.clone(),
+            initial_state: Some(toml::from_str(&truth.core_state_toml).unwrap()),
+            frames: None,
+            pol_taps: None,
+        },
+        &mut c,
+        &mut |_, _| {},
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        e.contains("obs.fits") && e.contains("TIME") && e.contains("row 2001"),
+        "{e}"
+    );
+    // The first two blocks of 1024 frames, then the one that holds row 2001 fails.
+    assert_eq!(c.state.len(), 1024);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// Residual table against the truth (issue "replay", DESIGN.md §8): for `at-good`,
 /// `ut-vibrations` and `bad-seeing`, the whole-exposure RMS of each baseline with the
 /// measurement noise subtracted agrees within 10 % with the RMS of the true residual (the true
