@@ -45,32 +45,9 @@ fn panel<const N: usize>(
     p
 }
 
-/// Write the three figures into `dir`; returns their file names. Figures without data (no PSD,
-/// no tracked science frame) are skipped rather than drawn empty.
-pub fn write_all(
-    dir: &Path,
-    psd_pol: &[Psd],
-    psd_res: &[Psd],
-    s: &PlotSeries,
-    rows: &[ResidualRow],
-    lambda0_um: f64,
-) -> Result<Vec<String>> {
-    // The time series, the largest figure, is drawn on a second thread while the others are.
-    std::thread::scope(|scope| {
-        let timeseries = scope.spawn(|| write_timeseries(dir, s));
-        let psd = write_psd(dir, psd_pol, psd_res);
-        let scatter = write_residual_vs_snr(dir, rows, lambda0_um);
-        // Joined before any error is passed on: a scope left with a panicked thread unjoined
-        // would panic itself.
-        let ts = timeseries
-            .join()
-            .map_err(|_| anyhow::anyhow!("the plot thread panicked"))?;
-        Ok([psd?, ts?, scatter?].into_iter().flatten().collect())
-    })
-}
-
-/// `psd.png`, when every baseline has both spectra.
-fn write_psd(dir: &Path, psd_pol: &[Psd], psd_res: &[Psd]) -> Result<Option<String>> {
+/// `psd.png`, when every baseline has both spectra; returns its file name. Like the other
+/// figures, it is skipped rather than drawn empty when there is no data.
+pub fn write_psd(dir: &Path, psd_pol: &[Psd], psd_res: &[Psd]) -> Result<Option<String>> {
     if psd_pol.len() == N_BASE && psd_res.len() == N_BASE {
         let curves: Vec<(String, &Psd)> = (0..N_BASE)
             .flat_map(|b| {
@@ -88,7 +65,7 @@ fn write_psd(dir: &Path, psd_pol: &[Psd], psd_res: &[Psd]) -> Result<Option<Stri
 }
 
 /// `timeseries.png`, when there are DITs.
-fn write_timeseries(dir: &Path, s: &PlotSeries) -> Result<Option<String>> {
+pub fn write_timeseries(dir: &Path, s: &PlotSeries) -> Result<Option<String>> {
     if !s.time_s.is_empty() {
         let tel = ["1", "2", "3", "4"];
         let mut fig = PanelFigure::new("Replay time series", "time (s)");
@@ -141,7 +118,7 @@ fn write_timeseries(dir: &Path, s: &PlotSeries) -> Result<Option<String>> {
 }
 
 /// `residual_vs_snr.png`, when some science frame has a finite residual.
-fn write_residual_vs_snr(
+pub fn write_residual_vs_snr(
     dir: &Path,
     rows: &[ResidualRow],
     lambda0_um: f64,

@@ -784,6 +784,12 @@ impl Summary {
     }
 }
 
+/// The result of a scoped thread, its panic turned into an error.
+fn joined<T>(h: std::thread::ScopedJoinHandle<'_, Result<T>>, what: &str) -> Result<T> {
+    h.join()
+        .map_err(|_| anyhow::anyhow!("the {what} thread panicked"))?
+}
+
 /// The checksum of each (role, file).
 pub fn checksums(
     files: Vec<(&'static str, PathBuf)>,
@@ -896,71 +902,127 @@ impl Products {
                 stats.gaps.len()
             ));
         }
-        if let Some(t) = self.telemetry.take() {
-            t.finish().context("writing telemetry")?;
-            products.push(format!("telemetry.{}", self.opts.format.extension()));
-        }
-        if let Some(t) = self.pol.take() {
-            t.finish().context("writing pol")?;
-            products.push(format!("pol.{}", self.opts.format.extension()));
-        }
-        // PSDs.
-        let mut psd_pol = vec![];
-        let mut psd_res = vec![];
-        if self.psd_started {
-            for w in std::mem::take(&mut self.welch) {
-                let (pol, res) = w.finish();
-                psd_pol.push(pol.context("POL PSD")?);
-                psd_res.push(res.context("residual PSD")?);
-            }
-            let path = self.path("psd");
-            write_table(
-                &path,
-                self.opts.format,
-                psd_columns(&psd_pol, &psd_res),
-                false,
-            )
-            .with_context(|| format!("writing {}", path.display()))?;
-            products.push(format!("psd.{}", self.opts.format.extension()));
+        let ext = self.opts.format.extension();
+        let plots_dir = dir.join("plots");
+        let telemetry = self.telemetry.take();
+        let pol = self.pol.take();
+        let (has_telemetry, has_pol) = (telemetry.is_some(), pol.is_some());
+        let welch = if self.psd_started {
+            std::mem::take(&mut self.welch)
         } else {
-            notes.push("no PSD: no DIT with a complete POL".into());
-        }
-        // Residual tables, in both formats.
-        let rows = self
-            .residuals
-            .take()
-            .map(|r| r.finish())
-            .unwrap_or_default();
-        for format in [TableFormat::Parquet, TableFormat::Csv] {
-            let path = dir.join(format!("residuals.{}", format.extension()));
-            write_table(&path, format, residual_columns(&rows), false)
-                .with_context(|| format!("writing {}", path.display()))?;
-            products.push(format!("residuals.{}", format.extension()));
-        }
-        // Visibilities.
+            vec![]
+        };
+        let residuals = self.residuals.take();
         let mut vis = self.vis.take().map(|v| v.finish());
+        let has_vis = vis.is_some();
         if let Some(v) = &mut vis {
             self.unspill_frames(v)?;
         }
-        let vis_summary = match &vis {
-            Some(v) => VisSummary {
-                frames: v.frames.len(),
-                cycles: v.cycles.len(),
-                exposure_debiased: v.exposure.is_some(),
-                dits_skipped: v.n_skipped,
-            },
-            None => VisSummary {
-                frames: 0,
-                cycles: 0,
-                exposure_debiased: false,
-                dits_skipped: 0,
-            },
+        let vis_summary = VisSummary {
+            frames: vis.as_ref().map_or(0, |v| v.frames.len()),
+            cycles: vis.as_ref().map_or(0, |v| v.cycles.len()),
+            exposure_debiased: vis.as_ref().is_some_and(|v| v.exposure.is_some()),
+            dits_skipped: vis.as_ref().map_or(0, |v| v.n_skipped),
         };
-        if let Some(n) = vis.as_ref().and_then(|v| v.exposure_note.as_ref()) {
-            notes.push(format!("visibilities: {n}"));
+        let vis_note = vis
+            .as_ref()
+            .and_then(|v| v.exposure_note.as_ref())
+            .map(|n| format!("visibilities: {n}"));
+        let series = PlotSeries {
+            time_s: &self.plot.time,
+            phi: &self.plot.phi,
+            gd_um: &self.plot.gd_um,
+            snr: &self.plot.snr,
+            flux: &self.plot.flux,
+            u_um: &self.plot.u_um,
+            state: &self.plot.state,
+        };
+        let opts = &self.opts;
+        // The end of a replay is mostly independent pieces: the time-series plot (the largest
+        // figure), the tables' last row groups and footers (on their encoders' threads), the
+        // OIFITS, and here the spectra, the residual tables and the two other figures. They
+        // run side by side; every thread is joined before any error is passed on.
+        let (rows, psd_written, plots_written, timeseries) =
+            std::thread::scope(|scope| -> Result<_> {
+                let timeseries = inputs
+                    .plots
+                    .then(|| scope.spawn(|| replay_plots::write_timeseries(&plots_dir, &series)));
+                let tables = scope.spawn(move || -> Result<()> {
+                    if let Some(t) = telemetry {
+                        t.finish().context("writing telemetry")?;
+                    }
+                    if let Some(t) = pol {
+                        t.finish().context("writing pol")?;
+                    }
+                    Ok(())
+                });
+                let oifits = vis.map(|v| scope.spawn(|| Self::write_vis(opts, v, &dir)));
+                let here = (|| -> Result<_> {
+                    let mut psd_pol = vec![];
+                    let mut psd_res = vec![];
+                    let psd_written = !welch.is_empty();
+                    for w in welch {
+                        let (pol, res) = w.finish();
+                        psd_pol.push(pol.context("POL PSD")?);
+                        psd_res.push(res.context("residual PSD")?);
+                    }
+                    if psd_written {
+                        let path = dir.join(format!("psd.{ext}"));
+                        write_table(&path, opts.format, psd_columns(&psd_pol, &psd_res), false)
+                            .with_context(|| format!("writing {}", path.display()))?;
+                    }
+                    let rows = residuals.map(|r| r.finish()).unwrap_or_default();
+                    for format in [TableFormat::Parquet, TableFormat::Csv] {
+                        let path = dir.join(format!("residuals.{}", format.extension()));
+                        write_table(&path, format, residual_columns(&rows), false)
+                            .with_context(|| format!("writing {}", path.display()))?;
+                    }
+                    let mut plots = vec![];
+                    if inputs.plots {
+                        plots.push(replay_plots::write_psd(&plots_dir, &psd_pol, &psd_res)?);
+                        plots.push(replay_plots::write_residual_vs_snr(
+                            &plots_dir,
+                            &rows,
+                            opts.config.lambda0_um,
+                        )?);
+                    }
+                    Ok((rows, psd_written, plots))
+                })();
+                let timeseries = timeseries.map(|h| joined(h, "plot")).transpose();
+                let tables = joined(tables, "table writer");
+                let oifits = oifits.map(|h| joined(h, "OIFITS writer")).transpose();
+                let (rows, psd_written, plots) = here?;
+                tables?;
+                oifits?;
+                Ok((rows, psd_written, plots, timeseries?.flatten()))
+            })?;
+        if has_telemetry {
+            products.push(format!("telemetry.{ext}"));
         }
-        if vis.is_some() {
+        if has_pol {
+            products.push(format!("pol.{ext}"));
+        }
+        if psd_written {
+            products.push(format!("psd.{ext}"));
+        } else {
+            notes.push("no PSD: no DIT with a complete POL".into());
+        }
+        notes.extend(vis_note);
+        products.push("residuals.parquet".into());
+        products.push("residuals.csv".into());
+        if has_vis {
             products.push("vis.oifits".into());
+        }
+        let mut figures = plots_written.into_iter();
+        for p in [
+            figures.next().flatten(),
+            timeseries,
+            figures.next().flatten(),
+        ]
+        .into_iter()
+        .flatten()
+        {
+            products.push(format!("plots/{p}"));
         }
         let baselines: Vec<BaselineSummary> = rows
             .iter()
@@ -991,35 +1053,6 @@ impl Products {
         } else {
             finite.iter().sum::<f64>() / finite.len() as f64
         };
-        // Plots, while the OIFITS is written on another thread.
-        std::thread::scope(|scope| -> Result<()> {
-            let oifits = vis.map(|v| scope.spawn(|| Self::write_vis(&self.opts, v, &dir)));
-            if inputs.plots {
-                let series = PlotSeries {
-                    time_s: &self.plot.time,
-                    phi: &self.plot.phi,
-                    gd_um: &self.plot.gd_um,
-                    snr: &self.plot.snr,
-                    flux: &self.plot.flux,
-                    u_um: &self.plot.u_um,
-                    state: &self.plot.state,
-                };
-                let written = replay_plots::write_all(
-                    &dir.join("plots"),
-                    &psd_pol,
-                    &psd_res,
-                    &series,
-                    &rows,
-                    self.opts.config.lambda0_um,
-                )?;
-                products.extend(written.into_iter().map(|p| format!("plots/{p}")));
-            }
-            match oifits.map(|h| h.join()) {
-                Some(Err(_)) => anyhow::bail!("the OIFITS writer panicked"),
-                Some(Ok(r)) => r,
-                None => Ok(()),
-            }
-        })?;
         // Re-run.
         let rerun_summary = match inputs.controller {
             Some(c) => Some(self.rerun(c, inputs.seed)?),
