@@ -183,10 +183,25 @@ impl ResidualRow {
 pub struct LogHistogram {
     /// Lower edge of the first bin ([`LogHistogram::LO`] by default).
     lo: f64,
+    /// Upper edge of the last bin.
+    hi: f64,
     counts: Vec<u32>,
     under: u64,
     over: u64,
     n: u64,
+}
+
+/// Where a value falls in a [`LogHistogram`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Slot {
+    /// NaN or infinite: not counted.
+    NotFinite,
+    /// Below the first bin.
+    Under,
+    /// At or above the last bin's upper edge.
+    Over,
+    /// Bin index.
+    Bin(usize),
 }
 
 impl Default for LogHistogram {
@@ -215,9 +230,11 @@ impl LogHistogram {
     /// An empty histogram over `[lo, lo·10^decades)` with the same bins per decade (and so the
     /// same relative accuracy), e.g. phase variances in rad² reach far below 1e-3.
     pub fn with_range(lo: f64, decades: usize) -> Self {
+        let decades = decades.max(1);
         Self {
             lo,
-            counts: vec![0; decades.max(1) * Self::BINS_PER_DECADE],
+            hi: lo * 10f64.powi(decades as i32),
+            counts: vec![0; decades * Self::BINS_PER_DECADE],
             under: 0,
             over: 0,
             n: 0,
@@ -244,19 +261,35 @@ impl LogHistogram {
 
     /// Counts one value.
     pub fn push(&mut self, v: f64) {
+        self.push_slot(self.slot(v));
+    }
+
+    /// Where `v` falls in this histogram, or in any other of the same range (the same `lo` and
+    /// number of decades): one logarithm for a value counted in several windows.
+    pub fn slot(&self, v: f64) -> Slot {
         if !v.is_finite() {
-            return;
+            Slot::NotFinite
+        } else if v < self.lo {
+            Slot::Under
+        } else if v >= self.hi {
+            Slot::Over
+        } else {
+            Slot::Bin(((v / self.lo).log10() * Self::BINS_PER_DECADE as f64) as usize)
+        }
+    }
+
+    /// Counts the value of `slot` (from [`LogHistogram::slot`] of a histogram of this range).
+    pub fn push_slot(&mut self, slot: Slot) {
+        match slot {
+            Slot::NotFinite => return,
+            Slot::Under => self.under += 1,
+            Slot::Over => self.over += 1,
+            Slot::Bin(b) => {
+                let b = b.min(self.counts.len() - 1);
+                self.counts[b] = self.counts[b].saturating_add(1);
+            }
         }
         self.n += 1;
-        if v < self.lo {
-            self.under += 1;
-        } else if v >= self.hi() {
-            self.over += 1;
-        } else {
-            let b = ((v / self.lo).log10() * Self::BINS_PER_DECADE as f64) as usize;
-            let b = b.min(self.counts.len() - 1);
-            self.counts[b] = self.counts[b].saturating_add(1);
-        }
     }
 
     /// The estimate of the order statistic of 0-based rank `r < len()`.
@@ -272,12 +305,7 @@ impl LogHistogram {
                 return self.lo * 10f64.powf(e);
             }
         }
-        self.hi()
-    }
-
-    /// Upper edge of the last bin.
-    fn hi(&self) -> f64 {
-        self.lo * 10f64.powi((self.counts.len() / Self::BINS_PER_DECADE) as i32)
+        self.hi
     }
 
     /// The median estimate, NaN when empty.
@@ -352,7 +380,8 @@ impl BaselineAcc {
         }
     }
 
-    fn push(&mut self, s: &DitSample, b: usize, dropout: bool) {
+    /// One DIT of baseline `b`; `snr` is where its S/N falls in the S/N histograms.
+    fn push(&mut self, s: &DitSample, b: usize, dropout: bool, snr: Slot) {
         self.n_dit += 1;
         let tracked = s.tracked[b];
         let res = if tracked && s.res_um[b].is_finite() {
@@ -369,7 +398,7 @@ impl BaselineAcc {
                 self.var_sum += s.var_phi[b];
                 self.var_n += 1;
             }
-            self.snr.push(s.snr[b]);
+            self.snr.push_slot(snr);
             if s.gd_jump[b] {
                 self.jumps += 1;
             }
@@ -567,9 +596,11 @@ impl ResidualAccumulator {
         self.prev_lost = Some(s.lost);
         for (b, &(i, j)) in BASELINES.iter().enumerate() {
             let dropout = (s.lost[i] || s.lost[j]) && !(prev[i] || prev[j]);
-            self.exposure_acc[b].push(s, b, dropout);
+            // The frame's and the exposure's S/N histograms have the same bins.
+            let snr = self.exposure_acc[b].snr.slot(s.snr[b]);
+            self.exposure_acc[b].push(s, b, dropout, snr);
             if frame.is_some() {
-                self.frame_acc[b].push(s, b, dropout);
+                self.frame_acc[b].push(s, b, dropout, snr);
             }
         }
     }

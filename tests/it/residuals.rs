@@ -3,7 +3,8 @@
 
 use gravity_ft::analysis::psd::welch;
 use gravity_ft::analysis::residuals::{
-    DitSample, LogHistogram, ResidualAccumulator, ResidualRow, MIN_FRAME_DITS, RESIDUAL_COLUMNS,
+    DitSample, LogHistogram, ResidualAccumulator, ResidualRow, Slot, MIN_FRAME_DITS,
+    RESIDUAL_COLUMNS,
 };
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
@@ -405,4 +406,28 @@ fn log_histogram_median_vs_exact() {
     assert_eq!(h.median(), 0.0);
     h.clear();
     assert!(h.is_empty());
+
+    // A slot found in one histogram counts in another of the same range as the value itself:
+    // the same count and median, with values below, inside and above the range.
+    let x: Vec<f64> = gauss(5001, 4.0, 6).iter().map(|g| 5.0 * g.exp()).collect();
+    let (mut a, mut b, c) = (
+        LogHistogram::new(),
+        LogHistogram::new(),
+        LogHistogram::new(),
+    );
+    for &v in x
+        .iter()
+        .chain(&[f64::NAN, f64::INFINITY, 0.0, 1e-3, 1e4, 2e4])
+    {
+        a.push(v);
+        b.push_slot(c.slot(v));
+    }
+    assert_eq!(a.len(), b.len());
+    assert_eq!(a.median(), b.median());
+    assert!(x.iter().any(|&v| v < 1e-3) && x.iter().any(|&v| v >= 1e4));
+    assert_eq!(c.slot(f64::NAN), Slot::NotFinite);
+    assert_eq!(c.slot(1e-3), Slot::Bin(0));
+    assert_eq!(c.slot(9.99e-4), Slot::Under);
+    assert_eq!(c.slot(1e4), Slot::Over);
+    assert_eq!(c.slot(1.0), Slot::Bin(3000));
 }
