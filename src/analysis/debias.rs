@@ -123,28 +123,46 @@ impl Sums {
 
     fn add(&mut self, nk: usize, gamma: &[Complex64], flux: &[f64]) {
         self.n += 1;
-        for (i, &g) in gamma.iter().enumerate() {
-            self.gamma[i] += g;
-            self.gamma2[i] += g.norm_sqr();
+        // Slices of one baseline, telescope or triangle (`nk` values) zipped together: the
+        // same sums as indexing, without a bounds check per value.
+        for ((s, s2), &g) in self.gamma.iter_mut().zip(&mut self.gamma2).zip(gamma) {
+            *s += g;
+            *s2 += g.norm_sqr();
         }
-        for (i, &f) in flux.iter().enumerate() {
-            self.flux[i] += f;
-            self.flux2[i] += f * f;
+        for ((s, s2), &f) in self.flux.iter_mut().zip(&mut self.flux2).zip(flux) {
+            *s += f;
+            *s2 += f * f;
+        }
+        fn part<T>(v: &[T], i: usize, nk: usize) -> &[T] {
+            &v[i * nk..(i + 1) * nk]
         }
         for (b, &(i, j)) in BASELINES.iter().enumerate() {
-            for k in 0..nk {
-                let p = flux[i * nk + k] * flux[j * nk + k];
-                self.ff[b * nk + k] += p;
+            let ff = &mut self.ff[b * nk..(b + 1) * nk];
+            let sqff = &mut self.sqff[b * nk..(b + 1) * nk];
+            for (((ff, sq), &fi), &fj) in ff
+                .iter_mut()
+                .zip(sqff)
+                .zip(part(flux, i, nk))
+                .zip(part(flux, j, nk))
+            {
+                let p = fi * fj;
+                *ff += p;
                 // A negative product (noise on a faint beam) has no square root: its sign is kept
                 // so that the mean stays unbiased around zero flux.
-                self.sqff[b * nk + k] += p.signum() * p.abs().sqrt();
+                *sq += p.signum() * p.abs().sqrt();
             }
         }
         for (t, &[ij, jk, ik]) in TRIANGLE_BASELINES.iter().enumerate() {
-            for k in 0..nk {
-                let bsp = gamma[ij * nk + k] * gamma[jk * nk + k] * gamma[ik * nk + k].conj();
-                self.bis[t * nk + k] += bsp;
-                self.bis2[t * nk + k] += bsp.norm_sqr();
+            let bis = &mut self.bis[t * nk..(t + 1) * nk];
+            let bis2 = &mut self.bis2[t * nk..(t + 1) * nk];
+            let g = part(gamma, ij, nk)
+                .iter()
+                .zip(part(gamma, jk, nk))
+                .zip(part(gamma, ik, nk));
+            for ((s, s2), ((&a, &b), &c)) in bis.iter_mut().zip(bis2).zip(g) {
+                let bsp = a * b * c.conj();
+                *s += bsp;
+                *s2 += bsp.norm_sqr();
             }
         }
     }

@@ -186,6 +186,9 @@ pub struct LogHistogram {
     /// Upper edge of the last bin.
     hi: f64,
     counts: Vec<u32>,
+    /// The bins counted in lie in `touched.0 ..= touched.1` (`None`: none): clearing and the
+    /// quantiles only visit those, a few hundred of the 7000 for the S/N of one science frame.
+    touched: Option<(usize, usize)>,
     under: u64,
     over: u64,
     n: u64,
@@ -235,6 +238,7 @@ impl LogHistogram {
             lo,
             hi: lo * 10f64.powi(decades as i32),
             counts: vec![0; decades * Self::BINS_PER_DECADE],
+            touched: None,
             under: 0,
             over: 0,
             n: 0,
@@ -243,7 +247,9 @@ impl LogHistogram {
 
     /// Empties it (keeps the memory).
     pub fn clear(&mut self) {
-        self.counts.iter_mut().for_each(|c| *c = 0);
+        if let Some((first, last)) = self.touched.take() {
+            self.counts[first..=last].fill(0);
+        }
         self.under = 0;
         self.over = 0;
         self.n = 0;
@@ -287,6 +293,10 @@ impl LogHistogram {
             Slot::Bin(b) => {
                 let b = b.min(self.counts.len() - 1);
                 self.counts[b] = self.counts[b].saturating_add(1);
+                self.touched = Some(match self.touched {
+                    Some((first, last)) => (first.min(b), last.max(b)),
+                    None => (b, b),
+                });
             }
         }
         self.n += 1;
@@ -298,7 +308,10 @@ impl LogHistogram {
             return 0.0;
         }
         let mut cum = self.under;
-        for (b, &c) in self.counts.iter().enumerate() {
+        let Some((first, last)) = self.touched else {
+            return self.hi;
+        };
+        for (b, &c) in self.counts.iter().enumerate().take(last + 1).skip(first) {
             cum += u64::from(c);
             if r < cum {
                 let e = (b as f64 + 0.5) / Self::BINS_PER_DECADE as f64;

@@ -552,10 +552,11 @@ fn variance_rows(p: &P2vm) -> VarianceRows {
 fn apply_variance_rows(w: &VarianceRows, v: &[f64; N_OUT]) -> [f64; N_BASE] {
     const _: () = assert!(N_OUT.is_multiple_of(4), "no tail in the four partial sums");
     let mut acc = [[0.0f64; N_BASE]; 4];
-    for (r, (col, &x)) in w.iter().zip(v).enumerate() {
-        let a = &mut acc[r % 4];
-        for b in 0..N_BASE {
-            a[b] += col[b] * x;
+    for (cols, xs) in w.chunks_exact(4).zip(v.chunks_exact(4)) {
+        for (a, (col, &x)) in acc.iter_mut().zip(cols.iter().zip(xs)) {
+            for b in 0..N_BASE {
+                a[b] += col[b] * x;
+            }
         }
     }
     let mut out = [0.0; N_BASE];
