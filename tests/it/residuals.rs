@@ -430,4 +430,14 @@ fn log_histogram_median_vs_exact() {
     assert_eq!(c.slot(9.99e-4), Slot::Under);
     assert_eq!(c.slot(1e4), Slot::Over);
     assert_eq!(c.slot(1.0), Slot::Bin(3000));
+    // Cleared (it clears only the bins it counted in) and refilled, it is a fresh histogram.
+    let mut fresh = LogHistogram::new();
+    a.clear();
+    assert!(a.is_empty() && a.median().is_nan());
+    for v in [30.0, 0.5, 2e3, 7.0] {
+        a.push(v);
+        fresh.push(v);
+    }
+    assert_eq!(a.median(), fresh.median());
+    assert_eq!(a.len(), 4);
 }
