@@ -677,10 +677,12 @@ fn pd_model(config: &CoreConfig) -> Result<PdModel, CoreError> {
             }
         }
     }
+    let n_dit = config.n_dit();
     Ok(PdModel {
+        horizon: std::array::from_fn(|b| pd::horizon_row(&v[b], n_dit)),
         v,
         gain,
-        n_dit: config.n_dit(),
+        n_dit,
         controller: config.pd.controller,
         sigma_v2: config.pd.sigma_v2,
         initial_covariance: initial,

@@ -52,7 +52,7 @@
 
 use crate::config::{PdController, AR_ORDER};
 use crate::geometry::{opd_to_pistons, wrap, N_BASE, N_TEL};
-use crate::ident::ar::{dot, predict_first};
+use crate::ident::ar::dot;
 use nalgebra::{Matrix6, Vector6};
 use serde::{Deserialize, Serialize};
 
@@ -68,6 +68,9 @@ pub struct PdModel {
     pub gain: [[f64; AR_ORDER]; N_BASE],
     /// Prediction horizon n_DIT.
     pub n_dit: usize,
+    /// `C_V A_V^{n_DIT}` per baseline ([`horizon_row`]): the n_DIT-step prediction of
+    /// Eq. "eq:ucompd" as one dot product with `x̂`.
+    pub horizon: [[f64; AR_ORDER]; N_BASE],
     /// Which gain the controller uses.
     pub controller: PdController,
     /// AR innovation variance σ_v² per baseline (rad²), propagated by the time-varying filter.
@@ -75,6 +78,21 @@ pub struct PdModel {
     /// Initial filtered covariance `Σ₀` per baseline of the time-varying filter (`None` for the
     /// asymptotic controller).
     pub initial_covariance: Option<Box<[Covariance; N_BASE]>>,
+}
+
+/// `e₁ᵀ A_V^n` for the companion matrix of the AR row `v` (first row `v`, ones below the
+/// diagonal): row by row, `(r A)_j = r_1 v_j + r_{j+1}`, with `r_{31} = 0`.
+pub fn horizon_row(v: &[f64; AR_ORDER], n: usize) -> [f64; AR_ORDER] {
+    let mut r = [0.0; AR_ORDER];
+    r[0] = 1.0;
+    for _ in 0..n {
+        let r1 = r[0];
+        for j in 0..AR_ORDER {
+            let next = if j + 1 < AR_ORDER { r[j + 1] } else { 0.0 };
+            r[j] = r1 * v[j] + next;
+        }
+    }
+    r
 }
 
 /// State of the time-varying filter: the filtered covariance and the last gain, per baseline.
@@ -302,7 +320,7 @@ impl PdState {
                 x[k] = x[k - 1] + g[k] * e1[b];
             }
             x[0] = predicted[b] + g[0] * e1[b];
-            out.kalman_opd[b] = predict_first(&model.v[b], x, model.n_dit);
+            out.kalman_opd[b] = dot(&model.horizon[b], x);
         }
         out.u_pd = opd_to_pistons(&out.kalman_opd);
         out
@@ -312,8 +330,44 @@ impl PdState {
     pub fn command(&self, model: &PdModel) -> [f64; N_TEL] {
         let mut k = [0.0; N_BASE];
         for b in 0..N_BASE {
-            k[b] = predict_first(&model.v[b], &self.x_hat[b], model.n_dit);
+            k[b] = dot(&model.horizon[b], &self.x_hat[b]);
         }
         opd_to_pistons(&k)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ident::ar::predict_first;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    /// `e₁ᵀ A_V^n · x̂` is the n-step prediction that `predict_first` builds step by step, and
+    /// the closed forms hold: a random walk predicts its newest value, `v = (a, 0, …)` gives
+    /// `aⁿ e₁`.
+    #[test]
+    fn horizon_row_is_the_n_step_prediction() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for n in 0..8 {
+            for _ in 0..20 {
+                let v: [f64; AR_ORDER] = std::array::from_fn(|_| rng.random_range(-0.3..0.3));
+                let x: [f64; AR_ORDER] = std::array::from_fn(|_| rng.random_range(-2.0..2.0));
+                let want = predict_first(&v, &x, n);
+                let got = dot(&horizon_row(&v, n), &x);
+                assert!(
+                    (got - want).abs() <= 1e-13 * want.abs().max(1.0),
+                    "n = {n}: {got} vs {want}"
+                );
+            }
+        }
+        let mut rw = [0.0; AR_ORDER];
+        rw[0] = 1.0;
+        assert_eq!(horizon_row(&rw, 3), rw);
+        let mut ar1 = [0.0; AR_ORDER];
+        ar1[0] = 0.5;
+        let h = horizon_row(&ar1, 3);
+        assert_eq!(h[0], 0.125);
+        assert!(h[1..].iter().all(|&c| c == 0.0));
     }
 }
