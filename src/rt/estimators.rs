@@ -339,14 +339,15 @@ pub fn estimate(
     let mut sum_var = [0.0; N_BASE];
     // Nights are mostly clean: one branch-free pass over the frame says whether any pixel is
     // NaN, infinite or saturated, and a clean frame skips the per-pixel tests below.
-    let unusable = pixels
-        .iter()
-        .map(|&p| {
-            let raw = p as f64;
-            // `raw < saturation` is false for NaN; with `> −∞` it is `is_finite() && < sat`.
-            u32::from(!(raw < model.saturation && raw > f64::NEG_INFINITY))
-        })
-        .sum::<u32>();
+    // `raw < saturation` is false for NaN; with `> −∞` it is `is_finite() && < sat`. Blocks of
+    // 16 pixels combined with `|` (no branch) vectorise.
+    let unusable = |p: f32| {
+        let raw = p as f64;
+        !(raw < model.saturation) | !(raw > f64::NEG_INFINITY)
+    };
+    let clean_frame = !pixels
+        .chunks(16)
+        .any(|c| c.iter().fold(false, |any, &p| any | unusable(p)));
     for k in 0..nk {
         let mut q = [0.0f64; N_OUT];
         // Var(q) = σ_sky² + F²·γ·max(q, 0): the σ_sky² part is propagated once in `new`.
@@ -359,14 +360,20 @@ pub fn estimate(
             &model.output_background_var[k],
             &model.output_static_bad[k],
         );
-        let fast = unusable == 0 && !model.channel_static_bad[k];
+        let fast = clean_frame && !model.channel_static_bad[k];
         for r in 0..N_OUT {
             if fast {
                 // The same sums as below, without the tests.
                 let first = first_pixel[r];
-                let raw_sum: f64 = pixels[first..first + model.nx]
-                    .iter()
-                    .fold(0.0, |s, &p| s + p as f64);
+                // `0.0 + p₀ (+ p₁)` as the fold below adds them (the same bits, −0 included),
+                // without a loop for the usual one or two pixels per output.
+                let raw_sum: f64 = match model.nx {
+                    1 => 0.0 + pixels[first] as f64,
+                    2 => (0.0 + pixels[first] as f64) + pixels[first + 1] as f64,
+                    nx => pixels[first..first + nx]
+                        .iter()
+                        .fold(0.0, |s, &p| s + p as f64),
+                };
                 let qr = raw_sum - bg[r];
                 q[r] = qr;
                 photon[r] = qr.max(0.0);
