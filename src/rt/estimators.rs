@@ -343,7 +343,8 @@ pub fn estimate(
     // 16 pixels combined with `|` (no branch) vectorise.
     let unusable = |p: f32| {
         let raw = p as f64;
-        !(raw < model.saturation) | !(raw > f64::NEG_INFINITY)
+        let usable = (raw < model.saturation) & (raw > f64::NEG_INFINITY);
+        !usable
     };
     let clean_frame = !pixels
         .chunks(16)
