@@ -1625,22 +1625,49 @@ pub fn write_tables(
     tables: &[Table],
     force: bool,
 ) -> Result<(), IoError> {
-    let target = TempTarget::new(path, force)?;
-    let fits = Fits::create(&target.tmp)
-        .map_err(|s| file_err(path, format!("cannot create: {}", status_text(s))))?;
-    fits.create_primary()
-        .map_err(|s| IoError::content(path, PRIMARY, None, status_text(s)))?;
-    write_keywords(&fits, path, PRIMARY, &header.keywords, true)?;
+    let mut w = TablesWriter::create(path, header, force)?;
     for t in tables {
-        write_table_hdu(&fits, path, t)?;
+        w.write(t)?;
     }
-    fits.close().map_err(|s| {
-        file_err(
-            path,
-            format!("cannot complete the file: {}", status_text(s)),
-        )
-    })?;
-    target.commit()
+    w.finish()
+}
+
+/// [`write_tables`] one table at a time, so that a table can be dropped once written: the
+/// primary header at [`TablesWriter::create`], then each [`TablesWriter::write`], and the file
+/// appears under its name at [`TablesWriter::finish`] (dropped unfinished, nothing appears).
+pub struct TablesWriter {
+    fits: Fits,
+    target: TempTarget,
+}
+
+impl TablesWriter {
+    /// A new file at `path` (refused if it exists, unless `force`) with the primary `header`.
+    pub fn create(path: &Path, header: &Header, force: bool) -> Result<TablesWriter, IoError> {
+        let target = TempTarget::new(path, force)?;
+        let fits = Fits::create(&target.tmp)
+            .map_err(|s| file_err(path, format!("cannot create: {}", status_text(s))))?;
+        fits.create_primary()
+            .map_err(|s| IoError::content(path, PRIMARY, None, status_text(s)))?;
+        write_keywords(&fits, path, PRIMARY, &header.keywords, true)?;
+        Ok(TablesWriter { fits, target })
+    }
+
+    /// Append one binary table.
+    pub fn write(&mut self, table: &Table) -> Result<(), IoError> {
+        write_table_hdu(&self.fits, &self.target.path, table)
+    }
+
+    /// Close the file and rename it into place.
+    pub fn finish(self) -> Result<(), IoError> {
+        let TablesWriter { fits, target } = self;
+        fits.close().map_err(|s| {
+            file_err(
+                &target.path,
+                format!("cannot complete the file: {}", status_text(s)),
+            )
+        })?;
+        target.commit()
+    }
 }
 
 /// The binary table `extname` of a FITS file (the first one of that name; see

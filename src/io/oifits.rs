@@ -49,7 +49,7 @@
 use crate::analysis::debias::{DebiasedVis, FrameVis, VisResult};
 use crate::geometry::{BASELINES, N_BASE, N_TEL, N_TRI, TRIANGLES};
 use crate::instrument::Polarization;
-use crate::io::fits::{write_tables, Column, ColumnData, Table};
+use crate::io::fits::{Column, ColumnData, Table, TablesWriter};
 use crate::io::recording::{Header, IoError, KeyValue, Keyword};
 use num_complex::Complex;
 use std::path::Path;
@@ -368,14 +368,10 @@ pub fn write_oifits(path: &Path, product: &OifitsProduct, force: bool) -> Result
     }
     let date_obs = mjd_to_iso(p.mjd_start);
     let day0 = p.mjd_start.floor();
-    let mut tables = vec![target_table(p), array_table(p)];
     let ins: Vec<(String, i64)> = match p.polarization {
         Polarization::Combined => vec![("GRAVITY_FT".into(), 0)],
         Polarization::Split => vec![("GRAVITY_FT_P1".into(), 1), ("GRAVITY_FT_P2".into(), 2)],
     };
-    for (name, off) in &ins {
-        tables.push(wavelength_table(p, name, 20 + off));
-    }
     let mut history: Vec<String> = p.notes.clone();
     history.push(
         "UCOORD/VCOORD/U1COORD..V2COORD = 0: projected baselines not computed (FT replay)".into(),
@@ -414,19 +410,30 @@ pub fn write_oifits(path: &Path, product: &OifitsProduct, force: bool) -> Result
         ),
         (Kind::Raw, p.vis.frames.iter().map(frame_record).collect()),
     ];
+    let header = primary_header(p, &date_obs, mjd_end, &history);
+    // Each table is written as soon as it is made and then dropped: the raw visibilities of a
+    // long exposure are several MB per table.
+    let mut w = TablesWriter::create(path, &header, force)?;
+    w.write(&target_table(p))?;
+    w.write(&array_table(p))?;
+    for (name, off) in &ins {
+        w.write(&wavelength_table(p, name, 20 + off))?;
+    }
+    type MakeTable = fn(&Ctx, Kind, &[Record], usize) -> Table;
+    let makers: [MakeTable; 4] = [
+        Ctx::vis_table,
+        Ctx::vis2_table,
+        Ctx::t3_table,
+        Ctx::flux_table,
+    ];
     for (kind, recs) in &kinds {
         if recs.is_empty() {
             continue;
         }
         for (pol, (name, off)) in ins.iter().enumerate() {
             let extver = kind.extver_base() + off;
-            let mut set = vec![
-                ctx.vis_table(*kind, recs, pol),
-                ctx.vis2_table(*kind, recs, pol),
-                ctx.t3_table(*kind, recs, pol),
-                ctx.flux_table(*kind, recs, pol),
-            ];
-            for t in &mut set {
+            for make in makers {
+                let mut t = make(&ctx, *kind, recs, pol);
                 t.set_keyword("INSNAME", KeyValue::Str(name.clone()), "Instrument name");
                 t.set_keyword("EXTVER", KeyValue::Int(extver), "");
                 t.set_keyword(
@@ -434,12 +441,11 @@ pub fn write_oifits(path: &Path, product: &OifitsProduct, force: bool) -> Result
                     KeyValue::Str(kind.name().into()),
                     "raw per science frame or pi-modulation debiased",
                 );
+                w.write(&t)?;
             }
-            tables.extend(set);
         }
     }
-    let header = primary_header(p, &date_obs, mjd_end, &history);
-    write_tables(path, &header, &tables, force)
+    w.finish()
 }
 
 /// What every data table needs.
