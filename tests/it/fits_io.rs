@@ -3,7 +3,7 @@
 use gravity_ft::instrument::{Polarization, ESO_REGION_ORDER};
 use gravity_ft::io::fits::{
     read_dark_map, read_primary_header, read_table, read_table_version, write_tables, Column,
-    ColumnData, FitsRecording, FitsWriter, PixelType, Table,
+    ColumnData, FitsRecording, FitsWriter, PixelType, Table, TablesWriter,
 };
 use gravity_ft::io::{
     DetectorRegion, FrameBlock, Header, IoError, KeyValue, Layout, Opdc, Recording,
@@ -738,6 +738,27 @@ fn tables_larger_than_the_write_buffers_round_trip() {
         }
     );
     assert_eq!(back.column("H").unwrap().strings().unwrap(), &strs[..]);
+
+    // Table by table: the same file; dropped before `finish`, nothing appears and no
+    // temporary file is left.
+    let t2 = Table::new("SMALL").with_column(Column::new(
+        "X",
+        "",
+        ColumnData::F64 {
+            values: vec![1.0, 2.0],
+            repeat: 1,
+        },
+    ));
+    let p2 = dir.file("one-by-one.fits");
+    let mut w = TablesWriter::create(&p2, &Header::default(), false).unwrap();
+    w.write(&t2).unwrap();
+    w.finish().unwrap();
+    assert_eq!(read_table(&p2, "SMALL").unwrap().columns, t2.columns);
+    let p3 = dir.file("dropped.fits");
+    let mut w = TablesWriter::create(&p3, &Header::default(), false).unwrap();
+    w.write(&t2).unwrap();
+    drop(w);
+    assert_eq!(dir.entries(), vec!["big.fits", "one-by-one.fits"]);
 }
 
 #[test]
