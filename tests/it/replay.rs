@@ -63,6 +63,17 @@ fn truth_setup(
     }
 }
 
+/// The simulator's configuration, instrument and core snapshot from an in-memory truth.
+fn snapshot_setup(truth: &Truth) -> ReplaySetup {
+    ReplaySetup {
+        config: CoreConfig::from_toml(&truth.core_config_toml).unwrap(),
+        instrument: truth.instrument.clone(),
+        initial_state: Some(toml::from_str(&truth.core_state_toml).unwrap()),
+        frames: None,
+        pol_taps: None,
+    }
+}
+
 /// What the tests look at, per DIT.
 #[derive(Default)]
 struct Collect {
@@ -240,19 +251,7 @@ fn replay_without_opdc_has_no_pol() {
     w.finish(None, &[]).unwrap();
     let mut rec = FitsRecording::open(&path).unwrap();
     let mut c = Collect::default();
-    let stats = run(
-        &mut rec,
-        ReplaySetup {
-            config: CoreConfig::from_toml(&truth.core_config_toml).unwrap(),
-            instrument: truth.instrument.clone(),
-            initial_state: Some(toml::from_str(&truth.core_state_toml).unwrap()),
-            frames: None,
-            pol_taps: None,
-        },
-        &mut c,
-        &mut |_, _| {},
-    )
-    .unwrap();
+    let stats = run(&mut rec, snapshot_setup(&truth), &mut c, &mut |_, _| {}).unwrap();
     assert!(!stats.pol_available);
     assert_eq!(stats.n_with_opdc, 0);
     assert!(c.pol.iter().all(|p| p.iter().all(|x| x.is_nan())));
@@ -266,24 +265,8 @@ fn replay_without_opdc_has_no_pol() {
 fn replay_stops_at_a_time_that_does_not_increase() {
     let mut cfg = SimConfig::preset("at-good").unwrap();
     cfg.duration_s = 3.0;
-    let dir = std::env::temp_dir().join(format!("gft-replay-time-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    let path = dir.join("obs.fits");
-    let inst = scenario::simulated_instrument(&cfg, 1);
-    let layout = scenario::exposure_layout(&inst);
-    let header = scenario::exposure_header(Scenario::Observation, &cfg, 0);
-    let mut w = FitsWriter::create(&path, &header, &layout, PixelType::F32, false).unwrap();
-    let (_h, _l, opdc, truth) = scenario::run(
-        Scenario::Observation,
-        &cfg,
-        3,
-        1,
-        &mut Sink(&mut w),
-        &mut |_, _| {},
-    )
-    .unwrap();
-    w.finish(Some(&opdc), &[]).unwrap();
+    let (path, _truth_path, truth) = simulate("time", &cfg, 3);
+    let layout = FitsRecording::open(&path).unwrap().layout().clone();
     // The writer refuses such a TIME: row 2001's big-endian 1J value is overwritten in the file
     // with row 2000's, found as the pair of values one table row (TIME + PIX) apart.
     let times = FitsRecording::open(&path).unwrap().frame_times().unwrap();
@@ -303,27 +286,16 @@ fn replay_stops_at_a_time_that_does_not_increase() {
     let mut rec = FitsRecording::open(&path).unwrap();
     assert_eq!(rec.n_frames(), 2727);
     let mut c = Collect::default();
-    let e = run(
-        &mut rec,
-        ReplaySetup {
-            config: CoreConfig::from_toml(&truth.core_config_toml).unwrap(),
-            instrument: truth.instrument.clone(),
-            initial_state: Some(toml::from_str(&truth.core_state_toml).unwrap()),
-            frames: None,
-            pol_taps: None,
-        },
-        &mut c,
-        &mut |_, _| {},
-    )
-    .unwrap_err()
-    .to_string();
+    let e = run(&mut rec, snapshot_setup(&truth), &mut c, &mut |_, _| {})
+        .unwrap_err()
+        .to_string();
     assert!(
         e.contains("obs.fits") && e.contains("TIME") && e.contains("row 2001"),
         "{e}"
     );
-    // The first two blocks of 1024 frames, then the one that holds row 2001 fails.
+    // The first block of 1024 frames; the second, which holds row 2001, fails.
     assert_eq!(c.state.len(), 1024);
-    std::fs::remove_dir_all(&dir).unwrap();
+    std::fs::remove_dir_all(path.parent().unwrap()).unwrap();
 }
 
 /// Residual table against the truth (issue "replay", DESIGN.md §8): for `at-good`,
