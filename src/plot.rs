@@ -747,6 +747,7 @@ mod tests {
         let h = u32::from_be_bytes(bytes[20..24].try_into().unwrap());
         assert_eq!((w, h), (900, 600));
         assert!(bytes.len() > 10_000, "an empty plot");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     fn png_size(path: &Path) -> (u32, u32) {

@@ -605,7 +605,8 @@ fn welch_matches_scipy() {
             "frequency_hz": psd.frequency_hz, "density": psd.density,
         }));
     }
-    let dir = std::env::temp_dir().join(format!("gft-welch-{}", std::process::id()));
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("gft-welch-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("cases.json");
     std::fs::write(

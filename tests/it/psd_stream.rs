@@ -190,7 +190,8 @@ fn stream_matches_scipy() {
         "x": xj, "fs": 909.0, "nperseg": 512, "skip_nonfinite": true,
         "frequency_hz": psd.frequency_hz, "density": psd.density,
     }));
-    let dir = std::env::temp_dir().join(format!("gft-welch-stream-{}", std::process::id()));
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("gft-welch-stream-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("cases.json");
     std::fs::write(

@@ -34,7 +34,7 @@ pub fn python() -> Option<std::ffi::OsString> {
 
 fn check(split: bool, nx: usize, integer: bool) {
     let Some(py) = python() else { return };
-    let dir = std::env::temp_dir().join(format!(
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!(
         "gft-astropy-{}-{split}-{nx}-{integer}",
         std::process::id()
     ));

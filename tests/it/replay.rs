@@ -23,7 +23,8 @@ impl FrameSink for Sink<'_> {
 
 /// Simulate `cfg` into a temporary recording and truth file.
 fn simulate(name: &str, cfg: &SimConfig, seed: u64) -> (PathBuf, PathBuf, Truth) {
-    let dir = std::env::temp_dir().join(format!("gft-replay-{name}-{}", std::process::id()));
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("gft-replay-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let rec_path = dir.join("obs.fits");
@@ -231,7 +232,8 @@ fn pol_matches_the_truth_atmosphere_through_a_telescope_loss() {
 fn replay_without_opdc_has_no_pol() {
     let mut cfg = SimConfig::preset("at-good").unwrap();
     cfg.duration_s = 1.0;
-    let dir = std::env::temp_dir().join(format!("gft-replay-noopdc-{}", std::process::id()));
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("gft-replay-noopdc-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("obs.fits");

@@ -17,7 +17,7 @@ impl FrameSink for Sink<'_> {
 }
 
 fn replay_reproduces(integer_pixels: bool) {
-    let dir = std::env::temp_dir().join(format!(
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!(
         "gft-simfiles-{}-{integer_pixels}",
         std::process::id()
     ));
@@ -106,7 +106,8 @@ fn replay_from_truth_snapshot_reproduces_integer_pixels() {
 /// primary header and the keyword; a missing one (pipeline products) is accepted.
 #[test]
 fn unknown_dpr_type_is_an_error() {
-    let dir = std::env::temp_dir().join(format!("gft-dpr-{}", std::process::id()));
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("gft-dpr-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("bias.fits");
