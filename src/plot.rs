@@ -750,6 +750,28 @@ mod tests {
         let _ = std::fs::remove_dir_all(&dir);
     }
 
+    /// The encoder's file decodes to the RGB pixels it was given (every filter type and row
+    /// boundary exercised by a noisy image), and a file that cannot be created is an error.
+    #[test]
+    fn encoded_png_decodes_to_the_pixels() {
+        let dir = tmp_dir("encode");
+        let size = (123u32, 45u32);
+        let rgb: Vec<u8> = (0..size.0 * size.1 * 3)
+            .map(|i| (i.wrapping_mul(2654435761) >> 13) as u8)
+            .collect();
+        let path = dir.join("x.png");
+        encode_png(&path, size, &rgb).unwrap();
+        let decoder = png::Decoder::new(std::fs::File::open(&path).unwrap());
+        let mut reader = decoder.read_info().unwrap();
+        let mut buf = vec![0u8; reader.output_buffer_size()];
+        let info = reader.next_frame(&mut buf).unwrap();
+        assert_eq!((info.width, info.height), size);
+        assert_eq!(info.color_type, png::ColorType::Rgb);
+        assert_eq!(&buf[..info.buffer_size()], &rgb[..]);
+        assert!(encode_png(&dir.join("no/such/dir.png"), size, &rgb).is_err());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
     fn png_size(path: &Path) -> (u32, u32) {
         let bytes = std::fs::read(path).unwrap();
         assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "PNG signature");

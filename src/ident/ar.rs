@@ -9,7 +9,7 @@
 
 use faer::Mat;
 
-/// Steps that [`predict_first`] handles on the stack; the real-time core uses `n_DIT` = 2 or 3.
+/// Steps that [`predict_first`] handles on the stack.
 const STACK_STEPS: usize = 64;
 
 /// The random-walk model of order `order`: `v = (1, 0, …, 0)`.
@@ -61,8 +61,9 @@ pub fn v_from_p(p: &[f64]) -> Vec<f64> {
 ///
 /// `x[0]` is the newest value, as in the state of Sect. "sec:eqState". Iterating the AR recursion
 /// costs `O(n · steps)` instead of the `O(n² · steps)` of a matrix power, and for `steps ≤ 64` it
-/// does not allocate (the real-time core calls it every DIT with `steps = n_DIT`,
-/// Eq. "eq:ucompd"). `steps = 0` returns `x[0]`.
+/// does not allocate. (The real-time core takes the n_DIT-step prediction of Eq. "eq:ucompd" as
+/// one dot product with `e₁ᵀ A_V^{n_DIT}`, `rt::pd::horizon_row`, tested against this.)
+/// `steps = 0` returns `x[0]`.
 ///
 /// # Panics
 /// If `x.len() != v.len()`.

@@ -627,7 +627,7 @@ impl Fits {
         check(status)
     }
 
-    /// Write logical values (`L` column) from row 1 on.
+    /// Write logical values (`L` column) from row `row0` (0-based) on.
     fn write_logical(&self, col: c_int, row0: usize, data: &[bool]) -> St<()> {
         if data.is_empty() {
             return Ok(());
@@ -1383,10 +1383,10 @@ fn parse_tdim(s: &str) -> Option<Vec<usize>> {
     inner.split(',').map(|x| x.trim().parse().ok()).collect()
 }
 
-/// Write one table as a new HDU.
 /// Bytes of table rows written per block: half of cfitsio's record buffers (40 of 2880 bytes).
 const WRITE_BLOCK_BYTES: usize = 20 * 2880;
 
+/// Write one table as a new HDU.
 fn write_table_hdu(fits: &Fits, file: &Path, t: &Table) -> Result<(), IoError> {
     let ext = t.extname.as_str();
     if ext.trim().is_empty() || !printable_ascii(ext) {
@@ -1638,6 +1638,8 @@ pub fn write_tables(
 pub struct TablesWriter {
     fits: Fits,
     target: TempTarget,
+    /// A write failed: the file may hold half a table, and `finish` refuses to complete it.
+    failed: bool,
 }
 
 impl TablesWriter {
@@ -1649,17 +1651,40 @@ impl TablesWriter {
         fits.create_primary()
             .map_err(|s| IoError::content(path, PRIMARY, None, status_text(s)))?;
         write_keywords(&fits, path, PRIMARY, &header.keywords, true)?;
-        Ok(TablesWriter { fits, target })
+        Ok(TablesWriter {
+            fits,
+            target,
+            failed: false,
+        })
     }
 
-    /// Append one binary table.
+    /// Append one binary table. After an error the writer only refuses: its file is never
+    /// completed.
     pub fn write(&mut self, table: &Table) -> Result<(), IoError> {
-        write_table_hdu(&self.fits, &self.target.path, table)
+        if self.failed {
+            return Err(file_err(
+                &self.target.path,
+                "an earlier table could not be written",
+            ));
+        }
+        let r = write_table_hdu(&self.fits, &self.target.path, table);
+        self.failed = r.is_err();
+        r
     }
 
     /// Close the file and rename it into place.
     pub fn finish(self) -> Result<(), IoError> {
-        let TablesWriter { fits, target } = self;
+        let TablesWriter {
+            fits,
+            target,
+            failed,
+        } = self;
+        if failed {
+            return Err(file_err(
+                &target.path,
+                "an earlier table could not be written",
+            ));
+        }
         fits.close().map_err(|s| {
             file_err(
                 &target.path,
@@ -2485,7 +2510,8 @@ pub struct FitsRecording {
     times: TimeColumn,
     data: DataHdu,
     opdc_hdu: Option<c_int>,
-    /// `OPDC` TIME, scanned at the first OPDC access, and the table's columns.
+    /// `OPDC` TIME (checked and unwrapped as it is read) and the table's columns, listed at the
+    /// first OPDC access.
     opdc_times: Option<(TimeColumn, OpdcColumns)>,
     /// The file's memory map, when it is an uncompressed FITS file (see `src/io/fits/mapped.rs`).
     map: Option<std::sync::Arc<memmap2::Mmap>>,

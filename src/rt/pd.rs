@@ -68,9 +68,11 @@ pub struct PdModel {
     pub gain: [[f64; AR_ORDER]; N_BASE],
     /// Prediction horizon n_DIT.
     pub n_dit: usize,
-    /// `C_V A_V^{n_DIT}` per baseline ([`horizon_row`]): the n_DIT-step prediction of
-    /// Eq. "eq:ucompd" as one dot product with `x̂`.
-    pub horizon: [[f64; AR_ORDER]; N_BASE],
+    /// `C_V A_V^{n_DIT}` per baseline ([`horizon_row`] of `v` and `n_dit`, made with them by
+    /// `Core::new`): the n_DIT-step prediction of Eq. "eq:ucompd" as one dot product with `x̂`.
+    /// (It rounds differently from n_DIT chained predictions, except for the random walk, where
+    /// both are `x̂₁` exactly.)
+    pub(super) horizon: [[f64; AR_ORDER]; N_BASE],
     /// Which gain the controller uses.
     pub controller: PdController,
     /// AR innovation variance σ_v² per baseline (rad²), propagated by the time-varying filter.

@@ -118,7 +118,11 @@ fn split_halves_are_core_step_and_allocation_free() {
             }
         });
         assert_eq!(n, 0, "{pol:?}: {n} allocations in 3000 DITs");
-        assert!(got == want, "{pol:?}: the halves differ from Core::step");
+        // Debug text, not `==`: −0.0 and +0.0 must differ too, and NaN equal itself.
+        assert!(
+            format!("{got:?}") == format!("{want:?}"),
+            "{pol:?}: the halves differ from Core::step"
+        );
         assert!(want.iter().any(|t| t.lost[2]) && want.iter().any(|t| t.rank == 3));
         // The last frame's coherent fluxes are the same too.
         assert_eq!(estimator.coherent_flux(), whole.coherent_flux());

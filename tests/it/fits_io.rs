@@ -605,7 +605,7 @@ fn generic_tables_round_trip_every_column_type() {
 fn tables_larger_than_the_write_buffers_round_trip() {
     let dir = TempDir::new("big-table");
     let path = dir.file("big.fits");
-    // 171 bytes per row: blocks of 336 rows; 5000 rows make 15 blocks, the last one short.
+    // 111 bytes per row: blocks of 518 rows; 5000 rows make 10 blocks, the last one short.
     let n = 5000;
     let f64s: Vec<f64> = (0..3 * n).map(|i| i as f64 * 0.25 - 1e5).collect();
     let f32s: Vec<f32> = (0..n).map(|i| -(i as f32) / 7.0).collect();
@@ -759,6 +759,11 @@ fn tables_larger_than_the_write_buffers_round_trip() {
     let mut w = TablesWriter::create(&p3, &Header::default(), false).unwrap();
     w.write(&t2).unwrap();
     drop(w);
+    // A table that cannot be written (no EXTNAME) poisons the writer: nothing is completed.
+    let mut w = TablesWriter::create(&p3, &Header::default(), false).unwrap();
+    assert!(w.write(&Table::new(" ")).is_err());
+    assert!(w.write(&t2).is_err());
+    assert!(w.finish().is_err());
     assert_eq!(dir.entries(), vec!["big.fits", "one-by-one.fits"]);
 }
 
