@@ -16,6 +16,7 @@
 //! zero size.
 
 use crate::analysis::psd::{Integration, Psd};
+use plotters::coord::combinators::WithKeyPoints;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use plotters::style::{register_font, FontStyle};
@@ -194,10 +195,10 @@ impl LineChart {
             }
             match (self.log_x, self.log_y) {
                 (false, false) => draw!(builder.build_cartesian_2d(x0..x1, y0..y1)),
-                (true, false) => draw!(builder.build_cartesian_2d((x0..x1).log_scale(), y0..y1)),
-                (false, true) => draw!(builder.build_cartesian_2d(x0..x1, (y0..y1).log_scale())),
+                (true, false) => draw!(builder.build_cartesian_2d(log_axis(x0, x1), y0..y1)),
+                (false, true) => draw!(builder.build_cartesian_2d(x0..x1, log_axis(y0, y1))),
                 (true, true) => {
-                    draw!(builder.build_cartesian_2d((x0..x1).log_scale(), (y0..y1).log_scale()))
+                    draw!(builder.build_cartesian_2d(log_axis(x0, x1), log_axis(y0, y1)))
                 }
             }
             Ok(())
@@ -391,6 +392,69 @@ pub fn psd_figure(title: &str, curves: &[(String, &Psd)]) -> PanelFigure {
 }
 
 /// The range of the valid values, None when there is none.
+/// A logarithmic axis over `[lo, hi]` with tick labels at 1, 2, 5 × 10ᵏ (every 10ᵏ above three
+/// decades, every digit below one) and light grid lines at the other digits: plotters' own log
+/// axis labels only powers of ten, so an axis within one decade (the S/N of an exposure) had
+/// no label at all.
+fn log_axis(lo: f64, hi: f64) -> WithKeyPoints<LogCoord<f64>> {
+    let (key, light) = log_ticks(lo, hi);
+    (lo..hi)
+        .log_scale()
+        .with_key_points(key)
+        .with_light_points(light)
+}
+
+/// Tick values (labelled, light) of [`log_axis`].
+fn log_ticks(lo: f64, hi: f64) -> (Vec<f64>, Vec<f64>) {
+    let decades = (hi / lo).log10();
+    let labelled: &[f64] = if decades > 3.0 {
+        &[1.0]
+    } else if decades > 1.0 {
+        &[1.0, 2.0, 5.0]
+    } else {
+        &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0]
+    };
+    let (mut key, mut light) = (vec![], vec![]);
+    let (k0, k1) = (lo.log10().floor() as i32, hi.log10().ceil() as i32);
+    // d·10ᵏ as the nearest double of the decimal (0.3, not 3 × 0.1 = 0.30000000000000004), so
+    // that labels print as written.
+    let scaled = |d: f64, k: i32| {
+        if k >= 0 {
+            d * 10f64.powi(k)
+        } else {
+            d / 10f64.powi(-k)
+        }
+    };
+    for k in k0..=k1 {
+        for d in 1..10 {
+            let v = scaled(d as f64, k);
+            if v < lo || v > hi {
+                continue;
+            }
+            if labelled.contains(&(d as f64)) {
+                key.push(v);
+            } else if decades <= 6.0 {
+                light.push(v);
+            }
+        }
+    }
+    if key.len() < 2 {
+        // Narrower than from one digit to the next: five points, two significant digits, the
+        // repeats dropped.
+        key = (0..5)
+            .map(|i| {
+                let v = lo * (hi / lo).powf(i as f64 / 4.0);
+                let k = v.log10().floor() as i32 - 1;
+                scaled((v / scaled(1.0, k)).round(), k)
+            })
+            .filter(|v| (lo..=hi).contains(v))
+            .collect();
+        key.dedup();
+        light.clear();
+    }
+    (key, light)
+}
+
 fn finite_range(values: impl Iterator<Item = f64>, log: bool) -> Option<(f64, f64)> {
     let v: Vec<f64> = values
         .filter(|v| v.is_finite() && (!log || *v > 0.0))
@@ -601,13 +665,13 @@ impl PanelFigure {
                 match (self.log_x, panel.log_y) {
                     (false, false) => draw!(builder.build_cartesian_2d(x0..x1, y0..y1)),
                     (true, false) => {
-                        draw!(builder.build_cartesian_2d((x0..x1).log_scale(), y0..y1))
+                        draw!(builder.build_cartesian_2d(log_axis(x0, x1), y0..y1))
                     }
                     (false, true) => {
-                        draw!(builder.build_cartesian_2d(x0..x1, (y0..y1).log_scale()))
+                        draw!(builder.build_cartesian_2d(x0..x1, log_axis(y0, y1)))
                     }
                     (true, true) => {
-                        draw!(builder.build_cartesian_2d((x0..x1).log_scale(), (y0..y1).log_scale()))
+                        draw!(builder.build_cartesian_2d(log_axis(x0, x1), log_axis(y0, y1)))
                     }
                 }
             }
@@ -711,10 +775,10 @@ impl ScatterChart {
             }
             match (self.log_x, self.log_y) {
                 (false, false) => draw!(builder.build_cartesian_2d(x0..x1, y0..y1)),
-                (true, false) => draw!(builder.build_cartesian_2d((x0..x1).log_scale(), y0..y1)),
-                (false, true) => draw!(builder.build_cartesian_2d(x0..x1, (y0..y1).log_scale())),
+                (true, false) => draw!(builder.build_cartesian_2d(log_axis(x0, x1), y0..y1)),
+                (false, true) => draw!(builder.build_cartesian_2d(x0..x1, log_axis(y0, y1))),
                 (true, true) => {
-                    draw!(builder.build_cartesian_2d((x0..x1).log_scale(), (y0..y1).log_scale()))
+                    draw!(builder.build_cartesian_2d(log_axis(x0, x1), log_axis(y0, y1)))
                 }
             }
             Ok(())
@@ -770,6 +834,33 @@ mod tests {
         assert_eq!(&buf[..info.buffer_size()], &rgb[..]);
         assert!(encode_png(&dir.join("no/such/dir.png"), size, &rgb).is_err());
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// Log-axis ticks: every digit within a decade, 1-2-5 up to three decades, powers of ten
+    /// beyond (without light lines past six), and up to five rounded points inside a range
+    /// narrower than one digit step.
+    #[test]
+    fn log_ticks_label_every_range() {
+        let (key, light) = log_ticks(14.0, 60.0);
+        assert_eq!(key, vec![20.0, 30.0, 40.0, 50.0, 60.0]);
+        assert!(light.is_empty());
+        let (key, light) = log_ticks(0.3, 200.0);
+        assert_eq!(
+            key,
+            vec![0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0]
+        );
+        assert!(light.contains(&3.0) && light.contains(&0.3) && !light.contains(&2.0));
+        let (key, light) = log_ticks(1e-9, 30.0);
+        assert_eq!(key.len(), 11);
+        assert!(key
+            .iter()
+            .all(|v| (v.log10() - v.log10().round()).abs() < 1e-12));
+        assert!(light.is_empty());
+        let (key, _) = log_ticks(14.0, 16.0);
+        assert_eq!(key, vec![14.0, 15.0, 16.0]);
+        assert!(key.iter().all(|v| (14.0..=16.0).contains(v)), "{key:?}");
+        let (key, _) = log_ticks(0.31, 0.34);
+        assert_eq!(format!("{key:?}"), "[0.31, 0.32, 0.33, 0.34]");
     }
 
     fn png_size(path: &Path) -> (u32, u32) {
