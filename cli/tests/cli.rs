@@ -1002,7 +1002,8 @@ fn replay_bad_input() {
 
 /// `fit-atmosphere` on a recording computes the POL through the core as `replay` does: the fit
 /// equals the one of replay's `pol.parquet` of the same recording (the table holds µm, the
-/// conversion back to rad is exact to rounding).
+/// conversion back to rad is exact to rounding); `replay --ar` then uses that fit, with
+/// `--dark`.
 #[test]
 fn fit_atmosphere_on_a_recording_equals_the_fit_of_replays_pol() {
     let dir = tmpdir("fit-rec");
@@ -1055,6 +1056,52 @@ fn fit_atmosphere_on_a_recording_equals_the_fit_of_replays_pol() {
         dir.join("c.fits").to_str().unwrap(),
     ]);
     assert_clean_failure(&o, &["--p2vm"]);
+
+    // replay --ar (that fit as the PD model) --dark (a DARK exposure of the same simulated
+    // instrument instead of the P2VM's dark): both are used, named in the summary with their
+    // checksums, and the at-good residual stays in its range.
+    let dark = dir.join("dark.fits");
+    let o = run(&[
+        "simulate",
+        "dark",
+        "--duration",
+        "1",
+        "--seed",
+        "11",
+        "--instrument-seed",
+        "1",
+        "-q",
+        "-o",
+        dark.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let a_fits = dir.join("a.fits");
+    let s = replay_sample(
+        &dir.join("replay-ar"),
+        &[
+            "--no-plots",
+            "--ar",
+            a_fits.to_str().unwrap(),
+            "--dark",
+            dark.to_str().unwrap(),
+        ],
+    );
+    let model = s["pd_model"].as_str().unwrap();
+    assert!(
+        model.starts_with("AR(30) of") && model.contains("a.fits"),
+        "{model}"
+    );
+    let roles: Vec<&str> = s["inputs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| f["role"].as_str().unwrap())
+        .collect();
+    assert_eq!(roles, ["recording", "p2vm", "piezo", "ar", "dark"]);
+    for b in s["baselines"].as_array().unwrap() {
+        let rms = b["residual_rms_nm_noise_subtracted"].as_f64().unwrap();
+        assert!((50.0..200.0).contains(&rms), "{b}");
+    }
 }
 
 /// `--controller` re-runs the loop on the reconstructed POL: the summary reports the chosen

@@ -968,6 +968,71 @@ pub fn load_piezo(path: &std::path::Path) -> Result<[[f64; 5]; N_TEL], crate::io
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A piezo product made for other beams (a missing beam, a beam outside 1..4), a delay-line
+    /// fit, or a non-positive gain: errors naming the file, `PIEZO_FIT` and the column; a
+    /// product of the four beams in any row order loads.
+    #[test]
+    fn load_piezo_refuses_products_for_other_beams() {
+        use crate::io::fits::{write_tables, Column, ColumnData, Table};
+        let dir = std::env::temp_dir().join(format!("gft-loadpiezo-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let write = |name: &str, beams: &[i32], unit: &str, gain: f64| {
+            let path = dir.join(name);
+            let taps: Vec<f64> = beams
+                .iter()
+                .flat_map(|&b| [0.0, gain * b as f64, 0.0, 0.0, 0.0])
+                .collect();
+            let t = Table::new("PIEZO_FIT")
+                .with_column(Column::new(
+                    "BEAM",
+                    "",
+                    ColumnData::I32 {
+                        values: beams.to_vec(),
+                        repeat: 1,
+                    },
+                ))
+                .with_column(Column::new(
+                    "TAPS",
+                    unit,
+                    ColumnData::F64 {
+                        values: taps,
+                        repeat: 5,
+                    },
+                ));
+            write_tables(&path, &crate::io::Header::default(), &[t], true).unwrap();
+            path
+        };
+        let ok = load_piezo(&write("ok.fits", &[4, 2, 3, 1], "rad/V", 5.0)).unwrap();
+        assert_eq!(ok[3][1], 20.0);
+        assert_eq!(ok[0][1], 5.0);
+        let text = |p: std::path::PathBuf| load_piezo(&p).unwrap_err().to_string();
+        for (name, beams, unit, gain, what) in [
+            (
+                "three.fits",
+                &[1, 2, 3][..],
+                "rad/V",
+                5.0,
+                "no row for beam 4",
+            ),
+            ("five.fits", &[1, 2, 3, 5][..], "rad/V", 5.0, "beam 5"),
+            ("dl.fits", &[1, 2, 3, 4][..], "rad/m", 5.0, "rad/m"),
+            (
+                "neg.fits",
+                &[1, 2, 3, 4][..],
+                "rad/V",
+                -5.0,
+                "must be positive",
+            ),
+        ] {
+            let m = text(write(name, beams, unit, gain));
+            assert!(
+                m.contains(name) && m.contains("PIEZO_FIT") && m.contains(what),
+                "{m}"
+            );
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
     use crate::config::TABLE_GAIN_TAPS;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;

@@ -89,6 +89,38 @@ fn nan_pixels_are_excluded_and_snr_falls() {
     );
 }
 
+/// Saturated pixels (at or above `pixels.saturation_adu`) are excluded like NaN ones: the
+/// frame's count says how many, the telemetry stays finite, and a core without a saturation
+/// level keeps them.
+#[test]
+fn saturated_pixels_are_excluded() {
+    let inst = Loop::noisy_instrument(7.0, 4.0);
+    let mut sat_cfg = CoreConfig::default();
+    sat_cfg.pixels.saturation_adu = Some(60000.0);
+    let mut lp = Loop::new(CoreConfig::default(), inst.clone(), 9, true);
+    let mut with_level = Core::new(sat_cfg, &inst).unwrap();
+    let mut without = Core::new(CoreConfig::default(), &inst).unwrap();
+    for k in 0..500 {
+        let t = lp.time();
+        lp.step(&[0.0, 0.3, 0.1, -0.2], &[800.0; 4]);
+        let mut px = lp.pixels.clone();
+        // Output C of region 21 saturated in three channels, one of them exactly at the level.
+        px[inst.pixel_index(21, 0, 0)] = 65535.0;
+        px[inst.pixel_index(21, 3, 0)] = 61000.0;
+        px[inst.pixel_index(21, 5, 0)] = 60000.0;
+        let f = Frame {
+            time_s: t,
+            pixels: &px,
+        };
+        let d = with_level.step(&f).unwrap();
+        assert_eq!(d.excluded_pixels, 3, "DIT {k}");
+        for x in d.phi.iter().chain(d.u.iter()).chain(d.flux.iter()) {
+            assert!(x.is_finite(), "non-finite telemetry at DIT {k}");
+        }
+        assert_eq!(without.step(&f).unwrap().excluded_pixels, 0);
+    }
+}
+
 /// A beam with no flux from the start: that telescope is lost, the other three track (rank 2),
 /// commands stay finite.
 #[test]

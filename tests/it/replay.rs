@@ -11,7 +11,7 @@ use gravity_ft::rt::TrackState;
 use gravity_ft::sim::scenario::{self, FrameSink, Scenario, SimConfig, Truth};
 use gravity_ft::sim::truth::{read_instrument, read_text, truth_tables};
 use std::f64::consts::PI;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 struct Sink<'a>(&'a mut FitsWriter);
 
@@ -84,6 +84,8 @@ struct Collect {
     u_piezo: Vec<[f64; N_TEL]>,
     gd_jumps: [usize; N_BASE],
     u_search_moved: bool,
+    /// DITs flagged as following a gap in TIME.
+    after_gap: Vec<usize>,
 }
 
 impl ReplayObserver for Collect {
@@ -97,6 +99,9 @@ impl ReplayObserver for Collect {
             self.gd_jumps[b] += d.gd_jump[b] as usize;
         }
         self.u_search_moved |= d.telemetry.u_search.iter().any(|u| u.abs() > 1.0);
+        if d.after_gap {
+            self.after_gap.push(d.index);
+        }
         Ok(())
     }
 }
@@ -258,6 +263,74 @@ fn replay_without_opdc_has_no_pol() {
     assert_eq!(stats.n_with_opdc, 0);
     assert!(c.pol.iter().all(|p| p.iter().all(|x| x.is_nan())));
     assert!(c.state.iter().all(|s| *s == TrackState::Tracking));
+}
+
+/// Writes every frame but those of `skip` (a gap in TIME; their OPDC rows stay in the file).
+struct Skip<'a> {
+    writer: &'a mut FitsWriter,
+    seen: usize,
+    skip: std::ops::Range<usize>,
+}
+
+impl FrameSink for Skip<'_> {
+    fn frames(&mut self, block: &FrameBlock) -> Result<(), IoError> {
+        let mut kept = FrameBlock::default();
+        let npix = block.pix.len() / block.len().max(1);
+        for i in 0..block.len() {
+            if !self.skip.contains(&(self.seen + i)) {
+                kept.time_us.push(block.time_us[i]);
+                kept.pix.extend_from_slice(block.frame(i, npix));
+            }
+        }
+        self.seen += block.len();
+        self.writer.write_frames(&kept)
+    }
+}
+
+/// A gap in TIME (100 frames missing, 0.11 s): listed with its position and length, flagged on
+/// the DIT after it, the POL re-anchored; the OPDC rows of the missing frames are skipped and
+/// every other frame keeps its recorded row.
+#[test]
+fn a_gap_in_time_is_listed_and_the_pol_reanchored() {
+    let mut cfg = SimConfig::preset("at-good").unwrap();
+    cfg.duration_s = 3.0;
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("gft-replay-gap-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("obs.fits");
+    let inst = scenario::simulated_instrument(&cfg, 1);
+    let layout = scenario::exposure_layout(&inst);
+    let header = scenario::exposure_header(Scenario::Observation, &cfg, 0);
+    let mut w = FitsWriter::create(&path, &header, &layout, PixelType::F32, false).unwrap();
+    let mut sink = Skip {
+        writer: &mut w,
+        seen: 0,
+        skip: 1500..1600,
+    };
+    let (_h, _l, opdc, truth) =
+        scenario::run(Scenario::Observation, &cfg, 3, 1, &mut sink, &mut |_, _| {}).unwrap();
+    w.finish(Some(&opdc), &[]).unwrap();
+    let mut rec = FitsRecording::open(&path).unwrap();
+    assert_eq!(rec.n_frames(), 2627);
+    let mut c = Collect::default();
+    let stats = run(&mut rec, snapshot_setup(&truth), &mut c, &mut |_, _| {}).unwrap();
+    let gap_us = truth.time_us[1600] - truth.time_us[1499];
+    assert_eq!(stats.gaps, vec![(1500, gap_us)]);
+    assert_eq!(stats.n_with_opdc, 2627);
+    assert!(
+        stats.pol_reanchors.iter().all(|&n| n >= 1),
+        "{:?}",
+        stats.pol_reanchors
+    );
+    assert_eq!(c.after_gap, vec![1500]);
+    // The POL is back and finite once the group delay has re-anchored it.
+    assert!(
+        c.pol[1700].iter().all(|p| p.is_finite()),
+        "{:?}",
+        c.pol[1700]
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// A `TIME` that stops increasing in the middle of the exposure: the replay stops with an error
