@@ -489,18 +489,10 @@ impl WelchStream {
 /// short-series rule), but with one complex FFT for each pair of segments where both are
 /// usable (see `Welch::accumulate_pair`): replay transforms twelve series per science frame
 /// and for the exposure, and this halves the FFTs.
+#[derive(Debug)]
 pub struct WelchPair {
     a: WelchStream,
     b: WelchStream,
-}
-
-impl std::fmt::Debug for WelchPair {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("WelchPair")
-            .field("a", &self.a)
-            .field("b", &self.b)
-            .finish()
-    }
 }
 
 /// Not a constant: a constant segment is transformed on its own, to keep its exact zeros.

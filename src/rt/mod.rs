@@ -287,7 +287,6 @@ pub struct Controller {
 pub struct Core {
     estimator: Estimator,
     controller: Controller,
-    instrument: Instrument,
 }
 
 impl Core {
@@ -366,7 +365,6 @@ impl Core {
                 state,
                 config,
             },
-            instrument: instrument.clone(),
         })
     }
 
@@ -412,19 +410,21 @@ impl Core {
 
     /// Restore a snapshot taken from a core with the same configuration and instrument.
     pub fn restore(&mut self, state: CoreState) -> Result<(), CoreError> {
-        let fresh = Core::new(self.controller.config.clone(), &self.instrument)?.snapshot();
-        if !state.estimators.fits(&fresh.estimators) {
+        // The core's own windows were sized by `Core::new` and never change length, so they are
+        // the reference a snapshot must fit.
+        let own = &self.controller.state;
+        if !state.estimators.fits(&self.estimator.state) {
             return Err(CoreError::Snapshot(
                 "estimator windows have other lengths, widths or an inconsistent content".into(),
             ));
         }
-        if state.actuators.dl_history.len() != fresh.actuators.dl_history.len() {
+        if state.actuators.dl_history.len() != own.actuators.dl_history.len() {
             return Err(CoreError::Snapshot(
                 "delay-line history length differs".into(),
             ));
         }
-        if !state.mean_flux.same_shape(&fresh.mean_flux)
-            || !state.beam_flux.same_shape(&fresh.beam_flux)
+        if !state.mean_flux.same_shape(&own.mean_flux)
+            || !state.beam_flux.same_shape(&own.beam_flux)
         {
             return Err(CoreError::Snapshot("flux windows differ".into()));
         }
