@@ -1000,6 +1000,203 @@ fn replay_bad_input() {
     assert!(left.is_empty(), "{left:?}");
 }
 
+/// A P2VM of another detector layout than the recording's — other channel count, polarization
+/// mode or pixels per output (simulated recordings with `--nwave 5`, `--split`, `--nx 2`
+/// against the sample's 6-channel combined nx = 1 P2VM) — is refused before anything is
+/// written, naming the recording, the P2VM and what differs.
+#[test]
+fn replay_refuses_a_p2vm_of_another_layout() {
+    let dir = tmpdir("replay-layout");
+    let r = root();
+    let p2vm = r.join("testdata/sim/p2vm.fits");
+    let piezo = r.join("testdata/sim/piezo.fits");
+    for (flags, says) in [
+        (&["--nwave", "5"][..], "5 spectral channels, the P2VM has 6"),
+        (&["--split"][..], "polarization Split, the P2VM is Combined"),
+        (&["--nx", "2"][..], "2 pixels per output, the P2VM/dark 1"),
+    ] {
+        let rec = dir.join(format!("rec{}.fits", flags.join("")));
+        let mut args = vec!["simulate", "observation", "--duration", "0.2", "-q", "-o"];
+        args.push(rec.to_str().unwrap());
+        args.extend_from_slice(flags);
+        let o = run(&args);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let out = dir.join("out");
+        let o = run(&[
+            "replay",
+            rec.to_str().unwrap(),
+            "--p2vm",
+            p2vm.to_str().unwrap(),
+            "--piezo",
+            piezo.to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+        ]);
+        assert_clean_failure(&o, &[rec.to_str().unwrap(), "p2vm.fits", says]);
+        assert!(!out.exists(), "{flags:?}: {} written", out.display());
+    }
+}
+
+/// Saturation (DESIGN.md §10): a recording stored as 16-bit integers clips at 32767 ADU, and
+/// replay excludes the pixels there by default — as many frames have excluded pixels as the
+/// file has frames with a pixel at the ceiling (counted here from the pixels themselves), and
+/// the summary says so. With the test switched off in the configuration, none are excluded.
+#[test]
+fn replay_excludes_the_pixels_an_integer_recording_clips() {
+    let dir = tmpdir("replay-saturation");
+    let rec = dir.join("bright.fits");
+    // 72 000 photons per telescope and DIT put the brightest outputs at the 16-bit ceiling on
+    // some frames only.
+    let o = run(&[
+        "simulate",
+        "observation",
+        "--integer-pixels",
+        "--photons",
+        "72000",
+        "--duration",
+        "1",
+        "-q",
+        "-o",
+        rec.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let clipped = {
+        use gravity_ft::io::{fits::FitsRecording, FrameBlock, Recording};
+        let mut f = FitsRecording::open(&rec).unwrap();
+        let npix = f.layout().npix();
+        let mut block = FrameBlock::default();
+        f.read_frames(0, f.n_frames(), &mut block).unwrap();
+        (0..block.len())
+            .filter(|&i| block.frame(i, npix).iter().any(|&p| p >= 32767.0))
+            .count()
+    };
+    assert!(
+        clipped > 10 && clipped < 900,
+        "{clipped} frames at the ceiling"
+    );
+    let r = root();
+    let replay = |out: &str, extra: &[&str]| {
+        let out = dir.join(out);
+        let mut args = vec![
+            "--json",
+            "replay",
+            rec.to_str().unwrap(),
+            "--p2vm",
+            r.join("testdata/sim/p2vm.fits").to_str().unwrap(),
+            "--piezo",
+            r.join("testdata/sim/piezo.fits").to_str().unwrap(),
+            "--no-plots",
+            "-q",
+            "-o",
+            out.to_str().unwrap(),
+        ]
+        .into_iter()
+        .map(String::from)
+        .collect::<Vec<_>>();
+        args.extend(extra.iter().map(|s| s.to_string()));
+        run_json(&args.iter().map(String::as_str).collect::<Vec<_>>())
+    };
+    let s = replay("default", &[]);
+    assert_eq!(
+        s["replay"]["frames_with_excluded_pixels"].as_u64(),
+        Some(clipped as u64)
+    );
+    let notes = s["notes"].to_string();
+    assert!(notes.contains("32767 ADU"), "{notes}");
+    let cfg = dir.join("no-saturation.toml");
+    std::fs::write(&cfg, "[pixels]\nsaturation_adu = 1e9\n").unwrap();
+    let s = replay("off", &["--config", cfg.to_str().unwrap()]);
+    assert_eq!(s["replay"]["frames_with_excluded_pixels"].as_u64(), Some(0));
+    assert!(!s["notes"].to_string().contains("saturated"));
+}
+
+/// A copy of the shipped sample with its OPDC table changed by `change`.
+fn sample_with_opdc(
+    dir: &std::path::Path,
+    name: &str,
+    change: fn(&mut gravity_ft::io::Opdc),
+) -> std::path::PathBuf {
+    use gravity_ft::io::fits::{FitsRecording, FitsWriter, PixelType};
+    use gravity_ft::io::{FrameBlock, Recording};
+    let mut rec = FitsRecording::open(&root().join("testdata/sim/obs_at_good.fits")).unwrap();
+    let mut block = FrameBlock::default();
+    rec.read_frames(0, rec.n_frames(), &mut block).unwrap();
+    let mut opdc = rec.opdc().unwrap().unwrap();
+    change(&mut opdc);
+    let path = dir.join(name);
+    let mut w =
+        FitsWriter::create(&path, rec.header(), rec.layout(), PixelType::F32, false).unwrap();
+    w.write_frames(&block).unwrap();
+    w.finish(Some(&opdc), &[]).unwrap();
+    path
+}
+
+/// Missing OPDC columns (issue "replay", bad input): without `PIEZO_DL_OFFSET` the replay still
+/// recomputes estimators, states and commands, writes them, and says the POL is unavailable
+/// (no PSD, NaN POL figures); without `VLTI_DL_OFFSET` the POL is computed with still delay
+/// lines and the summary says so.
+#[test]
+fn replay_with_opdc_columns_missing() {
+    let dir = tmpdir("replay-opdc-columns");
+    let r = root();
+    let replay = |rec: &std::path::Path, out: &std::path::Path| {
+        run_json(&[
+            "--json",
+            "replay",
+            rec.to_str().unwrap(),
+            "--p2vm",
+            r.join("testdata/sim/p2vm.fits").to_str().unwrap(),
+            "--piezo",
+            r.join("testdata/sim/piezo.fits").to_str().unwrap(),
+            "--no-plots",
+            "-q",
+            "-o",
+            out.to_str().unwrap(),
+        ])
+    };
+    let full = replay(&r.join("testdata/sim/obs_at_good.fits"), &dir.join("full"));
+
+    let rec = sample_with_opdc(&dir, "no-piezo.fits", |o| {
+        o.piezo_dl_offset = None;
+        o.sim_u_piezo = None;
+    });
+    let out = dir.join("no-piezo");
+    let s = replay(&rec, &out);
+    let notes = s["notes"].to_string();
+    assert!(notes.contains("POL unavailable"), "{notes}");
+    assert_eq!(s["replay"]["pol_available"], false);
+    let columns = s["replay"]["opdc_columns"].to_string();
+    assert!(
+        !columns.contains("PIEZO_DL_OFFSET") && columns.contains("STATE"),
+        "{columns}"
+    );
+    assert!(out.join("telemetry.parquet").is_file());
+    assert!(!out.join("psd.parquet").exists());
+    // The core's own figures do not depend on the recorded commands.
+    for b in 0..6 {
+        let (a, f) = (&s["baselines"][b], &full["baselines"][b]);
+        assert!(a["residual_rms_nm"].is_number() && a["median_snr"].is_number());
+        assert_eq!(a["residual_rms_nm"], f["residual_rms_nm"], "baseline {b}");
+        assert_eq!(a["median_snr"], f["median_snr"], "baseline {b}");
+        assert!(
+            a["pol_rms_nm"].is_null(),
+            "baseline {b}: POL {}",
+            a["pol_rms_nm"]
+        );
+        assert!(f["pol_rms_nm"].as_f64().unwrap() > 0.0);
+    }
+
+    let rec = sample_with_opdc(&dir, "no-dl.fits", |o| {
+        o.vlti_dl_offset = None;
+        o.sim_dl = None;
+    });
+    let s = replay(&rec, &dir.join("no-dl"));
+    let notes = s["notes"].to_string();
+    assert!(notes.contains("no VLTI_DL_OFFSET"), "{notes}");
+    assert_eq!(s["replay"]["pol_available"], true);
+    assert!(!full["notes"].to_string().contains("VLTI_DL_OFFSET"));
+}
+
 /// `fit-atmosphere` on a recording computes the POL through the core as `replay` does: the fit
 /// equals the one of replay's `pol.parquet` of the same recording (the table holds µm, the
 /// conversion back to rad is exact to rounding); `replay --ar` then uses that fit, with

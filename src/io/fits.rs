@@ -2317,6 +2317,24 @@ struct DataHdu {
     num: c_int,
     pix_col: c_int,
     nrows: usize,
+    /// The largest value `PIX` can hold, when it is stored as integers (see [`integer_ceiling`]).
+    pix_ceiling: Option<f64>,
+}
+
+/// The largest value an integer column can hold after its `TSCAL`/`TZERO` (the current HDU):
+/// a detector pixel stored there is clipped, i.e. saturated. `None` for floating-point storage,
+/// which clips nothing.
+fn integer_ceiling(fits: &Fits, c: &ColInfo) -> St<Option<f64>> {
+    let (lo, hi) = match c.typecode.abs() {
+        TBYTE => (0.0, f64::from(u8::MAX)),
+        TSHORT => (f64::from(i16::MIN), f64::from(i16::MAX)),
+        TLONG => (f64::from(i32::MIN), f64::from(i32::MAX)),
+        TLONGLONG => (i64::MIN as f64, i64::MAX as f64),
+        _ => return Ok(None),
+    };
+    let scale = fits.key_f64(&format!("TSCAL{}", c.num))?.unwrap_or(1.0);
+    let zero = fits.key_f64(&format!("TZERO{}", c.num))?.unwrap_or(0.0);
+    Ok(Some((lo * scale + zero).max(hi * scale + zero)))
 }
 
 /// Read the layout and check `PIX` of `data_ext` (IMAGING_DATA_FT or IMAGING_ERR_FT) against
@@ -2421,6 +2439,7 @@ fn read_ft_layout(
         .map_err(|s| e(Some("PIX"), s))?
         .is_some();
     let dims = fits.tdim(pix.num).map_err(|s| e(Some("PIX"), s))?;
+    let pix_ceiling = integer_ceiling(fits, &pix).map_err(|s| e(Some("PIX"), s))?;
     let pix_err = |m: String| IoError::content(file, data_ext, Some("PIX"), m);
     let (sizex, sizey) = if has_tdim {
         if dims.len() != 2 {
@@ -2495,6 +2514,7 @@ fn read_ft_layout(
             num: data.num,
             pix_col: pix.num,
             nrows,
+            pix_ceiling,
         },
         time,
     ))
@@ -2637,6 +2657,10 @@ impl Recording for FitsRecording {
 
     fn n_frames(&self) -> usize {
         self.times.rows
+    }
+
+    fn pixel_ceiling(&self) -> Option<f64> {
+        self.data.pix_ceiling
     }
 
     fn read_frames(

@@ -564,6 +564,11 @@ pub trait Recording: Send {
     fn layout(&self) -> &Layout;
     /// Number of frames.
     fn n_frames(&self) -> usize;
+    /// The largest value the pixels' storage can hold, when they are stored as integers (a
+    /// pixel there was clipped by the format: saturated). `None` for floating-point pixels.
+    fn pixel_ceiling(&self) -> Option<f64> {
+        None
+    }
     /// Read up to `max` frames starting at frame `start` into `block` (cleared first); returns
     /// the number read (0 at the end).
     fn read_frames(

@@ -146,3 +146,46 @@ fn zero_flux_beam_is_lost_not_a_panic() {
     assert!(tm.weights[0] > 0.0 && tm.weights[2] > 0.0 && tm.weights[4] > 0.0);
     assert_eq!(tm.state, gravity_ft::rt::TrackState::Tracking);
 }
+
+/// `replay::check_instrument`: the sample's own P2VM fits the sample; one whose wavelengths,
+/// region order, polarization, channel count or pixels per output differ is refused naming the
+/// recording and what differs (the CLI test `replay_refuses_a_p2vm_of_another_layout` covers
+/// the same through simulated recordings of other layouts).
+#[test]
+fn a_p2vm_that_does_not_describe_the_recording_is_refused() {
+    use gravity_ft::calib::product::load_p2vm;
+    use gravity_ft::io::fits::FitsRecording;
+    use gravity_ft::io::Recording;
+    use gravity_ft::replay::check_instrument;
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let rec = FitsRecording::open(&root.join("testdata/sim/obs_at_good.fits")).unwrap();
+    let inst = load_p2vm(&root.join("testdata/sim/p2vm.fits"))
+        .unwrap()
+        .instrument(None, rec.header().gain())
+        .unwrap();
+    check_instrument(&rec, &inst).unwrap();
+    let refused = |change: &dyn Fn(&mut Instrument), says: &str| {
+        let mut other = inst.clone();
+        change(&mut other);
+        let e = check_instrument(&rec, &other).unwrap_err().to_string();
+        assert!(e.contains("obs_at_good.fits"), "{e}");
+        assert!(e.contains(says), "{e}");
+    };
+    // A 1 % shift of one channel (the tolerance is 0.1 %).
+    refused(
+        &|i| i.wavelengths_m[2] *= 1.01,
+        "OI_WAVELENGTH channel 2 is 2.1680 µm, the P2VM's 2.1897 µm",
+    );
+    refused(&|i| i.regions.swap(4, 5), "IMAGING_DETECTOR_FT region 5");
+    refused(
+        &|i| i.polarization = Polarization::Split,
+        "polarization Combined, the P2VM is Split",
+    );
+    refused(
+        &|i| {
+            i.wavelengths_m.pop();
+        },
+        "6 spectral channels, the P2VM has 5",
+    );
+    refused(&|i| i.nx = 2, "1 pixels per output, the P2VM/dark 2");
+}

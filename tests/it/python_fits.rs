@@ -70,6 +70,8 @@ fn check(split: bool, nx: usize, integer: bool) {
 
     // Expectations from what we wrote, read back through our own reader for the pixels.
     let mut rec = FitsRecording::open(&path).unwrap();
+    // 16-bit integer storage clips at 32767: replay's default saturation level.
+    assert_eq!(rec.pixel_ceiling(), integer.then_some(f64::from(i16::MAX)));
     let npix = rec.layout().npix();
     let mut block = FrameBlock::default();
     rec.read_frames(0, rec.n_frames(), &mut block).unwrap();
@@ -136,4 +138,67 @@ fn astropy_reads_combined_nx1_float() {
 #[test]
 fn astropy_reads_split_nx2_integer() {
     check(true, 2, true);
+}
+
+/// Unsigned 16-bit pixels as astropy writes them (`I` with `TZERO = 32768`): read as the values
+/// written, and their ceiling is 65535, not the 32767 of the raw signed storage.
+#[test]
+fn unsigned_16_bit_pixels_from_astropy_and_their_ceiling() {
+    let Some(py) = python() else { return };
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("gft-astropy-u16-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("testdata/sim/obs_at_good.fits");
+    let dst = dir.join("u16.fits");
+    let script = r#"
+import sys
+import numpy as np
+from astropy.io import fits
+src, dst = sys.argv[1], sys.argv[2]
+with fits.open(src) as h:
+    t = h["IMAGING_DATA_FT"]
+    pix = t.data["PIX"]
+    u = np.clip(np.round(pix[:50]) + 40000, 0, 65535).astype(np.uint16)
+    u[3, 0, 5] = 65535
+    cols = [fits.Column(name="TIME", format="1J", array=t.data["TIME"][:50]),
+            fits.Column(name="PIX", format=f"{u[0].size}I", dim=t.columns["PIX"].dim,
+                        bzero=32768, array=u)]
+    new = fits.BinTableHDU.from_columns(cols, header=fits.Header([("EXTNAME", "IMAGING_DATA_FT")]))
+    hdus = [new if x.name == "IMAGING_DATA_FT" else x for x in h if x.name != "OPDC"]
+    fits.HDUList(hdus).writeto(dst)
+"#;
+    let out = std::process::Command::new(&py)
+        .arg("-c")
+        .arg(script)
+        .arg(&src)
+        .arg(&dst)
+        .output()
+        .expect("run python");
+    assert!(
+        out.status.success(),
+        "astropy failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let mut original = FitsRecording::open(&src).unwrap();
+    let mut rec = FitsRecording::open(&dst).unwrap();
+    assert_eq!(rec.pixel_ceiling(), Some(f64::from(u16::MAX)));
+    assert_eq!(
+        original.pixel_ceiling(),
+        None,
+        "the sample stores float32 pixels"
+    );
+    let npix = rec.layout().npix();
+    let (mut a, mut b) = (FrameBlock::default(), FrameBlock::default());
+    assert_eq!(rec.read_frames(0, 50, &mut b).unwrap(), 50);
+    original.read_frames(0, 50, &mut a).unwrap();
+    for (i, (x, y)) in a.pix.iter().zip(&b.pix).enumerate() {
+        let want = if i == 3 * npix + 5 {
+            65535.0
+        } else {
+            (x.round() + 40000.0).clamp(0.0, 65535.0)
+        };
+        assert_eq!(*y, want as f32, "pixel {i}");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
 }

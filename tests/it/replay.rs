@@ -86,6 +86,32 @@ struct Collect {
     u_search_moved: bool,
     /// DITs flagged as following a gap in TIME.
     after_gap: Vec<usize>,
+    /// The float32 OPDC columns against their recomputation: the largest
+    /// `|recorded − recomputed| / (ε₃₂·|recomputed| + 1e-9)` over every value of
+    /// `OPD`, `PIEZO_DL_OFFSET`, `VLTI_DL_OFFSET`, `KALMAN_OPD` and `KALMAN_PIEZO`.
+    /// The simulator wrote `x as f32` of the value it computed: rounding to nearest is within
+    /// ε₃₂/2·|x|, and the recomputation is within 1e-9 of the simulator's value, so ≤ 1 means
+    /// "equal to the column's precision".
+    f32_excess: f64,
+    /// Values checked in `f32_excess`.
+    f32_values: usize,
+    /// DITs whose `STATE`, `BASELINE_STATE` or `STEPS` differ from the recomputed ones.
+    code_mismatches: usize,
+    /// The delay lines moved (offload), m.
+    dl_span_m: f64,
+    dl_first: Option<[f64; N_TEL]>,
+}
+
+impl Collect {
+    fn f32_check(&mut self, recorded: Option<&[f64]>, recomputed: &[f64]) {
+        if let Some(r) = recorded {
+            for (a, x) in r.iter().zip(recomputed) {
+                let e = (a - x).abs() / (f64::from(f32::EPSILON) * x.abs() + 1e-9);
+                self.f32_excess = self.f32_excess.max(e);
+                self.f32_values += 1;
+            }
+        }
+    }
 }
 
 impl ReplayObserver for Collect {
@@ -101,6 +127,31 @@ impl ReplayObserver for Collect {
         self.u_search_moved |= d.telemetry.u_search.iter().any(|u| u.abs() > 1.0);
         if d.after_gap {
             self.after_gap.push(d.index);
+        }
+        let tm = d.telemetry;
+        let first = *self.dl_first.get_or_insert(tm.dl_m);
+        for t in 0..N_TEL {
+            self.dl_span_m = self.dl_span_m.max((tm.dl_m[t] - first[t]).abs());
+        }
+        if let Some(r) = d.recorded {
+            self.f32_check(r.opd.as_ref().map(|v| &v[..]), &tm.phi);
+            self.f32_check(r.piezo_volts.as_ref().map(|v| &v[..]), &tm.piezo_volts);
+            self.f32_check(r.dl_m.as_ref().map(|v| &v[..]), &tm.dl_m);
+            self.f32_check(r.kalman_opd.as_ref().map(|v| &v[..]), &tm.kalman_opd);
+            self.f32_check(r.kalman_piezo.as_ref().map(|v| &v[..]), &tm.u_pd);
+            let steps_differ = r.steps.is_some_and(|s| {
+                (0..N_TEL).any(|t| {
+                    let d = (s[t] - tm.u_mod[t]).rem_euclid(2.0 * PI);
+                    d.min(2.0 * PI - d) > 1e-12
+                })
+            });
+            if r.state.is_some_and(|s| s != tm.state as i32)
+                || r.baseline_state
+                    .is_some_and(|b| b as u32 != tm.baseline_state(true))
+                || steps_differ
+            {
+                self.code_mismatches += 1;
+            }
         }
         Ok(())
     }
@@ -139,6 +190,23 @@ fn replay_from_the_snapshot_reproduces_the_commands() {
     assert!(stats.max_dl_diff_m.unwrap() < 1e-12);
     assert_eq!(stats.state_mismatches, 0);
     assert!(stats.gaps.is_empty());
+    assert_every_opdc_column_reproduced(&c, stats.n_with_opdc);
+}
+
+/// Every float32 OPDC column equals its recomputation to its precision, and the integer codes
+/// (`STATE`, `BASELINE_STATE`, `STEPS`) exactly, on every DIT.
+fn assert_every_opdc_column_reproduced(c: &Collect, n_dit: usize) {
+    assert_eq!(
+        c.f32_values,
+        n_dit * (2 * N_BASE + 3 * N_TEL),
+        "columns compared"
+    );
+    assert!(
+        c.f32_excess <= 1.0,
+        "a float32 OPDC value is {:.2} times its precision away from the recomputed one",
+        c.f32_excess
+    );
+    assert_eq!(c.code_mismatches, 0, "STATE/BASELINE_STATE/STEPS differ");
 }
 
 /// POL against the truth atmosphere: per baseline, the OPD of the true pistons; the POL may sit
@@ -162,6 +230,16 @@ fn pol_matches_the_truth_atmosphere_through_a_telescope_loss() {
     // The scenario does what the test claims to cross.
     assert!(c.state.contains(&TrackState::Searching), "no fringe search");
     assert!(c.u_search_moved, "the search did not move the delay lines");
+    assert!(
+        c.gd_jumps.iter().all(|&j| j > 0),
+        "a baseline without a GD 2π jump: {:?}",
+        c.gd_jumps
+    );
+    // The offload moved the delay lines by more than a fringe.
+    assert!(c.dl_span_m > 2.2e-6, "delay lines moved {} m", c.dl_span_m);
+    // From the truth snapshot the replay is the simulator's loop again, through all of it.
+    assert_eq!(stats.n_with_opdc, c.pol.len());
+    assert_every_opdc_column_reproduced(&c, stats.n_with_opdc);
     let dark: Vec<usize> = (0..truth.flux.len())
         .filter(|&n| truth.flux[n][1] < 1.0)
         .collect();

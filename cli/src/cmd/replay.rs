@@ -299,6 +299,15 @@ pub fn setup(args: &CoreInputs, rec: &mut dyn Recording) -> Result<Setup> {
         notes.push("no ESO DET2 SEQ1 DIT: science frames of 0.5 s".into());
         0.5
     });
+    if config.pixels.saturation_adu.is_none() {
+        if let Some(ceiling) = rec.pixel_ceiling() {
+            // DESIGN.md §10: saturated pixels are excluded; integer storage clips at its ceiling.
+            config.pixels.saturation_adu = Some(ceiling);
+            notes.push(format!(
+                "pixels at {ceiling} ADU (the ceiling of the recording's integer PIX) are saturated and excluded"
+            ));
+        }
+    }
     config.piezo.taps = taps;
     let pd_model_source = match args.ar {
         Some(path) => {

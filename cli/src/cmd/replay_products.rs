@@ -896,6 +896,13 @@ impl Products {
                     .into(),
             );
         }
+        if stats.pol_available && !stats.opdc_columns.iter().any(|c| c == "VLTI_DL_OFFSET") {
+            notes.push(
+                "no VLTI_DL_OFFSET: the POL takes the delay lines as still (what they offloaded \
+                 is missing from it)"
+                    .into(),
+            );
+        }
         if !stats.gaps.is_empty() {
             notes.push(format!(
                 "{} gap(s) in TIME; the POL fringe order was re-anchored on the group delay",
