@@ -1037,6 +1037,43 @@ fn replay_refuses_a_p2vm_of_another_layout() {
     }
 }
 
+/// The piezo taps are per DIT: the sample's model, identified at 909 Hz, is refused for a
+/// recording at 303 Hz, before anything is written.
+#[test]
+fn replay_refuses_a_piezo_model_of_another_rate() {
+    let dir = tmpdir("replay-piezo-rate");
+    let rec = dir.join("obs303.fits");
+    let o = run(&[
+        "simulate",
+        "observation",
+        "--rate",
+        "303",
+        "--duration",
+        "0.5",
+        "-q",
+        "-o",
+        rec.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let r = root();
+    let out = dir.join("out");
+    let o = run(&[
+        "replay",
+        rec.to_str().unwrap(),
+        "--p2vm",
+        r.join("testdata/sim/p2vm.fits").to_str().unwrap(),
+        "--piezo",
+        r.join("testdata/sim/piezo.fits").to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+    ]);
+    assert_clean_failure(
+        &o,
+        &["piezo.fits", "identified at 909 Hz", "runs at 303 Hz"],
+    );
+    assert!(!out.exists());
+}
+
 /// Saturation (DESIGN.md §10): a recording stored as 16-bit integers clips at 32767 ADU, and
 /// replay excludes the pixels there by default — as many frames have excluded pixels as the
 /// file has frames with a pixel at the ceiling (counted here from the pixels themselves), and

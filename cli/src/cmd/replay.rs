@@ -255,6 +255,7 @@ pub fn setup(args: &CoreInputs, rec: &mut dyn Recording) -> Result<Setup> {
                     .into(),
             );
         }
+        check_piezo_rate(args.piezo, config.rate_hz, &rec.source())?;
         // The core keeps the simulator's actuator model (its snapshot's histories are in it);
         // the POL uses the identified taps, as on real data.
         return Ok(Setup {
@@ -295,6 +296,7 @@ pub fn setup(args: &CoreInputs, rec: &mut dyn Recording) -> Result<Setup> {
             }
         }
     }
+    check_piezo_rate(args.piezo, config.rate_hz, &rec.source())?;
     config.modulation.science_dit_s = header.science_dit_s().unwrap_or_else(|| {
         notes.push("no ESO DET2 SEQ1 DIT: science frames of 0.5 s".into());
         0.5
@@ -349,6 +351,25 @@ pub fn setup(args: &CoreInputs, rec: &mut dyn Recording) -> Result<Setup> {
         pd_model_source,
         notes,
     })
+}
+
+/// The piezo taps are per DIT (delays of 1..5 frames, Table "tb:gain"): a model identified at
+/// another frame rate than the recording's (its `ESO FT RATE`, when it has one) does not
+/// describe this loop.
+fn check_piezo_rate(piezo: &Path, rate_hz: f64, recording: &str) -> Result<()> {
+    let header = gravity_ft::io::fits::read_primary_header(piezo)
+        .with_context(|| format!("reading the piezo model {}", piezo.display()))?;
+    if let Some(p) = header.ft_period_s().filter(|p| *p > 0.0) {
+        let identified_hz = 1.0 / p;
+        if (identified_hz - rate_hz).abs() > 0.02 * rate_hz {
+            bail!(
+                "{}: the piezo model was identified at {identified_hz:.0} Hz, the recording {recording} \
+                 runs at {rate_hz:.0} Hz; its taps are per DIT: identify the piezos at {rate_hz:.0} Hz",
+                piezo.display()
+            );
+        }
+    }
+    Ok(())
 }
 
 /// DESIGN.md §10: before any fit the PD model is a random walk with σ_v² from the first 5 s of
