@@ -948,6 +948,77 @@ fn replay_csv_format() {
     assert!(s["baselines"][0]["residual_rms_nm"].as_f64().unwrap() > 0.0);
 }
 
+/// `--nperseg`: the spectra of `psd.parquet` use segments of that length (one-sided: n/2 + 1
+/// frequencies spaced by rate/n), and the summary says which.
+#[test]
+fn replay_nperseg_sets_the_welch_segments() {
+    let dir = tmpdir("replay-nperseg");
+    let out = dir.join("out");
+    let s = replay_sample(&out, &["--format", "csv", "--no-plots", "--nperseg", "512"]);
+    assert_eq!(s["psd"]["nperseg"], 512);
+    assert_eq!(s["psd"]["nperseg_requested"], 512);
+    let text = std::fs::read_to_string(out.join("psd.csv")).unwrap();
+    let rows: Vec<&str> = text.lines().skip(1).collect();
+    assert_eq!(rows.len(), 257);
+    let f1: f64 = rows[1].split(',').next().unwrap().parse().unwrap();
+    let rate = num(&s, &["config", "rate_hz"]);
+    assert!(
+        rel(f1, rate / 512.0) < 1e-12,
+        "{f1} Hz vs {} Hz",
+        rate / 512.0
+    );
+    // The default: 4096, shortened to the DITs of the 2727-DIT sample from the first complete
+    // POL on: that needs five recorded commands in the piezo history and a valid group delay to
+    // set the fringe order (the 40-DIT average, DESIGN.md §4.4).
+    let d = replay_sample(&dir.join("default"), &["--no-plots"]);
+    assert_eq!(d["psd"]["nperseg_requested"], 4096);
+    let first = d["psd"]["first_dit"].as_u64().unwrap();
+    assert!(
+        (40..=60).contains(&first),
+        "first complete POL at DIT {first}"
+    );
+    assert_eq!(d["psd"]["nperseg"].as_u64(), Some(2727 - first));
+}
+
+/// `--initial-state` with the truth file also as `--p2vm` (the simulator's own V2PM and
+/// background): the shipped sample replayed from the snapshot at its first frame reproduces
+/// the simulator's double-precision commands to 1e-9 rad and its states exactly. With the
+/// calibrated P2VM instead the estimates, and so the commands, differ (the calibration is not
+/// the truth), and a cold start differs too.
+#[test]
+fn replay_from_the_truth_snapshot_reproduces_the_recorded_loop() {
+    let dir = tmpdir("replay-initial-state");
+    let r = root();
+    let truth = r.join("testdata/sim/obs_at_good.truth.fits");
+    let s = run_json(&[
+        "--json",
+        "replay",
+        r.join("testdata/sim/obs_at_good.fits").to_str().unwrap(),
+        "--p2vm",
+        truth.to_str().unwrap(),
+        "--piezo",
+        r.join("testdata/sim/piezo.fits").to_str().unwrap(),
+        "--initial-state",
+        truth.to_str().unwrap(),
+        "--no-plots",
+        "-q",
+        "-o",
+        dir.join("exact").to_str().unwrap(),
+    ]);
+    let rr = &s["replay"];
+    assert!(num(rr, &["max_command_diff_sim_rad"]) < 1e-9, "{rr}");
+    assert!(num(rr, &["max_dl_diff_m"]) < 1e-12, "{rr}");
+    assert_eq!(rr["state_mismatches"], 0, "{rr}");
+    assert!(s["pd_model"].as_str().unwrap().contains("simulator"));
+    let calibrated = replay_sample(
+        &dir.join("calibrated"),
+        &["--no-plots", "--initial-state", truth.to_str().unwrap()],
+    );
+    assert!(num(&calibrated["replay"], &["max_command_diff_sim_rad"]) > 1e-3);
+    let cold = replay_sample(&dir.join("cold"), &["--no-plots"]);
+    assert!(num(&cold["replay"], &["max_command_diff_sim_rad"]) > 1e-3);
+}
+
 /// Bad input: a P2VM of another detector layout, a piezo product that is not one, a missing
 /// recording — clear errors naming the file, nothing written.
 #[test]

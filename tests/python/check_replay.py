@@ -33,6 +33,63 @@ for c in ["time", "state", "rank", "flux_1", "phi_12", "snr_34", "u_piezo_4", "r
 assert str(tel.schema.field("state").type) == "int64"
 assert str(tel.schema.field("psi_valid").type) == "bool"
 
+# Every family of the issue's telemetry, for every beam, baseline and triangle.
+beams = ["1", "2", "3", "4"]
+triangles = ["123", "124", "134", "234"]
+families = {
+    "flux": beams, "phi": baselines, "var_phi": baselines, "snr": baselines, "psi": baselines,
+    "theta_pd": triangles, "theta_gd": triangles, "weight": baselines, "lost": beams,
+    "u_gd": beams, "u_pd": beams, "u_search": beams, "u_mod": beams, "u": beams,
+    "u_piezo": beams, "piezo_volts": beams, "dl_m": beams, "kalman_opd": baselines,
+    "rec_piezo_volts": beams, "rec_dl_m": beams, "rec_opd": baselines,
+    "rec_kalman_opd": baselines, "rec_kalman_piezo": beams, "rec_steps": beams,
+}
+for fam, idx in families.items():
+    for i in idx:
+        assert f"{fam}_{i}" in tel.column_names, f"{fam}_{i}"
+T = pl.read_parquet(f"{out}/telemetry.parquet")
+col = lambda c: T[c].to_numpy()
+# Relations the core must hold on every DIT (DESIGN.md §4), checked from the table alone:
+# S/N = 1/√(Var Φ); u = u_GD + u_PD + u_search + u_mod (step 12); u_piezo = clip(u − DL) with
+# DL in rad = 2π/λ0·dl_m and the clip at half the piezo range; volts = u_piezo / G_piezo with
+# G_piezo the sum of the piezo model's taps (read here from the model file); rank = 4 − the
+# connected components of the telescopes joined by baselines of weight > 0 (step 6); a lost
+# telescope's baselines have weight 0.
+for b in baselines:
+    v, snr = col(f"var_phi_{b}"), col(f"snr_{b}")
+    m = np.isfinite(v) & (v > 0)
+    assert m.sum() > 0.9 * len(v), b
+    assert np.allclose(snr[m], 1 / np.sqrt(v[m]), rtol=1e-12, atol=0), b
+cfg = summary["config"]
+k = 2 * np.pi / (cfg["lambda0_um"] * 1e-6)
+half = 0.5 * cfg["piezo"]["range_um"] * 2 * np.pi / cfg["lambda0_um"]
+piezo_path = next(f["path"] for f in summary["inputs"] if f["role"] == "piezo")
+with fits.open(piezo_path) as h:
+    pf = h["PIEZO_FIT"].data
+    gain = {int(bm): float(np.sum(t)) for bm, t in zip(pf["BEAM"], pf["TAPS"])}
+for t in beams:
+    parts = sum(col(f"{p}_{t}") for p in ["u_gd", "u_pd", "u_search", "u_mod"])
+    assert np.allclose(col(f"u_{t}"), parts, rtol=0, atol=1e-9), t
+    want = np.clip(col(f"u_{t}") - k * col(f"dl_m_{t}"), -half, half)
+    assert np.allclose(col(f"u_piezo_{t}"), want, rtol=0, atol=1e-9), t
+    assert np.allclose(col(f"piezo_volts_{t}") * gain[int(t)], col(f"u_piezo_{t}"), rtol=1e-12, atol=1e-12), t
+pairs = [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)]
+W = np.column_stack([col(f"weight_{b}") for b in baselines])
+lost = np.column_stack([col(f"lost_{t}") for t in beams])
+for n in range(T.height):
+    parent = list(range(4))
+    def root(x):
+        while parent[x] != x:
+            x = parent[x]
+        return x
+    for (i, j), w in zip(pairs, W[n]):
+        if w > 0:
+            parent[root(i)] = root(j)
+        if lost[n, i] or lost[n, j]:
+            assert w == 0, (n, i, j, w)
+    assert T["rank"][n] == 4 - len({root(x) for x in range(4)}), (n, W[n], T["rank"][n])
+assert set(np.unique(col("state"))) <= {0, 1, 2}
+
 pol = pl.read_parquet(f"{out}/pol.parquet")
 assert pol.height == tel.num_rows
 psd = pl.read_parquet(f"{out}/psd.parquet")
@@ -41,7 +98,9 @@ psd = pl.read_parquet(f"{out}/psd.parquet")
 P = np.column_stack([pol[f"pol_{b}"].to_numpy() for b in baselines])
 start = int(np.argmax(np.all(np.isfinite(P), axis=1)))
 n = pol.height - start
-nperseg = min(4096, n)
+nperseg = min(summary["psd"]["nperseg_requested"], n)
+assert summary["psd"]["first_dit"] == start, (summary["psd"], start)
+assert summary["psd"]["nperseg"] == nperseg, (summary["psd"], nperseg)
 worst = 0.0
 for b in baselines:
     for kind in ["pol", "res"]:
@@ -81,4 +140,34 @@ with fits.open(f"{out}/vis.oifits") as h:
     for c in ["TIME", "MJD", "INT_TIME", "VISAMP", "VISAMPERR", "VISPHI", "VISPHIERR", "UCOORD", "VCOORD", "STA_INDEX", "FLAG"]:
         assert c in vis[0].columns.names, c
     assert all(np.all(np.isfinite(v.data["VISAMP"][~v.data["FLAG"]])) for v in vis)
+
+# The whole OIFITS v2 check of tests/python/check_oifits.py (every required table, column,
+# format, unit and cross-reference) on the replay's own file, with the FT conventions of the
+# ESO product (INSNAME GRAVITY_FT, EXTVER 20 for the exposure) and the row counts the
+# recording implies: raw per science frame, debiased per cycle of four and for the exposure.
+rec_path = next(f["path"] for f in summary["inputs"] if f["role"] == "recording")
+with fits.open(rec_path) as h:
+    eff_wave = [float(x) for x in h["OI_WAVELENGTH"].data["EFF_WAVE"]]
+n_frames = len(np.unique(col("science_frame")))
+expect = {
+    "nwave": len(eff_wave), "flux_unit": "adu", "insnames": ["GRAVITY_FT"],
+    "primary": {"CONTENT": "OIFITS2", "INSTRUME": "GRAVITY"},
+    "tables": [
+        {"extname": "OI_WAVELENGTH", "extver": 20, "nrows": len(eff_wave),
+         "keywords": {"INSNAME": "GRAVITY_FT"}, "columns": {"EFF_WAVE": eff_wave}},
+    ] + [
+        {"extname": t, "extver": ver, "nrows": rows * per,
+         "keywords": {"VISKIND": kind}, "columns": {}}
+        for ver, kind, rows in [(20, "DEBIASED_EXPOSURE", 1), (120, "DEBIASED_CYCLE", n_frames // 4),
+                                (220, "RAW_FRAME", n_frames)]
+        for t, per in [("OI_VIS", 6), ("OI_VIS2", 6), ("OI_T3", 4), ("OI_FLUX", 4)]
+    ],
+}
+import os, subprocess, tempfile
+with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
+    json.dump(expect, f)
+script = os.path.join(os.path.dirname(os.path.abspath(__file__)), "check_oifits.py")
+r = subprocess.run([sys.executable, script, f"{out}/vis.oifits", f.name], capture_output=True, text=True)
+os.unlink(f.name)
+assert r.returncode == 0 and r.stdout.startswith("OK"), r.stdout + r.stderr
 print("OK")

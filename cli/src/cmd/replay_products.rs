@@ -378,7 +378,8 @@ pub struct Products {
     pol: Option<Streamed>,
     /// POL and residual spectra per baseline.
     welch: Vec<WelchPair>,
-    psd_started: bool,
+    /// Where the spectra start, once they have.
+    psd: Option<PsdSummary>,
     residuals: Option<ResidualAccumulator>,
     vis: Option<VisAccumulator>,
     /// The closed science frames' raw visibilities, written out as they come so that memory
@@ -417,7 +418,7 @@ impl Products {
             telemetry: None,
             pol: None,
             welch: vec![],
-            psd_started: false,
+            psd: None,
             residuals: Some(residuals),
             vis: Some(vis),
             vis_spill: None,
@@ -462,15 +463,19 @@ impl Products {
         let res_um = d.residual.map(|p| p * um);
         // The PSDs start at the first DIT with a complete POL (the piezo history needs five
         // recorded commands), with the segment length shortened to what remains.
-        if !self.psd_started && pol_um.iter().all(|p| p.is_finite()) {
+        if self.psd.is_none() && pol_um.iter().all(|p| p.is_finite()) {
             let remaining = self.opts.n_frames - d.index;
             let nperseg = self.opts.nperseg.min(remaining).max(2);
             let fs = self.opts.config.rate_hz;
             let mk = || WelchPair::new(fs, nperseg).map_err(|e| e.to_string());
             self.welch = (0..N_BASE).map(|_| mk()).collect::<Result<_, _>>()?;
-            self.psd_started = true;
+            self.psd = Some(PsdSummary {
+                first_dit: d.index,
+                nperseg,
+                nperseg_requested: self.opts.nperseg,
+            });
         }
-        if self.psd_started {
+        if self.psd.is_some() {
             for b in 0..N_BASE {
                 self.welch[b].push(pol_um[b], res_um[b]);
             }
@@ -705,6 +710,8 @@ pub struct Summary {
     pub exposure_residual_rms_nm: f64,
     /// Visibilities: frames, cycles, whether the exposure could be debiased.
     pub visibilities: VisSummary,
+    /// The Welch spectra's segments (`None`: no DIT with a complete POL, no PSD).
+    pub psd: Option<PsdSummary>,
     /// Re-run with another controller.
     pub rerun: Option<RerunSummary>,
     /// Products written.
@@ -713,6 +720,17 @@ pub struct Summary {
     pub notes: Vec<String>,
     /// The effective core configuration.
     pub config: CoreConfig,
+}
+
+/// The Welch estimate of `psd.parquet` (Hann, 50 % overlap, DESIGN.md §5).
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct PsdSummary {
+    /// First DIT in the spectra: the first with a complete POL.
+    pub first_dit: usize,
+    /// Segment length used: `--nperseg`, or the DITs from `first_dit` on when fewer.
+    pub nperseg: usize,
+    /// `--nperseg`.
+    pub nperseg_requested: usize,
 }
 
 /// Visibility counts.
@@ -914,7 +932,7 @@ impl Products {
         let telemetry = self.telemetry.take();
         let pol = self.pol.take();
         let (has_telemetry, has_pol) = (telemetry.is_some(), pol.is_some());
-        let welch = if self.psd_started {
+        let welch = if self.psd.is_some() {
             std::mem::take(&mut self.welch)
         } else {
             vec![]
@@ -1079,6 +1097,7 @@ impl Products {
             baselines,
             exposure_residual_rms_nm,
             visibilities: vis_summary,
+            psd: self.psd,
             rerun: rerun_summary,
             products,
             notes,
