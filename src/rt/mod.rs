@@ -620,7 +620,7 @@ impl Controller {
                     &est.phi,
                     &tm.actuator_opd,
                     &est.var_phi,
-                    &proj.i_pd6,
+                    &proj,
                 );
                 tm.pd_innovation = pd_out.innovation;
                 tm.kalman_opd = pd_out.kalman_opd;
@@ -680,6 +680,7 @@ fn pd_model(config: &CoreConfig) -> Result<PdModel, CoreError> {
     let n_dit = config.n_dit();
     Ok(PdModel {
         horizon: std::array::from_fn(|b| pd::horizon_row(&v[b], n_dit)),
+        keep_consistent: PdModel::needs_projection(&v, &gain, config.pd.controller),
         v,
         gain,
         n_dit,

@@ -45,15 +45,33 @@
 //! with roots outside the unit circle drives `Σ` to overflow, the baseline's covariance restarts
 //! from `Σ₀`.
 //!
+//! # Closure consistency
+//!
+//! The disturbance is an OPD of pistons (Eq. "eq:Mmatrix"), so its estimate belongs to the range
+//! of `M`. `I_PD⁶` keeps only that part of the innovations, which leaves the part of the six
+//! states outside the range of `M` without any measurement: where the baselines' models differ
+//! (an AR(30) fitted per baseline) the dynamics move the estimate out of it, nothing brings it
+//! back, and the unit root of `A_V` (`Σ v_i = 1`) integrates it until the innovation wraps. With
+//! six fitted models on a re-run at τ0 = 4 ms the residual was then 261 nm against 220 nm for
+//! the random walk, although the same models run closure-consistently reach 174 nm (and 150 nm
+//! predicting the noiseless disturbance open loop). So, where the models or gains differ,
+//! every lag of the six states is projected with `M M† = M Mᵀ/4` after the update, on DITs at
+//! full rank (all four telescopes joined: every baseline is measured or closed by the others);
+//! at lower rank a lost telescope's baselines coast on their own states, as DESIGN.md §4.7
+//! asks, and are projected once the rank is back. The covariances of the time-varying filter
+//! stay per baseline. A model common to all baselines with a common gain (the random walk of
+//! the simulator) keeps the states consistent by itself, and is not projected.
+//!
 //! `I_PD⁶` still weights and projects the innovations, as in the asymptotic filter; the
 //! time-varying gain uses the baseline's own `Var Φ`, not the (smaller) variance of the projected
 //! innovation — a baseline below threshold whose error `I_PD⁶` reconstructs from the others is
 //! therefore corrected with the gain of its own S/N.
 
+use super::weighting::Projections;
 use crate::config::{PdController, AR_ORDER};
-use crate::geometry::{opd_to_pistons, wrap, N_BASE, N_TEL};
+use crate::geometry::{opd_to_pistons, pistons_to_opd, wrap, N_BASE, N_TEL};
 use crate::ident::ar::dot;
-use nalgebra::{Matrix6, Vector6};
+use nalgebra::Vector6;
 use serde::{Deserialize, Serialize};
 
 /// A 30 × 30 covariance matrix of one baseline's AR(30) state, row-major.
@@ -80,6 +98,24 @@ pub struct PdModel {
     /// Initial filtered covariance `Σ₀` per baseline of the time-varying filter (`None` for the
     /// asymptotic controller).
     pub initial_covariance: Option<Box<[Covariance; N_BASE]>>,
+    /// Project the six states onto the OPDs of pistons after each update (see the module
+    /// documentation, "Closure consistency"): set by `Core::new` where the baselines' models or
+    /// gains differ, or the gain varies.
+    pub(super) keep_consistent: bool,
+}
+
+impl PdModel {
+    /// Whether the six baselines' filters can leave the OPDs of pistons: their models or gains
+    /// differ, or the gains vary (the time-varying filter). Identical models and gains keep a
+    /// consistent state consistent (the update adds the same gain times the consistent `ε'`).
+    pub(super) fn needs_projection(
+        v: &[[f64; AR_ORDER]; N_BASE],
+        gain: &[[f64; AR_ORDER]; N_BASE],
+        controller: PdController,
+    ) -> bool {
+        controller == PdController::TimeVarying
+            || (1..N_BASE).any(|b| v[b] != v[0] || gain[b] != gain[0])
+    }
 }
 
 /// `e₁ᵀ A_V^n` for the companion matrix of the AR row `v` (first row `v`, ones below the
@@ -263,7 +299,8 @@ impl PdState {
 
     /// One DIT. `actuator_opd` is `M C_P x_P`, the modelled actuator phase on each baseline;
     /// `var_phi` the DIT's phase variances (rad², `+∞` while invalid), used by the time-varying
-    /// controller only.
+    /// controller only; `proj` the DIT's `I_PD⁶` and rank (at full rank, all four telescopes
+    /// joined, the states are kept closure-consistent: see the module documentation).
     pub fn step(
         &mut self,
         model: &PdModel,
@@ -271,8 +308,10 @@ impl PdState {
         phi: &[f64; N_BASE],
         actuator_opd: &[f64; N_BASE],
         var_phi: &[f64; N_BASE],
-        i_pd6: &Matrix6<f64>,
+        proj: &Projections,
     ) -> PdOutput {
+        let i_pd6 = &proj.i_pd6;
+        let full_rank = proj.rank == N_TEL - 1;
         let mut out = PdOutput::default();
         let mut eps = Vector6::zeros();
         let mut predicted = [0.0; N_BASE];
@@ -322,7 +361,18 @@ impl PdState {
                 x[k] = x[k - 1] + g[k] * e1[b];
             }
             x[0] = predicted[b] + g[0] * e1[b];
-            out.kalman_opd[b] = dot(&model.horizon[b], x);
+        }
+        if model.keep_consistent && full_rank {
+            for k in 0..AR_ORDER {
+                let lag: [f64; N_BASE] = std::array::from_fn(|b| self.x_hat[b][k]);
+                let consistent = pistons_to_opd(&opd_to_pistons(&lag));
+                for b in 0..N_BASE {
+                    self.x_hat[b][k] = consistent[b];
+                }
+            }
+        }
+        for b in 0..N_BASE {
+            out.kalman_opd[b] = dot(&model.horizon[b], &self.x_hat[b]);
         }
         out.u_pd = opd_to_pistons(&out.kalman_opd);
         out
@@ -344,6 +394,114 @@ mod tests {
     use crate::ident::ar::predict_first;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
+
+    /// The largest part of any lag of the six states outside the OPDs of pistons.
+    fn inconsistency(x: &[[f64; AR_ORDER]; N_BASE]) -> f64 {
+        (0..AR_ORDER)
+            .map(|k| {
+                let lag: [f64; N_BASE] = std::array::from_fn(|b| x[b][k]);
+                let p = pistons_to_opd(&opd_to_pistons(&lag));
+                (0..N_BASE)
+                    .map(|b| (lag[b] - p[b]).abs())
+                    .fold(0.0, f64::max)
+            })
+            .fold(0.0, f64::max)
+    }
+
+    /// Closure consistency: six different AR rows and gains, fed with OPDs of random-walk
+    /// pistons plus noise through the equal-weight `I_PD⁶ = M M†`. At full rank every lag of
+    /// the states stays an OPD of pistons (to rounding); on DITs below full rank the states
+    /// leave that space (by much more than rounding), and the next full-rank DIT brings them
+    /// back. With one row and one gain for all baselines the states stay consistent without
+    /// any projection, which is why `Core::new` does not ask for it then.
+    #[test]
+    fn states_are_kept_closure_consistent_at_full_rank() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let mut m6 = nalgebra::Matrix6::zeros();
+        for c in 0..N_BASE {
+            let mut e = [0.0; N_BASE];
+            e[c] = 1.0;
+            let col = pistons_to_opd(&opd_to_pistons(&e));
+            for r in 0..N_BASE {
+                m6[(r, c)] = col[r];
+            }
+        }
+        let rows = |differ: bool| -> ([[f64; AR_ORDER]; N_BASE], [[f64; AR_ORDER]; N_BASE]) {
+            let mut v = [[0.0; AR_ORDER]; N_BASE];
+            let mut g = [[0.0; AR_ORDER]; N_BASE];
+            for b in 0..N_BASE {
+                let a = if differ { 0.1 * b as f64 } else { 0.3 };
+                // Σ v = 1: an integrated AR(1) of the differences, like a fitted model.
+                v[b][0] = 1.0 + a;
+                v[b][1] = -a;
+                for k in 0..AR_ORDER {
+                    g[b][k] =
+                        (if differ { 0.5 + 0.05 * b as f64 } else { 0.5 }) * 0.8f64.powi(k as i32);
+                }
+            }
+            (v, g)
+        };
+        for differ in [true, false] {
+            let (v, gain) = rows(differ);
+            let model = PdModel {
+                v,
+                gain,
+                n_dit: 3,
+                horizon: std::array::from_fn(|b| horizon_row(&v[b], 3)),
+                controller: PdController::Asymptotic,
+                sigma_v2: [0.01; N_BASE],
+                initial_covariance: None,
+                keep_consistent: PdModel::needs_projection(&v, &gain, PdController::Asymptotic),
+            };
+            assert_eq!(model.keep_consistent, differ);
+            let mut st = PdState::new(&model);
+            let mut pistons = [0.0; N_TEL];
+            let mut worst_full = 0.0f64;
+            let mut worst_low = 0.0f64;
+            for n in 0..3000 {
+                for p in &mut pistons {
+                    *p += rng.random_range(-0.05..0.05);
+                }
+                let opd = pistons_to_opd(&pistons);
+                let phi: [f64; N_BASE] =
+                    std::array::from_fn(|b| -opd[b] + rng.random_range(-0.1..0.1));
+                // DITs 1000..1100 below full rank.
+                let full = !(1000..1100).contains(&n);
+                let proj = Projections {
+                    rank: if full { 3 } else { 2 },
+                    i_gd6: m6,
+                    i_pd6: m6,
+                    i_gd4: nalgebra::Matrix4::zeros(),
+                };
+                st.step(
+                    &model,
+                    &[0.0; N_BASE],
+                    &phi,
+                    &[0.0; N_BASE],
+                    &[0.01; N_BASE],
+                    &proj,
+                );
+                let e = inconsistency(&st.x_hat);
+                if full {
+                    worst_full = worst_full.max(e);
+                } else {
+                    worst_low = worst_low.max(e);
+                }
+            }
+            assert!(
+                worst_full < 1e-9,
+                "differ {differ}: {worst_full} rad at full rank"
+            );
+            if differ {
+                assert!(
+                    worst_low > 1e-3,
+                    "below full rank the states should drift: {worst_low}"
+                );
+            } else {
+                assert!(worst_low < 1e-9, "one model and gain: {worst_low} rad");
+            }
+        }
+    }
 
     /// `e₁ᵀ A_V^n · x̂` is the n-step prediction that `predict_first` builds step by step, and
     /// the closed forms hold: a random walk predicts its newest value, `v = (a, 0, …)` gives

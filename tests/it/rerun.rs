@@ -502,16 +502,16 @@ fn mean(x: &[f64; N_BASE]) -> f64 {
 
 /// On an atmosphere with a vibration line (τ0 = 4 ms, 45 Hz line of 40 nm per telescope, 300
 /// photons per telescope and DIT), the AR(30) model fitted on the POL with its asymptotic gain
-/// re-runs to a smaller residual than the random walk the replay ran with.
+/// re-runs to a residual at least 10 % below the random walk the replay ran with (measured:
+/// 174 nm against 220 nm; predicting the noiseless disturbance open loop through the piezo
+/// taps, the same models reach 150 nm and the random walk 198 nm).
 ///
-/// OPEN — ignored because it FAILS on this realisation and the cause is not found yet: with the
-/// disturbance of seed 11 the fitted model re-runs to 260.8 nm (baselines 12 and 13 at 285 and
-/// 340 nm) against 220.4 nm for the random walk; with seed 12 (same statistics) it gives 176 nm
-/// against 219 nm. At τ0 = 3 ms, 60 nm line, 2000 photons (the conditions of
-/// `fit_atmosphere::fitted_gain_beats_random_walk_in_closed_loop`) seed 11 gave 323.8 against
-/// 274.1 nm. The fitted model is not uniformly better in this loop; run with `--ignored`.
+/// This test failed (261 nm against 220 nm, baselines 12 and 13 at 285 and 340 nm) until the
+/// phase-delay states were kept closure-consistent: with six different fitted models the part of
+/// the states outside the OPDs of pistons, which `I_PD⁶` never corrects, drifted until the
+/// innovations wrapped (`src/rt/pd.rs`, "Closure consistency"). The same six models made
+/// identical gave 174 nm before the change, which located the cause.
 #[test]
-#[ignore = "fails: fitted AR(30) 260.8 nm vs random walk 220.4 nm on this realisation (see doc)"]
 fn rerun_fitted_model_beats_the_random_walk() {
     let mut cfg = SimConfig::default();
     cfg.turbulence.tau0_ms = 4.0;
@@ -559,7 +559,7 @@ fn rerun_fitted_model_beats_the_random_walk() {
     // The fitted model's Riccati uses the default re-run's median Var Φ.
     assert_eq!(res[1].sigma_w2, res[0].median_var_phi);
     assert!(
-        mean(&res[1].rms_nm) < mean(&res[0].rms_nm),
+        mean(&res[1].rms_nm) < 0.9 * mean(&res[0].rms_nm),
         "fitted {:.1} nm vs random walk {:.1} nm",
         mean(&res[1].rms_nm),
         mean(&res[0].rms_nm)
@@ -571,9 +571,8 @@ fn rerun_fitted_model_beats_the_random_walk() {
 /// filter, which uses each DIT's Var Φ, reaches a residual smaller than or equal to the
 /// asymptotic filter of the same model, whose gain is fixed at the median Var Φ.
 ///
-/// (At 25 % the drop sits exactly on the telescope-loss threshold k = 0.25: the loss flags flap
-/// during the faint stretches and the time-varying filter is then far worse — see
-/// `time_varying_kalman_with_flapping_loss_flags`.)
+/// (At 25 % the drop sits exactly on the telescope-loss threshold k = 0.25 and the loss flags
+/// flap: `time_varying_kalman_through_flapping_loss_flags`.)
 #[test]
 fn rerun_time_varying_kalman_not_worse_when_the_snr_varies() {
     let mut cfg = SimConfig::default();
@@ -719,7 +718,7 @@ fn rerun_rejects_bad_input() {
 
 /// Asymptotic and time-varying re-runs of a fitted model with the flux at `factor` for 1.5 s
 /// every 3 s and the telescope-loss fraction `loss`.
-fn diag_snr_case(factor: f64, loss: f64) {
+fn diag_snr_case(factor: f64, loss: f64) -> (f64, f64) {
     let mut cfg = SimConfig::default();
     cfg.turbulence.tau0_ms = 4.0;
     cfg.vibrations = vec![VibrationLine {
@@ -770,17 +769,30 @@ fn diag_snr_case(factor: f64, loss: f64) {
             r.tracking_ratio
         );
     }
+    (mean(&res[0].rms_nm), mean(&res[1].rms_nm))
 }
 
-/// A known limitation, measured rather than asserted (run with `--ignored --nocapture`): when
-/// the flux of all beams drops to exactly the telescope-loss fraction (25 %), the loss flags flap
-/// through the faint stretches; the time-varying filter's covariance grows on every flagged DIT
-/// and the gain it applies on the next unflagged one is large, on wrapped innovations — measured
-/// 544 nm against 196 nm for the asymptotic filter. Without the loss detector the same run gives
-/// 193 nm (time-varying) against 391 nm (asymptotic).
+/// When the flux of all beams drops to exactly the telescope-loss fraction (25 %) for 1.5 s
+/// every 3 s, the loss flags flap through the faint stretches and the baselines coast and resume
+/// again and again. Both filters then stay within 250 nm (the same run with a 30 % drop, which
+/// does not flag, gives 188 nm), the time-varying one within 5 % of the asymptotic one; without
+/// the loss detector as well (measured: 188 and 194 nm with the detector, 191 and 191 nm without).
+///
+/// Before the phase-delay states were kept closure-consistent (`src/rt/pd.rs`, "Closure
+/// consistency") this run gave 544 nm (time-varying) against 196 nm, and without the detector
+/// 193 nm against 391 nm (asymptotic): the coasting stretches let the states leave the OPDs of
+/// pistons, and nothing brought them back.
 #[test]
-#[ignore]
-fn time_varying_kalman_with_flapping_loss_flags() {
-    diag_snr_case(0.25, 0.25);
-    diag_snr_case(0.25, 0.0);
+fn time_varying_kalman_through_flapping_loss_flags() {
+    for loss in [0.25, 0.0] {
+        let (asymptotic, time_varying) = diag_snr_case(0.25, loss);
+        assert!(
+            asymptotic < 250.0 && time_varying < 250.0,
+            "loss fraction {loss}: {asymptotic:.1} and {time_varying:.1} nm"
+        );
+        assert!(
+            time_varying <= 1.05 * asymptotic,
+            "loss fraction {loss}: time-varying {time_varying:.1} nm vs asymptotic {asymptotic:.1} nm"
+        );
+    }
 }
