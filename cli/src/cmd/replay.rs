@@ -445,8 +445,15 @@ fn progress_bar(quiet: bool, total: usize) -> ProgressBar {
     }
     let pb = ProgressBar::new(total as u64);
     pb.set_style(
-        ProgressStyle::with_template("{msg:>8} [{bar:40}] {pos}/{len} DIT ({per_sec}, {eta})")
+        ProgressStyle::with_template("{msg:>8} [{bar:40}] {pos}/{len} DIT ({rate}, {eta})")
             .expect("valid template")
+            // indicatif's own {per_sec} prints four decimals of a rate in the hundred thousands.
+            .with_key(
+                "rate",
+                |state: &indicatif::ProgressState, w: &mut dyn std::fmt::Write| {
+                    let _ = write!(w, "{:.0} DIT/s", state.per_sec());
+                },
+            )
             .progress_chars("=> "),
     );
     pb.set_message("replay");
