@@ -678,9 +678,10 @@ fn pd_model(config: &CoreConfig) -> Result<PdModel, CoreError> {
         }
     }
     let n_dit = config.n_dit();
+    let horizon = std::array::from_fn(|b| pd::horizon_row(&v[b], n_dit));
     Ok(PdModel {
-        horizon: std::array::from_fn(|b| pd::horizon_row(&v[b], n_dit)),
-        keep_consistent: PdModel::needs_projection(&v, &gain, config.pd.controller),
+        consistent_lags: PdModel::consistent_lags(&v, &gain, &horizon, config.pd.controller),
+        horizon,
         v,
         gain,
         n_dit,

@@ -55,7 +55,8 @@
 //! six fitted models on a re-run at τ0 = 4 ms the residual was then 261 nm against 220 nm for
 //! the random walk, although the same models run closure-consistently reach 174 nm (and 150 nm
 //! predicting the noiseless disturbance open loop). So, where the models or gains differ,
-//! every lag of the six states is projected with `M M† = M Mᵀ/4` after the update, on DITs at
+//! every lag of the six states that the prediction or the command reads (one for the random
+//! walk, all thirty for a fitted AR(30)) is projected with `M M† = M Mᵀ/4` after the update, on DITs at
 //! full rank (all four telescopes joined: every baseline is measured or closed by the others);
 //! at lower rank a lost telescope's baselines coast on their own states, as DESIGN.md §4.7
 //! asks, and are projected once the rank is back. The covariances of the time-varying filter
@@ -98,23 +99,35 @@ pub struct PdModel {
     /// Initial filtered covariance `Σ₀` per baseline of the time-varying filter (`None` for the
     /// asymptotic controller).
     pub initial_covariance: Option<Box<[Covariance; N_BASE]>>,
-    /// Project the six states onto the OPDs of pistons after each update (see the module
-    /// documentation, "Closure consistency"): set by `Core::new` where the baselines' models or
-    /// gains differ, or the gain varies.
-    pub(super) keep_consistent: bool,
+    /// The leading lags of the six states projected onto the OPDs of pistons after each update
+    /// (see the module documentation, "Closure consistency"); 0: none. Set by `Core::new`
+    /// ([`PdModel::consistent_lags`]).
+    pub(super) consistent_lags: usize,
 }
 
 impl PdModel {
-    /// Whether the six baselines' filters can leave the OPDs of pistons: their models or gains
-    /// differ, or the gains vary (the time-varying filter). Identical models and gains keep a
-    /// consistent state consistent (the update adds the same gain times the consistent `ε'`).
-    pub(super) fn needs_projection(
+    /// How many leading lags of the states must be kept closure-consistent: none where the six
+    /// baselines share one model and one fixed gain (a consistent state then stays consistent:
+    /// the update adds the same gain times the consistent `ε'`); otherwise the lags that the
+    /// prediction `v·x̂` or the command `C_V A_V^{n_DIT} x̂` read — one for the random walk,
+    /// thirty for a fitted AR(30). The lags beyond are never read (they only feed lags beyond).
+    pub(super) fn consistent_lags(
         v: &[[f64; AR_ORDER]; N_BASE],
         gain: &[[f64; AR_ORDER]; N_BASE],
+        horizon: &[[f64; AR_ORDER]; N_BASE],
         controller: PdController,
-    ) -> bool {
-        controller == PdController::TimeVarying
-            || (1..N_BASE).any(|b| v[b] != v[0] || gain[b] != gain[0])
+    ) -> usize {
+        let differ = controller == PdController::TimeVarying
+            || (1..N_BASE).any(|b| v[b] != v[0] || gain[b] != gain[0]);
+        if !differ {
+            return 0;
+        }
+        let support =
+            |row: &[f64; AR_ORDER]| row.iter().rposition(|&c| c != 0.0).map_or(0, |i| i + 1);
+        (0..N_BASE)
+            .map(|b| support(&v[b]).max(support(&horizon[b])))
+            .max()
+            .unwrap_or(0)
     }
 }
 
@@ -362,8 +375,8 @@ impl PdState {
             }
             x[0] = predicted[b] + g[0] * e1[b];
         }
-        if model.keep_consistent && full_rank {
-            for k in 0..AR_ORDER {
+        if full_rank {
+            for k in 0..model.consistent_lags {
                 let lag: [f64; N_BASE] = std::array::from_fn(|b| self.x_hat[b][k]);
                 let consistent = pistons_to_opd(&opd_to_pistons(&lag));
                 for b in 0..N_BASE {
@@ -395,9 +408,10 @@ mod tests {
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
-    /// The largest part of any lag of the six states outside the OPDs of pistons.
-    fn inconsistency(x: &[[f64; AR_ORDER]; N_BASE]) -> f64 {
-        (0..AR_ORDER)
+    /// The largest part of any of the first `lags` lags of the six states outside the OPDs of
+    /// pistons.
+    fn inconsistency(x: &[[f64; AR_ORDER]; N_BASE], lags: usize) -> f64 {
+        (0..lags)
             .map(|k| {
                 let lag: [f64; N_BASE] = std::array::from_fn(|b| x[b][k]);
                 let p = pistons_to_opd(&opd_to_pistons(&lag));
@@ -409,8 +423,8 @@ mod tests {
     }
 
     /// Closure consistency: six different AR rows and gains, fed with OPDs of random-walk
-    /// pistons plus noise through the equal-weight `I_PD⁶ = M M†`. At full rank every lag of
-    /// the states stays an OPD of pistons (to rounding); on DITs below full rank the states
+    /// pistons plus noise through the equal-weight `I_PD⁶ = M M†`. At full rank the lags that
+    /// the prediction and the command read stay OPDs of pistons (to rounding); on DITs below full rank the states
     /// leave that space (by much more than rounding), and the next full-rank DIT brings them
     /// back. With one row and one gain for all baselines the states stay consistent without
     /// any projection, which is why `Core::new` does not ask for it then.
@@ -451,9 +465,20 @@ mod tests {
                 controller: PdController::Asymptotic,
                 sigma_v2: [0.01; N_BASE],
                 initial_covariance: None,
-                keep_consistent: PdModel::needs_projection(&v, &gain, PdController::Asymptotic),
+                consistent_lags: 0,
             };
-            assert_eq!(model.keep_consistent, differ);
+            let model = PdModel {
+                consistent_lags: PdModel::consistent_lags(
+                    &model.v,
+                    &model.gain,
+                    &model.horizon,
+                    PdController::Asymptotic,
+                ),
+                ..model
+            };
+            // The rows have two non-zero terms: the prediction and the command read two lags.
+            let lags = model.consistent_lags;
+            assert_eq!(lags, if differ { 2 } else { 0 });
             let mut st = PdState::new(&model);
             let mut pistons = [0.0; N_TEL];
             let mut worst_full = 0.0f64;
@@ -481,7 +506,7 @@ mod tests {
                     &[0.01; N_BASE],
                     &proj,
                 );
-                let e = inconsistency(&st.x_hat);
+                let e = inconsistency(&st.x_hat, lags.max(2));
                 if full {
                     worst_full = worst_full.max(e);
                 } else {
