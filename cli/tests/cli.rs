@@ -805,25 +805,51 @@ fn png_size(path: &std::path::Path) -> (u32, u32) {
     (w, h)
 }
 
-fn replay_sample(out: &std::path::Path, extra: &[&str]) -> Value {
+/// `replay REC -o OUT` with the shipped sample's P2VM and piezo model, then `extra`.
+fn replay_args(rec: &std::path::Path, out: &std::path::Path, extra: &[&str]) -> Vec<String> {
     let r = root();
-    let rec = r.join("testdata/sim/obs_at_good.fits");
-    let p2vm = r.join("testdata/sim/p2vm.fits");
-    let piezo = r.join("testdata/sim/piezo.fits");
+    let text = |p: &std::path::Path| p.to_str().unwrap().to_string();
     let mut args = vec![
-        "--json",
-        "replay",
-        rec.to_str().unwrap(),
-        "--p2vm",
-        p2vm.to_str().unwrap(),
-        "--piezo",
-        piezo.to_str().unwrap(),
-        "-o",
-        out.to_str().unwrap(),
-        "-q",
+        "replay".to_string(),
+        text(rec),
+        "--p2vm".into(),
+        text(&r.join("testdata/sim/p2vm.fits")),
+        "--piezo".into(),
+        text(&r.join("testdata/sim/piezo.fits")),
+        "-o".into(),
+        text(out),
     ];
-    args.extend_from_slice(extra);
-    run_json(&args)
+    args.extend(extra.iter().map(|s| s.to_string()));
+    args
+}
+
+fn run_strings(args: &[String]) -> Output {
+    run(&args.iter().map(String::as_str).collect::<Vec<_>>())
+}
+
+/// [`replay_args`] with `--json` and `-q`, checked to succeed: the summary.
+fn replay_json(rec: &std::path::Path, out: &std::path::Path, extra: &[&str]) -> Value {
+    let mut args = vec!["--json".to_string()];
+    args.extend(replay_args(rec, out, &[&["-q"], extra].concat()));
+    run_json(&args.iter().map(String::as_str).collect::<Vec<_>>())
+}
+
+fn replay_sample(out: &std::path::Path, extra: &[&str]) -> Value {
+    replay_json(&root().join("testdata/sim/obs_at_good.fits"), out, extra)
+}
+
+/// `simulate observation -o PATH` with `flags`, checked to succeed.
+fn simulate_observation(path: &std::path::Path, flags: &[&str]) {
+    let mut args = vec![
+        "simulate",
+        "observation",
+        "-q",
+        "-o",
+        path.to_str().unwrap(),
+    ];
+    args.extend_from_slice(flags);
+    let o = run(&args);
+    assert!(o.status.success(), "{args:?}: {}", stderr(&o));
 }
 
 /// The README's first command: replay of the shipped observation with its P2VM and piezo model.
@@ -1078,31 +1104,15 @@ fn replay_bad_input() {
 #[test]
 fn replay_refuses_a_p2vm_of_another_layout() {
     let dir = tmpdir("replay-layout");
-    let r = root();
-    let p2vm = r.join("testdata/sim/p2vm.fits");
-    let piezo = r.join("testdata/sim/piezo.fits");
     for (flags, says) in [
         (&["--nwave", "5"][..], "5 spectral channels, the P2VM has 6"),
         (&["--split"][..], "polarization Split, the P2VM is Combined"),
         (&["--nx", "2"][..], "2 pixels per output, the P2VM/dark 1"),
     ] {
         let rec = dir.join(format!("rec{}.fits", flags.join("")));
-        let mut args = vec!["simulate", "observation", "--duration", "0.2", "-q", "-o"];
-        args.push(rec.to_str().unwrap());
-        args.extend_from_slice(flags);
-        let o = run(&args);
-        assert!(o.status.success(), "{}", stderr(&o));
+        simulate_observation(&rec, &[&["--duration", "0.2"], flags].concat());
         let out = dir.join("out");
-        let o = run(&[
-            "replay",
-            rec.to_str().unwrap(),
-            "--p2vm",
-            p2vm.to_str().unwrap(),
-            "--piezo",
-            piezo.to_str().unwrap(),
-            "-o",
-            out.to_str().unwrap(),
-        ]);
+        let o = run_strings(&replay_args(&rec, &out, &[]));
         assert_clean_failure(&o, &[rec.to_str().unwrap(), "p2vm.fits", says]);
         assert!(!out.exists(), "{flags:?}: {} written", out.display());
     }
@@ -1114,30 +1124,9 @@ fn replay_refuses_a_p2vm_of_another_layout() {
 fn replay_refuses_a_piezo_model_of_another_rate() {
     let dir = tmpdir("replay-piezo-rate");
     let rec = dir.join("obs303.fits");
-    let o = run(&[
-        "simulate",
-        "observation",
-        "--rate",
-        "303",
-        "--duration",
-        "0.5",
-        "-q",
-        "-o",
-        rec.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    let r = root();
+    simulate_observation(&rec, &["--rate", "303", "--duration", "0.5"]);
     let out = dir.join("out");
-    let o = run(&[
-        "replay",
-        rec.to_str().unwrap(),
-        "--p2vm",
-        r.join("testdata/sim/p2vm.fits").to_str().unwrap(),
-        "--piezo",
-        r.join("testdata/sim/piezo.fits").to_str().unwrap(),
-        "-o",
-        out.to_str().unwrap(),
-    ]);
+    let o = run_strings(&replay_args(&rec, &out, &[]));
     assert_clean_failure(
         &o,
         &["piezo.fits", "identified at 909 Hz", "runs at 303 Hz"],
@@ -1155,19 +1144,10 @@ fn replay_excludes_the_pixels_an_integer_recording_clips() {
     let rec = dir.join("bright.fits");
     // 72 000 photons per telescope and DIT put the brightest outputs at the 16-bit ceiling on
     // some frames only.
-    let o = run(&[
-        "simulate",
-        "observation",
-        "--integer-pixels",
-        "--photons",
-        "72000",
-        "--duration",
-        "1",
-        "-q",
-        "-o",
-        rec.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    simulate_observation(
+        &rec,
+        &["--integer-pixels", "--photons", "72000", "--duration", "1"],
+    );
     let clipped = {
         use gravity_ft::io::{fits::FitsRecording, FrameBlock, Recording};
         let mut f = FitsRecording::open(&rec).unwrap();
@@ -1182,27 +1162,8 @@ fn replay_excludes_the_pixels_an_integer_recording_clips() {
         clipped > 10 && clipped < 900,
         "{clipped} frames at the ceiling"
     );
-    let r = root();
     let replay = |out: &str, extra: &[&str]| {
-        let out = dir.join(out);
-        let mut args = vec![
-            "--json",
-            "replay",
-            rec.to_str().unwrap(),
-            "--p2vm",
-            r.join("testdata/sim/p2vm.fits").to_str().unwrap(),
-            "--piezo",
-            r.join("testdata/sim/piezo.fits").to_str().unwrap(),
-            "--no-plots",
-            "-q",
-            "-o",
-            out.to_str().unwrap(),
-        ]
-        .into_iter()
-        .map(String::from)
-        .collect::<Vec<_>>();
-        args.extend(extra.iter().map(|s| s.to_string()));
-        run_json(&args.iter().map(String::as_str).collect::<Vec<_>>())
+        replay_json(&rec, &dir.join(out), &[&["--no-plots"], extra].concat())
     };
     let s = replay("default", &[]);
     assert_eq!(
@@ -1247,21 +1208,8 @@ fn sample_with_opdc(
 fn replay_with_opdc_columns_missing() {
     let dir = tmpdir("replay-opdc-columns");
     let r = root();
-    let replay = |rec: &std::path::Path, out: &std::path::Path| {
-        run_json(&[
-            "--json",
-            "replay",
-            rec.to_str().unwrap(),
-            "--p2vm",
-            r.join("testdata/sim/p2vm.fits").to_str().unwrap(),
-            "--piezo",
-            r.join("testdata/sim/piezo.fits").to_str().unwrap(),
-            "--no-plots",
-            "-q",
-            "-o",
-            out.to_str().unwrap(),
-        ])
-    };
+    let replay =
+        |rec: &std::path::Path, out: &std::path::Path| replay_json(rec, out, &["--no-plots"]);
     let full = replay(&r.join("testdata/sim/obs_at_good.fits"), &dir.join("full"));
 
     let rec = sample_with_opdc(&dir, "no-piezo.fits", |o| {
