@@ -56,10 +56,10 @@
 //! the random walk, although the same models run closure-consistently reach 174 nm (and 150 nm
 //! predicting the noiseless disturbance open loop). So, where the models or gains differ,
 //! every lag of the six states that the prediction or the command reads (one for the random
-//! walk, all thirty for a fitted AR(30)) is projected with `M M† = M Mᵀ/4` after the update, on DITs at
-//! full rank (all four telescopes joined: every baseline is measured or closed by the others);
-//! at lower rank a lost telescope's baselines coast on their own states, as DESIGN.md §4.7
-//! asks, and are projected once the rank is back. The covariances of the time-varying filter
+//! walk, all thirty for a fitted AR(30)) is projected with `M M† = M Mᵀ/4` after the update,
+//! on DITs at full rank (all four telescopes joined: every baseline is measured or closed by
+//! the others); at lower rank a lost telescope's baselines coast on their own states, as
+//! DESIGN.md §4.7 asks, and are projected once the rank is back. The covariances of the time-varying filter
 //! stay per baseline. A model common to all baselines with a common gain (the random walk of
 //! the simulator) keeps the states consistent by itself, and is not projected.
 //!
@@ -424,10 +424,11 @@ mod tests {
 
     /// Closure consistency: six different AR rows and gains, fed with OPDs of random-walk
     /// pistons plus noise through the equal-weight `I_PD⁶ = M M†`. At full rank the lags that
-    /// the prediction and the command read stay OPDs of pistons (to rounding); on DITs below full rank the states
-    /// leave that space (by much more than rounding), and the next full-rank DIT brings them
-    /// back. With one row and one gain for all baselines the states stay consistent without
-    /// any projection, which is why `Core::new` does not ask for it then.
+    /// the prediction and the command read stay OPDs of pistons (to rounding); on DITs below
+    /// full rank the states leave that space (by much more than rounding), and the next
+    /// full-rank DIT brings them back. With one row and one gain for all baselines the states
+    /// stay consistent without any projection, which is why `Core::new` does not ask for it
+    /// then.
     #[test]
     fn states_are_kept_closure_consistent_at_full_rank() {
         let mut rng = ChaCha8Rng::seed_from_u64(11);
