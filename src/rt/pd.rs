@@ -56,12 +56,15 @@
 //! the random walk, although the same models run closure-consistently reach 174 nm (and 150 nm
 //! predicting the noiseless disturbance open loop). So, where the models or gains differ,
 //! every lag of the six states that the prediction or the command reads (one for the random
-//! walk, all thirty for a fitted AR(30)) is projected with `M M† = M Mᵀ/4` after the update,
-//! on DITs at full rank (all four telescopes joined: every baseline is measured or closed by
-//! the others); at lower rank a lost telescope's baselines coast on their own states, as
-//! DESIGN.md §4.7 asks, and are projected once the rank is back. The covariances of the time-varying filter
-//! stay per baseline. A model common to all baselines with a common gain (the random walk of
-//! the simulator) keeps the states consistent by itself, and is not projected.
+//! walk, all thirty for a fitted AR(30)) is projected after the update onto the OPDs of
+//! pistons within each connected component of the tracked-baseline graph that has at least
+//! three telescopes: with `M M† = M Mᵀ/4` at full rank, on the triangle's three baselines in a
+//! three-telescope mode. A baseline to a telescope outside such a component (a lost telescope)
+//! coasts on its own state, as DESIGN.md §4.7 asks, and is projected again once its telescope
+//! is joined. The covariances of the time-varying filter stay per baseline. A model common to
+//! all baselines with a common fixed gain (the asymptotic random walk with one variance for
+//! all baselines, what the simulator runs) keeps the states consistent by itself, and is not
+//! projected.
 //!
 //! `I_PD⁶` still weights and projects the innovations, as in the asymptotic filter; the
 //! time-varying gain uses the baseline's own `Var Φ`, not the (smaller) variance of the projected
@@ -70,7 +73,7 @@
 
 use super::weighting::Projections;
 use crate::config::{PdController, AR_ORDER};
-use crate::geometry::{opd_to_pistons, pistons_to_opd, wrap, N_BASE, N_TEL};
+use crate::geometry::{opd_to_pistons, wrap, BASELINES, N_BASE, N_TEL};
 use crate::ident::ar::dot;
 use nalgebra::Vector6;
 use serde::{Deserialize, Serialize};
@@ -128,6 +131,45 @@ impl PdModel {
             .map(|b| support(&v[b]).max(support(&horizon[b])))
             .max()
             .unwrap_or(0)
+    }
+}
+
+/// The baselines inside connected components of three telescopes or more, where an OPD vector
+/// has closures to keep (a component of two telescopes has one baseline and no closure).
+struct Closures {
+    /// Per baseline: `1/n` of its component of `n ≥ 3` telescopes, or 0 outside them.
+    inv_size: [f64; N_BASE],
+}
+
+impl Closures {
+    fn new(component: &[usize; N_TEL]) -> Closures {
+        let size = |t: usize| component.iter().filter(|&&c| c == component[t]).count();
+        Closures {
+            inv_size: std::array::from_fn(|b| {
+                let (i, j) = BASELINES[b];
+                if component[i] == component[j] && size(i) >= 3 {
+                    1.0 / size(i) as f64
+                } else {
+                    0.0
+                }
+            }),
+        }
+    }
+
+    /// The least-squares OPDs of pistons of each component, `M_c M_cᵀ/n_c` on its baselines
+    /// (`M M† = M Mᵀ/4` at full rank); the other baselines are left as they are.
+    fn project(&self, opd: &mut [f64; N_BASE]) {
+        let mut pistons = [0.0; N_TEL];
+        for (b, &(i, j)) in BASELINES.iter().enumerate() {
+            let x = opd[b] * self.inv_size[b];
+            pistons[j] += x;
+            pistons[i] -= x;
+        }
+        for (b, &(i, j)) in BASELINES.iter().enumerate() {
+            if self.inv_size[b] > 0.0 {
+                opd[b] = pistons[j] - pistons[i];
+            }
+        }
     }
 }
 
@@ -312,8 +354,9 @@ impl PdState {
 
     /// One DIT. `actuator_opd` is `M C_P x_P`, the modelled actuator phase on each baseline;
     /// `var_phi` the DIT's phase variances (rad², `+∞` while invalid), used by the time-varying
-    /// controller only; `proj` the DIT's `I_PD⁶` and rank (at full rank, all four telescopes
-    /// joined, the states are kept closure-consistent: see the module documentation).
+    /// controller only; `proj` the DIT's `I_PD⁶` and connected components (within those of
+    /// three telescopes or more the states are kept closure-consistent: see the module
+    /// documentation).
     pub fn step(
         &mut self,
         model: &PdModel,
@@ -324,7 +367,6 @@ impl PdState {
         proj: &Projections,
     ) -> PdOutput {
         let i_pd6 = &proj.i_pd6;
-        let full_rank = proj.rank == N_TEL - 1;
         let mut out = PdOutput::default();
         let mut eps = Vector6::zeros();
         let mut predicted = [0.0; N_BASE];
@@ -375,12 +417,13 @@ impl PdState {
             }
             x[0] = predicted[b] + g[0] * e1[b];
         }
-        if full_rank {
+        if model.consistent_lags > 0 {
+            let closures = Closures::new(&proj.component);
             for k in 0..model.consistent_lags {
-                let lag: [f64; N_BASE] = std::array::from_fn(|b| self.x_hat[b][k]);
-                let consistent = pistons_to_opd(&opd_to_pistons(&lag));
+                let mut lag: [f64; N_BASE] = std::array::from_fn(|b| self.x_hat[b][k]);
+                closures.project(&mut lag);
                 for b in 0..N_BASE {
-                    self.x_hat[b][k] = consistent[b];
+                    self.x_hat[b][k] = lag[b];
                 }
             }
         }
@@ -404,6 +447,7 @@ impl PdState {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geometry::pistons_to_opd;
     use crate::ident::ar::predict_first;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
@@ -423,14 +467,18 @@ mod tests {
     }
 
     /// Closure consistency: six different AR rows and gains, fed with OPDs of random-walk
-    /// pistons plus noise through the equal-weight `I_PD⁶ = M M†`. At full rank the lags that
-    /// the prediction and the command read stay OPDs of pistons (to rounding); on DITs below
-    /// full rank the states leave that space (by much more than rounding), and the next
-    /// full-rank DIT brings them back. With one row and one gain for all baselines the states
-    /// stay consistent without any projection, which is why `Core::new` does not ask for it
-    /// then.
+    /// pistons plus noise through the equal-weight `I_PD⁶ = M M†`.
+    /// - With the four telescopes joined, the lags that the prediction and the command read stay
+    ///   OPDs of pistons (to rounding).
+    /// - While telescope 4 is out (DITs 1000..1100: components {1, 2, 3} and {4}), the triangle
+    ///   123 keeps its closure and the baselines to telescope 4 leave the OPDs of pistons (by
+    ///   much more than rounding); the first DIT with all four joined brings them back.
+    /// - Projecting all thirty lags instead of the two that are read gives the same commands
+    ///   (to rounding): the lags beyond are never read.
+    /// - With one row and one gain for all baselines the states stay consistent without any
+    ///   projection, which is why `Core::new` does not ask for it then.
     #[test]
-    fn states_are_kept_closure_consistent_at_full_rank() {
+    fn states_are_kept_closure_consistent_within_components() {
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         let mut m6 = nalgebra::Matrix6::zeros();
         for c in 0..N_BASE {
@@ -458,32 +506,34 @@ mod tests {
         };
         for differ in [true, false] {
             let (v, gain) = rows(differ);
+            let horizon = std::array::from_fn(|b| horizon_row(&v[b], 3));
             let model = PdModel {
                 v,
                 gain,
                 n_dit: 3,
-                horizon: std::array::from_fn(|b| horizon_row(&v[b], 3)),
+                horizon,
                 controller: PdController::Asymptotic,
                 sigma_v2: [0.01; N_BASE],
                 initial_covariance: None,
-                consistent_lags: 0,
-            };
-            let model = PdModel {
                 consistent_lags: PdModel::consistent_lags(
-                    &model.v,
-                    &model.gain,
-                    &model.horizon,
+                    &v,
+                    &gain,
+                    &horizon,
                     PdController::Asymptotic,
                 ),
-                ..model
             };
             // The rows have two non-zero terms: the prediction and the command read two lags.
             let lags = model.consistent_lags;
             assert_eq!(lags, if differ { 2 } else { 0 });
+            let all_lags = PdModel {
+                consistent_lags: if differ { AR_ORDER } else { 0 },
+                ..model.clone()
+            };
             let mut st = PdState::new(&model);
+            let mut st_all = PdState::new(&all_lags);
             let mut pistons = [0.0; N_TEL];
-            let mut worst_full = 0.0f64;
-            let mut worst_low = 0.0f64;
+            let (mut worst_joined, mut worst_out, mut worst_triangle) = (0.0f64, 0.0f64, 0.0f64);
+            let mut worst_commands = 0.0f64;
             for n in 0..3000 {
                 for p in &mut pistons {
                     *p += rng.random_range(-0.05..0.05);
@@ -491,40 +541,60 @@ mod tests {
                 let opd = pistons_to_opd(&pistons);
                 let phi: [f64; N_BASE] =
                     std::array::from_fn(|b| -opd[b] + rng.random_range(-0.1..0.1));
-                // DITs 1000..1100 below full rank.
-                let full = !(1000..1100).contains(&n);
+                let joined = !(1000..1100).contains(&n);
                 let proj = Projections {
-                    rank: if full { 3 } else { 2 },
+                    rank: if joined { 3 } else { 2 },
+                    component: if joined { [0; N_TEL] } else { [0, 0, 0, 3] },
                     i_gd6: m6,
                     i_pd6: m6,
                     i_gd4: nalgebra::Matrix4::zeros(),
                 };
-                st.step(
-                    &model,
-                    &[0.0; N_BASE],
-                    &phi,
-                    &[0.0; N_BASE],
-                    &[0.01; N_BASE],
-                    &proj,
-                );
+                let step = |st: &mut PdState, model: &PdModel| {
+                    st.step(
+                        model,
+                        &[0.0; N_BASE],
+                        &phi,
+                        &[0.0; N_BASE],
+                        &[0.01; N_BASE],
+                        &proj,
+                    )
+                };
+                let out = step(&mut st, &model);
+                let out_all = step(&mut st_all, &all_lags);
+                for t in 0..N_TEL {
+                    worst_commands = worst_commands.max((out.u_pd[t] - out_all.u_pd[t]).abs());
+                }
                 let e = inconsistency(&st.x_hat, lags.max(2));
-                if full {
-                    worst_full = worst_full.max(e);
+                if joined {
+                    worst_joined = worst_joined.max(e);
                 } else {
-                    worst_low = worst_low.max(e);
+                    worst_out = worst_out.max(e);
+                    // Θ_123 = x_12 + x_23 − x_13 (baselines 0, 3, 1), every read lag.
+                    for k in 0..lags.max(2) {
+                        let x = |b: usize| st.x_hat[b][k];
+                        worst_triangle = worst_triangle.max((x(0) + x(3) - x(1)).abs());
+                    }
                 }
             }
             assert!(
-                worst_full < 1e-9,
-                "differ {differ}: {worst_full} rad at full rank"
+                worst_joined < 1e-9,
+                "differ {differ}: {worst_joined} rad with the four telescopes joined"
+            );
+            assert!(
+                worst_triangle < 1e-9,
+                "differ {differ}: triangle 123 closure {worst_triangle} rad"
+            );
+            assert!(
+                worst_commands < 1e-12,
+                "differ {differ}: projecting all lags changes u_PD by {worst_commands} rad"
             );
             if differ {
                 assert!(
-                    worst_low > 1e-3,
-                    "below full rank the states should drift: {worst_low}"
+                    worst_out > 1e-3,
+                    "with telescope 4 out its baselines should drift: {worst_out}"
                 );
             } else {
-                assert!(worst_low < 1e-9, "one model and gain: {worst_low} rad");
+                assert!(worst_out < 1e-9, "one model and gain: {worst_out} rad");
             }
         }
     }

@@ -19,6 +19,9 @@ use nalgebra::{Matrix4, Matrix6, SymmetricEigen};
 pub struct Projections {
     /// Rank of `I_GD⁶`: 4 − connected components.
     pub rank: usize,
+    /// Per telescope, the label (root telescope) of its connected component of the
+    /// tracked-baseline graph ([`components`]).
+    pub component: [usize; N_TEL],
     /// `I_GD⁶` (6×6).
     pub i_gd6: Matrix6<f64>,
     /// `I_PD⁶` (6×6).
@@ -96,6 +99,7 @@ pub fn projections(w: &[f64; N_BASE], snr_pd: f64) -> Projections {
     if rank == 0 {
         return Projections {
             rank,
+            component: label,
             i_gd6: Matrix6::zeros(),
             i_pd6: Matrix6::zeros(),
             i_gd4: Matrix4::zeros(),
@@ -129,6 +133,7 @@ pub fn projections(w: &[f64; N_BASE], snr_pd: f64) -> Projections {
     let i_gd4 = crate::geometry::piston_projector() * (Matrix4::identity() - p0);
     Projections {
         rank,
+        component: label,
         i_gd6,
         i_pd6,
         i_gd4,
