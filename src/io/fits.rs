@@ -2334,7 +2334,11 @@ fn integer_ceiling(fits: &Fits, c: &ColInfo) -> St<Option<f64>> {
     };
     let scale = fits.key_f64(&format!("TSCAL{}", c.num))?.unwrap_or(1.0);
     let zero = fits.key_f64(&format!("TZERO{}", c.num))?.unwrap_or(0.0);
-    Ok(Some((lo * scale + zero).max(hi * scale + zero)))
+    // Rounded as a clipped pixel is when it is read (f32): with a fractional TSCAL the f64
+    // ceiling can lie above the f32 value of the clipped pixel, which would then pass.
+    Ok(Some(f64::from(
+        (lo * scale + zero).max(hi * scale + zero) as f32
+    )))
 }
 
 /// Read the layout and check `PIX` of `data_ext` (IMAGING_DATA_FT or IMAGING_ERR_FT) against

@@ -87,26 +87,30 @@ struct Collect {
     /// DITs flagged as following a gap in TIME.
     after_gap: Vec<usize>,
     /// The float32 OPDC columns against their recomputation: the largest
-    /// `|recorded − recomputed| / (ε₃₂·|recomputed| + 1e-9)` over every value of
+    /// `|recorded − recomputed| / (ε₃₂·|recomputed| + δ)` over every value of
     /// `OPD`, `PIEZO_DL_OFFSET`, `VLTI_DL_OFFSET`, `KALMAN_OPD` and `KALMAN_PIEZO`.
     /// The simulator wrote `x as f32` of the value it computed: rounding to nearest is within
-    /// ε₃₂/2·|x|, and the recomputation is within 1e-9 of the simulator's value, so ≤ 1 means
-    /// "equal to the column's precision".
+    /// ε₃₂/2·|x|, and the recomputation is within 1e-9 rad of the simulator's value — δ is that
+    /// 1e-9 rad in the column's unit (rad, V, m) — so ≤ 1 means "equal to the column's
+    /// precision".
     f32_excess: f64,
     /// Values checked in `f32_excess`.
     f32_values: usize,
     /// DITs whose `STATE`, `BASELINE_STATE` or `STEPS` differ from the recomputed ones.
     code_mismatches: usize,
-    /// The delay lines moved (offload), m.
-    dl_span_m: f64,
-    dl_first: Option<[f64; N_TEL]>,
+    /// How far the offload moved the delay lines, m: the largest excursion of their motion
+    /// summed over consecutive TRACKING DITs only (the fringe search also drives them, but
+    /// only in SEARCHING).
+    dl_offload_span_m: f64,
+    dl_offload_m: [f64; N_TEL],
+    prev_dl: Option<([f64; N_TEL], TrackState)>,
 }
 
 impl Collect {
-    fn f32_check(&mut self, recorded: Option<&[f64]>, recomputed: &[f64]) {
+    fn f32_check(&mut self, recorded: Option<&[f64]>, recomputed: &[f64], delta: f64) {
         if let Some(r) = recorded {
             for (a, x) in r.iter().zip(recomputed) {
-                let e = (a - x).abs() / (f64::from(f32::EPSILON) * x.abs() + 1e-9);
+                let e = (a - x).abs() / (f64::from(f32::EPSILON) * x.abs() + delta);
                 self.f32_excess = self.f32_excess.max(e);
                 self.f32_values += 1;
             }
@@ -129,16 +133,28 @@ impl ReplayObserver for Collect {
             self.after_gap.push(d.index);
         }
         let tm = d.telemetry;
-        let first = *self.dl_first.get_or_insert(tm.dl_m);
-        for t in 0..N_TEL {
-            self.dl_span_m = self.dl_span_m.max((tm.dl_m[t] - first[t]).abs());
+        if let Some((prev, TrackState::Tracking)) = self.prev_dl {
+            if tm.state == TrackState::Tracking {
+                for t in 0..N_TEL {
+                    self.dl_offload_m[t] += tm.dl_m[t] - prev[t];
+                    self.dl_offload_span_m = self.dl_offload_span_m.max(self.dl_offload_m[t].abs());
+                }
+            }
         }
+        self.prev_dl = Some((tm.dl_m, tm.state));
         if let Some(r) = d.recorded {
-            self.f32_check(r.opd.as_ref().map(|v| &v[..]), &tm.phi);
-            self.f32_check(r.piezo_volts.as_ref().map(|v| &v[..]), &tm.piezo_volts);
-            self.f32_check(r.dl_m.as_ref().map(|v| &v[..]), &tm.dl_m);
-            self.f32_check(r.kalman_opd.as_ref().map(|v| &v[..]), &tm.kalman_opd);
-            self.f32_check(r.kalman_piezo.as_ref().map(|v| &v[..]), &tm.u_pd);
+            // 1e-9 rad in volts (through the ≈ 17 rad/V piezo gain, so 1e-9 V bounds it) and in
+            // metres of delay line (λ0/2π per rad).
+            let (rad, volt, metre) = (1e-9, 1e-9, 1e-9 * 2.2e-6 / (2.0 * PI));
+            self.f32_check(r.opd.as_ref().map(|v| &v[..]), &tm.phi, rad);
+            self.f32_check(
+                r.piezo_volts.as_ref().map(|v| &v[..]),
+                &tm.piezo_volts,
+                volt,
+            );
+            self.f32_check(r.dl_m.as_ref().map(|v| &v[..]), &tm.dl_m, metre);
+            self.f32_check(r.kalman_opd.as_ref().map(|v| &v[..]), &tm.kalman_opd, rad);
+            self.f32_check(r.kalman_piezo.as_ref().map(|v| &v[..]), &tm.u_pd, rad);
             let steps_differ = r.steps.is_some_and(|s| {
                 (0..N_TEL).any(|t| {
                     let d = (s[t] - tm.u_mod[t]).rem_euclid(2.0 * PI);
@@ -235,8 +251,13 @@ fn pol_matches_the_truth_atmosphere_through_a_telescope_loss() {
         "a baseline without a GD 2π jump: {:?}",
         c.gd_jumps
     );
-    // The offload moved the delay lines by more than a fringe.
-    assert!(c.dl_span_m > 2.2e-6, "delay lines moved {} m", c.dl_span_m);
+    // The offload moved the delay lines by more than a fringe while tracking.
+    assert!(
+        c.dl_offload_span_m > 2.2e-6,
+        "the offload moved the delay lines {} m",
+        c.dl_offload_span_m
+    );
+    assert!(stats.max_dl_diff_m.unwrap() < 1e-12);
     // From the truth snapshot the replay is the simulator's loop again, through all of it.
     assert_eq!(stats.n_with_opdc, c.pol.len());
     assert_every_opdc_column_reproduced(&c, stats.n_with_opdc);

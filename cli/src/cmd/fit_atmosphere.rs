@@ -388,6 +388,9 @@ fn recording_pol(args: &FitAtmosphereArgs) -> Result<gravity_ft::io::table::Base
         },
         rec.as_mut(),
     )?;
+    for n in &setup.notes {
+        output::human(&format!("note: {n}\n"));
+    }
     struct Collect {
         time: Vec<f64>,
         pol: [Vec<f64>; N_BASE],

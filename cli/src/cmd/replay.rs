@@ -296,7 +296,10 @@ pub fn setup(args: &CoreInputs, rec: &mut dyn Recording) -> Result<Setup> {
             }
         }
     }
-    check_piezo_rate(args.piezo, config.rate_hz, &rec.source())?;
+    if !steps.is_empty() {
+        // A single-frame recording has no measured rate to compare the model's with.
+        check_piezo_rate(args.piezo, config.rate_hz, &rec.source())?;
+    }
     config.modulation.science_dit_s = header.science_dit_s().unwrap_or_else(|| {
         notes.push("no ESO DET2 SEQ1 DIT: science frames of 0.5 s".into());
         0.5
