@@ -11,7 +11,7 @@ use gravity_ft::rt::TrackState;
 use gravity_ft::sim::scenario::{self, FrameSink, Scenario, SimConfig, Truth};
 use gravity_ft::sim::truth::{read_instrument, read_text, truth_tables};
 use std::f64::consts::PI;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 struct Sink<'a>(&'a mut FitsWriter);
 
@@ -21,18 +21,32 @@ impl FrameSink for Sink<'_> {
     }
 }
 
-/// Simulate `cfg` into a temporary recording and truth file.
-fn simulate(name: &str, cfg: &SimConfig, seed: u64) -> (PathBuf, PathBuf, Truth) {
+/// An empty directory of its own for test `name`, and a writer of an observation of `cfg`
+/// (`obs.fits` in it) with its header.
+fn recording_writer(name: &str, cfg: &SimConfig) -> (PathBuf, FitsWriter, gravity_ft::io::Header) {
     let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR"))
         .join(format!("gft-replay-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
-    let rec_path = dir.join("obs.fits");
-    let truth_path = dir.join("obs.truth.fits");
     let inst = scenario::simulated_instrument(cfg, 1);
     let layout = scenario::exposure_layout(&inst);
     let header = scenario::exposure_header(Scenario::Observation, cfg, 0);
-    let mut w = FitsWriter::create(&rec_path, &header, &layout, PixelType::F32, false).unwrap();
+    let w = FitsWriter::create(
+        &dir.join("obs.fits"),
+        &header,
+        &layout,
+        PixelType::F32,
+        false,
+    )
+    .unwrap();
+    (dir, w, header)
+}
+
+/// Simulate `cfg` into a temporary recording and truth file.
+fn simulate(name: &str, cfg: &SimConfig, seed: u64) -> (PathBuf, PathBuf, Truth) {
+    let (dir, mut w, header) = recording_writer(name, cfg);
+    let rec_path = dir.join("obs.fits");
+    let truth_path = dir.join("obs.truth.fits");
     let (_h, _l, opdc, truth) = scenario::run(
         Scenario::Observation,
         cfg,
@@ -336,15 +350,8 @@ fn pol_matches_the_truth_atmosphere_through_a_telescope_loss() {
 fn replay_without_opdc_has_no_pol() {
     let mut cfg = SimConfig::preset("at-good").unwrap();
     cfg.duration_s = 1.0;
-    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR"))
-        .join(format!("gft-replay-noopdc-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+    let (dir, mut w, _) = recording_writer("noopdc", &cfg);
     let path = dir.join("obs.fits");
-    let inst = scenario::simulated_instrument(&cfg, 1);
-    let layout = scenario::exposure_layout(&inst);
-    let header = scenario::exposure_header(Scenario::Observation, &cfg, 0);
-    let mut w = FitsWriter::create(&path, &header, &layout, PixelType::F32, false).unwrap();
     let (_h, _l, _opdc, truth) = scenario::run(
         Scenario::Observation,
         &cfg,
@@ -393,15 +400,8 @@ impl FrameSink for Skip<'_> {
 fn a_gap_in_time_is_listed_and_the_pol_reanchored() {
     let mut cfg = SimConfig::preset("at-good").unwrap();
     cfg.duration_s = 3.0;
-    let dir = Path::new(env!("CARGO_TARGET_TMPDIR"))
-        .join(format!("gft-replay-gap-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+    let (dir, mut w, _) = recording_writer("gap", &cfg);
     let path = dir.join("obs.fits");
-    let inst = scenario::simulated_instrument(&cfg, 1);
-    let layout = scenario::exposure_layout(&inst);
-    let header = scenario::exposure_header(Scenario::Observation, &cfg, 0);
-    let mut w = FitsWriter::create(&path, &header, &layout, PixelType::F32, false).unwrap();
     let mut sink = Skip {
         writer: &mut w,
         seen: 0,
