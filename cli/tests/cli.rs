@@ -455,16 +455,7 @@ fn simulate_and_info_reject_bad_input() {
 fn night_log_lists_its_exposures() {
     let d = tmpdir("night");
     let n = d.join("night.mcap");
-    let o = run(&[
-        "simulate",
-        "night",
-        "--duration",
-        "1",
-        "-q",
-        "-o",
-        n.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    simulate_to("night", &n, &["--duration", "1"]);
     let i = run_json(&["--json", "info", n.to_str().unwrap()]);
     let ex = i["exposures"].as_array().unwrap();
     assert_eq!(
@@ -534,22 +525,19 @@ fn night_log_lists_its_exposures() {
 fn shipped_sample_regenerates_identically() {
     let d = tmpdir("sample");
     let f = d.join("obs_at_good.fits");
-    let o = run(&[
-        "simulate",
-        "observation",
-        "--preset",
-        "at-good",
-        "--duration",
-        "3",
-        "--seed",
-        "1",
-        "--instrument-seed",
-        "1",
-        "-q",
-        "-o",
-        f.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    simulate_observation(
+        &f,
+        &[
+            "--preset",
+            "at-good",
+            "--duration",
+            "3",
+            "--seed",
+            "1",
+            "--instrument-seed",
+            "1",
+        ],
+    );
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     for name in ["obs_at_good.fits", "obs_at_good.truth.fits"] {
         let shipped = std::fs::read(root.join("testdata/sim").join(name)).unwrap();
@@ -626,16 +614,7 @@ fn identify_piezo_recovers_table_gain() {
     const F90: [f64; 4] = [61.5, 56.4, 53.9, 59.0];
     let d = tmpdir("identify-piezo");
     let rec = d.join("ptf.fits");
-    let o = run(&[
-        "simulate",
-        "piezotf",
-        "--duration",
-        "40",
-        "-q",
-        "-o",
-        rec.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    simulate_to("piezotf", &rec, &["--duration", "40"]);
     let out = d.join("piezo.fits");
     let args = [
         "--json",
@@ -838,18 +817,16 @@ fn replay_sample(out: &std::path::Path, extra: &[&str]) -> Value {
     replay_json(&root().join("testdata/sim/obs_at_good.fits"), out, extra)
 }
 
-/// `simulate observation -o PATH` with `flags`, checked to succeed.
-fn simulate_observation(path: &std::path::Path, flags: &[&str]) {
-    let mut args = vec![
-        "simulate",
-        "observation",
-        "-q",
-        "-o",
-        path.to_str().unwrap(),
-    ];
+/// `simulate SCENARIO -o PATH` with `flags`, checked to succeed.
+fn simulate_to(scenario: &str, path: &std::path::Path, flags: &[&str]) {
+    let mut args = vec!["simulate", scenario, "-q", "-o", path.to_str().unwrap()];
     args.extend_from_slice(flags);
     let o = run(&args);
     assert!(o.status.success(), "{args:?}: {}", stderr(&o));
+}
+
+fn simulate_observation(path: &std::path::Path, flags: &[&str]) {
+    simulate_to("observation", path, flags);
 }
 
 /// The README's first command: replay of the shipped observation with its P2VM and piezo model.
@@ -1314,20 +1291,11 @@ fn fit_atmosphere_on_a_recording_equals_the_fit_of_replays_pol() {
     // instrument instead of the P2VM's dark): both are used, named in the summary with their
     // checksums, and the at-good residual stays in its range.
     let dark = dir.join("dark.fits");
-    let o = run(&[
-        "simulate",
+    simulate_to(
         "dark",
-        "--duration",
-        "1",
-        "--seed",
-        "11",
-        "--instrument-seed",
-        "1",
-        "-q",
-        "-o",
-        dark.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+        &dark,
+        &["--duration", "1", "--seed", "11", "--instrument-seed", "1"],
+    );
     let a_fits = dir.join("a.fits");
     let s = replay_sample(
         &dir.join("replay-ar"),
