@@ -681,6 +681,7 @@ fn pd_model(config: &CoreConfig) -> Result<PdModel, CoreError> {
     let horizon = std::array::from_fn(|b| pd::horizon_row(&v[b], n_dit));
     Ok(PdModel {
         consistent_lags: PdModel::consistent_lags(&v, &gain, &horizon, config.pd.controller),
+        read_lags: PdModel::read_lags(&v, &horizon),
         horizon,
         v,
         gain,

@@ -106,9 +106,32 @@ pub struct PdModel {
     /// (see the module documentation, "Closure consistency"); 0: none. Set by `Core::new`
     /// ([`PdModel::consistent_lags`]).
     pub(super) consistent_lags: usize,
+    /// How many leading lags of `x̂` the prediction `v·x̂` and the command read
+    /// ([`PdModel::read_lags`]): the dot products stop there.
+    pub(super) read_lags: usize,
 }
 
 impl PdModel {
+    /// The leading lags of `x̂` that `v` or the horizon row touch for some baseline (one for
+    /// the random walk, thirty for a fitted AR(30)), rounded up to a multiple of four below
+    /// 28: [`dot`] then adds the same products in the same partial sums as over all thirty
+    /// lags (the others are zeros), so the prediction and the command do not change.
+    pub(super) fn read_lags(
+        v: &[[f64; AR_ORDER]; N_BASE],
+        horizon: &[[f64; AR_ORDER]; N_BASE],
+    ) -> usize {
+        let read = (0..N_BASE)
+            .map(|b| support(&v[b]).max(support(&horizon[b])))
+            .max()
+            .unwrap_or(0);
+        const { assert!(AR_ORDER % 4 == 2, "dot's tail is the last two lags") };
+        if read <= AR_ORDER - 2 {
+            read.next_multiple_of(4)
+        } else {
+            AR_ORDER
+        }
+    }
+
     /// How many leading lags of the states must be kept closure-consistent: none where the six
     /// baselines share one model and one fixed gain (a consistent state then stays consistent:
     /// the update adds the same gain times the consistent `ε'`); otherwise the lags that the
@@ -125,13 +148,16 @@ impl PdModel {
         if !differ {
             return 0;
         }
-        let support =
-            |row: &[f64; AR_ORDER]| row.iter().rposition(|&c| c != 0.0).map_or(0, |i| i + 1);
         (0..N_BASE)
             .map(|b| support(&v[b]).max(support(&horizon[b])))
             .max()
             .unwrap_or(0)
     }
+}
+
+/// The lags up to the last non-zero coefficient of `row`.
+fn support(row: &[f64; AR_ORDER]) -> usize {
+    row.iter().rposition(|&c| c != 0.0).map_or(0, |i| i + 1)
 }
 
 /// The baselines inside connected components of three telescopes or more, where an OPD vector
@@ -370,8 +396,9 @@ impl PdState {
         let mut out = PdOutput::default();
         let mut eps = Vector6::zeros();
         let mut predicted = [0.0; N_BASE];
+        let lags = model.read_lags;
         for b in 0..N_BASE {
-            predicted[b] = dot(&model.v[b], &self.x_hat[b]);
+            predicted[b] = dot(&model.v[b][..lags], &self.x_hat[b][..lags]);
             let e = wrap(ref_phi[b] - phi[b] + actuator_opd[b] - predicted[b]);
             // A non-finite measurement (weight 0) must not reach I_PD⁶: 0·NaN = NaN.
             let e = if e.is_finite() { e } else { 0.0 };
@@ -428,7 +455,7 @@ impl PdState {
             }
         }
         for b in 0..N_BASE {
-            out.kalman_opd[b] = dot(&model.horizon[b], &self.x_hat[b]);
+            out.kalman_opd[b] = dot(&model.horizon[b][..lags], &self.x_hat[b][..lags]);
         }
         out.u_pd = opd_to_pistons(&out.kalman_opd);
         out
@@ -437,8 +464,9 @@ impl PdState {
     /// The command for the current state without a new measurement (a coasting controller).
     pub fn command(&self, model: &PdModel) -> [f64; N_TEL] {
         let mut k = [0.0; N_BASE];
+        let lags = model.read_lags;
         for b in 0..N_BASE {
-            k[b] = dot(&model.horizon[b], &self.x_hat[b]);
+            k[b] = dot(&model.horizon[b][..lags], &self.x_hat[b][..lags]);
         }
         opd_to_pistons(&k)
     }
@@ -464,6 +492,46 @@ mod tests {
                     .fold(0.0, f64::max)
             })
             .fold(0.0, f64::max)
+    }
+
+    /// The prediction and the command read only the lags that `v` and the horizon touch, and
+    /// give the same bits as the dot products over all thirty lags, whatever the support.
+    #[test]
+    fn reading_fewer_lags_changes_no_bit() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for support in 0..=AR_ORDER {
+            let mut v = [[0.0; AR_ORDER]; N_BASE];
+            for row in &mut v {
+                for c in &mut row[..support] {
+                    *c = rng.random_range(-1.0..1.0);
+                }
+            }
+            let horizon = std::array::from_fn(|b| horizon_row(&v[b], 2));
+            let lags = PdModel::read_lags(&v, &horizon);
+            assert!(
+                lags >= support && lags <= AR_ORDER && (lags.is_multiple_of(4) || lags == AR_ORDER)
+            );
+            for _ in 0..50 {
+                let x: [f64; AR_ORDER] = std::array::from_fn(|_| rng.random_range(-5.0..5.0));
+                for b in 0..N_BASE {
+                    for row in [&v[b], &horizon[b]] {
+                        assert_eq!(
+                            dot(&row[..lags], &x[..lags]).to_bits(),
+                            dot(row, &x).to_bits(),
+                            "support {support}, {lags} lags read"
+                        );
+                    }
+                }
+            }
+        }
+        let mut rw = [[0.0; AR_ORDER]; N_BASE];
+        rw.iter_mut().for_each(|r| r[0] = 1.0);
+        let h = std::array::from_fn(|b| horizon_row(&rw[b], 3));
+        assert_eq!(
+            PdModel::read_lags(&rw, &h),
+            4,
+            "the random walk reads one lag"
+        );
     }
 
     /// Closure consistency: six different AR rows and gains, fed with OPDs of random-walk
@@ -521,6 +589,7 @@ mod tests {
                     &horizon,
                     PdController::Asymptotic,
                 ),
+                read_lags: PdModel::read_lags(&v, &horizon),
             };
             // The rows have two non-zero terms: the prediction and the command read two lags.
             let lags = model.consistent_lags;
