@@ -362,45 +362,59 @@ pub fn estimate(
             &model.output_static_bad[k],
         );
         let fast = clean_frame && !model.channel_static_bad[k];
-        for r in 0..N_OUT {
-            if fast {
-                // The same sums as below, without the tests.
+        // A clean channel: the same sums as the tested loop below, without the tests, and with
+        // the choice of the pixels per output made once per channel: `0.0 + p₀ (+ p₁)` as the
+        // tested loop adds them (the same bits, −0 included), without a loop for the usual one
+        // or two pixels.
+        let mut output = |r: usize, raw_sum: f64| {
+            let qr = raw_sum - bg[r];
+            q[r] = qr;
+            photon[r] = qr.max(0.0);
+        };
+        if fast {
+            match model.nx {
+                1 => {
+                    for (r, &first) in first_pixel.iter().enumerate() {
+                        output(r, 0.0 + pixels[first] as f64);
+                    }
+                }
+                2 => {
+                    for (r, &first) in first_pixel.iter().enumerate() {
+                        let (p0, p1) = (pixels[first], pixels[first + 1]);
+                        output(r, (0.0 + p0 as f64) + p1 as f64);
+                    }
+                }
+                nx => {
+                    for (r, &first) in first_pixel.iter().enumerate() {
+                        let sum = pixels[first..first + nx]
+                            .iter()
+                            .fold(0.0, |s, &p| s + p as f64);
+                        output(r, sum);
+                    }
+                }
+            }
+        } else {
+            for r in 0..N_OUT {
                 let first = first_pixel[r];
-                // `0.0 + p₀ (+ p₁)` as the fold below adds them (the same bits, −0 included),
-                // without a loop for the usual one or two pixels per output.
-                let raw_sum: f64 = match model.nx {
-                    1 => 0.0 + pixels[first] as f64,
-                    2 => (0.0 + pixels[first] as f64) + pixels[first + 1] as f64,
-                    nx => pixels[first..first + nx]
-                        .iter()
-                        .fold(0.0, |s, &p| s + p as f64),
-                };
-                let qr = raw_sum - bg[r];
-                q[r] = qr;
-                photon[r] = qr.max(0.0);
-                continue;
-            }
-            let first = first_pixel[r];
-            let mut raw_sum = 0.0;
-            if static_bad[r] {
-                // Already out of this channel's P2VM.
-                est.excluded_pixels += model.nx as u32;
-                continue;
-            }
-            let mut ok = true;
-            for &p in &pixels[first..first + model.nx] {
-                let raw = p as f64;
-                ok &= raw.is_finite() && raw < model.saturation;
-                raw_sum += raw;
-            }
-            if ok {
-                let qr = raw_sum - bg[r];
-                q[r] = qr;
-                photon[r] = qr.max(0.0);
-            } else {
-                bad[r] = true;
-                any_bad = true;
-                est.excluded_pixels += model.nx as u32;
+                let mut raw_sum = 0.0;
+                if static_bad[r] {
+                    // Already out of this channel's P2VM.
+                    est.excluded_pixels += model.nx as u32;
+                    continue;
+                }
+                let mut ok = true;
+                for &p in &pixels[first..first + model.nx] {
+                    let raw = p as f64;
+                    ok &= raw.is_finite() && raw < model.saturation;
+                    raw_sum += raw;
+                }
+                if ok {
+                    output(r, raw_sum);
+                } else {
+                    bad[r] = true;
+                    any_bad = true;
+                    est.excluded_pixels += model.nx as u32;
+                }
             }
         }
         // x = P2VM q, and the variances diag(P2VM diag(Var q) P2VMᵀ) = (P2VM∘P2VM) Var q.
@@ -575,8 +589,10 @@ fn apply_variance_rows(w: &VarianceRows, v: &[f64; N_OUT]) -> [f64; N_BASE] {
 }
 
 /// `P q` for one channel: column-major axpys over contiguous 16-value columns, which the
-/// compiler vectorises.
-#[inline]
+/// compiler vectorises. Not inlined: inside `estimate`, LLVM pairs the lanes as the caller
+/// reads them (Re Γ_b with Im Γ_b) and the loop takes twice the instructions of four whole
+/// 4-wide lanes.
+#[inline(never)]
 fn p2vm_apply(p: &P2vm, q: &[f64; N_OUT]) -> [f64; N_UNK] {
     let mut x = [0.0f64; N_UNK];
     for (col, &qr) in p.as_slice().chunks_exact(N_UNK).zip(q) {
