@@ -569,6 +569,97 @@ fn residual_table_agrees_with_the_truth() {
     }
 }
 
+/// The visibilities of every replayed DIT, whatever the replayed state (replays compared with
+/// each other use the same DITs).
+struct Vis(Option<gravity_ft::analysis::debias::VisAccumulator>);
+
+impl ReplayObserver for Vis {
+    fn dit(&mut self, d: &DitRecord) -> Result<(), String> {
+        let tm = d.telemetry;
+        self.0.as_mut().unwrap().push(
+            tm.science_frame,
+            tm.time_s,
+            d.coherent_flux,
+            d.channel_flux,
+            &tm.u_mod,
+            true,
+        );
+        Ok(())
+    }
+}
+
+/// π-modulation debiasing against the simulator's truth (DESIGN.md §5, issue: "biased raw
+/// visibilities and unbiased debiased ones"). The at-good observation is simulated with an
+/// additive bias of 100 ADU on every output A and replayed from the simulator's snapshot with
+/// its true V2PM, so the closure phases measure the object's. In every channel of the four
+/// triangles, the exposure's debiased closure phase equals the truth (`arg V_ij V_jk V_ik*` of
+/// the object's visibilities in the truth file) within four of its own standard errors plus 2
+/// mrad, for the bias's third-order term `c_ij c_jk c_ik*`, which no modulation removes (about a
+/// milliradian at this bias; at 400 ADU, where the raw closures are a radian off, it reaches
+/// 0.1 rad). The raw closure phases of the science frames miss the truth by more than five of
+/// their errors on average: within one pattern the bias adds to the fringe (by how much depends
+/// on the pattern, so that a few frames land near the truth by chance).
+/// (The `binary` preset is no test of this: its visibilities of 0.02–0.26 make the bias as large
+/// as the fringe.)
+#[test]
+fn debiased_closure_phases_match_the_truth_despite_a_bias_on_output_a() {
+    let mut cfg = SimConfig::preset("at-good").unwrap();
+    cfg.duration_s = 6.0;
+    cfg.detector.output_a_bias_adu = 100.0;
+    let (rec_path, truth_path, truth) = simulate("bias-truth", &cfg, 23);
+    let mut rec = FitsRecording::open(&rec_path).unwrap();
+    let gain = rec.header().gain().unwrap();
+    let layout = rec.layout().clone();
+    let instrument = read_instrument(&truth_path, &layout, gain).unwrap();
+    let (nwave, npol) = (instrument.nwave(), instrument.npol());
+    let mut v = Vis(Some(gravity_ft::analysis::debias::VisAccumulator::new(
+        nwave, npol,
+    )));
+    run(
+        &mut rec,
+        ReplaySetup {
+            config: CoreConfig::from_toml(&truth.core_config_toml).unwrap(),
+            instrument,
+            initial_state: Some(toml::from_str(&truth.core_state_toml).unwrap()),
+            frames: None,
+            pol_taps: None,
+        },
+        &mut v,
+        &mut |_, _| {},
+    )
+    .unwrap();
+    let res = v.0.take().unwrap().finish();
+    let exposure = res.exposure.as_ref().expect("four patterns in 6 s");
+    let wrap = |x: f64| (x + PI).rem_euclid(2.0 * PI) - PI;
+    let (mut worst_debiased, mut raw_sum, mut raw_n) = (0.0f64, 0.0, 0);
+    for (t, &[ij, jk, ik]) in gravity_ft::geometry::TRIANGLE_BASELINES.iter().enumerate() {
+        for j in 0..nwave {
+            let vis = |b: usize| truth.visibility[j * N_BASE + b];
+            let want = (vis(ij) * vis(jk) * vis(ik).conj()).arg();
+            let i = t * nwave + j;
+            let (got, err) = (exposure.t3_phi[i], exposure.t3_phi_err[i]);
+            let dev = wrap(got - want).abs();
+            assert!(
+                dev < 4.0 * err + 2e-3,
+                "triangle {t}, channel {j}: debiased closure {got:.4} rad, truth {want:.4} \
+                 (error {err:.1e})"
+            );
+            worst_debiased = worst_debiased.max(dev / (4.0 * err + 2e-3));
+            for f in &res.frames {
+                raw_sum += wrap(f.t3_phi[i] - want).abs() / f.t3_phi_err[i];
+                raw_n += 1;
+            }
+        }
+    }
+    let raw = raw_sum / raw_n as f64;
+    assert!(
+        raw > 5.0,
+        "the raw closure phases are on average {raw:.1} errors from the truth: the bias does \
+         not show"
+    );
+    eprintln!("debiased: worst {worst_debiased:.2} of the tolerance; raw: {raw:.1} errors off");
+}
+
 /// π-modulation debiasing on a replay (Sect. "sec:fringe", DESIGN.md §5). One observation is
 /// simulated with an additive bias on every output A (400 ADU per pixel, not in the dark), and
 /// replayed twice over the same frames: once with the simulator's dark (the bias stays in the
@@ -583,22 +674,6 @@ fn debiasing_removes_an_additive_bias_on_output_a() {
     use gravity_ft::analysis::debias::{VisAccumulator, VisResult};
     use gravity_ft::instrument::Instrument;
 
-    struct Vis(Option<VisAccumulator>);
-    impl ReplayObserver for Vis {
-        fn dit(&mut self, d: &DitRecord) -> Result<(), String> {
-            let tm = d.telemetry;
-            // Every DIT counts, whatever the replayed state: both replays use the same DITs.
-            self.0.as_mut().unwrap().push(
-                tm.science_frame,
-                tm.time_s,
-                d.coherent_flux,
-                d.channel_flux,
-                &tm.u_mod,
-                true,
-            );
-            Ok(())
-        }
-    }
     let bias = 400.0;
     let mut cfg = SimConfig::preset("at-good").unwrap();
     cfg.duration_s = 6.0;
