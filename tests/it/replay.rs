@@ -571,12 +571,12 @@ fn residual_table_agrees_with_the_truth() {
 
 /// The visibilities of every replayed DIT, whatever the replayed state (replays compared with
 /// each other use the same DITs).
-struct Vis(Option<gravity_ft::analysis::debias::VisAccumulator>);
+struct Vis(gravity_ft::analysis::debias::VisAccumulator);
 
 impl ReplayObserver for Vis {
     fn dit(&mut self, d: &DitRecord) -> Result<(), String> {
         let tm = d.telemetry;
-        self.0.as_mut().unwrap().push(
+        self.0.push(
             tm.science_frame,
             tm.time_s,
             d.coherent_flux,
@@ -586,6 +586,33 @@ impl ReplayObserver for Vis {
         );
         Ok(())
     }
+}
+
+/// The visibilities of a replay of `rec_path` from the simulator's snapshot, with `instrument`.
+fn replay_visibilities(
+    rec_path: &std::path::Path,
+    truth: &Truth,
+    instrument: gravity_ft::instrument::Instrument,
+) -> gravity_ft::analysis::debias::VisResult {
+    let mut rec = FitsRecording::open(rec_path).unwrap();
+    let mut v = Vis(gravity_ft::analysis::debias::VisAccumulator::new(
+        instrument.nwave(),
+        instrument.npol(),
+    ));
+    run(
+        &mut rec,
+        ReplaySetup {
+            config: CoreConfig::from_toml(&truth.core_config_toml).unwrap(),
+            instrument,
+            initial_state: Some(toml::from_str(&truth.core_state_toml).unwrap()),
+            frames: None,
+            pol_taps: None,
+        },
+        &mut v,
+        &mut |_, _| {},
+    )
+    .unwrap();
+    v.0.finish()
 }
 
 /// π-modulation debiasing against the simulator's truth (DESIGN.md §5, issue: "biased raw
@@ -607,28 +634,11 @@ fn debiased_closure_phases_match_the_truth_despite_a_bias_on_output_a() {
     cfg.duration_s = 6.0;
     cfg.detector.output_a_bias_adu = 100.0;
     let (rec_path, truth_path, truth) = simulate("bias-truth", &cfg, 23);
-    let mut rec = FitsRecording::open(&rec_path).unwrap();
+    let rec = FitsRecording::open(&rec_path).unwrap();
     let gain = rec.header().gain().unwrap();
-    let layout = rec.layout().clone();
-    let instrument = read_instrument(&truth_path, &layout, gain).unwrap();
-    let (nwave, npol) = (instrument.nwave(), instrument.npol());
-    let mut v = Vis(Some(gravity_ft::analysis::debias::VisAccumulator::new(
-        nwave, npol,
-    )));
-    run(
-        &mut rec,
-        ReplaySetup {
-            config: CoreConfig::from_toml(&truth.core_config_toml).unwrap(),
-            instrument,
-            initial_state: Some(toml::from_str(&truth.core_state_toml).unwrap()),
-            frames: None,
-            pol_taps: None,
-        },
-        &mut v,
-        &mut |_, _| {},
-    )
-    .unwrap();
-    let res = v.0.take().unwrap().finish();
+    let instrument = read_instrument(&truth_path, rec.layout(), gain).unwrap();
+    let nwave = instrument.nwave();
+    let res = replay_visibilities(&rec_path, &truth, instrument);
     let exposure = res.exposure.as_ref().expect("four patterns in 6 s");
     let wrap = |x: f64| (x + PI).rem_euclid(2.0 * PI) - PI;
     let (mut worst_debiased, mut raw_sum, mut raw_n) = (0.0f64, 0.0, 0);
@@ -671,35 +681,12 @@ fn debiased_closure_phases_match_the_truth_despite_a_bias_on_output_a() {
 /// a property of the recording, not of the debiasing, and is why both replays share one.
 #[test]
 fn debiasing_removes_an_additive_bias_on_output_a() {
-    use gravity_ft::analysis::debias::{VisAccumulator, VisResult};
-    use gravity_ft::instrument::Instrument;
-
     let bias = 400.0;
     let mut cfg = SimConfig::preset("at-good").unwrap();
     cfg.duration_s = 6.0;
     cfg.detector.output_a_bias_adu = bias;
     let (rec_path, truth_path, truth) = simulate("bias", &cfg, 21);
-    let replay = |instrument: Instrument| -> VisResult {
-        let mut rec = FitsRecording::open(&rec_path).unwrap();
-        let mut v = Vis(Some(VisAccumulator::new(
-            instrument.nwave(),
-            instrument.npol(),
-        )));
-        run(
-            &mut rec,
-            ReplaySetup {
-                config: CoreConfig::from_toml(&truth.core_config_toml).unwrap(),
-                instrument,
-                initial_state: Some(toml::from_str(&truth.core_state_toml).unwrap()),
-                frames: None,
-                pol_taps: None,
-            },
-            &mut v,
-            &mut |_, _| {},
-        )
-        .unwrap();
-        v.0.take().unwrap().finish()
-    };
+    let replay = |instrument| replay_visibilities(&rec_path, &truth, instrument);
     let gain = FitsRecording::open(&rec_path)
         .unwrap()
         .header()
