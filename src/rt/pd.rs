@@ -120,10 +120,7 @@ impl PdModel {
         v: &[[f64; AR_ORDER]; N_BASE],
         horizon: &[[f64; AR_ORDER]; N_BASE],
     ) -> usize {
-        let read = (0..N_BASE)
-            .map(|b| support(&v[b]).max(support(&horizon[b])))
-            .max()
-            .unwrap_or(0);
+        let read = read_support(v, horizon);
         const { assert!(AR_ORDER % 4 == 2, "dot's tail is the last two lags") };
         if read <= AR_ORDER - 2 {
             read.next_multiple_of(4)
@@ -148,11 +145,17 @@ impl PdModel {
         if !differ {
             return 0;
         }
-        (0..N_BASE)
-            .map(|b| support(&v[b]).max(support(&horizon[b])))
-            .max()
-            .unwrap_or(0)
+        read_support(v, horizon)
     }
+}
+
+/// The leading lags that `v` or the horizon row touch for some baseline: what the prediction
+/// and the command read.
+fn read_support(v: &[[f64; AR_ORDER]; N_BASE], horizon: &[[f64; AR_ORDER]; N_BASE]) -> usize {
+    (0..N_BASE)
+        .map(|b| support(&v[b]).max(support(&horizon[b])))
+        .max()
+        .unwrap_or(0)
 }
 
 /// The lags up to the last non-zero coefficient of `row`.
