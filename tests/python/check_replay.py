@@ -55,11 +55,16 @@ col = lambda c: T[c].to_numpy()
 # G_piezo the sum of the piezo model's taps (read here from the model file); rank = 4 − the
 # connected components of the telescopes joined by baselines of weight > 0 (step 6); a lost
 # telescope's baselines have weight 0.
+# The estimators are stored in float32 (docs/replay.md): each of S/N and Var Φ is rounded once,
+# to half an ulp (2⁻²⁴ relative), and the square root halves Var Φ's, so the relation holds to
+# 1.5·2⁻²⁴ in double precision; 2⁻²³ is the tolerance.
+assert str(tel.schema.field("snr_12").type) == "float"
+assert str(tel.schema.field("u_piezo_1").type) == "double"
 for b in baselines:
-    v, snr = col(f"var_phi_{b}"), col(f"snr_{b}")
+    v, snr = col(f"var_phi_{b}").astype(np.float64), col(f"snr_{b}").astype(np.float64)
     m = np.isfinite(v) & (v > 0)
     assert m.sum() > 0.9 * len(v), b
-    assert np.allclose(snr[m], 1 / np.sqrt(v[m]), rtol=1e-12, atol=0), b
+    assert np.allclose(snr[m], 1 / np.sqrt(v[m]), rtol=2.0**-23, atol=0), b
 cfg = summary["config"]
 k = 2 * np.pi / (cfg["lambda0_um"] * 1e-6)
 half = 0.5 * cfg["piezo"]["range_um"] * 2 * np.pi / cfg["lambda0_um"]

@@ -95,7 +95,8 @@ impl Cols<'_> {
             Cols::Values(row) => row.extend_from_slice(&v[..names.len()]),
         }
     }
-    /// Values recorded in single precision (the OPDC columns), stored as such.
+    /// Values stored in single precision: those recorded so (the OPDC columns), and the
+    /// estimators, whose noise is far above float32's resolution.
     fn f32s(&mut self, prefix: &str, names: &[&str], v: &[f64]) {
         match self {
             Cols::Spec(s) => {
@@ -258,6 +259,11 @@ impl Streamed {
     }
 }
 
+/// One telemetry row. The estimators and what follows from them (references, weights, errors,
+/// innovations) are stored in float32: their noise (≥ 1e-4 rad of phase, a photon of flux) is
+/// far above its resolution (6e-8 relative), ESO's OPDC table records them so, and the table
+/// is what a replay moves most through memory (about 30 % of its time in double precision).
+/// The commands stay float64, as the core computes them: they are compared to 1e-9 rad.
 fn telemetry_row(c: &mut Cols, d: &DitRecord, ctx: &RowContext) {
     let tm = d.telemetry;
     c.f64("time", "", d.time_us as f64 * 1e-6);
@@ -269,21 +275,21 @@ fn telemetry_row(c: &mut Cols, d: &DitRecord, ctx: &RowContext) {
     c.bool("psi_valid", "", tm.psi_valid);
     c.bool("after_gap", "", d.after_gap);
     c.i64("excluded_pixels", tm.excluded_pixels as i64);
-    c.f64s("flux_", &TEL, &tm.flux);
-    c.f64s("phi_", &BASELINE_NAMES, &tm.phi);
-    c.f64s("var_phi_", &BASELINE_NAMES, &tm.var_phi);
-    c.f64s("snr_", &BASELINE_NAMES, &tm.snr);
-    c.f64s("psi_", &BASELINE_NAMES, &tm.psi);
-    c.f64s("theta_pd_", &TRI, &tm.theta_pd);
-    c.f64s("theta_gd_", &TRI, &tm.theta_gd);
-    c.f64s("ref_phi_", &BASELINE_NAMES, &tm.ref_phi);
-    c.f64s("ref_psi_", &BASELINE_NAMES, &tm.ref_psi);
-    c.f64s("weight_", &BASELINE_NAMES, &tm.weights);
+    c.f32s("flux_", &TEL, &tm.flux);
+    c.f32s("phi_", &BASELINE_NAMES, &tm.phi);
+    c.f32s("var_phi_", &BASELINE_NAMES, &tm.var_phi);
+    c.f32s("snr_", &BASELINE_NAMES, &tm.snr);
+    c.f32s("psi_", &BASELINE_NAMES, &tm.psi);
+    c.f32s("theta_pd_", &TRI, &tm.theta_pd);
+    c.f32s("theta_gd_", &TRI, &tm.theta_gd);
+    c.f32s("ref_phi_", &BASELINE_NAMES, &tm.ref_phi);
+    c.f32s("ref_psi_", &BASELINE_NAMES, &tm.ref_psi);
+    c.f32s("weight_", &BASELINE_NAMES, &tm.weights);
     for t in 0..N_TEL {
         c.bool("lost_", TEL[t], tm.lost[t]);
     }
-    c.f64s("gd_error_", &BASELINE_NAMES, &tm.gd_error);
-    c.f64s("pd_innovation_", &BASELINE_NAMES, &tm.pd_innovation);
+    c.f32s("gd_error_", &BASELINE_NAMES, &tm.gd_error);
+    c.f32s("pd_innovation_", &BASELINE_NAMES, &tm.pd_innovation);
     c.f64s("u_gd_", &TEL, &tm.u_gd);
     c.f64s("u_pd_", &TEL, &tm.u_pd);
     c.f64s("u_search_", &TEL, &tm.u_search);
@@ -341,9 +347,9 @@ fn pol_row(c: &mut Cols, d: &DitRecord, ctx: &RowContext) {
     c.f64("time", "", d.time_us as f64 * 1e-6);
     c.f64s("pol_", &BASELINE_NAMES, &d.pol.pol.map(|p| p * um));
     c.f64s("res_", &BASELINE_NAMES, &d.residual.map(|p| p * um));
-    c.f64s("var_", &BASELINE_NAMES, &d.telemetry.var_phi);
-    c.f64s("snr_", &BASELINE_NAMES, &d.telemetry.snr);
-    c.f64s(
+    c.f32s("var_", &BASELINE_NAMES, &d.telemetry.var_phi);
+    c.f32s("snr_", &BASELINE_NAMES, &d.telemetry.snr);
+    c.f32s(
         "gd_",
         &BASELINE_NAMES,
         &d.telemetry.psi.map(|p| p * ctx.r_factor * um),
