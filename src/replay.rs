@@ -34,6 +34,10 @@ use std::f64::consts::PI;
 /// Frames read per block.
 pub const BLOCK_FRAMES: usize = 1024;
 
+/// Blocks read ahead of the core (each [`BLOCK_FRAMES`] frames with their estimates), for the
+/// same reason as `HANDOFFS_IN_FLIGHT`.
+const READ_AHEAD: usize = 4;
+
 /// Errors of a replay.
 #[derive(Debug, thiserror::Error)]
 pub enum ReplayError {
@@ -462,7 +466,7 @@ pub fn run(
     let static_bad = setup.instrument.bad_pixels.iter().filter(|b| **b).count() as u32;
     // Frames and their OPDC rows are read (and matched) on a thread of their own, a block
     // ahead of the core; blocks come back to be refilled.
-    let (tx, rx) = std::sync::mpsc::sync_channel::<Result<ReadBlock, ReplayError>>(2);
+    let (tx, rx) = std::sync::mpsc::sync_channel::<Result<ReadBlock, ReplayError>>(READ_AHEAD);
     let (back_tx, back_rx) = std::sync::mpsc::channel::<ReadBlock>();
     let first = ReadBlock {
         frames: block,
@@ -587,6 +591,12 @@ pub fn run(
 /// per DIT, small enough (≈ 0.7 MB) to stay in cache.
 const HANDOFF_DITS: usize = 256;
 
+/// Batches of DITs queued for the observer thread. Replay runs five busy threads on two cores:
+/// with two batches (2 ms of work) in flight, a thread that waited a scheduler slice for a
+/// core stopped the others, and a core idled 12 % of the replay; six (about 5 MB) keep both
+/// busy through a slice.
+const HANDOFFS_IN_FLIGHT: usize = 6;
+
 /// A [`DitRecord`] with its own storage, for the hand-off between threads.
 #[derive(Clone, Copy)]
 struct OwnedDit {
@@ -612,7 +622,8 @@ struct Handoff {
 /// visibilities) are computed while the core steps through the next frames on the caller's
 /// thread: `run(rec, setup, &mut ThreadedObserver::spawn(products), ..)`, then
 /// [`ThreadedObserver::finish`] gives the observer back. DITs cross in batches through a bounded
-/// channel (two in flight) and the batches are recycled, so memory stays constant.
+/// channel ([`HANDOFFS_IN_FLIGHT`] in flight) and the batches are recycled, so memory stays
+/// constant.
 pub struct ThreadedObserver<O> {
     current: Handoff,
     tx: Option<std::sync::mpsc::SyncSender<Handoff>>,
@@ -623,7 +634,7 @@ pub struct ThreadedObserver<O> {
 impl<O: ReplayObserver + Send + 'static> ThreadedObserver<O> {
     /// Start the observer's thread.
     pub fn spawn(mut observer: O) -> ThreadedObserver<O> {
-        let (tx, rx) = std::sync::mpsc::sync_channel::<Handoff>(2);
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Handoff>(HANDOFFS_IN_FLIGHT);
         let (back_tx, back) = std::sync::mpsc::channel::<Handoff>();
         let worker = std::thread::spawn(move || -> Result<O, String> {
             for mut h in rx {

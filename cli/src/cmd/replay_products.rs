@@ -67,52 +67,76 @@ enum Cols<'a> {
 }
 
 impl Cols<'_> {
+    // Every row goes through these: the value arms are inlined into the row function, the
+    // naming arms (once per table) are kept out of line.
+    #[inline]
     fn f64(&mut self, prefix: &str, suffix: &str, v: f64) {
         match self {
-            Cols::Spec(s) => s.push(ColumnSpec::f64(format!("{prefix}{suffix}"))),
+            Cols::Spec(s) => named(s, ColumnSpec::f64, prefix, suffix),
             Cols::Values(row) => row.push(v),
         }
     }
-    fn i64(&mut self, name: &str, v: i64) {
+    #[inline]
+    fn i64(&mut self, column: &str, v: i64) {
         match self {
-            Cols::Spec(s) => s.push(ColumnSpec::i64(name)),
+            Cols::Spec(s) => named(s, ColumnSpec::i64, column, ""),
             Cols::Values(row) => row.push(v as f64),
         }
     }
+    #[inline]
     fn bool(&mut self, prefix: &str, suffix: &str, v: bool) {
         match self {
-            Cols::Spec(s) => s.push(ColumnSpec::bool(format!("{prefix}{suffix}"))),
+            Cols::Spec(s) => named(s, ColumnSpec::bool, prefix, suffix),
             Cols::Values(row) => row.push(if v { 1.0 } else { 0.0 }),
         }
     }
-    fn f64s(&mut self, prefix: &str, names: &[&str], v: &[f64]) {
+    /// A family of columns, one per name. The length is a constant, so that the copy into the
+    /// row is a few vector moves rather than a call of `memcpy` (which took 3 % of a replay).
+    #[inline]
+    fn f64s<const N: usize>(&mut self, prefix: &str, names: &[&str; N], v: &[f64; N]) {
         match self {
-            Cols::Spec(_) => {
-                for n in names {
-                    self.f64(prefix, n, 0.0);
-                }
-            }
-            Cols::Values(row) => row.extend_from_slice(&v[..names.len()]),
+            Cols::Spec(s) => named_family(s, ColumnSpec::f64, prefix, names),
+            Cols::Values(row) => row.extend_from_slice(v),
         }
     }
     /// Values stored in single precision: those recorded so (the OPDC columns), and the
     /// estimators, whose noise is far above float32's resolution.
-    fn f32s(&mut self, prefix: &str, names: &[&str], v: &[f64]) {
+    #[inline]
+    fn f32s<const N: usize>(&mut self, prefix: &str, names: &[&str; N], v: &[f64; N]) {
         match self {
-            Cols::Spec(s) => {
-                for n in names {
-                    s.push(ColumnSpec::f32(format!("{prefix}{n}")));
-                }
-            }
-            Cols::Values(row) => row.extend_from_slice(&v[..names.len()]),
+            Cols::Spec(s) => named_family(s, ColumnSpec::f32, prefix, names),
+            Cols::Values(row) => row.extend_from_slice(v),
         }
     }
 }
 
+#[cold]
+fn named(specs: &mut Vec<ColumnSpec>, kind: fn(String) -> ColumnSpec, prefix: &str, suffix: &str) {
+    specs.push(kind(format!("{prefix}{suffix}")));
+}
+
+#[cold]
+fn named_family(
+    specs: &mut Vec<ColumnSpec>,
+    kind: fn(String) -> ColumnSpec,
+    prefix: &str,
+    names: &[&str],
+) {
+    for n in names {
+        named(specs, kind, prefix, n);
+    }
+}
+
+/// Row buffers of a streamed table: one being filled, the others queued for or being encoded by
+/// its writer. Two (double buffering) left a core idle 12 % of a replay, whenever the writer
+/// thread waited for a core while the replay waited for its buffer; four absorb that (the
+/// share of a replay's CPU time in its wall clock went from 1.76 to 1.85 cores).
+const TABLE_BUFFERS: usize = 4;
+
 /// A table streamed to a writer thread in chunks of [`CHUNK`] rows. Transposing and encoding
-/// run on that thread, so that they overlap the replay; the two row buffers go back and forth
-/// between the threads, so memory stays at two chunks (and the writer's row group) and no page
-/// is faulted in twice.
+/// run on that thread, so that they overlap the replay; the [`TABLE_BUFFERS`] row buffers go
+/// back and forth between the threads, so memory stays at that many chunks (and the writer's
+/// row group) and no page is faulted in twice.
 struct Streamed {
     /// Row-major batches to write; `None` asks the writer to finish (a closed channel without
     /// it drops the writer, which deletes its temporary file).
@@ -121,7 +145,7 @@ struct Streamed {
     writer: Option<std::thread::JoinHandle<Result<(), String>>>,
     width: usize,
     rows: Vec<f64>,
-    /// Row buffers allocated (at most two).
+    /// Row buffers allocated (at most [`TABLE_BUFFERS`]).
     buffers: usize,
     fill: fn(&mut Cols, &DitRecord, &RowContext),
 }
@@ -158,7 +182,7 @@ impl Streamed {
         let width = specs.len();
         let mut writer = TableWriter::create(path, format, specs, false)
             .with_context(|| format!("creating {}", path.display()))?;
-        let (tx, rx) = std::sync::mpsc::sync_channel::<Option<Vec<f64>>>(1);
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Option<Vec<f64>>>(TABLE_BUFFERS - 1);
         let (back_tx, back) = std::sync::mpsc::channel::<Vec<f64>>();
         let handle = std::thread::spawn(move || -> Result<(), String> {
             for batch in rx {
@@ -202,16 +226,16 @@ impl Streamed {
     }
 
     /// Sends the rows so far; `last`: no more rows follow (no buffer to take their place).
-    /// Double buffering: while the writer encodes one batch the next one is filled, and the
-    /// replay waits for the writer's buffer rather than allocate a third (memory would then
-    /// depend on how the threads happen to race).
+    /// While the writer encodes the batches sent, the next one is filled; with every buffer
+    /// in use the replay waits for the writer's rather than allocate another (memory would
+    /// then depend on how the threads happen to race).
     fn flush(&mut self, last: bool) -> Result<(), String> {
         if self.rows.is_empty() {
             return Ok(());
         }
         let next = if last {
             vec![]
-        } else if self.buffers < 2 {
+        } else if self.buffers < TABLE_BUFFERS {
             self.buffers += 1;
             Vec::with_capacity(CHUNK * self.width)
         } else {
