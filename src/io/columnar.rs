@@ -954,8 +954,6 @@ mod parquet {
         /// `j·PENDING_STRIDE`, `filled` values each.
         pending: Vec<f64>,
         filled: usize,
-        /// The tile of rows being transposed, copied from the caller's rows.
-        tile: Vec<f64>,
         /// Conversions of a float column to the stored type, reused.
         scratch: Scratch,
     }
@@ -1012,7 +1010,6 @@ mod parquet {
                 schema: Arc::new(schema),
                 pending: vec![],
                 filled: 0,
-                tile: vec![],
                 scratch: Scratch::default(),
             })
         }
@@ -1111,13 +1108,6 @@ mod parquet {
                 let (now, rest) = rows.split_at(take * w);
                 for tile in now.chunks(TILE_ROWS * w) {
                     let m = tile.len() / w;
-                    // The rows were written on another core: read column by column, each
-                    // row's line is a cache miss the prefetcher does not foresee (2.2 ns a
-                    // value against 0.7 from cache). One sequential copy first brings the
-                    // tile in at full bandwidth (1.1 ns a value in all).
-                    self.tile.clear();
-                    self.tile.extend_from_slice(tile);
-                    let tile = &self.tile;
                     for j in 0..w {
                         let column = &mut self.pending[j * PENDING_STRIDE + self.filled..][..m];
                         // Rows by `chunks_exact`, not the column by `step_by(w)`: the same
