@@ -622,7 +622,7 @@ struct Handoff {
 /// visibilities) are computed while the core steps through the next frames on the caller's
 /// thread: `run(rec, setup, &mut ThreadedObserver::spawn(products), ..)`, then
 /// [`ThreadedObserver::finish`] gives the observer back. DITs cross in batches through a bounded
-/// channel ([`HANDOFFS_IN_FLIGHT`] in flight) and the batches are recycled, so memory stays
+/// channel (`HANDOFFS_IN_FLIGHT` in flight) and the batches are recycled, so memory stays
 /// constant.
 pub struct ThreadedObserver<O> {
     current: Handoff,
