@@ -932,6 +932,8 @@ mod parquet {
     /// the same row of consecutive columns falls in different cache sets (with a stride of a
     /// power of two, the transposition's stores all compete for one set).
     const PENDING_STRIDE: usize = ROW_GROUP_ROWS + 8;
+    /// The same for the float32 columns.
+    const PENDING_STRIDE_32: usize = ROW_GROUP_ROWS + 16;
 
     /// Why finishing failed.
     pub(super) enum FinishError {
@@ -950,9 +952,14 @@ mod parquet {
         /// None only while the writer is being made.
         state: Option<State>,
         schema: Arc<Type>,
-        /// Row-major rows transposed so far, until a row group is full: column `j` at
-        /// `j·PENDING_STRIDE`, `filled` values each.
+        /// Row-major rows transposed so far, until a row group is full, `filled` values per
+        /// column: a float32 column in `pending_32` (rounded as it is transposed, so that the
+        /// row group is read once more at half the size, without a conversion pass), the
+        /// others in `pending`, each at `slot·stride` of its buffer ([`Self::place`]).
         pending: Vec<f64>,
+        pending_32: Vec<f32>,
+        /// Per column: in `pending_32`, and the slot.
+        place: Vec<(bool, usize)>,
         filled: usize,
         /// Conversions of a float column to the stored type, reused.
         scratch: Scratch,
@@ -982,15 +989,18 @@ mod parquet {
     }
 
     /// Whether LZ4 is worth running on a float column, judged from its first row group: at
-    /// least a quarter of the values equal (bit for bit) the value before. A first row group of
-    /// fewer than two values says nothing: compressed, the default.
-    fn repeats_enough(values: &[f64]) -> bool {
+    /// least a quarter of the values equal (bit for bit, as stored) the value before. A first
+    /// row group of fewer than two values says nothing: compressed, the default.
+    fn repeats_enough<T: PartialEq + Copy, B: PartialEq>(
+        values: &[T],
+        bits: impl Fn(T) -> B,
+    ) -> bool {
         if values.len() < 2 {
             return true;
         }
         let repeats = values
             .windows(2)
-            .filter(|w| w[0].to_bits() == w[1].to_bits())
+            .filter(|w| bits(w[0]) == bits(w[1]))
             .count();
         repeats * 4 >= values.len()
     }
@@ -1009,6 +1019,8 @@ mod parquet {
                 state: Some(State::Waiting(file)),
                 schema: Arc::new(schema),
                 pending: vec![],
+                pending_32: vec![],
+                place: vec![],
                 filled: 0,
                 scratch: Scratch::default(),
             })
@@ -1069,7 +1081,7 @@ mod parquet {
         ) -> Result<(), String> {
             self.flush_pending(specs)?;
             let compress = |j: usize| match &columns[j] {
-                ColumnValues::F64(v) => repeats_enough(v),
+                ColumnValues::F64(v) => repeats_enough(v, f64::to_bits),
                 _ => true,
             };
             let e = |x: parquet::errors::ParquetError| x.to_string();
@@ -1099,8 +1111,19 @@ mod parquet {
             // its values from them.
             const TILE_ROWS: usize = 64;
             let w = specs.len();
-            if self.pending.len() != w * PENDING_STRIDE {
-                self.pending = vec![0.0; w * PENDING_STRIDE];
+            if self.place.len() != w {
+                let (mut n64, mut n32) = (0, 0);
+                self.place = specs
+                    .iter()
+                    .map(|c| {
+                        let single = c.kind == ColumnKind::F32;
+                        let n = if single { &mut n32 } else { &mut n64 };
+                        *n += 1;
+                        (single, *n - 1)
+                    })
+                    .collect();
+                self.pending = vec![0.0; n64 * PENDING_STRIDE];
+                self.pending_32 = vec![0.0; n32 * PENDING_STRIDE_32];
             }
             let mut rows = &rows[..n * w];
             while !rows.is_empty() {
@@ -1108,12 +1131,20 @@ mod parquet {
                 let (now, rest) = rows.split_at(take * w);
                 for tile in now.chunks(TILE_ROWS * w) {
                     let m = tile.len() / w;
-                    for j in 0..w {
-                        let column = &mut self.pending[j * PENDING_STRIDE + self.filled..][..m];
-                        // Rows by `chunks_exact`, not the column by `step_by(w)`: the same
-                        // values, 15 % faster.
-                        for (d, row) in column.iter_mut().zip(tile.chunks_exact(w)) {
-                            *d = row[j];
+                    // Rows by `chunks_exact`, not the column by `step_by(w)`: the same
+                    // values, 15 % faster.
+                    for (j, &(single, slot)) in self.place.iter().enumerate() {
+                        let rows = tile.chunks_exact(w);
+                        if single {
+                            let at = slot * PENDING_STRIDE_32 + self.filled;
+                            for (d, row) in self.pending_32[at..][..m].iter_mut().zip(rows) {
+                                *d = row[j] as f32;
+                            }
+                        } else {
+                            let at = slot * PENDING_STRIDE + self.filled;
+                            for (d, row) in self.pending[at..][..m].iter_mut().zip(rows) {
+                                *d = row[j];
+                            }
                         }
                     }
                     self.filled += m;
@@ -1133,14 +1164,20 @@ mod parquet {
                 return Ok(());
             }
             let e = |x: parquet::errors::ParquetError| x.to_string();
-            let column = |j: usize| &self.pending[j * PENDING_STRIDE..][..n];
-            let mut rg = Self::writer(&mut self.state, &self.schema, specs, |j| {
-                repeats_enough(column(j))
+            let (pending, pending_32, place) = (&self.pending, &self.pending_32, &self.place);
+            let column = |j: usize| match place[j] {
+                (true, slot) => Values::Singles(&pending_32[slot * PENDING_STRIDE_32..][..n]),
+                (false, slot) => Values::Floats(&pending[slot * PENDING_STRIDE..][..n]),
+            };
+            let mut rg = Self::writer(&mut self.state, &self.schema, specs, |j| match column(j) {
+                Values::Singles(v) => repeats_enough(v, f32::to_bits),
+                Values::Floats(v) => repeats_enough(v, f64::to_bits),
+                Values::Other(_) => true,
             })?
             .next_row_group()
             .map_err(e)?;
             for (j, spec) in specs.iter().enumerate() {
-                write_column(&mut rg, spec, Values::Floats(column(j)), &mut self.scratch)?;
+                write_column(&mut rg, spec, column(j), &mut self.scratch)?;
             }
             rg.close().map_err(e)?;
             Ok(())
@@ -1160,10 +1197,12 @@ mod parquet {
         }
     }
 
-    /// A column's values: floats (for every kind of a row-major table, and F64/F32 columns of
-    /// a batch), or the batch's own values.
+    /// A column's values: floats (for every kind of a row-major table but float32, and
+    /// F64/F32 columns of a batch), the float32 columns of a row-major table, or the batch's
+    /// own values.
     enum Values<'a> {
         Floats(&'a [f64]),
+        Singles(&'a [f32]),
         Other(&'a ColumnValues),
     }
 
@@ -1182,6 +1221,9 @@ mod parquet {
         match (spec.kind, values) {
             (ColumnKind::F64, Values::Floats(v)) => {
                 col.typed::<DoubleType>().write_batch(v, None, None)
+            }
+            (ColumnKind::F32, Values::Singles(v)) => {
+                col.typed::<FloatType>().write_batch(v, None, None)
             }
             (ColumnKind::F32, Values::Floats(v)) => {
                 scratch.f32s.clear();
