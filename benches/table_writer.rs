@@ -1,14 +1,14 @@
 //! Benchmark of the streamed Parquet writer on rows shaped like replay's telemetry
 //! (`cargo bench --bench table_writer --features parquet`): 151 columns — 9 integer or boolean,
 //! 90 float32 (estimators, recorded OPDC), 52 float64 (time, commands) of which 28 hold values
-//! that repeat as held commands do — given row-major in chunks of 1024 rows, as replay's writer
-//! thread gives them, for 4 row groups (65 536 rows, 72 s at 909 Hz).
+//! that repeat as held commands do — given row-major in chunks of 1024 rows, the float32 columns
+//! apart, as replay's writer thread gives them, for 4 row groups (65 536 rows, 72 s at 909 Hz).
 //!
-//! It measures `TableWriter::write_rows` and `finish`: transposition, encoding, compression and
+//! It measures `TableWriter::write_rows_split` and `finish`: transposition, encoding, compression and
 //! the writes into the page cache (the file goes to the system's temporary directory).
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
-use gravity_ft::io::columnar::{ColumnSpec, TableFormat, TableWriter};
+use gravity_ft::io::columnar::{ColumnKind, ColumnSpec, TableFormat, TableWriter};
 use rand::{Rng, SeedableRng};
 
 const ROWS: usize = 4 * 16384;
@@ -61,12 +61,22 @@ fn bench(c: &mut Criterion) {
     let mut g = c.benchmark_group("table_writer");
     g.throughput(Throughput::Elements(ROWS as u64));
     g.sample_size(20);
+    // As replay gives them: the float32 columns' values apart, in single precision.
+    let (mut doubles, mut singles) = (vec![], vec![]);
+    for (k, &x) in values.iter().enumerate() {
+        match specs[k % specs.len()].kind {
+            ColumnKind::F32 => singles.push(x as f32),
+            _ => doubles.push(x),
+        }
+    }
+    let w32 = singles.len() / ROWS;
+    let w64 = doubles.len() / ROWS;
     g.bench_function("telemetry_151_columns", |b| {
         b.iter(|| {
             let mut w =
                 TableWriter::create(&path, TableFormat::Parquet, specs.clone(), true).unwrap();
-            for chunk in values.chunks(CHUNK * specs.len()) {
-                w.write_rows(chunk).unwrap();
+            for (d, s) in doubles.chunks(CHUNK * w64).zip(singles.chunks(CHUNK * w32)) {
+                w.write_rows_split(d, s).unwrap();
             }
             w.finish().unwrap();
         })

@@ -491,33 +491,95 @@ impl TableWriter {
     /// whole number of rows; [`ColumnarError::Io`] / [`ColumnarError::Parquet`] when writing
     /// fails.
     pub fn write_rows(&mut self, rows: &[f64]) -> Result<(), ColumnarError> {
-        let schema_err = |message: String| ColumnarError::Schema {
-            file: self.path.clone(),
-            message,
-        };
+        self.row_major_check()?;
         let w = self.columns.len();
-        if let Some(c) = self.columns.iter().find(|c| c.kind == ColumnKind::Str) {
-            return Err(schema_err(format!(
-                "column `{}` is a string: the table cannot be written row-major",
-                c.name
-            )));
-        }
         if !rows.len().is_multiple_of(w) {
-            return Err(schema_err(format!(
+            return Err(self.schema_err(format!(
                 "{} values are not a whole number of rows of {w} columns",
                 rows.len()
             )));
         }
-        let n = rows.len() / w;
+        // The float32 columns' values go apart, as `write_rows_split` takes them.
+        let (mut doubles, mut singles) = (Vec::new(), Vec::new());
+        for row in rows.chunks_exact(w) {
+            for (c, &x) in self.columns.iter().zip(row) {
+                match c.kind {
+                    ColumnKind::F32 => singles.push(x as f32),
+                    _ => doubles.push(x),
+                }
+            }
+        }
+        self.write_rows_split(&doubles, &singles)
+    }
+
+    /// Rows given row-major in two arrays, as [`write_rows`](Self::write_rows) takes them in
+    /// one: `singles` holds the values of the float32 columns, `doubles` those of the others
+    /// (each array in the order of its columns in the table, a row after the other). A table
+    /// built a row at a time then stores each float32 value once, in four bytes, from the
+    /// start: replay's telemetry is 90 such columns of 151.
+    ///
+    /// # Errors
+    /// As [`write_rows`](Self::write_rows), and [`ColumnarError::Schema`] when the two arrays
+    /// do not hold the same number of rows.
+    pub fn write_rows_split(
+        &mut self,
+        doubles: &[f64],
+        singles: &[f32],
+    ) -> Result<(), ColumnarError> {
+        self.row_major_check()?;
+        let w32 = self
+            .columns
+            .iter()
+            .filter(|c| c.kind == ColumnKind::F32)
+            .count();
+        let w64 = self.columns.len() - w32;
+        let rows_of = |len: usize, w: usize| {
+            if w == 0 {
+                (len == 0).then_some(None)
+            } else {
+                len.is_multiple_of(w).then_some(Some(len / w))
+            }
+        };
+        let n = match (rows_of(doubles.len(), w64), rows_of(singles.len(), w32)) {
+            (Some(Some(a)), Some(Some(b))) if a == b => a,
+            (Some(Some(a)), Some(None)) | (Some(None), Some(Some(a))) => a,
+            (Some(None), Some(None)) => 0,
+            _ => {
+                return Err(self.schema_err(format!(
+                    "{} double and {} single-precision values are not the same whole number \
+                     of rows of {w64} and {w32} columns",
+                    doubles.len(),
+                    singles.len()
+                )))
+            }
+        };
         if n == 0 {
             return Ok(());
         }
         self.write_to_sink(
             n,
-            |w, specs| write_csv_row_major(w, specs, rows),
+            |w, specs| write_csv_row_major(w, specs, doubles, singles),
             #[cfg(feature = "parquet")]
-            |p, specs| p.write_rows(specs, rows, n),
+            |p, specs| p.write_rows(specs, doubles, singles, n),
         )
+    }
+
+    fn schema_err(&self, message: String) -> ColumnarError {
+        ColumnarError::Schema {
+            file: self.path.clone(),
+            message,
+        }
+    }
+
+    /// A row-major table has no string column.
+    fn row_major_check(&self) -> Result<(), ColumnarError> {
+        match self.columns.iter().find(|c| c.kind == ColumnKind::Str) {
+            Some(c) => Err(self.schema_err(format!(
+                "column `{}` is a string: the table cannot be written row-major",
+                c.name
+            ))),
+            None => Ok(()),
+        }
     }
 
     /// `n` rows to whichever sink the table has, with the errors naming the file.
@@ -711,15 +773,21 @@ fn write_csv_rows(
 fn write_csv_row_major(
     w: &mut BufWriter<File>,
     columns: &[ColumnSpec],
-    rows: &[f64],
+    doubles: &[f64],
+    singles: &[f32],
 ) -> std::io::Result<()> {
     let mut line = String::new();
-    for row in rows.chunks_exact(columns.len()) {
+    let (mut d, mut s) = (doubles.iter(), singles.iter());
+    while d.len() > 0 || s.len() > 0 {
         line.clear();
-        for (c, (spec, &x)) in columns.iter().zip(row).enumerate() {
+        for (c, spec) in columns.iter().enumerate() {
             if c > 0 {
                 line.push(',');
             }
+            let x = match spec.kind {
+                ColumnKind::F32 => f64::from(*s.next().expect("counted by write_rows_split")),
+                _ => *d.next().expect("counted by write_rows_split"),
+            };
             match spec.kind {
                 ColumnKind::F64 => fmt_f64(&mut line, x),
                 ColumnKind::F32 => fmt_f32(&mut line, x),
@@ -1104,11 +1172,12 @@ mod parquet {
         pub(super) fn write_rows(
             &mut self,
             specs: &[ColumnSpec],
-            rows: &[f64],
+            doubles: &[f64],
+            singles: &[f32],
             n: usize,
         ) -> Result<(), String> {
-            // Rows per tile: 64 telemetry rows (77 kB) stay in cache while every column takes
-            // its values from them.
+            // Rows per tile: 64 telemetry rows (31 kB of doubles, 23 kB of singles) stay in
+            // cache while every column takes its values from them.
             const TILE_ROWS: usize = 64;
             let w = specs.len();
             if self.place.len() != w {
@@ -1125,31 +1194,37 @@ mod parquet {
                 self.pending = vec![0.0; n64 * PENDING_STRIDE];
                 self.pending_32 = vec![0.0; n32 * PENDING_STRIDE_32];
             }
-            let mut rows = &rows[..n * w];
-            while !rows.is_empty() {
-                let take = (ROW_GROUP_ROWS - self.filled).min(rows.len() / w);
-                let (now, rest) = rows.split_at(take * w);
-                for tile in now.chunks(TILE_ROWS * w) {
-                    let m = tile.len() / w;
+            let w32 = self.place.iter().filter(|p| p.0).count();
+            let w64 = w - w32;
+            let mut done = 0;
+            while done < n {
+                let take = (ROW_GROUP_ROWS - self.filled).min(n - done);
+                let mut tile_start = done;
+                while tile_start < done + take {
+                    let m = TILE_ROWS.min(done + take - tile_start);
+                    let tile_64 = &doubles[tile_start * w64..][..m * w64];
+                    let tile_32 = &singles[tile_start * w32..][..m * w32];
                     // Rows by `chunks_exact`, not the column by `step_by(w)`: the same
                     // values, 15 % faster.
-                    for (j, &(single, slot)) in self.place.iter().enumerate() {
-                        let rows = tile.chunks_exact(w);
+                    for &(single, slot) in &self.place {
                         if single {
                             let at = slot * PENDING_STRIDE_32 + self.filled;
+                            let rows = tile_32.chunks_exact(w32);
                             for (d, row) in self.pending_32[at..][..m].iter_mut().zip(rows) {
-                                *d = row[j] as f32;
+                                *d = row[slot];
                             }
                         } else {
                             let at = slot * PENDING_STRIDE + self.filled;
+                            let rows = tile_64.chunks_exact(w64);
                             for (d, row) in self.pending[at..][..m].iter_mut().zip(rows) {
-                                *d = row[j];
+                                *d = row[slot];
                             }
                         }
                     }
                     self.filled += m;
+                    tile_start += m;
                 }
-                rows = rest;
+                done += take;
                 if self.filled == ROW_GROUP_ROWS {
                     self.flush_pending(specs)?;
                 }

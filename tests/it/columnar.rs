@@ -508,8 +508,10 @@ mod parquet {
 
 /// Rows given row-major (replay's telemetry) read back as the same rows given by columns: 101
 /// columns of four kinds (f32 keeping the nearest float32), chunks of rows across the end of a
-/// row group (16384 rows), integers up to 2⁵³ and NaN kept bit for bit, in both formats; a
-/// string column or a cut row is refused.
+/// row group (16384 rows), given in one array of doubles (`write_rows`) or with the float32
+/// columns apart (`write_rows_split`, every other chunk), integers up to 2⁵³ and NaN kept bit
+/// for bit, in both formats; a string column, a cut row or split arrays of different numbers of
+/// rows are refused.
 #[test]
 fn row_major_batches_equal_column_batches() {
     use gravity_ft::io::columnar::ColumnKind;
@@ -549,11 +551,23 @@ fn row_major_batches_equal_column_batches() {
                 _ => ColumnValues::F64(vec![]),
             })
             .collect();
-        for &n in &batches {
+        for (i, &n) in batches.iter().enumerate() {
             let rows: Vec<f64> = (r0..r0 + n)
                 .flat_map(|r| (0..ncol).map(move |j| value(r, j)))
                 .collect();
-            w.write_rows(&rows).unwrap();
+            if i % 2 == 0 {
+                w.write_rows(&rows).unwrap();
+            } else {
+                let (mut doubles, mut singles) = (vec![], vec![]);
+                for (k, &x) in rows.iter().enumerate() {
+                    if wide[k % ncol].kind == ColumnKind::F32 {
+                        singles.push(x as f32);
+                    } else {
+                        doubles.push(x);
+                    }
+                }
+                w.write_rows_split(&doubles, &singles).unwrap();
+            }
             for (j, c) in want.iter_mut().enumerate() {
                 for r in r0..r0 + n {
                     match c {
@@ -572,6 +586,13 @@ fn row_major_batches_equal_column_batches() {
         assert_eq!(w.rows_written(), r0);
         let e = w.write_rows(&[1.0; 100]).unwrap_err().to_string();
         assert!(e.contains("not a whole number of rows"), "{e}");
+        // 76 doubles and 25 singles per row: two rows of one, one of the other.
+        let e = w
+            .write_rows_split(&[1.0; 152], &[1.0; 25])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("not the same whole number of rows"), "{e}");
+        assert_eq!(w.rows_written(), r0);
         w.finish().unwrap();
         let got = read_table(&by_rows).unwrap();
         assert_eq!(got.len(), ncol);

@@ -17,7 +17,9 @@ use gravity_ft::config::CoreConfig;
 use gravity_ft::geometry::{BASELINE_NAMES, N_BASE, N_TEL, N_TRI};
 use gravity_ft::ident::ar_fit::{fit_atmosphere_model, ArMethod};
 use gravity_ft::instrument::Instrument;
-use gravity_ft::io::columnar::{write_table, ColumnSpec, ColumnValues, TableFormat, TableWriter};
+use gravity_ft::io::columnar::{
+    write_table, ColumnKind, ColumnSpec, ColumnValues, TableFormat, TableWriter,
+};
 use gravity_ft::io::oifits::{write_oifits, OifitsProduct};
 use gravity_ft::io::{Header, Layout};
 use gravity_ft::replay::{DitRecord, ReplayObserver, ReplayStats};
@@ -58,12 +60,42 @@ pub struct ProductOptions {
 
 /// Columns of a table built row by row: the same function names the columns once (`Spec`) and
 /// pushes the values of every row (`Values`), so names and values cannot disagree. Values go
-/// into one row-major buffer of `f64` (integers below 2⁵³ and booleans as 0/1 are exact), which
-/// costs one store per value on the replay's thread; the writer thread hands the batch to
-/// [`TableWriter::write_rows`], which transposes it.
+/// into two row-major buffers, the float32 columns' as `f32` and the others' as `f64`
+/// (integers below 2⁵³ and booleans as 0/1 are exact), which costs one store per value on the
+/// replay's thread; the writer thread hands the batch to [`TableWriter::write_rows_split`],
+/// which transposes it.
 enum Cols<'a> {
     Spec(Vec<ColumnSpec>),
-    Values(&'a mut Vec<f64>),
+    Values(&'a mut Rows),
+}
+
+/// A batch of rows of a streamed table, as [`TableWriter::write_rows_split`] takes them.
+#[derive(Default)]
+struct Rows {
+    doubles: Vec<f64>,
+    singles: Vec<f32>,
+}
+
+impl Rows {
+    fn with_capacity(rows: usize, widths: (usize, usize)) -> Rows {
+        Rows {
+            doubles: Vec::with_capacity(rows * widths.0),
+            singles: Vec::with_capacity(rows * widths.1),
+        }
+    }
+
+    fn widths(&self) -> (usize, usize) {
+        (self.doubles.len(), self.singles.len())
+    }
+
+    fn is_empty(&self) -> bool {
+        self.doubles.is_empty() && self.singles.is_empty()
+    }
+
+    fn clear(&mut self) {
+        self.doubles.clear();
+        self.singles.clear();
+    }
 }
 
 impl Cols<'_> {
@@ -73,21 +105,21 @@ impl Cols<'_> {
     fn f64(&mut self, prefix: &str, suffix: &str, v: f64) {
         match self {
             Cols::Spec(s) => named(s, ColumnSpec::f64, prefix, suffix),
-            Cols::Values(row) => row.push(v),
+            Cols::Values(row) => row.doubles.push(v),
         }
     }
     #[inline]
     fn i64(&mut self, column: &str, v: i64) {
         match self {
             Cols::Spec(s) => named(s, ColumnSpec::i64, column, ""),
-            Cols::Values(row) => row.push(v as f64),
+            Cols::Values(row) => row.doubles.push(v as f64),
         }
     }
     #[inline]
     fn bool(&mut self, prefix: &str, suffix: &str, v: bool) {
         match self {
             Cols::Spec(s) => named(s, ColumnSpec::bool, prefix, suffix),
-            Cols::Values(row) => row.push(if v { 1.0 } else { 0.0 }),
+            Cols::Values(row) => row.doubles.push(if v { 1.0 } else { 0.0 }),
         }
     }
     /// A family of columns, one per name. The length is a constant, so that the copy into the
@@ -96,7 +128,7 @@ impl Cols<'_> {
     fn f64s<const N: usize>(&mut self, prefix: &str, names: &[&str; N], v: &[f64; N]) {
         match self {
             Cols::Spec(s) => named_family(s, ColumnSpec::f64, prefix, names),
-            Cols::Values(row) => row.extend_from_slice(v),
+            Cols::Values(row) => row.doubles.extend_from_slice(v),
         }
     }
     /// Values stored in single precision: those recorded so (the OPDC columns), and the
@@ -105,7 +137,7 @@ impl Cols<'_> {
     fn f32s<const N: usize>(&mut self, prefix: &str, names: &[&str; N], v: &[f64; N]) {
         match self {
             Cols::Spec(s) => named_family(s, ColumnSpec::f32, prefix, names),
-            Cols::Values(row) => row.extend_from_slice(v),
+            Cols::Values(row) => row.singles.extend(v.map(|x| x as f32)),
         }
     }
 }
@@ -140,11 +172,12 @@ const TABLE_BUFFERS: usize = 4;
 struct Streamed {
     /// Row-major batches to write; `None` asks the writer to finish (a closed channel without
     /// it drops the writer, which deletes its temporary file).
-    tx: Option<std::sync::mpsc::SyncSender<Option<Vec<f64>>>>,
-    back: std::sync::mpsc::Receiver<Vec<f64>>,
+    tx: Option<std::sync::mpsc::SyncSender<Option<Rows>>>,
+    back: std::sync::mpsc::Receiver<Rows>,
     writer: Option<std::thread::JoinHandle<Result<(), String>>>,
-    width: usize,
-    rows: Vec<f64>,
+    /// Values per row: doubles, singles.
+    widths: (usize, usize),
+    rows: Rows,
     /// Row buffers allocated (at most [`TABLE_BUFFERS`]).
     buffers: usize,
     fill: fn(&mut Cols, &DitRecord, &RowContext),
@@ -179,16 +212,19 @@ impl Streamed {
         let Cols::Spec(specs) = spec else {
             unreachable!()
         };
-        let width = specs.len();
+        let singles = specs.iter().filter(|c| c.kind == ColumnKind::F32).count();
+        let widths = (specs.len() - singles, singles);
         let mut writer = TableWriter::create(path, format, specs, false)
             .with_context(|| format!("creating {}", path.display()))?;
-        let (tx, rx) = std::sync::mpsc::sync_channel::<Option<Vec<f64>>>(TABLE_BUFFERS - 1);
-        let (back_tx, back) = std::sync::mpsc::channel::<Vec<f64>>();
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Option<Rows>>(TABLE_BUFFERS - 1);
+        let (back_tx, back) = std::sync::mpsc::channel::<Rows>();
         let handle = std::thread::spawn(move || -> Result<(), String> {
             for batch in rx {
                 match batch {
                     Some(mut rows) => {
-                        writer.write_rows(&rows).map_err(|e| e.to_string())?;
+                        writer
+                            .write_rows_split(&rows.doubles, &rows.singles)
+                            .map_err(|e| e.to_string())?;
                         rows.clear();
                         let _ = back_tx.send(rows);
                     }
@@ -201,25 +237,27 @@ impl Streamed {
             tx: Some(tx),
             back,
             writer: Some(handle),
-            width,
-            rows: Vec::with_capacity(CHUNK * width),
+            widths,
+            rows: Rows::with_capacity(CHUNK, widths),
             buffers: 1,
             fill,
         })
     }
 
     fn push(&mut self, d: &DitRecord, ctx: &RowContext) -> Result<(), String> {
-        let before = self.rows.len();
+        let before = self.rows.widths();
         (self.fill)(&mut Cols::Values(&mut self.rows), d, ctx);
-        if self.rows.len() - before != self.width {
+        let after = self.rows.widths();
+        let row = (after.0 - before.0, after.1 - before.1);
+        if row != self.widths {
             // A row of another width would shift every later column: refuse it.
             return Err(format!(
-                "internal error: a table row has {} values, the table {} columns",
-                self.rows.len() - before,
-                self.width
+                "internal error: a table row has {row:?} values (doubles, singles), the table \
+                 {:?} columns",
+                self.widths
             ));
         }
-        if self.rows.len() == CHUNK * self.width {
+        if after.0 + after.1 == CHUNK * (self.widths.0 + self.widths.1) {
             self.flush(false)?;
         }
         Ok(())
@@ -234,10 +272,10 @@ impl Streamed {
             return Ok(());
         }
         let next = if last {
-            vec![]
+            Rows::default()
         } else if self.buffers < TABLE_BUFFERS {
             self.buffers += 1;
-            Vec::with_capacity(CHUNK * self.width)
+            Rows::with_capacity(CHUNK, self.widths)
         } else {
             match self.back.recv() {
                 Ok(b) => b,
