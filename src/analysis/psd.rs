@@ -513,29 +513,37 @@ impl WelchPair {
     }
 
     /// Appends one sample of each series.
+    #[inline]
     pub fn push(&mut self, xa: f64, xb: f64) {
         let full = self.a.append(xa);
         self.b.append(xb);
         if full {
-            let (ok_a, ok_b) = (self.a.segment_ok(), self.b.segment_ok());
-            let WelchStream {
-                welch, buf, acc, ..
-            } = &mut self.a;
-            if ok_a && ok_b && varies(buf) && varies(&self.b.buf) {
-                welch.accumulate_pair(buf, &self.b.buf, acc, &mut self.b.acc);
-            } else {
-                if ok_a {
-                    welch.accumulate_segment(buf, acc);
-                }
-                if ok_b {
-                    self.b
-                        .welch
-                        .accumulate_segment(&self.b.buf, &mut self.b.acc);
-                }
-            }
-            self.a.advance(ok_a);
-            self.b.advance(ok_b);
+            self.segment();
         }
+    }
+
+    /// The segments just completed: transformed (once in `nperseg / 2` samples, so kept out
+    /// of line: inlined, its registers were saved and restored on every sample).
+    #[inline(never)]
+    fn segment(&mut self) {
+        let (ok_a, ok_b) = (self.a.segment_ok(), self.b.segment_ok());
+        let WelchStream {
+            welch, buf, acc, ..
+        } = &mut self.a;
+        if ok_a && ok_b && varies(buf) && varies(&self.b.buf) {
+            welch.accumulate_pair(buf, &self.b.buf, acc, &mut self.b.acc);
+        } else {
+            if ok_a {
+                welch.accumulate_segment(buf, acc);
+            }
+            if ok_b {
+                self.b
+                    .welch
+                    .accumulate_segment(&self.b.buf, &mut self.b.acc);
+            }
+        }
+        self.a.advance(ok_a);
+        self.b.advance(ok_b);
     }
 
     /// The two estimates (as [`WelchStream::finish`] each).
