@@ -99,23 +99,24 @@ impl Rows {
 }
 
 impl Cols<'_> {
-    // Every row goes through these: the value arms are inlined into the row function, the
-    // naming arms (once per table) are kept out of line.
-    #[inline]
+    // Every row goes through these: the value arms are inlined into the row function (a hint
+    // was not enough: LLVM kept `f32s` a call, 45 instructions for six values), the naming
+    // arms (once per table) are kept out of line.
+    #[inline(always)]
     fn f64(&mut self, prefix: &str, suffix: &str, v: f64) {
         match self {
             Cols::Spec(s) => named(s, ColumnSpec::f64, prefix, suffix),
             Cols::Values(row) => row.doubles.push(v),
         }
     }
-    #[inline]
+    #[inline(always)]
     fn i64(&mut self, column: &str, v: i64) {
         match self {
             Cols::Spec(s) => named(s, ColumnSpec::i64, column, ""),
             Cols::Values(row) => row.doubles.push(v as f64),
         }
     }
-    #[inline]
+    #[inline(always)]
     fn bool(&mut self, prefix: &str, suffix: &str, v: bool) {
         match self {
             Cols::Spec(s) => named(s, ColumnSpec::bool, prefix, suffix),
@@ -124,7 +125,7 @@ impl Cols<'_> {
     }
     /// A family of columns, one per name. The length is a constant, so that the copy into the
     /// row is a few vector moves rather than a call of `memcpy` (which took 3 % of a replay).
-    #[inline]
+    #[inline(always)]
     fn f64s<const N: usize>(&mut self, prefix: &str, names: &[&str; N], v: &[f64; N]) {
         match self {
             Cols::Spec(s) => named_family(s, ColumnSpec::f64, prefix, names),
@@ -133,7 +134,7 @@ impl Cols<'_> {
     }
     /// Values stored in single precision: those recorded so (the OPDC columns), and the
     /// estimators, whose noise is far above float32's resolution.
-    #[inline]
+    #[inline(always)]
     fn f32s<const N: usize>(&mut self, prefix: &str, names: &[&str; N], v: &[f64; N]) {
         match self {
             Cols::Spec(s) => named_family(s, ColumnSpec::f32, prefix, names),
