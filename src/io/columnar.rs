@@ -5,7 +5,8 @@
 //! A [`TableWriter`] is made with a fixed schema ([`ColumnSpec`]s) and takes the rows in batches
 //! ([`TableWriter::write_batch`]): each batch becomes one Parquet row group (or a run of CSV lines)
 //! and is written out at once, so memory does not grow with the number of batches; rows given
-//! row-major ([`TableWriter::write_rows`]) fill row groups of 16384 rows. The writer
+//! row-major ([`TableWriter::write_rows`], or [`TableWriter::write_rows_split`] with the float32
+//! columns' values apart) fill row groups of 16384 rows. The writer
 //! writes a temporary file next to the product and renames it on [`TableWriter::finish`]; a writer
 //! dropped unfinished deletes its temporary file, so a half-written product never appears under
 //! its name. [`read_table`] reads either format back, choosing it from the extension.
