@@ -8,7 +8,7 @@
 //! tables, spectra, visibilities — is the [`ReplayObserver`]'s business: this module holds no
 //! per-DIT history, so its memory does not depend on the length of the exposure.
 //!
-//! The frames and their OPDC rows are read on a thread of their own, a block ahead, and the
+//! The frames and their OPDC rows are read on a thread of their own, blocks ahead, and the
 //! core's [`Estimator`] runs there on them (it depends on the frames only, [`Core::split`]); the
 //! [`crate::rt::Controller`] and the POL run on the caller's thread; [`ThreadedObserver`] puts
 //! an observer on a third, so that reading, the core and the products share the machine's cores.
@@ -337,7 +337,7 @@ impl ReadBlock {
 
 /// The reader thread: sends block after block of frames `0..n` (the first one, `first` with
 /// `first_len` frames, already read), each with its matched OPDC rows and its estimates (the
-/// estimators depend on the frames only, so they run here, a block ahead of the controllers),
+/// estimators depend on the frames only, so they run here, blocks ahead of the controllers),
 /// until the end, an error, or the replay stops listening.
 #[allow(clippy::too_many_arguments)]
 fn read_ahead(
@@ -593,8 +593,8 @@ const HANDOFF_DITS: usize = 256;
 
 /// Batches of DITs queued for the observer thread. Replay runs five busy threads on two cores:
 /// with two batches (2 ms of work) in flight, a thread that waited a scheduler slice for a
-/// core stopped the others, and a core idled 12 % of the replay; six (about 5 MB) keep both
-/// busy through a slice.
+/// core stopped the others, and a core idled 12 % of the replay; six queued (with the one being
+/// filled and the one being observed, about 5 MB) keep both busy through a slice.
 const HANDOFFS_IN_FLIGHT: usize = 6;
 
 /// A [`DitRecord`] with its own storage, for the hand-off between threads.

@@ -75,10 +75,12 @@ impl TableFormat {
 pub enum ColumnKind {
     /// 64-bit float (Parquet DOUBLE, Arrow Float64).
     F64,
-    /// A float stored in single precision (Parquet FLOAT, Arrow Float32), for quantities that
-    /// were recorded in single precision (the OPDC columns): their values are kept exactly in
-    /// half the space. Given as `f64` ([`ColumnValues::F64`], rounded to the nearest `f32` when
-    /// written) and read back as `f64`.
+    /// A float stored in single precision (Parquet FLOAT, Arrow Float32), in half the space: for
+    /// quantities recorded in single precision (the OPDC columns, whose values are then kept
+    /// exactly) and for measurements whose noise is far above its resolution (replay's
+    /// estimators). Given as `f64` ([`ColumnValues::F64`], [`TableWriter::write_rows`]; rounded
+    /// to the nearest `f32` when written) or as `f32` ([`TableWriter::write_rows_split`]), and
+    /// read back as `f64`.
     F32,
     /// 64-bit signed integer (Parquet INT64, Arrow Int64).
     I64,
@@ -482,7 +484,9 @@ impl TableWriter {
 
     /// Rows given row-major: `rows` holds the values of `n` rows, `columns` values each, all as
     /// `f64` (an I64 column must hold integers, exact up to 2⁵³; a Bool column 0 or 1). For
-    /// tables built a row at a time, as replay's per-DIT telemetry. Unlike
+    /// tables built a row at a time (replay's per-DIT tables give their rows to
+    /// [`write_rows_split`](Self::write_rows_split), which this calls after copying the float32
+    /// columns' values apart). Unlike
     /// [`write_batch`](Self::write_batch), the rows are not a row group of their own: they are
     /// appended to the one being filled, which is written every 16384 rows (and by
     /// [`finish`](Self::finish)), so small chunks of rows can be handed over as they are made.
@@ -1149,8 +1153,11 @@ mod parquet {
             columns: &[ColumnValues],
         ) -> Result<(), String> {
             self.flush_pending(specs)?;
-            let compress = |j: usize| match &columns[j] {
-                ColumnValues::F64(v) => repeats_enough(v, f64::to_bits),
+            let compress = |j: usize| match (&columns[j], specs[j].kind) {
+                (ColumnValues::F64(v), ColumnKind::F32) => {
+                    repeats_enough(v, |x| (x as f32).to_bits())
+                }
+                (ColumnValues::F64(v), _) => repeats_enough(v, f64::to_bits),
                 _ => true,
             };
             let e = |x: parquet::errors::ParquetError| x.to_string();

@@ -620,6 +620,55 @@ fn row_major_batches_equal_column_batches() {
     assert!(e.contains("column `name` is a string"), "{e}");
 }
 
+/// The split row-major path with one of its arrays empty: a table of float32 columns only, and
+/// one without any, each across the end of a row group, read back as written (the float32
+/// values bit for bit), in both formats.
+#[test]
+fn split_rows_of_a_single_kind() {
+    let d = dir("split");
+    let n = 20_000;
+    for format in [TableFormat::Parquet, TableFormat::Csv] {
+        let ext = format.extension();
+        let singles_only: Vec<ColumnSpec> =
+            (0..3).map(|j| ColumnSpec::f32(format!("s{j}"))).collect();
+        let values: Vec<f32> = (0..n * 3).map(|k| k as f32 / 3.0 - 7.0).collect();
+        let path = d.join(format!("singles.{ext}"));
+        let mut w = TableWriter::create(&path, format, singles_only, false).unwrap();
+        let (a, b) = values.split_at(3 * 123);
+        w.write_rows_split(&[], a).unwrap();
+        w.write_rows_split(&[], b).unwrap();
+        w.write_rows_split(&[], &[]).unwrap();
+        assert_eq!(w.rows_written(), n);
+        w.finish().unwrap();
+        let got = read_table(&path).unwrap();
+        for (j, (_, c)) in got.iter().enumerate() {
+            let ColumnValues::F64(v) = c else {
+                panic!("{format:?}: column {j} is {c:?}")
+            };
+            let want: Vec<u32> = (0..n).map(|r| values[r * 3 + j].to_bits()).collect();
+            let have: Vec<u32> = v.iter().map(|&x| (x as f32).to_bits()).collect();
+            assert_eq!(have, want, "{format:?} column {j}");
+        }
+        let doubles_only = vec![ColumnSpec::f64("x"), ColumnSpec::i64("k")];
+        let path = d.join(format!("doubles.{ext}"));
+        let mut w = TableWriter::create(&path, format, doubles_only, false).unwrap();
+        let rows: Vec<f64> = (0..n).flat_map(|r| [r as f64 / 7.0, r as f64]).collect();
+        w.write_rows_split(&rows, &[]).unwrap();
+        let e = w
+            .write_rows_split(&rows[..2], &[1.0])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("not the same whole number of rows"), "{e}");
+        w.finish().unwrap();
+        let got = read_table(&path).unwrap();
+        let (ColumnValues::F64(x), ColumnValues::I64(k)) = (&got[0].1, &got[1].1) else {
+            panic!("{format:?}: {got:?}")
+        };
+        assert_eq!(x.len(), n);
+        assert!((0..n).all(|r| x[r].to_bits() == (r as f64 / 7.0).to_bits() && k[r] == r as i64));
+    }
+}
+
 /// Floating-point columns are compressed only where LZ4 finds something: at least a quarter of
 /// the first row group's values repeating the one before (held commands, references).
 #[cfg(feature = "parquet")]
