@@ -307,6 +307,9 @@ pub struct TableWriter {
     tmp: PathBuf,
     force: bool,
     columns: Vec<ColumnSpec>,
+    /// Values per row of [`TableWriter::write_rows_split`]: doubles (every column but the
+    /// float32 ones), singles.
+    split_widths: (usize, usize),
     rows: usize,
     /// None once finished (or after a failed finish, when the temporary file is gone too).
     sink: Option<Sink>,
@@ -414,10 +417,12 @@ impl TableWriter {
                 return Err(ColumnarError::NoParquet { file: path.into() });
             }
         };
+        let singles = columns.iter().filter(|c| c.kind == ColumnKind::F32).count();
         Ok(TableWriter {
             path: path.into(),
             tmp,
             force,
+            split_widths: (columns.len() - singles, singles),
             columns,
             rows: 0,
             sink: Some(sink),
@@ -532,32 +537,20 @@ impl TableWriter {
         singles: &[f32],
     ) -> Result<(), ColumnarError> {
         self.row_major_check()?;
-        let w32 = self
-            .columns
-            .iter()
-            .filter(|c| c.kind == ColumnKind::F32)
-            .count();
-        let w64 = self.columns.len() - w32;
-        let rows_of = |len: usize, w: usize| {
-            if w == 0 {
-                (len == 0).then_some(None)
-            } else {
-                len.is_multiple_of(w).then_some(Some(len / w))
-            }
-        };
-        let n = match (rows_of(doubles.len(), w64), rows_of(singles.len(), w32)) {
-            (Some(Some(a)), Some(Some(b))) if a == b => a,
-            (Some(Some(a)), Some(None)) | (Some(None), Some(Some(a))) => a,
-            (Some(None), Some(None)) => 0,
-            _ => {
-                return Err(self.schema_err(format!(
-                    "{} double and {} single-precision values are not the same whole number \
-                     of rows of {w64} and {w32} columns",
-                    doubles.len(),
-                    singles.len()
-                )))
-            }
-        };
+        let (w64, w32) = self.split_widths;
+        // A table has at least one column, so one of the widths is not 0.
+        let n = doubles
+            .len()
+            .checked_div(w64)
+            .unwrap_or_else(|| singles.len() / w32);
+        if doubles.len() != n * w64 || singles.len() != n * w32 {
+            return Err(self.schema_err(format!(
+                "{} double and {} single-precision values are not the same whole number of \
+                 rows of {w64} and {w32} columns",
+                doubles.len(),
+                singles.len()
+            )));
+        }
         if n == 0 {
             return Ok(());
         }
@@ -567,6 +560,11 @@ impl TableWriter {
             #[cfg(feature = "parquet")]
             |p, specs| p.write_rows(specs, doubles, singles, n),
         )
+    }
+
+    /// Values per row of [`write_rows_split`](Self::write_rows_split): doubles, singles.
+    pub fn split_widths(&self) -> (usize, usize) {
+        self.split_widths
     }
 
     fn schema_err(&self, message: String) -> ColumnarError {
@@ -1033,6 +1031,8 @@ mod parquet {
         pending_32: Vec<f32>,
         /// Per column: in `pending_32`, and the slot.
         place: Vec<(bool, usize)>,
+        /// Values per row of the doubles and of the singles given to `write_rows`.
+        widths: (usize, usize),
         filled: usize,
         /// Conversions of a float column to the stored type, reused.
         scratch: Scratch,
@@ -1064,10 +1064,7 @@ mod parquet {
     /// Whether LZ4 is worth running on a float column, judged from its first row group: at
     /// least a quarter of the values equal (bit for bit, as stored) the value before. A first
     /// row group of fewer than two values says nothing: compressed, the default.
-    fn repeats_enough<T: PartialEq + Copy, B: PartialEq>(
-        values: &[T],
-        bits: impl Fn(T) -> B,
-    ) -> bool {
+    fn repeats_enough<T: Copy, B: PartialEq>(values: &[T], bits: impl Fn(T) -> B) -> bool {
         if values.len() < 2 {
             return true;
         }
@@ -1094,6 +1091,7 @@ mod parquet {
                 pending: vec![],
                 pending_32: vec![],
                 place: vec![],
+                widths: (0, 0),
                 filled: 0,
                 scratch: Scratch::default(),
             })
@@ -1201,9 +1199,9 @@ mod parquet {
                     .collect();
                 self.pending = vec![0.0; n64 * PENDING_STRIDE];
                 self.pending_32 = vec![0.0; n32 * PENDING_STRIDE_32];
+                self.widths = (n64, n32);
             }
-            let w32 = self.place.iter().filter(|p| p.0).count();
-            let w64 = w - w32;
+            let (w64, w32) = self.widths;
             let mut done = 0;
             while done < n {
                 let take = (ROW_GROUP_ROWS - self.filled).min(n - done);

@@ -17,9 +17,7 @@ use gravity_ft::config::CoreConfig;
 use gravity_ft::geometry::{BASELINE_NAMES, N_BASE, N_TEL, N_TRI};
 use gravity_ft::ident::ar_fit::{fit_atmosphere_model, ArMethod};
 use gravity_ft::instrument::Instrument;
-use gravity_ft::io::columnar::{
-    write_table, ColumnKind, ColumnSpec, ColumnValues, TableFormat, TableWriter,
-};
+use gravity_ft::io::columnar::{write_table, ColumnSpec, ColumnValues, TableFormat, TableWriter};
 use gravity_ft::io::oifits::{write_oifits, OifitsProduct};
 use gravity_ft::io::{Header, Layout};
 use gravity_ft::replay::{DitRecord, ReplayObserver, ReplayStats};
@@ -213,10 +211,9 @@ impl Streamed {
         let Cols::Spec(specs) = spec else {
             unreachable!()
         };
-        let singles = specs.iter().filter(|c| c.kind == ColumnKind::F32).count();
-        let widths = (specs.len() - singles, singles);
         let mut writer = TableWriter::create(path, format, specs, false)
             .with_context(|| format!("creating {}", path.display()))?;
+        let widths = writer.split_widths();
         let (tx, rx) = std::sync::mpsc::sync_channel::<Option<Rows>>(TABLE_BUFFERS - 1);
         let (back_tx, back) = std::sync::mpsc::channel::<Rows>();
         let handle = std::thread::spawn(move || -> Result<(), String> {
