@@ -624,6 +624,11 @@ struct Handoff {
 /// [`ThreadedObserver::finish`] gives the observer back. DITs cross in batches through a bounded
 /// channel (`HANDOFFS_IN_FLIGHT` in flight) and the batches are recycled, so memory stays
 /// constant.
+///
+/// An observer that fails stops the replay with its error at the next hand-off that finds it
+/// gone; if the replay had already handed over everything (the failure was in the last batches
+/// in flight), `run` succeeds and [`ThreadedObserver::finish`] returns the error. Callers must
+/// therefore treat both results.
 pub struct ThreadedObserver<O> {
     current: Handoff,
     tx: Option<std::sync::mpsc::SyncSender<Handoff>>,

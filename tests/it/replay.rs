@@ -812,14 +812,34 @@ fn threaded_observer_sees_what_a_direct_one_sees() {
     let threaded = threaded.finish().unwrap();
     assert!(threaded == direct, "the threaded observer saw other DITs");
 
+    // Failing in the first hand-off batch (256 DITs): the queue holds six more, and the
+    // exposure has eight full ones, so the eighth send must find the observer gone, whatever
+    // the threads' timing — `run` itself returns the error.
+    let (mut rec, setup) = open();
+    let mut failing = ThreadedObserver::spawn(Everything {
+        fail_at: Some(100),
+        ..Everything::default()
+    });
+    match run(&mut rec, setup, &mut failing, &mut |_, _| {}) {
+        Err(ReplayError::Observer(m)) => assert_eq!(m, "stopped at DIT 100"),
+        other => panic!("expected the observer's error from run, got {other:?}"),
+    }
+
+    // Failing later: the replay may have handed over all its full batches before the observer
+    // reaches DIT 1000 (they fit in the queue), so the error comes from `run` or, at the
+    // latest, from `finish` — never a success.
     let (mut rec, setup) = open();
     let mut failing = ThreadedObserver::spawn(Everything {
         fail_at: Some(1000),
         ..Everything::default()
     });
-    let r = run(&mut rec, setup, &mut failing, &mut |_, _| {});
-    match r {
-        Err(ReplayError::Observer(m)) => assert_eq!(m, "stopped at DIT 1000"),
-        other => panic!("expected the observer's error, got {other:?}"),
-    }
+    let message = match run(&mut rec, setup, &mut failing, &mut |_, _| {}) {
+        Err(ReplayError::Observer(m)) => m,
+        Ok(_) => match failing.finish() {
+            Err(m) => m,
+            Ok(_) => panic!("the observer failed at DIT 1000, but finish succeeded"),
+        },
+        Err(other) => panic!("expected the observer's error, got {other:?}"),
+    };
+    assert_eq!(message, "stopped at DIT 1000");
 }
