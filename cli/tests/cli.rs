@@ -1020,6 +1020,35 @@ fn replay_from_the_truth_snapshot_reproduces_the_recorded_loop() {
     assert!(num(&calibrated["replay"], &["max_command_diff_sim_rad"]) > 1e-3);
     let cold = replay_sample(&dir.join("cold"), &["--no-plots"]);
     assert!(num(&cold["replay"], &["max_command_diff_sim_rad"]) > 1e-3);
+
+    // The text says why a cold start's commands differ, and only then.
+    let sample = r.join("testdata/sim/obs_at_good.fits");
+    let hint = "the core started from rest";
+    let o = run_strings(&replay_args(
+        &sample,
+        &dir.join("cold-text"),
+        &["--no-plots", "-q"],
+    ));
+    assert!(
+        o.status.success() && stderr(&o).contains(hint),
+        "{}",
+        stderr(&o)
+    );
+    let o = run_strings(&replay_args(
+        &sample,
+        &dir.join("exact-text"),
+        &[
+            "--no-plots",
+            "-q",
+            "--initial-state",
+            truth.to_str().unwrap(),
+        ],
+    ));
+    assert!(
+        o.status.success() && !stderr(&o).contains(hint),
+        "{}",
+        stderr(&o)
+    );
 }
 
 /// Bad input: a P2VM of another detector layout, a piezo product that is not one, a missing

@@ -835,6 +835,15 @@ impl Summary {
                 "recomputed commands vs PIEZO_DL_OFFSET: max |Δ| = {d:.3e} V\n"
             ));
         }
+        let compared = self.replay.max_command_diff_sim_rad.is_some()
+            || self.replay.max_command_diff_volts.is_some();
+        if compared && !self.inputs.iter().any(|f| f.role == "initial_state") {
+            // Large differences are then expected, and users ask why.
+            s.push_str(
+                "  (the core started from rest, not from the recorded loop's state at its first \
+                 frame;\n   --initial-state FILE.truth.fits reproduces a simulated loop's commands)\n",
+            );
+        }
         s.push_str("baseline  residual nm (noise-sub.)  POL nm  S/N   tracking  jumps\n");
         for b in &self.baselines {
             s.push_str(&format!(
