@@ -115,7 +115,8 @@ pub struct DitRecord<'a> {
     pub recorded: Option<&'a RecordedRow>,
     /// Pseudo-open-loop phase (rad; NaN where unavailable).
     pub pol: &'a PolOutput,
-    /// Residual phase against the set point (rad, wrapped).
+    /// Residual phase against the set point (rad, wrapped; NaN where the DIT has no coherent
+    /// flux on the baseline: every pixel of its outputs excluded).
     pub residual: [f64; N_BASE],
     /// The group-delay controller moved this baseline by a multiple of 2π this DIT.
     pub gd_jump: [bool; N_BASE],
@@ -530,7 +531,20 @@ pub fn run(
                     after_gap,
                     flux: tm.flux,
                 });
-                let residual = residual_phase(&tm.phi, &tm.ref_phi, &tm.u_mod, &tm.u_search);
+                let mut residual = residual_phase(&tm.phi, &tm.ref_phi, &tm.u_mod, &tm.u_search);
+                let coherent = &got.coherent[i * nc..(i + 1) * nc];
+                let nk = nc / N_BASE;
+                for (b, r) in residual.iter_mut().enumerate() {
+                    // No coherent flux in any channel (every pixel of the baseline's outputs
+                    // excluded: NaN, saturated): Φ = arg 0 = 0 measures nothing, and a
+                    // residual from it would be a constant passed off as data.
+                    if coherent[b * nk..(b + 1) * nk]
+                        .iter()
+                        .all(|g| g.norm_sqr() == 0.0)
+                    {
+                        *r = f64::NAN;
+                    }
+                }
                 let mut gd_jump = [false; N_BASE];
                 if let Some(prev) = prev_u_gd {
                     let du: [f64; N_TEL] = std::array::from_fn(|t| tm.u_gd[t] - prev[t]);

@@ -1191,11 +1191,22 @@ fn sample_with_opdc(
     name: &str,
     change: fn(&mut gravity_ft::io::Opdc),
 ) -> std::path::PathBuf {
+    sample_changed(dir, name, |_| {}, change)
+}
+
+/// A copy of the shipped sample with its frames and OPDC table changed.
+fn sample_changed(
+    dir: &std::path::Path,
+    name: &str,
+    change_frames: fn(&mut gravity_ft::io::FrameBlock),
+    change: fn(&mut gravity_ft::io::Opdc),
+) -> std::path::PathBuf {
     use gravity_ft::io::fits::{FitsRecording, FitsWriter, PixelType};
     use gravity_ft::io::{FrameBlock, Recording};
     let mut rec = FitsRecording::open(&root().join("testdata/sim/obs_at_good.fits")).unwrap();
     let mut block = FrameBlock::default();
     rec.read_frames(0, rec.n_frames(), &mut block).unwrap();
+    change_frames(&mut block);
     let mut opdc = rec.opdc().unwrap().unwrap();
     change(&mut opdc);
     let path = dir.join(name);
@@ -1204,6 +1215,67 @@ fn sample_with_opdc(
     w.write_frames(&block).unwrap();
     w.finish(Some(&opdc), &[]).unwrap();
     path
+}
+
+/// A night's unusable stretch (100 frames of NaN pixels, issue "replay", DESIGN.md §10): with
+/// the default segment (the whole 3 s exposure) no Welch segment is clean. The replay still
+/// writes every product, the PSD table with NaN densities and a note saying why and what to
+/// do; with segments of 512 DITs the clean stretches give spectra, and the summary counts the
+/// segments left out.
+#[test]
+fn replay_through_frames_of_nan_pixels() {
+    let dir = tmpdir("replay-nan-frames");
+    let rec = sample_changed(
+        &dir,
+        "nan_block.fits",
+        |b| {
+            let per = b.pix.len() / b.len();
+            b.pix[1500 * per..1600 * per].fill(f32::NAN);
+        },
+        |_| {},
+    );
+    let s = replay_json(&rec, &dir.join("whole"), &[]);
+    let notes = s["notes"].to_string();
+    assert!(
+        notes.contains("no POL PSD for baseline(s) 12, 13, 14, 23, 24, 34"),
+        "{notes}"
+    );
+    assert!(notes.contains("shorter --nperseg"), "{notes}");
+    let products = s["products"].to_string();
+    assert!(
+        products.contains("psd.parquet") && products.contains("vis.oifits"),
+        "{products}"
+    );
+    assert!(!products.contains("psd.png"), "{products}");
+    let psd = &s["psd"];
+    assert_eq!(
+        psd["pol_segments"],
+        serde_json::json!([0, 0, 0, 0, 0, 0]),
+        "{psd}"
+    );
+    assert_eq!(psd["pol_segments_skipped"][0], 1, "{psd}");
+    // Nor is there a residual on those frames (Φ of no flux is no measurement): the one
+    // residual segment is left out too.
+    assert_eq!(
+        psd["residual_segments"],
+        serde_json::json!([0, 0, 0, 0, 0, 0]),
+        "{psd}"
+    );
+
+    let s = replay_json(&rec, &dir.join("short"), &["--nperseg", "512"]);
+    let psd = &s["psd"];
+    let kept = psd["pol_segments"][0].as_f64().unwrap();
+    let skipped = psd["pol_segments_skipped"][0].as_f64().unwrap();
+    // 2683 DITs with a complete POL: 9 segments of 512 overlapping by half, of which those
+    // touching DITs 1500–1599 (and the re-anchoring after them) are left out.
+    assert_eq!(kept + skipped, 9.0, "{psd}");
+    assert!((1.0..=8.0).contains(&skipped) && kept >= 1.0, "{psd}");
+    let notes = s["notes"].to_string();
+    assert!(
+        notes.contains("POL PSD from part of the exposure"),
+        "{notes}"
+    );
+    assert!(s["products"].to_string().contains("psd.png"));
 }
 
 /// Missing OPDC columns (issue "replay", bad input): without `PIEZO_DL_OFFSET` the replay still

@@ -375,6 +375,23 @@ impl WelchStream {
         self.skipped
     }
 
+    /// The frequencies of the estimate [`WelchStream::finish`] would give now: those of the
+    /// segment length, or of the series pushed when it is shorter (none below 2 samples). A
+    /// caller that gets [`PsdError::NonFinite`] can still lay out the spectrum it lacks.
+    pub fn frequencies(&self) -> Vec<f64> {
+        let len = if self.n < self.welch.nperseg {
+            self.buf.len()
+        } else {
+            self.welch.nperseg
+        };
+        if len < 2 {
+            return vec![];
+        }
+        // As `Welch::frequencies`, bit for bit.
+        let val = 1.0 / (len as f64 * (1.0 / self.welch.fs));
+        (0..=len / 2).map(|k| k as f64 * val).collect()
+    }
+
     /// Non-finite samples pushed so far.
     pub fn non_finite_samples(&self) -> usize {
         self.n_bad
@@ -544,6 +561,11 @@ impl WelchPair {
         }
         self.a.advance(ok_a);
         self.b.advance(ok_b);
+    }
+
+    /// The two streams, to ask for their segment counts and frequencies.
+    pub fn streams(&self) -> (&WelchStream, &WelchStream) {
+        (&self.a, &self.b)
     }
 
     /// The two estimates (as [`WelchStream::finish`] each).

@@ -43,7 +43,9 @@
 //!   below 2) for the exposure, `min(4096, round(DIT₂·rate))` for a frame (a frame's samples
 //!   only). The residual series given to Welch is the residual on tracked DITs and NaN elsewhere,
 //!   so Welch segments holding an untracked DIT (or an unavailable POL) are skipped
-//!   ([`WelchPair`], as [`crate::analysis::psd::WelchStream`] does). `pol_psd_slope`/`pol_psd_amplitude` are NaN when fewer than 3 bins with a
+//!   ([`WelchPair`], as [`crate::analysis::psd::WelchStream`] does). Each window's spectra start
+//!   at its first DIT with a finite POL (the exposure's first DITs have none while the piezo
+//!   history fills up), the segment shortened to what remains when fewer. `pol_psd_slope`/`pol_psd_amplitude` are NaN when fewer than 3 bins with a
 //!   positive density fall in `0 < f ≤ 10` Hz; the cut-off is NaN when not computable.
 
 use crate::analysis::psd::{cutoff_3db, rejection, Psd, WelchPair};
@@ -375,6 +377,8 @@ struct BaselineAcc {
     dropouts: u32,
     /// POL (first) and residual (second) spectra.
     psd: Option<WelchPair>,
+    /// The window's POL has been finite once: the spectra start there.
+    psd_started: bool,
 }
 
 impl BaselineAcc {
@@ -390,6 +394,7 @@ impl BaselineAcc {
             jumps: 0,
             dropouts: 0,
             psd: WelchPair::new(rate_hz, nperseg).ok(),
+            psd_started: false,
         }
     }
 
@@ -422,7 +427,10 @@ impl BaselineAcc {
         if dropout {
             self.dropouts += 1;
         }
-        if let Some(w) = &mut self.psd {
+        // The POL's first DITs are NaN (the piezo history fills up): counted in, they would
+        // spoil the first segment, which is the only one of an exposure shorter than 4096 DITs.
+        self.psd_started |= s.pol_um[b].is_finite();
+        if let (Some(w), true) = (&mut self.psd, self.psd_started) {
             w.push(s.pol_um[b], res);
         }
     }
@@ -505,6 +513,7 @@ impl BaselineAcc {
         self.snr.clear();
         self.jumps = 0;
         self.dropouts = 0;
+        self.psd_started = false;
     }
 }
 

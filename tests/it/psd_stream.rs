@@ -2,7 +2,7 @@
 //! transfer's −3 dB cut-off against a closed form (DESIGN.md §5 "PSD").
 
 use gravity_ft::analysis::psd::{
-    cutoff_3db, rejection, welch, Psd, PsdError, WelchPair, WelchStream,
+    cutoff_3db, rejection, welch, Psd, PsdError, Welch, WelchPair, WelchStream,
 };
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
@@ -120,18 +120,39 @@ fn non_finite_samples_skip_their_segments() {
     assert_eq!(w.segments(), kept.len());
     assert_eq!(w.skipped_segments(), skipped);
     assert_eq!(w.non_finite_samples(), 3);
+    let grid = w.frequencies();
     let got = w.finish().unwrap();
     let e = max_rel(&got.density, &expected);
     eprintln!("NaN-skipping stream vs mean of clean single-segment periodograms: {e:.1e}");
     assert!(e <= 1e-12);
 
-    // Every segment poisoned: an error naming the last bad sample, no panic.
+    // The grid the estimate has, known before it is taken: a whole segment's, or a short
+    // series' own.
+    assert_eq!(grid, got.frequency_hz);
+    let mut short = WelchStream::new(fs, nperseg).unwrap();
+    short.push_slice(&x[..100]);
+    assert_eq!(
+        short.frequencies(),
+        welch(&x[..100], fs, 100).unwrap().frequency_hz
+    );
+    assert_eq!(short.frequencies().len(), 51);
+    short.push_slice(&x[100..nperseg + 10]);
+    assert_eq!(short.frequencies(), got.frequency_hz);
+    assert!(WelchStream::new(fs, nperseg)
+        .unwrap()
+        .frequencies()
+        .is_empty());
+
+    // Every segment poisoned: an error naming the last bad sample, no panic; the grid is
+    // still that of the segment (replay writes NaN densities on it).
     let mut w = WelchStream::new(fs, 4).unwrap();
     w.push_slice(&[1.0, f64::NAN, 2.0, 3.0, f64::NAN, 1.0]);
+    assert_eq!(w.frequencies(), Welch::new(fs, 4).unwrap().frequencies());
     assert_eq!(w.finish(), Err(PsdError::NonFinite { index: 4 }));
     // Shorter than a segment with a NaN: an error; empty or one sample: as `welch`.
     let mut w = WelchStream::new(fs, 16).unwrap();
     w.push_slice(&[1.0, f64::NAN, 2.0]);
+    assert_eq!(w.frequencies(), Welch::new(fs, 3).unwrap().frequencies());
     assert_eq!(w.finish(), Err(PsdError::NonFinite { index: 1 }));
     assert_eq!(
         WelchStream::new(fs, 16).unwrap().finish(),

@@ -441,3 +441,46 @@ fn log_histogram_median_vs_exact() {
     assert_eq!(a.median(), fresh.median());
     assert_eq!(a.len(), 4);
 }
+
+/// The POL's first DITs are NaN in replay (the piezo history fills up): an exposure shorter
+/// than 4096 DITs has a single Welch segment, and the window's spectra must start at its first
+/// finite POL — the exposure's power law is then that of the batch Welch of the series from
+/// there, and the first science frame has one too.
+#[test]
+fn spectra_start_at_the_first_finite_pol() {
+    let n = 2727; // the shipped sample's length
+    let lead = 44;
+    let w = gauss(n, 0.05, 7);
+    let mut pol = vec![f64::NAN; n];
+    let mut walk = 0.0;
+    for k in lead..n {
+        walk += w[k];
+        pol[k] = walk;
+    }
+    let mut acc = ResidualAccumulator::new(L0, FS, 0.5, n);
+    for (k, &p) in pol.iter().enumerate() {
+        let s = DitSample {
+            res_um: [0.1 * w[k]; 6],
+            pol_um: [p; 6],
+            snr: [10.0; 6],
+            var_phi: [0.01; 6],
+            tracked: [true; 6],
+            ..DitSample::default()
+        };
+        acc.push(time(k), &s);
+    }
+    let rows = acc.finish();
+    let e = row(&rows, "exposure", "34");
+    let expected = welch(&pol[lead..], FS, n - lead)
+        .unwrap()
+        .fit_power_law(0.0, 10.0)
+        .unwrap();
+    eprintln!(
+        "exposure power law {:.4} f^{:.4}, batch Welch from DIT {lead}: {:.4} f^{:.4}",
+        e.pol_psd_amplitude, e.pol_psd_slope, expected.amplitude, expected.exponent
+    );
+    assert!((e.pol_psd_slope - expected.exponent).abs() < 1e-9);
+    assert!((e.pol_psd_amplitude / expected.amplitude - 1.0).abs() < 1e-9);
+    let f0 = row(&rows, "frame 0", "34");
+    assert!(f0.pol_psd_slope.is_finite(), "frame 0: {f0:?}");
+}

@@ -49,6 +49,14 @@ fn panel<const N: usize>(
 /// figures, it is skipped rather than drawn empty when there is no data.
 pub fn write_psd(dir: &Path, psd_pol: &[Psd], psd_res: &[Psd]) -> Result<Option<String>> {
     if psd_pol.len() == N_BASE && psd_res.len() == N_BASE {
+        // A baseline without a spectrum (NaN: every segment held a DIT without POL) is left
+        // out of the figure; with none at all there is no figure (the summary notes why).
+        let drawable = |p: &Psd| {
+            p.frequency_hz
+                .iter()
+                .zip(&p.density)
+                .any(|(&f, &d)| f > 0.0 && d.is_finite() && d > 0.0)
+        };
         let curves: Vec<(String, &Psd)> = (0..N_BASE)
             .flat_map(|b| {
                 [
@@ -56,7 +64,11 @@ pub fn write_psd(dir: &Path, psd_pol: &[Psd], psd_res: &[Psd]) -> Result<Option<
                     (format!("{} residual", BASELINE_NAMES[b]), &psd_res[b]),
                 ]
             })
+            .filter(|(_, p)| drawable(p))
             .collect();
+        if !curves.iter().any(|(l, _)| l.ends_with("POL")) {
+            return Ok(None);
+        }
         let fig = psd_figure("Pseudo-open-loop and residual OPD", &curves);
         fig.write_png(&dir.join("psd.png")).context("psd.png")?;
         return Ok(Some("psd.png".into()));

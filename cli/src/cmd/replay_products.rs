@@ -8,7 +8,7 @@ use super::replay::{ChecksumArg, ControllerArg};
 use super::replay_plots::{self, PlotSeries};
 use anyhow::{Context, Result};
 use gravity_ft::analysis::debias::{VisAccumulator, VisResult};
-use gravity_ft::analysis::psd::{rejection, Integration, Psd, WelchPair};
+use gravity_ft::analysis::psd::{rejection, Integration, Psd, PsdError, WelchPair};
 use gravity_ft::analysis::rerun::{rerun_all, Controller, RerunInput, RerunResult};
 use gravity_ft::analysis::residuals::{
     DitSample, ResidualAccumulator, ResidualRow, RESIDUAL_COLUMNS,
@@ -539,6 +539,10 @@ impl Products {
                 first_dit: d.index,
                 nperseg,
                 nperseg_requested: self.opts.nperseg,
+                pol_segments: [0; N_BASE],
+                pol_segments_skipped: [0; N_BASE],
+                residual_segments: [0; N_BASE],
+                residual_segments_skipped: [0; N_BASE],
             });
         }
         if self.psd.is_some() {
@@ -797,6 +801,15 @@ pub struct PsdSummary {
     pub nperseg: usize,
     /// `--nperseg`.
     pub nperseg_requested: usize,
+    /// Segments averaged into each baseline's POL PSD.
+    pub pol_segments: [usize; N_BASE],
+    /// Segments left out of each baseline's POL PSD: they hold a DIT without POL (a gap, a
+    /// frame of unusable pixels, a NaN command).
+    pub pol_segments_skipped: [usize; N_BASE],
+    /// Segments averaged into each baseline's residual PSD.
+    pub residual_segments: [usize; N_BASE],
+    /// Segments left out of each residual PSD: they hold an untracked DIT or one without POL.
+    pub residual_segments_skipped: [usize; N_BASE],
 }
 
 /// Visibility counts.
@@ -922,6 +935,68 @@ fn checksum(role: &str, path: &Path, algorithm: ChecksumArg) -> Result<InputFile
     })
 }
 
+/// A Welch estimate, or NaN at every frequency of `grid` when no segment was free of
+/// non-finite samples (the other errors are passed on).
+fn psd_or_nan(r: Result<Psd, PsdError>, grid: &[f64]) -> Result<Psd, PsdError> {
+    match r {
+        Err(PsdError::NonFinite { .. }) => Ok(Psd {
+            frequency_hz: grid.to_vec(),
+            density: vec![f64::NAN; grid.len()],
+        }),
+        r => r,
+    }
+}
+
+/// Notes on the PSD segments left out: per baseline, how many of how many, and which
+/// baselines have no spectrum at all.
+fn psd_segment_notes(p: &PsdSummary, notes: &mut Vec<String>) {
+    let series = [
+        (
+            "POL",
+            &p.pol_segments,
+            &p.pol_segments_skipped,
+            "a DIT without POL",
+        ),
+        (
+            "residual",
+            &p.residual_segments,
+            &p.residual_segments_skipped,
+            "an untracked DIT or one without POL",
+        ),
+    ];
+    for (what, kept, skipped, why) in series {
+        let partial: Vec<String> = (0..N_BASE)
+            .filter(|&b| skipped[b] > 0 && kept[b] > 0)
+            .map(|b| {
+                format!(
+                    "{} {} of {}",
+                    BASELINE_NAMES[b],
+                    kept[b],
+                    kept[b] + skipped[b]
+                )
+            })
+            .collect();
+        if !partial.is_empty() {
+            notes.push(format!(
+                "{what} PSD from part of the exposure, segments used: {} (the others hold {why})",
+                partial.join(", ")
+            ));
+        }
+        let none: Vec<&str> = (0..N_BASE)
+            .filter(|&b| skipped[b] > 0 && kept[b] == 0)
+            .map(|b| BASELINE_NAMES[b])
+            .collect();
+        if !none.is_empty() {
+            notes.push(format!(
+                "no {what} PSD for baseline(s) {} (NaN in the table): each of their segments of \
+                 {} DITs holds {why}; a shorter --nperseg keeps the clean stretches",
+                none.join(", "),
+                p.nperseg
+            ));
+        }
+    }
+}
+
 /// The PSD table: frequency, PSDs, reverse cumulative RMS and rejection per baseline.
 fn psd_columns(pol: &[Psd], res: &[Psd]) -> Vec<(ColumnSpec, ColumnValues)> {
     let mut cols = vec![(
@@ -1012,6 +1087,16 @@ impl Products {
         } else {
             vec![]
         };
+        if let Some(p) = &mut self.psd {
+            for (b, w) in welch.iter().enumerate() {
+                let (pol, res) = w.streams();
+                p.pol_segments[b] = pol.segments();
+                p.pol_segments_skipped[b] = pol.skipped_segments();
+                p.residual_segments[b] = res.segments();
+                p.residual_segments_skipped[b] = res.skipped_segments();
+            }
+            psd_segment_notes(p, &mut notes);
+        }
         let residuals = self.residuals.take();
         let mut vis = self.vis.take().map(|v| v.finish());
         let has_vis = vis.is_some();
@@ -1062,9 +1147,13 @@ impl Products {
                     let mut psd_res = vec![];
                     let psd_written = !welch.is_empty();
                     for w in welch {
+                        // A baseline whose every segment holds a DIT without POL (or, for the
+                        // residual, an untracked one) has no spectrum: NaN on its grid, and the
+                        // note written above; the other baselines keep theirs.
+                        let grid = w.streams().0.frequencies();
                         let (pol, res) = w.finish();
-                        psd_pol.push(pol.context("POL PSD")?);
-                        psd_res.push(res.context("residual PSD")?);
+                        psd_pol.push(psd_or_nan(pol, &grid).context("POL PSD")?);
+                        psd_res.push(psd_or_nan(res, &grid).context("residual PSD")?);
                     }
                     if psd_written {
                         let path = dir.join(format!("psd.{ext}"));
