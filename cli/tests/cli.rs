@@ -1217,6 +1217,125 @@ fn sample_changed(
     path
 }
 
+/// `--force` replaces an earlier replay's OUTDIR and nothing else: not a folder of data (no
+/// `summary.json`), not a file (the recording given as `-o`), not an OUTDIR an input lies in.
+/// Each refusal is a clean error, and every file is still there afterwards.
+#[test]
+fn replay_force_replaces_only_an_earlier_outdir() {
+    let dir = tmpdir("replay-force");
+    let data = dir.join("data");
+    std::fs::create_dir_all(&data).unwrap();
+    for f in ["obs_at_good.fits", "p2vm.fits", "piezo.fits"] {
+        std::fs::copy(root().join("testdata/sim").join(f), data.join(f)).unwrap();
+    }
+    std::fs::write(data.join("notes.txt"), "night of 2026-12-14").unwrap();
+    let text = |p: &std::path::Path| p.to_str().unwrap().to_string();
+    let replay = |rec: &std::path::Path, p2vm: &std::path::Path, out: &std::path::Path| {
+        run_strings(&[
+            "replay".into(),
+            text(rec),
+            "--p2vm".into(),
+            text(p2vm),
+            "--piezo".into(),
+            text(&data.join("piezo.fits")),
+            "-o".into(),
+            text(out),
+            "--force".into(),
+            "--no-plots".into(),
+            "-q".into(),
+        ])
+    };
+    let (rec, p2vm) = (data.join("obs_at_good.fits"), data.join("p2vm.fits"));
+    let all_there = || {
+        for f in ["obs_at_good.fits", "p2vm.fits", "piezo.fits", "notes.txt"] {
+            assert!(data.join(f).is_file(), "{f} was deleted");
+        }
+    };
+    assert_clean_failure(&replay(&rec, &p2vm, &data), &["no summary.json", "--force"]);
+    all_there();
+    assert_clean_failure(&replay(&rec, &p2vm, &rec), &["is a file", "--force"]);
+    all_there();
+    assert!(
+        std::fs::read_dir(&data).unwrap().count() == 4,
+        "nothing left behind"
+    );
+
+    // An earlier OUTDIR is replaced — unless an input was put in it.
+    let out = dir.join("out");
+    let o = replay(&rec, &p2vm, &out);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = replay(&rec, &p2vm, &out);
+    assert!(o.status.success(), "{}", stderr(&o));
+    std::fs::copy(&p2vm, out.join("p2vm.fits")).unwrap();
+    let o = replay(&rec, &out.join("p2vm.fits"), &out);
+    assert_clean_failure(&o, &["is inside OUTDIR", "would delete it"]);
+    assert!(out.join("p2vm.fits").is_file() && out.join("summary.json").is_file());
+    all_there();
+}
+
+/// Ctrl-C during a replay leaves nothing: neither OUTDIR nor its staging directory (exit
+/// 130). A staging directory that no running process owns (a replay killed outright) is
+/// removed by the next replay into the same OUTDIR.
+#[cfg(unix)]
+#[test]
+fn an_interrupted_replay_leaves_nothing() {
+    let dir = tmpdir("replay-interrupt");
+    let staging_dirs = || {
+        std::fs::read_dir(&dir)
+            .unwrap()
+            .flatten()
+            .filter(|e| e.file_name().to_string_lossy().contains(".partial-"))
+            .count()
+    };
+    let mut interrupted = 0;
+    for (k, delay_ms) in [5u64, 15, 30, 50, 80].into_iter().enumerate() {
+        let out = dir.join(format!("out{k}"));
+        let args = replay_args(&root().join("testdata/sim/obs_at_good.fits"), &out, &["-q"]);
+        let child = Command::new(env!("CARGO_BIN_EXE_gravity-ft"))
+            .args(&args)
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(delay_ms));
+        let _ = Command::new("kill")
+            .args(["-INT", &child.id().to_string()])
+            .status();
+        let o = child.wait_with_output().unwrap();
+        match o.status.code() {
+            Some(130) => {
+                interrupted += 1;
+                assert!(
+                    !out.exists(),
+                    "an interrupted replay wrote {}",
+                    out.display()
+                );
+                assert!(stderr(&o).contains("interrupted"), "{}", stderr(&o));
+            }
+            Some(0) => assert!(out.join("summary.json").is_file()),
+            // Before the handler was installed (a loaded machine): nothing was staged yet.
+            None if std::os::unix::process::ExitStatusExt::signal(&o.status) == Some(2) => {
+                assert!(!out.exists())
+            }
+            other => panic!("exit {other:?}: {}", stderr(&o)),
+        }
+        assert_eq!(staging_dirs(), 0, "a staging directory was left behind");
+    }
+    assert!(
+        interrupted > 0,
+        "no replay was interrupted: the delays are too long"
+    );
+
+    let stale = dir.join(".out.partial-4294967295");
+    std::fs::create_dir_all(stale.join("plots")).unwrap();
+    let o = run_strings(&replay_args(
+        &root().join("testdata/sim/obs_at_good.fits"),
+        &dir.join("out"),
+        &["-q", "--no-plots"],
+    ));
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(!stale.exists() && staging_dirs() == 0);
+}
+
 /// A night's unusable stretch (100 frames of NaN pixels, issue "replay", DESIGN.md §10): with
 /// the default segment (the whole 3 s exposure) no Welch segment is clean. The replay still
 /// writes every product, the PSD table with NaN densities and a note saying why and what to

@@ -138,7 +138,8 @@ pub struct ReplayArgs {
     /// Checksum of the input files written into summary.json
     #[arg(long, value_enum, default_value_t = ChecksumArg::Blake3)]
     pub checksum: ChecksumArg,
-    /// Replace an existing OUTDIR
+    /// Replace an existing OUTDIR (only an earlier replay's: one with a summary.json and none
+    /// of the inputs inside)
     #[arg(long)]
     pub force: bool,
     /// No progress bar
@@ -463,7 +464,57 @@ fn progress_bar(quiet: bool, total: usize) -> ProgressBar {
     pb
 }
 
-/// A staging directory next to OUTDIR, removed unless committed.
+/// The staging directory being written, for the Ctrl-C handler to remove: an interrupted
+/// replay leaves nothing behind, as a failed one does not. Held while committing, so that an
+/// interruption waits for the rename instead of cutting it in two.
+static STAGING: std::sync::Mutex<Option<PathBuf>> = std::sync::Mutex::new(None);
+
+fn staging_slot() -> std::sync::MutexGuard<'static, Option<PathBuf>> {
+    STAGING
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+/// On SIGINT/SIGTERM: remove the staging directory, say so, exit 130.
+fn remove_staging_on_interrupt() {
+    // Installed once per process; a second call (tests in one process) keeps the first.
+    let _ = ctrlc::set_handler(|| {
+        if let Some(dir) = staging_slot().take() {
+            // The writer threads may still be adding files: a second pass removes those.
+            for _ in 0..2 {
+                let _ = std::fs::remove_dir_all(&dir);
+            }
+        }
+        crate::output::human("interrupted: nothing written\n");
+        std::process::exit(130);
+    });
+}
+
+/// Staging directories of replays into `name` that no running process owns (killed by a signal
+/// the handler cannot catch): removed before a new one starts. Only where `/proc` says which
+/// processes run.
+fn remove_stale_staging(parent: &Path, name: &str) {
+    if !Path::new("/proc/self").exists() {
+        return;
+    }
+    let prefix = format!(".{name}.partial-");
+    let Ok(entries) = std::fs::read_dir(parent) else {
+        return;
+    };
+    for e in entries.flatten() {
+        let file_name = e.file_name().to_string_lossy().to_string();
+        let Some(pid) = file_name.strip_prefix(&prefix) else {
+            continue;
+        };
+        if pid.parse::<u32>().is_ok_and(|pid| {
+            pid != std::process::id() && !Path::new(&format!("/proc/{pid}")).exists()
+        }) {
+            let _ = std::fs::remove_dir_all(e.path());
+        }
+    }
+}
+
+/// A staging directory next to OUTDIR, removed unless committed (and on Ctrl-C).
 struct Staging {
     dir: PathBuf,
     target: PathBuf,
@@ -471,9 +522,39 @@ struct Staging {
 }
 
 impl Staging {
-    fn new(target: &Path, force: bool) -> Result<Staging> {
+    /// The staging directory for `target`. `--force` replaces only an earlier replay's OUTDIR
+    /// (a directory with a `summary.json`) that holds none of `inputs`: a mistyped `-o` must not
+    /// delete a recording or a folder of them.
+    fn new(target: &Path, force: bool, inputs: &[&Path]) -> Result<Staging> {
         if target.exists() && !force {
             bail!("{} exists: give --force to replace it", target.display());
+        }
+        if target.exists() {
+            if !target.is_dir() {
+                bail!(
+                    "{} is a file, not an earlier replay's OUTDIR: --force replaces only those",
+                    target.display()
+                );
+            }
+            if !target.join("summary.json").is_file() {
+                bail!(
+                    "{} has no summary.json: it is not an earlier replay's OUTDIR, and --force \
+                     replaces only those",
+                    target.display()
+                );
+            }
+            let outdir = target
+                .canonicalize()
+                .with_context(|| format!("resolving {}", target.display()))?;
+            for input in inputs {
+                if input.canonicalize().is_ok_and(|p| p.starts_with(&outdir)) {
+                    bail!(
+                        "{} is inside OUTDIR {}: --force would delete it",
+                        input.display(),
+                        target.display()
+                    );
+                }
+            }
         }
         let parent = match target.parent() {
             Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
@@ -481,15 +562,29 @@ impl Staging {
         };
         let name = target
             .file_name()
-            .context("OUTDIR has no name")?
+            .with_context(|| {
+                format!(
+                    "OUTDIR {} names no directory of its own: give one, e.g. replay-out",
+                    target.display()
+                )
+            })?
             .to_string_lossy()
             .to_string();
+        remove_stale_staging(&parent, &name);
         let dir = parent.join(format!(".{name}.partial-{}", std::process::id()));
         if dir.exists() {
             std::fs::remove_dir_all(&dir).ok();
         }
-        std::fs::create_dir_all(dir.join("plots"))
-            .with_context(|| format!("creating {}", dir.display()))?;
+        // Before the directory exists: an interruption from here on finds it to remove.
+        remove_staging_on_interrupt();
+        *staging_slot() = Some(dir.clone());
+        std::fs::create_dir_all(dir.join("plots")).with_context(|| {
+            format!(
+                "creating OUTDIR {} (its products are written first into {})",
+                target.display(),
+                dir.display()
+            )
+        })?;
         Ok(Staging {
             dir,
             target: target.to_path_buf(),
@@ -498,6 +593,8 @@ impl Staging {
     }
 
     fn commit(mut self) -> Result<()> {
+        let mut slot = staging_slot();
+        *slot = None;
         if self.target.exists() {
             let old = self.dir.with_extension("old");
             std::fs::rename(&self.target, &old)
@@ -517,6 +614,7 @@ impl Staging {
 impl Drop for Staging {
     fn drop(&mut self) {
         if !self.done {
+            staging_slot().take();
             std::fs::remove_dir_all(&self.dir).ok();
         }
     }
@@ -527,7 +625,16 @@ pub fn run(args: &ReplayArgs, global: &Global) -> Result<()> {
     let started = std::time::Instant::now();
     let mut rec = open_recording(&args.recording, args.exposure)
         .with_context(|| format!("opening {}", args.recording.display()))?;
-    let staging = Staging::new(&args.output, args.force)?;
+    let inputs: Vec<&Path> = [&args.recording, &args.p2vm, &args.piezo]
+        .into_iter()
+        .chain(
+            [&args.ar, &args.dark, &args.initial_state, &args.config]
+                .into_iter()
+                .flatten(),
+        )
+        .map(PathBuf::as_path)
+        .collect();
+    let staging = Staging::new(&args.output, args.force, &inputs)?;
     let setup = setup(
         &CoreInputs {
             p2vm: &args.p2vm,
