@@ -200,6 +200,12 @@ impl PolReconstructor {
                 continue;
             }
             let w = wrap(x.phi[b] - actuator_phase[b] - x.ref_phi[b]);
+            if !w.is_finite() {
+                // A NaN recorded delay-line position in the history: the order is lost, and
+                // kept out of the continuity, which would otherwise stay NaN for good.
+                self.lose(b);
+                continue;
+            }
             // Continuity with the previous DIT (steps below π per DIT).
             let u = match self.cont[b] {
                 Some(prev) => w + 2.0 * PI * ((prev - w) / (2.0 * PI)).round(),
@@ -228,7 +234,8 @@ impl PolReconstructor {
             }
         }
         match x.piezo_volts {
-            Some(v) => {
+            // A row whose commands are not all finite is no command: as a missing row.
+            Some(v) if v.iter().all(|u| u.is_finite()) => {
                 for t in 0..N_TEL {
                     let h = &mut self.piezo_history[t];
                     h.copy_within(0..PIEZO_TAPS - 1, 1);
@@ -236,7 +243,7 @@ impl PolReconstructor {
                 }
                 self.filled += 1;
             }
-            None => {
+            _ => {
                 self.filled = 0;
                 self.piezo_history = [[0.0; PIEZO_TAPS]; N_TEL];
             }
@@ -282,19 +289,22 @@ mod tests {
 
     /// A closed loop in the phase domain: the atmosphere drifts by many fringes, the
     /// "controller" is a crude proportional command with 2π jumps; Φ = atm + actuators wrapped.
-    /// POL must give back the atmosphere up to one constant multiple of 2π.
-    #[test]
-    fn pol_recovers_a_drifting_atmosphere_through_jumps() {
+    /// `change` alters what the reconstruction is given at a DIT (the loop itself runs on).
+    /// Returns, per DIT, the POL and the true atmospheric OPD (rad).
+    fn closed_loop(
+        rec: &mut PolReconstructor,
+        n_dits: usize,
+        change: impl Fn(usize, &mut PolInput),
+    ) -> Vec<([f64; N_BASE], [f64; N_BASE])> {
         let m = model();
-        let mut rec = PolReconstructor::new(m.clone(), 23.5, 2.0, 40);
         let g = 17.5;
         let mut volts = [0.0; N_TEL];
         let mut hist = [[0.0; PIEZO_TAPS]; N_TEL];
         let mut dl_hist = [[0.0; N_TEL]; 3];
         let mut dl = [0.0; N_TEL];
         let rad_per_m = 2.0 * PI / 2.2e-6;
-        let mut offset: Option<[f64; N_BASE]> = None;
-        for n in 0..3000 {
+        let mut out = Vec::with_capacity(n_dits);
+        for n in 0..n_dits {
             let t = n as f64 / 909.0;
             let atm_p = [
                 0.0,
@@ -326,7 +336,7 @@ mod tests {
                 let jump = if n % 500 == 250 { 2.0 * PI } else { 0.0 };
                 volts[b] = (-atm_p[b] + jump - dl_hist[0][b]) / g;
             }
-            let out = rec.push(&PolInput {
+            let mut x = PolInput {
                 phi,
                 ref_phi: [0.0; N_BASE],
                 psi: opd.map(|o| o / 23.5),
@@ -336,30 +346,81 @@ mod tests {
                 dl_m: dl,
                 after_gap: false,
                 flux: [1000.0; N_TEL],
-            });
+            };
+            change(n, &mut x);
+            out.push((rec.push(&x).pol, pistons_to_opd(&atm_p)));
             for b in 0..N_TEL {
                 hist[b].copy_within(0..PIEZO_TAPS - 1, 1);
                 hist[b][0] = volts[b];
             }
+        }
+        out
+    }
+
+    /// POL must give back the atmosphere up to one constant multiple of 2π.
+    #[test]
+    fn pol_recovers_a_drifting_atmosphere_through_jumps() {
+        let mut rec = PolReconstructor::new(model(), 23.5, 2.0, 40);
+        let mut offset: Option<[f64; N_BASE]> = None;
+        for (n, (pol, truth)) in closed_loop(&mut rec, 3000, |_, _| {}).iter().enumerate() {
             // Five commands for the piezo history, then a full group-delay window.
             if n < PIEZO_TAPS + 39 {
-                assert!(out.pol.iter().all(|p| p.is_nan()), "DIT {n}");
+                assert!(pol.iter().all(|p| p.is_nan()), "DIT {n}");
                 continue;
             }
-            let truth = pistons_to_opd(&atm_p);
-            let off = *offset.get_or_insert(std::array::from_fn(|b| out.pol[b] - truth[b]));
+            let off = *offset.get_or_insert(std::array::from_fn(|b| pol[b] - truth[b]));
             for b in 0..N_BASE {
                 let k = off[b] / (2.0 * PI);
                 assert!((k - k.round()).abs() < 1e-9, "offset not a multiple of 2π");
                 assert!(
-                    (out.pol[b] - truth[b] - off[b]).abs() < 1e-9,
+                    (pol[b] - truth[b] - off[b]).abs() < 1e-9,
                     "DIT {n} baseline {b}: {} vs {}",
-                    out.pol[b] - off[b],
+                    pol[b] - off[b],
                     truth[b]
                 );
             }
         }
         assert_eq!(rec.reanchors(), [0; N_BASE]);
+    }
+
+    /// NaN recorded commands (10 rows of `PIEZO_DL_OFFSET`) and NaN delay-line positions (3
+    /// rows of `VLTI_DL_OFFSET`) lose the fringe order as a missing row does — and only for as
+    /// long as the piezo history and the group-delay window need to refill: the POL is back,
+    /// re-anchored, within 5 + 40 DITs (+ the DL delay) and equals the atmosphere again.
+    #[test]
+    fn nan_commands_lose_the_order_for_a_while_only() {
+        let mut rec = PolReconstructor::new(model(), 23.5, 2.0, 40);
+        let out = closed_loop(&mut rec, 3000, |n, x| {
+            if (1000..1010).contains(&n) {
+                x.piezo_volts = Some([f64::NAN, 0.0, 0.0, 0.0]);
+            }
+            if (2000..2003).contains(&n) {
+                x.dl_m[2] = f64::NAN;
+            }
+        });
+        let back = |from: usize| {
+            (from..out.len())
+                .find(|&n| out[n].0.iter().all(|p| p.is_finite()))
+                .unwrap_or_else(|| panic!("the POL never came back after DIT {from}"))
+        };
+        assert!(out[1005].0.iter().any(|p| p.is_nan()));
+        assert!(
+            back(1010) <= 1010 + PIEZO_TAPS + 40,
+            "back at {}",
+            back(1010)
+        );
+        assert!(out[2004].0.iter().any(|p| p.is_nan()));
+        assert!(back(2003) <= 2003 + 3 + 40, "back at {}", back(2003));
+        for (n, (pol, truth)) in out.iter().enumerate().skip(2100) {
+            for b in 0..N_BASE {
+                let k = (pol[b] - truth[b]) / (2.0 * PI);
+                assert!(
+                    (k - k.round()).abs() < 1e-9,
+                    "DIT {n} baseline {b}: off by {k} fringes"
+                );
+            }
+        }
+        assert!(rec.reanchors().iter().all(|&r| r >= 1));
     }
 
     #[test]
