@@ -1191,14 +1191,14 @@ fn sample_with_opdc(
     name: &str,
     change: fn(&mut gravity_ft::io::Opdc),
 ) -> std::path::PathBuf {
-    sample_changed(dir, name, |_| {}, change)
+    sample_changed(dir, name, |_, _| {}, change)
 }
 
 /// A copy of the shipped sample with its frames and OPDC table changed.
 fn sample_changed(
     dir: &std::path::Path,
     name: &str,
-    change_frames: fn(&mut gravity_ft::io::FrameBlock),
+    change_frames: fn(&mut gravity_ft::io::FrameBlock, &gravity_ft::io::Layout),
     change: fn(&mut gravity_ft::io::Opdc),
 ) -> std::path::PathBuf {
     use gravity_ft::io::fits::{FitsRecording, FitsWriter, PixelType};
@@ -1206,7 +1206,7 @@ fn sample_changed(
     let mut rec = FitsRecording::open(&root().join("testdata/sim/obs_at_good.fits")).unwrap();
     let mut block = FrameBlock::default();
     rec.read_frames(0, rec.n_frames(), &mut block).unwrap();
-    change_frames(&mut block);
+    change_frames(&mut block, rec.layout());
     let mut opdc = rec.opdc().unwrap().unwrap();
     change(&mut opdc);
     let path = dir.join(name);
@@ -1336,6 +1336,60 @@ fn an_interrupted_replay_leaves_nothing() {
     assert!(!stale.exists() && staging_dirs() == 0);
 }
 
+/// Two dead pixels, outputs A and C of baseline 23 in one of the six channels, for the whole
+/// exposure: B and D alone measure one quadrature of Γ only, so that channel is left out of
+/// baseline 23's sums. Its S/N is then that of five channels, √(5/6) = 0.913 of the clean
+/// one (it was 0.78 in all, untracked, when the channel stayed in); the other baselines and
+/// the tracking are unchanged.
+#[test]
+fn replay_leaves_out_a_channel_two_dead_pixels_cannot_measure() {
+    let dir = tmpdir("replay-dead-pixels");
+    let rec = sample_changed(
+        &dir,
+        "dead2.fits",
+        |b, layout| {
+            let per = b.pix.len() / b.len();
+            let j = 5;
+            for (r, region) in layout.regions.iter().enumerate() {
+                let mut ports = region.ports;
+                ports.sort();
+                let output = region.regname.split('-').nth(1).unwrap_or("");
+                if ports == [2, 3] && (output == "A" || output == "C") {
+                    let px = layout.sizex() * j + r * layout.nx;
+                    for f in 0..b.len() {
+                        b.pix[f * per + px..f * per + px + layout.nx].fill(f32::NAN);
+                    }
+                }
+            }
+        },
+        |_| {},
+    );
+    let clean = replay_sample(&dir.join("clean"), &["--no-plots"]);
+    let dead = replay_json(&rec, &dir.join("dead"), &["--no-plots"]);
+    assert!(
+        num(&dead["replay"], &["excluded_pixels"]) >= 2.0 * 2727.0,
+        "{}",
+        dead["replay"]
+    );
+    for b in 0..6 {
+        let (c, d) = (&clean["baselines"][b], &dead["baselines"][b]);
+        let ratio = num(d, &["median_snr"]) / num(c, &["median_snr"]);
+        let expected = if d["baseline"] == "23" {
+            (5.0f64 / 6.0).sqrt()
+        } else {
+            1.0
+        };
+        // S/N per DIT is a ratio of noisy sums: 3 % covers the channels' unequal flux.
+        assert!(
+            (ratio / expected - 1.0).abs() < 0.03,
+            "baseline {}: S/N ratio {ratio}",
+            d["baseline"]
+        );
+        assert_eq!(d["tracking_ratio"], c["tracking_ratio"], "{d}");
+    }
+    assert!(dead["products"].to_string().contains("psd.parquet"));
+}
+
 /// A night's unusable stretch (100 frames of NaN pixels, issue "replay", DESIGN.md §10): with
 /// the default segment (the whole 3 s exposure) no Welch segment is clean. The replay still
 /// writes every product, the PSD table with NaN densities and a note saying why and what to
@@ -1347,7 +1401,7 @@ fn replay_through_frames_of_nan_pixels() {
     let rec = sample_changed(
         &dir,
         "nan_block.fits",
-        |b| {
+        |b, _| {
             let per = b.pix.len() / b.len();
             b.pix[1500 * per..1600 * per].fill(f32::NAN);
         },

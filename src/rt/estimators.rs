@@ -54,6 +54,11 @@ pub struct PixelModel {
     output_static_bad: Vec<[bool; N_OUT]>,
     /// A channel with such an output (the frame's fast path is for channels without).
     channel_static_bad: Vec<bool>,
+    /// Per channel and baseline, `Var Re Γ + Var Im Γ` per unit pixel variance with every
+    /// output usable: the reference of [`leave_out_unmeasured`].
+    full_variance: Vec<[f64; N_BASE]>,
+    /// Noise amplification beyond which a masked channel is left out of a baseline's sums.
+    leave_out_limit: f64,
     gamma_adu: f64,
     excess_noise_f2: f64,
     saturation: f64,
@@ -117,7 +122,21 @@ impl PixelModel {
                 }
             }
         }
-        let p2vm: Vec<P2vm> = v2pm.iter().map(|m| pseudo_inverse(m).0).collect();
+        let full_variance: Vec<[f64; N_BASE]> = inst
+            .v2pm
+            .iter()
+            .map(|m| variance_sums(&variance_rows(&pseudo_inverse(m).0)))
+            .collect();
+        let leave_out_limit = leave_out_limit(nk);
+        let p2vm: Vec<P2vm> = v2pm
+            .iter()
+            .zip(&full_variance)
+            .map(|(m, full)| {
+                let mut p = pseudo_inverse(m).0;
+                leave_out_unmeasured(&mut p, full, leave_out_limit);
+                p
+            })
+            .collect();
         let variance_rows: Vec<VarianceRows> = p2vm.iter().map(variance_rows).collect();
         let w = &inst.wavelengths_m;
         let psi_conjugate = w.last() > w.first();
@@ -143,6 +162,8 @@ impl PixelModel {
                 .map(|o| o.contains(&true))
                 .collect(),
             output_static_bad,
+            full_variance,
+            leave_out_limit,
             gamma_adu: inst.gain_adu_per_e,
             excess_noise_f2: cfg.pixels.excess_noise_f2,
             saturation: cfg.pixels.saturation_adu.unwrap_or(f64::INFINITY),
@@ -426,7 +447,8 @@ pub fn estimate(
                     v.row_mut(r).fill(0.0);
                 }
             }
-            let p = pseudo_inverse(&v).0;
+            let mut p = pseudo_inverse(&v).0;
+            leave_out_unmeasured(&mut p, &model.full_variance[k], model.leave_out_limit);
             let w = variance_rows(&p);
             let mut bg = *bg_var;
             for r in 0..N_OUT {
@@ -552,6 +574,43 @@ pub fn estimate(
     est
 }
 
+/// The noise amplification beyond which a channel is better left out of a baseline's sum over
+/// `nk` channels. Φ = arg Σ_k Γ_k weighs the channels equally: with n channels of equal signal
+/// and variance V, one of variance V_k adds to the S/N only while
+/// `n² / ((n−1)V + V_k) > (n−1)² / ((n−1)V)`, that is `V_k < V·(2n−1)/(n−1)` (2.2 for six
+/// channels). The masked channel's own unmasked variance stands for V. A single channel is
+/// always kept.
+fn leave_out_limit(nk: usize) -> f64 {
+    if nk < 2 {
+        f64::INFINITY
+    } else {
+        (2 * nk - 1) as f64 / (nk - 1) as f64
+    }
+}
+
+/// `Σ_r w[r][b]`: `Var Re Γ_b + Var Im Γ_b` for unit variance on every output.
+fn variance_sums(w: &VarianceRows) -> [f64; N_BASE] {
+    std::array::from_fn(|b| w.iter().map(|row| row[b]).sum())
+}
+
+/// Leaves a baseline out of a masked channel (its Re Γ and Im Γ rows of the P2VM set to 0, so
+/// that it adds neither signal nor variance to the sums over channels) when the outputs left do
+/// not measure it: with A and C lost (or B and D) only one quadrature of Γ remains, and the
+/// re-inverted P2VM amplifies the noise of the other a thousandfold, which spoiled the
+/// baseline's phase over the whole exposure. The rule is `leave_out_limit` on the ratio of the
+/// masked to the unmasked `Var Re Γ + Var Im Γ`.
+fn leave_out_unmeasured(p: &mut P2vm, full: &[f64; N_BASE], limit: f64) {
+    let masked = variance_sums(&variance_rows(p));
+    for b in 0..N_BASE {
+        // Not `>`: a NaN ratio (an unmeasured baseline of a degenerate P2VM) is left out too.
+        let measured = masked[b] <= limit * full[b];
+        if !measured {
+            p.row_mut(NT + b).fill(0.0);
+            p.row_mut(NT + N_BASE + b).fill(0.0);
+        }
+    }
+}
+
 /// Variance rows of a P2VM (see `PixelModel::variance_rows`), stored by output: entry `[r][b]`
 /// is `P2VM²[Re Γ_b, r] + P2VM²[Im Γ_b, r]`.
 type VarianceRows = [[f64; N_BASE]; N_OUT];
@@ -601,4 +660,29 @@ fn p2vm_apply(p: &P2vm, q: &[f64; N_OUT]) -> [f64; N_UNK] {
         }
     }
     x
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// At the limit, keeping the noisy channel or leaving it out gives the same S/N of the
+    /// unweighted sum (n channels of signal 1, n − 1 of variance 1, one of variance V_k):
+    /// `n / √(n − 1 + V_k) = (n − 1) / √(n − 1)`; below it keeping is better, above it worse.
+    #[test]
+    fn leave_out_limit_is_where_the_channel_stops_helping() {
+        for n in [2usize, 5, 6, 12] {
+            let limit = leave_out_limit(n);
+            let nf = n as f64;
+            let snr_kept = |vk: f64| nf / (nf - 1.0 + vk).sqrt();
+            let snr_left_out = (nf - 1.0) / (nf - 1.0).sqrt();
+            assert!(
+                (snr_kept(limit) / snr_left_out - 1.0).abs() < 1e-12,
+                "n = {n}"
+            );
+            assert!(snr_kept(0.9 * limit) > snr_left_out && snr_kept(1.1 * limit) < snr_left_out);
+        }
+        assert_eq!(leave_out_limit(1), f64::INFINITY);
+        assert!((leave_out_limit(6) - 2.2).abs() < 1e-15);
+    }
 }
