@@ -1099,6 +1099,24 @@ fn replay_bad_input() {
     ]);
     assert_clean_failure(&o, &["nothing.fits"]);
     assert!(!out.exists());
+    // A P2VM product given as the recording; --exposure on a FITS file (one exposure); a Welch
+    // segment too short for a spectrum.
+    let sample = |extra: &[&str], recording: &std::path::Path| {
+        let mut args = replay_args(recording, &out, extra);
+        args.push("-q".into());
+        run_strings(&args)
+    };
+    let p2vm = r.join("testdata/sim/p2vm.fits");
+    assert_clean_failure(
+        &sample(&[], &p2vm),
+        &["p2vm.fits", "ESO PRO CATG", "not a recording"],
+    );
+    assert_clean_failure(
+        &sample(&["--exposure", "3"], &rec),
+        &["obs_at_good.fits", "--exposure 3", "night logs"],
+    );
+    assert_clean_failure(&sample(&["--nperseg", "8"], &rec), &["--nperseg", "16"]);
+    assert!(!out.exists());
     let left: Vec<_> = std::fs::read_dir(&dir).unwrap().collect();
     assert!(left.is_empty(), "{left:?}");
 }
@@ -1388,6 +1406,24 @@ fn replay_leaves_out_a_channel_two_dead_pixels_cannot_measure() {
         assert_eq!(d["tracking_ratio"], c["tracking_ratio"], "{d}");
     }
     assert!(dead["products"].to_string().contains("psd.parquet"));
+}
+
+/// A calibration exposure replays (its estimators are what a noise study wants), with a note
+/// that its fringe figures are not an observation's.
+#[test]
+fn replay_of_a_dark_says_so() {
+    let dir = tmpdir("replay-dark");
+    let dark = dir.join("dark.fits");
+    simulate_to("dark", &dark, &["--duration", "0.3"]);
+    let s = replay_json(&dark, &dir.join("out"), &["--no-plots"]);
+    let notes = s["notes"].to_string();
+    assert!(notes.contains("DARK exposure (ESO DPR TYPE)"), "{notes}");
+    let s = replay_sample(&dir.join("obs"), &["--no-plots"]);
+    assert!(
+        !s["notes"].to_string().contains("ESO DPR TYPE"),
+        "{}",
+        s["notes"]
+    );
 }
 
 /// A night's unusable stretch (100 frames of NaN pixels, issue "replay", DESIGN.md §10): with

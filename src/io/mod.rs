@@ -29,7 +29,10 @@ pub fn open_recording(path: &Path, exposure: Option<usize>) -> Result<Box<dyn Re
             (Some(i), _) => {
                 return Err(IoError::File {
                     file: path.into(),
-                    message: format!("exposure {i} requested, the night log has {n} (0..{n})"),
+                    message: format!(
+                        "exposure {i} requested, the night log has {n} (0 to {})",
+                        n.saturating_sub(1)
+                    ),
                 })
             }
             (None, 1) => 0,
@@ -42,6 +45,16 @@ pub fn open_recording(path: &Path, exposure: Option<usize>) -> Result<Box<dyn Re
         };
         Ok(Box::new(night.exposure(i)?))
     } else {
+        // A FITS file is one exposure: an exposure number would be silently ignored and then
+        // recorded as if it had chosen something.
+        if let Some(i) = exposure {
+            return Err(IoError::File {
+                file: path.into(),
+                message: format!(
+                    "--exposure {i} is for night logs (.mcap); a FITS recording is one exposure"
+                ),
+            });
+        }
         Ok(Box::new(fits::FitsRecording::open(path)?))
     }
 }

@@ -17,7 +17,7 @@ use gravity_ft::ident::atmosphere_fit::load_ar;
 use gravity_ft::ident::piezo_fit::load_piezo;
 use gravity_ft::instrument::Instrument;
 use gravity_ft::io::columnar::TableFormat;
-use gravity_ft::io::{open_recording, Recording};
+use gravity_ft::io::{open_recording, DprType, Recording};
 use gravity_ft::replay::{self, DitRecord, ReplayObserver, ReplaySetup};
 use gravity_ft::rt::CoreState;
 use gravity_ft::sim::truth;
@@ -120,8 +120,9 @@ pub struct ReplayArgs {
     /// Detector gain (ADU/e⁻) instead of ESO INS DET3 GAIN
     #[arg(long, value_name = "ADU_PER_E")]
     pub gain: Option<f64>,
-    /// Welch segment length (samples; shortened to the exposure)
-    #[arg(long, value_name = "N", default_value_t = 4096)]
+    /// Welch segment length (samples, at least 16; shortened to the exposure)
+    #[arg(long, value_name = "N", default_value_t = 4096,
+          value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(16..))]
     pub nperseg: usize,
     /// Re-run the loop on the POL with this phase-delay controller
     #[arg(long, value_enum)]
@@ -187,6 +188,20 @@ pub struct CoreInputs<'a> {
 pub fn setup(args: &CoreInputs, rec: &mut dyn Recording) -> Result<Setup> {
     let header = rec.header().clone();
     let mut notes = vec![];
+    if let Some(catg) = header.string("ESO PRO CATG") {
+        bail!(
+            "{} is a product (ESO PRO CATG = {catg}), not a recording of frames",
+            rec.source()
+        );
+    }
+    match header.dpr_type() {
+        Some(DprType::Object) | None => {}
+        Some(t) => notes.push(format!(
+            "the recording is a {} exposure (ESO DPR TYPE), not an observation: its fringe \
+             figures are those of a calibration",
+            t.as_str()
+        )),
+    }
     let gain = args
         .gain
         .or(header.gain())
@@ -333,11 +348,13 @@ pub fn setup(args: &CoreInputs, rec: &mut dyn Recording) -> Result<Setup> {
                 Some((v2, w2)) => {
                     config.pd.sigma_v2 = v2;
                     config.pd.sigma_w2 = w2;
-                    "random walk, σ_v² and σ_w² from the first 5 s of POL".into()
+                    "random walk, σ_v² and σ_w² from the POL of the first 5 s".into()
                 }
                 None => {
                     notes.push(
-                        "no recorded commands: the random walk keeps the default variances".into(),
+                        "no POL in the first 5 s (no recorded commands, or no DIT with a \
+                         usable fringe): the random walk keeps the default variances"
+                            .into(),
                     );
                     "random walk, default variances".into()
                 }
