@@ -1408,6 +1408,61 @@ fn replay_leaves_out_a_channel_two_dead_pixels_cannot_measure() {
     assert!(dead["products"].to_string().contains("psd.parquet"));
 }
 
+/// A raw ESO exposure has no OI_WAVELENGTH: the wavelengths come from the P2VM, and vis.oifits
+/// takes the channel spacing as EFF_BAND (noted) instead of failing after the replay. The copy
+/// without the extension is made by astropy (`GRAVITY_FT_PYTHON`).
+#[test]
+fn replay_of_a_recording_without_oi_wavelength() {
+    let Some(py) = std::env::var_os("GRAVITY_FT_PYTHON") else {
+        eprintln!("GRAVITY_FT_PYTHON not set: skipped");
+        return;
+    };
+    let dir = tmpdir("replay-no-wave");
+    let rec = dir.join("no_wave.fits");
+    let script = "import sys; from astropy.io import fits; h = fits.open(sys.argv[1]); \
+                  del h['OI_WAVELENGTH']; h.writeto(sys.argv[2])";
+    let o = Command::new(&py)
+        .args(["-c", script])
+        .arg(root().join("testdata/sim/obs_at_good.fits"))
+        .arg(&rec)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s = replay_json(&rec, &dir.join("out"), &["--no-plots"]);
+    assert!(
+        s["notes"].to_string().contains("no OI_WAVELENGTH"),
+        "{}",
+        s["notes"]
+    );
+    let clean = replay_sample(&dir.join("clean"), &["--no-plots"]);
+    assert_eq!(
+        s["baselines"], clean["baselines"],
+        "the wavelengths come from the P2VM"
+    );
+    assert!(s["products"].to_string().contains("vis.oifits"));
+    // EFF_BAND = the mean distance to the neighbouring channels, from EFF_WAVE itself.
+    let script = "import sys, numpy as np; from astropy.io import fits; \
+                  w = fits.open(sys.argv[1])['OI_WAVELENGTH'].data; \
+                  l = w['EFF_WAVE'].astype(float); d = np.abs(np.diff(l)); \
+                  e = np.r_[d[0], (d[:-1] + d[1:]) / 2, d[-1]]; \
+                  print(np.max(np.abs(w['EFF_BAND'] / e - 1)))";
+    let o = Command::new(py)
+        .args(["-c", script])
+        .arg(dir.join("out/vis.oifits"))
+        .output()
+        .unwrap();
+    let err: f64 = String::from_utf8_lossy(&o.stdout)
+        .trim()
+        .parse()
+        .unwrap_or(f64::NAN);
+    // float32 columns: the spacing of float32 wavelengths differs from the float64 one.
+    assert!(
+        err < 1e-5,
+        "EFF_BAND vs channel spacing: {err} ({})",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
 /// A calibration exposure replays (its estimators are what a noise study wants), with a note
 /// that its fringe figures are not an observation's.
 #[test]

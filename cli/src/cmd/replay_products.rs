@@ -935,6 +935,26 @@ fn checksum(role: &str, path: &Path, algorithm: ChecksumArg) -> Result<InputFile
     })
 }
 
+/// Per channel, the mean distance to its neighbours (m): the bandwidth of channels that tile
+/// the band. A single channel gets λ/22, the FT's resolving power.
+fn channel_spacing(wavelengths: &[f64]) -> Vec<f64> {
+    let n = wavelengths.len();
+    (0..n)
+        .map(|j| {
+            let d: Vec<f64> = [j.checked_sub(1), (j + 1 < n).then_some(j + 1)]
+                .into_iter()
+                .flatten()
+                .map(|i| (wavelengths[i] - wavelengths[j]).abs())
+                .collect();
+            if d.is_empty() {
+                wavelengths[j] / 22.0
+            } else {
+                d.iter().sum::<f64>() / d.len() as f64
+            }
+        })
+        .collect()
+}
+
 /// A Welch estimate, or NaN at every frequency of `grid` when no segment was free of
 /// non-finite samples (the other errors are passed on).
 fn psd_or_nan(r: Result<Psd, PsdError>, grid: &[f64]) -> Result<Psd, PsdError> {
@@ -1113,6 +1133,17 @@ impl Products {
             .as_ref()
             .and_then(|v| v.exposure_note.as_ref())
             .map(|n| format!("visibilities: {n}"));
+        let bands = &self.opts.layout.bandwidths_m;
+        if has_vis
+            && !(bands.len() == self.opts.instrument.wavelengths_m.len()
+                && bands.iter().all(|b| b.is_finite()))
+        {
+            notes.push(
+                "the recording has no OI_WAVELENGTH: wavelengths from the P2VM, and EFF_BAND in \
+                 vis.oifits is the channel spacing"
+                    .into(),
+            );
+        }
         let series = PlotSeries {
             time_s: &self.plot.time,
             phi: &self.plot.phi,
@@ -1280,7 +1311,9 @@ impl Products {
         {
             layout.bandwidths_m.clone()
         } else {
-            vec![0.0; wavelengths.len()]
+            // No EFF_BAND in the recording (raw ESO exposures carry no OI_WAVELENGTH): the
+            // channel spacing stands for it (summary note).
+            channel_spacing(wavelengths)
         };
         let product = OifitsProduct::from_header(
             &opts.header,
