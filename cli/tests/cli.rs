@@ -1010,6 +1010,11 @@ fn replay_from_the_truth_snapshot_reproduces_the_recorded_loop() {
     ]);
     let rr = &s["replay"];
     assert!(num(rr, &["max_command_diff_sim_rad"]) < 1e-9, "{rr}");
+    assert!(
+        !s["notes"].to_string().contains("this recording's truth"),
+        "{}",
+        s["notes"]
+    );
     assert!(num(rr, &["max_dl_diff_m"]) < 1e-12, "{rr}");
     assert_eq!(rr["state_mismatches"], 0, "{rr}");
     assert!(s["pd_model"].as_str().unwrap().contains("simulator"));
@@ -1049,6 +1054,35 @@ fn replay_from_the_truth_snapshot_reproduces_the_recorded_loop() {
         "{}",
         stderr(&o)
     );
+
+    // Another recording's truth: of another seed, the commands part and a note asks; of
+    // another rate, an error names both rates.
+    for (name, flags) in [
+        ("seed2", &["--seed", "2", "--duration", "1"][..]),
+        ("r303", &["--rate", "303", "--duration", "1"][..]),
+    ] {
+        let other = dir.join(format!("{name}.fits"));
+        let mut f = vec!["--preset", "at-good"];
+        f.extend_from_slice(flags);
+        simulate_observation(&other, &f);
+        let other_truth = dir.join(format!("{name}.truth.fits"));
+        let t = other_truth.to_str().unwrap();
+        let args = ["--no-plots", "-q", "--initial-state", t];
+        let out = dir.join(format!("with-{name}"));
+        let mut a = replay_args(&sample, &out, &args);
+        a[3] = t.into(); // --p2vm: the truth's own instrument
+        let o = run_strings(&a);
+        if name == "r303" {
+            assert_clean_failure(&o, &["303 Hz", "909 Hz", "not this recording's truth"]);
+        } else {
+            assert!(o.status.success(), "{}", stderr(&o));
+            assert!(
+                stderr(&o).contains("is it this recording's truth?"),
+                "{}",
+                stderr(&o)
+            );
+        }
+    }
 }
 
 /// Bad input: a P2VM of another detector layout, a piezo product that is not one, a missing

@@ -160,6 +160,9 @@ pub struct Setup {
     pub state: Option<CoreState>,
     /// Where the PD model came from.
     pub pd_model_source: String,
+    /// The instrument and the initial state are a simulator truth's: the recorded commands are
+    /// then reproduced to 1e-9 rad.
+    pub exact: bool,
     /// Notes for the summary.
     pub notes: Vec<String>,
 }
@@ -271,6 +274,17 @@ pub fn setup(args: &CoreInputs, rec: &mut dyn Recording) -> Result<Setup> {
                     .into(),
             );
         }
+        if let Some(rate) = recording_rate_hz(rec)? {
+            if (config.rate_hz - rate).abs() > 0.02 * rate {
+                bail!(
+                    "{}: its core ran at {:.0} Hz, the recording {} at {rate:.0} Hz: it is not \
+                     this recording's truth",
+                    path.display(),
+                    config.rate_hz,
+                    rec.source()
+                );
+            }
+        }
         check_piezo_rate(args.piezo, config.rate_hz, &rec.source())?;
         // The core keeps the simulator's actuator model (its snapshot's histories are in it);
         // the POL uses the identified taps, as on real data.
@@ -280,6 +294,7 @@ pub fn setup(args: &CoreInputs, rec: &mut dyn Recording) -> Result<Setup> {
             pol_taps: taps,
             state: Some(state),
             pd_model_source: format!("the simulator's ({})", path.display()),
+            exact: is_truth,
             notes,
         });
     }
@@ -293,15 +308,9 @@ pub fn setup(args: &CoreInputs, rec: &mut dyn Recording) -> Result<Setup> {
         None => CoreConfig::default(),
     };
     // The rate from TIME, checked against ESO FT RATE.
-    let mut block = gravity_ft::io::FrameBlock::default();
-    rec.read_frames(0, 1024, &mut block)?;
-    let mut steps: Vec<i64> = block.time_us.windows(2).map(|w| w[1] - w[0]).collect();
-    steps.sort_unstable();
-    if let Some(&step) = steps.get(steps.len() / 2) {
-        if step <= 0 {
-            bail!("{}: TIME does not increase", rec.source());
-        }
-        config.rate_hz = 1e6 / step as f64;
+    let measured_rate = recording_rate_hz(rec)?;
+    if let Some(rate) = measured_rate {
+        config.rate_hz = rate;
         if let Some(p) = header.ft_period_s() {
             let from_header = 1.0 / p;
             if (from_header - config.rate_hz).abs() > 0.02 * config.rate_hz {
@@ -312,7 +321,7 @@ pub fn setup(args: &CoreInputs, rec: &mut dyn Recording) -> Result<Setup> {
             }
         }
     }
-    if !steps.is_empty() {
+    if measured_rate.is_some() {
         // A single-frame recording has no measured rate to compare the model's with.
         check_piezo_rate(args.piezo, config.rate_hz, &rec.source())?;
     }
@@ -370,8 +379,23 @@ pub fn setup(args: &CoreInputs, rec: &mut dyn Recording) -> Result<Setup> {
         pol_taps: taps,
         state: None,
         pd_model_source,
+        exact: false,
         notes,
     })
+}
+
+/// The frame rate from the median `TIME` step of the first 1024 frames; None for a single
+/// frame.
+fn recording_rate_hz(rec: &mut dyn Recording) -> Result<Option<f64>> {
+    let mut block = gravity_ft::io::FrameBlock::default();
+    rec.read_frames(0, 1024, &mut block)?;
+    let mut steps: Vec<i64> = block.time_us.windows(2).map(|w| w[1] - w[0]).collect();
+    steps.sort_unstable();
+    match steps.get(steps.len() / 2) {
+        Some(&step) if step <= 0 => bail!("{}: TIME does not increase", rec.source()),
+        Some(&step) => Ok(Some(1e6 / step as f64)),
+        None => Ok(None),
+    }
 }
 
 /// The piezo taps are per DIT (delays of 1..5 frames, Table "tb:gain"): a model identified at
@@ -717,12 +741,24 @@ pub fn run(args: &ReplayArgs, global: &Global) -> Result<()> {
         .map_err(anyhow::Error::msg)
         .with_context(|| format!("replaying {}", args.recording.display()))?;
     pb.finish_and_clear();
+    let mut notes = setup.notes.clone();
+    if let (Some(path), Some(d)) = (&args.initial_state, stats.max_command_diff_sim_rad) {
+        // From the truth's own instrument and snapshot the commands agree to 1e-9 rad
+        // (tested): more means another recording's truth (another seed, preset or duration).
+        if setup.exact && d > 1e-6 {
+            notes.push(format!(
+                "the commands differ from the recorded ones by up to {d:.2e} rad although the \
+                 core started from the snapshot of {}: is it this recording's truth?",
+                path.display()
+            ));
+        }
+    }
     let summary = products.finish(
         &stats,
         super::replay_products::SummaryInputs {
             exposure: args.exposure,
             pd_model_source: &setup.pd_model_source,
-            notes: &setup.notes,
+            notes: &notes,
             controller: args.controller,
             seed: args.seed,
             plots: !args.no_plots,
