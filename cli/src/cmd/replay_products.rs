@@ -1059,10 +1059,21 @@ fn residual_columns(rows: &[ResidualRow]) -> Vec<(ColumnSpec, ColumnValues)> {
     ];
     let values: Vec<Vec<f64>> = rows.iter().map(|r| r.row_values()).collect();
     for (k, name) in RESIDUAL_COLUMNS.iter().enumerate() {
-        cols.push((
-            ColumnSpec::f64(*name),
-            ColumnValues::F64(values.iter().map(|v| v[k]).collect()),
-        ));
+        // Counts as integers, as summary.json has them (`science_frame` stays a float: NaN for
+        // the exposure's rows).
+        let count = matches!(*name, "n_dit" | "n_tracked" | "fringe_jumps" | "dropouts");
+        cols.push(if count {
+            (
+                ColumnSpec::i64(*name),
+                // Exact: the counts are integers below 2⁵³.
+                ColumnValues::I64(values.iter().map(|v| v[k] as i64).collect()),
+            )
+        } else {
+            (
+                ColumnSpec::f64(*name),
+                ColumnValues::F64(values.iter().map(|v| v[k]).collect()),
+            )
+        });
     }
     cols
 }
