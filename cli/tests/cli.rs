@@ -1595,7 +1595,10 @@ fn replay_with_opdc_columns_missing() {
     let out = dir.join("no-piezo");
     let s = replay(&rec, &out);
     let notes = s["notes"].to_string();
-    assert!(notes.contains("POL unavailable"), "{notes}");
+    assert!(
+        notes.contains("POL unavailable: the recording has no PIEZO_DL_OFFSET column"),
+        "{notes}"
+    );
     assert_eq!(s["replay"]["pol_available"], false);
     let columns = s["replay"]["opdc_columns"].to_string();
     assert!(

@@ -833,9 +833,12 @@ impl Summary {
             self.replay.n_frames,
             self.replay.n_with_opdc,
             if self.replay.pol_available {
-                ""
+                String::new()
             } else {
-                "; POL unavailable: the recording has no PIEZO_DL_OFFSET"
+                format!(
+                    "; POL unavailable: the recording has no {}",
+                    missing_opdc(&self.replay)
+                )
             }
         );
         if let Some(d) = self.replay.max_command_diff_sim_rad {
@@ -933,6 +936,15 @@ fn checksum(role: &str, path: &Path, algorithm: ChecksumArg) -> Result<InputFile
         sha256,
         bytes,
     })
+}
+
+/// What the recording lacks for the POL: the whole OPDC table, or its PIEZO_DL_OFFSET.
+fn missing_opdc(stats: &ReplayStats) -> &'static str {
+    if stats.opdc_columns.is_empty() {
+        "OPDC table"
+    } else {
+        "PIEZO_DL_OFFSET column in its OPDC table"
+    }
 }
 
 /// Per channel, the mean distance to its neighbours (m): the bandwidth of channels that tile
@@ -1089,11 +1101,11 @@ impl Products {
         let mut products = vec![];
         let mut notes: Vec<String> = inputs.notes.to_vec();
         if !stats.pol_available {
-            notes.push(
-                "POL unavailable: the recording has no PIEZO_DL_OFFSET (estimators, states and \
-                 commands are still recomputed)"
-                    .into(),
-            );
+            notes.push(format!(
+                "POL unavailable: the recording has no {} (estimators, states and commands are \
+                 still recomputed)",
+                missing_opdc(stats)
+            ));
         }
         if stats.pol_available && !stats.opdc_columns.iter().any(|c| c == "VLTI_DL_OFFSET") {
             notes.push(
