@@ -144,6 +144,11 @@ pub struct ReplayStats {
     pub n_frames: usize,
     /// Frames with a recorded OPDC row.
     pub n_with_opdc: usize,
+    /// Rows of the recording's OPDC table.
+    pub n_opdc_rows: usize,
+    /// An OPDC row belongs to the frame whose TIME is within this many µs of its own (a
+    /// quarter of the frame period).
+    pub opdc_tolerance_us: i64,
     /// OPDC columns present.
     pub opdc_columns: Vec<String>,
     /// Gaps in TIME: (frame index after the gap, gap length in µs).
@@ -452,6 +457,8 @@ pub fn run(
         s.get(s.len() / 2).copied().unwrap_or(1100).max(1)
     };
     let mut cursor = OpdcCursor::new(rec, (median_step / 4).max(1))?;
+    stats.n_opdc_rows = cursor.total;
+    stats.opdc_tolerance_us = cursor.tolerance_us;
     if cursor.total > 0 {
         let first = rec.read_opdc(0, 1)?.unwrap_or_default();
         stats.opdc_columns = first

@@ -1576,6 +1576,26 @@ fn replay_through_frames_of_nan_pixels() {
     assert!(s["products"].to_string().contains("psd.png"));
 }
 
+/// An OPDC table on another clock (its TIME 300 µs after the frames', more than a quarter of
+/// the 1.1 ms frame period): no row matches a frame, and a note says so instead of leaving
+/// "0 with OPDC rows" unexplained.
+#[test]
+fn replay_notes_an_opdc_table_that_matches_no_frame() {
+    let dir = tmpdir("replay-opdc-offset");
+    let rec = sample_with_opdc(&dir, "shifted.fits", |o| {
+        o.time_us.iter_mut().for_each(|t| *t += 300)
+    });
+    let s = replay_json(&rec, &dir.join("out"), &["--no-plots"]);
+    assert_eq!(s["replay"]["n_with_opdc"], 0);
+    let notes = s["notes"].to_string();
+    assert!(
+        notes.contains("only 0 of 2727 frames have an OPDC row within ±275 µs"),
+        "{notes}"
+    );
+    let clean = replay_sample(&dir.join("clean"), &["--no-plots"]);
+    assert!(!clean["notes"].to_string().contains("OPDC row within"));
+}
+
 /// Missing OPDC columns (issue "replay", bad input): without `PIEZO_DL_OFFSET` the replay still
 /// recomputes estimators, states and commands, writes them, and says the POL is unavailable
 /// (no PSD, NaN POL figures); without `VLTI_DL_OFFSET` the POL is computed with still delay

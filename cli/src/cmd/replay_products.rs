@@ -1100,6 +1100,13 @@ impl Products {
         let dir = self.opts.dir.clone();
         let mut products = vec![];
         let mut notes: Vec<String> = inputs.notes.to_vec();
+        if stats.n_opdc_rows > 0 && 2 * stats.n_with_opdc < stats.n_frames {
+            notes.push(format!(
+                "only {} of {} frames have an OPDC row within ±{} µs of their TIME, although the \
+                 OPDC table has {} rows: is its TIME on another clock, or offset?",
+                stats.n_with_opdc, stats.n_frames, stats.opdc_tolerance_us, stats.n_opdc_rows
+            ));
+        }
         if !stats.pol_available {
             notes.push(format!(
                 "POL unavailable: the recording has no {} (estimators, states and commands are \
