@@ -1497,6 +1497,37 @@ fn replay_of_a_recording_without_oi_wavelength() {
     );
 }
 
+/// A night log's truth file holds every exposure's tables (suffixed `_k`): with `--exposure k`
+/// it gives that exposure's instrument and snapshot, and the replay reproduces the simulator's
+/// commands exactly, as for a single exposure.
+#[test]
+fn replay_of_a_night_exposure_from_the_nights_truth() {
+    let dir = tmpdir("replay-night-truth");
+    let night = dir.join("night.mcap");
+    simulate_to("night", &night, &["--duration", "1"]);
+    let info = run_json(&["--json", "info", night.to_str().unwrap()]);
+    let k = info["exposures"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .position(|e| e["dpr_type"] == "OBJECT")
+        .expect("the night has an observation");
+    let truth = dir.join("night.truth.fits");
+    let t = truth.to_str().unwrap();
+    let k_text = k.to_string();
+    let mut args = replay_args(
+        &night,
+        &dir.join("out"),
+        &["--exposure", &k_text, "--initial-state", t, "--no-plots"],
+    );
+    args[3] = t.into(); // --p2vm: the truth's instrument for exposure k
+    args.insert(0, "--json".into());
+    let s = run_json(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    let rr = &s["replay"];
+    assert!(num(rr, &["max_command_diff_sim_rad"]) < 1e-9, "{rr}");
+    assert_eq!(rr["state_mismatches"], 0, "{rr}");
+}
+
 /// A calibration exposure replays (its estimators are what a noise study wants), with a note
 /// that its fringe figures are not an observation's.
 #[test]

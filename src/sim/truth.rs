@@ -63,11 +63,35 @@ fn unescape(text: &str) -> String {
     out
 }
 
+/// The name of a truth table: a night log's truth file suffixes each with `_k` for exposure k.
+fn table_name(base: &str, exposure: Option<usize>) -> String {
+    match exposure {
+        Some(k) => format!("{base}_{k}"),
+        None => base.to_string(),
+    }
+}
+
+/// True when `path` is a night log's truth file with the tables of exposure `k`.
+pub fn has_exposure(path: &std::path::Path, k: usize) -> bool {
+    crate::io::fits::read_table(path, &table_name("TRUTH_TEXT", Some(k))).is_ok()
+}
+
 /// Read one of the TOML documents of a truth file (`CORE_STATE`, `CORE_CONFIG`, `SIM_CONFIG`).
 pub fn read_text(path: &std::path::Path, name: &str) -> Result<String, crate::io::IoError> {
-    let table = crate::io::fits::read_table(path, "TRUTH_TEXT")?;
+    read_text_at(path, None, name)
+}
+
+/// [`read_text`] of exposure `k` of a night log's truth file (`Some(k)`), or of a single
+/// exposure's (`None`).
+pub fn read_text_at(
+    path: &std::path::Path,
+    exposure: Option<usize>,
+    name: &str,
+) -> Result<String, crate::io::IoError> {
+    let text_table = table_name("TRUTH_TEXT", exposure);
+    let table = crate::io::fits::read_table(path, &text_table)?;
     let missing =
-        |c: &str| crate::io::IoError::content(path, "TRUTH_TEXT", Some(c), "missing column");
+        |c: &str| crate::io::IoError::content(path, &text_table, Some(c), "missing column");
     let names = table
         .column("NAME")
         .and_then(|c| c.strings())
@@ -87,7 +111,7 @@ pub fn read_text(path: &std::path::Path, name: &str) -> Result<String, crate::io
     if rows.is_empty() {
         return Err(crate::io::IoError::content(
             path,
-            "TRUTH_TEXT",
+            &text_table,
             Some("NAME"),
             format!("no {name} in the truth file"),
         ));
@@ -288,17 +312,35 @@ pub fn read_instrument(
     layout: &crate::io::Layout,
     gain_adu_per_e: f64,
 ) -> Result<crate::instrument::Instrument, crate::io::IoError> {
+    read_instrument_at(path, None, layout, gain_adu_per_e)
+}
+
+/// [`read_instrument`] of exposure `k` of a night log's truth file (`Some(k)`), or of a single
+/// exposure's (`None`).
+///
+/// # Errors
+/// As [`read_instrument`].
+pub fn read_instrument_at(
+    path: &std::path::Path,
+    exposure: Option<usize>,
+    layout: &crate::io::Layout,
+    gain_adu_per_e: f64,
+) -> Result<crate::instrument::Instrument, crate::io::IoError> {
     use crate::instrument::{Instrument, V2pm};
     use crate::io::IoError;
-    let v2pm_table = crate::io::fits::read_table(path, "TRUTH_V2PM")?;
+    let (v2pm_name, bg_name) = (
+        table_name("TRUTH_V2PM", exposure),
+        table_name("TRUTH_BACKGROUND", exposure),
+    );
+    let v2pm_table = crate::io::fits::read_table(path, &v2pm_name)?;
     let (values, repeat) = v2pm_table
         .f64_values("V2PM")
-        .ok_or_else(|| IoError::content(path, "TRUTH_V2PM", Some("V2PM"), "missing column"))?;
+        .ok_or_else(|| IoError::content(path, &v2pm_name, Some("V2PM"), "missing column"))?;
     let nk = layout.wavelengths_m.len() * layout.polarization.count();
     if repeat != N_OUT * N_UNK || values.len() != nk * repeat {
         return Err(IoError::content(
             path,
-            "TRUTH_V2PM",
+            &v2pm_name,
             Some("V2PM"),
             format!(
                 "{} rows of {repeat} values, the recording needs {nk} of {}",
@@ -311,17 +353,17 @@ pub fn read_instrument(
         .chunks_exact(repeat)
         .map(V2pm::from_row_slice)
         .collect();
-    let bg = crate::io::fits::read_table(path, "TRUTH_BACKGROUND")?;
+    let bg = crate::io::fits::read_table(path, &bg_name)?;
     let col = |name: &str| {
         bg.f64_values(name)
             .map(|v| v.0)
-            .ok_or_else(|| IoError::content(path, "TRUTH_BACKGROUND", Some(name), "missing column"))
+            .ok_or_else(|| IoError::content(path, &bg_name, Some(name), "missing column"))
     };
     let (mean, var) = (col("MEAN")?, col("VARIANCE")?);
     if mean.len() != layout.npix() || var.len() != layout.npix() {
         return Err(IoError::content(
             path,
-            "TRUTH_BACKGROUND",
+            &bg_name,
             Some("MEAN"),
             format!("{} pixels, the recording has {}", mean.len(), layout.npix()),
         ));
@@ -341,7 +383,7 @@ pub fn read_instrument(
         v2pm,
     };
     inst.validate()
-        .map_err(|e| IoError::content(path, "TRUTH_V2PM", None, e.to_string()))?;
+        .map_err(|e| IoError::content(path, &v2pm_name, None, e.to_string()))?;
     Ok(inst)
 }
 

@@ -385,6 +385,7 @@ fn recording_pol(args: &FitAtmosphereArgs) -> Result<gravity_ft::io::table::Base
             initial_state: None,
             config: None,
             gain: None,
+            exposure: args.exposure,
         },
         rec.as_mut(),
     )?;

@@ -184,6 +184,8 @@ pub struct CoreInputs<'a> {
     pub config: Option<&'a Path>,
     /// Detector gain.
     pub gain: Option<f64>,
+    /// The exposure of a night log: a night's truth file gives that exposure's tables.
+    pub exposure: Option<usize>,
 }
 
 /// Build the core's configuration: defaults or --config, the recording's rate and science DIT,
@@ -210,7 +212,11 @@ pub fn setup(args: &CoreInputs, rec: &mut dyn Recording) -> Result<Setup> {
         .or(header.gain())
         .context("no detector gain: the header has no ESO INS DET3 GAIN; give --gain")?;
     // The instrument: a truth file (exact replays), or a P2VM product with its dark or --dark.
-    let is_truth = gravity_ft::io::fits::read_table(args.p2vm, "TRUTH_V2PM").is_ok();
+    // A night log's truth file holds each exposure's tables, suffixed `_k`.
+    let truth_exposure = |path: &Path| args.exposure.filter(|&k| truth::has_exposure(path, k));
+    let p2vm_exposure = truth_exposure(args.p2vm);
+    let is_truth = p2vm_exposure.is_some()
+        || gravity_ft::io::fits::read_table(args.p2vm, "TRUTH_V2PM").is_ok();
     let instrument = if is_truth {
         if args.dark.is_some() {
             bail!(
@@ -218,7 +224,7 @@ pub fn setup(args: &CoreInputs, rec: &mut dyn Recording) -> Result<Setup> {
             );
         }
         notes.push("instrument: the simulator's own (truth file)".into());
-        truth::read_instrument(args.p2vm, rec.layout(), gain)
+        truth::read_instrument_at(args.p2vm, p2vm_exposure, rec.layout(), gain)
             .with_context(|| format!("reading the instrument of {}", args.p2vm.display()))?
     } else {
         let product = load_p2vm(args.p2vm)
@@ -260,11 +266,12 @@ pub fn setup(args: &CoreInputs, rec: &mut dyn Recording) -> Result<Setup> {
         .with_context(|| format!("reading the piezo model {}", args.piezo.display()))?;
 
     if let Some(path) = args.initial_state {
-        let cfg_text = truth::read_text(path, "CORE_CONFIG")
+        let state_exposure = truth_exposure(path);
+        let cfg_text = truth::read_text_at(path, state_exposure, "CORE_CONFIG")
             .with_context(|| format!("reading the core configuration of {}", path.display()))?;
         let config = CoreConfig::from_toml(&cfg_text)
             .with_context(|| format!("{}: CORE_CONFIG", path.display()))?;
-        let state_text = truth::read_text(path, "CORE_STATE")
+        let state_text = truth::read_text_at(path, state_exposure, "CORE_STATE")
             .with_context(|| format!("reading the core snapshot of {}", path.display()))?;
         let state: CoreState = toml::from_str(&state_text)
             .with_context(|| format!("{}: CORE_STATE is not a core snapshot", path.display()))?;
@@ -685,6 +692,7 @@ pub fn run(args: &ReplayArgs, global: &Global) -> Result<()> {
             initial_state: args.initial_state.as_deref(),
             config: args.config.as_deref(),
             gain: args.gain,
+            exposure: args.exposure,
         },
         rec.as_mut(),
     )?;
