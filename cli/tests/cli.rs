@@ -1326,8 +1326,11 @@ fn replay_force_replaces_only_an_earlier_outdir() {
 }
 
 /// Ctrl-C during a replay leaves nothing: neither OUTDIR nor its staging directory (exit
-/// 130). A staging directory that no running process owns (a replay killed outright) is
-/// removed by the next replay into the same OUTDIR.
+/// 130). The signal is sent once the staging directory exists (the handler is installed
+/// before it is created), so the test does not depend on how fast the machine is; a signal
+/// that lands after the products were committed leaves a complete OUTDIR and says so. A
+/// staging directory that no running process owns (a replay killed outright) is removed by the
+/// next replay into the same OUTDIR.
 #[cfg(unix)]
 #[test]
 fn an_interrupted_replay_leaves_nothing() {
@@ -1336,45 +1339,56 @@ fn an_interrupted_replay_leaves_nothing() {
         std::fs::read_dir(&dir)
             .unwrap()
             .flatten()
-            .filter(|e| e.file_name().to_string_lossy().contains(".partial-"))
+            .filter(|e| {
+                let n = e.file_name().to_string_lossy().to_string();
+                n.contains(".partial-") || n.contains(".old-")
+            })
             .count()
     };
-    let mut interrupted = 0;
-    for (k, delay_ms) in [5u64, 15, 30, 50, 80].into_iter().enumerate() {
+    let mut interrupted_writing = 0;
+    for k in 0..3 {
         let out = dir.join(format!("out{k}"));
         let args = replay_args(&root().join("testdata/sim/obs_at_good.fits"), &out, &["-q"]);
-        let child = Command::new(env!("CARGO_BIN_EXE_gravity-ft"))
+        let mut child = Command::new(env!("CARGO_BIN_EXE_gravity-ft"))
             .args(&args)
             .stderr(std::process::Stdio::piped())
             .spawn()
             .unwrap();
-        std::thread::sleep(std::time::Duration::from_millis(delay_ms));
+        let staging = dir.join(format!(".out{k}.partial-{}", child.id()));
+        let t0 = std::time::Instant::now();
+        while !staging.exists()
+            && child.try_wait().unwrap().is_none()
+            && t0.elapsed() < std::time::Duration::from_secs(60)
+        {
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
         let _ = Command::new("kill")
             .args(["-INT", &child.id().to_string()])
             .status();
         let o = child.wait_with_output().unwrap();
+        let err = stderr(&o);
         match o.status.code() {
-            Some(130) => {
-                interrupted += 1;
+            Some(130) if err.contains("interrupted: nothing written") => {
+                interrupted_writing += 1;
                 assert!(
                     !out.exists(),
                     "an interrupted replay wrote {}",
                     out.display()
                 );
-                assert!(stderr(&o).contains("interrupted"), "{}", stderr(&o));
             }
+            Some(130) => {
+                assert!(err.contains("is complete"), "{err}");
+                assert!(out.join("summary.json").is_file());
+            }
+            // The replay ended before the signal.
             Some(0) => assert!(out.join("summary.json").is_file()),
-            // Before the handler was installed (a loaded machine): nothing was staged yet.
-            None if std::os::unix::process::ExitStatusExt::signal(&o.status) == Some(2) => {
-                assert!(!out.exists())
-            }
-            other => panic!("exit {other:?}: {}", stderr(&o)),
+            other => panic!("exit {other:?}: {err}"),
         }
         assert_eq!(staging_dirs(), 0, "a staging directory was left behind");
     }
     assert!(
-        interrupted > 0,
-        "no replay was interrupted: the delays are too long"
+        interrupted_writing > 0,
+        "no replay was interrupted while writing"
     );
 
     let stale = dir.join(".out.partial-4294967295");
@@ -1528,6 +1542,28 @@ fn replay_of_a_night_exposure_from_the_nights_truth() {
     assert_eq!(rr["state_mismatches"], 0, "{rr}");
 }
 
+/// An exposure so short that the POL, which starts at DIT 44, leaves fewer DITs than a Welch
+/// segment needs (16): every other product, and a note instead of a PSD (it failed at the plot,
+/// after the replay).
+#[test]
+fn replay_of_an_exposure_too_short_for_a_spectrum() {
+    let dir = tmpdir("replay-too-short");
+    let rec = dir.join("short.fits");
+    simulate_observation(&rec, &["--preset", "at-good", "--duration", "0.06"]);
+    let s = replay_json(&rec, &dir.join("out"), &[]);
+    let notes = s["notes"].to_string();
+    assert!(
+        notes.contains("fewer than the 16 a spectrum needs"),
+        "{notes}"
+    );
+    assert!(s["psd"].is_null());
+    assert!(
+        !s["products"].to_string().contains("psd."),
+        "{}",
+        s["products"]
+    );
+}
+
 /// A calibration exposure replays (its estimators are what a noise study wants), with a note
 /// that its fringe figures are not an observation's.
 #[test]
@@ -1544,6 +1580,45 @@ fn replay_of_a_dark_says_so() {
         "{}",
         s["notes"]
     );
+}
+
+/// Every output of baseline 23 unusable for 100 frames (NaN pixels in all channels): no
+/// residual on those DITs for 23 — its Γ is the masked V2PM's null space, exactly 0, not
+/// rounding noise — while the other baselines keep theirs.
+#[test]
+fn replay_of_a_baseline_with_every_output_lost() {
+    let dir = tmpdir("replay-baseline-lost");
+    let rec = sample_changed(
+        &dir,
+        "lost23.fits",
+        |b, layout| {
+            let per = b.pix.len() / b.len();
+            let nwave = layout.wavelengths_m.len();
+            for (r, region) in layout.regions.iter().enumerate() {
+                let mut ports = region.ports;
+                ports.sort();
+                if ports == [2, 3] {
+                    for j in 0..nwave {
+                        let px = layout.sizex() * j + r * layout.nx;
+                        for f in 1500..1600 {
+                            b.pix[f * per + px..f * per + px + layout.nx].fill(f32::NAN);
+                        }
+                    }
+                }
+            }
+        },
+        |_| {},
+    );
+    let s = replay_json(&rec, &dir.join("out"), &["--no-plots"]);
+    let psd = &s["psd"];
+    // Baselines in the order 12, 13, 14, 23, 24, 34; one segment: the whole exposure.
+    assert_eq!(psd["residual_segments"][3], 0, "{psd}");
+    assert_eq!(psd["residual_segments_skipped"][3], 1, "{psd}");
+    // Nor a POL: the phase of rounding noise had passed for one.
+    assert_eq!(psd["pol_segments_skipped"][3], 1, "{psd}");
+    for b in [0, 1, 2, 4, 5] {
+        assert_eq!(psd["residual_segments"][b], 1, "baseline {b}: {psd}");
+    }
 }
 
 /// A night's unusable stretch (100 frames of NaN pixels, issue "replay", DESIGN.md §10): with

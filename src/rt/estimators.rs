@@ -598,12 +598,16 @@ fn variance_sums(w: &VarianceRows) -> [f64; N_BASE] {
 /// not measure it: with A and C lost (or B and D) only one quadrature of Γ remains, and the
 /// re-inverted P2VM amplifies the noise of the other a thousandfold, which spoiled the
 /// baseline's phase over the whole exposure. The rule is `leave_out_limit` on the ratio of the
-/// masked to the unmasked `Var Re Γ + Var Im Γ`.
+/// masked to the unmasked `Var Re Γ + Var Im Γ`; a baseline that lost every output (its Γ in
+/// the null space of the masked V2PM) is left out too, so that its Γ is exactly 0.
 fn leave_out_unmeasured(p: &mut P2vm, full: &[f64; N_BASE], limit: f64) {
     let masked = variance_sums(&variance_rows(p));
     for b in 0..N_BASE {
         // Not `>`: a NaN ratio (an unmeasured baseline of a degenerate P2VM) is left out too.
-        let measured = masked[b] <= limit * full[b];
+        // Masking only removes data, so the variance cannot fall: one that all but vanishes
+        // is the pseudo-inverse's null space (every output of the baseline lost), whose rows
+        // are rounding noise, not a measurement.
+        let measured = masked[b] <= limit * full[b] && masked[b] > 1e-12 * full[b];
         if !measured {
             p.row_mut(NT + b).fill(0.0);
             p.row_mut(NT + N_BASE + b).fill(0.0);

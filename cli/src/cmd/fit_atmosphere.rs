@@ -385,7 +385,9 @@ fn recording_pol(args: &FitAtmosphereArgs) -> Result<gravity_ft::io::table::Base
             initial_state: None,
             config: None,
             gain: None,
-            exposure: args.exposure,
+            exposure: args
+                .exposure
+                .or_else(|| gravity_ft::io::is_mcap(&args.input).then_some(0)),
         },
         rec.as_mut(),
     )?;

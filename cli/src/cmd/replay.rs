@@ -122,7 +122,8 @@ pub struct ReplayArgs {
     pub gain: Option<f64>,
     /// Welch segment length (samples, at least 16; shortened to the exposure)
     #[arg(long, value_name = "N", default_value_t = 4096,
-          value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(16..))]
+          value_parser = clap::builder::RangedU64ValueParser::<usize>::new()
+              .range(super::replay_products::MIN_PSD_SEGMENT as u64..))]
     pub nperseg: usize,
     /// Re-run the loop on the POL with this phase-delay controller
     #[arg(long, value_enum)]
@@ -512,28 +513,47 @@ fn progress_bar(quiet: bool, total: usize) -> ProgressBar {
     pb
 }
 
-/// The staging directory being written, for the Ctrl-C handler to remove: an interrupted
-/// replay leaves nothing behind, as a failed one does not. Held while committing, so that an
-/// interruption waits for the rename instead of cutting it in two.
-static STAGING: std::sync::Mutex<Option<PathBuf>> = std::sync::Mutex::new(None);
+/// Where the products are, for the Ctrl-C handler. Every change of state and every file
+/// operation on the staging directory or OUTDIR happens under this lock, and the handler holds
+/// it until the process exits: an interruption waits for a rename instead of cutting it in two,
+/// and nothing moves after the handler has looked.
+enum StagingState {
+    /// No replay writing.
+    Idle,
+    /// Products being written into this staging directory: removed on interruption.
+    Writing(PathBuf),
+    /// OUTDIR complete: an interruption from here on leaves it.
+    Committed(PathBuf),
+}
 
-fn staging_slot() -> std::sync::MutexGuard<'static, Option<PathBuf>> {
+static STAGING: std::sync::Mutex<StagingState> = std::sync::Mutex::new(StagingState::Idle);
+
+fn staging_state() -> std::sync::MutexGuard<'static, StagingState> {
     STAGING
         .lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
-/// On SIGINT/SIGTERM: remove the staging directory, say so, exit 130.
+/// On SIGINT/SIGTERM/SIGHUP: remove the staging directory, say what is left, exit 130.
 fn remove_staging_on_interrupt() {
     // Installed once per process; a second call (tests in one process) keeps the first.
     let _ = ctrlc::set_handler(|| {
-        if let Some(dir) = staging_slot().take() {
-            // The writer threads may still be adding files: a second pass removes those.
-            for _ in 0..2 {
-                let _ = std::fs::remove_dir_all(&dir);
+        // Held until `exit`: the main thread cannot rename or create anything meanwhile.
+        let state = staging_state();
+        match &*state {
+            StagingState::Writing(dir) => {
+                // The writer threads may still be adding files: a second pass removes those.
+                for _ in 0..2 {
+                    let _ = std::fs::remove_dir_all(dir);
+                }
+                crate::output::human("interrupted: nothing written\n");
             }
+            StagingState::Committed(target) => crate::output::human(&format!(
+                "interrupted after the products were written: {} is complete\n",
+                target.display()
+            )),
+            StagingState::Idle => crate::output::human("interrupted: nothing written\n"),
         }
-        crate::output::human("interrupted: nothing written\n");
         std::process::exit(130);
     });
 }
@@ -565,6 +585,8 @@ fn remove_stale_staging(parent: &Path, name: &str) {
 /// A staging directory next to OUTDIR, removed unless committed (and on Ctrl-C).
 struct Staging {
     dir: PathBuf,
+    /// Where an earlier OUTDIR waits while `--force` replaces it (named for this process).
+    old: PathBuf,
     target: PathBuf,
     done: bool,
 }
@@ -619,21 +641,26 @@ impl Staging {
             .to_string_lossy()
             .to_string();
         remove_stale_staging(&parent, &name);
-        let dir = parent.join(format!(".{name}.partial-{}", std::process::id()));
-        if dir.exists() {
-            std::fs::remove_dir_all(&dir).ok();
-        }
-        // Before the directory exists: an interruption from here on finds it to remove.
+        let pid = std::process::id();
+        let dir = parent.join(format!(".{name}.partial-{pid}"));
         remove_staging_on_interrupt();
-        *staging_slot() = Some(dir.clone());
-        std::fs::create_dir_all(dir.join("plots")).with_context(|| {
-            format!(
-                "creating OUTDIR {} (its products are written first into {})",
-                target.display(),
-                dir.display()
-            )
-        })?;
+        {
+            // Created and recorded under one lock: an interruption sees both or neither.
+            let mut state = staging_state();
+            if dir.exists() {
+                std::fs::remove_dir_all(&dir).ok();
+            }
+            std::fs::create_dir_all(dir.join("plots")).with_context(|| {
+                format!(
+                    "creating OUTDIR {} (its products are written first into {})",
+                    target.display(),
+                    dir.display()
+                )
+            })?;
+            *state = StagingState::Writing(dir.clone());
+        }
         Ok(Staging {
+            old: parent.join(format!(".{name}.old-{pid}")),
             dir,
             target: target.to_path_buf(),
             done: false,
@@ -641,19 +668,22 @@ impl Staging {
     }
 
     fn commit(mut self) -> Result<()> {
-        let mut slot = staging_slot();
-        *slot = None;
+        let mut state = staging_state();
         if self.target.exists() {
-            let old = self.dir.with_extension("old");
-            std::fs::rename(&self.target, &old)
+            std::fs::rename(&self.target, &self.old)
                 .with_context(|| format!("moving the old {} away", self.target.display()))?;
-            std::fs::rename(&self.dir, &self.target)
-                .with_context(|| format!("moving the products to {}", self.target.display()))?;
-            std::fs::remove_dir_all(&old).ok();
+            if let Err(e) = std::fs::rename(&self.dir, &self.target) {
+                // The earlier OUTDIR goes back where it was.
+                let _ = std::fs::rename(&self.old, &self.target);
+                return Err(e)
+                    .with_context(|| format!("moving the products to {}", self.target.display()));
+            }
+            std::fs::remove_dir_all(&self.old).ok();
         } else {
             std::fs::rename(&self.dir, &self.target)
                 .with_context(|| format!("moving the products to {}", self.target.display()))?;
         }
+        *state = StagingState::Committed(self.target.clone());
         self.done = true;
         Ok(())
     }
@@ -662,8 +692,10 @@ impl Staging {
 impl Drop for Staging {
     fn drop(&mut self) {
         if !self.done {
-            staging_slot().take();
+            // Under the lock, so that an interruption does not exit halfway through.
+            let mut state = staging_state();
             std::fs::remove_dir_all(&self.dir).ok();
+            *state = StagingState::Idle;
         }
     }
 }
@@ -692,7 +724,10 @@ pub fn run(args: &ReplayArgs, global: &Global) -> Result<()> {
             initial_state: args.initial_state.as_deref(),
             config: args.config.as_deref(),
             gain: args.gain,
-            exposure: args.exposure,
+            // A night log of one exposure opens without --exposure: that is exposure 0.
+            exposure: args
+                .exposure
+                .or_else(|| gravity_ft::io::is_mcap(&args.recording).then_some(0)),
         },
         rec.as_mut(),
     )?;

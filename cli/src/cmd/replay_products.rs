@@ -28,6 +28,10 @@ use std::path::{Path, PathBuf};
 /// Rows handed to a table's writer thread at a time: 1.2 MB of telemetry, which the writer
 /// transposes while it is still in cache (the writer makes row groups of 16384 rows).
 const CHUNK: usize = 1024;
+/// The shortest Welch segment of `psd.parquet` (`--nperseg`'s lower bound too): below it a
+/// spectrum has too few frequencies to plot or fit.
+pub const MIN_PSD_SEGMENT: usize = 16;
+
 /// Points kept per time series for the plots.
 const PLOT_POINTS: usize = 4000;
 
@@ -446,6 +450,9 @@ pub struct Products {
     welch: Vec<WelchPair>,
     /// Where the spectra start, once they have.
     psd: Option<PsdSummary>,
+    /// The DITs left with a complete POL were too few for a spectrum (fewer than
+    /// `MIN_PSD_SEGMENT`): how many.
+    psd_too_short: Option<usize>,
     residuals: Option<ResidualAccumulator>,
     vis: Option<VisAccumulator>,
     /// The closed science frames' raw visibilities, written out as they come so that memory
@@ -485,6 +492,7 @@ impl Products {
             pol: None,
             welch: vec![],
             psd: None,
+            psd_too_short: None,
             residuals: Some(residuals),
             vis: Some(vis),
             vis_spill: None,
@@ -529,9 +537,19 @@ impl Products {
         let res_um = d.residual.map(|p| p * um);
         // The PSDs start at the first DIT with a complete POL (the piezo history needs five
         // recorded commands), with the segment length shortened to what remains.
-        if self.psd.is_none() && pol_um.iter().all(|p| p.is_finite()) {
-            let remaining = self.opts.n_frames - d.index;
-            let nperseg = self.opts.nperseg.min(remaining).max(2);
+        let remaining = self.opts.n_frames.saturating_sub(d.index);
+        if self.psd.is_none()
+            && self.psd_too_short.is_none()
+            && pol_um.iter().all(|p| p.is_finite())
+            && remaining < MIN_PSD_SEGMENT
+        {
+            self.psd_too_short = Some(remaining);
+        }
+        if self.psd.is_none()
+            && self.psd_too_short.is_none()
+            && pol_um.iter().all(|p| p.is_finite())
+        {
+            let nperseg = self.opts.nperseg.min(remaining);
             let fs = self.opts.config.rate_hz;
             let mk = || WelchPair::new(fs, nperseg).map_err(|e| e.to_string());
             self.welch = (0..N_BASE).map(|_| mk()).collect::<Result<_, _>>()?;
@@ -1169,8 +1187,8 @@ impl Products {
                 && bands.iter().all(|b| b.is_finite()))
         {
             notes.push(
-                "the recording has no OI_WAVELENGTH: wavelengths from the P2VM, and EFF_BAND in \
-                 vis.oifits is the channel spacing"
+                "the recording has no OI_WAVELENGTH, or no finite EFF_BAND in it: wavelengths \
+                 from the P2VM, and EFF_BAND in vis.oifits is the channel spacing"
                     .into(),
             );
         }
@@ -1255,7 +1273,13 @@ impl Products {
         if psd_written {
             products.push(format!("psd.{ext}"));
         } else {
-            notes.push("no PSD: no DIT with a complete POL".into());
+            notes.push(match self.psd_too_short {
+                Some(n) => format!(
+                    "no PSD: only {n} DITs with a complete POL, fewer than the {MIN_PSD_SEGMENT} \
+                     a spectrum needs"
+                ),
+                None => "no PSD: no DIT with a complete POL".into(),
+            });
         }
         notes.extend(vis_note);
         products.push("residuals.parquet".into());
