@@ -104,6 +104,9 @@ struct Sums {
     ff: Vec<f64>,
     bis: Vec<Complex64>,
     bis2: Vec<f64>,
+    /// DITs in which the core left a (baseline, channel) out (its Γ exactly 0: the outputs left
+    /// did not measure it). Such an entry's mean would be biased towards 0: it is NaN instead.
+    left_out: Vec<u64>,
 }
 
 impl Sums {
@@ -118,6 +121,7 @@ impl Sums {
             ff: vec![0.0; N_BASE * nk],
             bis: vec![Complex64::new(0.0, 0.0); N_TRI * nk],
             bis2: vec![0.0; N_TRI * nk],
+            left_out: vec![0; N_BASE * nk],
         }
     }
 
@@ -125,9 +129,16 @@ impl Sums {
         self.n += 1;
         // Slices of one baseline, telescope or triangle (`nk` values) zipped together: the
         // same sums as indexing, without a bounds check per value.
-        for ((s, s2), &g) in self.gamma.iter_mut().zip(&mut self.gamma2).zip(gamma) {
+        for (((s, s2), l), &g) in self
+            .gamma
+            .iter_mut()
+            .zip(&mut self.gamma2)
+            .zip(&mut self.left_out)
+            .zip(gamma)
+        {
             *s += g;
             *s2 += g.norm_sqr();
+            *l += u64::from(g.re == 0.0 && g.im == 0.0);
         }
         for ((s, s2), &f) in self.flux.iter_mut().zip(&mut self.flux2).zip(flux) {
             *s += f;
@@ -771,11 +782,26 @@ impl VisAccumulator {
         let n = s.n as f64;
         let mean_c = |v: &[Complex64]| v.iter().map(|&x| x / n).collect::<Vec<_>>();
         let mean_r = |v: &[f64]| v.iter().map(|&x| x / n).collect::<Vec<_>>();
-        let gamma_mean = mean_c(&s.gamma);
+        let mut gamma_mean = mean_c(&s.gamma);
         let flux_mean = mean_r(&s.flux);
         let norm = mean_r(&s.sqff);
         let ff_mean = mean_r(&s.ff);
-        let bispectrum = mean_c(&s.bis);
+        let mut bispectrum = mean_c(&s.bis);
+        // Entries the core left out in some DIT: no measurement (flagged downstream), and the
+        // closures through them neither.
+        let nan = Complex64::new(f64::NAN, f64::NAN);
+        for (i, &l) in s.left_out.iter().enumerate() {
+            if l > 0 {
+                gamma_mean[i] = nan;
+            }
+        }
+        for (t, tri) in TRIANGLE_BASELINES.iter().enumerate() {
+            for k in 0..nk {
+                if tri.iter().any(|&b| s.left_out[b * nk + k] > 0) {
+                    bispectrum[t * nk + k] = nan;
+                }
+            }
+        }
         // Unbiased per-DIT variances from the sums (clamped at 0 against rounding).
         let var = |sum2: f64, mean_sq: f64| {
             if s.n >= 2 {

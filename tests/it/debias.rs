@@ -582,3 +582,69 @@ fn taking_frames_as_they_close_changes_nothing_and_pooling_is_exact() {
         );
     }
 }
+
+/// A (baseline, channel) the core left out of some DITs (its Γ exactly 0: the outputs left did
+/// not measure it) has no visibility in those windows — NaN, hence flagged in OIFITS — rather
+/// than one biased towards 0; the closures through it likewise; every other entry is
+/// unchanged, to the last bit.
+#[test]
+fn a_left_out_channel_has_no_visibility_rather_than_a_biased_one() {
+    let sc = scene(0.3, 0.0);
+    let patterns = [0, 1, 2, 3];
+    let (b_out, c_out) = (3, 1); // baseline 23, channel 1
+    let i_out = b_out * NWAVE + c_out;
+    let push_all = |zero_in_frame: Option<u64>| {
+        let mut acc = VisAccumulator::new(NWAVE, 1);
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut d = 0;
+        for (f, &p) in patterns.iter().enumerate() {
+            let u = MODULATION_PATTERNS[p];
+            for n in 0..10 {
+                let mut g = sc.gamma(d, &u, &mut rng);
+                if zero_in_frame == Some(f as u64) && n == 4 {
+                    g[i_out] = Complex64::new(0.0, 0.0);
+                }
+                acc.push(
+                    f as u64,
+                    f as f64 * 0.5 + n as f64 * 0.001,
+                    &g,
+                    &sc.flux(d),
+                    &u,
+                    true,
+                );
+                d += 1;
+            }
+        }
+        acc.finish()
+    };
+    let clean = push_all(None);
+    let hit = push_all(Some(2));
+    for (f, (a, b)) in clean.frames.iter().zip(&hit.frames).enumerate() {
+        for i in 0..N_BASE * NWAVE {
+            if f == 2 && i == i_out {
+                assert!(b.vis_amp[i].is_nan() && b.vis2[i].is_nan(), "frame {f}");
+            } else {
+                assert_eq!(
+                    a.vis_amp[i].to_bits(),
+                    b.vis_amp[i].to_bits(),
+                    "frame {f}, {i}"
+                );
+            }
+        }
+        for (t, tri) in TRIANGLE_BASELINES.iter().enumerate() {
+            let k = t * NWAVE + c_out;
+            let through = tri.contains(&b_out);
+            assert_eq!(
+                b.t3_phi[k].is_nan(),
+                f == 2 && through,
+                "frame {f}, triangle {t}"
+            );
+        }
+    }
+    // The cycle and the exposure average the frames: NaN there too, only there.
+    for d in [&hit.cycles[0], hit.exposure.as_ref().unwrap()] {
+        for i in 0..N_BASE * NWAVE {
+            assert_eq!(d.vis_amp[i].is_nan(), i == i_out, "entry {i}");
+        }
+    }
+}
