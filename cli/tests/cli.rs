@@ -1402,6 +1402,31 @@ fn an_interrupted_replay_leaves_nothing() {
     assert!(!stale.exists() && staging_dirs() == 0);
 }
 
+/// NaN pixels on the `outputs` (A, B, C, D) of baseline 23's regions, in `channels` and
+/// `frames`, found by their ports and REGNAME.
+fn nan_outputs_of_baseline_23(
+    b: &mut gravity_ft::io::FrameBlock,
+    layout: &gravity_ft::io::Layout,
+    outputs: &[&str],
+    channels: std::ops::Range<usize>,
+    frames: std::ops::Range<usize>,
+) {
+    let per = b.pix.len() / b.len();
+    for (r, region) in layout.regions.iter().enumerate() {
+        let mut ports = region.ports;
+        ports.sort();
+        let output = region.regname.split('-').nth(1).unwrap_or("");
+        if ports == [2, 3] && outputs.contains(&output) {
+            for j in channels.clone() {
+                let px = layout.sizex() * j + r * layout.nx;
+                for f in frames.clone() {
+                    b.pix[f * per + px..f * per + px + layout.nx].fill(f32::NAN);
+                }
+            }
+        }
+    }
+}
+
 /// Two dead pixels, outputs A and C of baseline 23 in one of the six channels, for the whole
 /// exposure: B and D alone measure one quadrature of Γ only, so that channel is left out of
 /// baseline 23's sums. Its S/N is then that of five channels, √(5/6) = 0.913 of the clean
@@ -1414,19 +1439,8 @@ fn replay_leaves_out_a_channel_two_dead_pixels_cannot_measure() {
         &dir,
         "dead2.fits",
         |b, layout| {
-            let per = b.pix.len() / b.len();
-            let j = 5;
-            for (r, region) in layout.regions.iter().enumerate() {
-                let mut ports = region.ports;
-                ports.sort();
-                let output = region.regname.split('-').nth(1).unwrap_or("");
-                if ports == [2, 3] && (output == "A" || output == "C") {
-                    let px = layout.sizex() * j + r * layout.nx;
-                    for f in 0..b.len() {
-                        b.pix[f * per + px..f * per + px + layout.nx].fill(f32::NAN);
-                    }
-                }
-            }
+            let all = 0..b.len();
+            nan_outputs_of_baseline_23(b, layout, &["A", "C"], 5..6, all);
         },
         |_| {},
     );
@@ -1592,20 +1606,8 @@ fn replay_of_a_baseline_with_every_output_lost() {
         &dir,
         "lost23.fits",
         |b, layout| {
-            let per = b.pix.len() / b.len();
             let nwave = layout.wavelengths_m.len();
-            for (r, region) in layout.regions.iter().enumerate() {
-                let mut ports = region.ports;
-                ports.sort();
-                if ports == [2, 3] {
-                    for j in 0..nwave {
-                        let px = layout.sizex() * j + r * layout.nx;
-                        for f in 1500..1600 {
-                            b.pix[f * per + px..f * per + px + layout.nx].fill(f32::NAN);
-                        }
-                    }
-                }
-            }
+            nan_outputs_of_baseline_23(b, layout, &["A", "B", "C", "D"], 0..nwave, 1500..1600);
         },
         |_| {},
     );
