@@ -892,7 +892,12 @@ impl Summary {
             ));
         }
         if let Some(r) = &self.rerun {
-            s.push_str(&format!("re-run with {}:", r.controller));
+            // Both figures come from the closed loop re-run in simulation on the POL (not from
+            // the replay's residual above): the configured model's, then the chosen one's.
+            s.push_str(&format!(
+                "re-run on the POL, noise-subtracted residual, default model → {}:",
+                r.controller
+            ));
             for b in 0..N_BASE {
                 s.push_str(&format!(
                     " {} {:.0}→{:.0} nm",
