@@ -26,7 +26,7 @@ use crate::config::CoreConfig;
 use crate::geometry::{pistons_to_opd, N_BASE, N_TEL};
 use crate::instrument::Instrument;
 use crate::io::recording::{decode_steps, FrameBlock, IoError, Opdc, Recording};
-use crate::rt::estimators::{Estimates, Estimator};
+use crate::rt::estimators::{is_left_out, Estimates, Estimator};
 use crate::rt::{Core, CoreError, CoreState, Telemetry};
 use num_complex::Complex64;
 use std::f64::consts::PI;
@@ -547,7 +547,7 @@ pub fn run(
                     // residual from it would be a constant passed off as data.
                     if coherent[b * nk..(b + 1) * nk]
                         .iter()
-                        .all(|g| g.norm_sqr() == 0.0)
+                        .all(|&g| is_left_out(g))
                     {
                         *r = f64::NAN;
                     }

@@ -70,6 +70,7 @@
 //! triangle `tri·nk + k` (triangles 123, 124, 134, 234).
 
 use crate::geometry::{pistons_to_opd, BASELINES, N_BASE, N_TEL, N_TRI, TRIANGLE_BASELINES};
+use crate::rt::estimators::is_left_out;
 use crate::rt::gd::MODULATION_PATTERNS;
 use num_complex::Complex64;
 
@@ -138,7 +139,7 @@ impl Sums {
         {
             *s += g;
             *s2 += g.norm_sqr();
-            *l += u64::from(g.re == 0.0 && g.im == 0.0);
+            *l += u64::from(is_left_out(g));
         }
         for ((s, s2), &f) in self.flux.iter_mut().zip(&mut self.flux2).zip(flux) {
             *s += f;

@@ -122,21 +122,21 @@ impl PixelModel {
                 }
             }
         }
-        let full_variance: Vec<[f64; N_BASE]> = inst
-            .v2pm
-            .iter()
-            .map(|m| variance_sums(&variance_rows(&pseudo_inverse(m).0)))
-            .collect();
         let leave_out_limit = leave_out_limit(nk);
-        let p2vm: Vec<P2vm> = v2pm
-            .iter()
-            .zip(&full_variance)
-            .map(|(m, full)| {
-                let mut p = pseudo_inverse(m).0;
-                leave_out_unmeasured(&mut p, full, leave_out_limit);
-                p
-            })
-            .collect();
+        let mut full_variance = Vec::with_capacity(nk);
+        let mut p2vm: Vec<P2vm> = Vec::with_capacity(nk);
+        for (k, m) in v2pm.iter().enumerate() {
+            let full = pseudo_inverse(&inst.v2pm[k]).0;
+            full_variance.push(variance_sums(&variance_rows(&full)));
+            // A channel without static bad outputs keeps its V2PM: one inversion serves both.
+            let mut p = if output_static_bad[k].contains(&true) {
+                pseudo_inverse(m).0
+            } else {
+                full
+            };
+            leave_out_unmeasured(&mut p, &full_variance[k], leave_out_limit);
+            p2vm.push(p);
+        }
         let variance_rows: Vec<VarianceRows> = p2vm.iter().map(variance_rows).collect();
         let w = &inst.wavelengths_m;
         let psi_conjugate = w.last() > w.first();
@@ -572,6 +572,13 @@ pub fn estimate(
         };
     }
     est
+}
+
+/// True for the coherent flux of a (baseline, channel) that the estimators left out of a DIT
+/// (`leave_out_unmeasured`: its P2VM rows are 0, so Γ is exactly 0, which measured data never
+/// is): how the consumers of the per-channel coherent fluxes tell it.
+pub fn is_left_out(gamma: Complex64) -> bool {
+    gamma.re == 0.0 && gamma.im == 0.0
 }
 
 /// The noise amplification beyond which a channel is better left out of a baseline's sum over

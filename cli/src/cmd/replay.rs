@@ -705,14 +705,25 @@ pub fn run(args: &ReplayArgs, global: &Global) -> Result<()> {
     let started = std::time::Instant::now();
     let mut rec = open_recording(&args.recording, args.exposure)
         .with_context(|| format!("opening {}", args.recording.display()))?;
-    let inputs: Vec<&Path> = [&args.recording, &args.p2vm, &args.piezo]
-        .into_iter()
-        .chain(
-            [&args.ar, &args.dark, &args.initial_state, &args.config]
-                .into_iter()
-                .flatten(),
-        )
-        .map(PathBuf::as_path)
+    let mut files = vec![
+        ("recording", args.recording.clone()),
+        ("p2vm", args.p2vm.clone()),
+        ("piezo", args.piezo.clone()),
+    ];
+    for (role, p) in [
+        ("ar", &args.ar),
+        ("dark", &args.dark),
+        ("initial_state", &args.initial_state),
+    ] {
+        if let Some(p) = p {
+            files.push((role, p.clone()));
+        }
+    }
+    // Every input, checksummed or not, must survive --force.
+    let inputs: Vec<&Path> = files
+        .iter()
+        .map(|(_, p)| p.as_path())
+        .chain(args.config.as_deref())
         .collect();
     let staging = Staging::new(&args.output, args.force, &inputs)?;
     let setup = setup(
@@ -747,20 +758,6 @@ pub fn run(args: &ReplayArgs, global: &Global) -> Result<()> {
         layout: rec.layout().clone(),
         keep_for_rerun: args.controller.is_some(),
     })?;
-    let mut files = vec![
-        ("recording", args.recording.clone()),
-        ("p2vm", args.p2vm.clone()),
-        ("piezo", args.piezo.clone()),
-    ];
-    for (role, p) in [
-        ("ar", &args.ar),
-        ("dark", &args.dark),
-        ("initial_state", &args.initial_state),
-    ] {
-        if let Some(p) = p {
-            files.push((role, p.clone()));
-        }
-    }
     let algorithm = args.checksum;
     let checksums = std::thread::spawn(move || super::replay_products::checksums(files, algorithm));
     let pb = progress_bar(args.quiet, n);

@@ -537,31 +537,28 @@ impl Products {
         let res_um = d.residual.map(|p| p * um);
         // The PSDs start at the first DIT with a complete POL (the piezo history needs five
         // recorded commands), with the segment length shortened to what remains.
-        let remaining = self.opts.n_frames.saturating_sub(d.index);
-        if self.psd.is_none()
-            && self.psd_too_short.is_none()
-            && pol_um.iter().all(|p| p.is_finite())
-            && remaining < MIN_PSD_SEGMENT
-        {
-            self.psd_too_short = Some(remaining);
-        }
         if self.psd.is_none()
             && self.psd_too_short.is_none()
             && pol_um.iter().all(|p| p.is_finite())
         {
-            let nperseg = self.opts.nperseg.min(remaining);
-            let fs = self.opts.config.rate_hz;
-            let mk = || WelchPair::new(fs, nperseg).map_err(|e| e.to_string());
-            self.welch = (0..N_BASE).map(|_| mk()).collect::<Result<_, _>>()?;
-            self.psd = Some(PsdSummary {
-                first_dit: d.index,
-                nperseg,
-                nperseg_requested: self.opts.nperseg,
-                pol_segments: [0; N_BASE],
-                pol_segments_skipped: [0; N_BASE],
-                residual_segments: [0; N_BASE],
-                residual_segments_skipped: [0; N_BASE],
-            });
+            let remaining = self.opts.n_frames.saturating_sub(d.index);
+            if remaining < MIN_PSD_SEGMENT {
+                self.psd_too_short = Some(remaining);
+            } else {
+                let nperseg = self.opts.nperseg.min(remaining);
+                let fs = self.opts.config.rate_hz;
+                let mk = || WelchPair::new(fs, nperseg).map_err(|e| e.to_string());
+                self.welch = (0..N_BASE).map(|_| mk()).collect::<Result<_, _>>()?;
+                self.psd = Some(PsdSummary {
+                    first_dit: d.index,
+                    nperseg,
+                    nperseg_requested: self.opts.nperseg,
+                    pol_segments: [0; N_BASE],
+                    pol_segments_skipped: [0; N_BASE],
+                    residual_segments: [0; N_BASE],
+                    residual_segments_skipped: [0; N_BASE],
+                });
+            }
         }
         if self.psd.is_some() {
             for b in 0..N_BASE {
