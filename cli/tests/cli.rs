@@ -626,6 +626,19 @@ fn identify_piezo_recovers_table_gain() {
     let v = run_json(&args);
     assert_eq!(v["command"], "identify-piezo");
     assert_eq!(v["tap_unit"], "rad/V");
+    // The telescopes of the input go with the product (replay compares them).
+    let (ph, rh) = (
+        gravity_ft::io::fits::read_primary_header(&out).unwrap(),
+        gravity_ft::io::fits::read_primary_header(&rec).unwrap(),
+    );
+    for n in 1..=4 {
+        let key = format!("ESO ISS CONF STATION{n}");
+        assert!(
+            rh.string(&key).is_some(),
+            "{key} missing from the simulated input"
+        );
+        assert_eq!(ph.string(&key), rh.string(&key), "{key}");
+    }
     let beams = v["beams"].as_array().unwrap();
     assert_eq!(beams.len(), 4);
     for (t, b) in beams.iter().enumerate() {
@@ -1576,6 +1589,44 @@ fn replay_of_an_exposure_too_short_for_a_spectrum() {
         "{}",
         s["products"]
     );
+}
+
+/// A piezo model identified with other telescopes than the recording's (its ESO ISS CONF
+/// STATION1..4 against the recording's A0 B2 C1 D0) is refused before anything is written,
+/// naming both; with the same stations it is accepted. The copies with stations are made by
+/// astropy (`GRAVITY_FT_PYTHON`).
+#[test]
+fn replay_refuses_a_piezo_model_of_other_telescopes() {
+    let Some(py) = std::env::var_os("GRAVITY_FT_PYTHON") else {
+        eprintln!("GRAVITY_FT_PYTHON not set: skipped");
+        return;
+    };
+    let dir = tmpdir("replay-piezo-stations");
+    let script = "import sys; from astropy.io import fits; h = fits.open(sys.argv[1]); \
+                  [h[0].header.set(f'HIERARCH ESO ISS CONF STATION{n + 1}', s) \
+                   for n, s in enumerate(sys.argv[3].split())]; h.writeto(sys.argv[2])";
+    let sample = root().join("testdata/sim/obs_at_good.fits");
+    for (name, stations, ok) in [("ut", "U1 U2 U3 U4", false), ("same", "A0 B2 C1 D0", true)] {
+        let piezo = dir.join(format!("piezo_{name}.fits"));
+        let o = Command::new(&py)
+            .args(["-c", script])
+            .arg(root().join("testdata/sim/piezo.fits"))
+            .arg(&piezo)
+            .arg(stations)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let out = dir.join(format!("out_{name}"));
+        let mut args = replay_args(&sample, &out, &["--no-plots", "-q"]);
+        args[5] = piezo.to_str().unwrap().into(); // --piezo
+        let o = run_strings(&args);
+        if ok {
+            assert!(o.status.success(), "{}", stderr(&o));
+        } else {
+            assert_clean_failure(&o, &["piezo_ut.fits", "U1 U2 U3 U4", "A0 B2 C1 D0"]);
+            assert!(!out.exists());
+        }
+    }
 }
 
 /// A calibration exposure replays (its estimators are what a noise study wants), with a note

@@ -344,6 +344,13 @@ pub fn run(args: &IdentifyPiezoArgs, global: &Global) -> Result<()> {
     if let Some(p) = header.ft_period_s() {
         ph.set("ESO FT RATE", KeyValue::Float(p), "[s] FT frame period");
     }
+    // The telescopes the actuators were identified with: replay compares them.
+    for n in 1..=4 {
+        let key = format!("ESO ISS CONF STATION{n}");
+        if let Some(st) = header.string(&key) {
+            ph.set(&key, s(st), "of the input");
+        }
+    }
     let name = args
         .file
         .file_name()

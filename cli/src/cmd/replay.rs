@@ -265,6 +265,7 @@ pub fn setup(args: &CoreInputs, rec: &mut dyn Recording) -> Result<Setup> {
     })?;
     let taps = load_piezo(args.piezo)
         .with_context(|| format!("reading the piezo model {}", args.piezo.display()))?;
+    check_piezo_stations(args.piezo, &header, &rec.source())?;
 
     if let Some(path) = args.initial_state {
         let state_exposure = truth_exposure(path);
@@ -404,6 +405,41 @@ fn recording_rate_hz(rec: &mut dyn Recording) -> Result<Option<f64>> {
         Some(&step) => Ok(Some(1e6 / step as f64)),
         None => Ok(None),
     }
+}
+
+/// `ESO ISS CONF STATION1..4`, when all four are there.
+fn stations(header: &gravity_ft::io::Header) -> Option<[String; 4]> {
+    let st = |n: usize| {
+        header
+            .string(&format!("ESO ISS CONF STATION{n}"))
+            .map(|s| s.trim().to_string())
+    };
+    Some([st(1)?, st(2)?, st(3)?, st(4)?])
+}
+
+/// A piezo model identified with other telescopes (its `ESO ISS CONF STATION1..4`, which
+/// `identify-piezo` copies from its input) than the recording's is refused: the taps belong to
+/// the beams of that configuration. Without stations on either side nothing is compared.
+fn check_piezo_stations(
+    piezo: &Path,
+    recording: &gravity_ft::io::Header,
+    source: &str,
+) -> Result<()> {
+    let header = gravity_ft::io::fits::read_primary_header(piezo)
+        .with_context(|| format!("reading the piezo model {}", piezo.display()))?;
+    if let (Some(p), Some(r)) = (stations(&header), stations(recording)) {
+        if p != r {
+            bail!(
+                "{}: the piezo model was identified with the telescopes {} (ESO ISS CONF \
+                 STATION1..4), the recording {source} has {}: identify the piezos of this \
+                 configuration",
+                piezo.display(),
+                p.join(" "),
+                r.join(" ")
+            );
+        }
+    }
+    Ok(())
 }
 
 /// The piezo taps are per DIT (delays of 1..5 frames, Table "tb:gain"): a model identified at
