@@ -155,6 +155,24 @@ pub struct ModulationConfig {
     pub enabled: bool,
     /// Science-detector DIT (s): the pattern switches at each science frame.
     pub science_dit_s: f64,
+    /// Start of the first whole science frame after the acquisition start (s, 0 by default):
+    /// at the telescope nothing makes the science detector start with the FT's acquisition.
+    /// With a start `s > 0` the DITs before it are frame 0 (a partial frame) and frame `k ≥ 1`
+    /// covers `s + [k − 1, k)·DIT₂`.
+    pub first_frame_s: f64,
+}
+
+impl ModulationConfig {
+    /// The science frame of a DIT at `time_s` (s since the acquisition start).
+    pub fn frame_at(&self, time_s: f64) -> u64 {
+        if self.first_frame_s > 0.0 {
+            ((time_s - self.first_frame_s) / self.science_dit_s + 1.0)
+                .floor()
+                .max(0.0) as u64
+        } else {
+            (time_s / self.science_dit_s).floor().max(0.0) as u64
+        }
+    }
 }
 
 /// Fringe search (DESIGN.md §4 item 10).
@@ -315,6 +333,7 @@ impl Default for ModulationConfig {
         ModulationConfig {
             enabled: true,
             science_dit_s: 0.5,
+            first_frame_s: 0.0,
         }
     }
 }
@@ -469,6 +488,7 @@ impl CoreConfig {
             ));
         }
         pos("modulation.science_dit_s", self.modulation.science_dit_s)?;
+        nonneg("modulation.first_frame_s", self.modulation.first_frame_s)?;
         let s = &self.search;
         for (t, &f) in s.factors.iter().enumerate() {
             if !f.is_finite() {

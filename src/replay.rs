@@ -20,14 +20,18 @@
 //! and make the POL re-anchor its fringe order with the group delay.
 
 use crate::analysis::pol::{
-    residual_phase, ActuatorPhaseModel, PolInput, PolOutput, PolReconstructor,
+    ActuatorPhaseModel, PolInput, PolOutput, PolReconstructor, POL_LOOKAHEAD,
+};
+use crate::analysis::set_point::{
+    SetPointCounts, SetPointInput, SetPointOutput, SetPointSource, SetPointTracker,
 };
 use crate::config::CoreConfig;
 use crate::geometry::{pistons_to_opd, N_BASE, N_TEL};
 use crate::instrument::Instrument;
 use crate::io::recording::{decode_steps, FrameBlock, IoError, Opdc, Recording};
 use crate::rt::estimators::{is_left_out, Estimates, Estimator};
-use crate::rt::{Core, CoreError, CoreState, Telemetry};
+use crate::rt::{Core, CoreError, CoreState, Telemetry, TrackState};
+use std::collections::VecDeque;
 use num_complex::Complex64;
 use std::f64::consts::PI;
 
@@ -115,9 +119,17 @@ pub struct DitRecord<'a> {
     pub recorded: Option<&'a RecordedRow>,
     /// Pseudo-open-loop phase (rad; NaN where unavailable).
     pub pol: &'a PolOutput,
-    /// Residual phase against the set point (rad, wrapped; NaN where the DIT has no coherent
-    /// flux on the baseline: every pixel of its outputs excluded).
+    /// Residual phase against the recorded loop's set point (rad, wrapped;
+    /// [`crate::analysis::set_point`]): NaN outside a tracking stretch, e.g. where the DIT has
+    /// no coherent flux on the baseline (every pixel of its outputs excluded).
     pub residual: [f64; N_BASE],
+    /// Science frame (0, 1, 2… in order): a run of DITs with one recorded `STEPS` pattern, or
+    /// the DIT rule where `STEPS` says nothing usable.
+    pub science_frame: u64,
+    /// The set point's modulation (rad per beam): the recorded pattern, or the re-run core's.
+    pub set_point_u_mod: [f64; N_TEL],
+    /// Where `science_frame` and `set_point_u_mod` come from.
+    pub set_point: SetPointSource,
     /// The group-delay controller moved this baseline by a multiple of 2π this DIT.
     pub gd_jump: [bool; N_BASE],
     /// A gap in TIME precedes this frame.
@@ -168,8 +180,12 @@ pub struct ReplayStats {
     pub excluded_pixels: u64,
     /// Frames with at least one excluded pixel beyond the static bad pixels.
     pub frames_with_excluded_pixels: usize,
-    /// Re-anchorings of the POL fringe order with the group delay, per baseline.
+    /// Anchorings of the POL fringe order of a new stretch after the first one, per baseline.
     pub pol_reanchors: [u32; N_BASE],
+    /// Corrections of the POL fringe order within a stretch, per baseline.
+    pub pol_order_changes: [u32; N_BASE],
+    /// What the science frames and the residual's set point were made of.
+    pub set_point: SetPointCounts,
     /// DITs per state (IDLE, SEARCHING, TRACKING) as recomputed.
     pub state_counts: [usize; 3],
 }
@@ -439,6 +455,7 @@ pub fn run(
         cfg.averaging.group_delay,
     );
 
+    let mut set_point = SetPointTracker::new(cfg.modulation.science_dit_s, cfg.rate_hz);
     let n = setup
         .frames
         .map_or(rec.n_frames(), |f| f.min(rec.n_frames()));
@@ -484,6 +501,7 @@ pub fn run(
         estimator.coherent_flux().len(),
         estimator.channel_flux().len(),
     );
+    let mut pending = Pending::new(nc, nf);
     std::thread::scope(|scope| -> Result<(), ReplayError> {
         // Owned by this closure, so that an early return drops it and unblocks the reader
         // (the scope waits for the reader before returning).
@@ -529,6 +547,7 @@ pub fn run(
                 prev_time = Some(time_us);
                 let pol_out = pol.push(&PolInput {
                     phi: tm.phi,
+                    var_phi: tm.var_phi,
                     ref_phi: tm.ref_phi,
                     psi: tm.psi,
                     psi_valid: tm.psi_valid,
@@ -538,20 +557,27 @@ pub fn run(
                     after_gap,
                     flux: tm.flux,
                 });
-                let mut residual = residual_phase(&tm.phi, &tm.ref_phi, &tm.u_mod, &tm.u_search);
                 let coherent = &got.coherent[i * nc..(i + 1) * nc];
                 let nk = nc / N_BASE;
-                for (b, r) in residual.iter_mut().enumerate() {
+                let tracking = tm.state == TrackState::Tracking;
+                let set_point_out = set_point.push(&SetPointInput {
+                    steps: recorded.and_then(|r| r.steps),
+                    dit_rule_frame: tm.science_frame,
+                    dit_rule_u_mod: tm.u_mod,
+                    phi: tm.phi,
+                    ref_phi: tm.ref_phi,
+                    tracked: std::array::from_fn(|b| tracking && tm.weights[b] > 0.0),
                     // No coherent flux in any channel (every pixel of the baseline's outputs
                     // excluded: NaN, saturated): Φ = arg 0 = 0 measures nothing, and a
                     // residual from it would be a constant passed off as data.
-                    if coherent[b * nk..(b + 1) * nk]
-                        .iter()
-                        .all(|&g| is_left_out(g))
-                    {
-                        *r = f64::NAN;
-                    }
-                }
+                    measured: std::array::from_fn(|b| {
+                        !coherent[b * nk..(b + 1) * nk]
+                            .iter()
+                            .all(|&g| is_left_out(g))
+                    }),
+                    recorded_state: recorded.and_then(|r| r.state),
+                    recorded_baseline_state: recorded.and_then(|r| r.baseline_state),
+                });
                 let mut gd_jump = [false; N_BASE];
                 if let Some(prev) = prev_u_gd {
                     let du: [f64; N_TEL] = std::array::from_fn(|t| tm.u_gd[t] - prev[t]);
@@ -582,20 +608,23 @@ pub fn run(
                         stats.state_mismatches += 1;
                     }
                 }
-                observer
-                    .dit(&DitRecord {
+                pending.push(
+                    OwnedDit {
                         index,
                         time_us,
-                        telemetry: &tm,
-                        recorded: recorded.as_ref(),
-                        pol: &pol_out,
-                        residual,
+                        telemetry: tm,
+                        recorded,
                         gd_jump,
                         after_gap,
-                        coherent_flux: &got.coherent[i * nc..(i + 1) * nc],
-                        channel_flux: &got.channel[i * nf..(i + 1) * nf],
-                    })
-                    .map_err(ReplayError::Observer)?;
+                        ..OwnedDit::waiting()
+                    },
+                    coherent,
+                    &got.channel[i * nf..(i + 1) * nf],
+                );
+                // The POL and the set point come `POL_LOOKAHEAD` DITs after their input, both.
+                if let (Some(p), Some(sp)) = (pol_out, set_point_out) {
+                    pending.emit(p, sp, observer)?;
+                }
             }
             start += count;
             progress(start, n);
@@ -604,7 +633,12 @@ pub fn run(
         }
         Ok(())
     })?;
+    while let (Some(p), Some(sp)) = (pol.flush(), set_point.flush()) {
+        pending.emit(p, sp, observer)?;
+    }
     stats.pol_reanchors = pol.reanchors();
+    stats.pol_order_changes = pol.order_changes();
+    stats.set_point = set_point.counts();
     Ok(stats)
 }
 
@@ -627,8 +661,108 @@ struct OwnedDit {
     recorded: Option<RecordedRow>,
     pol: PolOutput,
     residual: [f64; N_BASE],
+    science_frame: u64,
+    set_point_u_mod: [f64; N_TEL],
+    set_point: SetPointSource,
     gd_jump: [bool; N_BASE],
     after_gap: bool,
+}
+
+impl OwnedDit {
+    /// A DIT whose POL and set point are not known yet.
+    fn waiting() -> OwnedDit {
+        OwnedDit {
+            index: 0,
+            time_us: 0,
+            telemetry: Telemetry::default(),
+            recorded: None,
+            pol: PolOutput {
+                pol: [f64::NAN; N_BASE],
+                actuator_phase: [f64::NAN; N_BASE],
+                order_changed: [false; N_BASE],
+            },
+            residual: [f64::NAN; N_BASE],
+            science_frame: 0,
+            set_point_u_mod: [0.0; N_TEL],
+            set_point: SetPointSource::DitRule,
+            gd_jump: [false; N_BASE],
+            after_gap: false,
+        }
+    }
+
+    fn record<'a>(&'a self, coherent_flux: &'a [Complex64], channel_flux: &'a [f64]) -> DitRecord<'a> {
+        DitRecord {
+            index: self.index,
+            time_us: self.time_us,
+            telemetry: &self.telemetry,
+            recorded: self.recorded.as_ref(),
+            pol: &self.pol,
+            residual: self.residual,
+            science_frame: self.science_frame,
+            set_point_u_mod: self.set_point_u_mod,
+            set_point: self.set_point,
+            gd_jump: self.gd_jump,
+            after_gap: self.after_gap,
+            coherent_flux,
+            channel_flux,
+        }
+    }
+}
+
+/// Slots of [`Pending`]: the DITs between an input and its POL, and the one being emitted.
+const PENDING_SLOTS: usize = POL_LOOKAHEAD + 1;
+
+/// The DITs waiting for their POL and set point, which come [`POL_LOOKAHEAD`] DITs after their
+/// input: a fixed ring (the DITs and their fluxes, `nc` and `nf` values each), filled in order.
+struct Pending {
+    dits: VecDeque<OwnedDit>,
+    coherent: Vec<Complex64>,
+    channel: Vec<f64>,
+    nc: usize,
+    nf: usize,
+}
+
+impl Pending {
+    fn new(nc: usize, nf: usize) -> Pending {
+        Pending {
+            dits: VecDeque::with_capacity(PENDING_SLOTS),
+            coherent: vec![Complex64::default(); PENDING_SLOTS * nc],
+            channel: vec![0.0; PENDING_SLOTS * nf],
+            nc,
+            nf,
+        }
+    }
+
+    fn push(&mut self, d: OwnedDit, coherent: &[Complex64], channel: &[f64]) {
+        let s = d.index % PENDING_SLOTS;
+        self.coherent[s * self.nc..(s + 1) * self.nc].copy_from_slice(coherent);
+        self.channel[s * self.nf..(s + 1) * self.nf].copy_from_slice(channel);
+        self.dits.push_back(d);
+    }
+
+    /// The oldest DIT, completed with its POL and set point, to the observer.
+    fn emit(
+        &mut self,
+        pol: PolOutput,
+        set_point: SetPointOutput,
+        observer: &mut dyn ReplayObserver,
+    ) -> Result<(), ReplayError> {
+        let mut d = self.dits.pop_front().ok_or_else(|| {
+            ReplayError::Mismatch("POL output without a pending DIT (internal error)".into())
+        })?;
+        d.pol = pol;
+        d.residual = set_point.residual;
+        d.science_frame = set_point.science_frame;
+        d.set_point_u_mod = set_point.u_mod;
+        d.set_point = set_point.source;
+        let s = d.index % PENDING_SLOTS;
+        observer
+            .dit(&d.record(
+                &self.coherent[s * self.nc..(s + 1) * self.nc],
+                &self.channel[s * self.nf..(s + 1) * self.nf],
+            ))
+            .map_err(ReplayError::Observer)
+    }
 }
 
 /// DITs in transit, with their coherent and channel fluxes flattened (`nc`, `nf` per DIT).
@@ -667,18 +801,10 @@ impl<O: ReplayObserver + Send + 'static> ThreadedObserver<O> {
                 let nc = h.coherent.len() / h.dits.len().max(1);
                 let nf = h.channel.len() / h.dits.len().max(1);
                 for (i, d) in h.dits.iter().enumerate() {
-                    observer.dit(&DitRecord {
-                        index: d.index,
-                        time_us: d.time_us,
-                        telemetry: &d.telemetry,
-                        recorded: d.recorded.as_ref(),
-                        pol: &d.pol,
-                        residual: d.residual,
-                        gd_jump: d.gd_jump,
-                        after_gap: d.after_gap,
-                        coherent_flux: &h.coherent[i * nc..(i + 1) * nc],
-                        channel_flux: &h.channel[i * nf..(i + 1) * nf],
-                    })?;
+                    observer.dit(&d.record(
+                        &h.coherent[i * nc..(i + 1) * nc],
+                        &h.channel[i * nf..(i + 1) * nf],
+                    ))?;
                 }
                 h.dits.clear();
                 h.coherent.clear();
@@ -761,6 +887,9 @@ impl<O: ReplayObserver + Send + 'static> ReplayObserver for ThreadedObserver<O> 
             recorded: d.recorded.copied(),
             pol: *d.pol,
             residual: d.residual,
+            science_frame: d.science_frame,
+            set_point_u_mod: d.set_point_u_mod,
+            set_point: d.set_point,
             gd_jump: d.gd_jump,
             after_gap: d.after_gap,
         });

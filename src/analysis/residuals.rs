@@ -49,6 +49,7 @@
 //!   positive density fall in `0 < f ≤ 10` Hz; the cut-off is NaN when not computable.
 
 use crate::analysis::psd::{cutoff_3db, rejection, Psd, WelchPair};
+use crate::analysis::set_point::SetPointSource;
 use crate::geometry::{BASELINES, BASELINE_NAMES};
 
 const NB: usize = 6;
@@ -78,6 +79,8 @@ pub struct DitSample {
     pub lost: [bool; 4],
     /// The group-delay controller made a 2π jump on the baseline this DIT.
     pub gd_jump: [bool; 6],
+    /// The POL's fringe order was corrected at this DIT ([`crate::analysis::pol`]).
+    pub order_changed: [bool; 6],
 }
 
 /// One line of the residual table: one baseline over one window (module documentation for the
@@ -122,6 +125,11 @@ pub struct ResidualRow {
     pub pol_psd_amplitude: f64,
     /// −3 dB cut-off of the rejection residual PSD / POL PSD (Hz), NaN where not computable.
     pub cutoff_3db_hz: f64,
+    /// Corrections of the POL's fringe order in the window.
+    pub pol_order_changes: u32,
+    /// The set point of the window's residual: `"STEPS"` (the recorded modulation), `"DIT
+    /// rule"` (the re-run core's schedule) or `"mixed"`.
+    pub set_point: &'static str,
 }
 
 /// Names of [`ResidualRow::row_values`], in order (the string fields `window` and `baseline`
@@ -144,6 +152,7 @@ pub const RESIDUAL_COLUMNS: &[&str] = &[
     "pol_psd_slope",
     "pol_psd_amplitude",
     "cutoff_3db_hz",
+    "pol_order_changes",
 ];
 
 impl ResidualRow {
@@ -167,6 +176,7 @@ impl ResidualRow {
             self.pol_psd_slope,
             self.pol_psd_amplitude,
             self.cutoff_3db_hz,
+            f64::from(self.pol_order_changes),
         ]
     }
 }
@@ -375,6 +385,9 @@ struct BaselineAcc {
     snr: LogHistogram,
     jumps: u32,
     dropouts: u32,
+    order_changes: u32,
+    /// DITs of each set-point source (STEPS, DIT rule).
+    sources: [usize; 2],
     /// POL (first) and residual (second) spectra.
     psd: Option<WelchPair>,
     /// The window's POL has been finite once: the spectra start there.
@@ -393,14 +406,20 @@ impl BaselineAcc {
             snr: LogHistogram::new(),
             jumps: 0,
             dropouts: 0,
+            order_changes: 0,
+            sources: [0; 2],
             psd: WelchPair::new(rate_hz, nperseg).ok(),
             psd_started: false,
         }
     }
 
     /// One DIT of baseline `b`; `snr` is where its S/N falls in the S/N histograms.
-    fn push(&mut self, s: &DitSample, b: usize, dropout: bool, snr: Slot) {
+    fn push(&mut self, s: &DitSample, b: usize, dropout: bool, snr: Slot, source: SetPointSource) {
         self.n_dit += 1;
+        self.sources[(source == SetPointSource::DitRule) as usize] += 1;
+        if s.order_changed[b] {
+            self.order_changes += 1;
+        }
         let tracked = s.tracked[b];
         let res = if tracked && s.res_um[b].is_finite() {
             s.res_um[b]
@@ -497,6 +516,12 @@ impl BaselineAcc {
             pol_psd_slope: fit.map_or(f64::NAN, |f| f.exponent),
             pol_psd_amplitude: fit.map_or(f64::NAN, |f| f.amplitude),
             cutoff_3db_hz: cutoff,
+            pol_order_changes: self.order_changes,
+            set_point: match self.sources {
+                [_, 0] => SetPointSource::Steps.as_str(),
+                [0, _] => SetPointSource::DitRule.as_str(),
+                _ => "mixed",
+            },
         };
         self.clear();
         row
@@ -513,6 +538,8 @@ impl BaselineAcc {
         self.snr.clear();
         self.jumps = 0;
         self.dropouts = 0;
+        self.order_changes = 0;
+        self.sources = [0; 2];
         self.psd_started = false;
     }
 }
@@ -526,6 +553,8 @@ pub struct ResidualAccumulator {
     science_dit_s: f64,
     /// The current science frame's index and accumulators.
     frame: Option<u64>,
+    /// The current frame's first and last DIT times (s), when frames are given by the caller.
+    frame_times: Option<(f64, f64)>,
     frame_acc: Vec<BaselineAcc>,
     exposure_acc: Vec<BaselineAcc>,
     prev_lost: Option<[bool; 4]>,
@@ -562,6 +591,7 @@ impl ResidualAccumulator {
             rate_hz,
             science_dit_s,
             frame: None,
+            frame_times: None,
             frame_acc: (0..NB)
                 .map(|_| BaselineAcc::new(rate_hz, per_frame))
                 .collect(),
@@ -588,13 +618,20 @@ impl ResidualAccumulator {
     fn close_frame(&mut self) {
         let Some(k) = self.frame.take() else { return };
         let enough = self.frame_acc[0].n_dit >= MIN_FRAME_DITS;
+        let (t0, t1) = match self.frame_times.take() {
+            Some((first, last)) => (first, last + self.dit_s()),
+            None => (
+                k as f64 * self.science_dit_s,
+                (k + 1) as f64 * self.science_dit_s,
+            ),
+        };
         for b in 0..NB {
             let row = self.frame_acc[b].take_row(
                 self.lambda0_um,
                 format!("frame {k}"),
                 Some(k),
-                k as f64 * self.science_dit_s,
-                (k + 1) as f64 * self.science_dit_s,
+                t0,
+                t1,
                 BASELINE_NAMES[b],
             );
             if enough {
@@ -603,9 +640,42 @@ impl ResidualAccumulator {
         }
     }
 
-    /// Adds one DIT at `time_s` (s since the acquisition start).
+    /// The DIT period (s), 0 without a valid rate.
+    fn dit_s(&self) -> f64 {
+        if self.rate_hz.is_finite() && self.rate_hz > 0.0 {
+            1.0 / self.rate_hz
+        } else {
+            0.0
+        }
+    }
+
+    /// Adds one DIT at `time_s` (s since the acquisition start), its science frame by the DIT
+    /// rule (frame `k` is `[k, k+1)·DIT₂`; the row's window is that interval).
     pub fn push(&mut self, time_s: f64, s: &DitSample) {
         let frame = self.frame_of(time_s);
+        self.push_dit(frame, time_s, SetPointSource::DitRule, s);
+    }
+
+    /// Adds one DIT of science frame `frame` (frames given by the caller, e.g. the recorded
+    /// `STEPS` runs of [`crate::analysis::set_point`], in order; a new index closes the current
+    /// frame), whose residual is against the set point of `source`. The frame's row spans its
+    /// first DIT's time to its last's plus one DIT.
+    pub fn push_in_frame(
+        &mut self,
+        frame: u64,
+        time_s: f64,
+        source: SetPointSource,
+        s: &DitSample,
+    ) {
+        if self.frame != Some(frame) {
+            self.close_frame();
+        }
+        let (first, _) = *self.frame_times.get_or_insert((time_s, time_s));
+        self.frame_times = Some((first, time_s));
+        self.push_dit(Some(frame), time_s, source, s);
+    }
+
+    fn push_dit(&mut self, frame: Option<u64>, time_s: f64, source: SetPointSource, s: &DitSample) {
         if frame.is_some() && frame != self.frame {
             self.close_frame();
             self.frame = frame;
@@ -620,9 +690,9 @@ impl ResidualAccumulator {
             let dropout = (s.lost[i] || s.lost[j]) && !(prev[i] || prev[j]);
             // The frame's and the exposure's S/N histograms have the same bins.
             let snr = self.exposure_acc[b].snr.slot(s.snr[b]);
-            self.exposure_acc[b].push(s, b, dropout, snr);
+            self.exposure_acc[b].push(s, b, dropout, snr, source);
             if frame.is_some() {
-                self.frame_acc[b].push(s, b, dropout, snr);
+                self.frame_acc[b].push(s, b, dropout, snr, source);
             }
         }
     }
@@ -638,12 +708,7 @@ impl ResidualAccumulator {
     pub fn finish(mut self) -> Vec<ResidualRow> {
         self.close_frame();
         let (t0, t1) = if self.t_first <= self.t_last {
-            let dt = if self.rate_hz.is_finite() && self.rate_hz > 0.0 {
-                1.0 / self.rate_hz
-            } else {
-                0.0
-            };
-            (self.t_first, self.t_last + dt)
+            (self.t_first, self.t_last + self.dit_s())
         } else {
             (f64::NAN, f64::NAN)
         };

@@ -490,7 +490,7 @@ impl Controller {
         st.frame += 1;
 
         // Science frame and detector reset.
-        let science_frame = (time_s / cfg.modulation.science_dit_s).floor().max(0.0) as u64;
+        let science_frame = cfg.modulation.frame_at(time_s);
         let science_reset = st.science_frame != Some(science_frame);
         st.science_frame = Some(science_frame);
         tm.science_frame = science_frame;

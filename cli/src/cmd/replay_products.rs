@@ -332,7 +332,12 @@ fn telemetry_row(c: &mut Cols, d: &DitRecord, ctx: &RowContext) {
     let tm = d.telemetry;
     c.f64("time", "", d.time_us as f64 * 1e-6);
     c.i64("frame", d.index as i64);
-    c.i64("science_frame", tm.science_frame as i64);
+    c.i64("science_frame", d.science_frame as i64);
+    c.bool(
+        "set_point_steps",
+        "",
+        d.set_point == gravity_ft::analysis::set_point::SetPointSource::Steps,
+    );
     c.i64("state", tm.state as i64);
     c.i64("rank", tm.rank as i64);
     c.i64("dropped_triangle", tm.dropped_triangle as i64 + 1);
@@ -420,6 +425,9 @@ fn pol_row(c: &mut Cols, d: &DitRecord, ctx: &RowContext) {
     );
     for b in 0..N_BASE {
         c.bool("tracked_", BASELINE_NAMES[b], tracked(d, b));
+    }
+    for b in 0..N_BASE {
+        c.bool("order_changed_", BASELINE_NAMES[b], d.pol.order_changed[b]);
     }
 }
 
@@ -567,8 +575,10 @@ impl Products {
         }
         let tracked_b: [bool; N_BASE] = std::array::from_fn(|b| tracked(d, b));
         if let Some(r) = &mut self.residuals {
-            r.push(
+            r.push_in_frame(
+                d.science_frame,
                 tm.time_s,
+                d.set_point,
                 &DitSample {
                     res_um,
                     pol_um,
@@ -577,6 +587,7 @@ impl Products {
                     tracked: tracked_b,
                     lost: tm.lost,
                     gd_jump: d.gd_jump,
+                    order_changed: d.pol.order_changed,
                 },
             );
         }
@@ -584,11 +595,11 @@ impl Products {
         if let Some(v) = &mut self.vis {
             let valid = tm.state == gravity_ft::rt::TrackState::Tracking;
             v.push(
-                tm.science_frame,
+                d.science_frame,
                 tm.time_s,
                 d.coherent_flux,
                 d.channel_flux,
-                &tm.u_mod,
+                &d.set_point_u_mod,
                 valid,
             );
             closed = v.take_frames();
@@ -763,6 +774,10 @@ pub struct BaselineSummary {
     pub pol_psd_amplitude: f64,
     /// Rejection −3 dB cut-off (Hz).
     pub cutoff_3db_hz: f64,
+    /// Corrections of the POL's fringe order (within a stretch, against R·Ψ).
+    pub pol_order_changes: u32,
+    /// The residual's set point: `"STEPS"`, `"DIT rule"` or `"mixed"`.
+    pub set_point: &'static str,
 }
 
 /// The re-run with another controller.
@@ -875,17 +890,29 @@ impl Summary {
                  frame;\n   --initial-state FILE.truth.fits reproduces a simulated loop's commands)\n",
             );
         }
-        s.push_str("baseline  residual nm (noise-sub.)  POL nm  S/N   tracking  jumps\n");
+        let sp = self.baselines.first().map_or("STEPS", |b| b.set_point);
+        s.push_str(&format!(
+            "residual of the recorded loop, against its set point ({}):\n",
+            match sp {
+                "STEPS" => "the recorded STEPS modulation",
+                "DIT rule" => "modulation by the DIT rule, no usable STEPS",
+                _ => "the recorded STEPS, the DIT rule where it had none",
+            }
+        ));
+        s.push_str(
+            "baseline  residual nm (noise-sub.)  POL nm  S/N   tracking  jumps  POL order fixes\n",
+        );
         for b in &self.baselines {
             s.push_str(&format!(
-                "{:>8}  {:>11.1} ({:>8.1})  {:>6.0}  {:>5.1}  {:>7.1} %  {:>5}\n",
+                "{:>8}  {:>11.1} ({:>8.1})  {:>6.0}  {:>5.1}  {:>7.1} %  {:>5}  {:>15}\n",
                 b.baseline,
                 b.residual_rms_nm,
                 b.residual_rms_nm_noise_subtracted,
                 b.pol_rms_nm,
                 b.median_snr,
                 100.0 * b.tracking_ratio,
-                b.fringe_jumps
+                b.fringe_jumps,
+                b.pol_order_changes
             ));
         }
         if let Some(r) = &self.rerun {
@@ -1078,6 +1105,49 @@ fn psd_columns(pol: &[Psd], res: &[Psd]) -> Vec<(ColumnSpec, ColumnValues)> {
     cols
 }
 
+/// What the science frames and the residual's set point were made of, and the POL's order
+/// corrections, said in the notes.
+fn set_point_notes(stats: &ReplayStats, notes: &mut Vec<String>) {
+    let c = &stats.set_point;
+    if !stats.opdc_columns.iter().any(|c| c == "STEPS") {
+        notes.push(
+            "no STEPS in the OPDC table: science frames and the residual's modulation follow the \
+             DIT rule (the re-run core's schedule from ESO DET2 SEQ1 DIT)"
+                .into(),
+        );
+    } else if c.dits_dit_rule > 0 {
+        notes.push(format!(
+            "{} of {} DITs on the DIT rule instead of the recorded STEPS: {} without a STEPS \
+             value (no OPDC row), {} with a word that is none of the four patterns, {} with a \
+             one-DIT pattern",
+            c.dits_dit_rule,
+            c.dits_steps + c.dits_dit_rule,
+            c.steps_missing,
+            c.steps_invalid,
+            c.steps_flicker
+        ));
+    }
+    if c.long_frames_cut > 0 {
+        notes.push(format!(
+            "STEPS held one pattern for longer than two science DITs: {} frame(s) cut there \
+             (the modulation stopped, or was not recorded)",
+            c.long_frames_cut
+        ));
+    }
+    let changes = &stats.pol_order_changes;
+    if changes.iter().any(|&n| n > 0) {
+        let named: Vec<String> = (0..N_BASE)
+            .filter(|&b| changes[b] > 0)
+            .map(|b| format!("{} ×{}", BASELINE_NAMES[b], changes[b]))
+            .collect();
+        notes.push(format!(
+            "POL fringe order corrected against R·Ψ: {} (slips of the unwrapping, each \
+             counted in pol_order_changes)",
+            named.join(", ")
+        ));
+    }
+}
+
 fn residual_columns(rows: &[ResidualRow]) -> Vec<(ColumnSpec, ColumnValues)> {
     let mut cols = vec![
         (
@@ -1088,12 +1158,19 @@ fn residual_columns(rows: &[ResidualRow]) -> Vec<(ColumnSpec, ColumnValues)> {
             ColumnSpec::str("baseline"),
             ColumnValues::Str(rows.iter().map(|r| r.baseline.to_string()).collect()),
         ),
+        (
+            ColumnSpec::str("set_point"),
+            ColumnValues::Str(rows.iter().map(|r| r.set_point.to_string()).collect()),
+        ),
     ];
     let values: Vec<Vec<f64>> = rows.iter().map(|r| r.row_values()).collect();
     for (k, name) in RESIDUAL_COLUMNS.iter().enumerate() {
         // Counts as integers, as summary.json has them (`science_frame` stays a float: NaN for
         // the exposure's rows).
-        let count = matches!(*name, "n_dit" | "n_tracked" | "fringe_jumps" | "dropouts");
+        let count = matches!(
+            *name,
+            "n_dit" | "n_tracked" | "fringe_jumps" | "dropouts" | "pol_order_changes"
+        );
         cols.push(if count {
             (
                 ColumnSpec::i64(*name),
@@ -1147,6 +1224,7 @@ impl Products {
                 stats.gaps.len()
             ));
         }
+        set_point_notes(stats, &mut notes);
         let ext = self.opts.format.extension();
         let plots_dir = dir.join("plots");
         let telemetry = self.telemetry.take();
@@ -1317,6 +1395,8 @@ impl Products {
                 pol_psd_slope: r.pol_psd_slope,
                 pol_psd_amplitude: r.pol_psd_amplitude,
                 cutoff_3db_hz: r.cutoff_3db_hz,
+                pol_order_changes: r.pol_order_changes,
+                set_point: r.set_point,
             })
             .collect();
         let finite: Vec<f64> = baselines

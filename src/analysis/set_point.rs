@@ -1,0 +1,476 @@
+//! The recorded loop's set point: its science frames and the residual against it (DESIGN.md §10
+//! "Analysis", Eq. "eq:seq").
+//!
+//! **Science frames.** Where the OPDC table has `STEPS`, row n's `STEPS` is the modulation the
+//! loop commanded at DIT n: a science frame is a run of DITs with one recorded pattern, and the
+//! pattern is the set point's modulation (as the ESO pipeline's TARGET_PHASE uses it). The re-run
+//! core's own schedule (the DIT rule: frame k covers `[k, k+1)·DIT₂` from the acquisition start)
+//! is used only where the recording says nothing usable, DIT by DIT:
+//! - no row for the DIT, or no `STEPS` column (counted as *missing*);
+//! - a word whose decoded pattern is not one of the four of Eq. "eq:seq" (*invalid*);
+//! - a pattern held for one DIT only between two others (*flicker*: a science frame is never one
+//!   DIT long; a word changing every DIT is no schedule). The first DIT of the exposure may be a
+//!   frame's last.
+//!
+//! A recorded pattern held for longer than two science DITs (the modulation stopped, or a `STEPS`
+//! without modulation) is cut into frames of two science DITs, each with the recorded pattern
+//! (counted as *long*). Frames are numbered 0, 1, 2… in the order they occur; a change between
+//! the recorded patterns and the DIT rule starts a new frame.
+//!
+//! **Residual.** The recorded loop's set point is `Ref_Φ + M(u_GD + u_mod + u_search)`; `u_mod`
+//! is the recorded pattern, `M u_GD` a multiple of 2π, and `u_search` (with any difference
+//! between the recorded loop's reference vector and the re-run's) is not recorded but constant
+//! while a baseline tracks. So, per baseline,
+//!
+//! `residual = wrap(Φ − Ref_Φ − M·u_mod − c)`, `c = arg Σ exp(i(Φ − Ref_Φ − M·u_mod))`,
+//!
+//! the circular mean over the baseline's *tracking stretch*: a run of DITs where the re-run core
+//! tracks the baseline (TRACKING, weight > 0), its outputs measured something (not left out), the
+//! recorded `STATE` and the baseline's `BASELINE_STATE` bit do not change, and the set point's
+//! source (`STEPS` or the DIT rule) stays the same. The sum runs over the stretch's DITs up to
+//! [`POL_LOOKAHEAD`] − 1 after the DIT (the whole stretch when it ends within them): outputs
+//! come [`POL_LOOKAHEAD`] DITs after their input, as the POL's do, so the two are emitted
+//! together. A DIT in no stretch has no residual (NaN). The residual includes the piezo's
+//! transient after each pattern switch: it is OPD error the recorded loop had.
+
+use crate::analysis::pol::POL_LOOKAHEAD;
+use crate::geometry::{pistons_to_opd, wrap, N_BASE, N_TEL};
+use crate::rt::gd::MODULATION_PATTERNS;
+use num_complex::Complex64;
+use std::collections::VecDeque;
+
+/// Where a DIT's set point modulation (and science frame) comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+pub enum SetPointSource {
+    /// The recorded `STEPS` pattern.
+    #[default]
+    #[serde(rename = "STEPS")]
+    Steps,
+    /// The re-run core's DIT rule.
+    #[serde(rename = "DIT rule")]
+    DitRule,
+}
+
+impl SetPointSource {
+    /// `"STEPS"` or `"DIT rule"`, as in the products.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            SetPointSource::Steps => "STEPS",
+            SetPointSource::DitRule => "DIT rule",
+        }
+    }
+}
+
+/// One DIT of input.
+#[derive(Debug, Clone, Copy)]
+pub struct SetPointInput {
+    /// The recorded `STEPS` of this DIT, decoded (rad per beam); `None` without a row or column.
+    pub steps: Option<[f64; N_TEL]>,
+    /// The re-run core's science frame (DIT rule).
+    pub dit_rule_frame: u64,
+    /// The re-run core's modulation (rad per beam).
+    pub dit_rule_u_mod: [f64; N_TEL],
+    /// Φ (rad, wrapped).
+    pub phi: [f64; N_BASE],
+    /// Ref_Φ (rad).
+    pub ref_phi: [f64; N_BASE],
+    /// The re-run core tracks the baseline (TRACKING, weight > 0).
+    pub tracked: [bool; N_BASE],
+    /// The baseline's outputs measured something this DIT (not every pixel excluded).
+    pub measured: [bool; N_BASE],
+    /// The recorded `STATE` and `BASELINE_STATE` (either may be absent).
+    pub recorded_state: Option<i32>,
+    /// See `recorded_state`.
+    pub recorded_baseline_state: Option<i32>,
+}
+
+/// One DIT of output.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SetPointOutput {
+    /// Science frame (0, 1, 2… in order of occurrence).
+    pub science_frame: u64,
+    /// The set point's modulation (rad per beam).
+    pub u_mod: [f64; N_TEL],
+    /// Where it comes from.
+    pub source: SetPointSource,
+    /// The residual phase (rad, wrapped; NaN outside a tracking stretch).
+    pub residual: [f64; N_BASE],
+}
+
+/// What the schedule was made of, for the summary.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct SetPointCounts {
+    /// DITs whose set point is the recorded `STEPS` pattern.
+    pub dits_steps: u64,
+    /// DITs on the DIT rule.
+    pub dits_dit_rule: u64,
+    /// … of which without a `STEPS` value (no OPDC row, or no column).
+    pub steps_missing: u64,
+    /// … of which with a `STEPS` word that is not one of the four patterns.
+    pub steps_invalid: u64,
+    /// … of which a one-DIT pattern between two others.
+    pub steps_flicker: u64,
+    /// Frames cut from a recorded pattern held for longer than two science DITs.
+    pub long_frames_cut: u64,
+    /// Science frames, and those on the recorded `STEPS`.
+    pub frames: u64,
+    /// See `frames`.
+    pub frames_steps: u64,
+}
+
+/// The class of a DIT's `STEPS`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Steps {
+    Pattern(usize),
+    Missing,
+    Invalid,
+}
+
+/// The pattern of Eq. "eq:seq" a decoded `STEPS` is (values mod 2π, to 1e-6 rad).
+pub fn pattern_of(steps: &[f64; N_TEL]) -> Option<usize> {
+    MODULATION_PATTERNS
+        .iter()
+        .position(|p| (0..N_TEL).all(|t| wrap(steps[t] - p[t]).abs() < 1e-6))
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Pending {
+    input: SetPointInput,
+    class: Steps,
+    source: SetPointSource,
+    /// Per baseline: `Φ − Ref_Φ − M u_mod` wrapped, and the stretch (0: none).
+    x: [f64; N_BASE],
+    stretch: [u64; N_BASE],
+}
+
+/// The streaming schedule and residual of one exposure (module documentation).
+#[derive(Debug, Clone)]
+pub struct SetPointTracker {
+    /// Science frame length by the DIT rule (DITs).
+    frame_dits: u64,
+    ring: VecDeque<Pending>,
+    /// DITs pushed; DITs of `ring` already finalized (class, stretch).
+    pushed: usize,
+    finalized: usize,
+    /// The previous finalized DIT's raw class, source and recorded tags.
+    prev_class: Option<Steps>,
+    prev: Option<Pending>,
+    /// Stretch sums in the ring, per baseline, and the next stretch number.
+    stretches: Vec<VecDeque<(u64, Complex64)>>,
+    next_stretch: u64,
+    /// Output side.
+    frame: Option<u64>,
+    frame_len: u64,
+    last_out: Option<(SetPointSource, usize, u64)>,
+    counts: SetPointCounts,
+}
+
+impl SetPointTracker {
+    /// A tracker for an exposure whose science frames last `science_dit_s` at `rate_hz`.
+    pub fn new(science_dit_s: f64, rate_hz: f64) -> Self {
+        let frame_dits = (science_dit_s * rate_hz).round();
+        SetPointTracker {
+            frame_dits: if frame_dits.is_finite() && frame_dits >= 1.0 {
+                frame_dits as u64
+            } else {
+                1
+            },
+            ring: VecDeque::with_capacity(POL_LOOKAHEAD + 2),
+            pushed: 0,
+            finalized: 0,
+            prev_class: None,
+            prev: None,
+            stretches: vec![VecDeque::with_capacity(8); N_BASE],
+            next_stretch: 1,
+            frame: None,
+            frame_len: 0,
+            last_out: None,
+            counts: SetPointCounts::default(),
+        }
+    }
+
+    /// The counts so far.
+    pub fn counts(&self) -> SetPointCounts {
+        self.counts
+    }
+
+    /// The next DIT; returns the output of the DIT pushed [`POL_LOOKAHEAD`] DITs before it.
+    pub fn push(&mut self, input: &SetPointInput) -> Option<SetPointOutput> {
+        let class = match input.steps {
+            None => Steps::Missing,
+            Some(s) => pattern_of(&s).map_or(Steps::Invalid, Steps::Pattern),
+        };
+        self.ring.push_back(Pending {
+            input: *input,
+            class,
+            source: SetPointSource::DitRule,
+            x: [f64::NAN; N_BASE],
+            stretch: [0; N_BASE],
+        });
+        self.pushed += 1;
+        // The DIT before this one can now be classified: its neighbours are known.
+        if self.pushed >= 2 {
+            self.finalize(Some(class));
+        }
+        (self.pushed > POL_LOOKAHEAD).then(|| self.output_next())
+    }
+
+    /// After the last DIT: the next output not yet given, until none is left.
+    pub fn flush(&mut self) -> Option<SetPointOutput> {
+        if self.finalized < self.pushed {
+            self.finalize(None);
+        }
+        (!self.ring.is_empty()).then(|| self.output_next())
+    }
+
+    /// Classifies the oldest DIT not yet finalized, knowing the class of the DIT after it.
+    fn finalize(&mut self, next: Option<Steps>) {
+        let first_output = self.pushed - self.ring.len();
+        let i = self.finalized - first_output;
+        self.finalized += 1;
+        let prev_class = self.prev_class;
+        let prev = self.prev;
+        let p = &mut self.ring[i];
+        self.prev_class = Some(p.class);
+        let source = match p.class {
+            Steps::Pattern(k) => {
+                let flicker = prev_class.is_some_and(|c| c != p.class)
+                    && next.is_some_and(|c| c != Steps::Pattern(k));
+                if flicker {
+                    self.counts.steps_flicker += 1;
+                    SetPointSource::DitRule
+                } else {
+                    SetPointSource::Steps
+                }
+            }
+            Steps::Missing => {
+                self.counts.steps_missing += 1;
+                SetPointSource::DitRule
+            }
+            Steps::Invalid => {
+                self.counts.steps_invalid += 1;
+                SetPointSource::DitRule
+            }
+        };
+        p.source = source;
+        match source {
+            SetPointSource::Steps => self.counts.dits_steps += 1,
+            SetPointSource::DitRule => self.counts.dits_dit_rule += 1,
+        }
+        let u_mod = match (source, p.class) {
+            (SetPointSource::Steps, Steps::Pattern(k)) => MODULATION_PATTERNS[k],
+            _ => p.input.dit_rule_u_mod,
+        };
+        let m = pistons_to_opd(&u_mod);
+        let inp = &p.input;
+        for b in 0..N_BASE {
+            let x = wrap(inp.phi[b] - inp.ref_phi[b] - m[b]);
+            p.x[b] = x;
+            let bit = |s: Option<i32>| s.map(|v| (v >> (4 + b)) & 1);
+            let same_tags = prev.is_some_and(|q| {
+                q.source == source
+                    && q.input.recorded_state == inp.recorded_state
+                    && bit(q.input.recorded_baseline_state) == bit(inp.recorded_baseline_state)
+            });
+            if !(inp.tracked[b] && inp.measured[b] && x.is_finite()) {
+                continue;
+            }
+            let continues = same_tags && prev.is_some_and(|q| q.stretch[b] != 0);
+            let phasor = Complex64::from_polar(1.0, x);
+            let sums = &mut self.stretches[b];
+            if continues {
+                let last = sums.back_mut().expect("the open stretch");
+                last.1 += phasor;
+                p.stretch[b] = last.0;
+            } else {
+                sums.push_back((self.next_stretch, phasor));
+                p.stretch[b] = self.next_stretch;
+                self.next_stretch += 1;
+            }
+        }
+        self.prev = Some(*p);
+    }
+
+    fn output_next(&mut self) -> SetPointOutput {
+        let index = self.pushed - self.ring.len();
+        let p = self.ring.pop_front().expect("a DIT to output");
+        let u_mod = match (p.source, p.class) {
+            (SetPointSource::Steps, Steps::Pattern(k)) => MODULATION_PATTERNS[k],
+            _ => p.input.dit_rule_u_mod,
+        };
+        let key = match (p.source, p.class) {
+            (SetPointSource::Steps, Steps::Pattern(k)) => k as u64,
+            _ => p.input.dit_rule_frame,
+        };
+        let mut new_frame = self
+            .last_out
+            .is_none_or(|(s, _, k)| s != p.source || k != key);
+        if !new_frame && p.source == SetPointSource::Steps && self.frame_len >= 2 * self.frame_dits
+        {
+            new_frame = true;
+            self.counts.long_frames_cut += 1;
+        }
+        if new_frame {
+            let f = self.frame.map_or(0, |f| f + 1);
+            self.frame = Some(f);
+            self.frame_len = 0;
+            self.counts.frames += 1;
+            if p.source == SetPointSource::Steps {
+                self.counts.frames_steps += 1;
+            }
+        }
+        self.frame_len += 1;
+        self.last_out = Some((p.source, index, key));
+        let mut residual = [f64::NAN; N_BASE];
+        for b in 0..N_BASE {
+            let id = p.stretch[b];
+            if id == 0 {
+                continue;
+            }
+            let sums = &mut self.stretches[b];
+            while sums.front().is_some_and(|s| s.0 < id) {
+                sums.pop_front();
+            }
+            if let Some(&(_, sum)) = sums.front() {
+                residual[b] = wrap(p.x[b] - sum.arg());
+            }
+        }
+        SetPointOutput {
+            science_frame: self.frame.unwrap_or(0),
+            u_mod,
+            source: p.source,
+            residual,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::io::recording::{decode_steps, encode_steps};
+    use std::f64::consts::PI;
+
+    fn input(steps: Option<[f64; N_TEL]>, phi: [f64; N_BASE]) -> SetPointInput {
+        SetPointInput {
+            steps,
+            dit_rule_frame: 0,
+            dit_rule_u_mod: [0.0; N_TEL],
+            phi,
+            ref_phi: [0.0; N_BASE],
+            tracked: [true; N_BASE],
+            measured: [true; N_BASE],
+            recorded_state: Some(2),
+            recorded_baseline_state: Some(0x3f0),
+        }
+    }
+
+    fn run(tr: &mut SetPointTracker, inputs: &[SetPointInput]) -> Vec<SetPointOutput> {
+        let mut out: Vec<_> = inputs.iter().filter_map(|x| tr.push(x)).collect();
+        while let Some(o) = tr.flush() {
+            out.push(o);
+        }
+        assert_eq!(out.len(), inputs.len());
+        out
+    }
+
+    /// Recorded patterns that switch 3 DITs after the DIT rule would: the frames are the
+    /// recorded runs, the residual removes the recorded modulation and the constant offset.
+    #[test]
+    fn frames_and_set_point_follow_steps() {
+        let mut tr = SetPointTracker::new(0.011, 909.0); // 10 DITs per frame
+        let offset = [0.3, -1.0, 2.0, 0.1, 0.0, -2.5];
+        let mut inputs = vec![];
+        let mut truth = vec![];
+        for n in 0..1000usize {
+            let k = ((n + 7) / 10) % 4;
+            let pattern = MODULATION_PATTERNS[k];
+            let m = pistons_to_opd(&pattern);
+            let r = 0.05 * ((n as f64) * 0.37).sin();
+            let phi = std::array::from_fn(|b| wrap(m[b] + offset[b] + r));
+            let mut x = input(Some(decode_steps(encode_steps(&pattern))), phi);
+            x.dit_rule_frame = (n / 10) as u64;
+            x.dit_rule_u_mod = MODULATION_PATTERNS[(n / 10) % 4];
+            inputs.push(x);
+            truth.push(r);
+        }
+        let out = run(&mut tr, &inputs);
+        let mean = truth.iter().sum::<f64>() / truth.len() as f64;
+        for (n, o) in out.iter().enumerate() {
+            assert_eq!(o.source, SetPointSource::Steps);
+            assert_eq!(o.science_frame, ((n + 7) / 10) as u64, "DIT {n}");
+            assert_eq!(o.u_mod, MODULATION_PATTERNS[((n + 7) / 10) % 4]);
+            for b in 0..N_BASE {
+                // The circular mean of the stretch is the offset plus the mean of r (to second
+                // order in r).
+                assert!((o.residual[b] - (truth[n] - mean)).abs() < 2e-3, "DIT {n}");
+            }
+        }
+        let c = tr.counts();
+        assert_eq!((c.dits_steps, c.dits_dit_rule, c.frames), (1000, 0, 101));
+    }
+
+    /// A word that is no pattern, a missing row and a one-DIT pattern fall back to the DIT rule
+    /// for those DITs, counted; a pattern held for long is cut every two science DITs.
+    #[test]
+    fn bad_steps_fall_back_to_the_dit_rule() {
+        let mut tr = SetPointTracker::new(0.011, 909.0);
+        let p = |k: usize| Some(decode_steps(encode_steps(&MODULATION_PATTERNS[k])));
+        let mut inputs: Vec<SetPointInput> = (0..100).map(|_| input(p(1), [0.0; N_BASE])).collect();
+        inputs[20].steps = Some([0.1, 0.0, 0.0, 0.0]);
+        inputs[30].steps = None;
+        inputs[40].steps = p(2);
+        for x in inputs.iter_mut().take(100).skip(60) {
+            x.steps = p(0);
+        }
+        for (n, x) in inputs.iter_mut().enumerate() {
+            x.dit_rule_frame = n as u64 / 10;
+        }
+        let out = run(&mut tr, &inputs);
+        for n in [20, 30, 40] {
+            assert_eq!(out[n].source, SetPointSource::DitRule, "DIT {n}");
+            assert_ne!(out[n].science_frame, out[n - 1].science_frame);
+            assert_ne!(out[n].science_frame, out[n + 1].science_frame);
+        }
+        let c = tr.counts();
+        assert_eq!(
+            (c.steps_invalid, c.steps_missing, c.steps_flicker),
+            (1, 1, 1)
+        );
+        // 40 DITs of pattern 0: frames of 20 DITs.
+        assert_eq!(c.long_frames_cut, 1);
+        assert_eq!(out[79].science_frame + 1, out[80].science_frame);
+        assert_eq!(c.dits_dit_rule, 3);
+        // A pattern changing every DIT: all but the first and last on the DIT rule.
+        let mut tr = SetPointTracker::new(0.011, 909.0);
+        let alt: Vec<_> = (0..50).map(|n| input(p(n % 4), [0.0; N_BASE])).collect();
+        run(&mut tr, &alt);
+        assert_eq!(tr.counts().steps_flicker, 48);
+    }
+
+    /// The offset is estimated per tracking stretch: a baseline that stops being tracked and
+    /// comes back with another offset has the new one removed; untracked DITs have no residual.
+    #[test]
+    fn offsets_per_tracking_stretch() {
+        let mut tr = SetPointTracker::new(0.5, 909.0);
+        let inputs: Vec<SetPointInput> = (0..2000)
+            .map(|n| {
+                let off = if n < 1000 { 1.0 } else { -2.0 };
+                let mut x = input(Some([0.0; N_TEL]), [wrap(off + 0.01 * PI); N_BASE]);
+                x.tracked[2] = !(995..1005).contains(&n);
+                x
+            })
+            .collect();
+        let out = run(&mut tr, &inputs);
+        for (n, o) in out.iter().enumerate() {
+            if (995..1005).contains(&n) {
+                assert!(o.residual[2].is_nan());
+                continue;
+            }
+            assert!(o.residual[2].abs() < 1e-12, "DIT {n}: {}", o.residual[2]);
+            // Baseline 1 never stopped tracking: one stretch, two offsets, a mean between.
+            if n >= 1000 {
+                assert!(o.residual[1].abs() > 1.0, "DIT {n}");
+            }
+        }
+    }
+}
