@@ -31,8 +31,8 @@ use crate::instrument::Instrument;
 use crate::io::recording::{decode_steps, FrameBlock, IoError, Opdc, Recording};
 use crate::rt::estimators::{is_left_out, Estimates, Estimator};
 use crate::rt::{Core, CoreError, CoreState, Telemetry, TrackState};
-use std::collections::VecDeque;
 use num_complex::Complex64;
+use std::collections::VecDeque;
 use std::f64::consts::PI;
 
 /// Frames read per block.
@@ -184,6 +184,8 @@ pub struct ReplayStats {
     pub pol_reanchors: [u32; N_BASE],
     /// Corrections of the POL fringe order within a stretch, per baseline.
     pub pol_order_changes: [u32; N_BASE],
+    /// DITs without a POL per baseline, by cause.
+    pub pol_missing: [crate::analysis::pol::PolMissing; N_BASE],
     /// What the science frames and the residual's set point were made of.
     pub set_point: SetPointCounts,
     /// DITs per state (IDLE, SEARCHING, TRACKING) as recomputed.
@@ -638,6 +640,7 @@ pub fn run(
     }
     stats.pol_reanchors = pol.reanchors();
     stats.pol_order_changes = pol.order_changes();
+    stats.pol_missing = pol.missing();
     stats.set_point = set_point.counts();
     Ok(stats)
 }
@@ -690,7 +693,11 @@ impl OwnedDit {
         }
     }
 
-    fn record<'a>(&'a self, coherent_flux: &'a [Complex64], channel_flux: &'a [f64]) -> DitRecord<'a> {
+    fn record<'a>(
+        &'a self,
+        coherent_flux: &'a [Complex64],
+        channel_flux: &'a [f64],
+    ) -> DitRecord<'a> {
         DitRecord {
             index: self.index,
             time_us: self.time_us,

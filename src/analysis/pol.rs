@@ -10,37 +10,41 @@
 //! *before* unwrapping: a 2π group-delay jump seen through the piezo taps makes single-DIT phase
 //! steps of 2.5–4 rad that no unwrapping of Φ alone can follow.
 //!
-//! **Continuity.** Unwrapping follows the previous value (steps below π per DIT) through a
-//! *stretch* of DITs. A stretch starts at a DIT at or above the S/N threshold (`snr_gd`) and ends
-//! at a gap in TIME, a missing or non-finite command row (the piezo history then refills for
-//! five DITs), a beam whose flux falls below [`FLUX_DROP_FRACTION`] of its recent mean (the S/N,
-//! a 5-DIT average, sees a sudden drop-out only DITs later), a non-finite phase — or a DIT below
-//! the threshold whose step is not safe to unwrap. DITs below the threshold are *bridged*: they
-//! stay in the stretch (and have a POL) while `3·√(VarΦ_n + VarΦ_{n−1} + q) ≤ π`, with `VarΦ`
-//! the core's phase variance of the two DITs (Eq. "eq:varPhi") and `q` the variance per DIT of
-//! the disturbance's own motion, estimated over the stretch's good DITs (an exponential mean of
-//! the squared steps minus their measurement noise). A slip the noise still causes is what the
-//! order check below finds.
+//! **Continuity.** Unwrapping follows a *stretch* of DITs. A stretch starts at a DIT at or above
+//! the S/N threshold (`snr_gd`, a *good* DIT); a constant-velocity Kalman filter of the
+//! continuous phase (`PhaseTracker`: measurements weighted by the core's Var Φ of Eq.
+//! "eq:varPhi", white acceleration noise adapted to the normalised innovations) predicts where
+//! each next DIT's phase lies, and the DIT takes the side of π nearest that prediction — drift
+//! included, which the previous DIT alone does not give at S/N ≈ 2. A DIT is *in reach* when
+//! `3·√(P_pred + VarΦ) ≤ π`; below the threshold it is then *bridged* (it has a POL and updates
+//! the filter with its large variance), else it has none and the stretch waits for the next DIT
+//! in reach, for at most [`MAX_BRIDGE_DITS`]. A good DIT out of reach starts a new stretch. A
+//! gap in TIME, a missing or non-finite command row (the piezo history then refills for five
+//! DITs) and a non-finite phase end the stretch; a beam whose flux falls below
+//! [`FLUX_DROP_FRACTION`] of its recent mean (the S/N, a 5-DIT average, sees a sudden drop-out
+//! only DITs later) gives its baselines no POL for that DIT, as a DIT out of reach.
 //!
 //! **Fringe order, checked at every DIT.** `R·Ψ` is the total phase of the baseline without 2π
 //! ambiguity (within the coherence length), averaged over the last `gd_window` DITs, so each DIT
-//! whose window lies in the stretch gives an estimate of the order in fringes,
-//! `a_n = (R·Ψ_n − ⟨u + M·act + Ref_Φ⟩_window) / 2π` (comparing with the instantaneous phase
-//! instead is a fringe off after every modulation step: Ψ lags it by half its window). One
-//! window's `a_n` is too noisy to decide a fringe at low S/N (1.8 rad of `R·Ψ` noise at S/N ≈ 3),
-//! so the POL is an offline product decided with later DITs: the output of DIT `m` comes
-//! [`POL_LOOKAHEAD`] DITs after its input, and
-//! - a stretch's order is first anchored on the mean of `a` over its DITs from `m` to
-//!   `m + POL_LOOKAHEAD` (so the POL starts with the stretch, not a window later);
-//! - then, at every DIT, the mean of `a` over `m ± ORDER_HALF_WINDOW` (within the stretch) is
-//!   compared with the order in use; beyond half a fringe plus [`ORDER_HYSTERESIS`] the order is
-//!   corrected to the nearest integer and the correction counted
-//!   ([`PolReconstructor::order_changes`]). A slip at DIT `s` is corrected about
-//!   `gd_window/2 + (0.5 + hysteresis)·(2·128 + 1) − 128` ≈ 72 DITs after it (≈ 80 ms at 909 Hz);
-//!   with the correct order the mean of 257 estimates has 6 independent windows, so a false
-//!   correction needs a 5σ excursion at S/N 3.
-//! A mean is only trusted over at least `gd_window` estimates; a stretch too short for that
-//! has no POL. Memory: rings of [`ORDER_RING`] DITs per baseline, nothing that grows.
+//! whose window lies in the stretch (at most half of its DITs without a phase) gives an estimate
+//! of the order in fringes, `a_n = (R·Ψ_n − ⟨u + M·act + Ref_Φ⟩_window) / 2π` (comparing with
+//! the instantaneous phase instead is a fringe off after every modulation step: Ψ lags it by
+//! half its window). One window's `a_n` is too noisy to decide a fringe at low S/N (1.8 rad of
+//! `R·Ψ` noise at S/N ≈ 3), so the POL is an offline product: the output of DIT `m` comes
+//! [`POL_LOOKAHEAD`] DITs after its input, and in between the orders decided on later DITs
+//! apply to it:
+//! - a stretch is anchored, from its first DIT, as soon as the mean of its estimates is within
+//!   `0.5 − 3·SE` of a whole number ([`ANCHOR_SIGMAS`]; SE from the estimates' own scatter,
+//!   measured on pairs a window apart); DITs output before that have no POL;
+//! - then at every DIT the mean of the trailing [`CHECK_DITS`] estimates is compared with the
+//!   order in force; beyond half a fringe plus the larger of [`ORDER_HYSTERESIS`] and
+//!   `4·SE − 0.5` ([`CHECK_SIGMAS`]) the continuity has slipped: the order is corrected from
+//!   the DIT whose step went furthest in the slip's direction (among the last
+//!   `CHECK_DITS + gd_window`) and the correction counted ([`PolReconstructor::order_changes`]).
+//!   A slip found within the lookahead leaves no DIT a fringe off; one found later is corrected
+//!   from the first DIT not yet output.
+//!
+//! Memory: rings of [`ORDER_RING`] DITs per baseline, nothing that grows with the exposure.
 //!
 //! The residual of a DIT against the set point is [`residual_phase`] here (the re-run core's
 //! set point) and [`crate::analysis::set_point`] for the recorded loop's.
@@ -53,20 +57,96 @@ use std::f64::consts::PI;
 /// DITs between a DIT's input and its POL ([`PolReconstructor::push`] returns the POL of the
 /// DIT pushed this many DITs earlier): the lookahead of the order decision.
 pub const POL_LOOKAHEAD: usize = 256;
-/// Half-width (DITs) of the window of order estimates that can correct the order in a stretch.
-pub const ORDER_HALF_WINDOW: usize = 128;
+/// A stretch's order is anchored when the mean of its estimates is this many standard errors
+/// inside half a fringe of a whole number.
+pub const ANCHOR_SIGMAS: f64 = 3.0;
+/// A correction needs the trailing mean beyond half a fringe by this many standard errors (or
+/// [`ORDER_HYSTERESIS`], the larger).
+pub const CHECK_SIGMAS: f64 = 4.0;
+/// The variance of one order estimate assumed before any scatter is measured (fringes²: the
+/// 0.29 fringe of S/N ≈ 3), and the weight of each estimate in its measurement.
+const ESTIMATE_VAR_START: f64 = 0.09;
+const ESTIMATE_VAR_WEIGHT: f64 = 0.002;
+/// The trailing window (DITs) of order estimates compared with the order in use at each DIT.
+pub const CHECK_DITS: usize = 128;
 /// Margin beyond half a fringe (in fringes) before the order in use is corrected: the mean of
 /// the estimates hovers near 0.5 for a few DITs after a slip, and one correction is made, not a
 /// flicker of them.
 pub const ORDER_HYSTERESIS: f64 = 0.1;
-/// Entries of the per-baseline rings: the window `m − ORDER_HALF_WINDOW − 1 ..= m +
-/// POL_LOOKAHEAD` must fit.
+/// Entries of the per-baseline rings: a DIT's entry must stay until its output, and the search
+/// for a slip looks `CHECK_DITS + gd_window` back.
 pub const ORDER_RING: usize = 512;
-const _: () = assert!(ORDER_HALF_WINDOW + POL_LOOKAHEAD + 2 <= ORDER_RING);
-/// A bridged DIT's step may have at most this standard deviation: `π / 3` (3σ = π).
+const _: () = assert!(POL_LOOKAHEAD + CHECK_DITS + 64 <= ORDER_RING);
+/// A bridged DIT's distance from the last good DIT may have at most this standard deviation:
+/// `π / 3` (3σ = π).
 const BRIDGE_SIGMAS: f64 = 3.0;
-/// Weight of a step in the disturbance's motion variance `q` (≈ 100-DIT memory).
-const STEP_EMA_WEIGHT: f64 = 0.01;
+/// The longest run of DITs below the threshold a stretch survives.
+pub const MAX_BRIDGE_DITS: usize = 128;
+/// The tracker's acceleration noise: start (rad²/DIT³), bounds, and the rate at which the
+/// normalised innovation adapts it (a factor `exp(rate·(ν²/S − 1))` per good DIT).
+const ACCEL_VAR_START: f64 = 1e-3;
+const ACCEL_VAR_MIN: f64 = 1e-8;
+const ACCEL_VAR_MAX: f64 = 10.0;
+const ACCEL_ADAPT: f64 = 0.02;
+/// The velocity variance a new stretch's tracker starts with ((rad/DIT)²).
+const VELOCITY_VAR_START: f64 = 0.01;
+
+/// A constant-velocity Kalman filter of a stretch's continuous phase `u` (rad, rad/DIT): it
+/// predicts where the next DIT's phase lies, drift included, so that the side of π is chosen
+/// against the prediction and a DIT is in reach when prediction and measurement are good to π/3
+/// together. Measurements are weighted by their Var Φ; white acceleration noise.
+#[derive(Debug, Clone, Copy)]
+struct PhaseTracker {
+    p: f64,
+    v: f64,
+    p00: f64,
+    p01: f64,
+    p11: f64,
+    /// The DIT of the last update.
+    n: usize,
+}
+
+impl PhaseTracker {
+    fn start(u: f64, var: f64, n: usize) -> Self {
+        PhaseTracker {
+            p: u,
+            v: 0.0,
+            p00: var,
+            p01: 0.0,
+            p11: VELOCITY_VAR_START,
+            n,
+        }
+    }
+
+    /// The state propagated to DIT `m` (≥ the last update), with acceleration noise `qa`.
+    fn predict(&self, m: usize, qa: f64) -> PhaseTracker {
+        let k = (m - self.n) as f64;
+        PhaseTracker {
+            p: self.p + k * self.v,
+            v: self.v,
+            p00: self.p00 + 2.0 * k * self.p01 + k * k * self.p11 + qa * k * k * k / 3.0,
+            p01: self.p01 + k * self.p11 + qa * k * k / 2.0,
+            p11: self.p11 + qa * k,
+            n: m,
+        }
+    }
+
+    /// The measurement `u` of variance `r` at DIT `m`.
+    fn update(&mut self, m: usize, u: f64, r: f64, qa: f64) {
+        let t = self.predict(m, qa);
+        let s = t.p00 + r;
+        let (kp, kv) = (t.p00 / s, t.p01 / s);
+        let e = u - t.p;
+        *self = PhaseTracker {
+            p: t.p + kp * e,
+            v: t.v + kv * e,
+            p00: (1.0 - kp) * t.p00,
+            p01: (1.0 - kp) * t.p01,
+            p11: t.p11 - kv * t.p01,
+            n: m,
+        };
+    }
+}
 
 /// The actuator models POL needs.
 #[derive(Debug, Clone, PartialEq)]
@@ -121,6 +201,8 @@ struct Entry {
     /// Sum and count of the order estimates `a` of the stretch up to this DIT.
     cum_a: f64,
     cum_n: u32,
+    /// This DIT's order estimate (NaN: none).
+    a: f64,
 }
 
 /// A stretch whose DITs are still in the ring.
@@ -131,59 +213,225 @@ struct Stretch {
     last: usize,
 }
 
+/// From DIT `from` on, the DITs of stretch `stretch` have the fringe order `order`.
+#[derive(Debug, Clone, Copy)]
+struct OrderFrom {
+    stretch: u64,
+    from: usize,
+    order: f64,
+}
+
 /// Per-baseline state of the reconstruction.
 #[derive(Debug, Clone)]
 struct BaselineOrder {
-    /// The last `u` of the open stretch and that DIT's Var Φ.
-    cont: Option<(f64, f64)>,
+    /// The open stretch's phase tracker.
+    tracker: Option<PhaseTracker>,
+    /// Variance of one order estimate about the order (fringes²), from their scatter.
+    estimate_var: f64,
+    /// Its acceleration noise (rad² per DIT³), adapted to the innovations.
+    accel_var: f64,
     /// The open stretch's running order sums.
     cum_a: f64,
     cum_n: u32,
     /// Stretches numbered from 1 (0: none yet).
     next_id: u64,
-    /// The last `gd_window` total phases `u + M·act + Ref_Φ` of the open stretch, their sum and
-    /// count.
+    /// The last `gd_window` total phases `u + M·act + Ref_Φ` of the open stretch (NaN for its
+    /// DITs without `u`), the sum and count of the finite ones, and the DITs of the stretch it
+    /// spans (up to `gd_window`).
     window: Vec<f64>,
     window_sum: f64,
     window_count: usize,
-    /// Variance per DIT of the disturbance's motion (rad²), once estimated.
-    motion_var: Option<f64>,
+    window_span: usize,
     ring: Vec<Entry>,
     stretches: VecDeque<Stretch>,
+    /// The orders decided on the input side, in DIT order; the output side takes the one in
+    /// force at its DIT (so a correction reaches back to the slip for the DITs not yet out).
+    orders: VecDeque<OrderFrom>,
     /// The output side: the stretch of the last output DIT and the order in use there (fringes).
     out_stretch: u64,
     out_order: Option<f64>,
     anchored_once: bool,
     reanchors: u32,
     order_changes: u32,
+    missing: PolMissing,
+}
+
+/// DITs without a POL on one baseline, by cause.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct PolMissing {
+    /// No usable input: a gap in TIME, a missing or non-finite command row (and the five DITs
+    /// that refill the piezo history), a flux drop-out of one of its beams, a non-finite phase.
+    pub unusable: u64,
+    /// Below the S/N threshold and out of reach of the last good DIT, or before any good DIT.
+    pub out_of_reach: u64,
+    /// In a stretch whose order could not be anchored (fewer than a window's worth of
+    /// estimates: too short, or Ψ invalid).
+    pub unanchored: u64,
 }
 
 impl BaselineOrder {
+    /// DIT `n`'s total phase (NaN: none) into the group-delay window of the open stretch.
+    fn push_window(&mut self, n: usize, total: f64) {
+        let w_len = self.window.len();
+        let slot = n % w_len;
+        if self.window_span == w_len {
+            let old = self.window[slot];
+            if old.is_finite() {
+                self.window_sum -= old;
+                self.window_count -= 1;
+            }
+        }
+        self.window[slot] = total;
+        if total.is_finite() {
+            self.window_sum += total;
+            self.window_count += 1;
+        }
+        self.window_span = (self.window_span + 1).min(w_len);
+    }
+
+    /// DIT `n` has no `u`; it keeps the open stretch's order sums, so that sums over the
+    /// stretch may start or end at it.
+    fn mark_missing(&mut self, n: usize) {
+        self.ring[n % ORDER_RING] = Entry {
+            u: f64::NAN,
+            stretch: 0,
+            cum_a: self.cum_a,
+            cum_n: self.cum_n,
+            a: f64::NAN,
+        };
+    }
+
+    /// Sum and count of the order estimates of `stretch` over DITs `lo ..= hi` (in it).
+    fn estimates(&self, stretch: Stretch, lo: usize, hi: usize) -> (f64, u32) {
+        let end = self.ring[hi % ORDER_RING];
+        if lo > stretch.start {
+            let before = self.ring[(lo - 1) % ORDER_RING];
+            (end.cum_a - before.cum_a, end.cum_n - before.cum_n)
+        } else {
+            (end.cum_a, end.cum_n)
+        }
+    }
+
+    /// The standard error (fringes) of the mean of `count` consecutive order estimates: they
+    /// are averages over `gd_window` DITs, so `count` of them hold about `count / gd_window`
+    /// independent ones.
+    fn standard_error(&self, count: u32, gd_window: usize) -> f64 {
+        (self.estimate_var * gd_window as f64 / f64::from(count.max(1))).sqrt()
+    }
+
+    /// The mean of `count` estimates summing to `sum`, when it says which order it is with
+    /// confidence: within `0.5 − ANCHOR_SIGMAS·SE` of a whole number.
+    fn confident_order(&self, sum: f64, count: u32, gd_window: usize) -> Option<f64> {
+        if (count as usize) < gd_window {
+            return None;
+        }
+        let mean = sum / f64::from(count);
+        let se = self.standard_error(count, gd_window);
+        ((mean - mean.round()).abs() + ANCHOR_SIGMAS * se <= 0.5).then(|| mean.round())
+    }
+
+    /// The input side's decision at DIT `n` of `stretch` (`estimate`: the order estimate this
+    /// DIT added): its first order as soon as its estimates say it with confidence
+    /// ([`BaselineOrder::confident_order`]), then a correction when the trailing [`CHECK_DITS`]
+    /// disagree with the order in force by more than half a fringe plus the larger of
+    /// [`ORDER_HYSTERESIS`] and [`CHECK_SIGMAS`] standard errors. A correction takes effect from
+    /// the slip: the DIT among the last `CHECK_DITS + gd_window` whose step was most in the
+    /// slip's direction (the continuity took the wrong side of π there).
+    fn check_order(&mut self, n: usize, stretch: Stretch, estimate: Option<f64>, gd_window: usize) {
+        if let (Some(a), true) = (estimate, n >= stretch.start + gd_window) {
+            // The estimates' noise from pairs a window apart (independent windows, Var = 2σ²),
+            // so that a slip, which moves the estimates by a whole fringe for a window only,
+            // hardly raises it (the difference is clipped to a fringe).
+            let d = (a - self.ring[(n - gd_window) % ORDER_RING].a).clamp(-1.0, 1.0);
+            if d.is_finite() {
+                self.estimate_var += ESTIMATE_VAR_WEIGHT * (0.5 * d * d - self.estimate_var);
+            }
+        }
+        let current = self
+            .orders
+            .back()
+            .filter(|o| o.stretch == stretch.id)
+            .copied();
+        let Some(current) = current else {
+            let (sum, count) = self.estimates(stretch, stretch.start, n);
+            if let Some(order) = self.confident_order(sum, count, gd_window) {
+                self.orders.push_back(OrderFrom {
+                    stretch: stretch.id,
+                    from: stretch.start,
+                    order,
+                });
+            }
+            return;
+        };
+        let lo = (n + 1).saturating_sub(CHECK_DITS).max(stretch.start);
+        let (sum, count) = self.estimates(stretch, lo, n);
+        if 2 * (count as usize) < CHECK_DITS || n < current.from + CHECK_DITS {
+            return;
+        }
+        let mean = sum / f64::from(count);
+        let margin =
+            ORDER_HYSTERESIS.max(CHECK_SIGMAS * self.standard_error(count, gd_window) - 0.5);
+        if (mean - current.order).abs() <= 0.5 + margin {
+            return;
+        }
+        let order = mean.round();
+        let direction = (order - current.order).signum();
+        let first = (n + 1)
+            .saturating_sub(CHECK_DITS + gd_window)
+            .max(stretch.start + 1)
+            .max(current.from + 1);
+        // The step into each DIT with a `u` from the previous one with a `u` (a DIT without
+        // one may sit inside the slip).
+        let (mut slip, mut best) = (n, f64::NEG_INFINITY);
+        let mut prev = self.ring[(first - 1) % ORDER_RING].u;
+        for k in first..=n {
+            let u = self.ring[k % ORDER_RING].u;
+            if u.is_nan() {
+                continue;
+            }
+            let step = -direction * (u - prev);
+            if step > best {
+                (slip, best) = (k, step);
+            }
+            prev = u;
+        }
+        self.orders.push_back(OrderFrom {
+            stretch: stretch.id,
+            from: slip,
+            order,
+        });
+    }
+
     fn new(gd_window: usize) -> Self {
         BaselineOrder {
-            cont: None,
+            tracker: None,
+            estimate_var: ESTIMATE_VAR_START,
+            accel_var: ACCEL_VAR_START,
             cum_a: 0.0,
             cum_n: 0,
             next_id: 1,
             window: vec![0.0; gd_window],
             window_sum: 0.0,
             window_count: 0,
-            motion_var: None,
+            window_span: 0,
             ring: vec![
                 Entry {
                     u: f64::NAN,
                     stretch: 0,
                     cum_a: 0.0,
                     cum_n: 0,
+                    a: f64::NAN,
                 };
                 ORDER_RING
             ],
             stretches: VecDeque::with_capacity(16),
+            orders: VecDeque::with_capacity(16),
             out_stretch: 0,
             out_order: None,
             anchored_once: false,
             reanchors: 0,
             order_changes: 0,
+            missing: PolMissing::default(),
         }
     }
 }
@@ -257,6 +505,11 @@ impl PolReconstructor {
         std::array::from_fn(|b| self.baselines[b].reanchors)
     }
 
+    /// DITs without a POL per baseline, by cause (counted as they are output).
+    pub fn missing(&self) -> [PolMissing; N_BASE] {
+        std::array::from_fn(|b| self.baselines[b].missing)
+    }
+
     /// Corrections of the fringe order within a stretch, per baseline.
     pub fn order_changes(&self) -> [u32; N_BASE] {
         std::array::from_fn(|b| self.baselines[b].order_changes)
@@ -317,72 +570,108 @@ impl PolReconstructor {
             let w = wrap(x.phi[b] - actuator_phase[b] - x.ref_phi[b]);
             // A NaN delay-line position in the history makes `w` NaN: the stretch ends, and the
             // NaN stays out of the continuity.
-            let usable =
-                history_ok && beam_ok[i] && beam_ok[j] && !x.after_gap && w.is_finite();
-            let good = usable && x.snr[b] >= self.snr_threshold;
-            let var = x.var_phi[b];
-            let continued = match st.cont {
-                Some((_, prev_var)) if usable && !good => st.motion_var.is_some_and(|q| {
-                    let s2 = var + prev_var + q.max(0.0);
-                    s2.is_finite() && BRIDGE_SIGMAS * s2.sqrt() <= PI
-                }),
-                Some(_) => usable,
-                None => false,
-            };
-            let u = if continued {
-                let (prev, prev_var) = st.cont.expect("continued");
-                let u = w + 2.0 * PI * ((prev - w) / (2.0 * PI)).round();
-                if good && prev_var.is_finite() {
-                    // The squared step less its measurement noise: the disturbance's own motion.
-                    let sample = (u - prev) * (u - prev) - var - prev_var;
-                    st.motion_var = Some(match st.motion_var {
-                        Some(q) => q + STEP_EMA_WEIGHT * (sample - q),
-                        None => sample,
-                    });
+            let usable = history_ok && !x.after_gap && w.is_finite();
+            let dropped = !(beam_ok[i] && beam_ok[j]);
+            if !usable || dropped {
+                // A flux drop-out measures no fringes: no POL, but the stretch goes on when the
+                // next good DIT is within reach (a short dip of a faint beam); a longer one ends
+                // it there, as a DIT out of reach does.
+                if !usable || st.tracker.is_some_and(|t| n - t.n > MAX_BRIDGE_DITS) {
+                    st.tracker = None;
                 }
-                u
-            } else if good {
-                // A new stretch.
-                st.cum_a = 0.0;
-                st.cum_n = 0;
-                st.window_sum = 0.0;
-                st.window_count = 0;
-                st.stretches.push_back(Stretch {
-                    id: st.next_id,
-                    start: n,
-                    last: n,
-                });
-                st.next_id += 1;
-                w
-            } else {
-                st.cont = None;
-                st.ring[n % ORDER_RING].u = f64::NAN;
+                st.push_window(n, f64::NAN);
+                st.mark_missing(n);
+                st.missing.unusable += 1;
                 continue;
-            };
-            st.cont = Some((u, var));
-            let slot = n % w_len;
-            if st.window_count == w_len {
-                st.window_sum -= st.window[slot];
             }
-            let total = u + actuator_phase[b] + x.ref_phi[b];
-            st.window[slot] = total;
-            st.window_sum += total;
-            st.window_count = (st.window_count + 1).min(w_len);
-            if st.window_count == w_len && x.psi_valid && x.psi[b].is_finite() {
+            let good = x.snr[b] >= self.snr_threshold;
+            let var = x.var_phi[b];
+            // Where the stretch's tracker expects the phase, and whether DIT n is within reach
+            // of that: 3σ of the prediction and the measurement within π.
+            let predicted = st
+                .tracker
+                .filter(|t| n - t.n <= MAX_BRIDGE_DITS)
+                .map(|t| (t, t.predict(n, st.accel_var)));
+            if good {
+                if let Some((_, pred)) = predicted {
+                    // The normalised innovation adapts the tracker's acceleration noise (on the
+                    // wrapped innovation, in reach or not, so that an estimate too high once
+                    // cannot keep every later DIT out of reach).
+                    let e = wrap(w - pred.p);
+                    let nis = (e * e / (pred.p00 + var)).min(9.0);
+                    if nis.is_finite() {
+                        st.accel_var = (st.accel_var * (ACCEL_ADAPT * (nis - 1.0)).exp())
+                            .clamp(ACCEL_VAR_MIN, ACCEL_VAR_MAX);
+                    }
+                }
+            }
+            let reach = predicted.filter(|(_, pred)| {
+                let s2 = pred.p00 + var;
+                s2.is_finite() && BRIDGE_SIGMAS * s2.sqrt() <= PI
+            });
+            let u = match (reach, good) {
+                (Some((mut t, pred)), _) => {
+                    let u = w + 2.0 * PI * ((pred.p - w) / (2.0 * PI)).round();
+                    t.update(n, u, var, st.accel_var);
+                    st.tracker = Some(t);
+                    u
+                }
+                (None, true) => {
+                    // A new stretch.
+                    st.cum_a = 0.0;
+                    st.cum_n = 0;
+                    st.window_sum = 0.0;
+                    st.window_count = 0;
+                    st.window_span = 0;
+                    st.stretches.push_back(Stretch {
+                        id: st.next_id,
+                        start: n,
+                        last: n,
+                    });
+                    st.next_id += 1;
+                    st.tracker = Some(PhaseTracker::start(w, var, n));
+                    w
+                }
+                (None, false) => {
+                    // A DIT below the threshold out of reach: no POL; the stretch ends unless
+                    // a later DIT is still within reach.
+                    if st.tracker.is_some_and(|t| n - t.n > MAX_BRIDGE_DITS) {
+                        st.tracker = None;
+                    }
+                    st.push_window(n, f64::NAN);
+                    st.mark_missing(n);
+                    st.missing.out_of_reach += 1;
+                    continue;
+                }
+            };
+            st.push_window(n, u + actuator_phase[b] + x.ref_phi[b]);
+            let estimate = if st.window_span == w_len
+                && 2 * st.window_count >= w_len
+                && x.psi_valid
+                && x.psi[b].is_finite()
+            {
                 // Ψ averages the last `gd_window` DITs: compared with the mean total phase of
-                // the same DITs (a modulation step inside the window moves both alike).
-                let a = (self.r_factor * x.psi[b] - st.window_sum / w_len as f64) / (2.0 * PI);
+                // the same DITs (a modulation step inside the window moves both alike; the
+                // window's DITs without `u`, at most half of them, are left out of the mean).
+                let mean = st.window_sum / st.window_count as f64;
+                let a = (self.r_factor * x.psi[b] - mean) / (2.0 * PI);
                 st.cum_a += a;
                 st.cum_n += 1;
-            }
+                Some(a)
+            } else {
+                None
+            };
             let stretch = st.stretches.back_mut().expect("a stretch is open");
             stretch.last = n;
+            let stretch = *stretch;
             st.ring[n % ORDER_RING] = Entry {
                 u,
                 stretch: stretch.id,
                 cum_a: st.cum_a,
                 cum_n: st.cum_n,
+                a: estimate.unwrap_or(f64::NAN),
             };
+            st.check_order(n, stretch, estimate, self.gd_window);
         }
         match x.piezo_volts {
             // A row whose commands are not all finite is no command: as a missing row.
@@ -401,13 +690,13 @@ impl PolReconstructor {
         }
     }
 
-    /// The POL of DIT `self.output`, decided with the DITs pushed after it.
+    /// The POL of DIT `self.output`: the order the input side decided for it since.
     fn output_next(&mut self) -> PolOutput {
         let m = self.output;
         self.output += 1;
         let mut pol = [f64::NAN; N_BASE];
         let mut order_changed = [false; N_BASE];
-        let min_estimates = self.gd_window as u32;
+        let gd_window = self.gd_window;
         for (b, st) in self.baselines.iter_mut().enumerate() {
             let e = st.ring[m % ORDER_RING];
             while st.stretches.front().is_some_and(|s| s.last < m) {
@@ -419,44 +708,53 @@ impl PolReconstructor {
             let Some(stretch) = st.stretches.front().copied().filter(|s| s.id == e.stretch) else {
                 continue;
             };
+            // The orders of earlier stretches, and those superseded at this DIT, are done.
+            while st.orders.front().is_some_and(|o| o.stretch < stretch.id)
+                || st
+                    .orders
+                    .get(1)
+                    .is_some_and(|o| o.stretch == stretch.id && o.from <= m)
+            {
+                st.orders.pop_front();
+            }
+            if st.orders.front().is_none_or(|o| o.stretch != stretch.id) {
+                // A stretch too short for the input side's anchoring: anchored on the
+                // estimates it has, when there are a window's worth.
+                let (sum, count) = st.estimates(stretch, stretch.start, stretch.last);
+                if let Some(order) = st.confident_order(sum, count, gd_window) {
+                    st.orders.push_front(OrderFrom {
+                        stretch: stretch.id,
+                        from: stretch.start,
+                        order,
+                    });
+                }
+            }
+            let order = st
+                .orders
+                .front()
+                .filter(|o| o.stretch == stretch.id)
+                .map(|o| o.order);
             if st.out_stretch != stretch.id {
                 st.out_stretch = stretch.id;
                 st.out_order = None;
             }
-            let ahead = if st.out_order.is_some() {
-                ORDER_HALF_WINDOW
-            } else {
-                POL_LOOKAHEAD
-            };
-            let lo = m.saturating_sub(ORDER_HALF_WINDOW).max(stretch.start);
-            let hi = (m + ahead).min(stretch.last);
-            let end = st.ring[hi % ORDER_RING];
-            let (sum, count) = if lo > stretch.start {
-                let before = st.ring[(lo - 1) % ORDER_RING];
-                (end.cum_a - before.cum_a, end.cum_n - before.cum_n)
-            } else {
-                (end.cum_a, end.cum_n)
-            };
-            if count >= min_estimates {
-                let mean = sum / f64::from(count);
-                match st.out_order {
-                    None => {
-                        st.out_order = Some(mean.round());
-                        if st.anchored_once {
-                            st.reanchors += 1;
-                        }
-                        st.anchored_once = true;
+            match (st.out_order, order) {
+                (None, Some(_)) => {
+                    if st.anchored_once {
+                        st.reanchors += 1;
                     }
-                    Some(k) if (mean - k).abs() > 0.5 + ORDER_HYSTERESIS => {
-                        st.out_order = Some(mean.round());
-                        st.order_changes += 1;
-                        order_changed[b] = true;
-                    }
-                    Some(_) => {}
+                    st.anchored_once = true;
                 }
+                (Some(a), Some(k)) if a != k => {
+                    st.order_changes += 1;
+                    order_changed[b] = true;
+                }
+                _ => {}
             }
-            if let Some(k) = st.out_order {
-                pol[b] = e.u + 2.0 * PI * k;
+            st.out_order = order;
+            match order {
+                Some(k) => pol[b] = e.u + 2.0 * PI * k,
+                None => st.missing.unanchored += 1,
             }
         }
         PolOutput {
@@ -520,6 +818,17 @@ mod tests {
         n_dits: usize,
         change: impl Fn(usize, &mut PolInput),
     ) -> Vec<([f64; N_BASE], [f64; N_BASE])> {
+        closed_loop_with_jump(rec, n_dits, (0, 0, 0.0), change)
+    }
+
+    /// [`closed_loop`] whose atmosphere jumps by `size` rad on `beam` at DIT `at` (`jump` =
+    /// (at, beam, size)): faster than any unwrapping can follow when `size` is beyond π.
+    fn closed_loop_with_jump(
+        rec: &mut PolReconstructor,
+        n_dits: usize,
+        jump: (usize, usize, f64),
+        change: impl Fn(usize, &mut PolInput),
+    ) -> Vec<([f64; N_BASE], [f64; N_BASE])> {
         let m = model();
         let g = 17.5;
         let mut volts = [0.0; N_TEL];
@@ -531,12 +840,15 @@ mod tests {
         let mut truth = Vec::with_capacity(n_dits);
         for n in 0..n_dits {
             let t = n as f64 / 909.0;
-            let atm_p = [
+            let mut atm_p = [
                 0.0,
                 8.0 * (0.7 * t).sin() + 3.0 * t,
                 -5.0 * (1.3 * t).cos(),
                 2.0 * t * t,
             ];
+            if n >= jump.0 {
+                atm_p[jump.1] += jump.2;
+            }
             // The delay lines move first (offload of the previous command); the phase sees them
             // `dl_delay` DITs later, the piezo through its taps.
             for b in 0..N_TEL {
@@ -649,44 +961,60 @@ mod tests {
         for (n, (pol, truth)) in out.iter().enumerate() {
             for b in 0..N_BASE {
                 let k = fringes_off(pol[b], truth[b], &format!("DIT {n} baseline {b}"));
-                assert!(k.is_nan() || k == 0.0, "DIT {n} baseline {b}: {k} fringes off");
+                assert!(
+                    k.is_nan() || k == 0.0,
+                    "DIT {n} baseline {b}: {k} fringes off"
+                );
             }
         }
         assert!(rec.reanchors().iter().all(|&r| r >= 1));
     }
 
-    /// Two outliers of the measured phase on baseline 13 (a phase spike of 2.5 rad, then 5 rad)
-    /// make the continuity slip by a fringe; the order check corrects it within 91 DITs (0.1 s
-    /// at 909 Hz), counts one change, and the other baselines are untouched.
+    /// A jump of 4 rad of beam 2's atmosphere in one DIT (a vibration burst): no unwrapping
+    /// can tell it from −2.28 rad, and baselines 12, 23 and 24 slip by a fringe. The order
+    /// check finds it with later DITs and corrects the order from the slip on (the DITs after
+    /// it have not been output yet): no DIT is off, one change is counted on each of the three,
+    /// the other baselines are untouched.
     #[test]
     fn a_slip_of_the_continuity_is_corrected_and_counted() {
         let mut rec = PolReconstructor::new(model(), 23.5, 2.0, 40);
-        let s = 1500;
-        let out = closed_loop(&mut rec, 3000, |n, x| {
-            if n == s {
-                x.phi[1] = wrap(x.phi[1] + 2.5);
+        let out = closed_loop_with_jump(&mut rec, 3000, (1500, 1, 4.0), |_, _| {});
+        for (n, (p, t)) in out.iter().enumerate().skip(PIEZO_TAPS) {
+            for b in 0..N_BASE {
+                assert_eq!(fringes_off(p[b], t[b], "POL"), 0.0, "DIT {n} baseline {b}");
             }
-            if n == s + 1 {
-                x.phi[1] = wrap(x.phi[1] + 5.0);
+        }
+        // The changes counted are the proof that the continuity slipped.
+        assert_eq!(rec.order_changes(), [1, 0, 0, 1, 1, 0]);
+    }
+
+    /// A slip found later than the output delay allows (here: Ψ says nothing for 400 DITs
+    /// after it) is corrected from the first DIT not yet output: the DITs before are a fringe
+    /// off, the rest right.
+    #[test]
+    fn a_slip_found_late_is_corrected_from_the_next_output() {
+        let mut rec = PolReconstructor::new(model(), 23.5, 2.0, 40);
+        let s = 1500;
+        let out = closed_loop_with_jump(&mut rec, 3000, (s, 1, 4.0), |n, x| {
+            if (s..s + 400).contains(&n) {
+                x.psi_valid = false;
             }
         });
-        // The two spiked DITs themselves are off by a fraction of a fringe.
-        let off: Vec<f64> = out
-            .iter()
-            .enumerate()
-            .filter(|(n, _)| *n != s && *n != s + 1)
-            .map(|(n, (p, t))| fringes_off(p[1], t[1], &format!("DIT {n}")))
-            .filter(|k| !k.is_nan())
+        let off: Vec<f64> = (s..3000)
+            .map(|n| fringes_off(out[n].0[0], out[n].1[0], &format!("DIT {n}")))
             .collect();
         let wrong = off.iter().filter(|&&k| k != 0.0).count();
-        assert!(wrong > 0, "the spike made no slip: the test tests nothing");
-        assert!(wrong <= 91, "{wrong} DITs a fringe off");
-        assert!(off[off.len() - 1000..].iter().all(|&k| k == 0.0));
-        assert_eq!(rec.order_changes(), [0, 1, 0, 0, 0, 0]);
+        assert!(
+            wrong > 100,
+            "{wrong} DITs off: the slip was found too early for the test"
+        );
+        assert!(off[..wrong].iter().all(|&k| k != 0.0) && off[wrong..].iter().all(|&k| k == 0.0));
+        assert_eq!(rec.order_changes(), [1, 0, 0, 1, 1, 0]);
     }
 
     /// R·Ψ with the noise of S/N ≈ 3 (1.8 rad RMS per 40-DIT window, correlated over the
-    /// window as a running mean is): over 30 s at 909 Hz no order change and no fringe error.
+    /// window as a running mean is): over 30 s at 909 Hz no order change and no fringe error;
+    /// the first DITs wait for a confident anchoring (within the first 0.3 s).
     #[test]
     fn a_noisy_group_delay_does_not_move_the_order() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
@@ -714,15 +1042,19 @@ mod tests {
         for (k, (pol, truth)) in out.iter().enumerate().skip(PIEZO_TAPS) {
             for b in 0..N_BASE {
                 let f = fringes_off(pol[b], truth[b], &format!("DIT {k} baseline {b}"));
-                assert_eq!(f, 0.0, "DIT {k} baseline {b}");
+                assert!(
+                    f == 0.0 || (f.is_nan() && k < 270),
+                    "DIT {k} baseline {b}: {f}"
+                );
             }
         }
         assert_eq!(rec.order_changes(), [0; N_BASE]);
     }
 
-    /// DITs below the S/N threshold with a small phase variance are bridged (the POL goes on
-    /// through them, no re-anchoring); with a variance that makes their step unsafe, the
-    /// stretch ends and the POL comes back re-anchored.
+    /// DITs below the S/N threshold with a small phase variance are bridged (they have a POL,
+    /// no re-anchoring); one whose variance puts it out of reach of the last good DIT has none,
+    /// but the stretch goes on; more than [`MAX_BRIDGE_DITS`] of them end it, and the POL comes
+    /// back re-anchored.
     #[test]
     fn low_snr_dits_are_bridged_while_the_step_is_safe() {
         let mut rec = PolReconstructor::new(model(), 23.5, 2.0, 40);
@@ -732,24 +1064,37 @@ mod tests {
                 x.snr = [1.8; N_BASE];
                 x.var_phi = [0.3; N_BASE];
             }
+            if n == 1000 {
+                // Var Φ = 1.5 rad²: 3σ > π, out of reach.
+                x.snr = [0.8; N_BASE];
+                x.var_phi = [1.5; N_BASE];
+            }
         });
         for (n, (pol, truth)) in out.iter().enumerate().skip(PIEZO_TAPS) {
             for b in 0..N_BASE {
-                assert!((pol[b] - truth[b]).abs() < 1e-9, "DIT {n} baseline {b}");
+                if n == 1000 {
+                    assert!(pol[b].is_nan());
+                } else {
+                    assert!((pol[b] - truth[b]).abs() < 1e-9, "DIT {n} baseline {b}");
+                }
             }
         }
         assert_eq!(rec.reanchors(), [0; N_BASE]);
 
         let mut rec = PolReconstructor::new(model(), 23.5, 2.0, 40);
         let out = closed_loop(&mut rec, 3000, |n, x| {
-            if n == 1000 {
-                // Var Φ = 1.5 rad²: 3σ > π, not safe.
+            if (1000..1000 + MAX_BRIDGE_DITS + 1).contains(&n) {
                 x.snr = [0.8; N_BASE];
                 x.var_phi = [1.5; N_BASE];
             }
         });
-        assert!(out[1000].0.iter().all(|p| p.is_nan()));
-        assert!(out[1001].0.iter().all(|p| p.is_finite()));
+        let after = 1000 + MAX_BRIDGE_DITS + 1;
+        assert!(out[after - 1].0.iter().all(|p| p.is_nan()));
+        for (n, (pol, truth)) in out.iter().enumerate().skip(after) {
+            for b in 0..N_BASE {
+                assert!((pol[b] - truth[b]).abs() < 1e-9, "DIT {n} baseline {b}");
+            }
+        }
         assert_eq!(rec.reanchors(), [1; N_BASE]);
     }
 
@@ -800,9 +1145,16 @@ mod tests {
         inputs.extend(std::iter::repeat_n(after, 300));
         let out = outputs(&mut rec, &inputs);
         assert!(out[299].pol.iter().all(|p| p.abs() < 1e-12));
-        assert!(out[300].pol.iter().all(|p| p.is_nan()), "the DIT after the gap");
+        assert!(
+            out[300].pol.iter().all(|p| p.is_nan()),
+            "the DIT after the gap"
+        );
         for b in 0..N_BASE {
-            assert!((out[301].pol[b] - true_phase).abs() < 1e-12, "{}", out[301].pol[b]);
+            assert!(
+                (out[301].pol[b] - true_phase).abs() < 1e-12,
+                "{}",
+                out[301].pol[b]
+            );
         }
         assert_eq!(rec.reanchors(), [1; N_BASE]);
     }

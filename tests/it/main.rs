@@ -17,6 +17,7 @@ mod mcap_io;
 mod oifits;
 mod psd_stream;
 mod python_fits;
+mod recorded_loop;
 mod replay;
 mod rerun;
 mod residuals;

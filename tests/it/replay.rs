@@ -43,7 +43,7 @@ fn recording_writer(name: &str, cfg: &SimConfig) -> (PathBuf, FitsWriter, gravit
 }
 
 /// Simulate `cfg` into a temporary recording and truth file.
-fn simulate(name: &str, cfg: &SimConfig, seed: u64) -> (PathBuf, PathBuf, Truth) {
+pub(crate) fn simulate(name: &str, cfg: &SimConfig, seed: u64) -> (PathBuf, PathBuf, Truth) {
     let (dir, mut w, header) = recording_writer(name, cfg);
     let rec_path = dir.join("obs.fits");
     let truth_path = dir.join("obs.truth.fits");
@@ -63,7 +63,7 @@ fn simulate(name: &str, cfg: &SimConfig, seed: u64) -> (PathBuf, PathBuf, Truth)
 
 /// The replay set-up a truth file gives: the simulator's configuration, its core's snapshot at
 /// the first recorded frame, and its instrument (true V2PM and background).
-fn truth_setup(
+pub(crate) fn truth_setup(
     rec: &FitsRecording,
     truth_path: &std::path::Path,
     pol_taps: Option<[[f64; 5]; N_TEL]>,
@@ -505,6 +505,7 @@ fn residual_table_agrees_with_the_truth() {
                     tracked,
                     lost: tm.lost,
                     gd_jump: d.gd_jump,
+                    order_changed: d.pol.order_changed,
                 },
             );
             let offsets: [f64; N_TEL] = std::array::from_fn(|t| tm.u_mod[t] + tm.u_search[t]);
