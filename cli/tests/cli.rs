@@ -927,6 +927,89 @@ fn replay_of_the_shipped_sample_writes_every_product() {
     }
 }
 
+/// The columns `names` of a CSV product, parsed as numbers (`NaN` as NaN).
+fn csv_columns(path: &std::path::Path, names: &[String]) -> Vec<Vec<f64>> {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let idx: Vec<usize> = names
+        .iter()
+        .map(|n| {
+            header
+                .iter()
+                .position(|h| h.trim_matches('"') == n)
+                .unwrap_or_else(|| panic!("{}: no column {n}", path.display()))
+        })
+        .collect();
+    let mut cols = vec![vec![]; names.len()];
+    for line in lines {
+        let f: Vec<&str> = line.split(',').collect();
+        for (c, &i) in idx.iter().enumerate() {
+            cols[c].push(f[i].trim_matches('"').parse::<f64>().unwrap_or(f64::NAN));
+        }
+    }
+    cols
+}
+
+/// The shipped sample replayed as the README does (calibrated P2VM, identified piezo, cold
+/// start) keeps, within 5 % per baseline, the figures it had before the recorded loop's set
+/// point and the POL's order check (issue 14; measured with the version before them, commit
+/// 427dc55): the POL against the truth atmosphere (RMS about its constant fringe offset, nm,
+/// over the DITs with a POL, none of them a fringe off) and the residual table's
+/// noise-subtracted exposure RMS (nm).
+#[test]
+fn replay_of_the_shipped_sample_keeps_its_figures() {
+    const POL_VS_TRUTH_NM: [f64; 6] = [17.34, 18.40, 17.62, 18.82, 18.08, 18.97];
+    const RESIDUAL_NM: [f64; 6] = [140.28, 152.50, 138.17, 147.11, 149.47, 140.57];
+    let dir = tmpdir("replay-figures").join("out");
+    let s = replay_sample(&dir, &["--format", "csv", "--no-plots"]);
+    let names: Vec<String> = ["12", "13", "14", "23", "24", "34"]
+        .iter()
+        .map(|b| format!("pol_{b}"))
+        .collect();
+    let pol = csv_columns(&dir.join("pol.csv"), &names);
+    let truth = gravity_ft::io::fits::read_table(
+        &root().join("testdata/sim/obs_at_good.truth.fits"),
+        "TRUTH_DIT",
+    )
+    .unwrap();
+    let Some(gravity_ft::io::fits::ColumnData::F64 { values: atm, .. }) =
+        truth.column("ATM_PISTON").map(|c| &c.data)
+    else {
+        panic!("TRUTH_DIT has no ATM_PISTON in double precision");
+    };
+    let pairs = [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)];
+    for (b, &(i, j)) in pairs.iter().enumerate() {
+        let d: Vec<f64> = (0..pol[b].len())
+            .filter(|&n| pol[b][n].is_finite())
+            .map(|n| pol[b][n] - (atm[4 * n + j] - atm[4 * n + i]))
+            .collect();
+        assert!(d.len() > 2600, "baseline {b}: POL on {} DITs", d.len());
+        let mean = d.iter().sum::<f64>() / d.len() as f64;
+        let fringes = mean / 2.2;
+        assert!(
+            (fringes - fringes.round()).abs() < 0.05,
+            "offset {fringes} fringes"
+        );
+        let worst = d.iter().map(|x| (x - mean).abs()).fold(0.0, f64::max);
+        assert!(worst < 1.1, "baseline {b}: a DIT {worst} µm off (a fringe)");
+        let rms_nm =
+            1e3 * (d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / d.len() as f64).sqrt();
+        assert!(
+            rel(rms_nm, POL_VS_TRUTH_NM[b]) < 0.05,
+            "baseline {b}: POL − truth {rms_nm:.2} nm, before {:.2}",
+            POL_VS_TRUTH_NM[b]
+        );
+        let res = num(&s["baselines"][b], &["residual_rms_nm_noise_subtracted"]);
+        assert!(
+            rel(res, RESIDUAL_NM[b]) < 0.05,
+            "baseline {b}: residual {res:.2} nm, before {:.2}",
+            RESIDUAL_NM[b]
+        );
+        assert_eq!(s["baselines"][b]["set_point"], "STEPS");
+    }
+}
+
 /// `--format csv` writes the per-DIT tables as CSV, with the same values as Parquet's summary;
 /// `--checksum sha256` gives the inputs' SHA-256 instead of their BLAKE3.
 #[test]
@@ -1569,9 +1652,9 @@ fn replay_of_a_night_exposure_from_the_nights_truth() {
     assert_eq!(rr["state_mismatches"], 0, "{rr}");
 }
 
-/// An exposure so short that the POL, which starts at DIT 44, leaves fewer DITs than a Welch
-/// segment needs (16): every other product, and a note instead of a PSD (it failed at the plot,
-/// after the replay).
+/// An exposure so short that the PSD, which starts where the loop tracks (DIT 44), leaves fewer
+/// DITs than a Welch segment needs (16): every other product, and a note instead of a PSD (it
+/// failed at the plot, after the replay).
 #[test]
 fn replay_of_an_exposure_too_short_for_a_spectrum() {
     let dir = tmpdir("replay-too-short");

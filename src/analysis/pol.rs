@@ -63,10 +63,14 @@ pub const ANCHOR_SIGMAS: f64 = 3.0;
 /// A correction needs the trailing mean beyond half a fringe by this many standard errors (or
 /// [`ORDER_HYSTERESIS`], the larger).
 pub const CHECK_SIGMAS: f64 = 4.0;
-/// The variance of one order estimate assumed before any scatter is measured (fringes²: the
-/// 0.29 fringe of S/N ≈ 3), and the weight of each estimate in its measurement.
-const ESTIMATE_VAR_START: f64 = 0.09;
-const ESTIMATE_VAR_WEIGHT: f64 = 0.002;
+/// One order estimate's standard deviation at S/N 1 (fringes): the 1.8 rad of `R·Ψ` at
+/// S/N ≈ 3 scaled as 1/S/N, the variance assumed before the scatter is measured.
+const ESTIMATE_SIGMA_AT_SNR_1: f64 = 0.86;
+/// Bounds of that assumed variance (fringes²), and the weight of each pair of estimates in
+/// the measured one (≈ 200-estimate memory).
+const ESTIMATE_VAR_MIN: f64 = 1e-4;
+const ESTIMATE_VAR_MAX: f64 = 1.0;
+const ESTIMATE_VAR_WEIGHT: f64 = 0.005;
 /// The trailing window (DITs) of order estimates compared with the order in use at each DIT.
 pub const CHECK_DITS: usize = 128;
 /// Margin beyond half a fringe (in fringes) before the order in use is corrected: the mean of
@@ -226,8 +230,9 @@ struct OrderFrom {
 struct BaselineOrder {
     /// The open stretch's phase tracker.
     tracker: Option<PhaseTracker>,
-    /// Variance of one order estimate about the order (fringes²), from their scatter.
-    estimate_var: f64,
+    /// Variance of one order estimate about the order (fringes²), from their scatter; before
+    /// any is measured, from the S/N of the first estimate's DIT.
+    estimate_var: Option<f64>,
     /// Its acceleration noise (rad² per DIT³), adapted to the innovations.
     accel_var: f64,
     /// The open stretch's running order sums.
@@ -314,15 +319,16 @@ impl BaselineOrder {
 
     /// The standard error (fringes) of the mean of `count` consecutive order estimates: they
     /// are averages over `gd_window` DITs, so `count` of them hold about `count / gd_window`
-    /// independent ones.
+    /// independent ones (one, when fewer than a window).
     fn standard_error(&self, count: u32, gd_window: usize) -> f64 {
-        (self.estimate_var * gd_window as f64 / f64::from(count.max(1))).sqrt()
+        let var = self.estimate_var.unwrap_or(ESTIMATE_VAR_MAX);
+        (var * gd_window as f64 / f64::from(count).max(gd_window as f64)).sqrt()
     }
 
     /// The mean of `count` estimates summing to `sum`, when it says which order it is with
     /// confidence: within `0.5 − ANCHOR_SIGMAS·SE` of a whole number.
     fn confident_order(&self, sum: f64, count: u32, gd_window: usize) -> Option<f64> {
-        if (count as usize) < gd_window {
+        if count == 0 {
             return None;
         }
         let mean = sum / f64::from(count);
@@ -344,7 +350,8 @@ impl BaselineOrder {
             // hardly raises it (the difference is clipped to a fringe).
             let d = (a - self.ring[(n - gd_window) % ORDER_RING].a).clamp(-1.0, 1.0);
             if d.is_finite() {
-                self.estimate_var += ESTIMATE_VAR_WEIGHT * (0.5 * d * d - self.estimate_var);
+                let v = self.estimate_var.get_or_insert(0.5 * d * d);
+                *v += ESTIMATE_VAR_WEIGHT * (0.5 * d * d - *v);
             }
         }
         let current = self
@@ -405,7 +412,7 @@ impl BaselineOrder {
     fn new(gd_window: usize) -> Self {
         BaselineOrder {
             tracker: None,
-            estimate_var: ESTIMATE_VAR_START,
+            estimate_var: None,
             accel_var: ACCEL_VAR_START,
             cum_a: 0.0,
             cum_n: 0,
@@ -657,6 +664,12 @@ impl PolReconstructor {
                 let a = (self.r_factor * x.psi[b] - mean) / (2.0 * PI);
                 st.cum_a += a;
                 st.cum_n += 1;
+                if st.estimate_var.is_none() {
+                    let sigma = ESTIMATE_SIGMA_AT_SNR_1 / x.snr[b];
+                    // (A NaN or infinite S/N gives the bound of that side.)
+                    st.estimate_var =
+                        Some((sigma * sigma).min(ESTIMATE_VAR_MAX).max(ESTIMATE_VAR_MIN));
+                }
                 Some(a)
             } else {
                 None

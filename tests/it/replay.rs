@@ -467,8 +467,12 @@ fn replay_stops_at_a_time_that_does_not_increase() {
         e.contains("obs.fits") && e.contains("TIME") && e.contains("row 2001"),
         "{e}"
     );
-    // The first block of 1024 frames; the second, which holds row 2001, fails.
-    assert_eq!(c.state.len(), 1024);
+    // The first block of 1024 frames, less the POL's lookahead (their POL needed the DITs after
+    // them); the second block, which holds row 2001, fails.
+    assert_eq!(
+        c.state.len(),
+        1024 - gravity_ft::analysis::pol::POL_LOOKAHEAD
+    );
     std::fs::remove_dir_all(path.parent().unwrap()).unwrap();
 }
 

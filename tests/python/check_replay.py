@@ -99,9 +99,14 @@ pol = pl.read_parquet(f"{out}/pol.parquet")
 assert pol.height == tel.num_rows
 psd = pl.read_parquet(f"{out}/psd.parquet")
 
-# The PSD starts at the first row where every POL is finite; scipy on the same samples.
+# The PSD starts at the first row where every POL is finite, the loop tracks and every tracked
+# baseline has a residual; scipy on the same samples.
 P = np.column_stack([pol[f"pol_{b}"].to_numpy() for b in baselines])
-start = int(np.argmax(np.all(np.isfinite(P), axis=1)))
+R = np.column_stack([pol[f"res_{b}"].to_numpy() for b in baselines])
+TR = np.column_stack([pol[f"tracked_{b}"].to_numpy() for b in baselines]).astype(bool)
+ok = np.all(np.isfinite(P), axis=1) & (np.asarray(col("state")) == 2)
+ok &= np.all(~TR | np.isfinite(R), axis=1)
+start = int(np.argmax(ok))
 n = pol.height - start
 nperseg = min(summary["psd"]["nperseg_requested"], n)
 assert summary["psd"]["first_dit"] == start, (summary["psd"], start)

@@ -544,10 +544,15 @@ impl Products {
         let pol_um = d.pol.pol.map(|p| p * um);
         let res_um = d.residual.map(|p| p * um);
         // The PSDs start at the first DIT with a complete POL (the piezo history needs five
-        // recorded commands), with the segment length shortened to what remains.
+        // recorded commands) where the loop tracks and every baseline it tracks has a residual
+        // (the residual exists on tracked DITs only), with the segment length shortened to
+        // what remains.
+        let tracking = tm.state == gravity_ft::rt::TrackState::Tracking;
         if self.psd.is_none()
             && self.psd_too_short.is_none()
             && pol_um.iter().all(|p| p.is_finite())
+            && tracking
+            && (0..N_BASE).all(|b| !tracked(d, b) || res_um[b].is_finite())
         {
             let remaining = self.opts.n_frames.saturating_sub(d.index);
             if remaining < MIN_PSD_SEGMENT {
