@@ -666,9 +666,13 @@ impl PolReconstructor {
                 st.cum_n += 1;
                 if st.estimate_var.is_none() {
                     let sigma = ESTIMATE_SIGMA_AT_SNR_1 / x.snr[b];
-                    // (A NaN or infinite S/N gives the bound of that side.)
-                    st.estimate_var =
-                        Some((sigma * sigma).min(ESTIMATE_VAR_MAX).max(ESTIMATE_VAR_MIN));
+                    // An invalid S/N (0, NaN) assumes the largest noise.
+                    let var = if sigma.is_finite() {
+                        sigma * sigma
+                    } else {
+                        ESTIMATE_VAR_MAX
+                    };
+                    st.estimate_var = Some(var.clamp(ESTIMATE_VAR_MIN, ESTIMATE_VAR_MAX));
                 }
                 Some(a)
             } else {
