@@ -1365,6 +1365,99 @@ fn sample_changed(
     path
 }
 
+/// `STEPS` that says nothing usable on part of the exposure (issue 14, bad input): 100 rows with
+/// a word that is none of the four patterns, 100 rows whose pattern changes every DIT. Those
+/// DITs follow the DIT rule, counted and said in a note; the windows say which set point they
+/// used (the exposure's is "mixed", a frame inside the bad rows "DIT rule", one away from them
+/// "STEPS"), and the residual of the exposure stays within 10 % of the clean sample's. Without a
+/// `STEPS` column at all, every window is on the DIT rule, with a note.
+#[test]
+fn replay_with_steps_that_say_nothing_usable() {
+    let dir = tmpdir("replay-bad-steps");
+    let clean = replay_sample(&dir.join("clean"), &["--no-plots"]);
+    let rec = sample_with_opdc(&dir, "bad-steps.fits", |o| {
+        let steps = o.steps.as_mut().unwrap();
+        for v in &mut steps[1000..1100] {
+            *v = 0x0001_1111; // π/8 on every beam: no pattern of Eq. "eq:seq"
+        }
+        let patterns: Vec<i32> = gravity_ft::rt::gd::MODULATION_PATTERNS
+            .iter()
+            .map(gravity_ft::io::recording::encode_steps)
+            .collect();
+        for (k, v) in steps[2000..2100].iter_mut().enumerate() {
+            *v = patterns[k % 4];
+        }
+    });
+    let out = dir.join("bad");
+    let s = replay_json(&rec, &out, &["--no-plots", "--format", "csv"]);
+    let sp = &s["replay"]["set_point"];
+    assert_eq!(sp["steps_invalid"], 100, "{sp}");
+    assert!(sp["steps_flicker"].as_u64().unwrap() >= 98, "{sp}");
+    assert_eq!(
+        sp["dits_dit_rule"].as_u64().unwrap(),
+        sp["steps_invalid"].as_u64().unwrap() + sp["steps_flicker"].as_u64().unwrap(),
+        "{sp}"
+    );
+    let notes = s["notes"].to_string();
+    assert!(
+        notes.contains("on the DIT rule instead of the recorded STEPS"),
+        "{notes}"
+    );
+    let table = std::fs::read_to_string(out.join("residuals.csv")).unwrap();
+    let header: Vec<&str> = table.lines().next().unwrap().split(',').collect();
+    let col = |name: &str| {
+        header
+            .iter()
+            .position(|h| h.trim_matches('"') == name)
+            .unwrap()
+    };
+    let (scope, set_point) = (col("window"), col("set_point"));
+    let (t0, t1) = (col("t_start_s"), col("t_end_s"));
+    let rows: Vec<Vec<String>> = table
+        .lines()
+        .skip(1)
+        .map(|l| {
+            l.split(',')
+                .map(|f| f.trim_matches('"').to_string())
+                .collect()
+        })
+        .collect();
+    let time0 = 1.0; // the sample's first DIT, s
+    let at = |t: f64| {
+        rows.iter()
+            .find(|r| {
+                let (a, b): (f64, f64) = (r[t0].parse().unwrap(), r[t1].parse().unwrap());
+                r[scope] != "exposure" && a <= t && t < b
+            })
+            .unwrap_or_else(|| panic!("no frame at {t} s"))
+    };
+    assert_eq!(at(time0 + 1050.0 / 909.0)[set_point], "DIT rule");
+    assert_eq!(at(time0 + 200.0 / 909.0)[set_point], "STEPS");
+    for r in rows.iter().filter(|r| r[scope] == "exposure") {
+        assert_eq!(r[set_point], "mixed");
+    }
+    for b in 0..6 {
+        let (x, c) = (
+            num(&s["baselines"][b], &["residual_rms_nm_noise_subtracted"]),
+            num(
+                &clean["baselines"][b],
+                &["residual_rms_nm_noise_subtracted"],
+            ),
+        );
+        assert!(rel(x, c) < 0.10, "baseline {b}: {x:.1} nm, clean {c:.1} nm");
+    }
+
+    let rec = sample_with_opdc(&dir, "no-steps.fits", |o| o.steps = None);
+    let s = replay_json(&rec, &dir.join("none"), &["--no-plots"]);
+    assert!(s["notes"]
+        .to_string()
+        .contains("no STEPS in the OPDC table"));
+    for b in 0..6 {
+        assert_eq!(s["baselines"][b]["set_point"], "DIT rule");
+    }
+    assert_eq!(s["replay"]["set_point"]["dits_steps"], 0);
+}
+
 /// `--force` replaces an earlier replay's OUTDIR and nothing else: not a folder of data (no
 /// `summary.json`), not a file (the recording given as `-o`), not an OUTDIR an input lies in.
 /// Each refusal is a clean error, and every file is still there afterwards.

@@ -12,9 +12,12 @@
 //!   DIT long; a word changing every DIT is no schedule). The first DIT of the exposure may be a
 //!   frame's last.
 //!
-//! A recorded pattern held for longer than two science DITs (the modulation stopped, or a `STEPS`
-//! without modulation) is cut into frames of two science DITs, each with the recorded pattern
-//! (counted as *long*). Frames are numbered 0, 1, 2… in the order they occur; a change between
+//! - pattern 0 held for longer than two science DITs: `STEPS` holds no modulation there (it
+//!   stopped, or the column is not filled), and the DITs after the first two science DITs of
+//!   the run follow the DIT rule, set point included (*unmodulated*).
+//!
+//! Another pattern held for longer than two science DITs (the modulation stuck) is cut into
+//! frames of two science DITs, each with the recorded pattern (counted as *long*). Frames are numbered 0, 1, 2… in the order they occur; a change between
 //! the recorded patterns and the DIT rule starts a new frame.
 //!
 //! **Residual.** The recorded loop's set point is `Ref_Φ + M(u_GD + u_mod + u_search)`; `u_mod`
@@ -110,6 +113,9 @@ pub struct SetPointCounts {
     pub steps_invalid: u64,
     /// … of which a one-DIT pattern between two others.
     pub steps_flicker: u64,
+    /// … of which pattern 0 held for longer than two science DITs (no modulation recorded
+    /// there), after the first two.
+    pub steps_unmodulated: u64,
     /// Frames cut from a recorded pattern held for longer than two science DITs.
     pub long_frames_cut: u64,
     /// Science frames, and those on the recorded `STEPS`.
@@ -152,8 +158,10 @@ pub struct SetPointTracker {
     /// DITs pushed; DITs of `ring` already finalized (class, stretch).
     pushed: usize,
     finalized: usize,
-    /// The previous finalized DIT's raw class, source and recorded tags.
+    /// The previous finalized DIT's raw class, source and recorded tags, and the DITs of the
+    /// run of its class so far.
     prev_class: Option<Steps>,
+    run_len: u64,
     prev: Option<Pending>,
     /// Stretch sums in the ring, per baseline, and the next stretch number.
     stretches: Vec<VecDeque<(u64, Complex64)>>,
@@ -179,6 +187,7 @@ impl SetPointTracker {
             pushed: 0,
             finalized: 0,
             prev_class: None,
+            run_len: 0,
             prev: None,
             stretches: vec![VecDeque::with_capacity(8); N_BASE],
             next_stretch: 1,
@@ -232,7 +241,17 @@ impl SetPointTracker {
         let prev = self.prev;
         let p = &mut self.ring[i];
         self.prev_class = Some(p.class);
+        self.run_len = if prev_class == Some(p.class) {
+            self.run_len + 1
+        } else {
+            1
+        };
         let source = match p.class {
+            Steps::Pattern(0) if self.run_len > 2 * self.frame_dits => {
+                // Pattern 0 held beyond two science DITs: `STEPS` holds no modulation there.
+                self.counts.steps_unmodulated += 1;
+                SetPointSource::DitRule
+            }
             Steps::Pattern(k) => {
                 let flicker = prev_class.is_some_and(|c| c != p.class)
                     && next.is_some_and(|c| c != Steps::Pattern(k));
@@ -410,19 +429,22 @@ mod tests {
     }
 
     /// A word that is no pattern, a missing row and a one-DIT pattern fall back to the DIT rule
-    /// for those DITs, counted; a pattern held for long is cut every two science DITs.
+    /// for those DITs, counted; a non-zero pattern held for long is cut every two science DITs;
+    /// pattern 0 held for long is no modulation: the DIT rule after two science DITs.
     #[test]
     fn bad_steps_fall_back_to_the_dit_rule() {
         let mut tr = SetPointTracker::new(0.011, 909.0);
         let p = |k: usize| Some(decode_steps(encode_steps(&MODULATION_PATTERNS[k])));
-        let mut inputs: Vec<SetPointInput> = (0..100).map(|_| input(p(1), [0.0; N_BASE])).collect();
+        let mut inputs: Vec<SetPointInput> = (0..140).map(|_| input(p(1), [0.0; N_BASE])).collect();
         inputs[20].steps = Some([0.1, 0.0, 0.0, 0.0]);
         inputs[30].steps = None;
         inputs[40].steps = p(2);
-        for x in inputs.iter_mut().take(100).skip(60) {
-            x.steps = p(0);
-        }
         for (n, x) in inputs.iter_mut().enumerate() {
+            if (60..100).contains(&n) {
+                x.steps = p(3);
+            } else if n >= 100 {
+                x.steps = p(0);
+            }
             x.dit_rule_frame = n as u64 / 10;
         }
         let out = run(&mut tr, &inputs);
@@ -436,10 +458,19 @@ mod tests {
             (c.steps_invalid, c.steps_missing, c.steps_flicker),
             (1, 1, 1)
         );
-        // 40 DITs of pattern 0: frames of 20 DITs.
+        // 40 DITs of pattern 3: frames of 20 DITs.
         assert_eq!(c.long_frames_cut, 1);
         assert_eq!(out[79].science_frame + 1, out[80].science_frame);
-        assert_eq!(c.dits_dit_rule, 3);
+        // 40 DITs of pattern 0: 20 recorded, then the DIT rule (its frames, every 10 DITs).
+        assert_eq!(c.steps_unmodulated, 20);
+        assert!(out[100..120]
+            .iter()
+            .all(|o| o.source == SetPointSource::Steps));
+        assert!(out[120..]
+            .iter()
+            .all(|o| o.source == SetPointSource::DitRule));
+        assert_eq!(out[129].science_frame + 1, out[130].science_frame);
+        assert_eq!(c.dits_dit_rule, 23);
         // A pattern changing every DIT: all but the first and last on the DIT rule.
         let mut tr = SetPointTracker::new(0.011, 909.0);
         let alt: Vec<_> = (0..50).map(|n| input(p(n % 4), [0.0; N_BASE])).collect();
@@ -455,7 +486,10 @@ mod tests {
         let inputs: Vec<SetPointInput> = (0..2000)
             .map(|n| {
                 let off = if n < 1000 { 1.0 } else { -2.0 };
-                let mut x = input(Some([0.0; N_TEL]), [wrap(off + 0.01 * PI); N_BASE]);
+                // A pattern held all along (not 0, which would be no modulation): the set
+                // point stays the recorded one.
+                let steps = decode_steps(encode_steps(&MODULATION_PATTERNS[1]));
+                let mut x = input(Some(steps), [wrap(off + 0.01 * PI); N_BASE]);
                 x.tracked[2] = !(995..1005).contains(&n);
                 x
             })

@@ -1124,12 +1124,15 @@ fn set_point_notes(stats: &ReplayStats, notes: &mut Vec<String>) {
         notes.push(format!(
             "{} of {} DITs on the DIT rule instead of the recorded STEPS: {} without a STEPS \
              value (no OPDC row), {} with a word that is none of the four patterns, {} with a \
-             one-DIT pattern",
+             one-DIT pattern, {} where pattern 0 was held beyond two science DITs (no \
+             modulation recorded: the re-run core's schedule is used; set modulation.enabled = \
+             false with --config if the loop did not modulate)",
             c.dits_dit_rule,
             c.dits_steps + c.dits_dit_rule,
             c.steps_missing,
             c.steps_invalid,
-            c.steps_flicker
+            c.steps_flicker,
+            c.steps_unmodulated
         ));
     }
     if c.long_frames_cut > 0 {
