@@ -3,6 +3,11 @@
 # (272 700 DITs at 909 Hz) and peak memory for 1 min against 10 min of the same preset.
 #
 #   scripts/bench-replay.sh [RUNS]        (default 5 runs of each; needs GNU /usr/bin/time)
+#   BASELINE=/path/to/other/gravity-ft scripts/bench-replay.sh [RUNS]
+#
+# With BASELINE, the throughput runs alternate between that binary and this build (baseline
+# first in each pair), so that both see the same state of a noisy machine, and the medians'
+# ratio is printed; the memory runs are this build's only.
 #
 # Builds the release binary, simulates the exposures once into $BENCH_DIR (default
 # /tmp/gravity-ft-bench, about 650 MB), reads each one so that it is in the page cache, then
@@ -26,26 +31,50 @@ for s in 60 300 600; do
   cat "$f" > /dev/null
 done
 
+# One replay of obs$1.fits by binary $2, its "wall user sys peak_rss_kB" line appended to $3.
+once() {
+  rm -rf "$dir/r$1"
+  sync
+  /usr/bin/time -o "$dir/time.tmp" -f "%e %U %S %M" "$2" replay "$dir/obs$1.fits" \
+    --p2vm testdata/sim/p2vm.fits --piezo testdata/sim/piezo.fits -o "$dir/r$1" -q \
+    > /dev/null 2> /dev/null
+  tail -n 1 "$dir/time.tmp" >> "$3"
+}
+
+# The runs of file $1 (lines as `once` writes them), for $2 DITs, labelled $3.
+report() {
+  sort -n "$1" | awk -v s="$3" -v n="$2" '
+    { w[NR] = $1; printf "  %8s: wall %.2f s, user %.2f s, sys %.2f s, peak RSS %d kB\n", s, $1, $2, $3, $4 }
+    END { m = w[int((NR + 1) / 2)]
+          printf "  %8s: best %.2f s (%.0f DIT/s), median %.2f s (%.0f DIT/s)\n", s, w[1], n / w[1], m, n / m }'
+}
+median() { sort -n "$1" | awk '{ w[NR] = $1 } END { print w[int((NR + 1) / 2)] }'; }
+
 # RUNS replays of obs$1.fits, one "wall user sys peak_rss_kB" line each, into $dir/times$1.
 measure() {
   : > "$dir/times$1"
   for _ in $(seq "$runs"); do
-    rm -rf "$dir/r$1"
-    sync
-    /usr/bin/time -o "$dir/time.tmp" -f "%e %U %S %M" "$bin" replay "$dir/obs$1.fits" \
-      --p2vm testdata/sim/p2vm.fits --piezo testdata/sim/piezo.fits -o "$dir/r$1" -q \
-      > /dev/null 2> /dev/null
-    tail -n 1 "$dir/time.tmp" >> "$dir/times$1"
+    once "$1" "$bin" "$dir/times$1"
   done
-  sort -n "$dir/times$1" | awk -v s="$1" -v n="$2" '
-    { w[NR] = $1; printf "  %4s s: wall %.2f s, user %.2f s, sys %.2f s, peak RSS %d kB\n", s, $1, $2, $3, $4 }
-    END { m = w[int((NR + 1) / 2)]
-          printf "  %4s s: best %.2f s (%.0f DIT/s), median %.2f s (%.0f DIT/s)\n", s, w[1], n / w[1], m, n / m }'
+  report "$dir/times$1" "$2" "$1 s"
 }
 peak() { sort -n -k4 "$dir/times$1" | tail -n 1 | awk '{ print $4 }'; }
 
 echo "throughput:"
-measure 300 272700
+if [ -n "${BASELINE:-}" ]; then
+  : > "$dir/times300"
+  : > "$dir/times300.baseline"
+  for _ in $(seq "$runs"); do
+    once 300 "$BASELINE" "$dir/times300.baseline"
+    once 300 "$bin" "$dir/times300"
+  done
+  report "$dir/times300.baseline" 272700 baseline
+  report "$dir/times300" 272700 "this"
+  awk -v a="$(median "$dir/times300.baseline")" -v b="$(median "$dir/times300")" \
+    'BEGIN { printf "  median wall, this / baseline: %.3f\n", b / a }'
+else
+  measure 300 272700
+fi
 echo "memory, 1 min against 10 min:"
 measure 60 54540
 measure 600 545400
