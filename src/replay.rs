@@ -18,6 +18,13 @@
 //! without a row has no recorded commands (its POL is NaN until five new rows have refilled the
 //! piezo history). Gaps in `TIME` (a step longer than 1.5× the median, DESIGN.md §7) are flagged
 //! and make the POL re-anchor its fringe order with the group delay.
+//!
+//! The residual is the recorded loop's ([`crate::analysis::set_point`]: the recorded `STEPS`
+//! modulation, science frames as its runs), and the POL's fringe order is decided with later
+//! DITs ([`crate::analysis::pol`]): both come [`POL_LOOKAHEAD`] DITs after their input, so the
+//! DITs wait in a fixed ring (`Pending`, with their fluxes) and reach the observer that many
+//! DITs after the core stepped through them, in order; the last ones at the end of the
+//! exposure.
 
 use crate::analysis::pol::{
     ActuatorPhaseModel, PolInput, PolOutput, PolReconstructor, POL_LOOKAHEAD,

@@ -11,12 +11,17 @@
 //! medians, per baseline, for the current science frame and for the exposure.
 //!
 //! Definitions (the numbers the rows hold):
-//! - **Windows** (DESIGN.md §10): science frame `k` holds the DITs with time (s since the
-//!   acquisition start) in `[k, k+1)·DIT₂`, `DIT₂` = `ESO DET2 SEQ1 DIT` (0.5 s when absent);
-//!   then the whole exposure. A science frame with fewer than [`MIN_FRAME_DITS`] (8) DITs gets no
-//!   row of its own: its DITs are *merged into the whole exposure* (they always count there). A
-//!   DIT with a non-finite or negative time counts for the exposure only. Times are expected in
-//!   order: a DIT of another frame closes the current one.
+//! - **Windows** (DESIGN.md §10): the science frames, then the whole exposure. `replay` gives
+//!   each DIT its frame ([`ResidualAccumulator::push_in_frame`]: the runs of one recorded `STEPS`
+//!   pattern, [`crate::analysis::set_point`]), and the row spans the frame's first DIT to its
+//!   last plus one DIT; [`ResidualAccumulator::push`] applies the DIT rule instead: frame `k`
+//!   holds the DITs with time (s since the acquisition start) in `[k, k+1)·DIT₂`, `DIT₂` =
+//!   `ESO DET2 SEQ1 DIT` (0.5 s when absent), a DIT with a non-finite or negative time counting
+//!   for the exposure only. A science frame with fewer than [`MIN_FRAME_DITS`] (8) DITs gets no
+//!   row of its own: its DITs are *merged into the whole exposure* (they always count there).
+//!   DITs are expected in order: a DIT of another frame closes the current one. Each row says
+//!   which set point its DITs' residuals used (`STEPS`, `DIT rule` or `mixed`) and counts the
+//!   POL's order corrections in it.
 //! - **Tracked DITs**: the residual statistics (RMS, noise, median S/N, fringe jumps) use only the
 //!   DITs where the baseline is tracked (state TRACKING and weight > 0); untracked DITs would mix
 //!   the search sweep into the RMS. `tracking_ratio` = tracked DITs / DITs of the window. The POL
