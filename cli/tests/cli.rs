@@ -1436,6 +1436,7 @@ fn replay_with_steps_that_say_nothing_usable() {
     for r in rows.iter().filter(|r| r[scope] == "exposure") {
         assert_eq!(r[set_point], "mixed");
     }
+    assert_eq!(s["residual_set_point"], "mixed");
     for b in 0..6 {
         let (x, c) = (
             num(&s["baselines"][b], &["residual_rms_nm_noise_subtracted"]),

@@ -813,6 +813,10 @@ pub struct Summary {
     pub baselines: Vec<BaselineSummary>,
     /// Exposure: mean of the six baselines' noise-subtracted residual (nm).
     pub exposure_residual_rms_nm: f64,
+    /// What the residual figures (`baselines`, `residuals.parquet`) are: the recorded loop's,
+    /// against its set point, whose modulation came from `STEPS`, the `DIT rule` or both
+    /// (`mixed`). What another controller would reach is `rerun`'s, on a synthetic loop.
+    pub residual_set_point: &'static str,
     /// Visibilities: frames, cycles, whether the exposure could be debiased.
     pub visibilities: VisSummary,
     /// The Welch spectra's segments (`None`: no DIT with a complete POL, no PSD).
@@ -1433,6 +1437,7 @@ impl Products {
             exposure: inputs.exposure,
             replay: stats.clone(),
             pd_model: inputs.pd_model_source.to_string(),
+            residual_set_point: baselines.first().map_or("STEPS", |b| b.set_point),
             baselines,
             exposure_residual_rms_nm,
             visibilities: vis_summary,
