@@ -1378,7 +1378,7 @@ fn replay_with_steps_that_say_nothing_usable() {
     let rec = sample_with_opdc(&dir, "bad-steps.fits", |o| {
         let steps = o.steps.as_mut().unwrap();
         for v in &mut steps[1000..1100] {
-            *v = 0x0001_1111; // π/8 on every beam: no pattern of Eq. "eq:seq"
+            *v = 0x0000_0001; // π/8 on beam 1 alone: no pattern of Eq. "eq:seq"
         }
         let patterns: Vec<i32> = gravity_ft::rt::gd::MODULATION_PATTERNS
             .iter()

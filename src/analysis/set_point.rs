@@ -132,11 +132,15 @@ enum Steps {
     Invalid,
 }
 
-/// The pattern of Eq. "eq:seq" a decoded `STEPS` is (values mod 2π, to 1e-6 rad).
+/// The pattern of Eq. "eq:seq" a decoded `STEPS` is: the one with the same phase on every
+/// baseline, `M·u` mod 2π to 1e-6 rad (a piston common to the four beams changes no fringe, so
+/// `[π, π, 0, 0]` is pattern 1 as `[π/2, π/2, −π/2, −π/2]` is).
 pub fn pattern_of(steps: &[f64; N_TEL]) -> Option<usize> {
-    MODULATION_PATTERNS
-        .iter()
-        .position(|p| (0..N_TEL).all(|t| wrap(steps[t] - p[t]).abs() < 1e-6))
+    let m = pistons_to_opd(steps);
+    MODULATION_PATTERNS.iter().position(|p| {
+        let mp = pistons_to_opd(p);
+        (0..N_BASE).all(|b| wrap(m[b] - mp[b]).abs() < 1e-6)
+    })
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -476,6 +480,21 @@ mod tests {
         let alt: Vec<_> = (0..50).map(|n| input(p(n % 4), [0.0; N_BASE])).collect();
         run(&mut tr, &alt);
         assert_eq!(tr.counts().steps_flicker, 48);
+    }
+
+    /// A pattern is recognised by its baseline phases: a piston common to the beams is none.
+    #[test]
+    fn patterns_up_to_a_common_piston() {
+        assert_eq!(pattern_of(&[PI, PI, 0.0, 0.0]), Some(1));
+        assert_eq!(
+            pattern_of(&[3.0 * PI / 2.0, 3.0 * PI / 2.0, PI / 2.0, PI / 2.0]),
+            Some(1)
+        );
+        assert_eq!(pattern_of(&[0.3; N_TEL]), Some(0));
+        assert_eq!(pattern_of(&[PI / 8.0, 0.0, 0.0, 0.0]), None);
+        for (k, p) in MODULATION_PATTERNS.iter().enumerate() {
+            assert_eq!(pattern_of(&decode_steps(encode_steps(p))), Some(k));
+        }
     }
 
     /// The offset is estimated per tracking stretch: a baseline that stops being tracked and
