@@ -37,8 +37,8 @@
 //!   `0.5 − 3·SE` of a whole number ([`ANCHOR_SIGMAS`]; SE from the estimates' own scatter,
 //!   measured on pairs a window apart); DITs output before that have no POL;
 //! - then at every DIT the mean of the trailing [`CHECK_DITS`] estimates is compared with the
-//!   order in force; beyond half a fringe plus the larger of [`ORDER_HYSTERESIS`] and
-//!   `4·SE − 0.5` ([`CHECK_SIGMAS`]) the continuity has slipped: the order is corrected from
+//!   order in force; further than the larger of half a fringe plus [`ORDER_HYSTERESIS`] and
+//!   4 SE ([`CHECK_SIGMAS`]) the continuity has slipped: the order is corrected from
 //!   the DIT whose step went furthest in the slip's direction (among the last
 //!   `CHECK_DITS + gd_window`) and the correction counted ([`PolReconstructor::order_changes`]).
 //!   A slip found within the lookahead leaves no DIT a fringe off; one found later is corrected
@@ -60,8 +60,8 @@ pub const POL_LOOKAHEAD: usize = 256;
 /// A stretch's order is anchored when the mean of its estimates is this many standard errors
 /// inside half a fringe of a whole number.
 pub const ANCHOR_SIGMAS: f64 = 3.0;
-/// A correction needs the trailing mean beyond half a fringe by this many standard errors (or
-/// [`ORDER_HYSTERESIS`], the larger).
+/// A correction needs the trailing mean this many standard errors from the order in force (and
+/// half a fringe plus [`ORDER_HYSTERESIS`] at least).
 pub const CHECK_SIGMAS: f64 = 4.0;
 /// One order estimate's standard deviation at S/N 1 (fringes): the 1.8 rad of `R·Ψ` at
 /// S/N ≈ 3 scaled as 1/S/N, the variance assumed before the scatter is measured.
@@ -338,9 +338,10 @@ impl BaselineOrder {
 
     /// The input side's decision at DIT `n` of `stretch` (`estimate`: the order estimate this
     /// DIT added): its first order as soon as its estimates say it with confidence
-    /// ([`BaselineOrder::confident_order`]), then a correction when the trailing [`CHECK_DITS`]
-    /// disagree with the order in force by more than half a fringe plus the larger of
-    /// [`ORDER_HYSTERESIS`] and [`CHECK_SIGMAS`] standard errors. A correction takes effect from
+    /// ([`BaselineOrder::confident_order`]), then a correction when the mean of the trailing
+    /// [`CHECK_DITS`] estimates is further from the order in force than the larger of half a
+    /// fringe plus [`ORDER_HYSTERESIS`] and [`CHECK_SIGMAS`] standard errors. A correction takes
+    /// effect from
     /// the slip: the DIT among the last `CHECK_DITS + gd_window` whose step was most in the
     /// slip's direction (the continuity took the wrong side of π there).
     fn check_order(&mut self, n: usize, stretch: Stretch, estimate: Option<f64>, gd_window: usize) {
@@ -376,9 +377,9 @@ impl BaselineOrder {
             return;
         }
         let mean = sum / f64::from(count);
-        let margin =
-            ORDER_HYSTERESIS.max(CHECK_SIGMAS * self.standard_error(count, gd_window) - 0.5);
-        if (mean - current.order).abs() <= 0.5 + margin {
+        let threshold =
+            (0.5 + ORDER_HYSTERESIS).max(CHECK_SIGMAS * self.standard_error(count, gd_window));
+        if (mean - current.order).abs() <= threshold {
             return;
         }
         let order = mean.round();
