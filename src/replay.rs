@@ -147,6 +147,29 @@ pub struct DitRecord<'a> {
     pub channel_flux: &'a [f64],
 }
 
+impl DitRecord<'_> {
+    /// The re-run core tracks baseline `b` this DIT (TRACKING, weight > 0).
+    pub fn tracked(&self, b: usize) -> bool {
+        self.telemetry.state == TrackState::Tracking && self.telemetry.weights[b] > 0.0
+    }
+
+    /// This DIT as the residual tables take it, in µm of OPD at `lambda0_um`.
+    pub fn residual_sample(&self, lambda0_um: f64) -> crate::analysis::residuals::DitSample {
+        let um = lambda0_um / (2.0 * PI);
+        let tm = self.telemetry;
+        crate::analysis::residuals::DitSample {
+            res_um: self.residual.map(|r| r * um),
+            pol_um: self.pol.pol.map(|p| p * um),
+            snr: tm.snr,
+            var_phi: tm.var_phi,
+            tracked: std::array::from_fn(|b| self.tracked(b)),
+            lost: tm.lost,
+            gd_jump: self.gd_jump,
+            order_changed: self.pol.order_changed,
+        }
+    }
+}
+
 /// Receives the replayed DITs in order.
 pub trait ReplayObserver {
     /// One DIT.

@@ -3,7 +3,7 @@
 //! its fringe order on vibrating and faint recordings, against the simulator's truth.
 
 use super::replay::{simulate, truth_setup};
-use gravity_ft::analysis::residuals::{DitSample, ResidualAccumulator};
+use gravity_ft::analysis::residuals::ResidualAccumulator;
 use gravity_ft::analysis::set_point::SetPointSource;
 use gravity_ft::geometry::{pistons_to_opd, wrap, BASELINE_NAMES, N_BASE, N_TEL};
 use gravity_ft::io::fits::FitsRecording;
@@ -32,23 +32,12 @@ struct Seen {
 impl ReplayObserver for Seen {
     fn dit(&mut self, d: &DitRecord) -> Result<(), String> {
         let tm = d.telemetry;
-        let tracked: [bool; N_BASE] =
-            std::array::from_fn(|b| tm.state == TrackState::Tracking && tm.weights[b] > 0.0);
-        let um = self.lambda0_um / (2.0 * PI);
+        let tracked: [bool; N_BASE] = std::array::from_fn(|b| d.tracked(b));
         self.acc.push_in_frame(
             d.science_frame,
             tm.time_s,
             d.set_point,
-            &DitSample {
-                res_um: d.residual.map(|r| r * um),
-                pol_um: d.pol.pol.map(|p| p * um),
-                snr: tm.snr,
-                var_phi: tm.var_phi,
-                tracked,
-                lost: tm.lost,
-                gd_jump: d.gd_jump,
-                order_changed: d.pol.order_changed,
-            },
+            &d.residual_sample(self.lambda0_um),
         );
         let m = pistons_to_opd(&std::array::from_fn(|t| tm.u_mod[t] + tm.u_search[t]));
         self.core_set_point

@@ -482,7 +482,7 @@ fn replay_stops_at_a_time_that_does_not_increase() {
 /// OPD against the controller's set point, over the same tracked DITs; the truth has no noise).
 #[test]
 fn residual_table_agrees_with_the_truth() {
-    use gravity_ft::analysis::residuals::{DitSample, ResidualAccumulator};
+    use gravity_ft::analysis::residuals::ResidualAccumulator;
     use gravity_ft::geometry::wrap;
 
     struct Res {
@@ -497,21 +497,11 @@ fn residual_table_agrees_with_the_truth() {
         fn dit(&mut self, d: &DitRecord) -> Result<(), String> {
             let tm = d.telemetry;
             let um = self.lambda0_um / (2.0 * PI);
-            let tracked: [bool; N_BASE] =
-                std::array::from_fn(|b| tm.state == TrackState::Tracking && tm.weights[b] > 0.0);
-            self.acc.as_mut().unwrap().push(
-                tm.time_s,
-                &DitSample {
-                    res_um: d.residual.map(|r| r * um),
-                    pol_um: d.pol.pol.map(|p| p * um),
-                    snr: tm.snr,
-                    var_phi: tm.var_phi,
-                    tracked,
-                    lost: tm.lost,
-                    gd_jump: d.gd_jump,
-                    order_changed: d.pol.order_changed,
-                },
-            );
+            let tracked: [bool; N_BASE] = std::array::from_fn(|b| d.tracked(b));
+            self.acc
+                .as_mut()
+                .unwrap()
+                .push(tm.time_s, &d.residual_sample(self.lambda0_um));
             let offsets: [f64; N_TEL] = std::array::from_fn(|t| tm.u_mod[t] + tm.u_search[t]);
             let m = pistons_to_opd(&offsets);
             for b in 0..N_BASE {

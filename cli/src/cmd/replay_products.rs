@@ -10,9 +10,7 @@ use anyhow::{Context, Result};
 use gravity_ft::analysis::debias::{VisAccumulator, VisResult};
 use gravity_ft::analysis::psd::{rejection, Integration, Psd, PsdError, WelchPair};
 use gravity_ft::analysis::rerun::{rerun_all, Controller, RerunInput, RerunResult};
-use gravity_ft::analysis::residuals::{
-    DitSample, ResidualAccumulator, ResidualRow, RESIDUAL_COLUMNS,
-};
+use gravity_ft::analysis::residuals::{ResidualAccumulator, ResidualRow, RESIDUAL_COLUMNS};
 use gravity_ft::config::CoreConfig;
 use gravity_ft::geometry::{BASELINE_NAMES, N_BASE, N_TEL, N_TRI};
 use gravity_ft::ident::ar_fit::{fit_atmosphere_model, ArMethod};
@@ -424,15 +422,11 @@ fn pol_row(c: &mut Cols, d: &DitRecord, ctx: &RowContext) {
         &d.telemetry.psi.map(|p| p * ctx.r_factor * um),
     );
     for b in 0..N_BASE {
-        c.bool("tracked_", BASELINE_NAMES[b], tracked(d, b));
+        c.bool("tracked_", BASELINE_NAMES[b], d.tracked(b));
     }
     for b in 0..N_BASE {
         c.bool("order_changed_", BASELINE_NAMES[b], d.pol.order_changed[b]);
     }
-}
-
-fn tracked(d: &DitRecord, b: usize) -> bool {
-    d.telemetry.state == gravity_ft::rt::TrackState::Tracking && d.telemetry.weights[b] > 0.0
 }
 
 /// The decimated series of the time-series plot.
@@ -541,8 +535,8 @@ impl Products {
         }
         let tm = d.telemetry;
         let um = ctx.lambda0_um / (2.0 * PI);
-        let pol_um = d.pol.pol.map(|p| p * um);
-        let res_um = d.residual.map(|p| p * um);
+        let sample = d.residual_sample(ctx.lambda0_um);
+        let (pol_um, res_um) = (sample.pol_um, sample.res_um);
         // The PSDs start at the first DIT with a complete POL (the piezo history needs five
         // recorded commands) where the loop tracks and every baseline it tracks has a residual
         // (the residual exists on tracked DITs only), with the segment length shortened to
@@ -552,7 +546,7 @@ impl Products {
             && self.psd_too_short.is_none()
             && pol_um.iter().all(|p| p.is_finite())
             && tracking
-            && (0..N_BASE).all(|b| !tracked(d, b) || res_um[b].is_finite())
+            && (0..N_BASE).all(|b| !sample.tracked[b] || res_um[b].is_finite())
         {
             let remaining = self.opts.n_frames.saturating_sub(d.index);
             if remaining < MIN_PSD_SEGMENT {
@@ -578,23 +572,8 @@ impl Products {
                 self.welch[b].push(pol_um[b], res_um[b]);
             }
         }
-        let tracked_b: [bool; N_BASE] = std::array::from_fn(|b| tracked(d, b));
         if let Some(r) = &mut self.residuals {
-            r.push_in_frame(
-                d.science_frame,
-                tm.time_s,
-                d.set_point,
-                &DitSample {
-                    res_um,
-                    pol_um,
-                    snr: tm.snr,
-                    var_phi: tm.var_phi,
-                    tracked: tracked_b,
-                    lost: tm.lost,
-                    gd_jump: d.gd_jump,
-                    order_changed: d.pol.order_changed,
-                },
-            );
+            r.push_in_frame(d.science_frame, tm.time_s, d.set_point, &sample);
         }
         let mut closed = vec![];
         if let Some(v) = &mut self.vis {
