@@ -1365,9 +1365,10 @@ fn sample_changed(
     path
 }
 
-/// `STEPS` that says nothing usable on part of the exposure (issue 14, bad input): 100 rows with
-/// a word that is none of the four patterns, 100 rows whose pattern changes every DIT. Those
-/// DITs follow the DIT rule, counted and said in a note; the windows say which set point they
+/// `STEPS` that says nothing usable on part of the exposure (issue 14, bad input): three rows
+/// alone with a word that is none of the four patterns (they keep their neighbours' pattern),
+/// 100 such rows in a row, 100 rows whose pattern changes every DIT. Those 200 DITs follow the
+/// DIT rule, counted and said in a note; the windows say which set point they
 /// used (the exposure's is "mixed", a frame inside the bad rows "DIT rule", one away from them
 /// "STEPS"), and the residual of the exposure stays within 10 % of the clean sample's. Without a
 /// `STEPS` column at all, every window is on the DIT rule, with a note.
@@ -1377,6 +1378,9 @@ fn replay_with_steps_that_say_nothing_usable() {
     let clean = replay_sample(&dir.join("clean"), &["--no-plots"]);
     let rec = sample_with_opdc(&dir, "bad-steps.fits", |o| {
         let steps = o.steps.as_mut().unwrap();
+        for r in [500, 700, 900] {
+            steps[r] = 0x0000_0001; // alone: keeps its neighbours' pattern
+        }
         for v in &mut steps[1000..1100] {
             *v = 0x0000_0001; // π/8 on beam 1 alone: no pattern of Eq. "eq:seq"
         }
@@ -1392,6 +1396,7 @@ fn replay_with_steps_that_say_nothing_usable() {
     let s = replay_json(&rec, &out, &["--no-plots", "--format", "csv"]);
     let sp = &s["replay"]["set_point"];
     assert_eq!(sp["steps_invalid"], 100, "{sp}");
+    assert_eq!(sp["steps_inherited"], 3, "{sp}");
     assert!(sp["steps_flicker"].as_u64().unwrap() >= 98, "{sp}");
     assert_eq!(
         sp["dits_dit_rule"].as_u64().unwrap(),

@@ -20,8 +20,9 @@
 //! # Estimators (what each number is)
 //!
 //! - **Per science frame (raw, [`FrameVis`])**: DITs are grouped by the science frame index
-//!   (`Telemetry::science_frame`); the frame's modulation phase is `M u_mod` of the DITs it
-//!   holds. If its DITs do not all share one `u_mod` (a pattern change inside a frame), the
+//!   the caller gives (`replay`: the recorded loop's, `crate::replay::DitRecord::science_frame`);
+//!   the frame's modulation phase is `M u_mod` of the DITs it holds (`replay`: the recorded
+//!   pattern). If its DITs do not all share one `u_mod` (a pattern change inside a frame), the
 //!   majority pattern is the frame's pattern, the other DITs are left out of every average and
 //!   counted ([`FrameVis::n_other_pattern`]) and a note is added to [`VisResult::notes`].
 //!   `⟨Γ⟩`, `⟨F⟩`, `⟨√(F_i F_j)⟩` and `⟨F_i F_j⟩` are plain means over the frame's DITs;

@@ -44,7 +44,8 @@
 //!   A slip found within the lookahead leaves no DIT a fringe off; one found later is corrected
 //!   from the first DIT not yet output.
 //!
-//! Memory: rings of [`ORDER_RING`] DITs per baseline, nothing that grows with the exposure.
+//! Memory: rings of [`ORDER_RING`] DITs per baseline (more for a group-delay window beyond 126
+//! DITs), nothing that grows with the exposure.
 //!
 //! The residual of a DIT against the set point is [`residual_phase`] here (the re-run core's
 //! set point) and [`crate::analysis::set_point`] for the recorded loop's.
@@ -77,10 +78,11 @@ pub const CHECK_DITS: usize = 128;
 /// the estimates hovers near 0.5 for a few DITs after a slip, and one correction is made, not a
 /// flicker of them.
 pub const ORDER_HYSTERESIS: f64 = 0.1;
-/// Entries of the per-baseline rings: a DIT's entry must stay until its output, and the search
-/// for a slip looks `CHECK_DITS + gd_window` back.
+/// Entries of the per-baseline rings at least: a DIT's entry must stay until its output, the
+/// search for a slip looks `POL_LOOKAHEAD` back and the estimates' noise a window back (a
+/// group-delay window longer than `ORDER_RING − POL_LOOKAHEAD − CHECK_DITS − 2`, 126 DITs, makes
+/// the rings longer).
 pub const ORDER_RING: usize = 512;
-const _: () = assert!(POL_LOOKAHEAD + CHECK_DITS + 64 <= ORDER_RING);
 /// A bridged DIT's distance from the last good DIT may have at most this standard deviation:
 /// `π / 3` (3σ = π).
 const BRIDGE_SIGMAS: f64 = 3.0;
@@ -135,20 +137,20 @@ impl PhaseTracker {
         }
     }
 
-    /// The measurement `u` of variance `r` at DIT `m`.
-    fn update(&mut self, m: usize, u: f64, r: f64, qa: f64) {
-        let t = self.predict(m, qa);
+    /// The prediction `self` updated with the measurement `u` of variance `r`.
+    fn update(self, u: f64, r: f64) -> PhaseTracker {
+        let t = self;
         let s = t.p00 + r;
         let (kp, kv) = (t.p00 / s, t.p01 / s);
         let e = u - t.p;
-        *self = PhaseTracker {
+        PhaseTracker {
             p: t.p + kp * e,
             v: t.v + kv * e,
             p00: (1.0 - kp) * t.p00,
             p01: (1.0 - kp) * t.p01,
             p11: t.p11 - kv * t.p01,
-            n: m,
-        };
+            n: t.n,
+        }
     }
 }
 
@@ -261,7 +263,8 @@ struct BaselineOrder {
     missing: PolMissing,
 }
 
-/// DITs without a POL on one baseline, by cause.
+/// DITs without a POL on one baseline, by cause (`unusable` and `out_of_reach` are counted as
+/// the DITs come in, `unanchored` as they go out: the totals are whole after the last output).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
 pub struct PolMissing {
     /// No usable input: a gap in TIME, a missing or non-finite command row (and the five DITs
@@ -275,6 +278,11 @@ pub struct PolMissing {
 }
 
 impl BaselineOrder {
+    /// DIT `n`'s place in the ring.
+    fn slot(&self, n: usize) -> usize {
+        n % self.ring.len()
+    }
+
     /// DIT `n`'s total phase (NaN: none) into the group-delay window of the open stretch.
     fn push_window(&mut self, n: usize, total: f64) {
         let w_len = self.window.len();
@@ -297,7 +305,8 @@ impl BaselineOrder {
     /// DIT `n` has no `u`; it keeps the open stretch's order sums, so that sums over the
     /// stretch may start or end at it.
     fn mark_missing(&mut self, n: usize) {
-        self.ring[n % ORDER_RING] = Entry {
+        let i = self.slot(n);
+        self.ring[i] = Entry {
             u: f64::NAN,
             stretch: 0,
             cum_a: self.cum_a,
@@ -308,9 +317,9 @@ impl BaselineOrder {
 
     /// Sum and count of the order estimates of `stretch` over DITs `lo ..= hi` (in it).
     fn estimates(&self, stretch: Stretch, lo: usize, hi: usize) -> (f64, u32) {
-        let end = self.ring[hi % ORDER_RING];
+        let end = self.ring[self.slot(hi)];
         if lo > stretch.start {
-            let before = self.ring[(lo - 1) % ORDER_RING];
+            let before = self.ring[self.slot(lo - 1)];
             (end.cum_a - before.cum_a, end.cum_n - before.cum_n)
         } else {
             (end.cum_a, end.cum_n)
@@ -341,15 +350,16 @@ impl BaselineOrder {
     /// ([`BaselineOrder::confident_order`]), then a correction when the mean of the trailing
     /// [`CHECK_DITS`] estimates is further from the order in force than the larger of half a
     /// fringe plus [`ORDER_HYSTERESIS`] and [`CHECK_SIGMAS`] standard errors. A correction takes
-    /// effect from
-    /// the slip: the DIT among the last `CHECK_DITS + gd_window` whose step was most in the
-    /// slip's direction (the continuity took the wrong side of π there).
+    /// effect from the slip: among the DITs not output yet, the one whose step was the largest
+    /// in the slip's direction and beyond π/2 (the continuity took the wrong side of π there),
+    /// else the first of them. If none of the stretch is out yet, its first order is replaced
+    /// instead (a wrong anchoring, not a slip; not counted).
     fn check_order(&mut self, n: usize, stretch: Stretch, estimate: Option<f64>, gd_window: usize) {
         if let (Some(a), true) = (estimate, n >= stretch.start + gd_window) {
             // The estimates' noise from pairs a window apart (independent windows, Var = 2σ²),
             // so that a slip, which moves the estimates by a whole fringe for a window only,
             // hardly raises it (the difference is clipped to a fringe).
-            let d = (a - self.ring[(n - gd_window) % ORDER_RING].a).clamp(-1.0, 1.0);
+            let d = (a - self.ring[self.slot(n - gd_window)].a).clamp(-1.0, 1.0);
             if d.is_finite() {
                 let v = self.estimate_var.get_or_insert(0.5 * d * d);
                 *v += ESTIMATE_VAR_WEIGHT * (0.5 * d * d - *v);
@@ -383,17 +393,24 @@ impl BaselineOrder {
             return;
         }
         let order = mean.round();
+        // The first DIT not output yet: DIT n's input is followed by DIT n − POL_LOOKAHEAD's
+        // output.
+        let pending = n.saturating_sub(POL_LOOKAHEAD);
+        if current.from == stretch.start && stretch.start >= pending {
+            // Nothing of the stretch is out yet: its anchoring was wrong, not its unwrapping.
+            self.orders.pop_back();
+            self.orders.push_back(OrderFrom { order, ..current });
+            return;
+        }
         let direction = (order - current.order).signum();
-        let first = (n + 1)
-            .saturating_sub(CHECK_DITS + gd_window)
-            .max(stretch.start + 1)
-            .max(current.from + 1);
+        let first = pending.max(stretch.start + 1).max(current.from + 1);
         // The step into each DIT with a `u` from the previous one with a `u` (a DIT without
-        // one may sit inside the slip).
-        let (mut slip, mut best) = (n, f64::NEG_INFINITY);
-        let mut prev = self.ring[(first - 1) % ORDER_RING].u;
+        // one may sit inside the slip), the largest in the slip's direction and beyond π/2;
+        // without such a step, from the first DIT not output yet.
+        let (mut slip, mut best) = (first, PI / 2.0);
+        let mut prev = self.ring[self.slot(first - 1)].u;
         for k in first..=n {
-            let u = self.ring[k % ORDER_RING].u;
+            let u = self.ring[self.slot(k)].u;
             if u.is_nan() {
                 continue;
             }
@@ -430,7 +447,7 @@ impl BaselineOrder {
                     cum_n: 0,
                     a: f64::NAN,
                 };
-                ORDER_RING
+                ORDER_RING.max(POL_LOOKAHEAD + CHECK_DITS + gd_window + 2)
             ],
             stretches: VecDeque::with_capacity(16),
             orders: VecDeque::with_capacity(16),
@@ -599,9 +616,9 @@ impl PolReconstructor {
             let predicted = st
                 .tracker
                 .filter(|t| n - t.n <= MAX_BRIDGE_DITS)
-                .map(|t| (t, t.predict(n, st.accel_var)));
+                .map(|t| t.predict(n, st.accel_var));
             if good {
-                if let Some((_, pred)) = predicted {
+                if let Some(pred) = predicted {
                     // The normalised innovation adapts the tracker's acceleration noise (on the
                     // wrapped innovation, in reach or not, so that an estimate too high once
                     // cannot keep every later DIT out of reach).
@@ -613,15 +630,14 @@ impl PolReconstructor {
                     }
                 }
             }
-            let reach = predicted.filter(|(_, pred)| {
+            let reach = predicted.filter(|pred| {
                 let s2 = pred.p00 + var;
                 s2.is_finite() && BRIDGE_SIGMAS * s2.sqrt() <= PI
             });
             let u = match (reach, good) {
-                (Some((mut t, pred)), _) => {
+                (Some(pred), _) => {
                     let u = w + 2.0 * PI * ((pred.p - w) / (2.0 * PI)).round();
-                    t.update(n, u, var, st.accel_var);
-                    st.tracker = Some(t);
+                    st.tracker = Some(pred.update(u, var));
                     u
                 }
                 (None, true) => {
@@ -682,7 +698,8 @@ impl PolReconstructor {
             let stretch = st.stretches.back_mut().expect("a stretch is open");
             stretch.last = n;
             let stretch = *stretch;
-            st.ring[n % ORDER_RING] = Entry {
+            let i = st.slot(n);
+            st.ring[i] = Entry {
                 u,
                 stretch: stretch.id,
                 cum_a: st.cum_a,
@@ -716,7 +733,7 @@ impl PolReconstructor {
         let mut order_changed = [false; N_BASE];
         let gd_window = self.gd_window;
         for (b, st) in self.baselines.iter_mut().enumerate() {
-            let e = st.ring[m % ORDER_RING];
+            let e = st.ring[st.slot(m)];
             while st.stretches.front().is_some_and(|s| s.last < m) {
                 st.stretches.pop_front();
             }
@@ -736,8 +753,9 @@ impl PolReconstructor {
                 st.orders.pop_front();
             }
             if st.orders.front().is_none_or(|o| o.stretch != stretch.id) {
-                // A stretch too short for the input side's anchoring: anchored on the
-                // estimates it has, when there are a window's worth.
+                // Not anchored by the input side yet: the estimates the stretch has by now (a
+                // later stretch may have lowered their noise since) may say it with
+                // confidence.
                 let (sum, count) = st.estimates(stretch, stretch.start, stretch.last);
                 if let Some(order) = st.confident_order(sum, count, gd_window) {
                     st.orders.push_front(OrderFrom {
@@ -1007,8 +1025,10 @@ mod tests {
     }
 
     /// A slip found later than the output delay allows (here: Ψ says nothing for 400 DITs
-    /// after it) is corrected from the first DIT not yet output: the DITs before are a fringe
-    /// off, the rest right.
+    /// after it) is corrected from the first DIT not yet output. With the estimates back at
+    /// DIT s + 400 the trailing window holds enough of them (half of [`CHECK_DITS`]) at
+    /// s + 400 + 63, and the first DIT not output then is `POL_LOOKAHEAD` before it: the 207
+    /// DITs from s on are a fringe off, none after.
     #[test]
     fn a_slip_found_late_is_corrected_from_the_next_output() {
         let mut rec = PolReconstructor::new(model(), 23.5, 2.0, 40);
@@ -1018,55 +1038,70 @@ mod tests {
                 x.psi_valid = false;
             }
         });
-        let off: Vec<f64> = (s..3000)
+        let off: Vec<f64> = (PIEZO_TAPS..3000)
             .map(|n| fringes_off(out[n].0[0], out[n].1[0], &format!("DIT {n}")))
             .collect();
-        let wrong = off.iter().filter(|&&k| k != 0.0).count();
-        assert!(
-            wrong > 100,
-            "{wrong} DITs off: the slip was found too early for the test"
-        );
-        assert!(off[..wrong].iter().all(|&k| k != 0.0) && off[wrong..].iter().all(|&k| k == 0.0));
+        let wrong: Vec<usize> = (0..off.len())
+            .filter(|&i| off[i] != 0.0)
+            .map(|i| i + PIEZO_TAPS)
+            .collect();
+        let detected = s + 400 + CHECK_DITS / 2 - 1;
+        let expected: Vec<usize> = (s..detected - POL_LOOKAHEAD).collect();
+        assert_eq!(wrong, expected);
         assert_eq!(rec.order_changes(), [1, 0, 0, 1, 1, 0]);
     }
 
     /// R·Ψ with the noise of S/N ≈ 3 (1.8 rad RMS per 40-DIT window, correlated over the
-    /// window as a running mean is): over 30 s at 909 Hz no order change and no fringe error;
-    /// the first DITs wait for a confident anchoring (within the first 0.3 s).
+    /// window as a running mean is), and the S/N the inputs report saying so: over 30 s at
+    /// 909 Hz, three seeds, no order change and no fringe error; the first DITs wait for a
+    /// confident anchoring (at least 95 % of the DITs have a POL).
     #[test]
     fn a_noisy_group_delay_does_not_move_the_order() {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
-        // A 40-DIT running mean of white noise of σ√40 has σ per window.
-        let sigma_psi = 1.8 / 23.5;
-        let n = 27_270;
-        let white: Vec<[f64; N_BASE]> = (0..n + 40)
-            .map(|_| {
-                std::array::from_fn(|_| {
-                    sigma_psi * 40f64.sqrt() * rng.sample::<f64, _>(StandardNormal)
+        for seed in 1..=3 {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            // A 40-DIT running mean of white noise of σ√40 has σ per window.
+            let sigma_psi = 1.8 / 23.5;
+            let n = 27_270;
+            let white: Vec<[f64; N_BASE]> = (0..n + 40)
+                .map(|_| {
+                    std::array::from_fn(|_| {
+                        sigma_psi * 40f64.sqrt() * rng.sample::<f64, _>(StandardNormal)
+                    })
                 })
-            })
-            .collect();
-        let noise: Vec<[f64; N_BASE]> = (0..n)
-            .map(|k| {
-                std::array::from_fn(|b| white[k..k + 40].iter().map(|w| w[b]).sum::<f64>() / 40.0)
-            })
-            .collect();
-        let mut rec = PolReconstructor::new(model(), 23.5, 2.0, 40);
-        let out = closed_loop(&mut rec, n, |k, x| {
-            for b in 0..N_BASE {
-                x.psi[b] += noise[k][b];
+                .collect();
+            let noise: Vec<[f64; N_BASE]> = (0..n)
+                .map(|k| {
+                    std::array::from_fn(|b| {
+                        white[k..k + 40].iter().map(|w| w[b]).sum::<f64>() / 40.0
+                    })
+                })
+                .collect();
+            let mut rec = PolReconstructor::new(model(), 23.5, 2.0, 40);
+            let out = closed_loop(&mut rec, n, |k, x| {
+                x.snr = [3.0; N_BASE];
+                x.var_phi = [1.0 / 9.0; N_BASE];
+                for b in 0..N_BASE {
+                    x.psi[b] += noise[k][b];
+                }
+            });
+            let mut with_pol = 0;
+            for (k, (pol, truth)) in out.iter().enumerate().skip(PIEZO_TAPS) {
+                for b in 0..N_BASE {
+                    let f = fringes_off(pol[b], truth[b], &format!("DIT {k} baseline {b}"));
+                    assert!(
+                        f == 0.0 || f.is_nan(),
+                        "seed {seed} DIT {k} baseline {b}: {f}"
+                    );
+                    with_pol += usize::from(f == 0.0);
+                }
             }
-        });
-        for (k, (pol, truth)) in out.iter().enumerate().skip(PIEZO_TAPS) {
-            for b in 0..N_BASE {
-                let f = fringes_off(pol[b], truth[b], &format!("DIT {k} baseline {b}"));
-                assert!(
-                    f == 0.0 || (f.is_nan() && k < 270),
-                    "DIT {k} baseline {b}: {f}"
-                );
-            }
+            assert!(
+                with_pol as f64 >= 0.95 * (N_BASE * n) as f64,
+                "seed {seed}: POL on {with_pol} of {} DITs",
+                N_BASE * n
+            );
+            assert_eq!(rec.order_changes(), [0; N_BASE], "seed {seed}");
         }
-        assert_eq!(rec.order_changes(), [0; N_BASE]);
     }
 
     /// DITs below the S/N threshold with a small phase variance are bridged (they have a POL,

@@ -12,6 +12,9 @@
 //!   DIT long; a word changing every DIT is no schedule). The first DIT of the exposure may be a
 //!   frame's last.
 //!
+//! A single DIT without a usable word between two DITs of one pattern keeps that pattern
+//! (*inherited*: a lost OPDC row does not end a science frame).
+//!
 //! - pattern 0 held for longer than two science DITs: `STEPS` holds no modulation there (it
 //!   stopped, or the column is not filled), and the DITs after the first two science DITs of
 //!   the run follow the DIT rule, set point included (*unmodulated*).
@@ -33,7 +36,8 @@
 //! source (`STEPS` or the DIT rule) stays the same. The sum runs over the stretch's DITs up to
 //! [`POL_LOOKAHEAD`] − 1 after the DIT (the whole stretch when it ends within them): outputs
 //! come [`POL_LOOKAHEAD`] DITs after their input, as the POL's do, so the two are emitted
-//! together. A DIT in no stretch has no residual (NaN). The residual includes the piezo's
+//! together. A DIT in no stretch, or in one of fewer than [`MIN_STRETCH_DITS`] DITs (whose own
+//! mean would leave it no residual), has no residual (NaN). The residual includes the piezo's
 //! transient after each pattern switch: it is OPD error the recorded loop had.
 
 use crate::analysis::pol::POL_LOOKAHEAD;
@@ -41,6 +45,9 @@ use crate::geometry::{pistons_to_opd, wrap, N_BASE, N_TEL};
 use crate::rt::gd::MODULATION_PATTERNS;
 use num_complex::Complex64;
 use std::collections::VecDeque;
+
+/// A tracking stretch shorter than this has no residual.
+pub const MIN_STRETCH_DITS: usize = 8;
 
 /// Where a DIT's set point modulation (and science frame) comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
@@ -116,6 +123,9 @@ pub struct SetPointCounts {
     /// … of which pattern 0 held for longer than two science DITs (no modulation recorded
     /// there), after the first two.
     pub steps_unmodulated: u64,
+    /// DITs without a usable word (no row, or none of the patterns) alone between two DITs of
+    /// one pattern: they keep it (counted in `dits_steps`).
+    pub steps_inherited: u64,
     /// Frames cut from a recorded pattern held for longer than two science DITs.
     pub long_frames_cut: u64,
     /// Science frames, and those on the recorded `STEPS`.
@@ -137,17 +147,33 @@ enum Steps {
 /// `[π, π, 0, 0]` is pattern 1 as `[π/2, π/2, −π/2, −π/2]` is).
 pub fn pattern_of(steps: &[f64; N_TEL]) -> Option<usize> {
     let m = pistons_to_opd(steps);
-    MODULATION_PATTERNS.iter().position(|p| {
-        let mp = pistons_to_opd(p);
-        (0..N_BASE).all(|b| wrap(m[b] - mp[b]).abs() < 1e-6)
-    })
+    (0..MODULATION_PATTERNS.len())
+        .find(|&k| (0..N_BASE).all(|b| wrap(m[b] - PATTERN_PHASES[k][b]).abs() < 1e-6))
 }
+
+/// `M·u` of the patterns of Eq. "eq:seq": `u_j − u_i` on baseline (i, j).
+const PATTERN_PHASES: [[f64; N_BASE]; 4] = {
+    let mut out = [[0.0; N_BASE]; 4];
+    let mut k = 0;
+    while k < 4 {
+        let mut b = 0;
+        while b < N_BASE {
+            let (i, j) = crate::geometry::BASELINES[b];
+            out[k][b] = MODULATION_PATTERNS[k][j] - MODULATION_PATTERNS[k][i];
+            b += 1;
+        }
+        k += 1;
+    }
+    out
+};
 
 #[derive(Debug, Clone, Copy)]
 struct Pending {
     input: SetPointInput,
     class: Steps,
     source: SetPointSource,
+    /// The recorded pattern of the set point (`None`: the DIT rule's).
+    pattern: Option<usize>,
     /// Per baseline: `Φ − Ref_Φ − M u_mod` wrapped, and the stretch (0: none).
     x: [f64; N_BASE],
     stretch: [u64; N_BASE],
@@ -165,10 +191,11 @@ pub struct SetPointTracker {
     /// The previous finalized DIT's raw class, source and recorded tags, and the DITs of the
     /// run of its class so far.
     prev_class: Option<Steps>,
+    run_pattern: Option<usize>,
     run_len: u64,
     prev: Option<Pending>,
-    /// Stretch sums in the ring, per baseline, and the next stretch number.
-    stretches: Vec<VecDeque<(u64, Complex64)>>,
+    /// Stretch sums and DIT counts in the ring, per baseline, and the next stretch number.
+    stretches: Vec<VecDeque<(u64, Complex64, u32)>>,
     next_stretch: u64,
     /// Output side.
     frame: Option<u64>,
@@ -191,6 +218,7 @@ impl SetPointTracker {
             pushed: 0,
             finalized: 0,
             prev_class: None,
+            run_pattern: None,
             run_len: 0,
             prev: None,
             stretches: vec![VecDeque::with_capacity(8); N_BASE],
@@ -217,6 +245,7 @@ impl SetPointTracker {
             input: *input,
             class,
             source: SetPointSource::DitRule,
+            pattern: None,
             x: [f64::NAN; N_BASE],
             stretch: [0; N_BASE],
         });
@@ -245,45 +274,66 @@ impl SetPointTracker {
         let prev = self.prev;
         let p = &mut self.ring[i];
         self.prev_class = Some(p.class);
-        self.run_len = if prev_class == Some(p.class) {
+        // A single DIT without a usable word between two of one pattern keeps that pattern: a
+        // lost OPDC row does not end a science frame.
+        let inherited = match (prev_class, p.class, next) {
+            (Some(Steps::Pattern(k)), Steps::Missing | Steps::Invalid, Some(Steps::Pattern(l)))
+                if k == l =>
+            {
+                Some(k)
+            }
+            _ => None,
+        };
+        let pattern = match p.class {
+            Steps::Pattern(k) => Some(k),
+            _ => inherited,
+        };
+        self.run_len = if pattern.is_some() && pattern == self.run_pattern {
             self.run_len + 1
         } else {
             1
         };
-        let source = match p.class {
-            Steps::Pattern(0) if self.run_len > 2 * self.frame_dits => {
+        self.run_pattern = pattern;
+        let pattern = match (p.class, pattern) {
+            _ if inherited.is_some() => {
+                self.counts.steps_inherited += 1;
+                inherited
+            }
+            (_, Some(0)) if self.run_len > 2 * self.frame_dits => {
                 // Pattern 0 held beyond two science DITs: `STEPS` holds no modulation there.
                 self.counts.steps_unmodulated += 1;
-                SetPointSource::DitRule
+                None
             }
-            Steps::Pattern(k) => {
+            (Steps::Pattern(k), _) => {
                 let flicker = prev_class.is_some_and(|c| c != p.class)
                     && next.is_some_and(|c| c != Steps::Pattern(k));
                 if flicker {
                     self.counts.steps_flicker += 1;
-                    SetPointSource::DitRule
+                    None
                 } else {
-                    SetPointSource::Steps
+                    Some(k)
                 }
             }
-            Steps::Missing => {
+            (Steps::Missing, _) => {
                 self.counts.steps_missing += 1;
-                SetPointSource::DitRule
+                None
             }
-            Steps::Invalid => {
+            (Steps::Invalid, _) => {
                 self.counts.steps_invalid += 1;
-                SetPointSource::DitRule
+                None
             }
         };
+        let source = match pattern {
+            Some(_) => SetPointSource::Steps,
+            None => SetPointSource::DitRule,
+        };
         p.source = source;
+        p.pattern = pattern;
         match source {
             SetPointSource::Steps => self.counts.dits_steps += 1,
             SetPointSource::DitRule => self.counts.dits_dit_rule += 1,
         }
-        let u_mod = match (source, p.class) {
-            (SetPointSource::Steps, Steps::Pattern(k)) => MODULATION_PATTERNS[k],
-            _ => p.input.dit_rule_u_mod,
-        };
+        let u_mod = pattern.map_or(p.input.dit_rule_u_mod, |k| MODULATION_PATTERNS[k]);
         let m = pistons_to_opd(&u_mod);
         let inp = &p.input;
         for b in 0..N_BASE {
@@ -304,9 +354,10 @@ impl SetPointTracker {
             if continues {
                 let last = sums.back_mut().expect("the open stretch");
                 last.1 += phasor;
+                last.2 += 1;
                 p.stretch[b] = last.0;
             } else {
-                sums.push_back((self.next_stretch, phasor));
+                sums.push_back((self.next_stretch, phasor, 1));
                 p.stretch[b] = self.next_stretch;
                 self.next_stretch += 1;
             }
@@ -317,14 +368,10 @@ impl SetPointTracker {
     fn output_next(&mut self) -> SetPointOutput {
         let index = self.pushed - self.ring.len();
         let p = self.ring.pop_front().expect("a DIT to output");
-        let u_mod = match (p.source, p.class) {
-            (SetPointSource::Steps, Steps::Pattern(k)) => MODULATION_PATTERNS[k],
-            _ => p.input.dit_rule_u_mod,
-        };
-        let key = match (p.source, p.class) {
-            (SetPointSource::Steps, Steps::Pattern(k)) => k as u64,
-            _ => p.input.dit_rule_frame,
-        };
+        let u_mod = p
+            .pattern
+            .map_or(p.input.dit_rule_u_mod, |k| MODULATION_PATTERNS[k]);
+        let key = p.pattern.map_or(p.input.dit_rule_frame, |k| k as u64);
         let mut new_frame = self
             .last_out
             .is_none_or(|(s, _, k)| s != p.source || k != key);
@@ -354,8 +401,13 @@ impl SetPointTracker {
             while sums.front().is_some_and(|s| s.0 < id) {
                 sums.pop_front();
             }
-            if let Some(&(_, sum)) = sums.front() {
-                residual[b] = wrap(p.x[b] - sum.arg());
+            match sums.front() {
+                // Too short a stretch says little of its offset: the mean of a few DITs is
+                // the DITs themselves (one alone would have a residual of exactly 0).
+                Some(&(_, sum, count)) if count as usize >= MIN_STRETCH_DITS => {
+                    residual[b] = wrap(p.x[b] - sum.arg());
+                }
+                _ => {}
             }
         }
         SetPointOutput {
@@ -432,16 +484,18 @@ mod tests {
         assert_eq!((c.dits_steps, c.dits_dit_rule, c.frames), (1000, 0, 101));
     }
 
-    /// A word that is no pattern, a missing row and a one-DIT pattern fall back to the DIT rule
-    /// for those DITs, counted; a non-zero pattern held for long is cut every two science DITs;
-    /// pattern 0 held for long is no modulation: the DIT rule after two science DITs.
+    /// A word that is no pattern alone between two DITs of one pattern keeps it; two missing
+    /// rows and a one-DIT pattern fall back to the DIT rule for those DITs, counted; a non-zero
+    /// pattern held for long is cut every two science DITs; pattern 0 held for long is no
+    /// modulation: the DIT rule after two science DITs.
     #[test]
     fn bad_steps_fall_back_to_the_dit_rule() {
         let mut tr = SetPointTracker::new(0.011, 909.0);
         let p = |k: usize| Some(decode_steps(encode_steps(&MODULATION_PATTERNS[k])));
         let mut inputs: Vec<SetPointInput> = (0..140).map(|_| input(p(1), [0.0; N_BASE])).collect();
-        inputs[20].steps = Some([0.1, 0.0, 0.0, 0.0]);
+        inputs[15].steps = Some([0.1, 0.0, 0.0, 0.0]);
         inputs[30].steps = None;
+        inputs[31].steps = None;
         inputs[40].steps = p(2);
         for (n, x) in inputs.iter_mut().enumerate() {
             if (60..100).contains(&n) {
@@ -452,18 +506,31 @@ mod tests {
             x.dit_rule_frame = n as u64 / 10;
         }
         let out = run(&mut tr, &inputs);
-        for n in [20, 30, 40] {
+        assert_eq!(out[15].source, SetPointSource::Steps);
+        assert_eq!(out[15].u_mod, MODULATION_PATTERNS[1]);
+        assert_eq!(out[15].science_frame, out[14].science_frame);
+        assert_eq!(out[16].science_frame, out[14].science_frame);
+        for n in [30, 31, 40] {
             assert_eq!(out[n].source, SetPointSource::DitRule, "DIT {n}");
-            assert_ne!(out[n].science_frame, out[n - 1].science_frame);
-            assert_ne!(out[n].science_frame, out[n + 1].science_frame);
         }
+        assert_ne!(out[30].science_frame, out[29].science_frame);
+        assert_ne!(out[40].science_frame, out[39].science_frame);
+        assert_eq!(out[30].science_frame, out[31].science_frame);
+        assert_ne!(out[41].science_frame, out[40].science_frame);
         let c = tr.counts();
         assert_eq!(
-            (c.steps_invalid, c.steps_missing, c.steps_flicker),
-            (1, 1, 1)
+            (
+                c.steps_inherited,
+                c.steps_missing,
+                c.steps_flicker,
+                c.steps_invalid
+            ),
+            (1, 2, 1, 0)
         );
-        // 40 DITs of pattern 3: frames of 20 DITs.
-        assert_eq!(c.long_frames_cut, 1);
+        // The first 30 DITs of pattern 1 (DIT 15 kept it) and 40 DITs of pattern 3: frames of
+        // 20 DITs.
+        assert_eq!(c.long_frames_cut, 2);
+        assert_eq!(out[19].science_frame + 1, out[20].science_frame);
         assert_eq!(out[79].science_frame + 1, out[80].science_frame);
         // 40 DITs of pattern 0: 20 recorded, then the DIT rule (its frames, every 10 DITs).
         assert_eq!(c.steps_unmodulated, 20);
@@ -480,6 +547,25 @@ mod tests {
         let alt: Vec<_> = (0..50).map(|n| input(p(n % 4), [0.0; N_BASE])).collect();
         run(&mut tr, &alt);
         assert_eq!(tr.counts().steps_flicker, 48);
+    }
+
+    /// A tracking stretch of fewer than [`MIN_STRETCH_DITS`] DITs has no residual (its own
+    /// mean would make it 0).
+    #[test]
+    fn short_stretches_have_no_residual() {
+        let mut tr = SetPointTracker::new(0.5, 909.0);
+        let steps = Some(decode_steps(encode_steps(&MODULATION_PATTERNS[1])));
+        let inputs: Vec<SetPointInput> = (0..600)
+            .map(|n| {
+                let mut x = input(steps, [0.4; N_BASE]);
+                // Baseline 12 tracked for 5 DITs only, then for 300.
+                x.tracked[0] = (100..105).contains(&n) || (200..500).contains(&n);
+                x
+            })
+            .collect();
+        let out = run(&mut tr, &inputs);
+        assert!(out[100..105].iter().all(|o| o.residual[0].is_nan()));
+        assert!(out[200..500].iter().all(|o| o.residual[0].abs() < 1e-12));
     }
 
     /// A pattern is recognised by its baseline phases: a piston common to the beams is none.

@@ -813,7 +813,8 @@ pub struct Summary {
 /// The Welch estimate of `psd.parquet` (Hann, 50 % overlap, DESIGN.md §5).
 #[derive(Debug, Clone, Copy, Serialize)]
 pub struct PsdSummary {
-    /// First DIT in the spectra: the first with a complete POL.
+    /// First DIT in the spectra: the first with a complete POL where the loop tracks and every
+    /// tracked baseline has a residual.
     pub first_dit: usize,
     /// Segment length used: `--nperseg`, or the DITs from `first_dit` on when fewer.
     pub nperseg: usize,
@@ -1118,6 +1119,12 @@ fn set_point_notes(stats: &ReplayStats, notes: &mut Vec<String>) {
             c.steps_unmodulated
         ));
     }
+    if c.steps_inherited > 0 {
+        notes.push(format!(
+            "{} DIT(s) without a usable STEPS word alone between two of one pattern kept it",
+            c.steps_inherited
+        ));
+    }
     if c.long_frames_cut > 0 {
         notes.push(format!(
             "STEPS held one pattern for longer than two science DITs: {} frame(s) cut there \
@@ -1349,7 +1356,9 @@ impl Products {
                     "no PSD: only {n} DITs with a complete POL, fewer than the {MIN_PSD_SEGMENT} \
                      a spectrum needs"
                 ),
-                None => "no PSD: no DIT with a complete POL".into(),
+                None => "no PSD: no DIT with a complete POL while the loop tracked (the \
+                         spectra start there: the residual exists on tracked DITs only)"
+                    .into(),
             });
         }
         notes.extend(vis_note);
