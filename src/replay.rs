@@ -39,7 +39,6 @@ use crate::io::recording::{decode_steps, FrameBlock, IoError, Opdc, Recording};
 use crate::rt::estimators::{is_left_out, Estimates, Estimator};
 use crate::rt::{Core, CoreError, CoreState, Telemetry, TrackState};
 use num_complex::Complex64;
-use std::collections::VecDeque;
 use std::f64::consts::PI;
 
 /// Frames read per block.
@@ -641,15 +640,12 @@ pub fn run(
                     }
                 }
                 pending.push(
-                    OwnedDit {
-                        index,
-                        time_us,
-                        telemetry: tm,
-                        recorded,
-                        gd_jump,
-                        after_gap,
-                        ..OwnedDit::waiting()
-                    },
+                    index,
+                    time_us,
+                    &tm,
+                    recorded,
+                    gd_jump,
+                    after_gap,
                     coherent,
                     &got.channel[i * nf..(i + 1) * nf],
                 );
@@ -750,49 +746,78 @@ impl OwnedDit {
 const PENDING_SLOTS: usize = POL_LOOKAHEAD + 1;
 
 /// The DITs waiting for their POL and set point, which come [`POL_LOOKAHEAD`] DITs after their
-/// input: a fixed ring (the DITs and their fluxes, `nc` and `nf` values each), filled in order.
+/// input: a fixed ring of slots (the DITs and their fluxes, `nc` and `nf` values each), filled
+/// and emitted in order, each DIT written once into its slot and lent to the observer from there.
 struct Pending {
-    dits: VecDeque<OwnedDit>,
+    slots: Vec<OwnedDit>,
     coherent: Vec<Complex64>,
     channel: Vec<f64>,
     nc: usize,
     nf: usize,
+    /// DITs pushed and emitted.
+    pushed: usize,
+    emitted: usize,
 }
 
 impl Pending {
     fn new(nc: usize, nf: usize) -> Pending {
         Pending {
-            dits: VecDeque::with_capacity(PENDING_SLOTS),
+            slots: vec![OwnedDit::waiting(); PENDING_SLOTS],
             coherent: vec![Complex64::default(); PENDING_SLOTS * nc],
             channel: vec![0.0; PENDING_SLOTS * nf],
             nc,
             nf,
+            pushed: 0,
+            emitted: 0,
         }
     }
 
-    fn push(&mut self, d: OwnedDit, coherent: &[Complex64], channel: &[f64]) {
-        let s = d.index % PENDING_SLOTS;
+    /// The next DIT, into its slot (the fields its POL and set point fill stay until then).
+    #[allow(clippy::too_many_arguments)]
+    fn push(
+        &mut self,
+        index: usize,
+        time_us: i64,
+        telemetry: &Telemetry,
+        recorded: Option<RecordedRow>,
+        gd_jump: [bool; N_BASE],
+        after_gap: bool,
+        coherent: &[Complex64],
+        channel: &[f64],
+    ) {
+        let s = self.pushed % PENDING_SLOTS;
+        self.pushed += 1;
         self.coherent[s * self.nc..(s + 1) * self.nc].copy_from_slice(coherent);
         self.channel[s * self.nf..(s + 1) * self.nf].copy_from_slice(channel);
-        self.dits.push_back(d);
+        let d = &mut self.slots[s];
+        d.index = index;
+        d.time_us = time_us;
+        d.telemetry = *telemetry;
+        d.recorded = recorded;
+        d.gd_jump = gd_jump;
+        d.after_gap = after_gap;
     }
 
-    /// The oldest DIT, completed with its POL and set point, to the observer.
+    /// The oldest DIT not emitted, completed with its POL and set point, to the observer.
     fn emit(
         &mut self,
         pol: PolOutput,
         set_point: SetPointOutput,
         observer: &mut dyn ReplayObserver,
     ) -> Result<(), ReplayError> {
-        let mut d = self.dits.pop_front().ok_or_else(|| {
-            ReplayError::Mismatch("POL output without a pending DIT (internal error)".into())
-        })?;
+        if self.emitted == self.pushed {
+            return Err(ReplayError::Mismatch(
+                "POL output without a pending DIT (internal error)".into(),
+            ));
+        }
+        let s = self.emitted % PENDING_SLOTS;
+        self.emitted += 1;
+        let d = &mut self.slots[s];
         d.pol = pol;
         d.residual = set_point.residual;
         d.science_frame = set_point.science_frame;
         d.set_point_u_mod = set_point.u_mod;
         d.set_point = set_point.source;
-        let s = d.index % PENDING_SLOTS;
         observer
             .dit(&d.record(
                 &self.coherent[s * self.nc..(s + 1) * self.nc],

@@ -72,8 +72,10 @@ const ESTIMATE_SIGMA_AT_SNR_1: f64 = 0.86;
 const ESTIMATE_VAR_MIN: f64 = 1e-4;
 const ESTIMATE_VAR_MAX: f64 = 1.0;
 const ESTIMATE_VAR_WEIGHT: f64 = 0.005;
-/// The trailing window (DITs) of order estimates compared with the order in use at each DIT.
+/// The trailing window (DITs) of order estimates compared with the order in use.
 pub const CHECK_DITS: usize = 128;
+/// The order is checked every this many DITs (the estimates' noise is followed at every one).
+pub const CHECK_STRIDE: usize = 8;
 /// Margin beyond half a fringe (in fringes) before the order in use is corrected: the mean of
 /// the estimates hovers near 0.5 for a few DITs after a slip, and one correction is made, not a
 /// flicker of them.
@@ -89,7 +91,8 @@ const BRIDGE_SIGMAS: f64 = 3.0;
 /// The longest run of DITs below the threshold a stretch survives.
 pub const MAX_BRIDGE_DITS: usize = 128;
 /// The tracker's acceleration noise: start (rad²/DIT³), bounds, and the rate at which the
-/// normalised innovation adapts it (a factor `exp(rate·(ν²/S − 1))` per good DIT).
+/// normalised innovation adapts it (a factor `1 + rate·(ν²/S − 1)` per good DIT, ν²/S at most
+/// 9).
 const ACCEL_VAR_START: f64 = 1e-3;
 const ACCEL_VAR_MIN: f64 = 1e-8;
 const ACCEL_VAR_MAX: f64 = 10.0;
@@ -127,12 +130,13 @@ impl PhaseTracker {
     /// The state propagated to DIT `m` (≥ the last update), with acceleration noise `qa`.
     fn predict(&self, m: usize, qa: f64) -> PhaseTracker {
         let k = (m - self.n) as f64;
+        let qk = qa * k;
         PhaseTracker {
             p: self.p + k * self.v,
             v: self.v,
-            p00: self.p00 + 2.0 * k * self.p01 + k * k * self.p11 + qa * k * k * k / 3.0,
-            p01: self.p01 + k * self.p11 + qa * k * k / 2.0,
-            p11: self.p11 + qa * k,
+            p00: self.p00 + k * (2.0 * self.p01 + k * (self.p11 + qk * (1.0 / 3.0))),
+            p01: self.p01 + k * (self.p11 + 0.5 * qk),
+            p11: self.p11 + qk,
             n: m,
         }
     }
@@ -249,6 +253,8 @@ struct BaselineOrder {
     window_sum: f64,
     window_count: usize,
     window_span: usize,
+    /// The slot of `window` the next DIT takes.
+    window_pos: usize,
     ring: Vec<Entry>,
     stretches: VecDeque<Stretch>,
     /// The orders decided on the input side, in DIT order; the output side takes the one in
@@ -280,13 +286,15 @@ pub struct PolMissing {
 impl BaselineOrder {
     /// DIT `n`'s place in the ring.
     fn slot(&self, n: usize) -> usize {
-        n % self.ring.len()
+        // The ring's length is a power of two.
+        n & (self.ring.len() - 1)
     }
 
     /// DIT `n`'s total phase (NaN: none) into the group-delay window of the open stretch.
-    fn push_window(&mut self, n: usize, total: f64) {
+    fn push_window(&mut self, total: f64) {
         let w_len = self.window.len();
-        let slot = n % w_len;
+        let slot = self.window_pos;
+        self.window_pos = if slot + 1 == w_len { 0 } else { slot + 1 };
         if self.window_span == w_len {
             let old = self.window[slot];
             if old.is_finite() {
@@ -365,6 +373,11 @@ impl BaselineOrder {
                 *v += ESTIMATE_VAR_WEIGHT * (0.5 * d * d - *v);
             }
         }
+        // The decisions every few DITs: a slip is still placed at its DIT, an anchoring comes
+        // a few DITs later, both well within the lookahead.
+        if !n.is_multiple_of(CHECK_STRIDE) {
+            return;
+        }
         let current = self
             .orders
             .back()
@@ -439,6 +452,7 @@ impl BaselineOrder {
             window_sum: 0.0,
             window_count: 0,
             window_span: 0,
+            window_pos: 0,
             ring: vec![
                 Entry {
                     u: f64::NAN,
@@ -447,7 +461,8 @@ impl BaselineOrder {
                     cum_n: 0,
                     a: f64::NAN,
                 };
-                ORDER_RING.max(POL_LOOKAHEAD + CHECK_DITS + gd_window + 2)
+                ORDER_RING
+                    .max((POL_LOOKAHEAD + CHECK_DITS + gd_window + 2).next_power_of_two())
             ],
             stretches: VecDeque::with_capacity(16),
             orders: VecDeque::with_capacity(16),
@@ -604,7 +619,7 @@ impl PolReconstructor {
                 if !usable || st.tracker.is_some_and(|t| n - t.n > MAX_BRIDGE_DITS) {
                     st.tracker = None;
                 }
-                st.push_window(n, f64::NAN);
+                st.push_window(f64::NAN);
                 st.mark_missing(n);
                 st.missing.unusable += 1;
                 continue;
@@ -625,14 +640,15 @@ impl PolReconstructor {
                     let e = wrap(w - pred.p);
                     let nis = (e * e / (pred.p00 + var)).min(9.0);
                     if nis.is_finite() {
-                        st.accel_var = (st.accel_var * (ACCEL_ADAPT * (nis - 1.0)).exp())
+                        st.accel_var = (st.accel_var * (1.0 + ACCEL_ADAPT * (nis - 1.0)))
                             .clamp(ACCEL_VAR_MIN, ACCEL_VAR_MAX);
                     }
                 }
             }
             let reach = predicted.filter(|pred| {
                 let s2 = pred.p00 + var;
-                s2.is_finite() && BRIDGE_SIGMAS * s2.sqrt() <= PI
+                // 3σ ≤ π, squared.
+                s2.is_finite() && BRIDGE_SIGMAS * BRIDGE_SIGMAS * s2 <= PI * PI
             });
             let u = match (reach, good) {
                 (Some(pred), _) => {
@@ -662,13 +678,13 @@ impl PolReconstructor {
                     if st.tracker.is_some_and(|t| n - t.n > MAX_BRIDGE_DITS) {
                         st.tracker = None;
                     }
-                    st.push_window(n, f64::NAN);
+                    st.push_window(f64::NAN);
                     st.mark_missing(n);
                     st.missing.out_of_reach += 1;
                     continue;
                 }
             };
-            st.push_window(n, u + actuator_phase[b] + x.ref_phi[b]);
+            st.push_window(u + actuator_phase[b] + x.ref_phi[b]);
             let estimate = if st.window_span == w_len
                 && 2 * st.window_count >= w_len
                 && x.psi_valid
@@ -1027,8 +1043,9 @@ mod tests {
     /// A slip found later than the output delay allows (here: Ψ says nothing for 400 DITs
     /// after it) is corrected from the first DIT not yet output. With the estimates back at
     /// DIT s + 400 the trailing window holds enough of them (half of [`CHECK_DITS`]) at
-    /// s + 400 + 63, and the first DIT not output then is `POL_LOOKAHEAD` before it: the 207
-    /// DITs from s on are a fringe off, none after.
+    /// s + 400 + 63, checked at the next multiple of [`CHECK_STRIDE`], and the first DIT not
+    /// output then is `POL_LOOKAHEAD` before it: the DITs from s to there are a fringe off,
+    /// none after.
     #[test]
     fn a_slip_found_late_is_corrected_from_the_next_output() {
         let mut rec = PolReconstructor::new(model(), 23.5, 2.0, 40);
@@ -1045,7 +1062,8 @@ mod tests {
             .filter(|&i| off[i] != 0.0)
             .map(|i| i + PIEZO_TAPS)
             .collect();
-        let detected = s + 400 + CHECK_DITS / 2 - 1;
+        // The order is checked on DITs that are multiples of CHECK_STRIDE.
+        let detected = (s + 400 + CHECK_DITS / 2 - 1).next_multiple_of(CHECK_STRIDE);
         let expected: Vec<usize> = (s..detected - POL_LOOKAHEAD).collect();
         assert_eq!(wrong, expected);
         assert_eq!(rec.order_changes(), [1, 0, 0, 1, 1, 0]);

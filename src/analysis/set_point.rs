@@ -28,9 +28,11 @@
 //! between the recorded loop's reference vector and the re-run's) is not recorded but constant
 //! while a baseline tracks. So, per baseline,
 //!
-//! `residual = wrap(Φ − Ref_Φ − M·u_mod − c)`, `c = arg Σ exp(i(Φ − Ref_Φ − M·u_mod))`,
+//! `residual = wrap(Φ − Ref_Φ − M·u_mod − c)`, `c` the mean of `wrap(Φ − Ref_Φ − M·u_mod)`
 //!
-//! the circular mean over the baseline's *tracking stretch*: a run of DITs where the re-run core
+//! over the baseline's *tracking stretch*, taken on the circle (the values unwrapped about a
+//! reference that follows the mean, `StretchMean`: the circular mean to second order in the
+//! residual's scatter, with no trigonometry per DIT): a run of DITs where the re-run core
 //! tracks the baseline (TRACKING, weight > 0), its outputs measured something (not left out), the
 //! recorded `STATE` and the baseline's `BASELINE_STATE` bit do not change, and the set point's
 //! source (`STEPS` or the DIT rule) stays the same. The sum runs over the stretch's DITs up to
@@ -43,11 +45,26 @@
 use crate::analysis::pol::POL_LOOKAHEAD;
 use crate::geometry::{pistons_to_opd, wrap, N_BASE, N_TEL};
 use crate::rt::gd::MODULATION_PATTERNS;
-use num_complex::Complex64;
 use std::collections::VecDeque;
 
 /// A tracking stretch shorter than this has no residual.
 pub const MIN_STRETCH_DITS: usize = 8;
+
+impl Pending {
+    const EMPTY: Pending = Pending {
+        dit_rule_frame: 0,
+        dit_rule_u_mod: [0.0; N_TEL],
+        phi_ref: [0.0; N_BASE],
+        usable: [false; N_BASE],
+        recorded_state: None,
+        recorded_baseline_state: None,
+        class: Steps::Missing,
+        source: SetPointSource::DitRule,
+        pattern: None,
+        x: [f64::NAN; N_BASE],
+        stretch: [0; N_BASE],
+    };
+}
 
 /// Where a DIT's set point modulation (and science frame) comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
@@ -167,9 +184,66 @@ const PATTERN_PHASES: [[f64; N_BASE]; 4] = {
     out
 };
 
+/// What the next DIT's stretches continue from: the previous finalized DIT's source, recorded
+/// tags and stretches.
+#[derive(Debug, Clone, Copy)]
+struct Tags {
+    source: SetPointSource,
+    state: Option<i32>,
+    baseline_state: Option<i32>,
+    stretch: [u64; N_BASE],
+}
+
+/// The mean offset of a tracking stretch, without trigonometry per DIT: the values unwrapped
+/// about a reference, which moves to the mean whenever the count reaches a power of two (the
+/// values already in keep their sum, now 0 about the new reference), so that values are
+/// unwrapped about a mean that is good to a fraction of their scatter after a few DITs. For a
+/// residual scatter well below π this is the circular mean to second order in the scatter.
+#[derive(Debug, Clone, Copy)]
+struct StretchMean {
+    id: u64,
+    reference: f64,
+    sum: f64,
+    count: u32,
+}
+
+impl StretchMean {
+    fn new(id: u64, x: f64) -> Self {
+        StretchMean {
+            id,
+            reference: x,
+            sum: 0.0,
+            count: 1,
+        }
+    }
+
+    fn add(&mut self, x: f64) {
+        self.sum += wrap(x - self.reference);
+        self.count += 1;
+        if self.count.is_power_of_two() {
+            self.reference = self.mean();
+            self.sum = 0.0;
+        }
+    }
+
+    fn mean(&self) -> f64 {
+        self.reference + self.sum / f64::from(self.count)
+    }
+}
+
+/// Slots of the tracker's ring.
+const RING: usize = (POL_LOOKAHEAD + 2).next_power_of_two();
+
 #[derive(Debug, Clone, Copy)]
 struct Pending {
-    input: SetPointInput,
+    /// What the DIT's input says that is needed after it: the DIT rule's frame and modulation,
+    /// `Φ − Ref_Φ`, whether the baseline is tracked and measured, the recorded tags.
+    dit_rule_frame: u64,
+    dit_rule_u_mod: [f64; N_TEL],
+    phi_ref: [f64; N_BASE],
+    usable: [bool; N_BASE],
+    recorded_state: Option<i32>,
+    recorded_baseline_state: Option<i32>,
     class: Steps,
     source: SetPointSource,
     /// The recorded pattern of the set point (`None`: the DIT rule's).
@@ -184,7 +258,12 @@ struct Pending {
 pub struct SetPointTracker {
     /// Science frame length by the DIT rule (DITs).
     frame_dits: u64,
-    ring: VecDeque<Pending>,
+    /// The DITs between their input and output, by DIT index modulo its length (a power of
+    /// two above `POL_LOOKAHEAD`); `output` is the next to give out.
+    ring: Vec<Pending>,
+    output: usize,
+    /// The last `STEPS` decoded and its class (most DITs repeat the previous one's).
+    last_steps: Option<([f64; N_TEL], Steps)>,
     /// DITs pushed; DITs of `ring` already finalized (class, stretch).
     pushed: usize,
     finalized: usize,
@@ -193,9 +272,9 @@ pub struct SetPointTracker {
     prev_class: Option<Steps>,
     run_pattern: Option<usize>,
     run_len: u64,
-    prev: Option<Pending>,
-    /// Stretch sums and DIT counts in the ring, per baseline, and the next stretch number.
-    stretches: Vec<VecDeque<(u64, Complex64, u32)>>,
+    prev: Option<Tags>,
+    /// The means of the stretches in the ring, per baseline, and the next stretch number.
+    stretches: Vec<VecDeque<StretchMean>>,
     next_stretch: u64,
     /// Output side.
     frame: Option<u64>,
@@ -214,7 +293,9 @@ impl SetPointTracker {
             } else {
                 1
             },
-            ring: VecDeque::with_capacity(POL_LOOKAHEAD + 2),
+            ring: vec![Pending::EMPTY; RING],
+            output: 0,
+            last_steps: None,
             pushed: 0,
             finalized: 0,
             prev_class: None,
@@ -239,16 +320,24 @@ impl SetPointTracker {
     pub fn push(&mut self, input: &SetPointInput) -> Option<SetPointOutput> {
         let class = match input.steps {
             None => Steps::Missing,
-            Some(s) => pattern_of(&s).map_or(Steps::Invalid, Steps::Pattern),
+            Some(s) => match self.last_steps {
+                Some((last, class)) if last == s => class,
+                _ => {
+                    let class = pattern_of(&s).map_or(Steps::Invalid, Steps::Pattern);
+                    self.last_steps = Some((s, class));
+                    class
+                }
+            },
         };
-        self.ring.push_back(Pending {
-            input: *input,
-            class,
-            source: SetPointSource::DitRule,
-            pattern: None,
-            x: [f64::NAN; N_BASE],
-            stretch: [0; N_BASE],
-        });
+        let p = &mut self.ring[self.pushed & (RING - 1)];
+        p.dit_rule_frame = input.dit_rule_frame;
+        p.dit_rule_u_mod = input.dit_rule_u_mod;
+        p.phi_ref = std::array::from_fn(|b| input.phi[b] - input.ref_phi[b]);
+        p.usable = std::array::from_fn(|b| input.tracked[b] && input.measured[b]);
+        p.recorded_state = input.recorded_state;
+        p.recorded_baseline_state = input.recorded_baseline_state;
+        p.class = class;
+        p.stretch = [0; N_BASE];
         self.pushed += 1;
         // The DIT before this one can now be classified: its neighbours are known.
         if self.pushed >= 2 {
@@ -262,13 +351,12 @@ impl SetPointTracker {
         if self.finalized < self.pushed {
             self.finalize(None);
         }
-        (!self.ring.is_empty()).then(|| self.output_next())
+        (self.output < self.pushed).then(|| self.output_next())
     }
 
     /// Classifies the oldest DIT not yet finalized, knowing the class of the DIT after it.
     fn finalize(&mut self, next: Option<Steps>) {
-        let first_output = self.pushed - self.ring.len();
-        let i = self.finalized - first_output;
+        let i = self.finalized & (RING - 1);
         self.finalized += 1;
         let prev_class = self.prev_class;
         let prev = self.prev;
@@ -333,45 +421,48 @@ impl SetPointTracker {
             SetPointSource::Steps => self.counts.dits_steps += 1,
             SetPointSource::DitRule => self.counts.dits_dit_rule += 1,
         }
-        let u_mod = pattern.map_or(p.input.dit_rule_u_mod, |k| MODULATION_PATTERNS[k]);
+        let u_mod = pattern.map_or(p.dit_rule_u_mod, |k| MODULATION_PATTERNS[k]);
         let m = pistons_to_opd(&u_mod);
-        let inp = &p.input;
         for b in 0..N_BASE {
-            let x = wrap(inp.phi[b] - inp.ref_phi[b] - m[b]);
+            let x = wrap(p.phi_ref[b] - m[b]);
             p.x[b] = x;
-            let bit = |s: Option<i32>| s.map(|v| (v >> (4 + b)) & 1);
-            let same_tags = prev.is_some_and(|q| {
-                q.source == source
-                    && q.input.recorded_state == inp.recorded_state
-                    && bit(q.input.recorded_baseline_state) == bit(inp.recorded_baseline_state)
-            });
-            if !(inp.tracked[b] && inp.measured[b] && x.is_finite()) {
+            if !(p.usable[b] && x.is_finite()) {
                 continue;
             }
-            let continues = same_tags && prev.is_some_and(|q| q.stretch[b] != 0);
-            let phasor = Complex64::from_polar(1.0, x);
-            let sums = &mut self.stretches[b];
+            let bit = |s: Option<i32>| s.map(|v| (v >> (4 + b)) & 1);
+            let continues = prev.is_some_and(|q| {
+                q.stretch[b] != 0
+                    && q.source == source
+                    && q.state == p.recorded_state
+                    && bit(q.baseline_state) == bit(p.recorded_baseline_state)
+            });
+            let means = &mut self.stretches[b];
             if continues {
-                let last = sums.back_mut().expect("the open stretch");
-                last.1 += phasor;
-                last.2 += 1;
-                p.stretch[b] = last.0;
+                let last = means.back_mut().expect("the open stretch");
+                last.add(x);
+                p.stretch[b] = last.id;
             } else {
-                sums.push_back((self.next_stretch, phasor, 1));
+                means.push_back(StretchMean::new(self.next_stretch, x));
                 p.stretch[b] = self.next_stretch;
                 self.next_stretch += 1;
             }
         }
-        self.prev = Some(*p);
+        self.prev = Some(Tags {
+            source,
+            state: p.recorded_state,
+            baseline_state: p.recorded_baseline_state,
+            stretch: p.stretch,
+        });
     }
 
     fn output_next(&mut self) -> SetPointOutput {
-        let index = self.pushed - self.ring.len();
-        let p = self.ring.pop_front().expect("a DIT to output");
+        let index = self.output;
+        self.output += 1;
+        let p = &self.ring[index & (RING - 1)];
         let u_mod = p
             .pattern
-            .map_or(p.input.dit_rule_u_mod, |k| MODULATION_PATTERNS[k]);
-        let key = p.pattern.map_or(p.input.dit_rule_frame, |k| k as u64);
+            .map_or(p.dit_rule_u_mod, |k| MODULATION_PATTERNS[k]);
+        let key = p.pattern.map_or(p.dit_rule_frame, |k| k as u64);
         let mut new_frame = self
             .last_out
             .is_none_or(|(s, _, k)| s != p.source || k != key);
@@ -397,15 +488,15 @@ impl SetPointTracker {
             if id == 0 {
                 continue;
             }
-            let sums = &mut self.stretches[b];
-            while sums.front().is_some_and(|s| s.0 < id) {
-                sums.pop_front();
+            let means = &mut self.stretches[b];
+            while means.front().is_some_and(|s| s.id < id) {
+                means.pop_front();
             }
-            match sums.front() {
+            match means.front() {
                 // Too short a stretch says little of its offset: the mean of a few DITs is
                 // the DITs themselves (one alone would have a residual of exactly 0).
-                Some(&(_, sum, count)) if count as usize >= MIN_STRETCH_DITS => {
-                    residual[b] = wrap(p.x[b] - sum.arg());
+                Some(s) if s.count as usize >= MIN_STRETCH_DITS => {
+                    residual[b] = wrap(p.x[b] - s.mean());
                 }
                 _ => {}
             }
