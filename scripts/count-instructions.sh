@@ -5,19 +5,22 @@
 #
 #   scripts/count-instructions.sh [TOP]     (default: the 6 heaviest functions per thread)
 #
-# Needs valgrind (Debian package `valgrind`). Builds the release binary for x86-64-v3 into
-# $COUNT_TARGET_DIR (default /tmp/gravity-ft-target-v3): valgrind 3.19 cannot run the AVX-512
-# instructions of the native build (.cargo/config.toml), and the count would then depend on
-# the machine. Simulates the exposure once into $BENCH_DIR (default /tmp/gravity-ft-bench, as
-# scripts/bench-replay.sh). About a minute of valgrind.
+# Needs valgrind (Debian package `valgrind`). Builds the release binary for x86-64-v2 into
+# $COUNT_TARGET_DIR (default /tmp/gravity-ft-target-v2): valgrind 3.19 (Debian's) cannot run
+# the AVX-512 instructions of the native build (.cargo/config.toml), nor every AVX encoding of
+# an x86-64-v3 build (it stops on `vmovq xmm, xmm`, VEX opcode D6, which the v3 build of the
+# POL's order check emits), and the count would otherwise depend on the machine. Counts of a
+# v2 build are not comparable with the v3 counts of earlier notes. Simulates the exposure once
+# into $BENCH_DIR (default /tmp/gravity-ft-bench, as scripts/bench-replay.sh). About a minute of
+# valgrind.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 top="${1:-6}"
 command -v valgrind >/dev/null || { echo "needs valgrind (apt-get install valgrind)" >&2; exit 1; }
 dir="${BENCH_DIR:-/tmp/gravity-ft-bench}"
-target="${COUNT_TARGET_DIR:-/tmp/gravity-ft-target-v3}"
+target="${COUNT_TARGET_DIR:-/tmp/gravity-ft-target-v2}"
 mkdir -p "$dir"
-RUSTFLAGS="-C target-cpu=x86-64-v3" CARGO_TARGET_DIR="$target" \
+RUSTFLAGS="-C target-cpu=x86-64-v2" CARGO_TARGET_DIR="$target" \
   cargo build --release -q -p gravity-ft-cli
 bin="$target/release/gravity-ft"
 f="$dir/obs60.fits"
