@@ -36,13 +36,14 @@
 //! - a stretch is anchored, from its first DIT, as soon as the mean of its estimates is within
 //!   `0.5 − 3·SE` of a whole number ([`ANCHOR_SIGMAS`]; SE from the estimates' own scatter,
 //!   measured on pairs a window apart); DITs output before that have no POL;
-//! - then at every DIT the mean of the trailing [`CHECK_DITS`] estimates is compared with the
-//!   order in force; further than the larger of half a fringe plus [`ORDER_HYSTERESIS`] and
-//!   4 SE ([`CHECK_SIGMAS`]) the continuity has slipped: the order is corrected from
-//!   the DIT whose step went furthest in the slip's direction (among the last
-//!   `CHECK_DITS + gd_window`) and the correction counted ([`PolReconstructor::order_changes`]).
-//!   A slip found within the lookahead leaves no DIT a fringe off; one found later is corrected
-//!   from the first DIT not yet output.
+//! - then every [`CHECK_STRIDE`] DITs (an estimate comes with every DIT) the mean of the trailing
+//!   [`CHECK_DITS`] estimates is compared with the order in force; further than the larger of
+//!   half a fringe plus [`ORDER_HYSTERESIS`] and 4 SE ([`CHECK_SIGMAS`]) the continuity has
+//!   slipped: the order is corrected from the DIT not yet output whose step went furthest
+//!   (beyond π/2) in the slip's direction, else from the first DIT not yet output, and the
+//!   correction counted ([`PolReconstructor::order_changes`]). A slip found within the
+//!   lookahead leaves no DIT a fringe off; one found later is corrected from the first DIT not
+//!   yet output. A stretch none of whose DITs is out yet is re-anchored instead (not counted).
 //!
 //! Memory: rings of [`ORDER_RING`] DITs per baseline (more for a group-delay window beyond 126
 //! DITs), nothing that grows with the exposure.
