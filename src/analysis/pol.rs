@@ -54,7 +54,7 @@
 use crate::config::PIEZO_TAPS;
 use crate::geometry::{pistons_to_opd, wrap, N_BASE, N_TEL};
 use std::collections::VecDeque;
-use std::f64::consts::PI;
+use std::f64::consts::{PI, TAU};
 
 /// DITs between a DIT's input and its POL ([`PolReconstructor::push`] returns the POL of the
 /// DIT pushed this many DITs earlier): the lookahead of the order decision.
@@ -142,11 +142,11 @@ impl PhaseTracker {
         }
     }
 
-    /// The prediction `self` updated with the measurement `u` of variance `r`.
-    fn update(self, u: f64, r: f64) -> PhaseTracker {
+    /// The prediction `self` updated with a measurement `u`; `inv_s` is the inverse of the
+    /// innovation's variance (the prediction's plus the measurement's).
+    fn update(self, u: f64, inv_s: f64) -> PhaseTracker {
         let t = self;
-        let s = t.p00 + r;
-        let (kp, kv) = (t.p00 / s, t.p01 / s);
+        let (kp, kv) = (t.p00 * inv_s, t.p01 * inv_s);
         let e = u - t.p;
         PhaseTracker {
             p: t.p + kp * e,
@@ -633,28 +633,30 @@ impl PolReconstructor {
                 .tracker
                 .filter(|t| n - t.n <= MAX_BRIDGE_DITS)
                 .map(|t| t.predict(n, st.accel_var));
+            // The innovation's variance, prediction and measurement, and its inverse.
+            let s2 = predicted.map_or(f64::INFINITY, |pred| pred.p00 + var);
+            let inv_s2 = 1.0 / s2;
             if good {
                 if let Some(pred) = predicted {
                     // The normalised innovation adapts the tracker's acceleration noise (on the
                     // wrapped innovation, in reach or not, so that an estimate too high once
                     // cannot keep every later DIT out of reach).
                     let e = wrap(w - pred.p);
-                    let nis = (e * e / (pred.p00 + var)).min(9.0);
+                    let nis = (e * e * inv_s2).min(9.0);
                     if nis.is_finite() {
                         st.accel_var = (st.accel_var * (1.0 + ACCEL_ADAPT * (nis - 1.0)))
                             .clamp(ACCEL_VAR_MIN, ACCEL_VAR_MAX);
                     }
                 }
             }
-            let reach = predicted.filter(|pred| {
-                let s2 = pred.p00 + var;
-                // 3σ ≤ π, squared.
-                s2.is_finite() && BRIDGE_SIGMAS * BRIDGE_SIGMAS * s2 <= PI * PI
-            });
+            // 3σ ≤ π, squared.
+            let reach = predicted
+                .filter(|_| s2.is_finite() && BRIDGE_SIGMAS * BRIDGE_SIGMAS * s2 <= PI * PI);
             let u = match (reach, good) {
                 (Some(pred), _) => {
-                    let u = w + 2.0 * PI * ((pred.p - w) / (2.0 * PI)).round();
-                    st.tracker = Some(pred.update(u, var));
+                    // (Ties to even: one instruction with SSE4.1, and a tie is measure zero.)
+                    let u = w + TAU * ((pred.p - w) * (1.0 / TAU)).round_ties_even();
+                    st.tracker = Some(pred.update(u, inv_s2));
                     u
                 }
                 (None, true) => {
@@ -751,6 +753,20 @@ impl PolReconstructor {
         let gd_window = self.gd_window;
         for (b, st) in self.baselines.iter_mut().enumerate() {
             let e = st.ring[st.slot(m)];
+            // The common case: the stretch and the order of the previous output, and no order
+            // decided since that takes over at this DIT.
+            if let Some(k) = st.out_order {
+                if e.u.is_finite()
+                    && e.stretch == st.out_stretch
+                    && st
+                        .orders
+                        .get(1)
+                        .is_none_or(|o| o.stretch != e.stretch || o.from > m)
+                {
+                    pol[b] = e.u + 2.0 * PI * k;
+                    continue;
+                }
+            }
             while st.stretches.front().is_some_and(|s| s.last < m) {
                 st.stretches.pop_front();
             }

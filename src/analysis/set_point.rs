@@ -423,19 +423,27 @@ impl SetPointTracker {
         }
         let u_mod = pattern.map_or(p.dit_rule_u_mod, |k| MODULATION_PATTERNS[k]);
         let m = pistons_to_opd(&u_mod);
+        // What ends every stretch (another source, another recorded STATE), and the baselines
+        // whose recorded BASELINE_STATE bit changed (all of them when it appears or goes).
+        let (same_dit, bits_changed) = match prev {
+            Some(q) => (
+                q.source == source && q.state == p.recorded_state,
+                match (q.baseline_state, p.recorded_baseline_state) {
+                    (Some(a), Some(c)) => (a ^ c) >> 4,
+                    (None, None) => 0,
+                    _ => -1,
+                },
+            ),
+            None => (false, -1),
+        };
         for b in 0..N_BASE {
             let x = wrap(p.phi_ref[b] - m[b]);
             p.x[b] = x;
             if !(p.usable[b] && x.is_finite()) {
                 continue;
             }
-            let bit = |s: Option<i32>| s.map(|v| (v >> (4 + b)) & 1);
-            let continues = prev.is_some_and(|q| {
-                q.stretch[b] != 0
-                    && q.source == source
-                    && q.state == p.recorded_state
-                    && bit(q.baseline_state) == bit(p.recorded_baseline_state)
-            });
+            let continues =
+                same_dit && (bits_changed >> b) & 1 == 0 && prev.is_some_and(|q| q.stretch[b] != 0);
             let means = &mut self.stretches[b];
             if continues {
                 let last = means.back_mut().expect("the open stretch");
