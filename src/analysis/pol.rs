@@ -24,7 +24,7 @@
 //! [`FLUX_DROP_FRACTION`] of its recent mean (the S/N, a 5-DIT average, sees a sudden drop-out
 //! only DITs later) gives its baselines no POL for that DIT, as a DIT out of reach.
 //!
-//! **Fringe order, checked at every DIT.** `R·Ψ` is the total phase of the baseline without 2π
+//! **Fringe order, estimated at every DIT, checked every few.** `R·Ψ` is the total phase of the baseline without 2π
 //! ambiguity (within the coherence length), averaged over the last `gd_window` DITs, so each DIT
 //! whose window lies in the stretch (at most half of its DITs without a phase) gives an estimate
 //! of the order in fringes, `a_n = (R·Ψ_n − ⟨u + M·act + Ref_Φ⟩_window) / 2π` (comparing with
@@ -92,8 +92,8 @@ const BRIDGE_SIGMAS: f64 = 3.0;
 /// The longest run of DITs below the threshold a stretch survives.
 pub const MAX_BRIDGE_DITS: usize = 128;
 /// The tracker's acceleration noise: start (rad²/DIT³), bounds, and the rate at which the
-/// normalised innovation adapts it (a factor `1 + rate·(ν²/S − 1)` per good DIT, ν²/S at most
-/// 9).
+/// normalised innovation adapts it (a factor `exp(rate·(ν²/S − 1))` per good DIT, to second
+/// order, ν²/S at most 9).
 const ACCEL_VAR_START: f64 = 1e-3;
 const ACCEL_VAR_MIN: f64 = 1e-8;
 const ACCEL_VAR_MAX: f64 = 10.0;
@@ -237,6 +237,8 @@ struct OrderFrom {
 struct BaselineOrder {
     /// The open stretch's phase tracker.
     tracker: Option<PhaseTracker>,
+    /// The first DIT at which the order may be checked again.
+    next_check: usize,
     /// Variance of one order estimate about the order (fringes²), from their scatter; before
     /// any is measured, from the S/N of the first estimate's DIT.
     estimate_var: Option<f64>,
@@ -376,9 +378,12 @@ impl BaselineOrder {
         }
         // The decisions every few DITs: a slip is still placed at its DIT, an anchoring comes
         // a few DITs later, both well within the lookahead.
-        if !n.is_multiple_of(CHECK_STRIDE) {
+        if n < self.next_check {
             return;
         }
+        // The next check at the next multiple of the stride (or the first DIT with a phase
+        // after it, when that one has none).
+        self.next_check = (n / CHECK_STRIDE + 1) * CHECK_STRIDE;
         let current = self
             .orders
             .back()
@@ -444,6 +449,7 @@ impl BaselineOrder {
     fn new(gd_window: usize) -> Self {
         BaselineOrder {
             tracker: None,
+            next_check: 0,
             estimate_var: None,
             accel_var: ACCEL_VAR_START,
             cum_a: 0.0,
@@ -644,7 +650,9 @@ impl PolReconstructor {
                     let e = wrap(w - pred.p);
                     let nis = (e * e * inv_s2).min(9.0);
                     if nis.is_finite() {
-                        st.accel_var = (st.accel_var * (1.0 + ACCEL_ADAPT * (nis - 1.0)))
+                        // exp(x) to second order (|x| ≤ 0.16: within 7e-4), without a call.
+                        let x = ACCEL_ADAPT * (nis - 1.0);
+                        st.accel_var = (st.accel_var * (1.0 + x * (1.0 + 0.5 * x)))
                             .clamp(ACCEL_VAR_MIN, ACCEL_VAR_MAX);
                     }
                 }

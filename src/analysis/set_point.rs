@@ -30,9 +30,10 @@
 //!
 //! `residual = wrap(Φ − Ref_Φ − M·u_mod − c)`, `c` the mean of `wrap(Φ − Ref_Φ − M·u_mod)`
 //!
-//! over the baseline's *tracking stretch*, taken on the circle (the values unwrapped about a
-//! reference that follows the mean, `StretchMean`: the circular mean to second order in the
-//! residual's scatter, with no trigonometry per DIT): a run of DITs where the re-run core
+//! over the baseline's *tracking stretch*, taken on the circle (the mean of the values unwrapped
+//! about a reference that follows the mean, `StretchMean`, with no trigonometry per DIT: the
+//! circular mean for a scatter well below a radian, within tenths of a radian of it for the
+//! widest ones): a run of DITs where the re-run core
 //! tracks the baseline (TRACKING, weight > 0), its outputs measured something (not left out), the
 //! recorded `STATE` and the baseline's `BASELINE_STATE` bit do not change, and the set point's
 //! source (`STEPS` or the DIT rule) stays the same. The sum runs over the stretch's DITs up to
@@ -194,11 +195,13 @@ struct Tags {
     stretch: [u64; N_BASE],
 }
 
-/// The mean offset of a tracking stretch, without trigonometry per DIT: the values unwrapped
-/// about a reference, which moves to the mean whenever the count reaches a power of two (the
-/// values already in keep their sum, now 0 about the new reference), so that values are
-/// unwrapped about a mean that is good to a fraction of their scatter after a few DITs. For a
-/// residual scatter well below π this is the circular mean to second order in the scatter.
+/// The mean offset of a tracking stretch, without trigonometry per DIT: the mean of the values
+/// unwrapped about a reference, which moves to the mean whenever the count reaches a power of
+/// two (the values already in keep their sum, now 0 about the new reference), so that values
+/// are unwrapped about a mean that is good to a fraction of their scatter after a few DITs.
+/// For a scatter well below a radian it equals the circular mean (`arg Σ e^{ix}`) closely; for
+/// a large one (short, faint stretches: a mean resultant length of 0.2–0.6) the two differ by
+/// up to tenths of a radian, as any two estimators of the centre of a wide distribution do.
 #[derive(Debug, Clone, Copy)]
 struct StretchMean {
     id: u64,
@@ -665,6 +668,31 @@ mod tests {
         let out = run(&mut tr, &inputs);
         assert!(out[100..105].iter().all(|o| o.residual[0].is_nan()));
         assert!(out[200..500].iter().all(|o| o.residual[0].abs() < 1e-12));
+    }
+
+    /// The stretch mean against the circular mean: for a scatter of 0.3 rad about 3.0 rad
+    /// (the values wrap across ±π) the two agree to 1e-3 rad; it does not depend on where the
+    /// first value fell.
+    #[test]
+    fn stretch_mean_is_the_circular_mean_for_a_small_scatter() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let xs: Vec<f64> = (0..1000)
+            .map(|_| wrap(3.0 + 0.3 * rng.sample::<f64, _>(rand_distr::StandardNormal)))
+            .collect();
+        let mut m = StretchMean::new(1, xs[0]);
+        for &x in &xs[1..] {
+            m.add(x);
+        }
+        let (s, c) = xs
+            .iter()
+            .fold((0.0, 0.0), |(s, c), x| (s + x.sin(), c + x.cos()));
+        let circular = s.atan2(c);
+        assert!(
+            wrap(m.mean() - circular).abs() < 1e-3,
+            "{} vs {circular}",
+            m.mean()
+        );
     }
 
     /// A pattern is recognised by its baseline phases: a piston common to the beams is none.
