@@ -48,8 +48,8 @@
 //! Memory: rings of [`ORDER_RING`] DITs per baseline (more for a group-delay window beyond 126
 //! DITs), nothing that grows with the exposure.
 //!
-//! The residual of a DIT against the set point is [`residual_phase`] here (the re-run core's
-//! set point) and [`crate::analysis::set_point`] for the recorded loop's.
+//! The residual of a DIT against the recorded loop's set point is
+//! [`crate::analysis::set_point`]'s.
 
 use crate::config::PIEZO_TAPS;
 use crate::geometry::{pistons_to_opd, wrap, N_BASE, N_TEL};
@@ -842,26 +842,6 @@ impl PolReconstructor {
     }
 }
 
-/// The residual phase against the re-run core's set point, `wrap(Φ − Ref_Φ − M(u_mod +
-/// u_search))` (rad), per baseline.
-pub fn residual_phase(
-    phi: &[f64; N_BASE],
-    ref_phi: &[f64; N_BASE],
-    u_mod: &[f64; N_TEL],
-    u_search: &[f64; N_TEL],
-) -> [f64; N_BASE] {
-    let mut offsets = [0.0; N_TEL];
-    for t in 0..N_TEL {
-        offsets[t] = u_mod[t] + u_search[t];
-    }
-    let m = pistons_to_opd(&offsets);
-    let mut r = [0.0; N_BASE];
-    for b in 0..N_BASE {
-        r[b] = wrap(phi[b] - ref_phi[b] - m[b]);
-    }
-    r
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1192,18 +1172,6 @@ mod tests {
             }
         }
         assert_eq!(rec.reanchors(), [1; N_BASE]);
-    }
-
-    #[test]
-    fn residual_removes_the_set_point() {
-        let u_mod = [0.0, PI, 0.0, PI];
-        let u_search = [0.0, 0.3, -0.2, 0.1];
-        let m = pistons_to_opd(&std::array::from_fn(|t| u_mod[t] + u_search[t]));
-        let phi = std::array::from_fn(|b| wrap(m[b] + 0.1 + 0.2));
-        let r = residual_phase(&phi, &[0.2; N_BASE], &u_mod, &u_search);
-        for b in 0..N_BASE {
-            assert!((r[b] - 0.1).abs() < 1e-12);
-        }
     }
 
     /// After a gap the order is anchored again with the group delay of the DITs after it.
