@@ -5,7 +5,7 @@
 //! machine-readable summary on stdout, human-readable text always on stderr, errors with their
 //! context and a non-zero exit status, never a panic.
 //!
-//! Subcommands: `replay` (the main job: recorded frames through the core, DESIGN.md §1), `info` (what a recording contains), `simulate` (exposures and night logs with
+//! Subcommands: `replay` (the main job: recorded frames through the core, DESIGN.md §1), `info` (what a recording contains), `extract` (night-log exposures to FITS), `calibrate`, `identify-piezo`, `fit-atmosphere`, `simulate` (exposures and night logs with
 //! truth, DESIGN.md §6), `sensitivity` (photon budget and fringe S/N, paper Sect. "sec:results",
 //! subsections "Sensitivity" and "Signal-to-noise ratio", and Sect. "sec:conclusion"). To add one:
 //! a module in `cmd/` with an `Args` struct and a `run(&Args, &Global) -> anyhow::Result<()>`, and
@@ -53,6 +53,9 @@ enum Command {
     /// Simulate an exposure (FITS) or a night log (MCAP) through the real-time core, with truth.
     #[command(long_about = cmd::simulate::LONG_ABOUT)]
     Simulate(cmd::simulate::SimulateArgs),
+    /// Write exposures of a night log as ESO-layout FITS recordings.
+    #[command(long_about = cmd::extract::LONG_ABOUT)]
+    Extract(cmd::extract::ExtractArgs),
     /// V2PM and P2VM from a calibration set (DARK, 4 FLATs, 6 P2VM scans, optional WAVE).
     #[command(long_about = cmd::calibrate::LONG_ABOUT)]
     Calibrate(cmd::calibrate::CalibrateArgs),
@@ -73,6 +76,7 @@ fn main() -> ExitCode {
         Command::Simulate(args) => cmd::simulate::run_cmd(args, &global),
         Command::Info(args) => cmd::info::run(args, &global),
         Command::Calibrate(args) => cmd::calibrate::run(args, &global),
+        Command::Extract(args) => cmd::extract::run(args, &global),
         Command::IdentifyPiezo(args) => cmd::identify_piezo::run(args, &global),
         Command::FitAtmosphere(args) => cmd::fit_atmosphere::run(args, &global),
         Command::Replay(args) => cmd::replay::run(args, &global),

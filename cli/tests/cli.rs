@@ -518,6 +518,110 @@ fn night_log_lists_its_exposures() {
     let o = run(&args.iter().map(String::as_str).collect::<Vec<_>>());
     assert_clean_failure(&o, &["night.mcap", "99"]);
     assert!(!missing.exists());
+
+    // `extract`: the exposure as a FITS recording, its truth next to it; replayed, it gives
+    // the night's exposure's figures exactly (the same frames and OPDC rows, in float ADU).
+    let fits = d.join("obs14.fits");
+    let e = run_json(&[
+        "--json",
+        "extract",
+        n.to_str().unwrap(),
+        "--exposure",
+        "14",
+        "-o",
+        fits.to_str().unwrap(),
+    ]);
+    assert_eq!(e["exposures"][0]["frames"], 909);
+    assert!(d.join("obs14.truth.fits").is_file());
+    let out_fits = d.join("replay14-fits");
+    let mut args = replay("14", &out_fits);
+    args[1] = fits.display().to_string();
+    args.drain(2..4);
+    let mut j = vec!["--json".to_string()];
+    j.extend(args);
+    let f = run_json(&j.iter().map(String::as_str).collect::<Vec<_>>());
+    assert_eq!(
+        f["baselines"], s["baselines"],
+        "the extracted exposure replays alike"
+    );
+    assert_eq!(f["replay"]["n_frames"], s["replay"]["n_frames"]);
+    // Several exposures go to a directory, named by night, index and type.
+    let dir = d.join("p2vm-scans");
+    let e = run_json(&[
+        "--json",
+        "extract",
+        n.to_str().unwrap(),
+        "--exposure",
+        "type=P2VM",
+        "-o",
+        dir.to_str().unwrap(),
+    ]);
+    let written: Vec<&str> = e["exposures"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|w| w["file"].as_str().unwrap())
+        .collect();
+    assert_eq!(written.len(), 6);
+    assert!(written[0].ends_with("night.05.P2VM.fits"), "{written:?}");
+    let o = run(&[
+        "extract",
+        n.to_str().unwrap(),
+        "--exposure",
+        "0-2",
+        "-o",
+        d.join("one.fits").to_str().unwrap(),
+    ]);
+    assert_clean_failure(&o, &["3 exposures selected", "directory"]);
+
+    // `calibrate NIGHT.mcap` takes the night's calibrations by itself and says what it left
+    // out; a selection narrows it (and then lacks roles, a clear error).
+    let p = d.join("night-p2vm.fits");
+    let c = run_json(&[
+        "--json",
+        "calibrate",
+        n.to_str().unwrap(),
+        "-o",
+        p.to_str().unwrap(),
+    ]);
+    assert_eq!(
+        c["files"].as_array().unwrap().len(),
+        12,
+        "DARK, FLAT ×4, P2VM ×6, WAVE"
+    );
+    let skipped: Vec<&str> = c["skipped"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|k| k["file"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        skipped.len(),
+        3,
+        "PIEZOTF and two observations: {skipped:?}"
+    );
+    assert!(
+        skipped[0].ends_with("night.mcap exposure 12"),
+        "{skipped:?}"
+    );
+    let o = run(&[
+        "calibrate",
+        n.to_str().unwrap(),
+        "--exposure",
+        "type=P2VM",
+        "-o",
+        d.join("x.fits").to_str().unwrap(),
+    ]);
+    assert_clean_failure(&o, &["missing DARK", "exposure 5 = P2VM pair 12"]);
+    let o = run(&[
+        "calibrate",
+        n.to_str().unwrap(),
+        "--exposure",
+        "1-x",
+        "-o",
+        "x.fits",
+    ]);
+    assert_clean_failure(&o, &["not an exposure selection"]);
 }
 
 /// The shipped sample is what the documented command produces (testdata/README.md).
@@ -596,6 +700,26 @@ fn calibrate_simulated_set_json_and_errors() {
         .collect();
     let o = run(&without);
     assert_clean_failure(&o, &["missing FLAT beam 3"]);
+    // The help's own example is a glob over the folder: it takes the truth files that
+    // `simulate` wrote next to each exposure too, which are left out with a note.
+    let mut all: Vec<String> = std::fs::read_dir(&d)
+        .unwrap()
+        .map(|e| e.unwrap().path().display().to_string())
+        .filter(|p| p.ends_with(".fits") && !p.ends_with("p2vm.fits"))
+        .collect();
+    all.sort();
+    assert_eq!(all.len(), 22);
+    let mut args: Vec<&str> = vec!["--json", "calibrate"];
+    args.extend(all.iter().map(String::as_str));
+    args.extend_from_slice(&["-o", out.to_str().unwrap(), "--force"]);
+    let v = run_json(&args);
+    assert_eq!(v["files"].as_array().unwrap().len(), 11);
+    let skipped = v["skipped"].as_array().unwrap();
+    assert_eq!(skipped.len(), 11);
+    assert!(skipped
+        .iter()
+        .all(|k| k["reason"] == "a simulator truth file"
+            && k["file"].as_str().unwrap().ends_with(".truth.fits")));
     let _ = std::fs::remove_dir_all(&d);
 }
 

@@ -415,10 +415,24 @@ fn median(v: &mut [f64]) -> f64 {
 
 /// Run the calibration over `paths` (any order).
 pub fn calibrate(paths: &[PathBuf], opts: &CalibOptions) -> Result<Calibration, CalibError> {
+    let mut recs = Vec::with_capacity(paths.len());
+    for p in paths {
+        recs.push((p.clone(), open_recording(p, None)?));
+    }
+    calibrate_recordings(recs, opts)
+}
+
+/// Run the calibration over opened exposures (any order), each named by `label` in errors and
+/// in [`Calibration::files`] (a file name, or a night log's exposure as
+/// [`crate::io::ExposureSource`] displays it).
+pub fn calibrate_recordings(
+    recordings: Vec<(PathBuf, Box<dyn Recording>)>,
+    opts: &CalibOptions,
+) -> Result<Calibration, CalibError> {
     // Roles.
     let mut files: Vec<Opened> = Vec::new();
-    for p in paths {
-        let rec = open_recording(p, None)?;
+    for (p, rec) in recordings {
+        let p = &p;
         let role = classify(rec.header()).map_err(|m| input(p, m))?;
         if let Some(o) = files.iter().find(|o| o.role == role) {
             return Err(input(

@@ -1742,6 +1742,25 @@ pub fn read_primary_header(path: &Path) -> Result<Header, IoError> {
     Ok(Header { keywords })
 }
 
+/// The names of a FITS file's extensions, in order (the primary HDU left out).
+///
+/// # Errors
+/// The file cannot be opened or is truncated.
+pub fn extension_names(path: &Path) -> Result<Vec<String>, IoError> {
+    let (_fits, hdus) = open_scanned(path)?;
+    Ok(hdus.into_iter().skip(1).map(|h| h.extname).collect())
+}
+
+/// True for a simulator truth file (`simulate`'s `FILE.truth.fits`): its primary header is the
+/// exposure's, DPR TYPE included, so only its extensions tell it from a recording — it has
+/// `TRUTH_*` tables and no `IMAGING_DATA_FT`. A file that cannot be read is not one.
+pub fn is_truth_file(path: &Path) -> bool {
+    extension_names(path).is_ok_and(|names| {
+        names.iter().any(|n| n.starts_with("TRUTH_"))
+            && !names.iter().any(|n| n == "IMAGING_DATA_FT")
+    })
+}
+
 // ---------------------------------------------------------------------------------------------
 // Files: opening with integrity checks, atomic creation
 // ---------------------------------------------------------------------------------------------
@@ -3204,6 +3223,37 @@ impl FitsWriter {
             .ok_or_else(|| file_err(&path, "writer already closed"))?;
         target.commit()
     }
+}
+
+/// Write any recording (a night log's exposure, another FITS file) as an ESO-layout FITS
+/// recording at `path`: its header, layout, frames streamed in blocks (memory does not grow
+/// with the exposure) and OPDC table. Pixels are stored as `E` (the values of a night log are
+/// float ADU: nothing is rounded). Returns the frames written; the file appears only complete.
+///
+/// # Errors
+/// Reading the recording or writing the file; `path` exists and not `force`.
+pub fn write_recording(
+    rec: &mut dyn Recording,
+    path: &Path,
+    force: bool,
+) -> Result<usize, IoError> {
+    const BLOCK: usize = 1024;
+    let header = rec.header().clone();
+    let layout = rec.layout().clone();
+    let mut w = FitsWriter::create(path, &header, &layout, PixelType::F32, force)?;
+    let mut block = FrameBlock::default();
+    let mut start = 0;
+    loop {
+        let n = rec.read_frames(start, BLOCK, &mut block)?;
+        if n == 0 {
+            break;
+        }
+        w.write_frames(&block)?;
+        start += n;
+    }
+    let opdc = rec.opdc()?;
+    w.finish(opdc.as_ref(), &[])?;
+    Ok(start)
 }
 
 fn kw(name: &str, value: KeyValue, comment: &str) -> Keyword {

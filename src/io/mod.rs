@@ -2,19 +2,22 @@
 //!
 //! - [`recording`]: the container-independent model of an exposure and the [`Recording`] trait;
 //! - [`fits`]: ESO-layout FITS exposures (read and write) and generic FITS binary tables;
-//! - [`mcap`]: night logs in MCAP with protobuf messages and embedded schemas.
+//! - [`mcap`]: night logs in MCAP with protobuf messages and embedded schemas;
+//! - [`selection`]: `--exposure` over night logs, and the exposures a list of inputs names.
 
 pub mod columnar;
 pub mod fits;
 pub mod mcap;
 pub mod oifits;
 pub mod recording;
+pub mod selection;
 pub mod table;
 
 pub use recording::{
     DetectorRegion, DprType, FrameBlock, Header, IoError, KeyValue, Keyword, Layout, Opdc,
     Recording,
 };
+pub use selection::{ExposureSelection, ExposureSource};
 
 use std::path::Path;
 

@@ -76,6 +76,43 @@ pub fn has_exposure(path: &std::path::Path, k: usize) -> bool {
     crate::io::fits::read_table(path, &table_name("TRUTH_TEXT", Some(k))).is_ok()
 }
 
+/// Write exposure `k`'s tables of a night log's truth file `night_truth` as the truth file of a
+/// single exposure at `out` (the `_k` suffixes dropped, `header` as its primary header), so
+/// that an exposure extracted from the night is replayed against its truth as `simulate`'s
+/// own exposures are. Returns the number of tables written; the night having no tables of
+/// exposure `k` is an error.
+///
+/// # Errors
+/// Reading `night_truth`, writing `out` (an existing file unless `force`).
+pub fn extract_exposure(
+    night_truth: &std::path::Path,
+    k: usize,
+    header: &crate::io::Header,
+    out: &std::path::Path,
+    force: bool,
+) -> Result<usize, crate::io::IoError> {
+    let suffix = format!("_{k}");
+    let mut tables = vec![];
+    for name in crate::io::fits::extension_names(night_truth)? {
+        if let Some(base) = name
+            .strip_suffix(&suffix)
+            .filter(|b| b.starts_with("TRUTH_"))
+        {
+            let mut t = crate::io::fits::read_table(night_truth, &name)?;
+            t.extname = base.to_string();
+            tables.push(t);
+        }
+    }
+    if tables.is_empty() {
+        return Err(crate::io::IoError::File {
+            file: night_truth.into(),
+            message: format!("no truth tables of exposure {k}"),
+        });
+    }
+    crate::io::fits::write_tables(out, header, &tables, force)?;
+    Ok(tables.len())
+}
+
 /// Read one of the TOML documents of a truth file (`CORE_STATE`, `CORE_CONFIG`, `SIM_CONFIG`).
 pub fn read_text(path: &std::path::Path, name: &str) -> Result<String, crate::io::IoError> {
     read_text_at(path, None, name)

@@ -5,8 +5,10 @@
 use crate::{output, Global};
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use gravity_ft::calib::{calibrate, write_p2vm, CalibOptions};
+use gravity_ft::calib::{calibrate_recordings, classify, write_p2vm, CalibOptions};
 use gravity_ft::geometry::BASELINES;
+use gravity_ft::io::fits::is_truth_file;
+use gravity_ft::io::{selection, DprType, ExposureSelection, Recording};
 use serde::Serialize;
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -29,15 +31,27 @@ measured and taken out: the phases become absolute. A P2VM scan without recorded
 phased by the ellipse method (X = C - A, Y = D - B), its sign taken from the WAVE; without a WAVE \
 such a scan is an error.
 
-Example:
-    gravity-ft calibrate dark.fits flat*.fits p2vm*.fits -o p2vm.fits --json";
+Inputs may be FITS exposures and night logs (.mcap). A night log's calibration exposures are \
+found by themselves; --exposure picks some (an index, a list or range such as 0-11, or \
+type=P2VM). Simulator truth files (FILE.truth.fits) and exposures that are not calibrations \
+(OBJECT, SKY, PIEZOTF, ...) are skipped with a note naming them, so a shell glob over a folder \
+works.
+
+Examples:
+    gravity-ft calibrate dark.fits flat*.fits p2vm*.fits -o p2vm.fits --json
+    gravity-ft calibrate night.mcap -o p2vm.fits
+    gravity-ft calibrate night.mcap --exposure 0-11 -o p2vm.fits";
 
 /// Flags of `gravity-ft calibrate`.
 #[derive(Debug, Args)]
 pub struct CalibrateArgs {
-    /// The calibration files (DARK, FLAT ×4, P2VM ×6, optional WAVE), any order
+    /// The calibration files (DARK, FLAT ×4, P2VM ×6, optional WAVE), any order, or night logs
     #[arg(required = true, value_name = "FILE")]
     pub files: Vec<PathBuf>,
+
+    /// Exposures of the night logs: an index, a list or range (0-11), or type=P2VM
+    #[arg(long, value_name = "SELECTION")]
+    pub exposure: Option<ExposureSelection>,
 
     /// The P2VM product to write
     #[arg(short, long, value_name = "FILE")]
@@ -69,6 +83,63 @@ struct Summary {
     condition_number_max: f64,
     coherence_avg: f64,
     quality: gravity_ft::calib::CalibQuality,
+    skipped: Vec<Skipped>,
+}
+
+#[derive(Debug, Serialize)]
+struct Skipped {
+    file: String,
+    reason: String,
+}
+
+/// Opened exposures, each with the name it goes by.
+type Labelled = Vec<(PathBuf, Box<dyn Recording>)>;
+
+/// The calibration exposures among the inputs, opened, and those left out with the reason.
+fn calibration_inputs(args: &CalibrateArgs) -> Result<(Labelled, Vec<Skipped>)> {
+    let sources = selection::expand(&args.files, args.exposure.as_ref())?;
+    let mut used = vec![];
+    let mut skipped = vec![];
+    for src in sources {
+        let label = src.to_string();
+        if src.exposure.is_none() && is_truth_file(&src.path) {
+            skipped.push(Skipped {
+                file: label,
+                reason: "a simulator truth file".into(),
+            });
+            continue;
+        }
+        let rec = src.open().with_context(|| format!("opening {label}"))?;
+        match classify(rec.header()) {
+            Ok(_) => {}
+            // A calibration type that does not classify (a P2VM with three shutters open) is
+            // an error of the set, not something to leave out.
+            Err(m)
+                if matches!(
+                    rec.header().dpr_type(),
+                    Some(DprType::Dark | DprType::Flat | DprType::P2vm | DprType::Wave)
+                ) =>
+            {
+                bail!("{label}: {m}")
+            }
+            // Not part of a set: in a glob over a folder or in a night this is expected.
+            Err(_) => {
+                skipped.push(Skipped {
+                    file: label,
+                    reason: format!(
+                        "ESO DPR TYPE = {} is not a calibration",
+                        rec.header()
+                            .string("ESO DPR TYPE")
+                            .map(str::trim)
+                            .unwrap_or("(none)")
+                    ),
+                });
+                continue;
+            }
+        }
+        used.push((PathBuf::from(label), rec));
+    }
+    Ok((used, skipped))
 }
 
 /// Run the subcommand.
@@ -80,7 +151,17 @@ pub fn run(args: &CalibrateArgs, global: &Global) -> Result<()> {
         gain: args.gain,
         ..CalibOptions::default()
     };
-    let cal = calibrate(&args.files, &opts).context("calibrating the P2VM")?;
+    let (recordings, skipped) = calibration_inputs(args)?;
+    if recordings.is_empty() {
+        bail!(
+            "no calibration exposure among the inputs{}",
+            skipped
+                .iter()
+                .map(|s| format!("\n  skipped {}: {}", s.file, s.reason))
+                .collect::<String>()
+        );
+    }
+    let cal = calibrate_recordings(recordings, &opts).context("calibrating the P2VM")?;
     write_p2vm(&args.output, &cal.product, &cal.header, args.force)
         .with_context(|| format!("writing {}", args.output.display()))?;
     let q = &cal.quality;
@@ -113,6 +194,9 @@ pub fn run(args: &CalibrateArgs, global: &Global) -> Result<()> {
     for n in &q.notes {
         let _ = writeln!(text, "note: {n}");
     }
+    for k in &skipped {
+        let _ = writeln!(text, "note: skipped {}: {}", k.file, k.reason);
+    }
     debug_assert_eq!(q.pairs.len(), BASELINES.len());
     output::human(&text);
     if global.json {
@@ -138,6 +222,7 @@ pub fn run(args: &CalibrateArgs, global: &Global) -> Result<()> {
             condition_number_max: cmax,
             coherence_avg: q.coherence_avg,
             quality: q.clone(),
+            skipped,
         })?;
     }
     Ok(())

@@ -1,6 +1,7 @@
 //! One module per subcommand: its clap `Args` and its `run` function (DESIGN.md §1).
 
 pub mod calibrate;
+pub mod extract;
 pub mod fit_atmosphere;
 pub mod identify_piezo;
 pub mod info;
