@@ -10,6 +10,7 @@
 //! - [`ident`]: identification (Riccati / asymptotic Kalman gain, AR models, piezo FIR);
 //! - [`sensitivity`]: photons per DIT and S/N from a K magnitude;
 //! - [`replay`]: recorded frames through the core, POL and what the products are made of;
+//! - `batch` (feature `batch`): nights, folders and archives — plans, shards, locks, manifest;
 //! - [`sim`]: the plant (true actuators) and frame synthesis shared by the simulator and tests.
 
 // The numerical code indexes parallel arrays by the paper's subscripts (beam t, baseline b,
@@ -17,6 +18,8 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod analysis;
+#[cfg(feature = "batch")]
+pub mod batch;
 pub mod calib;
 pub mod config;
 pub mod geometry;

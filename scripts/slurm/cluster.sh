@@ -22,7 +22,14 @@ usage() {
 
 [ $# -eq 2 ] || usage
 cmd=$1
-mkdir -p "$2"
+if [ ! -d "$2" ]; then
+  case $cmd in
+    start) mkdir -p "$2" ;;
+    stop) echo "cluster.sh: no folder $2, nothing to stop"; exit 0 ;;
+    status) echo "cluster.sh: no folder $2"; exit 1 ;;
+    *) usage ;;
+  esac
+fi
 dir=$(cd "$2" && pwd -P)
 conf="$dir/slurm.conf"
 export SLURM_CONF="$conf"
@@ -84,6 +91,29 @@ stepd_pids() {
   done
 }
 
+# PIDs $@ and all their descendants (by parent PID, from /proc/PID/stat, read without forking).
+with_descendants() {
+  local f line rest fields pid
+  local -A children=()
+  for f in /proc/[0-9]*/stat; do
+    { read -r line <"$f"; } 2>/dev/null || continue
+    rest=${line##*) }
+    read -ra fields <<<"$rest"
+    pid=${f#/proc/}
+    pid=${pid%/stat}
+    children[${fields[1]}]+=" $pid"
+  done
+  local queue=("$@") out=()
+  while [ ${#queue[@]} -gt 0 ]; do
+    pid=${queue[0]}
+    queue=("${queue[@]:1}")
+    out+=("$pid")
+    # shellcheck disable=SC2206 # word splitting of the PID list is wanted
+    [ -z "${children[$pid]:-}" ] || queue+=(${children[$pid]})
+  done
+  printf '%s\n' "${out[@]}"
+}
+
 # Wait up to $2 seconds for PID $1 to exit.
 wait_gone() {
   local pid=$1 n=$(($2 * 10))
@@ -105,11 +135,11 @@ own_pids() {
   local p mark
   live_pid "$1"
   case $1 in
-    munged) mark="$dir/run/munge.socket" ;;
+    munged) mark="--socket=$dir/run/munge.socket" ;;
     *) mark="$conf" ;;
   esac
   for p in $(pids_named "$1"); do
-    if tr '\0' '\n' 2>/dev/null <"/proc/$p/cmdline" | grep -qF -- "$mark"; then
+    if tr '\0' '\n' 2>/dev/null <"/proc/$p/cmdline" | grep -qxF -- "$mark"; then
       echo "$p"
     fi
   done
@@ -139,7 +169,7 @@ term_wait() {
 }
 
 do_stop() {
-  local p
+  local p steps
   # Jobs first, while slurmctld can still tell slurmd to kill them.
   if [ -n "$(live_pid slurmctld)" ] && [ -n "$(live_pid slurmd)" ]; then
     timeout 10 scancel --user="$(id -un)" >/dev/null 2>&1 || true
@@ -150,10 +180,15 @@ do_stop() {
   fi
   # All three at once: each takes one to two seconds to exit, and none needs another to do so.
   term_wait slurmd slurmctld munged
-  # Leftover job steps of this cluster (slurmd killed before it could end them).
-  for p in $(stepd_pids); do
-    kill -KILL "$p" 2>/dev/null || true
-  done
+  # Leftover job steps of this cluster, with the jobs' processes under them (slurmd gone before
+  # it could end them, e.g. after slurmctld died and scancel could not run).
+  steps=$(stepd_pids)
+  if [ -n "$steps" ]; then
+    # shellcheck disable=SC2086 # one PID a word
+    for p in $(with_descendants $steps); do
+      kill -KILL "$p" 2>/dev/null || true
+    done
+  fi
   rm -f "$dir"/run/munge.socket* "$dir"/run/*.lock
 }
 
@@ -161,7 +196,7 @@ write_conf() {
   local mem_kb real_mem cpus
   mem_kb=$(awk '/^MemTotal:/ {print $2}' /proc/meminfo)
   # Below the machine's memory, else slurmd's node is drained for "Low RealMemory".
-  real_mem=$((mem_kb / 1024 * 9 / 10))
+  real_mem=$((mem_kb * 9 / 10 / 1024))
   cpus=$(nproc)
   cat >"$conf" <<EOF
 # Written by scripts/slurm/cluster.sh: a one-node test cluster living in $dir.
@@ -206,6 +241,16 @@ EOF
 do_start() {
   local d n state port deadline
 
+  for d in munged slurmctld slurmd sinfo sbatch; do
+    command -v "$d" >/dev/null || fail "$d not found: apt-get install -y --no-install-recommends slurm-wlm munge"
+  done
+  [ "$(id -u)" -eq 0 ] || fail "must run as root (SlurmUser=root, SlurmdUser=root)"
+  case $dir in
+    *[[:space:]]* | *[=,\#]*) fail "DIR must not contain spaces, '=', ',' or '#' (slurm.conf): $dir" ;;
+  esac
+  # The socket path must fit a sockaddr_un (108 bytes).
+  [ ${#dir} -le 80 ] || fail "DIR path too long for munge's socket (${#dir} > 80 characters): $dir"
+
   # Already up and answering: nothing to do.
   if [ -f "$conf" ] && [ -n "$(live_pid munged)" ] && [ -n "$(live_pid slurmctld)" ] &&
     [ -n "$(live_pid slurmd)" ] && [ "$(node_state)" = idle ]; then
@@ -213,19 +258,12 @@ do_start() {
     return 0
   fi
   do_stop
-  rm -rf "$dir/state" "$dir/spool" "$dir/log"
+  # Fresh state; the last run's logs are kept as log.prev (a failed test's restart keeps them).
+  rm -rf "$dir/state" "$dir/spool" "$dir/log.prev"
+  [ ! -d "$dir/log" ] || mv "$dir/log" "$dir/log.prev"
   mkdir -p "$dir/run" "$dir/state" "$dir/spool" "$dir/log" "$dir/munge"
-  # munged refuses group- or world-writable directories on its paths.
   chmod 0755 "$dir/run"
   chmod 0700 "$dir/munge" "$dir/log"
-  chmod go-w "$dir"
-
-  for d in munged slurmctld slurmd sinfo sbatch; do
-    command -v "$d" >/dev/null || fail "$d not found: apt-get install -y slurm-wlm munge"
-  done
-  [ "$(id -u)" -eq 0 ] || fail "must run as root (SlurmUser=root, SlurmdUser=root)"
-  # The socket path must fit a sockaddr_un (108 bytes).
-  [ ${#dir} -le 80 ] || fail "DIR path too long for munge's socket (${#dir} > 80 characters): $dir"
 
   # The ports must be free: another cluster (another DIR) or a system slurm may hold them.
   for port in "$ctld_port" "$slurmd_port"; do
@@ -242,7 +280,10 @@ do_start() {
   mungekey --create --keyfile="$dir/munge/munge.key" >/dev/null 2>&1 ||
     dd if=/dev/urandom of="$dir/munge/munge.key" bs=1024 count=1 status=none
   chmod 0400 "$dir/munge/munge.key"
-  # --force: munged refuses to run as root, and warns about /tmp-style paths, without it.
+  # --force: without it munged exits when the socket is not reachable by every user (DIR from
+  # mktemp -d is 0700: "Socket is inaccessible: execute permissions for all required") or a
+  # folder on its paths is group/world-writable without the sticky bit; with it, those are
+  # warnings in munged.log. Only root uses this cluster.
   munged --force \
     --socket="$dir/run/munge.socket" \
     --key-file="$dir/munge/munge.key" \

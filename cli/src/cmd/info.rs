@@ -5,10 +5,11 @@
 use crate::{output, Global};
 use anyhow::{Context, Result};
 use clap::Args;
+use gravity_ft::batch::exposure::ExposureMeta;
 use gravity_ft::geometry::{parse_regname, BASELINE_NAMES};
 use gravity_ft::io::mcap::NightLog;
 use gravity_ft::io::recording::time_gaps;
-use gravity_ft::io::{fits::FitsRecording, is_mcap, Recording};
+use gravity_ft::io::{fits::FitsRecording, is_mcap, ExposureSelection, ExposureSource, Recording};
 use serde::Serialize;
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -18,6 +19,10 @@ use std::path::PathBuf;
 pub struct InfoArgs {
     /// A recording (.fits, ESO layout) or a night log (.mcap)
     pub file: PathBuf,
+    /// Exposures of a night log to describe in full: an index, a list or range (0-11), or
+    /// type=P2VM [default: one line per exposure]
+    #[arg(long, value_name = "SELECTION")]
+    pub exposure: Option<ExposureSelection>,
 }
 
 #[derive(Debug, Serialize)]
@@ -38,6 +43,16 @@ struct Gap {
 #[derive(Debug, Serialize)]
 struct ExposureSummary {
     index: usize,
+    /// The identity `batch` gives it (its OUTDIR's name).
+    identity: String,
+    /// The night it belongs to (the date of its evening).
+    night: String,
+    /// DARK, FLAT beam b, P2VM pair ij, WAVE, PIEZOTF, OBJECT, SKY.
+    role: String,
+    /// Start (UTC, ISO 8601).
+    start: Option<String>,
+    stations: String,
+    target: Option<String>,
     dpr_type: Option<String>,
     frames: usize,
     rate_hz: Option<f64>,
@@ -74,7 +89,11 @@ const OPDC_COLUMNS: [&str; 9] = [
     "BASELINE_STATE",
 ];
 
-fn summarise(index: usize, rec: &mut dyn Recording) -> Result<ExposureSummary> {
+fn summarise(
+    index: usize,
+    meta: &ExposureMeta,
+    rec: &mut dyn Recording,
+) -> Result<ExposureSummary> {
     let header = rec.header().clone();
     let layout = rec.layout().clone();
     let times = rec.frame_times()?;
@@ -131,6 +150,14 @@ fn summarise(index: usize, rec: &mut dyn Recording) -> Result<ExposureSummary> {
     };
     Ok(ExposureSummary {
         index,
+        identity: meta.identity.clone(),
+        night: meta.night.clone(),
+        role: meta.role.to_string(),
+        start: meta
+            .start
+            .map(|t| t.format("%Y-%m-%dT%H:%M:%S%.3f").to_string()),
+        stations: meta.setup.stations.clone(),
+        target: meta.target.clone(),
         dpr_type: header
             .dpr_type()
             .map(|t| t.to_string())
@@ -151,11 +178,35 @@ fn summarise(index: usize, rec: &mut dyn Recording) -> Result<ExposureSummary> {
     })
 }
 
+/// One line per exposure of a night log.
+fn line(e: &ExposureSummary, out: &mut String) {
+    let _ = writeln!(
+        out,
+        "{:>3}  {:<40} {:<14} {:<23} {:>7.1} s {:>4} Hz  {:<15} {}",
+        e.index,
+        e.identity,
+        e.role,
+        e.start.as_deref().unwrap_or("(no start)"),
+        e.duration_s,
+        e.header_rate_hz
+            .or(e.rate_hz)
+            .map_or("?".into(), |r| format!("{r:.0}")),
+        if e.stations.is_empty() {
+            "-"
+        } else {
+            &e.stations
+        },
+        e.target.as_deref().unwrap_or("-")
+    );
+}
+
 fn describe(e: &ExposureSummary, out: &mut String) {
     let _ = writeln!(
         out,
-        "exposure {}: {}, {} frames, {:.2} s at {} Hz{}",
+        "exposure {} ({}, {}): {}, {} frames, {:.2} s at {} Hz{}",
         e.index,
+        e.identity,
+        e.start.as_deref().unwrap_or("no start"),
         e.dpr_type.as_deref().unwrap_or("(no DPR TYPE)"),
         e.frames,
         e.duration_s,
@@ -240,25 +291,65 @@ pub fn run(args: &InfoArgs, global: &Global) -> Result<()> {
     if !path.exists() {
         anyhow::bail!("{}: no such file", path.display());
     }
-    let (container, exposures) = if is_mcap(path) {
+    let mcap = is_mcap(path);
+    let (container, exposures) = if mcap {
         let night = NightLog::open(path)?;
+        let chosen = match &args.exposure {
+            Some(sel) => {
+                let types: Vec<_> = night.exposures().iter().map(|e| e.dpr_type).collect();
+                sel.resolve(path, &types)?
+            }
+            None => (0..night.exposures().len()).collect(),
+        };
         let mut ex = vec![];
-        for i in 0..night.exposures().len() {
+        for i in chosen {
+            let meta = ExposureMeta::of_night_exposure(path, &night.exposures()[i]);
             let mut rec = night.exposure(i)?;
-            ex.push(summarise(i, &mut rec).with_context(|| format!("exposure {i}"))?);
+            ex.push(summarise(i, &meta, &mut rec).with_context(|| format!("exposure {i}"))?);
         }
         ("MCAP night log", ex)
     } else {
+        if let Some(sel) = &args.exposure {
+            anyhow::bail!(
+                "{}: --exposure {sel} is for night logs (.mcap); a FITS recording is one exposure",
+                path.display()
+            );
+        }
         let mut rec = FitsRecording::open(path)?;
-        ("FITS (ESO layout)", vec![summarise(0, &mut rec)?])
+        let meta = ExposureMeta::new(
+            ExposureSource {
+                path: path.clone(),
+                exposure: None,
+            },
+            rec.header(),
+            rec.layout(),
+            rec.n_frames(),
+            None,
+        );
+        ("FITS (ESO layout)", vec![summarise(0, &meta, &mut rec)?])
     };
     let mut text = format!(
         "{}: {container}, {} exposure(s)\n",
         path.display(),
         exposures.len()
     );
-    for e in &exposures {
-        describe(e, &mut text);
+    if mcap && args.exposure.is_none() {
+        let _ = writeln!(
+            text,
+            "{:>3}  {:<40} {:<14} {:<23} {:>9} {:>7}  {:<15} target",
+            "#", "identity", "role", "start (UTC)", "duration", "rate", "stations"
+        );
+        for e in &exposures {
+            line(e, &mut text);
+        }
+        let _ = writeln!(
+            text,
+            "(--exposure N, a list or type=TYPE describes exposures in full; --json gives all)"
+        );
+    } else {
+        for e in &exposures {
+            describe(e, &mut text);
+        }
     }
     output::human(&text);
     if global.json {

@@ -1,0 +1,274 @@
+//! What `batch` needs to know of one exposure before reducing it: its identity, night, role,
+//! instrument setup and start time, all from the headers (DESIGN.md §11 "Batch").
+
+use crate::calib::{classify, Role};
+use crate::io::mcap::ExposureInfo;
+use crate::io::{DprType, ExposureSource, Header, Layout};
+use chrono::{NaiveDateTime, TimeDelta};
+use serde::Serialize;
+use std::fmt;
+
+/// What an exposure is for in a batch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BatchRole {
+    /// Part of a calibration set (DARK, a FLAT, a P2VM pair, WAVE).
+    Calibration(Role),
+    /// A piezo (or delay-line) transfer function: `identify-piezo`.
+    Piezo,
+    /// An observation: `replay`, `fit-atmosphere`.
+    Object,
+    /// A background for the observations near it.
+    Sky,
+    /// Nothing the batch reduces (VLTITF, an unknown type).
+    Other,
+}
+
+impl fmt::Display for BatchRole {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            BatchRole::Calibration(r) => write!(f, "{r}"),
+            BatchRole::Piezo => f.write_str("PIEZOTF"),
+            BatchRole::Object => f.write_str("OBJECT"),
+            BatchRole::Sky => f.write_str("SKY"),
+            BatchRole::Other => f.write_str("other"),
+        }
+    }
+}
+
+/// The instrument setup a calibration set is valid for (DESIGN.md §11): frame rate, channels,
+/// polarization, pixels per output, stations. Observations use sets of the same setup only.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
+pub struct Setup {
+    /// Frame rate (Hz, rounded to the integer: 909, 303, 97), 0 when the header has none.
+    pub rate_hz: u32,
+    /// Spectral channels.
+    pub channels: usize,
+    /// `COMBINED` or `SPLIT`.
+    pub polarization: String,
+    /// Pixels per output.
+    pub nx: usize,
+    /// `ESO ISS CONF STATION1..4`, joined by `-` (empty when absent).
+    pub stations: String,
+}
+
+impl fmt::Display for Setup {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "{} Hz, {} channels, {}, nx {}{}",
+            self.rate_hz,
+            self.channels,
+            self.polarization,
+            self.nx,
+            if self.stations.is_empty() {
+                String::new()
+            } else {
+                format!(", {}", self.stations)
+            }
+        )
+    }
+}
+
+/// One exposure as the batch plans it.
+#[derive(Debug, Clone)]
+pub struct ExposureMeta {
+    /// Where it is.
+    pub source: ExposureSource,
+    /// Its identity (file-system safe: it names the exposure's OUTDIR).
+    pub identity: String,
+    /// The night it belongs to (`YYYY-MM-DD`, the date of its evening).
+    pub night: String,
+    /// `ESO DPR TYPE`.
+    pub dpr_type: Option<DprType>,
+    /// Its role.
+    pub role: BatchRole,
+    /// Its instrument setup.
+    pub setup: Setup,
+    /// Start (UTC), when the header says.
+    pub start: Option<NaiveDateTime>,
+    /// Frames.
+    pub n_frames: usize,
+    /// Duration (s): frames over the rate.
+    pub duration_s: f64,
+    /// `ESO FT ROBJ NAME`, else `OBJECT`.
+    pub target: Option<String>,
+}
+
+/// Parse an ISO-8601 time as ESO headers write it (`2026-12-14T00:00:00.000000`, fractional
+/// seconds optional, no time zone: UTC).
+pub fn parse_utc(s: &str) -> Option<NaiveDateTime> {
+    let s = s.trim().trim_end_matches('Z');
+    NaiveDateTime::parse_from_str(s, "%Y-%m-%dT%H:%M:%S%.f")
+        .or_else(|_| NaiveDateTime::parse_from_str(s, "%Y-%m-%dT%H:%M:%S"))
+        .ok()
+}
+
+/// The night of an exposure that started at `t`: the date of its evening, `t − 12 h`, as the
+/// ESO archive groups Paranal nights (an exposure at 00:15 UTC on the 11th is of the 10th).
+pub fn night_of(t: NaiveDateTime) -> String {
+    (t - TimeDelta::hours(12)).format("%Y-%m-%d").to_string()
+}
+
+/// Keeps letters, digits and `._-` of `s` (others become `_`), so that an identity taken from
+/// a header can name a directory and never a path elsewhere.
+fn file_safe(s: &str) -> String {
+    let t: String = s
+        .trim()
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || "._-".contains(c) {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    let t = t.trim_start_matches('.').to_string();
+    if t.is_empty() {
+        "exposure".into()
+    } else {
+        t
+    }
+}
+
+/// The start of an exposure: `DATE-OBS`, else `ESO PCR ACQ START`.
+pub fn start_of(header: &Header) -> Option<NaiveDateTime> {
+    header
+        .string("DATE-OBS")
+        .and_then(parse_utc)
+        .or_else(|| header.string("ESO PCR ACQ START").and_then(parse_utc))
+}
+
+impl ExposureMeta {
+    /// Describe an exposure from its header and layout. `night_log_start_ns` is a night log's
+    /// start of the exposure (ns since the Unix epoch), used when the header gives none.
+    pub fn new(
+        source: ExposureSource,
+        header: &Header,
+        layout: &Layout,
+        n_frames: usize,
+        night_log_start_ns: Option<u64>,
+    ) -> ExposureMeta {
+        let start = start_of(header).or_else(|| {
+            night_log_start_ns
+                .map(|ns| chrono::DateTime::from_timestamp_nanos(ns as i64).naive_utc())
+        });
+        let dpr_type = header.dpr_type();
+        let role = match classify(header) {
+            Ok(r) => BatchRole::Calibration(r),
+            Err(_) => match dpr_type {
+                Some(DprType::Piezotf) => BatchRole::Piezo,
+                Some(DprType::Object) => BatchRole::Object,
+                Some(DprType::Sky) => BatchRole::Sky,
+                _ => BatchRole::Other,
+            },
+        };
+        let period = header.ft_period_s().filter(|p| *p > 0.0);
+        let rate_hz = period.map_or(0, |p| (1.0 / p).round() as u32);
+        let stations: Vec<String> = (1..=4)
+            .filter_map(|t| header.string(&format!("ESO ISS CONF STATION{t}")))
+            .map(|s| s.trim().to_string())
+            .collect();
+        let setup = Setup {
+            rate_hz,
+            channels: layout.wavelengths_m.len(),
+            polarization: match layout.polarization {
+                crate::instrument::Polarization::Combined => "COMBINED".into(),
+                crate::instrument::Polarization::Split => "SPLIT".into(),
+            },
+            nx: layout.nx,
+            stations: stations.join("-"),
+        };
+        let night = start.map_or_else(|| "unknown-night".to_string(), night_of);
+        let kind = dpr_type.map_or("UNKNOWN", |t| t.as_str());
+        let identity = match header.string("ARCFILE").map(str::trim) {
+            Some(a) if !a.is_empty() => file_safe(a.strip_suffix(".fits").unwrap_or(a)),
+            _ => {
+                let place = match source.exposure {
+                    Some(k) => format!(
+                        "{}-{k:03}",
+                        source
+                            .path
+                            .file_stem()
+                            .map_or("night".into(), |s| s.to_string_lossy().to_string())
+                    ),
+                    None => source
+                        .path
+                        .file_stem()
+                        .map_or("exposure".into(), |s| s.to_string_lossy().to_string()),
+                };
+                let time = start.map_or("nostart".into(), |t| t.format("%H%M%S").to_string());
+                file_safe(&format!("{night}_{place}_{kind}_{time}"))
+            }
+        };
+        let target = header
+            .string("ESO FT ROBJ NAME")
+            .or_else(|| header.string("OBJECT"))
+            .map(|s| s.trim().to_string())
+            .filter(|s| !s.is_empty());
+        ExposureMeta {
+            source,
+            identity,
+            night,
+            dpr_type,
+            role,
+            setup,
+            start,
+            n_frames,
+            duration_s: period.map_or(0.0, |p| n_frames as f64 * p),
+            target,
+        }
+    }
+
+    /// Describe exposure `info` of a night log (no frame is read).
+    pub fn of_night_exposure(path: &std::path::Path, info: &ExposureInfo) -> ExposureMeta {
+        ExposureMeta::new(
+            ExposureSource {
+                path: path.to_path_buf(),
+                exposure: Some(info.index),
+            },
+            &info.header,
+            &info.layout,
+            info.n_frames,
+            Some(info.start_ns),
+        )
+    }
+
+    /// Seconds between the starts of two exposures (infinite when either has none).
+    pub fn seconds_to(&self, other: &ExposureMeta) -> f64 {
+        match (self.start, other.start) {
+            (Some(a), Some(b)) => {
+                ((a - b).num_microseconds().unwrap_or(i64::MAX) as f64 * 1e-6).abs()
+            }
+            _ => f64::INFINITY,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nights_are_named_by_their_evening() {
+        let t = |s| parse_utc(s).unwrap();
+        assert_eq!(night_of(t("2026-12-11T00:15:00")), "2026-12-10");
+        assert_eq!(night_of(t("2026-12-10T23:59:59.999")), "2026-12-10");
+        assert_eq!(night_of(t("2026-12-11T11:59:59")), "2026-12-10");
+        assert_eq!(night_of(t("2026-12-11T12:00:00")), "2026-12-11");
+        assert_eq!(night_of(t("2027-01-01T03:00:00.000000Z")), "2026-12-31");
+        assert!(parse_utc("2026-13-01T00:00:00").is_none());
+        assert!(parse_utc("yesterday").is_none());
+    }
+
+    #[test]
+    fn identities_are_safe_names() {
+        assert_eq!(
+            file_safe("GRAVI.2026-12-14T00:00:00.000"),
+            "GRAVI.2026-12-14T00_00_00.000"
+        );
+        assert_eq!(file_safe("../../etc/passwd"), "_.._etc_passwd");
+        assert_eq!(file_safe("..."), "exposure");
+        assert_eq!(file_safe(" "), "exposure");
+    }
+}

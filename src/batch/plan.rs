@@ -1,0 +1,393 @@
+//! From inputs to work: the exposures found in night logs and folders, grouped into
+//! calibration sets per night and setup, each observation with the nearest set and SKY of its
+//! setup in its night (DESIGN.md §11 "Batch"). Pure given the headers: every shard of a batch
+//! plans the same way and so agrees on who does what.
+
+use super::exposure::{BatchRole, ExposureMeta, Setup};
+use crate::calib::Role;
+use crate::geometry::{BASELINES, N_TEL};
+use crate::io::fits::{is_truth_file, FitsRecording};
+use crate::io::mcap::NightLog;
+use crate::io::{is_mcap, ExposureSource, Recording};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// A file that could not be read as a whole (a corrupt FITS, a night log without its index).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Unreadable {
+    /// The file.
+    pub path: PathBuf,
+    /// Why.
+    pub message: String,
+}
+
+/// What the inputs contain.
+#[derive(Debug, Clone, Default)]
+pub struct Inventory {
+    /// Every readable exposure, in input order (folders sorted by name).
+    pub exposures: Vec<ExposureMeta>,
+    /// Files that could not be read.
+    pub unreadable: Vec<Unreadable>,
+    /// Files left out on purpose (truth files, products), with the reason.
+    pub ignored: Vec<(PathBuf, String)>,
+}
+
+fn is_fits(path: &Path) -> bool {
+    path.extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("fits") || e.eq_ignore_ascii_case("fit"))
+}
+
+/// Add one file to the inventory.
+fn scan_file(path: &Path, inv: &mut Inventory) {
+    if is_mcap(path) {
+        match NightLog::open(path) {
+            Ok(night) => inv.exposures.extend(
+                night
+                    .exposures()
+                    .iter()
+                    .map(|info| ExposureMeta::of_night_exposure(path, info)),
+            ),
+            Err(e) => inv.unreadable.push(Unreadable {
+                path: path.into(),
+                message: e.to_string(),
+            }),
+        }
+        return;
+    }
+    if is_truth_file(path) {
+        inv.ignored
+            .push((path.into(), "a simulator truth file".into()));
+        return;
+    }
+    match FitsRecording::open(path) {
+        Ok(rec) => {
+            if let Some(catg) = rec.header().string("ESO PRO CATG") {
+                inv.ignored.push((
+                    path.into(),
+                    format!(
+                        "a product (ESO PRO CATG = {}), not a raw exposure",
+                        catg.trim()
+                    ),
+                ));
+                return;
+            }
+            inv.exposures.push(ExposureMeta::new(
+                ExposureSource {
+                    path: path.into(),
+                    exposure: None,
+                },
+                rec.header(),
+                rec.layout(),
+                rec.n_frames(),
+                None,
+            ))
+        }
+        Err(e) => inv.unreadable.push(Unreadable {
+            path: path.into(),
+            message: e.to_string(),
+        }),
+    }
+}
+
+/// Find the exposures in `inputs`: night logs (`.mcap`), FITS recordings, and folders walked
+/// recursively for both (in name order; hidden entries and `exclude`, the batch's own output,
+/// left out).
+///
+/// # Errors
+/// An input that does not exist or a folder that cannot be listed.
+pub fn scan(inputs: &[PathBuf], exclude: Option<&Path>) -> Result<Inventory, super::BatchError> {
+    let exclude = exclude.and_then(|p| p.canonicalize().ok());
+    let mut inv = Inventory::default();
+    for input in inputs {
+        let meta = std::fs::metadata(input).map_err(|e| super::BatchError::Input {
+            path: input.clone(),
+            message: e.to_string(),
+        })?;
+        if !meta.is_dir() {
+            scan_file(input, &mut inv);
+            continue;
+        }
+        let walker = walkdir::WalkDir::new(input)
+            .sort_by_file_name()
+            .into_iter()
+            .filter_entry(|e| {
+                let hidden = e.depth() > 0 && e.file_name().to_string_lossy().starts_with('.');
+                let excluded = exclude
+                    .as_ref()
+                    .is_some_and(|x| e.path().canonicalize().is_ok_and(|p| &p == x));
+                !hidden && !excluded
+            });
+        for entry in walker {
+            let entry = entry.map_err(|e| super::BatchError::Input {
+                path: input.clone(),
+                message: e.to_string(),
+            })?;
+            let p = entry.path();
+            if entry.file_type().is_file() && (is_mcap(p) || is_fits(p)) {
+                scan_file(p, &mut inv);
+            }
+        }
+    }
+    Ok(inv)
+}
+
+/// A calibration set: the calibrations of one night and setup taken together, and the
+/// PIEZOTF nearest to them.
+#[derive(Debug, Clone)]
+pub struct CalibSet {
+    /// Its name, unique in its night (`set1_000512_909Hz`).
+    pub id: String,
+    /// Night.
+    pub night: String,
+    /// Setup.
+    pub setup: Setup,
+    /// Its exposures (indices into [`Plan::exposures`]), by role.
+    pub members: Vec<usize>,
+    /// The PIEZOTF used for its piezo model.
+    pub piezo: Option<usize>,
+    /// What it lacks to be complete (empty: `calibrate` can run).
+    pub missing: Vec<String>,
+}
+
+impl CalibSet {
+    /// It has every role `calibrate` needs.
+    pub fn complete(&self) -> bool {
+        self.missing.is_empty()
+    }
+}
+
+/// What the batch does with one observation.
+#[derive(Debug, Clone)]
+pub struct Observation {
+    /// The exposure (index into [`Plan::exposures`]).
+    pub exposure: usize,
+    /// Its calibration set (index into [`Plan::sets`]), or why there is none.
+    pub set: Result<usize, String>,
+    /// The SKY exposure nearest in time of the same setup and night (its background).
+    pub sky: Option<usize>,
+}
+
+/// The batch's work, decided from the headers alone.
+#[derive(Debug, Clone, Default)]
+pub struct Plan {
+    /// Every exposure found (duplicates included).
+    pub exposures: Vec<ExposureMeta>,
+    /// Files that could not be read.
+    pub unreadable: Vec<Unreadable>,
+    /// Files left out on purpose.
+    pub ignored: Vec<(PathBuf, String)>,
+    /// Calibration sets.
+    pub sets: Vec<CalibSet>,
+    /// Observations.
+    pub observations: Vec<Observation>,
+    /// Exposures that are not reduced and why (duplicates, SKY, types the batch does not use);
+    /// calibration members and observations are not listed here.
+    pub not_reduced: Vec<(usize, String)>,
+}
+
+/// What `calibrate` needs in a set.
+fn missing_roles(roles: &[Role]) -> Vec<String> {
+    let mut missing = vec![];
+    if !roles.contains(&Role::Dark) {
+        missing.push("DARK".to_string());
+    }
+    for b in 1..=N_TEL {
+        if !roles.contains(&Role::Flat(b)) {
+            missing.push(format!("FLAT beam {b}"));
+        }
+    }
+    for &(i, j) in BASELINES.iter() {
+        if !roles.contains(&Role::Pair(i + 1, j + 1)) {
+            missing.push(format!("P2VM pair {}{}", i + 1, j + 1));
+        }
+    }
+    missing
+}
+
+/// Group the inventory into calibration sets and observations.
+///
+/// Calibrations of one night and setup are taken in time order into one set until a role comes
+/// back (a second DARK starts a second set): a night calibrated twice has two sets. Each set
+/// takes the PIEZOTF of its night and setup nearest in time. An observation takes the complete
+/// set of its night and setup nearest in time (none: the reason), and the nearest SKY.
+pub fn plan(inv: Inventory) -> Plan {
+    let Inventory {
+        exposures,
+        unreadable,
+        ignored,
+    } = inv;
+    let mut not_reduced = vec![];
+    // The first of each identity is the exposure; later ones are duplicates (the same file
+    // given twice, or copied into two folders).
+    let mut seen: BTreeMap<&str, usize> = BTreeMap::new();
+    let mut unique = vec![];
+    for (i, e) in exposures.iter().enumerate() {
+        match seen.get(e.identity.as_str()) {
+            Some(&first) => not_reduced.push((
+                i,
+                format!(
+                    "a duplicate of {} ({})",
+                    exposures[first].source, e.identity
+                ),
+            )),
+            None => {
+                seen.insert(&e.identity, i);
+                unique.push(i);
+            }
+        }
+    }
+    let by_time = |list: &mut Vec<usize>| {
+        list.sort_by(|&a, &b| {
+            exposures[a]
+                .start
+                .cmp(&exposures[b].start)
+                .then_with(|| exposures[a].identity.cmp(&exposures[b].identity))
+        })
+    };
+    // Calibrations and PIEZOTFs per (night, setup).
+    let mut groups: BTreeMap<(String, Setup), (Vec<usize>, Vec<usize>)> = BTreeMap::new();
+    let mut objects = vec![];
+    let mut skies = vec![];
+    for &i in &unique {
+        let e = &exposures[i];
+        let key = (e.night.clone(), e.setup.clone());
+        match e.role {
+            BatchRole::Calibration(_) => groups.entry(key).or_default().0.push(i),
+            BatchRole::Piezo => groups.entry(key).or_default().1.push(i),
+            BatchRole::Object => objects.push(i),
+            BatchRole::Sky => skies.push(i),
+            BatchRole::Other => not_reduced.push((
+                i,
+                format!(
+                    "ESO DPR TYPE = {}: not reduced by batch",
+                    e.dpr_type.map_or("(none)", |t| t.as_str())
+                ),
+            )),
+        }
+    }
+    let mut sets: Vec<CalibSet> = vec![];
+    let mut count_in_night: BTreeMap<String, usize> = BTreeMap::new();
+    for ((night, setup), (mut cals, piezos)) in groups {
+        by_time(&mut cals);
+        let mut chunks: Vec<Vec<usize>> = vec![];
+        for i in cals {
+            let BatchRole::Calibration(role) = exposures[i].role else {
+                continue;
+            };
+            let repeat = chunks.last().is_some_and(|c| {
+                c.iter()
+                    .any(|&m| exposures[m].role == BatchRole::Calibration(role))
+            });
+            match chunks.last_mut() {
+                Some(c) if !repeat => c.push(i),
+                _ => chunks.push(vec![i]),
+            }
+        }
+        if chunks.is_empty() && !piezos.is_empty() {
+            // PIEZOTFs alone still give piezo models (used with --p2vm).
+            chunks.push(vec![]);
+        }
+        for members in chunks {
+            let n = count_in_night.entry(night.clone()).or_insert(0);
+            *n += 1;
+            let first = members.first().or(piezos.first()).copied();
+            let time = first
+                .and_then(|f| exposures[f].start)
+                .map_or("nostart".into(), |t| t.format("%H%M%S").to_string());
+            let roles: Vec<Role> = members
+                .iter()
+                .filter_map(|&m| match exposures[m].role {
+                    BatchRole::Calibration(r) => Some(r),
+                    _ => None,
+                })
+                .collect();
+            let piezo = first.and_then(|f| {
+                piezos.iter().copied().min_by(|&a, &b| {
+                    exposures[a]
+                        .seconds_to(&exposures[f])
+                        .total_cmp(&exposures[b].seconds_to(&exposures[f]))
+                })
+            });
+            sets.push(CalibSet {
+                id: format!("set{n}_{time}_{}Hz", setup.rate_hz),
+                night: night.clone(),
+                setup: setup.clone(),
+                missing: missing_roles(&roles),
+                members,
+                piezo,
+            });
+        }
+    }
+    by_time(&mut objects);
+    let observations = objects
+        .into_iter()
+        .map(|i| {
+            let e = &exposures[i];
+            let candidates: Vec<usize> = (0..sets.len())
+                .filter(|&s| sets[s].night == e.night && sets[s].setup == e.setup)
+                .collect();
+            let nearest = candidates
+                .iter()
+                .copied()
+                .filter(|&s| sets[s].complete() && sets[s].piezo.is_some())
+                .min_by(|&a, &b| {
+                    let d = |s: usize| exposures[sets[s].members[0]].seconds_to(e);
+                    d(a).total_cmp(&d(b)).then(a.cmp(&b))
+                });
+            let set = nearest.ok_or_else(|| {
+                if candidates.is_empty() {
+                    format!(
+                        "no calibration set of its setup ({}) in the night of {}",
+                        e.setup, e.night
+                    )
+                } else {
+                    let why: Vec<String> = candidates
+                        .iter()
+                        .map(|&s| {
+                            let mut lacks = sets[s].missing.clone();
+                            if sets[s].piezo.is_none() {
+                                lacks.push("PIEZOTF".into());
+                            }
+                            format!("{} lacks {}", sets[s].id, lacks.join(", "))
+                        })
+                        .collect();
+                    format!(
+                        "no complete calibration set of its setup in the night of {}: {}",
+                        e.night,
+                        why.join("; ")
+                    )
+                }
+            });
+            let sky = skies
+                .iter()
+                .copied()
+                .filter(|&s| exposures[s].night == e.night && exposures[s].setup == e.setup)
+                .min_by(|&a, &b| {
+                    exposures[a]
+                        .seconds_to(e)
+                        .total_cmp(&exposures[b].seconds_to(e))
+                        .then(a.cmp(&b))
+                });
+            Observation {
+                exposure: i,
+                set,
+                sky,
+            }
+        })
+        .collect();
+    for s in skies {
+        not_reduced.push((
+            s,
+            "a SKY: the background of the observations near it".into(),
+        ));
+    }
+    not_reduced.sort_by_key(|&(i, _)| i);
+    Plan {
+        exposures,
+        unreadable,
+        ignored,
+        sets,
+        observations,
+        not_reduced,
+    }
+}
