@@ -166,8 +166,9 @@ impl Lock {
                     let (m, cv) = &*stop;
                     let mut stopped = m.lock().unwrap_or_else(|e| e.into_inner());
                     loop {
+                        // A stop that came before this thread waited is seen here, not missed.
                         let r = cv
-                            .wait_timeout(stopped, period)
+                            .wait_timeout_while(stopped, period, |s| !*s)
                             .unwrap_or_else(|e| e.into_inner());
                         stopped = r.0;
                         if *stopped {
