@@ -15,6 +15,8 @@ mod harness;
 mod identify_piezo;
 mod mcap_io;
 mod oifits;
+#[cfg(feature = "products")]
+mod products;
 mod psd_stream;
 mod python_fits;
 mod recorded_loop;

@@ -376,8 +376,8 @@ fn recording_pol(args: &FitAtmosphereArgs) -> Result<gravity_ft::io::table::Base
     };
     let mut rec = gravity_ft::io::open_recording(&args.input, args.exposure)
         .with_context(|| format!("opening {}", args.input.display()))?;
-    let setup = super::replay::setup(
-        &super::replay::CoreInputs {
+    let setup = gravity_ft::products::replay::setup(
+        &gravity_ft::products::replay::CoreInputs {
             p2vm,
             piezo,
             ar: None,

@@ -5,7 +5,5 @@ pub mod fit_atmosphere;
 pub mod identify_piezo;
 pub mod info;
 pub mod replay;
-pub mod replay_plots;
-pub mod replay_products;
 pub mod sensitivity;
 pub mod simulate;

@@ -2,12 +2,13 @@
 //! cumulative RMS (Fig. "fig:PSDgc"), time series of phase delay, group delay, S/N, flux,
 //! commands and state (Fig. "fig:loss"), and the residual of each science frame against its S/N
 //! with the measurement limit λ/(2π S/N) (Fig. "fig:OPDrms_snr").
+//! In the library with the other products, so that a batch draws the same figures as `replay`.
 
-use anyhow::{Context, Result};
-use gravity_ft::analysis::psd::Psd;
-use gravity_ft::analysis::residuals::ResidualRow;
-use gravity_ft::geometry::{BASELINE_NAMES, N_BASE, N_TEL};
-use gravity_ft::plot::{psd_figure, snr_noise_curve, Panel, PanelFigure, ScatterChart, Series};
+use super::error::{Context, Result};
+use crate::analysis::psd::Psd;
+use crate::analysis::residuals::ResidualRow;
+use crate::geometry::{BASELINE_NAMES, N_BASE, N_TEL};
+use crate::plot::{psd_figure, snr_noise_curve, Panel, PanelFigure, ScatterChart, Series};
 use std::path::Path;
 
 /// The decimated per-DIT series.

@@ -1,27 +1,40 @@
-//! What `replay` writes: the observer that turns each replayed DIT into table rows (streamed in
+//! The observer of a replay's DITs, [`Products`]: it turns each DIT into table rows (streamed in
 //! row groups), feeds the bounded-memory accumulators (Welch PSDs, residual windows,
 //! visibilities, decimated plot series), and at the end writes the products and the summary.
 //! Memory does not grow with the exposure except for what `--controller` needs (the POL and
-//! flux per DIT for the re-run, said in the help).
+//! flux per DIT for the re-run, said in the CLI's help). In the library, not the CLI, so that a
+//! batch of replays in one process writes exactly what `gravity-ft replay` writes.
 
-use super::replay::{ChecksumArg, ControllerArg};
-use super::replay_plots::{self, PlotSeries};
-use anyhow::{Context, Result};
-use gravity_ft::analysis::debias::{VisAccumulator, VisResult};
-use gravity_ft::analysis::psd::{rejection, Integration, Psd, PsdError, WelchPair};
-use gravity_ft::analysis::rerun::{rerun_all, Controller, RerunInput, RerunResult};
-use gravity_ft::analysis::residuals::{ResidualAccumulator, ResidualRow, RESIDUAL_COLUMNS};
-use gravity_ft::config::CoreConfig;
-use gravity_ft::geometry::{BASELINE_NAMES, N_BASE, N_TEL, N_TRI};
-use gravity_ft::ident::ar_fit::{fit_atmosphere_model, ArMethod};
-use gravity_ft::instrument::Instrument;
-use gravity_ft::io::columnar::{write_table, ColumnSpec, ColumnValues, TableFormat, TableWriter};
-use gravity_ft::io::oifits::{write_oifits, OifitsProduct};
-use gravity_ft::io::{Header, Layout};
-use gravity_ft::replay::{DitRecord, ReplayObserver, ReplayStats};
-use serde::Serialize;
+use super::error::{bail, Context, ProductError, Result};
+use super::plots::{self, PlotSeries};
+use super::summary::{
+    missing_opdc, BaselineSummary, InputFile, PsdSummary, RerunSummary, Summary, VisSummary,
+};
+use crate::analysis::debias::{VisAccumulator, VisResult};
+use crate::analysis::psd::{rejection, Integration, Psd, PsdError, WelchPair};
+use crate::analysis::rerun::{rerun_all, Controller, RerunInput};
+use crate::analysis::residuals::{ResidualAccumulator, ResidualRow, RESIDUAL_COLUMNS};
+use crate::config::CoreConfig;
+use crate::geometry::{BASELINE_NAMES, N_BASE, N_TEL, N_TRI};
+use crate::ident::ar_fit::{fit_atmosphere_model, ArMethod};
+use crate::instrument::Instrument;
+use crate::io::columnar::{write_table, ColumnSpec, ColumnValues, TableFormat, TableWriter};
+use crate::io::oifits::{write_oifits, OifitsProduct};
+use crate::io::{Header, Layout};
+use crate::replay::{DitRecord, ReplayObserver, ReplayStats};
 use std::f64::consts::PI;
 use std::path::{Path, PathBuf};
+
+/// The phase-delay controller of the re-run (`--controller`), on the reconstructed POL.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RerunController {
+    /// The core's model (random walk, or `--ar`).
+    Default,
+    /// An AR(30) fitted on this exposure's POL, asymptotic Kalman gain.
+    RecordedModel,
+    /// The same model with a time-varying Kalman filter (covariance propagated every DIT).
+    TimeVaryingKalman,
+}
 
 /// Rows handed to a table's writer thread at a time: 1.2 MB of telemetry, which the writer
 /// transposes while it is still in cache (the writer makes row groups of 16384 rows).
@@ -313,11 +326,11 @@ impl Streamed {
     }
 
     fn finish(mut self) -> Result<()> {
-        self.flush(true).map_err(anyhow::Error::msg)?;
+        self.flush(true).map_err(ProductError::Message)?;
         if let Some(tx) = &self.tx {
             tx.send(None).ok();
         }
-        self.join().map_err(anyhow::Error::msg)
+        self.join().map_err(ProductError::Message)
     }
 }
 
@@ -334,7 +347,7 @@ fn telemetry_row(c: &mut Cols, d: &DitRecord, ctx: &RowContext) {
     c.bool(
         "set_point_steps",
         "",
-        d.set_point == gravity_ft::analysis::set_point::SetPointSource::Steps,
+        d.set_point == crate::analysis::set_point::SetPointSource::Steps,
     );
     c.i64("state", tm.state as i64);
     c.i64("rank", tm.rank as i64);
@@ -479,7 +492,7 @@ impl Products {
         );
         // De-rotation by the modulation phase at λ0 on every channel (DESIGN.md §5): an additive
         // bias then cancels exactly; the signal's per-channel phase λ0/λ costs < 2 % of
-        // amplitude at the band edges (gravity_ft::analysis::debias).
+        // amplitude at the band edges (crate::analysis::debias).
         let vis = VisAccumulator::new(opts.instrument.nwave(), opts.instrument.npol());
         let r_factor = c
             .r_factor
@@ -521,7 +534,7 @@ impl Products {
             self.ctx.has_sim = d.recorded.is_some_and(|r| r.sim_u_piezo.is_some());
             let open = |stem: &str, fill: fn(&mut Cols, &DitRecord, &RowContext), s: &Self| {
                 Streamed::new(&s.path(stem), s.opts.format, fill, d, &s.ctx)
-                    .map_err(|e| format!("{e:#}"))
+                    .map_err(|e| e.full_text())
             };
             self.telemetry = Some(open("telemetry", telemetry_row, self)?);
             self.pol = Some(open("pol", pol_row, self)?);
@@ -541,7 +554,7 @@ impl Products {
         // recorded commands) where the loop tracks and every baseline it tracks has a residual
         // (the residual exists on tracked DITs only), with the segment length shortened to
         // what remains.
-        let tracking = tm.state == gravity_ft::rt::TrackState::Tracking;
+        let tracking = tm.state == crate::rt::TrackState::Tracking;
         if self.psd.is_none()
             && self.psd_too_short.is_none()
             && pol_um.iter().all(|p| p.is_finite())
@@ -577,7 +590,7 @@ impl Products {
         }
         let mut closed = vec![];
         if let Some(v) = &mut self.vis {
-            let valid = tm.state == gravity_ft::rt::TrackState::Tracking;
+            let valid = tm.state == crate::rt::TrackState::Tracking;
             v.push(
                 d.science_frame,
                 tm.time_s,
@@ -613,10 +626,7 @@ impl Products {
 const VIS_SPILL: &str = ".vis-frames.scratch";
 
 impl Products {
-    fn spill_frames(
-        &mut self,
-        frames: &[gravity_ft::analysis::debias::FrameVis],
-    ) -> Result<(), String> {
+    fn spill_frames(&mut self, frames: &[crate::analysis::debias::FrameVis]) -> Result<(), String> {
         use std::io::Write as _;
         let path = self.opts.dir.join(VIS_SPILL);
         let err = |e: std::io::Error| format!("{}: {e}", path.display());
@@ -646,7 +656,8 @@ impl Products {
         // Read in chunks, so that the file's bytes and the decoded frames are not both whole
         // in memory.
         use std::io::Read as _;
-        let reading = |e: std::io::Error| anyhow::anyhow!("reading {}: {e}", path.display());
+        let reading =
+            |e: std::io::Error| ProductError::msg(format!("reading {}: {e}", path.display()));
         let mut file = std::fs::File::open(&path).map_err(reading)?;
         let mut frames = vec![];
         let mut buf: Vec<u8> = vec![];
@@ -657,7 +668,7 @@ impl Products {
             let mut used = 0;
             loop {
                 let mut rest = &buf[used..];
-                match gravity_ft::analysis::debias::FrameVis::decode(&mut rest) {
+                match crate::analysis::debias::FrameVis::decode(&mut rest) {
                     Some(f) => {
                         frames.push(f);
                         used = buf.len() - rest.len();
@@ -672,12 +683,13 @@ impl Products {
         }
         drop(file);
         std::fs::remove_file(&path).with_context(|| format!("removing {}", path.display()))?;
-        anyhow::ensure!(
-            buf.is_empty(),
-            "{}: {} bytes after the last frame",
-            path.display(),
-            buf.len()
-        );
+        if !buf.is_empty() {
+            bail!(
+                "{}: {} bytes after the last frame",
+                path.display(),
+                buf.len()
+            );
+        }
         frames.append(&mut vis.frames);
         vis.frames = frames;
         Ok(())
@@ -703,7 +715,7 @@ pub struct SummaryInputs<'a> {
     /// Notes of the setup.
     pub notes: &'a [String],
     /// Re-run controller.
-    pub controller: Option<ControllerArg>,
+    pub controller: Option<RerunController>,
     /// Re-run seed.
     pub seed: u64,
     /// Draw the plots.
@@ -712,275 +724,10 @@ pub struct SummaryInputs<'a> {
     pub checksums: std::thread::JoinHandle<Result<Vec<InputFile>>>,
 }
 
-/// One input file.
-#[derive(Debug, Serialize)]
-pub struct InputFile {
-    /// Role.
-    pub role: String,
-    /// Path.
-    pub path: String,
-    /// BLAKE3 of the file (`--checksum blake3`, the default), as `b3sum` prints it.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub blake3: Option<String>,
-    /// SHA-256 of the file (`--checksum sha256`), as `sha256sum` prints it.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub sha256: Option<String>,
-    /// Size in bytes.
-    pub bytes: u64,
-}
-
-/// Per-baseline figures of the exposure.
-#[derive(Debug, Serialize)]
-pub struct BaselineSummary {
-    /// Baseline.
-    pub baseline: &'static str,
-    /// Residual RMS (nm), raw.
-    pub residual_rms_nm: f64,
-    /// Residual RMS with the measurement noise subtracted (nm).
-    pub residual_rms_nm_noise_subtracted: f64,
-    /// Measurement noise (nm).
-    pub noise_nm: f64,
-    /// POL RMS (nm).
-    pub pol_rms_nm: f64,
-    /// Median S/N.
-    pub median_snr: f64,
-    /// Tracking ratio.
-    pub tracking_ratio: f64,
-    /// Fringe jumps.
-    pub fringe_jumps: u32,
-    /// Drop-outs.
-    pub dropouts: u32,
-    /// Contrast loss.
-    pub contrast_loss: f64,
-    /// POL PSD power law: exponent.
-    pub pol_psd_slope: f64,
-    /// POL PSD power law: µm²/Hz at 1 Hz.
-    pub pol_psd_amplitude: f64,
-    /// Rejection −3 dB cut-off (Hz).
-    pub cutoff_3db_hz: f64,
-    /// Corrections of the POL's fringe order (within a stretch, against R·Ψ).
-    pub pol_order_changes: u32,
-    /// The residual's set point: `"STEPS"`, `"DIT rule"` or `"mixed"`.
-    pub set_point: &'static str,
-}
-
-/// The re-run with another controller.
-#[derive(Debug, Serialize)]
-pub struct RerunSummary {
-    /// Controller requested.
-    pub controller: String,
-    /// Its result.
-    pub result: RerunResult,
-    /// The default controller on the same synthetic loop, for comparison.
-    pub default: RerunResult,
-}
-
-/// `summary.json`.
-#[derive(Debug, Serialize)]
-pub struct Summary {
-    /// Tool and version.
-    pub tool: String,
-    /// Input files with checksums.
-    pub inputs: Vec<InputFile>,
-    /// Exposure of a night log.
-    pub exposure: Option<usize>,
-    /// Frames, OPDC rows, gaps, command differences...
-    pub replay: ReplayStats,
-    /// The PD model in use.
-    pub pd_model: String,
-    /// Per baseline, whole exposure.
-    pub baselines: Vec<BaselineSummary>,
-    /// Exposure: mean of the six baselines' noise-subtracted residual (nm).
-    pub exposure_residual_rms_nm: f64,
-    /// What the residual figures (`baselines`, `residuals.parquet`) are: the recorded loop's,
-    /// against its set point, whose modulation came from `STEPS`, the `DIT rule` or both
-    /// (`mixed`). What another controller would reach is `rerun`'s, on a synthetic loop.
-    pub residual_set_point: &'static str,
-    /// Visibilities: frames, cycles, whether the exposure could be debiased.
-    pub visibilities: VisSummary,
-    /// The Welch spectra's segments (`None`: no DIT with a complete POL, no PSD).
-    pub psd: Option<PsdSummary>,
-    /// Re-run with another controller.
-    pub rerun: Option<RerunSummary>,
-    /// Products written.
-    pub products: Vec<String>,
-    /// Notes.
-    pub notes: Vec<String>,
-    /// The effective core configuration.
-    pub config: CoreConfig,
-}
-
-/// The Welch estimate of `psd.parquet` (Hann, 50 % overlap, DESIGN.md §5).
-#[derive(Debug, Clone, Copy, Serialize)]
-pub struct PsdSummary {
-    /// First DIT in the spectra: the first with a complete POL where the loop tracks and every
-    /// tracked baseline has a residual.
-    pub first_dit: usize,
-    /// Segment length used: `--nperseg`, or the DITs from `first_dit` on when fewer.
-    pub nperseg: usize,
-    /// `--nperseg`.
-    pub nperseg_requested: usize,
-    /// Segments averaged into each baseline's POL PSD.
-    pub pol_segments: [usize; N_BASE],
-    /// Segments left out of each baseline's POL PSD: they hold a DIT without POL (a gap, a
-    /// frame of unusable pixels, a NaN command).
-    pub pol_segments_skipped: [usize; N_BASE],
-    /// Segments averaged into each baseline's residual PSD.
-    pub residual_segments: [usize; N_BASE],
-    /// Segments left out of each residual PSD: they hold an untracked DIT or one without POL.
-    pub residual_segments_skipped: [usize; N_BASE],
-}
-
-/// Visibility counts.
-#[derive(Debug, Serialize)]
-pub struct VisSummary {
-    /// Science frames with raw visibilities.
-    pub frames: usize,
-    /// Debiased cycles.
-    pub cycles: usize,
-    /// Exposure debiased.
-    pub exposure_debiased: bool,
-    /// DITs skipped.
-    pub dits_skipped: usize,
-}
-
-impl Summary {
-    /// The human-readable summary.
-    pub fn human_text(&self, outdir: &Path) -> String {
-        let mut s = format!(
-            "replayed {} frames ({} with OPDC rows){}\n",
-            self.replay.n_frames,
-            self.replay.n_with_opdc,
-            if self.replay.pol_available {
-                String::new()
-            } else {
-                format!(
-                    "; POL unavailable: the recording has no {}",
-                    missing_opdc(&self.replay)
-                )
-            }
-        );
-        if let Some(d) = self.replay.max_command_diff_sim_rad {
-            s.push_str(&format!(
-                "recomputed commands vs SIM_U_PIEZO: max |Δ| = {d:.3e} rad\n"
-            ));
-        }
-        if let Some(d) = self.replay.max_command_diff_volts {
-            s.push_str(&format!(
-                "recomputed commands vs PIEZO_DL_OFFSET: max |Δ| = {d:.3e} V\n"
-            ));
-        }
-        let compared = self.replay.max_command_diff_sim_rad.is_some()
-            || self.replay.max_command_diff_volts.is_some();
-        if compared && !self.inputs.iter().any(|f| f.role == "initial_state") {
-            // Large differences are then expected, and users ask why.
-            s.push_str(
-                "  (the core started from rest, not from the recorded loop's state at its first \
-                 frame;\n   --initial-state FILE.truth.fits reproduces a simulated loop's commands)\n",
-            );
-        }
-        let sp = self.baselines.first().map_or("STEPS", |b| b.set_point);
-        s.push_str(&format!(
-            "residual of the recorded loop, against its set point ({}):\n",
-            match sp {
-                "STEPS" => "the recorded STEPS modulation",
-                "DIT rule" => "modulation by the DIT rule, no usable STEPS",
-                _ => "the recorded STEPS, the DIT rule where it had none",
-            }
-        ));
-        s.push_str(
-            "baseline  residual nm (noise-sub.)  POL nm  S/N   tracking  jumps  POL order fixes\n",
-        );
-        for b in &self.baselines {
-            s.push_str(&format!(
-                "{:>8}  {:>11.1} ({:>8.1})  {:>6.0}  {:>5.1}  {:>7.1} %  {:>5}  {:>15}\n",
-                b.baseline,
-                b.residual_rms_nm,
-                b.residual_rms_nm_noise_subtracted,
-                b.pol_rms_nm,
-                b.median_snr,
-                100.0 * b.tracking_ratio,
-                b.fringe_jumps,
-                b.pol_order_changes
-            ));
-        }
-        if let Some(r) = &self.rerun {
-            // Both figures come from the closed loop re-run in simulation on the POL (not from
-            // the replay's residual above): the configured model's, then the chosen one's.
-            s.push_str(&format!(
-                "re-run on the POL, noise-subtracted residual, default model → {}:",
-                r.controller
-            ));
-            for b in 0..N_BASE {
-                s.push_str(&format!(
-                    " {} {:.0}→{:.0} nm",
-                    BASELINE_NAMES[b],
-                    r.default.rms_nm_noise_subtracted[b],
-                    r.result.rms_nm_noise_subtracted[b]
-                ));
-            }
-            s.push('\n');
-        }
-        for n in &self.notes {
-            s.push_str(&format!("note: {n}\n"));
-        }
-        s.push_str(&format!("products in {}\n", outdir.display()));
-        s
-    }
-}
-
 /// The result of a scoped thread, its panic turned into an error.
 fn joined<T>(h: std::thread::ScopedJoinHandle<'_, Result<T>>, what: &str) -> Result<T> {
     h.join()
-        .map_err(|_| anyhow::anyhow!("the {what} thread panicked"))?
-}
-
-/// The checksum of each (role, file).
-pub fn checksums(
-    files: Vec<(&'static str, PathBuf)>,
-    algorithm: ChecksumArg,
-) -> Result<Vec<InputFile>> {
-    files
-        .iter()
-        .map(|(role, p)| checksum(role, p, algorithm))
-        .collect()
-}
-
-fn checksum(role: &str, path: &Path, algorithm: ChecksumArg) -> Result<InputFile> {
-    use sha2::Digest;
-    let context = || format!("reading {}", path.display());
-    let (bytes, blake3, sha256) = match algorithm {
-        ChecksumArg::Blake3 => {
-            let mut h = blake3::Hasher::new();
-            let bytes = gravity_ft::io::for_each_piece(path, &mut |piece| {
-                h.update(piece);
-            })
-            .with_context(context)?;
-            (bytes, Some(h.finalize().to_hex().to_string()), None)
-        }
-        ChecksumArg::Sha256 => {
-            let mut h = sha2::Sha256::new();
-            let bytes = gravity_ft::io::for_each_piece(path, &mut |piece| h.update(piece))
-                .with_context(context)?;
-            (bytes, None, Some(format!("{:x}", h.finalize())))
-        }
-    };
-    Ok(InputFile {
-        role: role.into(),
-        path: path.display().to_string(),
-        blake3,
-        sha256,
-        bytes,
-    })
-}
-
-/// What the recording lacks for the POL: the whole OPDC table, or its PIEZO_DL_OFFSET.
-fn missing_opdc(stats: &ReplayStats) -> &'static str {
-    if stats.opdc_columns.is_empty() {
-        "OPDC table"
-    } else {
-        "PIEZO_DL_OFFSET column in its OPDC table"
-    }
+        .map_err(|_| ProductError::msg(format!("the {what} thread panicked")))?
 }
 
 /// Per channel, the mean distance to its neighbours (m): the bandwidth of channels that tile
@@ -1190,7 +937,7 @@ impl Products {
     /// `summary.json`).
     pub fn finish(mut self, stats: &ReplayStats, inputs: SummaryInputs) -> Result<Summary> {
         if let Some(e) = self.error.take() {
-            anyhow::bail!(e);
+            return Err(ProductError::Message(e));
         }
         let dir = self.opts.dir.clone();
         let mut products = vec![];
@@ -1288,7 +1035,7 @@ impl Products {
             std::thread::scope(|scope| -> Result<_> {
                 let timeseries = inputs
                     .plots
-                    .then(|| scope.spawn(|| replay_plots::write_timeseries(&plots_dir, &series)));
+                    .then(|| scope.spawn(|| plots::write_timeseries(&plots_dir, &series)));
                 let tables = scope.spawn(move || -> Result<()> {
                     if let Some(t) = telemetry {
                         t.finish().context("writing telemetry")?;
@@ -1325,8 +1072,8 @@ impl Products {
                     }
                     let mut plots = vec![];
                     if inputs.plots {
-                        plots.push(replay_plots::write_psd(&plots_dir, &psd_pol, &psd_res)?);
-                        plots.push(replay_plots::write_residual_vs_snr(
+                        plots.push(plots::write_psd(&plots_dir, &psd_pol, &psd_res)?);
+                        plots.push(plots::write_residual_vs_snr(
                             &plots_dir,
                             &rows,
                             opts.config.lambda0_um,
@@ -1417,7 +1164,7 @@ impl Products {
         let files = inputs
             .checksums
             .join()
-            .map_err(|_| anyhow::anyhow!("the checksum thread panicked"))??;
+            .map_err(|_| ProductError::msg("the checksum thread panicked"))??;
         products.push("summary.json".into());
         let summary = Summary {
             tool: format!("gravity-ft {}", env!("CARGO_PKG_VERSION")),
@@ -1464,7 +1211,7 @@ impl Products {
         write_oifits(&path, &product, false).with_context(|| format!("writing {}", path.display()))
     }
 
-    fn rerun(&self, c: ControllerArg, seed: u64) -> Result<RerunSummary> {
+    fn rerun(&self, c: RerunController, seed: u64) -> Result<RerunSummary> {
         let input = RerunInput {
             pol_um: &self.rerun_pol,
             flux: &self.rerun_flux,
@@ -1493,12 +1240,12 @@ impl Products {
             Ok((v, s2))
         };
         let chosen = match c {
-            ControllerArg::Default => Controller::Default,
-            ControllerArg::RecordedModel => {
+            RerunController::Default => Controller::Default,
+            RerunController::RecordedModel => {
                 let (v, sigma_v2) = fitted()?;
                 Controller::RecordedModel { v, sigma_v2 }
             }
-            ControllerArg::TimeVaryingKalman => {
+            RerunController::TimeVaryingKalman => {
                 let (v, sigma_v2) = fitted()?;
                 Controller::TimeVaryingKalman { v, sigma_v2 }
             }
@@ -1513,52 +1260,5 @@ impl Products {
             result,
             default,
         })
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// The published BLAKE3 and SHA-256 digests of "" and "abc", and those of a 9 MiB + 17 B
-    /// file (which crosses the 8 MiB pieces of `for_each_piece`) as the Python `blake3` package
-    /// and `hashlib` give them.
-    #[test]
-    fn checksums_are_the_reference_digests() {
-        let dir = std::env::temp_dir().join(format!("gft-checksum-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let big: Vec<u8> = (0..9 * 1024 * 1024 + 17).map(|i| (i % 251) as u8).collect();
-        let cases: [(&[u8], &str, &str); 3] = [
-            (
-                b"",
-                "af1349b9f5f9a1a6a0404dea36dcc9499bcb25c9adc112b7cc9a93cae41f3262",
-                "e3b0c44298fc1c149afbf4c8996fb92427ae41e4649b934ca495991b7852b855",
-            ),
-            (
-                b"abc",
-                "6437b3ac38465133ffb63b75273a8db548c558465d79db03fd359c6cd5bd9d85",
-                "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad",
-            ),
-            (
-                &big,
-                "55acc923d408c025dbb36dba475f23915c686c9c0573142caaeb5812ca10b636",
-                "7a88b1ac357414486b71109c482bd2e0c417844061a925f04c93205e5ed9372d",
-            ),
-        ];
-        for (i, (data, b3, sha)) in cases.iter().enumerate() {
-            let path = dir.join(format!("f{i}"));
-            std::fs::write(&path, data).unwrap();
-            let files = vec![("recording", path.clone())];
-            let got = checksums(files.clone(), ChecksumArg::Blake3).unwrap();
-            assert_eq!(got[0].blake3.as_deref(), Some(*b3));
-            assert_eq!(got[0].sha256, None);
-            assert_eq!(got[0].bytes, data.len() as u64);
-            let got = checksums(files, ChecksumArg::Sha256).unwrap();
-            assert_eq!(got[0].sha256.as_deref(), Some(*sha));
-            assert_eq!(got[0].blake3, None);
-        }
-        let e = checksums(vec![("p2vm", dir.join("missing"))], ChecksumArg::Blake3).unwrap_err();
-        assert!(format!("{e:#}").contains("missing"), "{e:#}");
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
