@@ -10,7 +10,7 @@
 //! - [`ident`]: identification (Riccati / asymptotic Kalman gain, AR models, piezo FIR);
 //! - [`sensitivity`]: photons per DIT and S/N from a K magnitude;
 //! - [`replay`]: recorded frames through the core, POL and what the products are made of;
-//! - `products` (feature `products`): what `replay` writes, as a job;
+//! - `products` (feature `products`): what `replay`, `fit-atmosphere` and `identify-piezo` write, as jobs;
 //! - [`sim`]: the plant (true actuators) and frame synthesis shared by the simulator and tests.
 
 // The numerical code indexes parallel arrays by the paper's subscripts (beam t, baseline b,
