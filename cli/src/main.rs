@@ -9,7 +9,9 @@
 //! truth, DESIGN.md §6), `sensitivity` (photon budget and fringe S/N, paper Sect. "sec:results",
 //! subsections "Sensitivity" and "Signal-to-noise ratio", and Sect. "sec:conclusion"). To add one:
 //! a module in `cmd/` with an `Args` struct and a `run(&Args, &Global) -> anyhow::Result<()>`, and
-//! a variant of [`Command`].
+//! a variant of [`Command`]. Where a subcommand writes products (`replay`, `fit-atmosphere`,
+//! `identify-piezo`), the work is a job of `gravity_ft::products`, which a batch runs too: the
+//! module maps its flags onto the job and prints the summary the job returns.
 
 // As in the library: products index parallel per-baseline arrays by the paper's subscripts.
 #![allow(clippy::needless_range_loop)]
