@@ -55,6 +55,10 @@ enum Command {
     /// Simulate an exposure (FITS) or a night log (MCAP) through the real-time core, with truth.
     #[command(long_about = cmd::simulate::LONG_ABOUT)]
     Simulate(cmd::simulate::SimulateArgs),
+    /// A night, a folder or an archive in one command: calibrations, replays, fits, manifest;
+    /// resumable, parallel, sharded.
+    #[command(long_about = cmd::batch::LONG_ABOUT)]
+    Batch(cmd::batch::BatchArgs),
     /// Write exposures of a night log as ESO-layout FITS recordings.
     #[command(long_about = cmd::extract::LONG_ABOUT)]
     Extract(cmd::extract::ExtractArgs),
@@ -79,6 +83,11 @@ fn main() -> ExitCode {
         Command::Info(args) => cmd::info::run(args, &global),
         Command::Calibrate(args) => cmd::calibrate::run(args, &global),
         Command::Extract(args) => cmd::extract::run(args, &global),
+        Command::Batch(args) => match cmd::batch::run(args, &global) {
+            Ok(true) => Ok(()),
+            Ok(false) => return ExitCode::from(cmd::batch::EXIT_SOME_FAILED),
+            Err(e) => Err(e),
+        },
         Command::IdentifyPiezo(args) => cmd::identify_piezo::run(args, &global),
         Command::FitAtmosphere(args) => cmd::fit_atmosphere::run(args, &global),
         Command::Replay(args) => cmd::replay::run(args, &global),

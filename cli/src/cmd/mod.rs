@@ -1,5 +1,6 @@
 //! One module per subcommand: its clap `Args` and its `run` function (DESIGN.md §1).
 
+pub mod batch;
 pub mod calibrate;
 pub mod extract;
 pub mod fit_atmosphere;
