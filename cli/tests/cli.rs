@@ -518,6 +518,22 @@ fn night_log_lists_its_exposures() {
     let o = run(&args.iter().map(String::as_str).collect::<Vec<_>>());
     assert_clean_failure(&o, &["night.mcap", "99"]);
     assert!(!missing.exists());
+    // A selection naming several is for `batch`; one naming one is that one.
+    let args = replay("13-14", &missing);
+    let o = run(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    assert_clean_failure(&o, &["selects 2 exposures (13-14)", "gravity-ft batch"]);
+    assert!(!missing.exists());
+    let piezo_out = d.join("piezo-from-night.fits");
+    let p = run_json(&[
+        "--json",
+        "identify-piezo",
+        n.to_str().unwrap(),
+        "--exposure",
+        "type=PIEZOTF",
+        "-o",
+        piezo_out.to_str().unwrap(),
+    ]);
+    assert_eq!(p["dpr_type"], "PIEZOTF");
 
     // `extract`: the exposure as a FITS recording, its truth next to it; replayed, it gives
     // the night's exposure's figures exactly (the same frames and OPDC rows, in float ADU).

@@ -75,9 +75,9 @@ pub struct FitAtmosphereArgs {
     /// Dark instead of the P2VM's, for a recording as INPUT
     #[arg(long, value_name = "FILE")]
     pub dark: Option<PathBuf>,
-    /// Exposure of a night log (0-based)
+    /// Exposure of a night log: an index (0-based), or a selection naming one (type=PIEZOTF)
     #[arg(long, value_name = "N")]
-    pub exposure: Option<usize>,
+    pub exposure: Option<gravity_ft::io::ExposureSelection>,
     /// Output product (FITS); the table copy gets the same stem
     #[arg(short, long, value_name = "FILE")]
     pub output: PathBuf,
@@ -120,14 +120,19 @@ impl From<MethodArg> for ArMethod {
 }
 
 impl FitAtmosphereArgs {
-    /// The library's job for these flags.
-    pub fn job(&self) -> AtmosphereJob {
-        AtmosphereJob {
+    /// The library's job for these flags (a night log's exposure resolved: a selection naming
+    /// several is an error pointing to `batch`).
+    pub fn job(&self) -> anyhow::Result<AtmosphereJob> {
+        let exposure = match &self.exposure {
+            Some(sel) => gravity_ft::io::selection::select_one(&self.input, Some(sel))?,
+            None => None,
+        };
+        Ok(AtmosphereJob {
             input: self.input.clone(),
             p2vm: self.p2vm.clone(),
             piezo: self.piezo.clone(),
             dark: self.dark.clone(),
-            exposure: self.exposure,
+            exposure,
             output: self.output.clone(),
             format: self.format.into(),
             method: self.method.into(),
@@ -138,13 +143,13 @@ impl FitAtmosphereArgs {
             n_dit: self.n_dit,
             lambda0_um: self.lambda0_um,
             force: self.force,
-        }
+        })
     }
 }
 
 /// Run `gravity-ft fit-atmosphere`.
 pub fn run(args: &FitAtmosphereArgs, global: &Global) -> Result<()> {
-    let summary = gravity_ft::products::atmosphere::run(&args.job(), &mut |n| {
+    let summary = gravity_ft::products::atmosphere::run(&args.job()?, &mut |n| {
         output::human(&format!("note: {n}\n"))
     })?;
     output::human(&summary.human_text());

@@ -40,9 +40,9 @@ pub struct IdentifyPiezoArgs {
     /// Output product (FITS)
     #[arg(short, long, value_name = "FILE")]
     pub output: PathBuf,
-    /// Exposure of a night log (0-based)
+    /// Exposure of a night log: an index (0-based), or a selection naming one (type=PIEZOTF)
     #[arg(long, value_name = "N")]
-    pub exposure: Option<usize>,
+    pub exposure: Option<gravity_ft::io::ExposureSelection>,
     /// Taps per beam (delays 1..ORDER DIT)
     #[arg(long, value_name = "K", default_value_t = DEFAULT_ORDER)]
     pub order: usize,
@@ -76,12 +76,17 @@ pub struct IdentifyPiezoArgs {
 }
 
 impl IdentifyPiezoArgs {
-    /// The library's job for these flags.
-    pub fn job(&self) -> PiezoJob {
-        PiezoJob {
+    /// The library's job for these flags (a night log's exposure resolved: a selection naming
+    /// several is an error pointing to `batch`).
+    pub fn job(&self) -> anyhow::Result<PiezoJob> {
+        let exposure = match &self.exposure {
+            Some(sel) => gravity_ft::io::selection::select_one(&self.file, Some(sel))?,
+            None => None,
+        };
+        Ok(PiezoJob {
             file: self.file.clone(),
             output: self.output.clone(),
-            exposure: self.exposure,
+            exposure,
             order: self.order,
             highpass: self.highpass,
             lambda0_um: self.lambda0_um,
@@ -92,13 +97,13 @@ impl IdentifyPiezoArgs {
             from_pixels: self.from_pixels,
             p2vm: self.p2vm.clone(),
             force: self.force,
-        }
+        })
     }
 }
 
 /// Run `gravity-ft identify-piezo`.
 pub fn run(args: &IdentifyPiezoArgs, global: &Global) -> Result<()> {
-    let summary = gravity_ft::products::piezo::run(&args.job())?;
+    let summary = gravity_ft::products::piezo::run(&args.job()?)?;
     output::human(&summary.human_text());
     if global.json {
         output::json(&summary)?;

@@ -101,9 +101,9 @@ pub struct ReplayArgs {
     /// Output directory
     #[arg(short, long, value_name = "OUTDIR")]
     pub output: PathBuf,
-    /// Exposure of a night log (0-based)
+    /// Exposure of a night log: an index (0-based), or a selection naming one (type=PIEZOTF)
     #[arg(long, value_name = "N")]
-    pub exposure: Option<usize>,
+    pub exposure: Option<gravity_ft::io::ExposureSelection>,
     /// Core configuration (TOML) over the defaults
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
@@ -168,11 +168,16 @@ impl From<FormatArg> for TableFormat {
 }
 
 impl ReplayArgs {
-    /// The library's job for these flags.
-    pub fn job(&self) -> ReplayJob {
-        ReplayJob {
+    /// The library's job for these flags (a night log's exposure resolved: a selection naming
+    /// several is an error pointing to `batch`).
+    pub fn job(&self) -> anyhow::Result<ReplayJob> {
+        let exposure = match &self.exposure {
+            Some(sel) => gravity_ft::io::selection::select_one(&self.recording, Some(sel))?,
+            None => None,
+        };
+        Ok(ReplayJob {
             recording: self.recording.clone(),
-            exposure: self.exposure,
+            exposure,
             p2vm: self.p2vm.clone(),
             piezo: self.piezo.clone(),
             ar: self.ar.clone(),
@@ -188,7 +193,7 @@ impl ReplayArgs {
             format: self.format.into(),
             plots: !self.no_plots,
             checksum: self.checksum.into(),
-        }
+        })
     }
 }
 
@@ -237,7 +242,7 @@ pub fn run(args: &ReplayArgs, global: &Global) -> Result<()> {
     // Before the staging directory exists, so that no interruption can leave it behind.
     remove_staging_on_interrupt();
     let mut pb: Option<ProgressBar> = None;
-    let summary = gravity_ft::products::replay::run(&args.job(), &mut |done, total| {
+    let summary = gravity_ft::products::replay::run(&args.job()?, &mut |done, total| {
         let bar = pb.get_or_insert_with(|| progress_bar(args.quiet, total));
         if done >= total {
             bar.finish_and_clear();
