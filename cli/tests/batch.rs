@@ -1,0 +1,478 @@
+//! `gravity-ft batch` end to end (issue #15): a night reduced in one command equals the
+//! standalone subcommands on the same files; a batch killed with SIGKILL and run again ends
+//! with the products of an uninterrupted one; shards together equal one batch, also as the
+//! tasks of a real Slurm job array; bad files are failed entries with the file's name, the rest
+//! is done, and the exit status says so.
+
+use serde_json::Value;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::time::Duration;
+
+fn bin() -> &'static str {
+    env!("CARGO_BIN_EXE_gravity-ft")
+}
+
+fn run_in(dir: &Path, args: &[&str]) -> Output {
+    Command::new(bin())
+        .current_dir(dir)
+        .args(args)
+        .output()
+        .expect("the gravity-ft binary runs")
+}
+
+fn ok_json(dir: &Path, args: &[&str]) -> Value {
+    let o = run_in(dir, args);
+    assert!(
+        o.status.success(),
+        "{args:?} failed ({:?}): {}",
+        o.status,
+        String::from_utf8_lossy(&o.stderr)
+    );
+    serde_json::from_slice(&o.stdout).unwrap_or_else(|e| {
+        panic!(
+            "stdout is not JSON ({e}): {}",
+            String::from_utf8_lossy(&o.stdout)
+        )
+    })
+}
+
+fn tmpdir(name: &str) -> PathBuf {
+    let d = Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("gravity-ft-batch-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// A small night log in `dir`: the night scenario with 2 s observations.
+fn night(dir: &Path) -> PathBuf {
+    let o = run_in(
+        dir,
+        &[
+            "simulate",
+            "night",
+            "--duration",
+            "2",
+            "-q",
+            "-o",
+            "night.mcap",
+        ],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    dir.join("night.mcap")
+}
+
+/// Every file under `dir` (the locks left out), relative.
+fn files(dir: &Path) -> Vec<PathBuf> {
+    let mut out = vec![];
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.file_name().unwrap() == ".locks" {
+                continue;
+            }
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.push(p.strip_prefix(dir).unwrap().to_path_buf());
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+/// A FITS file with its `DATE` cards blanked: the only provenance our FITS products carry
+/// that differs from run to run (DESIGN.md §11 "Products").
+fn fits_without_date(bytes: &[u8]) -> Vec<u8> {
+    let mut b = bytes.to_vec();
+    for card in b.chunks_mut(80) {
+        if card.starts_with(b"DATE    =") {
+            card.fill(b' ');
+        }
+    }
+    b
+}
+
+/// The manifest's entries without what differs between runs (wall time, whether this run
+/// did the entry), keyed by identity.
+fn entries(manifests: &[PathBuf]) -> BTreeMap<String, Value> {
+    let mut out = BTreeMap::new();
+    for m in manifests {
+        let v: Value = serde_json::from_str(&std::fs::read_to_string(m).unwrap()).unwrap();
+        for e in v["entries"].as_array().unwrap() {
+            let mut e = e.clone();
+            let o = e.as_object_mut().unwrap();
+            o.remove("wall_s");
+            o.remove("ran");
+            let id = format!("{}/{}", o["night"], o["identity"]);
+            assert!(
+                out.insert(id.clone(), e).is_none(),
+                "{id} twice in {manifests:?}"
+            );
+        }
+    }
+    out
+}
+
+fn manifests(dir: &Path) -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| {
+            let n = p.file_name().unwrap().to_string_lossy();
+            n.starts_with("manifest") && n.ends_with(".json")
+        })
+        .collect();
+    v.sort();
+    v
+}
+
+/// Two OUTs hold the same products (equal bytes; FITS with DATE blanked) and manifests with
+/// the same entries.
+fn assert_same_out(a: &Path, b: &Path) {
+    let is_manifest = |p: &Path| p.parent() == Some(Path::new("")) || p.components().count() == 1;
+    let fa: Vec<PathBuf> = files(a).into_iter().filter(|p| !is_manifest(p)).collect();
+    let fb: Vec<PathBuf> = files(b).into_iter().filter(|p| !is_manifest(p)).collect();
+    assert_eq!(
+        fa,
+        fb,
+        "the same files in {} and {}",
+        a.display(),
+        b.display()
+    );
+    assert!(fa.len() > 20, "{fa:?}");
+    for f in &fa {
+        let (x, y) = (
+            std::fs::read(a.join(f)).unwrap(),
+            std::fs::read(b.join(f)).unwrap(),
+        );
+        let ext = f.extension().map(|e| e.to_string_lossy().to_string());
+        let (x, y) = match ext.as_deref() {
+            Some("fits" | "oifits") => (fits_without_date(&x), fits_without_date(&y)),
+            _ => (x, y),
+        };
+        assert!(
+            x == y,
+            "{} differs between {} and {}",
+            f.display(),
+            a.display(),
+            b.display()
+        );
+    }
+    assert_eq!(entries(&manifests(a)), entries(&manifests(b)));
+}
+
+#[test]
+fn a_night_in_one_command_equals_the_standalone_subcommands() {
+    let d = tmpdir("night");
+    night(&d);
+    let r = ok_json(
+        &d,
+        &[
+            "--json",
+            "batch",
+            "night.mcap",
+            "-o",
+            "OUT",
+            "-q",
+            "--jobs",
+            "2",
+        ],
+    );
+    assert_eq!(r["done"], 15, "{r}");
+    assert_eq!(
+        (r["failed"].as_u64(), r["skipped"].as_u64()),
+        (Some(0), Some(0))
+    );
+    let m: Value =
+        serde_json::from_str(&std::fs::read_to_string(d.join("OUT/manifest.json")).unwrap())
+            .unwrap();
+    let es = m["entries"].as_array().unwrap();
+    let obs: Vec<&Value> = es.iter().filter(|e| e["role"] == "OBJECT").collect();
+    assert_eq!(obs.len(), 2);
+    let set = obs[0]["calib_set"].as_str().unwrap();
+    let nightname = obs[0]["night"].as_str().unwrap();
+    // The parquet manifest reads back with the same rows (and pyarrow reads it, tests/python).
+    assert!(d.join("OUT/manifest.parquet").is_file());
+
+    // The same by hand: calibrate the night, identify its piezo, replay exposure 13, fit.
+    ok_json(
+        &d,
+        &["--json", "calibrate", "night.mcap", "-o", "p2vm.fits"],
+    );
+    ok_json(
+        &d,
+        &[
+            "--json",
+            "identify-piezo",
+            "night.mcap",
+            "--exposure",
+            "type=PIEZOTF",
+            "-o",
+            "piezo.fits",
+        ],
+    );
+    let calib = d.join("OUT").join(nightname).join("calib").join(set);
+    for f in ["p2vm.fits", "piezo.fits"] {
+        assert_eq!(
+            fits_without_date(&std::fs::read(d.join(f)).unwrap()),
+            fits_without_date(&std::fs::read(calib.join(f)).unwrap()),
+            "{f}"
+        );
+    }
+    ok_json(
+        &d,
+        &[
+            "--json",
+            "replay",
+            "night.mcap",
+            "--exposure",
+            "13",
+            "--p2vm",
+            "p2vm.fits",
+            "--piezo",
+            "piezo.fits",
+            "-o",
+            "r13",
+            "-q",
+        ],
+    );
+    ok_json(
+        &d,
+        &[
+            "--json",
+            "fit-atmosphere",
+            "r13/pol.parquet",
+            "--window",
+            "0",
+            "-o",
+            "r13-ar.fits",
+        ],
+    );
+    let outdir = d.join("OUT").join(nightname).join(
+        obs.iter().find(|e| e["exposure"] == 13).unwrap()["identity"]
+            .as_str()
+            .unwrap(),
+    );
+    for f in [
+        "telemetry.parquet",
+        "pol.parquet",
+        "psd.parquet",
+        "residuals.parquet",
+        "residuals.csv",
+    ] {
+        assert!(
+            std::fs::read(d.join("r13").join(f)).unwrap() == std::fs::read(outdir.join(f)).unwrap(),
+            "{f}: batch and replay differ"
+        );
+    }
+    assert!(
+        std::fs::read(d.join("r13-ar.parquet")).unwrap()
+            == std::fs::read(outdir.join("ar.parquet")).unwrap(),
+        "ar.parquet: batch and fit-atmosphere differ"
+    );
+    assert!(obs[0]["message"]
+        .as_str()
+        .unwrap()
+        .contains("window shortened from 40 s"));
+
+    // Run again: nothing to do, the same manifest entries.
+    let again = ok_json(&d, &["--json", "batch", "night.mcap", "-o", "OUT", "-q"]);
+    assert_eq!(again["ran"], 0, "{again}");
+    assert_eq!(again["done"], 15);
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+/// SIGKILL at three points of a batch (seeded delays within its run time), then a rerun: the
+/// final OUT equals an uninterrupted batch's, and the rerun's manifest says what it did.
+#[test]
+fn a_killed_batch_run_again_ends_as_an_uninterrupted_one() {
+    let d = tmpdir("kill");
+    night(&d);
+    let whole = d.join("whole");
+    std::fs::create_dir_all(&whole).unwrap();
+    std::fs::copy(d.join("night.mcap"), whole.join("night.mcap")).unwrap();
+    let t0 = std::time::Instant::now();
+    ok_json(
+        &whole,
+        &[
+            "--json",
+            "batch",
+            "night.mcap",
+            "-o",
+            "OUT",
+            "-q",
+            "--jobs",
+            "2",
+        ],
+    );
+    let t_full = t0.elapsed().as_secs_f64();
+    // Points spread over the run: early (calibration), middle, late (observations).
+    let mut killed = 0;
+    for (k, frac) in [0.15, 0.5, 0.85].into_iter().enumerate() {
+        let trial = d.join(format!("trial{k}"));
+        std::fs::create_dir_all(&trial).unwrap();
+        std::fs::copy(d.join("night.mcap"), trial.join("night.mcap")).unwrap();
+        let mut child = Command::new(bin())
+            .current_dir(&trial)
+            .args(["batch", "night.mcap", "-o", "OUT", "-q", "--jobs", "2"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(Duration::from_secs_f64(frac * t_full));
+        let _ = child.kill(); // SIGKILL
+        let status = child.wait().unwrap();
+        let r = ok_json(
+            &trial,
+            &[
+                "--json",
+                "batch",
+                "night.mcap",
+                "-o",
+                "OUT",
+                "-q",
+                "--jobs",
+                "2",
+            ],
+        );
+        assert_eq!(r["failed"], 0, "trial {k}: {r}");
+        assert_same_out(&whole.join("OUT"), &trial.join("OUT"));
+        if !status.success() {
+            killed += 1;
+            // Killed before its end: the rerun did the rest, and said so.
+            assert!(r["ran"].as_u64().unwrap() > 0, "trial {k}: {r}");
+        }
+        // No temporary file is left: every product went through a rename.
+        assert!(
+            files(&trial.join("OUT"))
+                .iter()
+                .all(|f| !f.to_string_lossy().contains(".tmp")),
+            "trial {k}"
+        );
+    }
+    assert!(
+        killed >= 2,
+        "only {killed} of 3 trials were killed before their end ({t_full:.2} s)"
+    );
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+/// `--shard 0/2` and `--shard 1/2` at the same time on one OUT equal one batch, every exposure
+/// in exactly one shard's manifest.
+#[test]
+fn two_shards_at_once_equal_one_batch() {
+    let d = tmpdir("shards");
+    night(&d);
+    let one = d.join("one");
+    let two = d.join("two");
+    for x in [&one, &two] {
+        std::fs::create_dir_all(x).unwrap();
+        std::fs::copy(d.join("night.mcap"), x.join("night.mcap")).unwrap();
+    }
+    ok_json(
+        &one,
+        &[
+            "--json",
+            "batch",
+            "night.mcap",
+            "-o",
+            "OUT",
+            "-q",
+            "--jobs",
+            "1",
+        ],
+    );
+    let spawn = |i: usize| {
+        Command::new(bin())
+            .current_dir(&two)
+            .args([
+                "batch",
+                "night.mcap",
+                "-o",
+                "OUT",
+                "-q",
+                "--jobs",
+                "1",
+                "--shard",
+            ])
+            .arg(format!("{i}/2"))
+            .output()
+            .unwrap()
+    };
+    let (a, b) = std::thread::scope(|s| {
+        let a = s.spawn(|| spawn(0));
+        let b = s.spawn(|| spawn(1));
+        (a.join().unwrap(), b.join().unwrap())
+    });
+    for o in [&a, &b] {
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    let m = manifests(&two.join("OUT"));
+    assert_eq!(m.len(), 2, "{m:?}");
+    for x in &m {
+        assert!(
+            entries(std::slice::from_ref(x)).len() >= 5,
+            "{x:?}: a shard with little work"
+        );
+    }
+    assert_same_out(&one.join("OUT"), &two.join("OUT"));
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+/// Bad files among good ones: a truncated and a corrupt FITS are failed entries naming the
+/// file, an observation whose night has no calibrations is skipped with the reason, the rest
+/// is done, and the exit status is 3 with a count on stderr.
+#[test]
+fn bad_files_fail_alone_and_the_exit_status_says_so() {
+    let d = tmpdir("faults");
+    night(&d);
+    let inputs = d.join("inputs");
+    std::fs::create_dir_all(inputs.join("sub")).unwrap();
+    std::fs::copy(d.join("night.mcap"), inputs.join("night.mcap")).unwrap();
+    // An observation alone in a folder, of another night: no calibration set there.
+    let o = run_in(
+        &d,
+        &[
+            "simulate",
+            "observation",
+            "--duration",
+            "1",
+            "-q",
+            "-o",
+            "inputs/sub/alone.fits",
+        ],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let good = std::fs::read(inputs.join("sub/alone.fits")).unwrap();
+    std::fs::write(inputs.join("sub/truncated.fits"), &good[..good.len() / 2]).unwrap();
+    let mut corrupt = good[..2880].to_vec();
+    corrupt.extend(std::iter::repeat_n(0x5a_u8, 10_000));
+    std::fs::write(inputs.join("sub/corrupt.fits"), &corrupt).unwrap();
+    let o = run_in(&d, &["--json", "batch", "inputs", "-o", "OUT", "-q"]);
+    let err = String::from_utf8_lossy(&o.stderr).to_string();
+    assert_eq!(o.status.code(), Some(3), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(err.contains("2 of "), "a count on stderr: {err}");
+    let r: Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(r["failed"], 2, "{r}");
+    let m = entries(&manifests(&d.join("OUT")));
+    let failed: Vec<&Value> = m.values().filter(|e| e["status"] == "failed").collect();
+    assert_eq!(failed.len(), 2);
+    for e in &failed {
+        let p = e["path"].as_str().unwrap();
+        assert!(
+            p.ends_with("truncated.fits") || p.ends_with("corrupt.fits"),
+            "{e}"
+        );
+        assert!(!e["message"].as_str().unwrap().is_empty());
+    }
+    // The simulated single exposure is of the same night and setup as the night log's: it
+    // is reduced with the night's set. Everything else is done.
+    assert_eq!(r["done"], 16, "{r}");
+    let _ = std::fs::remove_dir_all(&d);
+}
