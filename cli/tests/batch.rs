@@ -476,3 +476,123 @@ fn bad_files_fail_alone_and_the_exit_status_says_so() {
     assert_eq!(r["done"], 16, "{r}");
     let _ = std::fs::remove_dir_all(&d);
 }
+
+/// Stops the test's one-node Slurm however the test ends.
+struct Cluster(PathBuf);
+
+impl Drop for Cluster {
+    fn drop(&mut self) {
+        let _ = Command::new("bash")
+            .arg(repo().join("scripts/slurm/cluster.sh"))
+            .arg("stop")
+            .arg(&self.0)
+            .output();
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn on_path(cmd: &str) -> bool {
+    std::env::var_os("PATH")
+        .is_some_and(|p| std::env::split_paths(&p).any(|d| d.join(cmd).is_file()))
+}
+
+/// A four-task Slurm job array (a real one-node Slurm, `scripts/slurm/cluster.sh`, started and
+/// stopped here) over a night: the union of the shards' products and manifests equals one
+/// single-process batch's, no exposure done twice or missed. Skipped (with a message) where
+/// Slurm is not installed, except in CI, which installs it (`.ci/run`).
+#[test]
+fn a_slurm_job_array_equals_one_batch() {
+    let root = std::process::Command::new("id")
+        .arg("-u")
+        .output()
+        .is_ok_and(|o| o.stdout.starts_with(b"0"));
+    if !(on_path("sbatch") && on_path("slurmctld") && on_path("munged") && root) {
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "CI must run the Slurm test: .ci/run installs slurm-wlm and munge"
+        );
+        eprintln!("skipped: no Slurm here (apt-get install slurm-wlm munge, as root)");
+        return;
+    }
+    let d = tmpdir("slurm");
+    night(&d);
+    let one = d.join("one");
+    let array = d.join("array");
+    for x in [&one, &array] {
+        std::fs::create_dir_all(x).unwrap();
+        std::fs::copy(d.join("night.mcap"), x.join("night.mcap")).unwrap();
+    }
+    ok_json(
+        &one,
+        &[
+            "--json",
+            "batch",
+            "night.mcap",
+            "-o",
+            "OUT",
+            "-q",
+            "--jobs",
+            "1",
+        ],
+    );
+
+    // The munge socket's path must stay short: the cluster lives in /tmp.
+    let cluster = Cluster(PathBuf::from(format!(
+        "/tmp/gft-slurm-{}",
+        std::process::id()
+    )));
+    std::fs::create_dir_all(&cluster.0).unwrap();
+    let o = Command::new("bash")
+        .arg(repo().join("scripts/slurm/cluster.sh"))
+        .arg("start")
+        .arg(&cluster.0)
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "cluster.sh start: {}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let o = Command::new("sbatch")
+        .current_dir(&array)
+        .env("SLURM_CONF", cluster.0.join("slurm.conf"))
+        .env("GRAVITY_FT", bin())
+        .args(["--wait", "--array=1-4"])
+        .arg(format!("--output={}/task-%a.out", cluster.0.display()))
+        .arg(repo().join("scripts/slurm/batch.sbatch"))
+        .args(["night.mcap", "-o", "OUT", "-q", "--jobs", "1"])
+        .output()
+        .unwrap();
+    let logs: String = (1..=4)
+        .map(|i| {
+            std::fs::read_to_string(cluster.0.join(format!("task-{i}.out"))).unwrap_or_default()
+        })
+        .collect();
+    assert!(
+        o.status.success(),
+        "sbatch: {}{}\n{logs}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    // Four tasks, shards 0/4..3/4 from SLURM_ARRAY_TASK_ID − MIN of COUNT (the array is 1-4).
+    let m = manifests(&array.join("OUT"));
+    let names: Vec<String> = m
+        .iter()
+        .map(|p| p.file_name().unwrap().to_string_lossy().to_string())
+        .collect();
+    assert_eq!(
+        names,
+        (0..4)
+            .map(|i| format!("manifest-shard-{i}-of-4.json"))
+            .collect::<Vec<_>>(),
+        "{logs}"
+    );
+    assert_same_out(&one.join("OUT"), &array.join("OUT"));
+    drop(cluster);
+    let _ = std::fs::remove_dir_all(&d);
+}

@@ -2,7 +2,7 @@
 # One shard of `gravity-ft batch` per task of a Slurm job array.
 #
 #   sbatch --array=0-3 scripts/slurm/batch.sbatch [gravity-ft batch arguments...]
-#   GRAVITY_FT=/path/to/gravity-ft sbatch --array=0-3 scripts/slurm/batch.sbatch IN --out OUT
+#   GRAVITY_FT=/path/to/gravity-ft sbatch --array=0-3 scripts/slurm/batch.sbatch IN -o OUT
 #
 # Each task runs `gravity-ft batch "$@"` with no --shard: gravity-ft reads its shard itself from
 # the array, as (SLURM_ARRAY_TASK_ID - SLURM_ARRAY_TASK_MIN) / SLURM_ARRAY_TASK_COUNT, so
