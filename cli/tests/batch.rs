@@ -421,6 +421,45 @@ fn two_shards_at_once_equal_one_batch() {
         );
     }
     assert_same_out(&one.join("OUT"), &two.join("OUT"));
+
+    // Two whole batches at once on one OUT: the locks let each unit be done by one of them
+    // (the other finds it done), so the units done add up to one batch's.
+    let both = d.join("both");
+    std::fs::create_dir_all(&both).unwrap();
+    std::fs::copy(d.join("night.mcap"), both.join("night.mcap")).unwrap();
+    let whole = || {
+        Command::new(bin())
+            .current_dir(&both)
+            .args([
+                "--json",
+                "batch",
+                "night.mcap",
+                "-o",
+                "OUT",
+                "-q",
+                "--jobs",
+                "2",
+            ])
+            .output()
+            .unwrap()
+    };
+    let (a, b) = std::thread::scope(|s| {
+        let a = s.spawn(whole);
+        let b = s.spawn(whole);
+        (a.join().unwrap(), b.join().unwrap())
+    });
+    let mut ran = 0;
+    for o in [&a, &b] {
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let r: Value = serde_json::from_slice(&o.stdout).unwrap();
+        assert_eq!(r["done"], 15, "{r}");
+        ran += r["ran"].as_u64().unwrap();
+    }
+    assert_eq!(
+        ran, 15,
+        "each exposure done by exactly one of the two batches"
+    );
+    assert_same_out(&one.join("OUT"), &both.join("OUT"));
     let _ = std::fs::remove_dir_all(&d);
 }
 
