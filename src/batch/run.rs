@@ -494,6 +494,19 @@ impl Ctx<'_> {
     }
 }
 
+/// Run one unit so that a bug in it (a panic) fails that unit, named in the manifest, and not
+/// the whole night.
+fn catch<T>(f: impl FnOnce() -> Result<T, String>) -> Result<T, String> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)).unwrap_or_else(|p| {
+        let what = p
+            .downcast_ref::<String>()
+            .cloned()
+            .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
+            .unwrap_or_default();
+        Err(format!("internal error (please report it): {what}"))
+    })
+}
+
 /// The entry of exposure `i` of the plan, before its status is known.
 fn entry(e: &ExposureMeta, hash: &str) -> Entry {
     Entry {
@@ -643,7 +656,13 @@ pub fn run(
         needed
             .par_iter()
             .map(|&s| {
-                let o = ctx.run_set(&plan.sets[s]);
+                let o = catch(|| Ok(ctx.run_set(&plan.sets[s]))).unwrap_or_else(|m| SetOutcome {
+                    p2vm: Err(m.clone()),
+                    piezo: Err(m),
+                    ran: true,
+                    wall_s: 0.0,
+                    checksums: vec![],
+                });
                 (ctx.progress)(Progress::Finished {
                     name: plan.sets[s].id.clone(),
                     dits: 0,
@@ -694,7 +713,7 @@ pub fn run(
                         entry.message = m;
                     }
                     Ok((p2vm, piezo)) => {
-                        match ctx.run_observation(obs.exposure, &p2vm, &piezo, obs.sky) {
+                        match catch(|| ctx.run_observation(obs.exposure, &p2vm, &piezo, obs.sky)) {
                             Ok((key, ran)) => {
                                 entry.status = Status::Done;
                                 entry.message = key.notes.join("; ");
