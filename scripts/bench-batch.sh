@@ -49,7 +49,7 @@ peak=0
 add() { read -r w m <<<"$1"; total=$(echo "$total + $w" | bc); [ "$m" -gt "$peak" ] && peak=$m; true; }
 add "$(measure alone/calibrate "$bin" calibrate night/dark.fits night/flat*.fits night/p2vm*.fits night/wave.fits -o alone/p2vm.fits)"
 add "$(measure alone/piezo "$bin" identify-piezo night/piezotf.fits -o alone/piezo.fits)"
-for f in night/obs*.fits; do
+for f in night/obs[0-9][0-9].fits; do
   s=$(basename "$f" .fits)
   add "$(measure "alone/$s-replay" "$bin" replay "$f" --p2vm alone/p2vm.fits --piezo alone/piezo.fits -o "alone/$s" -q)"
   window=40; [ "$dur" -lt 40 ] && window=0

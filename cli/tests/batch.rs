@@ -64,6 +64,26 @@ fn night(dir: &Path) -> PathBuf {
     dir.join("night.mcap")
 }
 
+/// Folders `d/NAME`, each with its own copy of `d/night.mcap`.
+fn copies(d: &Path, names: &[&str]) -> Vec<PathBuf> {
+    names
+        .iter()
+        .map(|n| {
+            let x = d.join(n);
+            std::fs::create_dir_all(&x).unwrap();
+            std::fs::copy(d.join("night.mcap"), x.join("night.mcap")).unwrap();
+            x
+        })
+        .collect()
+}
+
+/// `batch night.mcap -o OUT -q EXTRA...` in `dir`, its JSON report.
+fn batch_json(dir: &Path, extra: &[&str]) -> Value {
+    let mut args = vec!["--json", "batch", "night.mcap", "-o", "OUT", "-q"];
+    args.extend_from_slice(extra);
+    ok_json(dir, &args)
+}
+
 /// Every file under `dir` (the locks left out), relative.
 fn files(dir: &Path) -> Vec<PathBuf> {
     let mut out = vec![];
@@ -170,19 +190,7 @@ fn assert_same_out(a: &Path, b: &Path) {
 fn a_night_in_one_command_equals_the_standalone_subcommands() {
     let d = tmpdir("night");
     night(&d);
-    let r = ok_json(
-        &d,
-        &[
-            "--json",
-            "batch",
-            "night.mcap",
-            "-o",
-            "OUT",
-            "-q",
-            "--jobs",
-            "2",
-        ],
-    );
+    let r = batch_json(&d, &["--jobs", "2"]);
     assert_eq!(r["done"], 15, "{r}");
     assert_eq!(
         (r["failed"].as_u64(), r["skipped"].as_u64()),
@@ -281,7 +289,7 @@ fn a_night_in_one_command_equals_the_standalone_subcommands() {
         .contains("window shortened from 40 s"));
 
     // Run again: nothing to do, the same manifest entries.
-    let again = ok_json(&d, &["--json", "batch", "night.mcap", "-o", "OUT", "-q"]);
+    let again = batch_json(&d, &[]);
     assert_eq!(again["ran"], 0, "{again}");
     assert_eq!(again["done"], 15);
     let _ = std::fs::remove_dir_all(&d);
@@ -293,30 +301,14 @@ fn a_night_in_one_command_equals_the_standalone_subcommands() {
 fn a_killed_batch_run_again_ends_as_an_uninterrupted_one() {
     let d = tmpdir("kill");
     night(&d);
-    let whole = d.join("whole");
-    std::fs::create_dir_all(&whole).unwrap();
-    std::fs::copy(d.join("night.mcap"), whole.join("night.mcap")).unwrap();
+    let whole = copies(&d, &["whole"]).remove(0);
     let t0 = std::time::Instant::now();
-    ok_json(
-        &whole,
-        &[
-            "--json",
-            "batch",
-            "night.mcap",
-            "-o",
-            "OUT",
-            "-q",
-            "--jobs",
-            "2",
-        ],
-    );
+    batch_json(&whole, &["--jobs", "2"]);
     let t_full = t0.elapsed().as_secs_f64();
     // Points spread over the run: early (calibration), middle, late (observations).
     let mut killed = 0;
     for (k, frac) in [0.15, 0.5, 0.85].into_iter().enumerate() {
-        let trial = d.join(format!("trial{k}"));
-        std::fs::create_dir_all(&trial).unwrap();
-        std::fs::copy(d.join("night.mcap"), trial.join("night.mcap")).unwrap();
+        let trial = copies(&d, &[&format!("trial{k}")]).remove(0);
         let mut child = Command::new(bin())
             .current_dir(&trial)
             .args(["batch", "night.mcap", "-o", "OUT", "-q", "--jobs", "2"])
@@ -327,19 +319,7 @@ fn a_killed_batch_run_again_ends_as_an_uninterrupted_one() {
         std::thread::sleep(Duration::from_secs_f64(frac * t_full));
         let _ = child.kill(); // SIGKILL
         let status = child.wait().unwrap();
-        let r = ok_json(
-            &trial,
-            &[
-                "--json",
-                "batch",
-                "night.mcap",
-                "-o",
-                "OUT",
-                "-q",
-                "--jobs",
-                "2",
-            ],
-        );
+        let r = batch_json(&trial, &["--jobs", "2"]);
         assert_eq!(r["failed"], 0, "trial {k}: {r}");
         assert_same_out(&whole.join("OUT"), &trial.join("OUT"));
         if !status.success() {
@@ -368,25 +348,8 @@ fn a_killed_batch_run_again_ends_as_an_uninterrupted_one() {
 fn two_shards_at_once_equal_one_batch() {
     let d = tmpdir("shards");
     night(&d);
-    let one = d.join("one");
-    let two = d.join("two");
-    for x in [&one, &two] {
-        std::fs::create_dir_all(x).unwrap();
-        std::fs::copy(d.join("night.mcap"), x.join("night.mcap")).unwrap();
-    }
-    ok_json(
-        &one,
-        &[
-            "--json",
-            "batch",
-            "night.mcap",
-            "-o",
-            "OUT",
-            "-q",
-            "--jobs",
-            "1",
-        ],
-    );
+    let [one, two]: [PathBuf; 2] = copies(&d, &["one", "two"]).try_into().unwrap();
+    batch_json(&one, &["--jobs", "1"]);
     let spawn = |i: usize| {
         Command::new(bin())
             .current_dir(&two)
@@ -424,9 +387,7 @@ fn two_shards_at_once_equal_one_batch() {
 
     // Two whole batches at once on one OUT: the locks let each unit be done by one of them
     // (the other finds it done), so the units done add up to one batch's.
-    let both = d.join("both");
-    std::fs::create_dir_all(&both).unwrap();
-    std::fs::copy(d.join("night.mcap"), both.join("night.mcap")).unwrap();
+    let both = copies(&d, &["both"]).remove(0);
     let whole = || {
         Command::new(bin())
             .current_dir(&both)
@@ -559,25 +520,8 @@ fn a_slurm_job_array_equals_one_batch() {
     }
     let d = tmpdir("slurm");
     night(&d);
-    let one = d.join("one");
-    let array = d.join("array");
-    for x in [&one, &array] {
-        std::fs::create_dir_all(x).unwrap();
-        std::fs::copy(d.join("night.mcap"), x.join("night.mcap")).unwrap();
-    }
-    ok_json(
-        &one,
-        &[
-            "--json",
-            "batch",
-            "night.mcap",
-            "-o",
-            "OUT",
-            "-q",
-            "--jobs",
-            "1",
-        ],
-    );
+    let [one, array]: [PathBuf; 2] = copies(&d, &["one", "array"]).try_into().unwrap();
+    batch_json(&one, &["--jobs", "1"]);
 
     // The munge socket's path must stay short: the cluster lives in /tmp.
     let cluster = Cluster(PathBuf::from(format!(
