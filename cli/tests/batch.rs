@@ -292,6 +292,20 @@ fn a_night_in_one_command_equals_the_standalone_subcommands() {
     let again = batch_json(&d, &[]);
     assert_eq!(again["ran"], 0, "{again}");
     assert_eq!(again["done"], 15);
+    // Another configuration (here --with-ar) is another hash: the observations are redone,
+    // each with a second replay through the model fitted on it.
+    let with = batch_json(&d, &["--with-ar"]);
+    assert_eq!(with["done"], 15, "{with}");
+    assert!(with["ran"].as_u64().unwrap() >= 2, "{with}");
+    let s: Value = serde_json::from_str(
+        &std::fs::read_to_string(outdir.join("with-ar/summary.json")).unwrap(),
+    )
+    .unwrap();
+    assert!(
+        s["pd_model"].as_str().unwrap().contains("ar.fits"),
+        "{}",
+        s["pd_model"]
+    );
     let _ = std::fs::remove_dir_all(&d);
 }
 
