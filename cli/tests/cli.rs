@@ -455,13 +455,24 @@ fn simulate_and_info_reject_bad_input() {
 fn night_log_lists_its_exposures() {
     let d = tmpdir("night");
     let n = d.join("night.mcap");
-    simulate_to("night", &n, &["--duration", "1"]);
+    simulate_to(
+        "night",
+        &n,
+        &[
+            "--duration",
+            "1",
+            "--observations",
+            "at-good,ut-vibrations",
+            "--piezotf-duration",
+            "8",
+        ],
+    );
     let i = run_json(&["--json", "info", n.to_str().unwrap()]);
     let ex = i["exposures"].as_array().unwrap();
     assert_eq!(
         ex.len(),
-        15,
-        "dark, 4 flats, 6 P2VM, WAVE, PIEZOTF, 2 observations"
+        16,
+        "dark, 4 flats, 6 P2VM, WAVE, PIEZOTF, SKY, 2 observations"
     );
     let types: Vec<&str> = ex.iter().map(|e| e["dpr_type"].as_str().unwrap()).collect();
     assert_eq!(types[0], "DARK");
@@ -469,7 +480,36 @@ fn night_log_lists_its_exposures() {
     assert_eq!(types.iter().filter(|t| **t == "P2VM").count(), 6);
     assert_eq!(types.iter().filter(|t| **t == "OBJECT").count(), 2);
     assert_eq!(types.iter().filter(|t| **t == "WAVE").count(), 1);
+    assert_eq!(types[12], "PIEZOTF");
+    assert_eq!(ex[12]["frames"], 8 * 909, "--piezotf-duration 8");
+    assert_eq!(types[13], "SKY", "the sky next to the observations");
+    assert_eq!(&types[14..], ["OBJECT", "OBJECT"]);
     assert_eq!(ex[14]["frames"], 909);
+    assert_eq!(ex[15]["frames"], 909);
+    // Each observation its own preset: the second is on UTs.
+    let log = gravity_ft::io::mcap::NightLog::open(&n).unwrap();
+    let telescop = |k: usize| {
+        log.exposures()[k]
+            .header
+            .string("TELESCOP")
+            .map(str::to_string)
+    };
+    assert_eq!(telescop(14).as_deref(), Some("ESO-VLTI-A1234"));
+    assert_eq!(telescop(15).as_deref(), Some("ESO-VLTI-U1234"));
+    // Each exposure its own start, the night log's start_ns.
+    let mut last = 0u64;
+    for e in log.exposures() {
+        let acq = e.header.string("ESO PCR ACQ START").unwrap();
+        let t = gravity_ft::io::UtcTime::parse_iso(acq).unwrap();
+        assert_eq!(t.ns() as u64, e.start_ns, "{acq}");
+        assert_eq!(e.header.string("DATE-OBS"), Some(acq));
+        assert!(e.start_ns > last);
+        last = e.start_ns;
+    }
+    assert_eq!(
+        log.exposures()[0].header.string("ESO PCR ACQ START"),
+        Some("2026-12-14T00:00:00.000000")
+    );
 
     // Replay of one exposure of the night log (`--exposure N`), as of a FITS exposure; an
     // exposure that is not there is a clear error that writes nothing.

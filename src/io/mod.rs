@@ -10,11 +10,13 @@ pub mod mcap;
 pub mod oifits;
 pub mod recording;
 pub mod table;
+pub mod utc;
 
 pub use recording::{
     DetectorRegion, DprType, FrameBlock, Header, IoError, KeyValue, Keyword, Layout, Opdc,
     Recording,
 };
+pub use utc::UtcTime;
 
 use std::path::Path;
 

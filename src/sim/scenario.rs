@@ -22,7 +22,7 @@ use crate::instrument::{Instrument, Polarization, V2pm, N_OUT};
 use crate::io::recording::{
     encode_steps, DetectorRegion, DprType, FrameBlock, Header, KeyValue, Layout, Opdc,
 };
-use crate::io::IoError;
+use crate::io::{IoError, UtcTime};
 use crate::rt::{Core, CoreError, Frame, TrackState};
 use crate::sensitivity;
 use num_complex::Complex64;
@@ -56,6 +56,47 @@ pub enum Target {
         /// Flux ratio secondary/primary.
         flux_ratio: f64,
     },
+}
+
+/// The name and position of the observed object, as the headers carry them (DESIGN.md §11
+/// "Raw files").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ObjectInfo {
+    /// Name (`OBJECT`, `ESO FT ROBJ NAME`).
+    pub name: String,
+    /// Right ascension (degrees, J2000).
+    pub ra_deg: f64,
+    /// Declination (degrees, J2000).
+    pub dec_deg: f64,
+}
+
+impl Default for ObjectInfo {
+    /// `SIM-TARGET` at 01h00m, −30°00′ (J2000): 15 min from the meridian and 5° from the
+    /// zenith at Paranal when the default exposure starts (2026-12-14T00:00 UTC, local
+    /// sidereal time 00h49m).
+    fn default() -> Self {
+        ObjectInfo {
+            name: "SIM-TARGET".into(),
+            ra_deg: 15.0,
+            dec_deg: -30.0,
+        }
+    }
+}
+
+/// `hhmmss.ss` of a right ascension in degrees (the form of `ESO FT ROBJ ALPHA`).
+pub fn ra_hms(ra_deg: f64) -> String {
+    let cs = (ra_deg.rem_euclid(360.0) / 15.0 * 360_000.0).round() as i64 % (24 * 360_000);
+    let (h, m, s) = (cs / 360_000, cs / 6000 % 60, cs % 6000);
+    format!("{h:02}{m:02}{:02}.{:02}", s / 100, s % 100)
+}
+
+/// `±ddmmss.ss` of a declination in degrees (the form of `ESO FT ROBJ DELTA`).
+pub fn dec_dms(dec_deg: f64) -> String {
+    let sign = if dec_deg < 0.0 { '-' } else { '+' };
+    let cs = (dec_deg.abs() * 360_000.0).round() as i64;
+    let (d, m, s) = (cs / 360_000, cs / 6000 % 60, cs % 6000);
+    format!("{sign}{d:02}{m:02}{:02}.{:02}", s / 100, s % 100)
 }
 
 /// What the simulated detector and instrument are like.
@@ -145,8 +186,15 @@ pub struct SimConfig {
     pub vibrations: Vec<VibrationLine>,
     /// Injection fluctuations and drop-outs.
     pub injection: InjectionConfig,
-    /// The object.
+    /// The object's structure (point or binary).
     pub target: Target,
+    /// The object's name and coordinates, for the headers (`OBJECT`, `RA`, `DEC`,
+    /// `ESO FT ROBJ …`); its K magnitude is [`SimConfig::kmag`] (or the one the photon rate
+    /// implies).
+    pub object: ObjectInfo,
+    /// Seeing (arcsec), written as `ESO ISS AMBI FWHM START/END`; it changes nothing in the
+    /// simulation (the piston follows τ0).
+    pub seeing_arcsec: f64,
     /// Detector and instrument.
     pub detector: DetectorConfig,
     /// True piezo taps (rad/V), Table "tb:gain".
@@ -175,6 +223,8 @@ impl Default for SimConfig {
             vibrations: vec![],
             injection: InjectionConfig::default(),
             target: Target::Point,
+            object: ObjectInfo::default(),
+            seeing_arcsec: 0.8,
             detector: DetectorConfig::default(),
             piezo_taps: TABLE_GAIN_TAPS,
             science_dit_s: 0.5,
@@ -298,6 +348,22 @@ impl SimConfig {
         }
     }
 
+    /// K magnitude in effect: [`SimConfig::kmag`], else the one that gives
+    /// [`SimConfig::photons_per_dit`] through [`crate::sensitivity`] (1 % throughput).
+    pub fn kmag_in_effect(&self) -> f64 {
+        match self.kmag {
+            Some(k) => k,
+            None => {
+                let tel = match self.telescope {
+                    TelescopeKind::UT => sensitivity::Telescope::Ut,
+                    TelescopeKind::AT => sensitivity::Telescope::At,
+                };
+                let p = sensitivity::SensitivityParams::new(tel, self.rate_hz);
+                -2.5 * (self.photons_per_dit * self.rate_hz / p.photon_rate_k0()).log10()
+            }
+        }
+    }
+
     /// σ_sky in effect (ADU).
     pub fn sigma_sky(&self) -> f64 {
         self.detector
@@ -313,6 +379,9 @@ pub enum Scenario {
     Observation,
     /// Detector dark (shutters closed).
     Dark,
+    /// Sky background next to the target: shutters open, no fringes and no target flux
+    /// (`ESO DPR TYPE = SKY,SINGLE`).
+    Sky,
     /// One-beam flat, beam 1..4.
     Flat(usize),
     /// Two-beam P2VM scan of pair (i, j), 1-based.
@@ -331,6 +400,7 @@ impl Scenario {
         match self {
             Scenario::Observation => DprType::Object,
             Scenario::Dark => DprType::Dark,
+            Scenario::Sky => DprType::Sky,
             Scenario::Flat(_) => DprType::Flat,
             Scenario::P2vm(..) => DprType::P2vm,
             Scenario::Piezotf => DprType::Piezotf,
@@ -339,12 +409,30 @@ impl Scenario {
         }
     }
 
+    /// `ESO DPR TYPE` as ESO writes it: `OBJECT,SINGLE` and `SKY,SINGLE` for an observation
+    /// and its sky (single-field mode; [`DprType::parse`] reads the first word), the bare type
+    /// for the calibrations.
+    pub fn dpr_type_keyword(self) -> &'static str {
+        match self {
+            Scenario::Observation => "OBJECT,SINGLE",
+            Scenario::Sky => "SKY,SINGLE",
+            s => s.dpr_type().as_str(),
+        }
+    }
+
+    /// On sky (an observation or its sky) rather than on the internal source.
+    pub fn on_sky(self) -> bool {
+        matches!(self, Scenario::Observation | Scenario::Sky)
+    }
+
     /// Open beam shutters.
     pub fn shutters(self) -> [bool; N_TEL] {
         match self {
-            Scenario::Observation | Scenario::Piezotf | Scenario::Vltitf | Scenario::Wave => {
-                [true; N_TEL]
-            }
+            Scenario::Observation
+            | Scenario::Sky
+            | Scenario::Piezotf
+            | Scenario::Vltitf
+            | Scenario::Wave => [true; N_TEL],
             Scenario::Dark => [false; N_TEL],
             Scenario::Flat(b) => std::array::from_fn(|t| t + 1 == b),
             Scenario::P2vm(i, j) => std::array::from_fn(|t| t + 1 == i || t + 1 == j),
@@ -515,13 +603,82 @@ pub fn visibilities(target: &Target, kind: TelescopeKind, wavelengths_m: &[f64])
     out
 }
 
-/// The primary header of a simulated exposure (DESIGN.md §7, including what the ESO pipeline's
-/// recipes require of every raw file).
-pub fn exposure_header(scenario: Scenario, cfg: &SimConfig, n_frames: usize) -> Header {
+/// Paranal, as DESIGN.md §11 "Products" states it: latitude 24°37′38″ S (degrees).
+pub const PARANAL_LAT_DEG: f64 = -(24.0 + 37.0 / 60.0 + 38.0 / 3600.0);
+/// Paranal longitude 70°24′15″ W (degrees, east positive).
+pub const PARANAL_LON_DEG: f64 = -(70.0 + 24.0 / 60.0 + 15.0 / 3600.0);
+/// Elevation of the VLTI platform (m).
+pub const PARANAL_ELEV_M: f64 = 2635.0;
+
+/// Local sidereal time at Paranal (s, 0–86 400) of a UTC instant, from the GMST of the
+/// IAU 1982 expression to first order in the Julian date (UT1 = UTC; good to a second over
+/// decades, which is all a header's `LST` needs).
+pub fn paranal_lst_s(t: UtcTime) -> f64 {
+    let d = t.mjd() + 2_400_000.5 - 2_451_545.0;
+    let gmst_h = 18.697_374_558 + 24.065_709_824_419_08 * d;
+    (gmst_h + PARANAL_LON_DEG / 15.0).rem_euclid(24.0) * 3600.0
+}
+
+/// `TELESCOP` as ESO writes it for the VLTI with four telescopes: `ESO-VLTI-U1234` (UTs) or
+/// `ESO-VLTI-A1234` (ATs).
+pub fn telescop(kind: TelescopeKind) -> &'static str {
+    match kind {
+        TelescopeKind::UT => "ESO-VLTI-U1234",
+        TelescopeKind::AT => "ESO-VLTI-A1234",
+    }
+}
+
+/// The primary header of a simulated exposure whose acquisition starts at `start` (DESIGN.md
+/// §7 and §11 "Raw files": what every ESO raw file has and what the ESO pipeline's recipes
+/// require). `n_frames` recorded frames give `ESO DET2 NDIT`; `EXPTIME` is the recorded
+/// duration and `ESO PCR ACQ END` the start plus the warm-up (closed loop) and that duration.
+///
+/// The time keywords follow `start`: `ESO PCR ACQ START`, `DATE-OBS` and `ESO INS TIM1 START`
+/// (`YYYY-MM-DDThh:mm:ss.ffffff`), `MJD-OBS`, `ESO TPL START` (whole seconds), `ARCFILE`
+/// (`GRAVI.<start to the ms>.fits`), `LST`. On sky (an observation or its sky) the target's
+/// keywords come from [`SimConfig::object`] and [`SimConfig::kmag_in_effect`] (`OBJECT`, `RA`,
+/// `DEC`, `EQUINOX`, `ESO FT ROBJ NAME/ALPHA/DELTA/MAG`) with the conditions (`ESO ISS AMBI
+/// FWHM/TAU0 START/END`); a calibration's `OBJECT` is its DPR type, as ESO's calibration
+/// templates write it, and it has no coordinates.
+pub fn exposure_header(
+    scenario: Scenario,
+    cfg: &SimConfig,
+    n_frames: usize,
+    start: UtcTime,
+) -> Header {
     let mut h = Header::default();
     let s = |x: &str| KeyValue::Str(x.to_string());
+    let f = KeyValue::Float;
+    let on_sky = scenario.on_sky();
+    let warmup = if scenario == Scenario::Observation {
+        cfg.warmup_s
+    } else {
+        0.0
+    };
+    let end = start.plus_seconds(warmup + cfg.duration_s);
     h.set("ORIGIN", s("gravity-ft simulate"), "simulated exposure");
+    h.set("TELESCOP", s(telescop(cfg.telescope)), "");
     h.set("INSTRUME", s("GRAVITY"), "");
+    let object = if on_sky {
+        cfg.object.name.clone()
+    } else {
+        scenario.dpr_type().as_str().to_string()
+    };
+    h.set("OBJECT", s(&object), "Original target");
+    if on_sky {
+        h.set("RA", f(cfg.object.ra_deg), "[deg] target right ascension");
+        h.set("DEC", f(cfg.object.dec_deg), "[deg] target declination");
+        h.set("EQUINOX", f(2000.0), "Standard FK5 (years)");
+    }
+    h.set("DATE-OBS", s(&start.iso_us()), "Observing date");
+    h.set("MJD-OBS", f(start.mjd()), "Obs start");
+    h.set("EXPTIME", f(cfg.duration_s), "[s] recorded duration");
+    h.set(
+        "ARCFILE",
+        s(&format!("{}.fits", start.arcfile_stem())),
+        "Archive File Name",
+    );
+    h.set("LST", f(paranal_lst_s(start)), "[s] local sidereal time");
     h.set(
         "ESO DPR CATG",
         s(if scenario == Scenario::Observation {
@@ -533,9 +690,44 @@ pub fn exposure_header(scenario: Scenario, cfg: &SimConfig, n_frames: usize) -> 
     );
     h.set(
         "ESO DPR TYPE",
-        s(scenario.dpr_type().as_str()),
+        s(scenario.dpr_type_keyword()),
         "observation type",
     );
+    h.set("ESO DPR TECH", s("INTERFEROMETRY"), "observation technique");
+    h.set("ESO TPL START", s(&start.iso_s()), "template start");
+    h.set("ESO ISS GEOLAT", f(PARANAL_LAT_DEG), "[deg] site latitude");
+    h.set("ESO ISS GEOLON", f(PARANAL_LON_DEG), "[deg] site longitude");
+    h.set("ESO ISS GEOELEV", f(PARANAL_ELEV_M), "[m] site elevation");
+    if on_sky {
+        for w in ["START", "END"] {
+            h.set(
+                &format!("ESO ISS AMBI FWHM {w}"),
+                f(cfg.seeing_arcsec),
+                "[arcsec] seeing",
+            );
+            h.set(
+                &format!("ESO ISS AMBI TAU0 {w}"),
+                f(cfg.turbulence.tau0_ms * 1e-3),
+                "[s] coherence time",
+            );
+        }
+        h.set("ESO FT ROBJ NAME", s(&cfg.object.name), "FT target");
+        h.set(
+            "ESO FT ROBJ ALPHA",
+            s(&ra_hms(cfg.object.ra_deg)),
+            "[hhmmss.ss] FT target RA",
+        );
+        h.set(
+            "ESO FT ROBJ DELTA",
+            s(&dec_dms(cfg.object.dec_deg)),
+            "[ddmmss.ss] FT target DEC",
+        );
+        h.set(
+            "ESO FT ROBJ MAG",
+            f(cfg.kmag_in_effect()),
+            "FT target K mag",
+        );
+    }
     let shut = scenario.shutters();
     for t in 0..N_TEL {
         h.set(
@@ -555,24 +747,19 @@ pub fn exposure_header(scenario: Scenario, cfg: &SimConfig, n_frames: usize) -> 
         KeyValue::Float(0.95 * period),
         "[s] FT detector integration time",
     );
-    h.set(
-        "ESO FT POLA MODE",
-        s(match cfg.detector.polarization {
-            Polarization::Combined => "COMBINED",
-            Polarization::Split => "SPLIT",
-        }),
-        "",
-    );
+    let pola = match cfg.detector.polarization {
+        Polarization::Combined => "COMBINED",
+        Polarization::Split => "SPLIT",
+    };
+    h.set("ESO FT POLA MODE", s(pola), "");
+    h.set("ESO INS POLA MODE", s(pola), "");
     h.set(
         "ESO INS DET3 GAIN",
         KeyValue::Float(cfg.detector.gain_adu_per_e),
         "[ADU/e-] FT detector gain",
     );
-    h.set(
-        "ESO PCR ACQ START",
-        s("2026-12-14T00:00:00.000000"),
-        "acquisition start",
-    );
+    h.set("ESO PCR ACQ START", s(&start.iso_us()), "acquisition start");
+    h.set("ESO PCR ACQ END", s(&end.iso_us()), "acquisition end");
     h.set(
         "ESO DET2 SEQ1 DIT",
         KeyValue::Float(cfg.science_dit_s),
@@ -610,15 +797,11 @@ pub fn exposure_header(scenario: Scenario, cfg: &SimConfig, n_frames: usize) -> 
     h.set("ESO INS FILT2 NAME", s("OPEN"), "");
     h.set(
         "ESO INS OPTI1 NAME",
-        s(if scenario == Scenario::Observation {
-            "SKY"
-        } else {
-            "CALIB"
-        }),
+        s(if on_sky { "SKY" } else { "CALIB" }),
         "",
     );
     h.set("ESO INS FDDL WINDOW", KeyValue::Float(0.0), "");
-    h.set("ESO INS TIM1 START", s("2026-12-14T00:00:00.000000"), "");
+    h.set("ESO INS TIM1 START", s(&start.iso_us()), "");
     h.set("ESO INS TIM1 PERIOD", KeyValue::Float(period), "");
     h
 }
@@ -662,12 +845,36 @@ pub fn exposure_layout(inst: &Instrument) -> Layout {
 /// Progress callback: (frames done, frames total).
 pub type Progress<'a> = &'a mut dyn FnMut(usize, usize);
 
-/// Run one exposure. Frames go to `sink` in blocks; the OPDC table and the truth come back.
+/// Run one exposure starting at [`UtcTime::DEFAULT_START`] (2026-12-14T00:00:00 UTC); see
+/// [`run_at`].
 pub fn run(
     scenario: Scenario,
     cfg: &SimConfig,
     seed: u64,
     instrument_seed: u64,
+    sink: &mut dyn FrameSink,
+    progress: Progress,
+) -> Result<(Header, Layout, Opdc, Truth), SimError> {
+    run_at(
+        scenario,
+        cfg,
+        seed,
+        instrument_seed,
+        UtcTime::DEFAULT_START,
+        sink,
+        progress,
+    )
+}
+
+/// Run one exposure whose acquisition starts at `start` (its header's `ESO PCR ACQ START`,
+/// from which `TIME` counts). Frames go to `sink` in blocks; the header, the layout, the OPDC
+/// table and the truth come back.
+pub fn run_at(
+    scenario: Scenario,
+    cfg: &SimConfig,
+    seed: u64,
+    instrument_seed: u64,
+    start: UtcTime,
     sink: &mut dyn FrameSink,
     progress: Progress,
 ) -> Result<(Header, Layout, Opdc, Truth), SimError> {
@@ -710,7 +917,7 @@ pub fn run(
     };
     let n_rec = (cfg.duration_s * cfg.rate_hz).round() as usize;
     let period_us = 1e6 / cfg.rate_hz;
-    let header = exposure_header(scenario, cfg, n_rec);
+    let header = exposure_header(scenario, cfg, n_rec, start);
     let layout = exposure_layout(&inst);
     let npix = inst.npix();
 
@@ -787,7 +994,7 @@ pub fn run(
             cfg.warmup_photons_per_dit.unwrap_or(photons)
         };
         let flux: [f64; N_TEL] = std::array::from_fn(|t| {
-            if shutters[t] {
+            if shutters[t] && scenario != Scenario::Sky {
                 photons_now * inj[t]
             } else {
                 0.0
@@ -965,7 +1172,7 @@ fn open_loop_command(
     let mut dl = [0.0; N_TEL];
     match scenario {
         Scenario::Observation => return None,
-        Scenario::Dark | Scenario::Flat(_) => {}
+        Scenario::Dark | Scenario::Sky | Scenario::Flat(_) => {}
         Scenario::P2vm(_, j) => {
             // A triangular scan of the second beam over ±4 µm of OPD, 2 s per period: several
             // fringes per channel, slow enough that the smearing within a DIT stays small.

@@ -78,7 +78,12 @@ fn sim_file(
             *w *= s;
         }
     }
-    let header = gravity_ft::sim::scenario::exposure_header(scenario, cfg, 0);
+    let header = gravity_ft::sim::scenario::exposure_header(
+        scenario,
+        cfg,
+        0,
+        gravity_ft::io::UtcTime::DEFAULT_START,
+    );
     let mut w = FitsWriter::create(&path, &header, &layout, PixelType::F32, false).unwrap();
     let (opdc, truth) = if let Some(other) = tamper.frames_from {
         let (_h, _l, _o, _t) =

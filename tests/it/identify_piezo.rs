@@ -53,7 +53,7 @@ fn simulate(dir: &Path, name: &str, scenario: Scenario, cfg: &SimConfig, seed: u
     let inst = simulated_instrument(cfg, 1);
     let layout = exposure_layout(&inst);
     let n = (cfg.duration_s * cfg.rate_hz).round() as usize;
-    let header = exposure_header(scenario, cfg, n);
+    let header = exposure_header(scenario, cfg, n, gravity_ft::io::UtcTime::DEFAULT_START);
     let mut w = FitsWriter::create(&path, &header, &layout, PixelType::F32, false).unwrap();
     let (_h, _l, opdc, truth) =
         run(scenario, cfg, seed, 1, &mut Sink(&mut w), &mut |_, _| {}).unwrap();
@@ -479,7 +479,12 @@ fn file_without_opdc_opd_is_refused() {
     let cfg = piezotf(1.0);
     let path = dir.join("ptf.fits");
     let inst = simulated_instrument(&cfg, 1);
-    let header = exposure_header(Scenario::Piezotf, &cfg, 909);
+    let header = exposure_header(
+        Scenario::Piezotf,
+        &cfg,
+        909,
+        gravity_ft::io::UtcTime::DEFAULT_START,
+    );
     let mut w = FitsWriter::create(
         &path,
         &header,

@@ -50,7 +50,12 @@ fn check(split: bool, nx: usize, integer: bool) {
     }
     let inst = simulated_instrument(&cfg, 1);
     let layout = exposure_layout(&inst);
-    let header = exposure_header(Scenario::Observation, &cfg, 0);
+    let header = exposure_header(
+        Scenario::Observation,
+        &cfg,
+        0,
+        gravity_ft::io::UtcTime::DEFAULT_START,
+    );
     let px = if integer {
         PixelType::I16
     } else {
@@ -85,6 +90,24 @@ fn check(split: bool, nx: usize, integer: bool) {
         "ESO DET2 SEQ1 DIT",
         "ESO INS SHUT11 ST",
         "ESO FT KAL P1_RESP3",
+        "TELESCOP",
+        "OBJECT",
+        "RA",
+        "DEC",
+        "EQUINOX",
+        "DATE-OBS",
+        "MJD-OBS",
+        "EXPTIME",
+        "ARCFILE",
+        "ESO DPR TECH",
+        "ESO TPL START",
+        "ESO PCR ACQ START",
+        "ESO PCR ACQ END",
+        "ESO FT ROBJ NAME",
+        "ESO FT ROBJ ALPHA",
+        "ESO FT ROBJ DELTA",
+        "ESO FT ROBJ MAG",
+        "ESO ISS AMBI TAU0 START",
     ] {
         let v = match header.get(key).unwrap() {
             KeyValue::Str(s) => json!(s),
@@ -96,6 +119,8 @@ fn check(split: bool, nx: usize, integer: bool) {
     }
     let expect = json!({
         "keywords": keywords,
+        // astropy's own reading of the times: MJD-OBS is the MJD of DATE-OBS and of ACQ START.
+        "mjd_of_date_obs": header.float("MJD-OBS").unwrap(),
         "regnames": layout.regions.iter().map(|r| r.regname.clone()).collect::<Vec<_>>(),
         "wavelength_extvers": if split { vec![21, 22] } else { vec![20] },
         "wavelengths_m": layout.wavelengths_m,

@@ -30,7 +30,12 @@ fn recording_writer(name: &str, cfg: &SimConfig) -> (PathBuf, FitsWriter, gravit
     std::fs::create_dir_all(&dir).unwrap();
     let inst = scenario::simulated_instrument(cfg, 1);
     let layout = scenario::exposure_layout(&inst);
-    let header = scenario::exposure_header(Scenario::Observation, cfg, 0);
+    let header = scenario::exposure_header(
+        Scenario::Observation,
+        cfg,
+        0,
+        gravity_ft::io::UtcTime::DEFAULT_START,
+    );
     let w = FitsWriter::create(
         &dir.join("obs.fits"),
         &header,

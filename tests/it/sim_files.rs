@@ -30,7 +30,12 @@ fn replay_reproduces(integer_pixels: bool) {
     cfg.detector.integer_pixels = integer_pixels;
     let inst = gravity_ft::sim::scenario::simulated_instrument(&cfg, 3);
     let layout = gravity_ft::sim::scenario::exposure_layout(&inst);
-    let header = gravity_ft::sim::scenario::exposure_header(Scenario::Observation, &cfg, 0);
+    let header = gravity_ft::sim::scenario::exposure_header(
+        Scenario::Observation,
+        &cfg,
+        0,
+        gravity_ft::io::UtcTime::DEFAULT_START,
+    );
     let px = if integer_pixels {
         PixelType::I16
     } else {
@@ -114,7 +119,12 @@ fn unknown_dpr_type_is_an_error() {
     let cfg = SimConfig::default();
     let inst = gravity_ft::sim::scenario::simulated_instrument(&cfg, 1);
     let layout = gravity_ft::sim::scenario::exposure_layout(&inst);
-    let mut header = gravity_ft::sim::scenario::exposure_header(Scenario::Dark, &cfg, 0);
+    let mut header = gravity_ft::sim::scenario::exposure_header(
+        Scenario::Dark,
+        &cfg,
+        0,
+        gravity_ft::io::UtcTime::DEFAULT_START,
+    );
     header.set(
         "ESO DPR TYPE",
         gravity_ft::io::KeyValue::Str("BIAS".into()),

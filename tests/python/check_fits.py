@@ -53,6 +53,23 @@ def main():
         elif got != value:
             fail(f"keyword {key}: expected {value!r}, got {got!r}")
 
+    if "mjd_of_date_obs" in exp:
+        try:
+            from astropy.time import Time
+        except ImportError as e:  # pragma: no cover
+            print(f"cannot import astropy.time: {e}", file=sys.stderr)
+            sys.exit(2)
+        want = exp["mjd_of_date_obs"]
+        for key in ["DATE-OBS", "ESO PCR ACQ START", "ESO INS TIM1 START"]:
+            mjd = Time(prim[key], format="isot", scale="utc").mjd
+            if abs(mjd - want) * 86400.0 > 1e-5:
+                fail(f"{key} = {prim[key]}: MJD {mjd}, expected {want}")
+        if not close(float(prim["MJD-OBS"]), want, rel=1e-12, abs_=1e-10):
+            fail(f"MJD-OBS {prim['MJD-OBS']} != {want}")
+        end = Time(prim["ESO PCR ACQ END"], format="isot", scale="utc").mjd
+        if end <= want:
+            fail(f"ESO PCR ACQ END {prim['ESO PCR ACQ END']} not after the start")
+
     det = hdul["IMAGING_DETECTOR_FT"].data
     regnames = [str(r).strip() for r in det["REGNAME"]]
     if regnames != exp["regnames"]:

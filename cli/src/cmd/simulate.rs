@@ -8,8 +8,11 @@ use clap::{Args, ValueEnum};
 use gravity_ft::instrument::Polarization;
 use gravity_ft::io::fits::{write_tables, FitsWriter, PixelType};
 use gravity_ft::io::mcap::NightLogWriter;
-use gravity_ft::io::{is_mcap, FrameBlock, IoError};
-use gravity_ft::sim::scenario::{run, FrameSink, Scenario, SimConfig, Truth, PRESETS};
+use gravity_ft::io::{is_mcap, FrameBlock, IoError, UtcTime};
+use gravity_ft::sim::scenario::{
+    exposure_header, exposure_layout, run_at, simulated_instrument, FrameSink, Scenario, SimConfig,
+    Truth, PRESETS,
+};
 use gravity_ft::sim::truth::truth_tables;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
@@ -23,8 +26,12 @@ frame) in a separate FILE.truth.fits.
 
 Scenarios: observation (closed loop), dark, flat --beam N, p2vm --pair ij (two-beam piezo scan), \
 wave (four beams, piezos scanning), piezotf (top-hat injections on each piezo in turn, open loop), \
-vltitf (the same on the delay lines), night (an MCAP night log: dark, four \
-flats, six P2VM scans, a WAVE, a PIEZOTF and two observations).
+vltitf (the same on the delay lines), sky (shutters open, no target flux), night (an MCAP \
+night log: dark, four flats, six P2VM scans, a WAVE, a PIEZOTF, a SKY and the observations of \
+--observations).
+
+Every exposure has its own start (--start for a single exposure, default \
+2026-12-14T00:00:00): ESO PCR ACQ START/END, DATE-OBS, MJD-OBS, ESO TPL START follow it.
 
 Presets (observation): at-good, ut-vibrations, faint, telescope-loss, binary, bad-seeing; their \
 parameters and sources are in docs/simulator.md. Every parameter can be overridden with \
@@ -33,7 +40,7 @@ parameters and sources are in docs/simulator.md. Every parameter can be overridd
 Examples:
     gravity-ft simulate observation --preset at-good --duration 5 -o obs.fits
     gravity-ft simulate p2vm --pair 13 --duration 4 -o p2vm13.fits
-    gravity-ft simulate night --duration 3 -o night.mcap";
+    gravity-ft simulate night --duration 3 --observations at-good,ut-vibrations -o night.mcap";
 
 /// What to simulate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -50,6 +57,8 @@ pub enum ScenarioArg {
     Piezotf,
     /// Delay-line top-hat injections, open loop
     Vltitf,
+    /// Sky background: shutters open, no target flux
+    Sky,
     /// Four beams on the internal source with the piezos scanning
     Wave,
     /// A night log (MCAP) mixing calibrations and observations
@@ -65,6 +74,15 @@ pub struct SimulateArgs {
     /// Output file: .fits (one exposure) or .mcap (night log)
     #[arg(short, long, value_name = "FILE")]
     pub output: PathBuf,
+    /// Acquisition start of a single exposure (UTC, YYYY-MM-DDThh:mm:ss[.f])
+    #[arg(long, value_name = "ISO", value_parser = parse_start)]
+    pub start: Option<UtcTime>,
+    /// night: presets of the observations, comma-separated (default: two of --preset)
+    #[arg(long, value_name = "P1,P2,…", value_delimiter = ',')]
+    pub observations: Vec<String>,
+    /// night: duration of the PIEZOTF (s); 40 s gives what docs/calibration.md states
+    #[arg(long, value_name = "SECONDS", default_value_t = 40.0)]
+    pub piezotf_duration: f64,
     /// Preset of physical parameters (observation scenario)
     #[arg(long, value_name = "NAME", default_value = "at-good")]
     pub preset: String,
@@ -151,11 +169,18 @@ pub fn default_truth_path(output: &Path) -> PathBuf {
     output.with_file_name(format!("{stem}.truth.fits"))
 }
 
+fn parse_start(s: &str) -> Result<UtcTime, String> {
+    UtcTime::parse_iso(s).ok_or_else(|| format!("{s:?}: not a UTC time YYYY-MM-DDThh:mm:ss[.f]"))
+}
+
 fn build_config(args: &SimulateArgs) -> Result<SimConfig> {
-    let mut cfg = SimConfig::preset(&args.preset).with_context(|| {
+    build_config_for(args, &args.preset)
+}
+
+fn build_config_for(args: &SimulateArgs, preset: &str) -> Result<SimConfig> {
+    let mut cfg = SimConfig::preset(preset).with_context(|| {
         format!(
-            "unknown preset {:?}; presets are {}",
-            args.preset,
+            "unknown preset {preset:?}; presets are {}",
             PRESETS.join(", ")
         )
     })?;
@@ -248,6 +273,7 @@ fn scenario(args: &SimulateArgs) -> Result<Scenario> {
         ScenarioArg::Piezotf => Scenario::Piezotf,
         ScenarioArg::Vltitf => Scenario::Vltitf,
         ScenarioArg::Wave => Scenario::Wave,
+        ScenarioArg::Sky => Scenario::Sky,
         ScenarioArg::Night => bail!("night is written as a whole night log"),
     })
 }
@@ -282,11 +308,100 @@ impl FrameSink for McapSink<'_> {
     }
 }
 
-fn tracking_fraction(opdc: &gravity_ft::io::Opdc) -> f64 {
+pub(crate) fn tracking_fraction(opdc: &gravity_ft::io::Opdc) -> f64 {
     match &opdc.state {
         Some(s) if !s.is_empty() => s.iter().filter(|&&x| x == 2).count() as f64 / s.len() as f64,
         _ => 0.0,
     }
+}
+
+/// One exposure of a night log: simulate it into `writer`, starting at `start`.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn night_exposure(
+    writer: &mut NightLogWriter,
+    sc: Scenario,
+    cfg: &SimConfig,
+    seed: u64,
+    instrument_seed: u64,
+    start: UtcTime,
+    quiet: bool,
+    label: &str,
+) -> Result<(gravity_ft::io::Opdc, Truth)> {
+    let n = (cfg.duration_s * cfg.rate_hz).round() as usize;
+    let header = exposure_header(sc, cfg, n, start);
+    let layout = exposure_layout(&simulated_instrument(cfg, instrument_seed));
+    let start_ns = u64::try_from(start.ns()).context("exposure start before 1970")?;
+    writer.begin_exposure(&header, &layout, start_ns)?;
+    let pb = progress_bar(quiet, label);
+    let (_h, _l, opdc, truth) = run_at(
+        sc,
+        cfg,
+        seed,
+        instrument_seed,
+        start,
+        &mut McapSink(writer),
+        &mut |d, t| {
+            pb.set_length(t as u64);
+            pb.set_position(d as u64);
+        },
+    )?;
+    pb.finish_and_clear();
+    writer.write_opdc(&opdc)?;
+    writer.end_exposure()?;
+    Ok((opdc, truth))
+}
+
+/// One FITS exposure and its truth file.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn fits_exposure(
+    path: &Path,
+    truth_path: &Path,
+    sc: Scenario,
+    cfg: &SimConfig,
+    seed: u64,
+    instrument_seed: u64,
+    start: UtcTime,
+    force: bool,
+    quiet: bool,
+) -> Result<gravity_ft::io::Opdc> {
+    let layout = exposure_layout(&simulated_instrument(cfg, instrument_seed));
+    let n = (cfg.duration_s * cfg.rate_hz).round() as usize;
+    let header = exposure_header(sc, cfg, n, start);
+    let pb = progress_bar(quiet, sc.dpr_type().as_str());
+    let pixels = if cfg.detector.integer_pixels {
+        PixelType::I16
+    } else {
+        PixelType::F32
+    };
+    let mut writer = FitsWriter::create(path, &header, &layout, pixels, force)?;
+    let (_h, _l, opdc, truth) = run_at(
+        sc,
+        cfg,
+        seed,
+        instrument_seed,
+        start,
+        &mut FitsSink(&mut writer),
+        &mut |d, t| {
+            pb.set_length(t as u64);
+            pb.set_position(d as u64);
+        },
+    )?;
+    writer.finish(Some(&opdc), &[])?;
+    pb.finish_and_clear();
+    write_tables(truth_path, &header, &truth_tables(&truth), force)?;
+    Ok(opdc)
+}
+
+pub(crate) fn write_night_truth(path: &Path, truths: &[Truth], force: bool) -> Result<()> {
+    let mut tables = vec![];
+    for (k, t) in truths.iter().enumerate() {
+        for mut table in truth_tables(t) {
+            table.extname = format!("{}_{}", table.extname, k);
+            tables.push(table);
+        }
+    }
+    write_tables(path, &Default::default(), &tables, force)?;
+    Ok(())
 }
 
 /// Run `gravity-ft simulate`.
@@ -309,108 +424,104 @@ pub fn run_cmd(args: &SimulateArgs, global: &Global) -> Result<()> {
         if !mcap {
             bail!("the night scenario writes an MCAP night log: give -o NIGHT.mcap");
         }
-        let mut writer = NightLogWriter::create(&args.output, args.force)?;
-        let mut plan: Vec<(Scenario, f64)> = vec![(Scenario::Dark, 2.0)];
-        plan.extend((1..=4).map(|b| (Scenario::Flat(b), 2.0)));
-        for (i, j) in gravity_ft::geometry::BASELINES {
-            plan.push((Scenario::P2vm(i + 1, j + 1), 4.0));
+        let presets: Vec<String> = if args.observations.is_empty() {
+            vec![args.preset.clone(), args.preset.clone()]
+        } else {
+            args.observations.clone()
+        };
+        let mut observation_cfgs = vec![];
+        for p in &presets {
+            observation_cfgs.push(build_config_for(args, p.trim())?);
         }
-        plan.push((Scenario::Wave, 4.0));
-        plan.push((Scenario::Piezotf, 4.0));
-        plan.push((Scenario::Observation, cfg.duration_s));
-        plan.push((Scenario::Observation, cfg.duration_s));
-        let mut truths: Vec<Truth> = vec![];
-        let mut start_ns: u64 = 1_797_206_400_000_000_000; // 2026-12-14T00:00:00 UTC
-        for (k, (sc, dur)) in plan.into_iter().enumerate() {
+        if !(args.piezotf_duration.is_finite() && args.piezotf_duration > 0.0) {
+            bail!("--piezotf-duration {}: must be > 0", args.piezotf_duration);
+        }
+        let mut writer = NightLogWriter::create(&args.output, args.force)?;
+        let mut plan: Vec<(Scenario, SimConfig)> = vec![];
+        let with = |d: f64| {
             let mut c = cfg.clone();
-            c.duration_s = dur;
+            c.duration_s = d;
+            c
+        };
+        plan.push((Scenario::Dark, with(2.0)));
+        plan.extend((1..=4).map(|b| (Scenario::Flat(b), with(2.0))));
+        for (i, j) in gravity_ft::geometry::BASELINES {
+            plan.push((Scenario::P2vm(i + 1, j + 1), with(4.0)));
+        }
+        plan.push((Scenario::Wave, with(4.0)));
+        plan.push((Scenario::Piezotf, with(args.piezotf_duration)));
+        // The sky next to the observations: the first observation's target and conditions.
+        plan.push((Scenario::Sky, observation_cfgs[0].clone()));
+        plan.extend(
+            observation_cfgs
+                .into_iter()
+                .map(|c| (Scenario::Observation, c)),
+        );
+        let mut truths: Vec<Truth> = vec![];
+        let mut start = args.start.unwrap_or(UtcTime::DEFAULT_START);
+        for (k, (sc, c)) in plan.into_iter().enumerate() {
             let seed = args.seed.wrapping_add(k as u64);
-            let pb = progress_bar(args.quiet, &format!("{} {}", sc.dpr_type(), k + 1));
-            let header = gravity_ft::sim::scenario::exposure_header(sc, &c, 0);
-            let inst = gravity_ft::sim::scenario::simulated_instrument(&c, args.instrument_seed);
-            let layout = gravity_ft::sim::scenario::exposure_layout(&inst);
-            writer.begin_exposure(&header, &layout, start_ns)?;
-            let (_h, _l, opdc, truth) = run(
+            let (opdc, truth) = night_exposure(
+                &mut writer,
                 sc,
                 &c,
                 seed,
                 args.instrument_seed,
-                &mut McapSink(&mut writer),
-                &mut |d, t| {
-                    pb.set_length(t as u64);
-                    pb.set_position(d as u64);
-                },
+                start,
+                args.quiet,
+                &format!("{} {}", sc.dpr_type(), k + 1),
             )?;
-            pb.finish_and_clear();
-            writer.write_opdc(&opdc)?;
-            writer.end_exposure()?;
             exposures.push(ExposureSummary {
                 scenario: format!("{sc:?}"),
                 dpr_type: sc.dpr_type().to_string(),
                 frames: opdc.len(),
-                duration_s: dur,
+                duration_s: c.duration_s,
                 rate_hz: c.rate_hz,
                 tracking_fraction: tracking_fraction(&opdc),
             });
-            start_ns += ((dur + c.warmup_s + 10.0) * 1e9) as u64;
+            let warmup = if sc == Scenario::Observation {
+                c.warmup_s
+            } else {
+                0.0
+            };
+            start = start.plus_seconds(c.duration_s + warmup + 10.0).round_ms();
             truths.push(truth);
         }
         writer.finish()?;
-        let mut tables = vec![];
-        for (k, t) in truths.iter().enumerate() {
-            for mut table in truth_tables(t) {
-                table.extname = format!("{}_{}", table.extname, k);
-                tables.push(table);
-            }
-        }
-        write_tables(&truth_path, &Default::default(), &tables, args.force)?;
+        write_night_truth(&truth_path, &truths, args.force)?;
     } else {
         let sc = scenario(args)?;
-        let inst = gravity_ft::sim::scenario::simulated_instrument(&cfg, args.instrument_seed);
-        let layout = gravity_ft::sim::scenario::exposure_layout(&inst);
-        let n = (cfg.duration_s * cfg.rate_hz).round() as usize;
-        let header = gravity_ft::sim::scenario::exposure_header(sc, &cfg, n);
-        let pb = progress_bar(args.quiet, sc.dpr_type().as_str());
-        let mut progress = |d: usize, t: usize| {
-            pb.set_length(t as u64);
-            pb.set_position(d as u64);
-        };
-        let (opdc, truth) = if mcap {
+        let start = args.start.unwrap_or(UtcTime::DEFAULT_START);
+        let opdc = if mcap {
             let mut writer = NightLogWriter::create(&args.output, args.force)?;
-            writer.begin_exposure(&header, &layout, 1_797_206_400_000_000_000)?;
-            let (_h, _l, opdc, truth) = run(
+            let (opdc, truth) = night_exposure(
+                &mut writer,
                 sc,
                 &cfg,
                 args.seed,
                 args.instrument_seed,
-                &mut McapSink(&mut writer),
-                &mut progress,
+                start,
+                args.quiet,
+                sc.dpr_type().as_str(),
             )?;
-            writer.write_opdc(&opdc)?;
-            writer.end_exposure()?;
             writer.finish()?;
-            (opdc, truth)
+            let n = (cfg.duration_s * cfg.rate_hz).round() as usize;
+            let header = exposure_header(sc, &cfg, n, start);
+            write_tables(&truth_path, &header, &truth_tables(&truth), args.force)?;
+            opdc
         } else {
-            let pixels = if cfg.detector.integer_pixels {
-                PixelType::I16
-            } else {
-                PixelType::F32
-            };
-            let mut writer =
-                FitsWriter::create(&args.output, &header, &layout, pixels, args.force)?;
-            let (_h, _l, opdc, truth) = run(
+            fits_exposure(
+                &args.output,
+                &truth_path,
                 sc,
                 &cfg,
                 args.seed,
                 args.instrument_seed,
-                &mut FitsSink(&mut writer),
-                &mut progress,
-            )?;
-            writer.finish(Some(&opdc), &[])?;
-            (opdc, truth)
+                start,
+                args.force,
+                args.quiet,
+            )?
         };
-        pb.finish_and_clear();
-        write_tables(&truth_path, &header, &truth_tables(&truth), args.force)?;
         exposures.push(ExposureSummary {
             scenario: format!("{sc:?}"),
             dpr_type: sc.dpr_type().to_string(),
