@@ -2153,3 +2153,111 @@ fn replay_rerun_with_another_controller() {
         );
     }
 }
+
+/// `simulate archive`: the files `archive.json` lists are there, read as it says (DPR type,
+/// frames, start), the plan is the seed's, the faults are clean errors for `info` while every
+/// other file reads; a non-empty folder is refused without `--force`.
+#[test]
+fn simulate_archive_writes_what_archive_json_says() {
+    let d = tmpdir("archive");
+    for format in ["mcap", "fits"] {
+        let dir = d.join(format);
+        let dir_s = dir.to_str().unwrap();
+        let args = [
+            "--json",
+            "simulate",
+            "archive",
+            "-q",
+            "--nights",
+            "2",
+            "--observations-per-night",
+            "1",
+            "--duration",
+            "1",
+            "--faults",
+            "--seed",
+            "4",
+            "--format",
+            format,
+            "-o",
+            dir_s,
+        ];
+        let printed = run_json(&args);
+        let text = std::fs::read_to_string(dir.join("archive.json")).unwrap();
+        let a: Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(printed, a, "--json prints archive.json");
+        assert_eq!(a["format"], format);
+        assert_eq!(a["seed"], 4);
+        let nights = a["nights"].as_array().unwrap();
+        assert_eq!(nights.len(), 2);
+        assert_eq!(nights[1]["calibrations_missing"], true);
+        let (mut faults, mut good) = (vec![], 0);
+        let mut checked = std::collections::HashSet::new();
+        for night in nights {
+            let ex = night["exposures"].as_array().unwrap();
+            let labels: Vec<&str> = ex.iter().map(|e| e["label"].as_str().unwrap()).collect();
+            if night["calibrations_missing"] == true {
+                assert_eq!(labels, ["SKY", "OBJECT"]);
+            } else {
+                assert_eq!(
+                    labels.iter().filter(|l| l.starts_with("P2VM")).count() % 6,
+                    0
+                );
+                assert!(labels.contains(&"PIEZOTF") && labels.contains(&"SKY"));
+            }
+            let mut last = 0i64;
+            for e in ex {
+                let file = dir.join(e["file"].as_str().unwrap());
+                assert!(file.is_file(), "{}", file.display());
+                assert!(dir.join(e["truth"].as_str().unwrap()).is_file());
+                let start = e["start_ns"].as_i64().unwrap();
+                assert!(start > last);
+                last = start;
+                let first = checked.insert(file.clone());
+                let o = first.then(|| run(&["--json", "info", file.to_str().unwrap()]));
+                if let Some(f) = e["fault"].as_str() {
+                    faults.push(f.to_string());
+                    let o = o.expect("a fault is a file of its own");
+                    assert!(!o.status.success(), "{f} file read: {}", file.display());
+                    assert!(!stderr(&o).contains("panicked"), "{}", stderr(&o));
+                    continue;
+                }
+                if let Some(o) = o {
+                    assert!(o.status.success(), "{}: {}", file.display(), stderr(&o));
+                }
+                good += 1;
+                let rec = gravity_ft::io::open_recording(
+                    &file,
+                    e["exposure_in_file"].as_u64().map(|k| k as usize),
+                )
+                .unwrap();
+                let h = rec.header();
+                assert_eq!(h.string("ESO DPR TYPE"), e["dpr_type"].as_str());
+                assert_eq!(h.string("ESO PCR ACQ START"), e["start"].as_str());
+                // (serde_json's float parsing is not exactly round-trip: compare to 1 µs.)
+                let mjd = h.float("MJD-OBS").unwrap();
+                assert!((mjd - e["mjd_obs"].as_f64().unwrap()).abs() * 86_400.0 < 1e-6);
+                assert_eq!(rec.n_frames() as u64, e["frames"].as_u64().unwrap());
+                if e["label"] == "OBJECT" {
+                    let kmag = e["kmag"].as_f64().unwrap();
+                    assert!((h.float("ESO FT ROBJ MAG").unwrap() - kmag).abs() < 1e-9);
+                    assert_eq!(h.string("OBJECT"), e["object"]["name"].as_str());
+                    let rate = 1.0 / h.float("ESO FT RATE").unwrap();
+                    assert!((rate - e["rate_hz"].as_f64().unwrap()).abs() < 1e-6);
+                }
+            }
+        }
+        faults.sort();
+        assert_eq!(faults, ["corrupt", "truncated"]);
+        assert!(good > 15);
+        // A second run into the same folder is refused; with --force it rewrites the same
+        // archive.
+        let o = run(&args[1..]);
+        assert!(!o.status.success());
+        assert!(stderr(&o).contains("--force"), "{}", stderr(&o));
+        let mut forced = args.to_vec();
+        forced.push("--force");
+        let again = run_json(&forced);
+        assert_eq!(again["nights"], a["nights"], "same seed, same archive");
+    }
+}

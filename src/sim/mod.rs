@@ -11,6 +11,7 @@
 //! - [`add_noise`]: photon noise with excess factor F² and background/read noise σ_sky, in the
 //!   Gaussian limit: `Var(q) = σ_sky² + F²·γ·(q − q_sky)`, the model the estimators assume.
 
+pub mod archive;
 pub mod atmosphere;
 pub mod scenario;
 pub mod truth;

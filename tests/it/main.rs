@@ -4,6 +4,7 @@
 
 mod alloc;
 mod ar_psd;
+mod archive;
 mod bad_input;
 mod calibrate;
 mod closed_loop;

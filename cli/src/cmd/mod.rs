@@ -9,3 +9,4 @@ pub mod replay_plots;
 pub mod replay_products;
 pub mod sensitivity;
 pub mod simulate;
+pub mod simulate_archive;

@@ -28,7 +28,9 @@ Scenarios: observation (closed loop), dark, flat --beam N, p2vm --pair ij (two-b
 wave (four beams, piezos scanning), piezotf (top-hat injections on each piezo in turn, open loop), \
 vltitf (the same on the delay lines), sky (shutters open, no target flux), night (an MCAP \
 night log: dark, four flats, six P2VM scans, a WAVE, a PIEZOTF, a SKY and the observations of \
---observations).
+--observations), archive (-o DIR: --nights nights of calibrations and observations drawn from \
+documented distributions, MCAP night logs or --format fits folders, DIR/archive.json describing \
+them; --faults adds a truncated file, a corrupt file and a night without calibrations).
 
 Every exposure has its own start (--start for a single exposure, default \
 2026-12-14T00:00:00): ESO PCR ACQ START/END, DATE-OBS, MJD-OBS, ESO TPL START follow it.
@@ -40,7 +42,9 @@ parameters and sources are in docs/simulator.md. Every parameter can be overridd
 Examples:
     gravity-ft simulate observation --preset at-good --duration 5 -o obs.fits
     gravity-ft simulate p2vm --pair 13 --duration 4 -o p2vm13.fits
-    gravity-ft simulate night --duration 3 --observations at-good,ut-vibrations -o night.mcap";
+    gravity-ft simulate night --duration 3 --observations at-good,ut-vibrations -o night.mcap
+    gravity-ft simulate archive --nights 2 --seed 7 -o archive/
+    gravity-ft simulate archive --format fits --faults -o archive-fits/";
 
 /// What to simulate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -63,6 +67,18 @@ pub enum ScenarioArg {
     Wave,
     /// A night log (MCAP) mixing calibrations and observations
     Night,
+    /// Several nights of calibrations and observations in a folder (-o DIR)
+    Archive,
+}
+
+/// Container of an archive's nights.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ArchiveFormat {
+    /// One MCAP night log per night, DIR/<night>.mcap
+    Mcap,
+    /// One folder of FITS exposures per night, DIR/<night>/GRAVI.<start>.fits
+    Fits,
 }
 
 /// Flags of `gravity-ft simulate`.
@@ -71,7 +87,7 @@ pub struct SimulateArgs {
     /// Scenario
     #[arg(value_enum)]
     pub scenario: ScenarioArg,
-    /// Output file: .fits (one exposure) or .mcap (night log)
+    /// Output file: .fits (one exposure) or .mcap (night log); a folder for archive
     #[arg(short, long, value_name = "FILE")]
     pub output: PathBuf,
     /// Acquisition start of a single exposure (UTC, YYYY-MM-DDThh:mm:ss[.f])
@@ -83,6 +99,18 @@ pub struct SimulateArgs {
     /// night: duration of the PIEZOTF (s); 40 s gives what docs/calibration.md states
     #[arg(long, value_name = "SECONDS", default_value_t = 40.0)]
     pub piezotf_duration: f64,
+    /// archive: number of nights
+    #[arg(long, value_name = "N", default_value_t = 2)]
+    pub nights: usize,
+    /// archive: observations per night
+    #[arg(long, value_name = "N", default_value_t = 2)]
+    pub observations_per_night: usize,
+    /// archive: MCAP night logs or folders of FITS exposures
+    #[arg(long, value_enum, default_value = "mcap")]
+    pub format: ArchiveFormat,
+    /// archive: add a truncated file, a corrupt file and a night without calibrations
+    #[arg(long)]
+    pub faults: bool,
     /// Preset of physical parameters (observation scenario)
     #[arg(long, value_name = "NAME", default_value = "at-good")]
     pub preset: String,
@@ -275,6 +303,7 @@ fn scenario(args: &SimulateArgs) -> Result<Scenario> {
         ScenarioArg::Wave => Scenario::Wave,
         ScenarioArg::Sky => Scenario::Sky,
         ScenarioArg::Night => bail!("night is written as a whole night log"),
+        ScenarioArg::Archive => bail!("archive is written as a whole folder"),
     })
 }
 
@@ -406,6 +435,9 @@ pub(crate) fn write_night_truth(path: &Path, truths: &[Truth], force: bool) -> R
 
 /// Run `gravity-ft simulate`.
 pub fn run_cmd(args: &SimulateArgs, global: &Global) -> Result<()> {
+    if args.scenario == ScenarioArg::Archive {
+        return super::simulate_archive::run(args, global);
+    }
     let cfg = build_config(args)?;
     let truth_path = args
         .truth
