@@ -72,7 +72,7 @@ pub struct ObjectInfo {
 }
 
 impl Default for ObjectInfo {
-    /// `SIM-TARGET` at 01h00m, −30°00′ (J2000): 15 min from the meridian and 5° from the
+    /// `SIM-TARGET` at 01h00m, −30°00′ (J2000): 11 min before the meridian and 6° from the
     /// zenith at Paranal when the default exposure starts (2026-12-14T00:00 UTC, local
     /// sidereal time 00h49m).
     fn default() -> Self {
