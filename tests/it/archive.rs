@@ -466,3 +466,37 @@ fn faulty_files_are_errors_for_the_readers() {
     }
     std::fs::remove_dir_all(&d).unwrap();
 }
+
+/// The SKY scenario: shutters open, no target flux (the truth's photons are zero), the loop
+/// idle, the observation's target keywords, `SKY,SINGLE`.
+#[test]
+fn sky_has_open_shutters_and_no_target_flux() {
+    let cfg = SimConfig {
+        duration_s: 0.2,
+        ..SimConfig::preset("at-good").unwrap()
+    };
+    let mut blocks: Vec<FrameBlock> = vec![];
+    let (h, _l, opdc, truth) = run_at(
+        Scenario::Sky,
+        &cfg,
+        1,
+        1,
+        UtcTime::DEFAULT_START,
+        &mut blocks,
+        &mut |_, _| {},
+    )
+    .unwrap();
+    assert_eq!(h.string("ESO DPR TYPE"), Some("SKY,SINGLE"));
+    assert_eq!(h.shutters(), [Some(true); 4]);
+    assert_eq!(h.string("OBJECT"), Some("SIM-TARGET"));
+    assert_eq!(truth.flux.len(), 182);
+    assert!(truth.flux.iter().all(|f| f.iter().all(|&x| x == 0.0)));
+    assert!(
+        opdc.state.unwrap().iter().all(|&s| s == 0),
+        "the loop stays idle"
+    );
+    // Background only: the pixels scatter around the dark level.
+    let pix: Vec<f32> = blocks.iter().flat_map(|b| b.pix.iter().copied()).collect();
+    let mean = pix.iter().map(|&p| f64::from(p)).sum::<f64>() / pix.len() as f64;
+    assert!((mean - cfg.detector.dark_level_adu).abs() < 1.0, "{mean}");
+}
