@@ -455,13 +455,24 @@ fn simulate_and_info_reject_bad_input() {
 fn night_log_lists_its_exposures() {
     let d = tmpdir("night");
     let n = d.join("night.mcap");
-    simulate_to("night", &n, &["--duration", "1"]);
+    simulate_to(
+        "night",
+        &n,
+        &[
+            "--duration",
+            "1",
+            "--observations",
+            "at-good,ut-vibrations",
+            "--piezotf-duration",
+            "8",
+        ],
+    );
     let i = run_json(&["--json", "info", n.to_str().unwrap()]);
     let ex = i["exposures"].as_array().unwrap();
     assert_eq!(
         ex.len(),
-        15,
-        "dark, 4 flats, 6 P2VM, WAVE, PIEZOTF, 2 observations"
+        16,
+        "dark, 4 flats, 6 P2VM, WAVE, PIEZOTF, SKY, 2 observations"
     );
     let types: Vec<&str> = ex.iter().map(|e| e["dpr_type"].as_str().unwrap()).collect();
     assert_eq!(types[0], "DARK");
@@ -469,7 +480,36 @@ fn night_log_lists_its_exposures() {
     assert_eq!(types.iter().filter(|t| **t == "P2VM").count(), 6);
     assert_eq!(types.iter().filter(|t| **t == "OBJECT").count(), 2);
     assert_eq!(types.iter().filter(|t| **t == "WAVE").count(), 1);
+    assert_eq!(types[12], "PIEZOTF");
+    assert_eq!(ex[12]["frames"], 8 * 909, "--piezotf-duration 8");
+    assert_eq!(types[13], "SKY", "the sky next to the observations");
+    assert_eq!(&types[14..], ["OBJECT", "OBJECT"]);
     assert_eq!(ex[14]["frames"], 909);
+    assert_eq!(ex[15]["frames"], 909);
+    // Each observation its own preset: the second is on UTs.
+    let log = gravity_ft::io::mcap::NightLog::open(&n).unwrap();
+    let telescop = |k: usize| {
+        log.exposures()[k]
+            .header
+            .string("TELESCOP")
+            .map(str::to_string)
+    };
+    assert_eq!(telescop(14).as_deref(), Some("ESO-VLTI-A1234"));
+    assert_eq!(telescop(15).as_deref(), Some("ESO-VLTI-U1234"));
+    // Each exposure its own start, the night log's start_ns.
+    let mut last = 0u64;
+    for e in log.exposures() {
+        let acq = e.header.string("ESO PCR ACQ START").unwrap();
+        let t = gravity_ft::io::UtcTime::parse_iso(acq).unwrap();
+        assert_eq!(t.ns() as u64, e.start_ns, "{acq}");
+        assert_eq!(e.header.string("DATE-OBS"), Some(acq));
+        assert!(e.start_ns > last);
+        last = e.start_ns;
+    }
+    assert_eq!(
+        log.exposures()[0].header.string("ESO PCR ACQ START"),
+        Some("2026-12-14T00:00:00.000000")
+    );
 
     // Replay of one exposure of the night log (`--exposure N`), as of a FITS exposure; an
     // exposure that is not there is a clear error that writes nothing.
@@ -2251,5 +2291,113 @@ fn replay_rerun_with_another_controller() {
             default > 0.5 * measured && default < 2.0 * measured,
             "baseline {b}: re-run {default} nm vs replay {measured} nm"
         );
+    }
+}
+
+/// `simulate archive`: the files `archive.json` lists are there, read as it says (DPR type,
+/// frames, start), the plan is the seed's, the faults are clean errors for `info` while every
+/// other file reads; a non-empty folder is refused without `--force`.
+#[test]
+fn simulate_archive_writes_what_archive_json_says() {
+    let d = tmpdir("archive");
+    for format in ["mcap", "fits"] {
+        let dir = d.join(format);
+        let dir_s = dir.to_str().unwrap();
+        let args = [
+            "--json",
+            "simulate",
+            "archive",
+            "-q",
+            "--nights",
+            "2",
+            "--observations-per-night",
+            "1",
+            "--duration",
+            "1",
+            "--faults",
+            "--seed",
+            "4",
+            "--format",
+            format,
+            "-o",
+            dir_s,
+        ];
+        let printed = run_json(&args);
+        let text = std::fs::read_to_string(dir.join("archive.json")).unwrap();
+        let a: Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(printed, a, "--json prints archive.json");
+        assert_eq!(a["format"], format);
+        assert_eq!(a["seed"], 4);
+        let nights = a["nights"].as_array().unwrap();
+        assert_eq!(nights.len(), 2);
+        assert_eq!(nights[1]["calibrations_missing"], true);
+        let (mut faults, mut good) = (vec![], 0);
+        let mut checked = std::collections::HashSet::new();
+        for night in nights {
+            let ex = night["exposures"].as_array().unwrap();
+            let labels: Vec<&str> = ex.iter().map(|e| e["label"].as_str().unwrap()).collect();
+            if night["calibrations_missing"] == true {
+                assert_eq!(labels, ["SKY", "OBJECT"]);
+            } else {
+                assert_eq!(
+                    labels.iter().filter(|l| l.starts_with("P2VM")).count() % 6,
+                    0
+                );
+                assert!(labels.contains(&"PIEZOTF") && labels.contains(&"SKY"));
+            }
+            let mut last = 0i64;
+            for e in ex {
+                let file = dir.join(e["file"].as_str().unwrap());
+                assert!(file.is_file(), "{}", file.display());
+                assert!(dir.join(e["truth"].as_str().unwrap()).is_file());
+                let start = e["start_ns"].as_i64().unwrap();
+                assert!(start > last);
+                last = start;
+                let first = checked.insert(file.clone());
+                let o = first.then(|| run(&["--json", "info", file.to_str().unwrap()]));
+                if let Some(f) = e["fault"].as_str() {
+                    faults.push(f.to_string());
+                    let o = o.expect("a fault is a file of its own");
+                    assert!(!o.status.success(), "{f} file read: {}", file.display());
+                    assert!(!stderr(&o).contains("panicked"), "{}", stderr(&o));
+                    continue;
+                }
+                if let Some(o) = o {
+                    assert!(o.status.success(), "{}: {}", file.display(), stderr(&o));
+                }
+                good += 1;
+                let rec = gravity_ft::io::open_recording(
+                    &file,
+                    e["exposure_in_file"].as_u64().map(|k| k as usize),
+                )
+                .unwrap();
+                let h = rec.header();
+                assert_eq!(h.string("ESO DPR TYPE"), e["dpr_type"].as_str());
+                assert_eq!(h.string("ESO PCR ACQ START"), e["start"].as_str());
+                // (serde_json's float parsing is not exactly round-trip: compare to 1 µs.)
+                let mjd = h.float("MJD-OBS").unwrap();
+                assert!((mjd - e["mjd_obs"].as_f64().unwrap()).abs() * 86_400.0 < 1e-6);
+                assert_eq!(rec.n_frames() as u64, e["frames"].as_u64().unwrap());
+                if e["label"] == "OBJECT" {
+                    let kmag = e["kmag"].as_f64().unwrap();
+                    assert!((h.float("ESO FT ROBJ MAG").unwrap() - kmag).abs() < 1e-9);
+                    assert_eq!(h.string("OBJECT"), e["object"]["name"].as_str());
+                    let rate = 1.0 / h.float("ESO FT RATE").unwrap();
+                    assert!((rate - e["rate_hz"].as_f64().unwrap()).abs() < 1e-6);
+                }
+            }
+        }
+        faults.sort();
+        assert_eq!(faults, ["corrupt", "truncated"]);
+        assert!(good > 15);
+        // A second run into the same folder is refused; with --force it rewrites the same
+        // archive.
+        let o = run(&args[1..]);
+        assert!(!o.status.success());
+        assert!(stderr(&o).contains("--force"), "{}", stderr(&o));
+        let mut forced = args.to_vec();
+        forced.push("--force");
+        let again = run_json(&forced);
+        assert_eq!(again["nights"], a["nights"], "same seed, same archive");
     }
 }

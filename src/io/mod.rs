@@ -12,12 +12,14 @@ pub mod oifits;
 pub mod recording;
 pub mod selection;
 pub mod table;
+pub mod utc;
 
 pub use recording::{
     DetectorRegion, DprType, FrameBlock, Header, IoError, KeyValue, Keyword, Layout, Opdc,
     Recording,
 };
 pub use selection::{ExposureSelection, ExposureSource};
+pub use utc::UtcTime;
 
 use std::path::Path;
 

@@ -9,3 +9,4 @@ pub mod info;
 pub mod replay;
 pub mod sensitivity;
 pub mod simulate;
+pub mod simulate_archive;
