@@ -128,7 +128,11 @@ fn entries(manifests: &[PathBuf]) -> BTreeMap<String, Value> {
             let o = e.as_object_mut().unwrap();
             o.remove("wall_s");
             o.remove("ran");
-            let id = format!("{}/{}", o["night"], o["identity"]);
+            // A duplicate (the same exposure given twice) shares its identity: the place too.
+            let id = format!(
+                "{}/{} {}[{}]",
+                o["night"], o["identity"], o["path"], o["exposure"]
+            );
             assert!(
                 out.insert(id.clone(), e).is_none(),
                 "{id} twice in {manifests:?}"
@@ -191,10 +195,11 @@ fn a_night_in_one_command_equals_the_standalone_subcommands() {
     let d = tmpdir("night");
     night(&d);
     let r = batch_json(&d, &["--jobs", "2"]);
+    // DARK, 4 FLAT, 6 P2VM, WAVE, PIEZOTF and two observations; the SKY is their background.
     assert_eq!(r["done"], 15, "{r}");
     assert_eq!(
         (r["failed"].as_u64(), r["skipped"].as_u64()),
-        (Some(0), Some(0))
+        (Some(0), Some(1))
     );
     let m: Value =
         serde_json::from_str(&std::fs::read_to_string(d.join("OUT/manifest.json")).unwrap())
@@ -232,6 +237,19 @@ fn a_night_in_one_command_equals_the_standalone_subcommands() {
             "{f}"
         );
     }
+    // The SKY (exposure 13) is the observations' background: as a FITS file for --dark.
+    ok_json(
+        &d,
+        &[
+            "--json",
+            "extract",
+            "night.mcap",
+            "--exposure",
+            "type=SKY",
+            "-o",
+            "sky.fits",
+        ],
+    );
     ok_json(
         &d,
         &[
@@ -239,11 +257,13 @@ fn a_night_in_one_command_equals_the_standalone_subcommands() {
             "replay",
             "night.mcap",
             "--exposure",
-            "13",
+            "14",
             "--p2vm",
             "p2vm.fits",
             "--piezo",
             "piezo.fits",
+            "--dark",
+            "sky.fits",
             "-o",
             "r13",
             "-q",
@@ -262,7 +282,7 @@ fn a_night_in_one_command_equals_the_standalone_subcommands() {
         ],
     );
     let outdir = d.join("OUT").join(nightname).join(
-        obs.iter().find(|e| e["exposure"] == 13).unwrap()["identity"]
+        obs.iter().find(|e| e["exposure"] == 14).unwrap()["identity"]
             .as_str()
             .unwrap(),
     );
@@ -456,6 +476,8 @@ fn bad_files_fail_alone_and_the_exit_status_says_so() {
             "observation",
             "--duration",
             "1",
+            "--start",
+            "2026-12-20T03:00:00",
             "-q",
             "-o",
             "inputs/sub/alone.fits",
@@ -485,9 +507,23 @@ fn bad_files_fail_alone_and_the_exit_status_says_so() {
         );
         assert!(!e["message"].as_str().unwrap().is_empty());
     }
-    // The simulated single exposure is of the same night and setup as the night log's: it
-    // is reduced with the night's set. Everything else is done.
-    assert_eq!(r["done"], 16, "{r}");
+    // The lone observation's night (of the 19th) has no calibration: skipped, with the
+    // reason; the SKY is a background. Everything else is done.
+    assert_eq!(r["done"], 15, "{r}");
+    assert_eq!(r["skipped"], 2, "{r}");
+    let alone = m
+        .values()
+        .find(|e| e["path"].as_str().unwrap().ends_with("alone.fits"))
+        .unwrap();
+    assert_eq!(alone["night"], "2026-12-19");
+    assert_eq!(alone["status"], "skipped");
+    assert!(
+        alone["message"]
+            .as_str()
+            .unwrap()
+            .contains("no calibration set of its setup"),
+        "{alone}"
+    );
     let _ = std::fs::remove_dir_all(&d);
 }
 

@@ -601,7 +601,7 @@ fn night_log_lists_its_exposures() {
         "the extracted exposure replays alike"
     );
     assert_eq!(f["replay"]["n_frames"], s["replay"]["n_frames"]);
-    // Several exposures go to a directory, named by night, index and type.
+    // Several exposures go to a directory, each named by its ARCFILE.
     let dir = d.join("p2vm-scans");
     let e = run_json(&[
         "--json",
@@ -619,7 +619,23 @@ fn night_log_lists_its_exposures() {
         .map(|w| w["file"].as_str().unwrap())
         .collect();
     assert_eq!(written.len(), 6);
-    assert!(written[0].ends_with("night.05.P2VM.fits"), "{written:?}");
+    let names: std::collections::BTreeSet<&str> = written
+        .iter()
+        .map(|w| {
+            std::path::Path::new(w)
+                .file_name()
+                .unwrap()
+                .to_str()
+                .unwrap()
+        })
+        .collect();
+    assert_eq!(names.len(), 6, "{written:?}");
+    assert!(
+        names
+            .iter()
+            .all(|n| n.starts_with("GRAVI.2026-12-1") && n.ends_with(".fits")),
+        "{written:?}"
+    );
     let o = run(&[
         "extract",
         n.to_str().unwrap(),
@@ -653,8 +669,8 @@ fn night_log_lists_its_exposures() {
         .collect();
     assert_eq!(
         skipped.len(),
-        3,
-        "PIEZOTF and two observations: {skipped:?}"
+        4,
+        "PIEZOTF, SKY and two observations: {skipped:?}"
     );
     assert!(
         skipped[0].ends_with("night.mcap exposure 12"),

@@ -3,8 +3,8 @@
 
 use crate::calib::{classify, Role};
 use crate::io::mcap::ExposureInfo;
+use crate::io::UtcTime;
 use crate::io::{DprType, ExposureSource, Header, Layout};
-use chrono::{NaiveDateTime, TimeDelta};
 use serde::Serialize;
 use std::fmt;
 
@@ -85,28 +85,13 @@ pub struct ExposureMeta {
     /// Its instrument setup.
     pub setup: Setup,
     /// Start (UTC), when the header says.
-    pub start: Option<NaiveDateTime>,
+    pub start: Option<UtcTime>,
     /// Frames.
     pub n_frames: usize,
     /// Duration (s): frames over the rate.
     pub duration_s: f64,
     /// `ESO FT ROBJ NAME`, else `OBJECT`.
     pub target: Option<String>,
-}
-
-/// Parse an ISO-8601 time as ESO headers write it (`2026-12-14T00:00:00.000000`, fractional
-/// seconds optional, no time zone: UTC).
-pub fn parse_utc(s: &str) -> Option<NaiveDateTime> {
-    let s = s.trim().trim_end_matches('Z');
-    NaiveDateTime::parse_from_str(s, "%Y-%m-%dT%H:%M:%S%.f")
-        .or_else(|_| NaiveDateTime::parse_from_str(s, "%Y-%m-%dT%H:%M:%S"))
-        .ok()
-}
-
-/// The night of an exposure that started at `t`: the date of its evening, `t − 12 h`, as the
-/// ESO archive groups Paranal nights (an exposure at 00:15 UTC on the 11th is of the 10th).
-pub fn night_of(t: NaiveDateTime) -> String {
-    (t - TimeDelta::hours(12)).format("%Y-%m-%d").to_string()
 }
 
 /// Keeps letters, digits and `._-` of `s` (others become `_`), so that an identity taken from
@@ -132,11 +117,15 @@ fn file_safe(s: &str) -> String {
 }
 
 /// The start of an exposure: `DATE-OBS`, else `ESO PCR ACQ START`.
-pub fn start_of(header: &Header) -> Option<NaiveDateTime> {
+pub fn start_of(header: &Header) -> Option<UtcTime> {
     header
         .string("DATE-OBS")
-        .and_then(parse_utc)
-        .or_else(|| header.string("ESO PCR ACQ START").and_then(parse_utc))
+        .and_then(UtcTime::parse_iso)
+        .or_else(|| {
+            header
+                .string("ESO PCR ACQ START")
+                .and_then(UtcTime::parse_iso)
+        })
 }
 
 impl ExposureMeta {
@@ -149,10 +138,7 @@ impl ExposureMeta {
         n_frames: usize,
         night_log_start_ns: Option<u64>,
     ) -> ExposureMeta {
-        let start = start_of(header).or_else(|| {
-            night_log_start_ns
-                .map(|ns| chrono::DateTime::from_timestamp_nanos(ns as i64).naive_utc())
-        });
+        let start = start_of(header).or_else(|| night_log_start_ns.map(|ns| UtcTime(ns as i64)));
         let dpr_type = header.dpr_type();
         let role = match classify(header) {
             Ok(r) => BatchRole::Calibration(r),
@@ -179,7 +165,7 @@ impl ExposureMeta {
             nx: layout.nx,
             stations: stations.join("-"),
         };
-        let night = start.map_or_else(|| "unknown-night".to_string(), night_of);
+        let night = start.map_or_else(|| "unknown-night".to_string(), UtcTime::night);
         let kind = dpr_type.map_or("UNKNOWN", |t| t.as_str());
         let identity = match header.string("ARCFILE").map(str::trim) {
             Some(a) if !a.is_empty() => file_safe(a.strip_suffix(".fits").unwrap_or(a)),
@@ -197,7 +183,7 @@ impl ExposureMeta {
                         .file_stem()
                         .map_or("exposure".into(), |s| s.to_string_lossy().to_string()),
                 };
-                let time = start.map_or("nostart".into(), |t| t.format("%H%M%S").to_string());
+                let time = start.map_or("nostart".into(), |t| t.format("%H%M%S"));
                 file_safe(&format!("{night}_{place}_{kind}_{time}"))
             }
         };
@@ -237,9 +223,7 @@ impl ExposureMeta {
     /// Seconds between the starts of two exposures (infinite when either has none).
     pub fn seconds_to(&self, other: &ExposureMeta) -> f64 {
         match (self.start, other.start) {
-            (Some(a), Some(b)) => {
-                ((a - b).num_microseconds().unwrap_or(i64::MAX) as f64 * 1e-6).abs()
-            }
+            (Some(a), Some(b)) => (a.ns() as f64 - b.ns() as f64).abs() * 1e-9,
             _ => f64::INFINITY,
         }
     }
@@ -251,14 +235,14 @@ mod tests {
 
     #[test]
     fn nights_are_named_by_their_evening() {
-        let t = |s| parse_utc(s).unwrap();
-        assert_eq!(night_of(t("2026-12-11T00:15:00")), "2026-12-10");
-        assert_eq!(night_of(t("2026-12-10T23:59:59.999")), "2026-12-10");
-        assert_eq!(night_of(t("2026-12-11T11:59:59")), "2026-12-10");
-        assert_eq!(night_of(t("2026-12-11T12:00:00")), "2026-12-11");
-        assert_eq!(night_of(t("2027-01-01T03:00:00.000000Z")), "2026-12-31");
-        assert!(parse_utc("2026-13-01T00:00:00").is_none());
-        assert!(parse_utc("yesterday").is_none());
+        let night = |s| UtcTime::parse_iso(s).unwrap().night();
+        assert_eq!(night("2026-12-11T00:15:00"), "2026-12-10");
+        assert_eq!(night("2026-12-10T23:59:59.999"), "2026-12-10");
+        assert_eq!(night("2026-12-11T11:59:59"), "2026-12-10");
+        assert_eq!(night("2026-12-11T12:00:00"), "2026-12-11");
+        assert_eq!(night("2027-01-01T03:00:00.000000Z"), "2026-12-31");
+        assert!(UtcTime::parse_iso("2026-13-01T00:00:00").is_none());
+        assert!(UtcTime::parse_iso("yesterday").is_none());
     }
 
     #[test]

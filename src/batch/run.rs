@@ -516,9 +516,7 @@ fn entry(e: &ExposureMeta, hash: &str) -> Entry {
         exposure: e.source.exposure,
         dpr_type: e.dpr_type.map_or("(none)".into(), |t| t.to_string()),
         role: e.role.to_string(),
-        start: e
-            .start
-            .map(|t| t.format("%Y-%m-%dT%H:%M:%S%.3f").to_string()),
+        start: e.start.map(|t| t.iso_ms()),
         status: Status::Skipped,
         message: String::new(),
         calib_set: None,

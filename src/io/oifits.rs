@@ -1004,56 +1004,15 @@ fn primary_header(p: &OifitsProduct, date_obs: &str, mjd_end: f64, history: &[St
     h
 }
 
-/// `YYYY-MM-DDThh:mm:ss.sss` (UTC) of a modified Julian date.
+/// `YYYY-MM-DDThh:mm:ss.sss` (UTC) of a modified Julian date, rounded to the millisecond.
 pub fn mjd_to_iso(mjd: f64) -> String {
-    let mut days = mjd.floor() as i64;
-    let mut ms = ((mjd - mjd.floor()) * 86_400_000.0).round() as i64;
-    if ms >= 86_400_000 {
-        days += 1;
-        ms -= 86_400_000;
-    }
-    // Civil date from days since 1970-01-01 (MJD 40587), proleptic Gregorian.
-    let z = days - 40587 + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z.rem_euclid(146_097);
-    let yoe = (doe - doe / 1460 + doe / 36524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let d = doy - (153 * mp + 2) / 5 + 1;
-    let m = if mp < 10 { mp + 3 } else { mp - 9 };
-    let y = yoe + era * 400 + i64::from(m <= 2);
-    let (hh, mm, ss, mss) = (ms / 3_600_000, ms / 60_000 % 60, ms / 1000 % 60, ms % 1000);
-    format!("{y:04}-{m:02}-{d:02}T{hh:02}:{mm:02}:{ss:02}.{mss:03}")
+    crate::io::UtcTime::from_mjd(mjd).round_ms().iso_ms()
 }
 
 /// MJD of an ISO-8601 UTC date `YYYY-MM-DD[Thh:mm:ss[.fff…]]` (the form of `DATE-OBS` and
 /// `ESO PCR ACQ START`); `None` for anything else.
 pub fn iso_to_mjd(iso: &str) -> Option<f64> {
-    let iso = iso.trim();
-    let (date, time) = iso.split_once('T').unwrap_or((iso, "00:00:00"));
-    let mut d = date.splitn(3, '-');
-    let y: i64 = d.next()?.parse().ok()?;
-    let m: i64 = d.next()?.parse().ok()?;
-    let day: i64 = d.next()?.parse().ok()?;
-    if !(1..=12).contains(&m) || !(1..=31).contains(&day) {
-        return None;
-    }
-    let mut t = time.splitn(3, ':');
-    let hh: f64 = t.next()?.parse().ok()?;
-    let mm: f64 = t.next()?.parse().ok()?;
-    let ss: f64 = t.next().unwrap_or("0").parse().ok()?;
-    if !(0.0..24.0).contains(&hh) || !(0.0..60.0).contains(&mm) || !(0.0..61.0).contains(&ss) {
-        return None;
-    }
-    // Days since 1970-01-01 of a proleptic Gregorian date (the inverse of `mjd_to_iso`).
-    let y = if m <= 2 { y - 1 } else { y };
-    let era = y.div_euclid(400);
-    let yoe = y.rem_euclid(400);
-    let mp = (m + 9) % 12;
-    let doy = (153 * mp + 2) / 5 + day - 1;
-    let doe = yoe * 365 + yoe / 4 - yoe / 100 + doy;
-    let days = era * 146_097 + doe - 719_468;
-    Some((days + 40587) as f64 + (hh * 3600.0 + mm * 60.0 + ss) / 86_400.0)
+    crate::io::UtcTime::parse_iso(iso).map(crate::io::UtcTime::mjd)
 }
 
 #[cfg(test)]

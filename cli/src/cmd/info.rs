@@ -153,9 +153,7 @@ fn summarise(
         identity: meta.identity.clone(),
         night: meta.night.clone(),
         role: meta.role.to_string(),
-        start: meta
-            .start
-            .map(|t| t.format("%Y-%m-%dT%H:%M:%S%.3f").to_string()),
+        start: meta.start.map(|t| t.iso_ms()),
         stations: meta.setup.stations.clone(),
         target: meta.target.clone(),
         dpr_type: header
