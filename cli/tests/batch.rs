@@ -551,7 +551,7 @@ fn on_path(cmd: &str) -> bool {
 }
 
 /// A four-task Slurm job array (a real one-node Slurm, `scripts/slurm/cluster.sh`, started and
-/// stopped here) over a night: the union of the shards' products and manifests equals one
+/// stopped here) over a small simulated archive: the union of the shards' products and manifests equals one
 /// single-process batch's, no exposure done twice or missed. Skipped (with a message) where
 /// Slurm is not installed, except in CI, which installs it (`.ci/run`).
 #[test]
@@ -568,10 +568,22 @@ fn a_slurm_job_array_equals_one_batch() {
         eprintln!("skipped: no Slurm here (apt-get install slurm-wlm munge, as root)");
         return;
     }
+    // A small archive (two nights, each calibrated, with its observations), read by both
+    // batches from the same relative place, so that their products name the same inputs.
     let d = tmpdir("slurm");
-    night(&d);
-    let [one, array]: [PathBuf; 2] = copies(&d, &["one", "array"]).try_into().unwrap();
-    batch_json(&one, &["--jobs", "1"]);
+    let o = run_in(&d, &["simulate", "archive", "-q", "-o", "arc"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (one, array) = (d.join("one"), d.join("array"));
+    for x in [&one, &array] {
+        std::fs::create_dir_all(x).unwrap();
+    }
+    let r = ok_json(
+        &one,
+        &[
+            "--json", "batch", "../arc", "-o", "OUT", "-q", "--jobs", "1",
+        ],
+    );
+    assert!(r["done"].as_u64().unwrap() >= 30, "two nights: {r}");
 
     // The munge socket's path must stay short: the cluster lives in /tmp.
     let cluster = Cluster(PathBuf::from(format!(
@@ -598,7 +610,7 @@ fn a_slurm_job_array_equals_one_batch() {
         .args(["--wait", "--array=1-4"])
         .arg(format!("--output={}/task-%a.out", cluster.0.display()))
         .arg(repo().join("scripts/slurm/batch.sbatch"))
-        .args(["night.mcap", "-o", "OUT", "-q", "--jobs", "1"])
+        .args(["../arc", "-o", "OUT", "-q", "--jobs", "1"])
         .output()
         .unwrap();
     let logs: String = (1..=4)
@@ -628,4 +640,76 @@ fn a_slurm_job_array_equals_one_batch() {
     assert_same_out(&one.join("OUT"), &array.join("OUT"));
     drop(cluster);
     let _ = std::fs::remove_dir_all(&d);
+}
+
+/// `simulate archive --faults` (both formats) through `batch`: each damaged file is one failed
+/// entry whose message names it, the night without calibrations has its observations skipped
+/// with the reason, SKYs are backgrounds, everything else is done; exit status 3. The
+/// expectations come from the archive's own description, `archive.json`.
+#[test]
+fn an_archive_with_faults_is_reduced_around_them() {
+    for format in ["mcap", "fits"] {
+        let d = tmpdir(&format!("archive-{format}"));
+        let o = run_in(
+            &d,
+            &[
+                "simulate", "archive", "--faults", "--format", format, "-q", "-o", "arc",
+            ],
+        );
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let arc: Value =
+            serde_json::from_str(&std::fs::read_to_string(d.join("arc/archive.json")).unwrap())
+                .unwrap();
+        let o = run_in(&d, &["--json", "batch", "arc", "-o", "OUT", "-q"]);
+        let err = String::from_utf8_lossy(&o.stderr).to_string();
+        assert_eq!(o.status.code(), Some(3), "{format}: {err}");
+        let m = entries(&manifests(&d.join("OUT")));
+        let find = |file: &str, k: &Value| {
+            let want = d.join("arc").join(file);
+            m.values()
+                .find(|e| {
+                    Path::new(e["path"].as_str().unwrap()) == Path::new("arc").join(file)
+                        && (k.is_null() || e["exposure"] == *k)
+                })
+                .unwrap_or_else(|| panic!("{format}: no entry for {}", want.display()))
+        };
+        let (mut failed, mut expected) = (0, 0);
+        for night in arc["nights"].as_array().unwrap() {
+            let no_calib = night["calibrations_missing"].as_bool().unwrap();
+            for x in night["exposures"].as_array().unwrap() {
+                expected += 1;
+                // A damaged file is one entry, whatever exposure it was to hold.
+                let k = if x["fault"].is_null() {
+                    x["exposure_in_file"].clone()
+                } else {
+                    Value::Null
+                };
+                let e = find(x["file"].as_str().unwrap(), &k);
+                let kind = x["dpr_type"].as_str().unwrap();
+                let want = if !x["fault"].is_null() {
+                    failed += 1;
+                    assert!(
+                        e["message"]
+                            .as_str()
+                            .unwrap()
+                            .contains(x["file"].as_str().unwrap()),
+                        "{format}: the message names the file: {e}"
+                    );
+                    "failed"
+                } else if kind.starts_with("SKY") || (no_calib && kind.starts_with("OBJECT")) {
+                    "skipped"
+                } else {
+                    "done"
+                };
+                assert_eq!(e["status"], want, "{format}: {x} → {e}");
+            }
+        }
+        assert!(failed >= 2, "{format}: the faults are there");
+        assert_eq!(m.len(), expected, "{format}: one entry per exposure");
+        assert!(
+            err.contains(&format!("{failed} of {expected} exposures failed")),
+            "{err}"
+        );
+        let _ = std::fs::remove_dir_all(&d);
+    }
 }
