@@ -19,7 +19,14 @@ bin=$PWD/target/release/gravity-ft
 mkdir -p "$work/night"
 cd "$work"
 
-sim() { "$bin" simulate "$@" --instrument-seed 7 -q --force; }
+# Each exposure its own start (and so its own ARCFILE), as at the telescope: 60 s apart for
+# the calibrations from 21:00, the observations from 01:00.
+t=0
+sim() {
+  "$bin" simulate "$@" --instrument-seed 7 -q --force \
+    --start "$(date -u -d "@$((1797195600 + t))" +%Y-%m-%dT%H:%M:%S)"
+  t=$((t + 60))
+}
 if [ ! -f night/.complete-$n_obs-$dur ]; then
   rm -rf night && mkdir night
   echo "== simulating the night: calibrations, a PIEZOTF, $n_obs × $dur s observations"
@@ -28,8 +35,10 @@ if [ ! -f night/.complete-$n_obs-$dur ]; then
   for p in 12 13 14 23 24 34; do sim p2vm --pair $p --duration 4 -o night/p2vm$p.fits; done
   sim wave --duration 4 -o night/wave.fits
   sim piezotf --duration 40 -o night/piezotf.fits
+  t=14400
   for k in $(seq 1 "$n_obs"); do
     sim observation --preset at-good --duration "$dur" --seed "$k" -o "$(printf 'night/obs%02d.fits' "$k")"
+    t=$((t + dur))
   done
   touch night/.complete-$n_obs-$dur
 fi

@@ -84,6 +84,15 @@ fn batch_json(dir: &Path, extra: &[&str]) -> Value {
     ok_json(dir, &args)
 }
 
+/// Copy the tree `from` to `to` (its locks left out).
+fn copy_tree(from: &Path, to: &Path) {
+    for f in files(from) {
+        let dst = to.join(&f);
+        std::fs::create_dir_all(dst.parent().unwrap()).unwrap();
+        std::fs::copy(from.join(&f), &dst).unwrap();
+    }
+}
+
 /// Every file under `dir` (the locks left out), relative.
 fn files(dir: &Path) -> Vec<PathBuf> {
     let mut out = vec![];
@@ -369,6 +378,35 @@ fn a_killed_batch_run_again_ends_as_an_uninterrupted_one() {
             "trial {k}"
         );
     }
+    // What a SIGKILL while writing leaves (a writer's temporary file, a staging directory of
+    // a dead process) in units without their key files: the rerun removes it and redoes them.
+    let planted = copies(&d, &["planted"]).remove(0);
+    copy_tree(&whole.join("OUT"), &planted.join("OUT"));
+    let m: Value =
+        serde_json::from_str(&std::fs::read_to_string(planted.join("OUT/manifest.json")).unwrap())
+            .unwrap();
+    let obs = m["entries"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|e| e["role"] == "OBJECT")
+        .unwrap()
+        .clone();
+    let night_dir = planted.join("OUT").join(obs["night"].as_str().unwrap());
+    let set_dir = night_dir
+        .join("calib")
+        .join(obs["calib_set"].as_str().unwrap());
+    let id = obs["identity"].as_str().unwrap();
+    std::fs::remove_file(set_dir.join("set.json")).unwrap();
+    std::fs::write(set_dir.join(".p2vm.fits.4194399-0.tmp"), b"half a file").unwrap();
+    std::fs::remove_file(night_dir.join(id).join("batch.json")).unwrap();
+    std::fs::create_dir_all(night_dir.join(format!(".{id}.partial-4194399/plots"))).unwrap();
+    let r = batch_json(&planted, &["--jobs", "2"]);
+    assert!(
+        r["ran"].as_u64().unwrap() >= 14,
+        "the set and its observations redone: {r}"
+    );
+    assert_same_out(&whole.join("OUT"), &planted.join("OUT"));
     assert!(
         killed >= 2,
         "only {killed} of 3 trials were killed before their end ({t_full:.2} s)"

@@ -96,7 +96,7 @@ pub struct ExposureMeta {
 
 /// Keeps letters, digits and `._-` of `s` (others become `_`), so that an identity taken from
 /// a header can name a directory and never a path elsewhere.
-fn file_safe(s: &str) -> String {
+pub(crate) fn file_safe(s: &str) -> String {
     let t: String = s
         .trim()
         .chars()

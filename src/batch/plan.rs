@@ -212,29 +212,51 @@ fn missing_roles(roles: &[Role]) -> Vec<String> {
 /// set of its night and setup nearest in time (none: the reason), and the nearest SKY.
 pub fn plan(inv: Inventory) -> Plan {
     let Inventory {
-        exposures,
+        mut exposures,
         unreadable,
         ignored,
     } = inv;
     let mut not_reduced = vec![];
-    // The first of each identity is the exposure; later ones are duplicates (the same file
-    // given twice, or copied into two folders).
-    let mut seen: BTreeMap<&str, usize> = BTreeMap::new();
+    // The first of each identity is the exposure; a later one that is the same exposure (the
+    // same file given twice, or copied into two folders: same role, frames, start and setup)
+    // is a duplicate. Two different exposures that share a name (files written without their
+    // own ARCFILE) are both kept, the later one's identity suffixed with its place.
+    let mut seen: BTreeMap<String, usize> = BTreeMap::new();
     let mut unique = vec![];
-    for (i, e) in exposures.iter().enumerate() {
-        match seen.get(e.identity.as_str()) {
-            Some(&first) => not_reduced.push((
-                i,
-                format!(
-                    "a duplicate of {} ({})",
-                    exposures[first].source, e.identity
-                ),
-            )),
-            None => {
-                seen.insert(&e.identity, i);
-                unique.push(i);
+    for i in 0..exposures.len() {
+        let same = |a: &ExposureMeta, b: &ExposureMeta| {
+            a.role == b.role && a.n_frames == b.n_frames && a.start == b.start && a.setup == b.setup
+        };
+        if let Some(&first) = seen.get(&exposures[i].identity) {
+            if same(&exposures[first], &exposures[i]) {
+                not_reduced.push((
+                    i,
+                    format!(
+                        "a duplicate of {} ({})",
+                        exposures[first].source, exposures[i].identity
+                    ),
+                ));
+                continue;
             }
+            let e = &exposures[i];
+            let place = match e.source.exposure {
+                Some(k) => format!("{k:03}"),
+                None => e
+                    .source
+                    .path
+                    .file_stem()
+                    .map_or("x".into(), |s| s.to_string_lossy().to_string()),
+            };
+            let mut id = super::exposure::file_safe(&format!("{}_{place}", e.identity));
+            let mut n = 1;
+            while seen.contains_key(&id) {
+                n += 1;
+                id = super::exposure::file_safe(&format!("{}_{place}-{n}", e.identity));
+            }
+            exposures[i].identity = id;
         }
+        seen.insert(exposures[i].identity.clone(), i);
+        unique.push(i);
     }
     let by_time = |list: &mut Vec<usize>| {
         list.sort_by(|&a, &b| {
@@ -389,5 +411,114 @@ pub fn plan(inv: Inventory) -> Plan {
         sets,
         observations,
         not_reduced,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::io::UtcTime;
+
+    fn meta(path: &str, identity: &str, role: BatchRole, n_frames: usize, t: i64) -> ExposureMeta {
+        ExposureMeta {
+            source: ExposureSource {
+                path: path.into(),
+                exposure: None,
+            },
+            identity: identity.into(),
+            night: "2026-12-13".into(),
+            dpr_type: None,
+            role,
+            setup: Setup {
+                rate_hz: 909,
+                channels: 6,
+                polarization: "COMBINED".into(),
+                nx: 1,
+                stations: String::new(),
+            },
+            start: Some(UtcTime(UtcTime::DEFAULT_START.0 + t * 1_000_000_000)),
+            n_frames,
+            duration_s: n_frames as f64 / 909.0,
+            target: None,
+        }
+    }
+
+    /// The same exposure twice is a duplicate; two exposures sharing a name are both kept.
+    #[test]
+    fn duplicates_and_namesakes() {
+        let inv = Inventory {
+            exposures: vec![
+                meta("a/obs.fits", "GRAVI.X", BatchRole::Object, 900, 0),
+                meta("b/obs.fits", "GRAVI.X", BatchRole::Object, 900, 0),
+                meta("c/other.fits", "GRAVI.X", BatchRole::Object, 1800, 0),
+                meta(
+                    "d/dark.fits",
+                    "GRAVI.X",
+                    BatchRole::Calibration(Role::Dark),
+                    900,
+                    0,
+                ),
+            ],
+            ..Inventory::default()
+        };
+        let p = plan(inv);
+        let ids: Vec<&str> = p.exposures.iter().map(|e| e.identity.as_str()).collect();
+        assert_eq!(ids, ["GRAVI.X", "GRAVI.X", "GRAVI.X_other", "GRAVI.X_dark"]);
+        assert_eq!(p.not_reduced.len(), 1);
+        assert_eq!(p.not_reduced[0].0, 1);
+        assert!(p.not_reduced[0].1.contains("a duplicate of a/obs.fits"));
+        assert_eq!(p.observations.len(), 2);
+        // No complete set: the observations say why.
+        for o in &p.observations {
+            let why = o.set.as_ref().unwrap_err();
+            assert!(why.contains("set1_"), "{why}");
+            assert!(why.contains("lacks FLAT beam 1"), "{why}");
+        }
+    }
+
+    /// A night calibrated twice has two sets; each observation takes the nearer complete one.
+    #[test]
+    fn the_nearest_complete_set() {
+        let mut exposures = vec![];
+        for (base, t0) in [("early", 0), ("late", 20_000)] {
+            let mut roles = vec![Role::Dark, Role::Wave];
+            roles.extend((1..=4).map(Role::Flat));
+            roles.extend(BASELINES.iter().map(|&(i, j)| Role::Pair(i + 1, j + 1)));
+            for (k, r) in roles.into_iter().enumerate() {
+                exposures.push(meta(
+                    &format!("{base}{k}.fits"),
+                    &format!("{base}{k}"),
+                    BatchRole::Calibration(r),
+                    100,
+                    t0 + k as i64,
+                ));
+            }
+            exposures.push(meta(
+                &format!("{base}-pz.fits"),
+                &format!("{base}-pz"),
+                BatchRole::Piezo,
+                100,
+                t0 + 50,
+            ));
+        }
+        exposures.push(meta("o1.fits", "o1", BatchRole::Object, 100, 5_000));
+        exposures.push(meta("o2.fits", "o2", BatchRole::Object, 100, 15_000));
+        let p = plan(Inventory {
+            exposures,
+            ..Inventory::default()
+        });
+        assert_eq!(p.sets.len(), 2);
+        assert!(p.sets.iter().all(CalibSet::complete));
+        let set_of = |id: &str| {
+            let o = p
+                .observations
+                .iter()
+                .find(|o| p.exposures[o.exposure].identity == id)
+                .unwrap();
+            p.sets[*o.set.as_ref().unwrap()].members[0]
+        };
+        assert_eq!(p.exposures[set_of("o1")].identity, "early0");
+        assert_eq!(p.exposures[set_of("o2")].identity, "late0");
+        assert_eq!(p.exposures[p.sets[1].piezo.unwrap()].identity, "late-pz");
     }
 }

@@ -174,6 +174,28 @@ fn rel(out: &Path, p: &Path) -> String {
     p.strip_prefix(out).unwrap_or(p).display().to_string()
 }
 
+/// Remove what a killed run of a unit left in `dir`: hidden entries (temporary files of the
+/// writers, `.NAME.PID-N.tmp`; staging directories, `.NAME.partial-PID`, `.NAME.old-PID`)
+/// whose name starts with `.{prefix}` (all hidden entries with an empty prefix). Called under
+/// the unit's lock, so nothing live writes them.
+fn remove_leftovers(dir: &Path, prefix: &str) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    let start = format!(".{prefix}");
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().to_string();
+        if name.starts_with(&start) && name != "." && name != ".." && name != ".locks" {
+            let p = e.path();
+            let _ = if p.is_dir() {
+                std::fs::remove_dir_all(&p)
+            } else {
+                std::fs::remove_file(&p)
+            };
+        }
+    }
+}
+
 fn read_key(path: &Path) -> Option<Key> {
     serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()
 }
@@ -288,6 +310,7 @@ impl Ctx<'_> {
         if let Err(e) = std::fs::create_dir_all(&dir) {
             return failed(format!("{}: {e}", dir.display()));
         }
+        remove_leftovers(&dir, "");
         let mut products = vec![];
         let mut notes = vec![];
         // The P2VM.
@@ -389,6 +412,7 @@ impl Ctx<'_> {
             &|| path.is_file(),
         )?;
         if lock.is_some() {
+            remove_leftovers(&dir, &format!("{}.fits.", e.identity));
             let mut rec = e.source.open().map_err(|x| x.to_string())?;
             crate::io::fits::write_recording(rec.as_mut(), &path, true)
                 .map_err(|x| x.to_string())?;
@@ -426,6 +450,10 @@ impl Ctx<'_> {
         };
         std::fs::create_dir_all(out.join(&e.night))
             .map_err(|x| format!("{}: {x}", out.join(&e.night).display()))?;
+        // A killed run's staging directories of this OUTDIR (its products inside OUTDIR go
+        // with the OUTDIR, which the replay replaces).
+        remove_leftovers(&out.join(&e.night), &format!("{}.partial-", e.identity));
+        remove_leftovers(&out.join(&e.night), &format!("{}.old-", e.identity));
         let replay_job = |ar: Option<PathBuf>, output: PathBuf| {
             let mut job = ReplayJob::new(
                 e.source.path.clone(),
