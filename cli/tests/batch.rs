@@ -505,7 +505,8 @@ fn bad_files_fail_alone_and_the_exit_status_says_so() {
     night(&d);
     let inputs = d.join("inputs");
     std::fs::create_dir_all(inputs.join("sub")).unwrap();
-    std::fs::copy(d.join("night.mcap"), inputs.join("night.mcap")).unwrap();
+    // Archives are often links into storage: the night log is a symbolic link.
+    std::os::unix::fs::symlink(d.join("night.mcap"), inputs.join("night.mcap")).unwrap();
     // An observation alone in a folder, of another night: no calibration set there.
     let o = run_in(
         &d,

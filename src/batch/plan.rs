@@ -90,8 +90,8 @@ fn scan_file(path: &Path, inv: &mut Inventory) {
 }
 
 /// Find the exposures in `inputs`: night logs (`.mcap`), FITS recordings, and folders walked
-/// recursively for both (in name order; hidden entries and `exclude`, the batch's own output,
-/// left out).
+/// recursively for both (in name order, symbolic links followed; hidden entries and `exclude`,
+/// the batch's own output, left out).
 ///
 /// # Errors
 /// An input that does not exist or a folder that cannot be listed.
@@ -107,7 +107,9 @@ pub fn scan(inputs: &[PathBuf], exclude: Option<&Path>) -> Result<Inventory, sup
             scan_file(input, &mut inv);
             continue;
         }
+        // Archives are often trees of links into storage: follow them (walkdir stops loops).
         let walker = walkdir::WalkDir::new(input)
+            .follow_links(true)
             .sort_by_file_name()
             .into_iter()
             .filter_entry(|e| {
