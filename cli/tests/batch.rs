@@ -93,6 +93,13 @@ fn copy_tree(from: &Path, to: &Path) {
     }
 }
 
+/// `batch night.mcap -o OUT -q EXTRA...` in `dir`, whatever its outcome.
+fn batch_output(dir: &Path, extra: &[&str]) -> Output {
+    let mut args = vec!["batch", "night.mcap", "-o", "OUT", "-q"];
+    args.extend_from_slice(extra);
+    run_in(dir, &args)
+}
+
 /// Every file under `dir` (the locks left out), relative.
 fn files(dir: &Path) -> Vec<PathBuf> {
     let mut out = vec![];
@@ -422,26 +429,13 @@ fn two_shards_at_once_equal_one_batch() {
     night(&d);
     let [one, two]: [PathBuf; 2] = copies(&d, &["one", "two"]).try_into().unwrap();
     batch_json(&one, &["--jobs", "1"]);
-    let spawn = |i: usize| {
-        Command::new(bin())
-            .current_dir(&two)
-            .args([
-                "batch",
-                "night.mcap",
-                "-o",
-                "OUT",
-                "-q",
-                "--jobs",
-                "1",
-                "--shard",
-            ])
-            .arg(format!("{i}/2"))
-            .output()
-            .unwrap()
+    let shard = |i: usize| {
+        let part = format!("{i}/2");
+        batch_output(&two, &["--jobs", "1", "--shard", &part])
     };
     let (a, b) = std::thread::scope(|s| {
-        let a = s.spawn(|| spawn(0));
-        let b = s.spawn(|| spawn(1));
+        let a = s.spawn(|| shard(0));
+        let b = s.spawn(|| shard(1));
         (a.join().unwrap(), b.join().unwrap())
     });
     for o in [&a, &b] {
@@ -460,22 +454,7 @@ fn two_shards_at_once_equal_one_batch() {
     // Two whole batches at once on one OUT: the locks let each unit be done by one of them
     // (the other finds it done), so the units done add up to one batch's.
     let both = copies(&d, &["both"]).remove(0);
-    let whole = || {
-        Command::new(bin())
-            .current_dir(&both)
-            .args([
-                "--json",
-                "batch",
-                "night.mcap",
-                "-o",
-                "OUT",
-                "-q",
-                "--jobs",
-                "2",
-            ])
-            .output()
-            .unwrap()
-    };
+    let whole = || batch_output(&both, &["--json", "--jobs", "2"]);
     let (a, b) = std::thread::scope(|s| {
         let a = s.spawn(whole);
         let b = s.spawn(whole);
