@@ -19,6 +19,7 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod analysis;
+pub mod astro;
 #[cfg(feature = "batch")]
 pub mod batch;
 pub mod calib;

@@ -16,17 +16,19 @@
 //! `'GRAVITY_FT_P1'`/`'GRAVITY_FT_P2'` with `EXTVER = 21/22` in split polarization (DESIGN.md
 //! §7); `STA_INDEX` 100..103 for beams GV1..GV4; the complex coherent flux in `OI_VIS` as
 //! `VISDATA` (and its error `VISERR`), single-precision complex (`C`) columns as the ESO file
-//! has them, in the unit of the coherent fluxes ([`OifitsProduct::flux_unit`]).
+//! has them, in the unit of the coherent fluxes ([`OifitsProduct::flux_unit`]: `e` when the
+//! gain is known, [`OifitsProduct::to_electrons`], as replay always writes them).
 //!
-//! **Raw and debiased results** are told apart by `EXTVER` (and by the keyword `VISKIND` in
-//! every data table), all with the same `INSNAME`, so that they share one `OI_WAVELENGTH` as the
-//! standard requires (`INSNAME` names the spectral set-up, not the processing):
+//! **Raw and debiased results** are told apart by `INSNAME` (DESIGN.md §11: OIFITS readers such
+//! as PMOIRED merge the tables of one `INSNAME`), by `EXTVER` and by the keyword `VISKIND` in
+//! every data table; each `INSNAME` has its own `OI_WAVELENGTH` (same channels, the `EXTVER` of
+//! its tables):
 //!
-//! | kind | `EXTVER` (combined / split) | `VISKIND` | rows |
-//! |---|---|---|---|
-//! | debiased, whole exposure | 20 / 21, 22 | `DEBIASED_EXPOSURE` | one per baseline (triangle, telescope) |
-//! | debiased, per cycle of four frames | 120 / 121, 122 | `DEBIASED_CYCLE` | one per cycle and baseline |
-//! | raw, per science frame | 220 / 221, 222 | `RAW_FRAME` | one per frame and baseline |
+//! | kind | `INSNAME` (combined; split) | `EXTVER` | `VISKIND` | rows |
+//! |---|---|---|---|---|
+//! | debiased, whole exposure | `GRAVITY_FT`; `GRAVITY_FT_P1`, `_P2` | 20; 21, 22 | `DEBIASED_EXPOSURE` | one per baseline (triangle, telescope) |
+//! | debiased, per cycle of four frames | `GRAVITY_FT_CYCLE`; `GRAVITY_FT_P1_CYCLE`, … | 120; 121, 122 | `DEBIASED_CYCLE` | one per cycle and baseline |
+//! | raw, per science frame | `GRAVITY_FT_FRAME`; `GRAVITY_FT_P1_FRAME`, … | 220; 221, 222 | `RAW_FRAME` | one per frame and baseline |
 //!
 //! The debiased exposure keeps the ESO FT `EXTVER` so that a reader that looks for the FT at
 //! EXTVER 20 finds the final result; it is absent when the exposure could not be debiased
@@ -41,12 +43,17 @@
 //! per frame gives NaN errors: those are flagged too). `MJD = MJD₀ + t/86400` with `t` the
 //! time since the acquisition start and MJD₀ that start (`ESO PCR ACQ START`, which `TIME`
 //! counts from; else `MJD-OBS`); `TIME` (kept by v2 for compatibility) is in seconds since
-//! 0h UTC of the day of `DATE-OBS`. `UCOORD`/`VCOORD` (and `U1COORD`…) are 0: the projected
-//! baselines need the target's coordinates and the sidereal time, which the FT replay does not
-//! use (a `HISTORY` card says so). `OI_REVN` is 2 in every table except `OI_FLUX`, which is new in
+//! 0h UTC of the day of `DATE-OBS`. `UCOORD`/`VCOORD` (and `U1COORD`…`V2COORD`) are the
+//! projected baselines at each row's `MJD` ([`crate::astro`]: `STAXYZ[STA_INDEX[1]] −
+//! STAXYZ[STA_INDEX[0]]`; for `OI_T3` triangle ijk, (u1, v1) = baseline ij and (u2, v2) =
+//! baseline jk) from `OI_ARRAY`'s `STAXYZ` ([W, S, U], from `ESO ISS CONF T{n}X/Y/Z`, else the
+//! VLTI station table [`crate::astro::vlti_station_wsu`]), the target's RA/DEC and the site
+//! (`ESO ISS GEOLAT/GEOLON/GEOELEV`, default Paranal); when a station's position or the
+//! coordinates are unknown they are 0 and a `HISTORY` card says so. `OI_REVN` is 2 in every table except `OI_FLUX`, which is new in
 //! OIFITS v2 and is at its first revision (`OI_REVN = 1`) as the standard defines it.
 
 use crate::analysis::debias::{DebiasedVis, FrameVis, VisResult};
+use crate::astro::{Geometry, Site};
 use crate::geometry::{BASELINES, N_BASE, N_TEL, N_TRI, TRIANGLES};
 use crate::instrument::Polarization;
 use crate::io::fits::{Column, ColumnData, Table, TablesWriter};
@@ -94,6 +101,11 @@ pub struct OifitsProduct {
     pub vis: VisResult,
     /// Unit of the coherent fluxes and fluxes (`TUNIT` of `VISDATA`, `FLUXDATA`): `e` or `adu`.
     pub flux_unit: String,
+    /// The site (`ESO ISS GEOLAT/GEOLON/GEOELEV`, default Paranal).
+    pub site: Site,
+    /// Whether the projected baselines can be computed: every station's position and the
+    /// target's RA/DEC known (else `UCOORD`… are 0, with a note).
+    pub baselines_known: bool,
     /// Notes written as `HISTORY` cards (what is unknown, how values were obtained).
     pub notes: Vec<String>,
     /// Further primary-header keywords (e.g. the effective configuration).
@@ -124,6 +136,7 @@ impl OifitsProduct {
                 "UNKNOWN".into()
             });
         let mut positions_known = true;
+        let mut from_table = false;
         let stations: Vec<Station> = (1..=N_TEL)
             .map(|n| {
                 let sta_name = header
@@ -135,8 +148,11 @@ impl OifitsProduct {
                     .map(|s| s.trim().to_string())
                     .unwrap_or_else(|| format!("T{n}"));
                 let xyz = ["X", "Y", "Z"].map(|a| header.float(&format!("ESO ISS CONF T{n}{a}")));
-                let staxyz_m = if xyz.iter().all(Option::is_some) {
+                let staxyz_m = if xyz.iter().all(|v| v.is_some_and(f64::is_finite)) {
                     xyz.map(|v| v.unwrap_or(0.0))
+                } else if let Some(p) = crate::astro::vlti_station_wsu(&sta_name) {
+                    from_table = true;
+                    p
                 } else {
                     positions_known = false;
                     [0.0; 3]
@@ -162,7 +178,15 @@ impl OifitsProduct {
         }
         if !positions_known {
             notes.push(
-                "station positions unknown (ESO ISS CONF T1X..T4Z missing): STAXYZ = 0".into(),
+                "station positions unknown (ESO ISS CONF T1X..T4Z missing and a station not in \
+                 the VLTI station table): STAXYZ = 0"
+                    .into(),
+            );
+        } else if from_table {
+            notes.push(
+                "station positions of named stations from the VLTI station table of the ESO \
+                 pipeline's products (ESO ISS CONF T1X..T4Z missing)"
+                    .into(),
             );
         }
         // TIME counts from `ESO PCR ACQ START`, so that is the MJD of t = 0; MJD-OBS (the
@@ -180,13 +204,15 @@ impl OifitsProduct {
                 0.0
             }
         };
-        let ra_dec_deg = match (header.float("RA"), header.float("DEC")) {
-            (Some(r), Some(d)) if r.is_finite() && d.is_finite() => (r, d),
+        let (ra_dec_deg, coords_known) = match (header.float("RA"), header.float("DEC")) {
+            (Some(r), Some(d)) if r.is_finite() && d.is_finite() => ((r, d), true),
             _ => {
                 notes.push("target coordinates unknown (no RA/DEC): 0".into());
-                (0.0, 0.0)
+                ((0.0, 0.0), false)
             }
         };
+        let site = Site::from_header(header);
+        let baselines_known = positions_known && coords_known;
         let mut extra_keywords = Vec::new();
         for k in ["TELESCOP", "OBSERVER", "ESO OBS PROG ID"] {
             if let Some(v) = header.get(k) {
@@ -207,9 +233,45 @@ impl OifitsProduct {
             polarization,
             vis,
             flux_unit: flux_unit.to_string(),
+            site,
+            baselines_known,
             notes,
             extra_keywords,
         }
+    }
+
+    /// Coherent fluxes and fluxes (`VISDATA`, `VISERR`, `FLUXDATA`, `FLUXERR`) from ADU to
+    /// electrons, `e = ADU / gain` (DESIGN.md §10 "Files and units"), and `flux_unit = "e"`.
+    /// Normalised quantities (`VISAMP`, `VIS2DATA`, phases) do not change. A gain that is not
+    /// finite and positive leaves the product in ADU.
+    pub fn to_electrons(mut self, gain_adu_per_e: f64) -> OifitsProduct {
+        if !(gain_adu_per_e.is_finite() && gain_adu_per_e > 0.0) || self.flux_unit == "e" {
+            return self;
+        }
+        let g = gain_adu_per_e;
+        for f in &mut self.vis.frames {
+            f.gamma_mean.iter_mut().for_each(|x| *x /= g);
+            f.gamma_var.iter_mut().for_each(|x| *x /= g * g);
+            f.flux_mean.iter_mut().for_each(|x| *x /= g);
+            f.flux_var.iter_mut().for_each(|x| *x /= g * g);
+        }
+        for d in self.vis.cycles.iter_mut().chain(self.vis.exposure.as_mut()) {
+            d.gamma.iter_mut().for_each(|x| *x /= g);
+            d.gamma_err.iter_mut().for_each(|x| *x /= g);
+            d.flux.iter_mut().for_each(|x| *x /= g);
+            d.flux_err.iter_mut().for_each(|x| *x /= g);
+        }
+        self.flux_unit = "e".into();
+        self
+    }
+
+    /// The geometry of the projected baselines, when it is known.
+    pub fn geometry(&self) -> Option<Geometry> {
+        self.baselines_known.then(|| Geometry {
+            ra_dec_deg: self.ra_dec_deg,
+            site: self.site,
+            staxyz_wsu: self.stations.iter().map(|s| s.staxyz_m).collect(),
+        })
     }
 }
 
@@ -227,6 +289,14 @@ impl Kind {
             Kind::Exposure => 20,
             Kind::Cycle => 120,
             Kind::Raw => 220,
+        }
+    }
+    /// Suffix of `INSNAME` (DESIGN.md §11: readers must not merge exposure, cycle and frame).
+    fn ins_suffix(self) -> &'static str {
+        match self {
+            Kind::Exposure => "",
+            Kind::Cycle => "_CYCLE",
+            Kind::Raw => "_FRAME",
         }
     }
     fn name(self) -> &'static str {
@@ -373,9 +443,14 @@ pub fn write_oifits(path: &Path, product: &OifitsProduct, force: bool) -> Result
         Polarization::Split => vec![("GRAVITY_FT_P1".into(), 1), ("GRAVITY_FT_P2".into(), 2)],
     };
     let mut history: Vec<String> = p.notes.clone();
-    history.push(
-        "UCOORD/VCOORD/U1COORD..V2COORD = 0: projected baselines not computed (FT replay)".into(),
-    );
+    let geometry = p.geometry();
+    if geometry.is_none() {
+        history.push(
+            "UCOORD/VCOORD/U1COORD..V2COORD = 0: projected baselines unknown (station positions \
+             or target coordinates missing)"
+                .into(),
+        );
+    }
     if let Some(n) = &p.vis.exposure_note {
         history.push(format!("no debiased exposure (EXTVER 20): {n}"));
     }
@@ -390,6 +465,7 @@ pub fn write_oifits(path: &Path, product: &OifitsProduct, force: bool) -> Result
         mjd0: p.mjd_start,
         day0,
         flux_unit: p.flux_unit.clone(),
+        geometry,
     };
     let kinds: Vec<(Kind, Vec<Record>)> = vec![
         (
@@ -416,8 +492,15 @@ pub fn write_oifits(path: &Path, product: &OifitsProduct, force: bool) -> Result
     let mut w = TablesWriter::create(path, &header, force)?;
     w.write(&target_table(p))?;
     w.write(&array_table(p))?;
-    for (name, off) in &ins {
-        w.write(&wavelength_table(p, name, 20 + off))?;
+    // One OI_WAVELENGTH per INSNAME, with the EXTVER of the tables that refer to it.
+    for (kind, recs) in &kinds {
+        if recs.is_empty() {
+            continue;
+        }
+        for (name, off) in &ins {
+            let insname = format!("{name}{}", kind.ins_suffix());
+            w.write(&wavelength_table(p, &insname, kind.extver_base() + off))?;
+        }
     }
     type MakeTable = fn(&Ctx, Kind, &[Record], usize) -> Table;
     let makers: [MakeTable; 4] = [
@@ -434,7 +517,11 @@ pub fn write_oifits(path: &Path, product: &OifitsProduct, force: bool) -> Result
             let extver = kind.extver_base() + off;
             for make in makers {
                 let mut t = make(&ctx, *kind, recs, pol);
-                t.set_keyword("INSNAME", KeyValue::Str(name.clone()), "Instrument name");
+                t.set_keyword(
+                    "INSNAME",
+                    KeyValue::Str(format!("{name}{}", kind.ins_suffix())),
+                    "Instrument name",
+                );
                 t.set_keyword("EXTVER", KeyValue::Int(extver), "");
                 t.set_keyword(
                     "VISKIND",
@@ -456,6 +543,7 @@ struct Ctx {
     mjd0: f64,
     day0: f64,
     flux_unit: String,
+    geometry: Option<Geometry>,
 }
 
 fn col(name: &str, unit: &str, data: ColumnData) -> Column {
@@ -559,10 +647,37 @@ impl Ctx {
         c
     }
 
-    fn zeros(&self, names: &[&str], n: usize) -> Vec<Column> {
+    /// Projected baselines (m) of each record's mid-time for the station pairs `pairs`
+    /// (`STA_INDEX[0]`, `STA_INDEX[1]`): `names[2p]`/`names[2p+1]` hold u/v of pair p (one
+    /// pair for `OI_VIS`, two for `OI_T3`), `items` rows per record; 0 when unknown.
+    fn uv_columns(
+        &self,
+        names: &[&str],
+        recs: &[Record],
+        items: &[Vec<(usize, usize)>],
+    ) -> Vec<Column> {
+        let npair = names.len() / 2;
+        let mut cols: Vec<Vec<f64>> = vec![Vec::with_capacity(recs.len() * items.len()); 2 * npair];
+        for r in recs {
+            let pointing = self
+                .geometry
+                .as_ref()
+                .map(|g| g.pointing(self.mjd0 + r.time_s / 86400.0));
+            for pairs in items {
+                for (p, &(i, j)) in pairs.iter().enumerate() {
+                    let [u, v, _] = match (&self.geometry, pointing) {
+                        (Some(g), Some((ha, dec))) => g.uvw_at(ha, dec, i, j),
+                        _ => [0.0; 3],
+                    };
+                    cols[2 * p].push(u);
+                    cols[2 * p + 1].push(v);
+                }
+            }
+        }
         names
             .iter()
-            .map(|nm| col(nm, "m", f64s(vec![0.0; n], 1)))
+            .zip(cols)
+            .map(|(nm, v)| col(nm, "m", f64s(v, 1)))
             .collect()
     }
 
@@ -610,7 +725,6 @@ impl Ctx {
                 }
             }
         }
-        let n = recs.len() * N_BASE;
         let mut cols = self.times(recs, N_BASE, true);
         cols.push(col(
             "VISDATA",
@@ -632,7 +746,7 @@ impl Ctx {
         cols.push(col("VISAMPERR", "", f64s(amperr, nw)));
         cols.push(col("VISPHI", "deg", f64s(phi, nw)));
         cols.push(col("VISPHIERR", "deg", f64s(phierr, nw)));
-        cols.extend(self.zeros(&["UCOORD", "VCOORD"], n));
+        cols.extend(self.uv_columns(&["UCOORD", "VCOORD"], recs, &baseline_pairs()));
         cols.push(col("STA_INDEX", "", i16s(sta, 2)));
         cols.push(col(
             "FLAG",
@@ -666,11 +780,10 @@ impl Ctx {
                 sta.extend([STA_INDEX_BASE + i as i16, STA_INDEX_BASE + j as i16]);
             }
         }
-        let n = recs.len() * N_BASE;
         let mut cols = self.times(recs, N_BASE, true);
         cols.push(col("VIS2DATA", "", f64s(v2, nw)));
         cols.push(col("VIS2ERR", "", f64s(v2e, nw)));
-        cols.extend(self.zeros(&["UCOORD", "VCOORD"], n));
+        cols.extend(self.uv_columns(&["UCOORD", "VCOORD"], recs, &baseline_pairs()));
         cols.push(col("STA_INDEX", "", i16s(sta, 2)));
         cols.push(col(
             "FLAG",
@@ -714,13 +827,16 @@ impl Ctx {
                 sta.extend([i, j, k].map(|x| STA_INDEX_BASE + x as i16));
             }
         }
-        let n = recs.len() * N_TRI;
         let mut cols = self.times(recs, N_TRI, true);
         cols.push(col("T3AMP", "", f64s(amp, nw)));
         cols.push(col("T3AMPERR", "", f64s(ampe, nw)));
         cols.push(col("T3PHI", "deg", f64s(phi, nw)));
         cols.push(col("T3PHIERR", "deg", f64s(phie, nw)));
-        cols.extend(self.zeros(&["U1COORD", "V1COORD", "U2COORD", "V2COORD"], n));
+        cols.extend(self.uv_columns(
+            &["U1COORD", "V1COORD", "U2COORD", "V2COORD"],
+            recs,
+            &triangle_pairs(),
+        ));
         cols.push(col("STA_INDEX", "", i16s(sta, 3)));
         cols.push(col(
             "FLAG",
@@ -769,6 +885,19 @@ impl Ctx {
         t.columns = cols;
         t
     }
+}
+
+/// The baselines in canonical order, one `(STA_INDEX[0], STA_INDEX[1])` each.
+fn baseline_pairs() -> Vec<Vec<(usize, usize)>> {
+    BASELINES.iter().map(|&b| vec![b]).collect()
+}
+
+/// Triangle ijk: (u1, v1) = baseline ij, (u2, v2) = baseline jk, as OIFITS defines them.
+fn triangle_pairs() -> Vec<Vec<(usize, usize)>> {
+    TRIANGLES
+        .iter()
+        .map(|&(i, j, k)| vec![(i, j), (j, k)])
+        .collect()
 }
 
 fn target_table(p: &OifitsProduct) -> Table {

@@ -1206,7 +1206,9 @@ impl Products {
             opts.instrument.polarization,
             vis,
             "adu",
-        );
+        )
+        // The gain is always known here (replay requires it): VISDATA/FLUXDATA in e⁻.
+        .to_electrons(opts.instrument.gain_adu_per_e);
         let path = dir.join("vis.oifits");
         write_oifits(&path, &product, false).with_context(|| format!("writing {}", path.display()))
     }

@@ -243,6 +243,13 @@ fn split_polarization_uses_extver_21_22() {
         assert_eq!(v.keyword("INSNAME"), Some(&KeyValue::Str(ins.into())));
         assert_eq!(f64_col(&v, "VISAMP"), rows(&e.vis_amp, N_BASE, 2, pol));
         let raw = read_table_version(&path, "OI_VIS2", 200 + ver).unwrap();
+        let frame_ins = format!("{ins}_FRAME");
+        assert_eq!(
+            raw.keyword("INSNAME"),
+            Some(&KeyValue::Str(frame_ins.clone()))
+        );
+        let w = read_table_version(&path, "OI_WAVELENGTH", 200 + ver).unwrap();
+        assert_eq!(w.keyword("INSNAME"), Some(&KeyValue::Str(frame_ins)));
         assert_eq!(raw.nrows(), 8 * N_BASE);
     }
 }
@@ -298,7 +305,7 @@ fn expect(p: &OifitsProduct) -> Value {
             .collect();
         tables.push(
             json!({"extname": "OI_VIS", "extver": 220 + o, "nrows": 8 * N_BASE,
-            "keywords": {"VISKIND": "RAW_FRAME"},
+            "keywords": {"VISKIND": "RAW_FRAME", "INSNAME": format!("{}_FRAME", ins[pol])},
             "columns": {"VISPHI": raw_phi, "MJD": raw_mjd}}),
         );
         let cyc_t3: Vec<f64> = p
@@ -309,15 +316,28 @@ fn expect(p: &OifitsProduct) -> Value {
             .collect();
         tables.push(
             json!({"extname": "OI_T3", "extver": 120 + o, "nrows": 2 * 4,
-            "keywords": {"VISKIND": "DEBIASED_CYCLE"}, "columns": {"T3PHI": cyc_t3}}),
+            "keywords": {"VISKIND": "DEBIASED_CYCLE", "INSNAME": format!("{}_CYCLE", ins[pol])},
+            "columns": {"T3PHI": cyc_t3}}),
         );
+        for (k, base) in [("_CYCLE", 120), ("_FRAME", 220)] {
+            tables.push(
+                json!({"extname": "OI_WAVELENGTH", "extver": base + o, "nrows": NWAVE,
+                "keywords": {"INSNAME": format!("{}{k}", ins[pol])},
+                "columns": {"EFF_WAVE": p.wavelengths_m, "EFF_BAND": p.bandwidths_m}}),
+            );
+        }
         tables.push(
             json!({"extname": "OI_WAVELENGTH", "extver": 20 + o, "nrows": NWAVE,
             "keywords": {"INSNAME": ins[pol]},
             "columns": {"EFF_WAVE": p.wavelengths_m, "EFF_BAND": p.bandwidths_m}}),
         );
     }
-    json!({"nwave": NWAVE, "flux_unit": p.flux_unit, "insnames": ins,
+    // Exposure, cycle and frame results each have their INSNAME and OI_WAVELENGTH.
+    let all: Vec<String> = ins
+        .iter()
+        .flat_map(|n| ["", "_CYCLE", "_FRAME"].map(|k| format!("{n}{k}")))
+        .collect();
+    json!({"nwave": NWAVE, "flux_unit": p.flux_unit, "insnames": all,
         "primary": {"CONTENT": "OIFITS2", "OBJECT": "HD 12345", "DATE-OBS": "2023-02-25T06:00:00.000",
             "INSTRUME": "GRAVITY", "MJD-OBS": MJD},
         "tables": tables})
@@ -373,5 +393,177 @@ fn written_file_passes_fitsverify() {
             .unwrap();
         let text = String::from_utf8_lossy(&out.stdout).to_string();
         assert!(text.contains("0 warning(s) and 0 error(s)"), "{text}");
+    }
+}
+
+/// The header of a recording with the stations of the ESO products (A1, H0, G1, J5, their
+/// `ESO ISS CONF T{n}X/Y/Z`), a target and the site.
+fn sky_header(with_xyz: bool) -> Header {
+    let mut h = header();
+    h.set("RA", KeyValue::Float(83.8221), "");
+    h.set("DEC", KeyValue::Float(-5.3911), "");
+    h.set("ESO ISS GEOLAT", KeyValue::Float(-24.62743941), "");
+    h.set("ESO ISS GEOLON", KeyValue::Float(-70.40498688), "");
+    h.set("ESO ISS GEOELEV", KeyValue::Float(2681.0), "");
+    for (n, s) in ["A1", "H0", "G1", "J5"].iter().enumerate() {
+        h.set(
+            &format!("ESO ISS CONF STATION{}", n + 1),
+            KeyValue::Str(s.to_string()),
+            "",
+        );
+        h.set(
+            &format!("ESO ISS CONF T{}NAME", n + 1),
+            KeyValue::Str(format!("AT{}", n + 1)),
+            "",
+        );
+        if with_xyz {
+            let p = gravity_ft::astro::vlti_station_wsu(s).unwrap();
+            for (a, v) in ["X", "Y", "Z"].iter().zip(p) {
+                h.set(
+                    &format!("ESO ISS CONF T{}{a}", n + 1),
+                    KeyValue::Float(v),
+                    "",
+                );
+            }
+        }
+    }
+    h
+}
+
+fn sky_product(with_xyz: bool) -> OifitsProduct {
+    let wl: Vec<f64> = (0..NWAVE).map(|i| 2.0e-6 + 0.09e-6 * i as f64).collect();
+    let bw = vec![0.09e-6; NWAVE];
+    let vis = result(1);
+    OifitsProduct::from_header(
+        &sky_header(with_xyz),
+        &wl,
+        &bw,
+        Polarization::Combined,
+        vis,
+        "adu",
+    )
+}
+
+#[test]
+fn projected_baselines_are_written_and_unknown_ones_stay_zero() {
+    let dir = tmpdir("uv");
+    // Stations by keyword and by name (the VLTI station table) give the same baselines.
+    for with_xyz in [true, false] {
+        let path = dir.join(format!("uv-{with_xyz}.fits"));
+        let p = sky_product(with_xyz);
+        assert!(p.baselines_known);
+        write_oifits(&path, &p, false).unwrap();
+        let arr = gravity_ft::io::fits::read_table(&path, "OI_ARRAY").unwrap();
+        let xyz = f64_col(&arr, "STAXYZ");
+        assert_eq!(&xyz[..3], &[-38.063049, 12.289359, 4.5397]);
+        let g = p.geometry().unwrap();
+        for ver in [20, 120, 220] {
+            let vis = read_table_version(&path, "OI_VIS", ver).unwrap();
+            let (u, v, mjd) = (
+                f64_col(&vis, "UCOORD"),
+                f64_col(&vis, "VCOORD"),
+                f64_col(&vis, "MJD"),
+            );
+            for r in 0..vis.nrows() {
+                let (i, j) = BASELINES[r % N_BASE];
+                let w = g.uvw(mjd[r], i, j);
+                assert!((u[r] - w[0]).abs() < 1e-9 && (v[r] - w[1]).abs() < 1e-9);
+                // A projection never lengthens the ground baseline.
+                let (a, b) = (g.staxyz_wsu[i], g.staxyz_wsu[j]);
+                let len = (0..3).map(|k| (b[k] - a[k]).powi(2)).sum::<f64>().sqrt();
+                assert!(u[r].hypot(v[r]) <= len + 1e-9 && u[r].hypot(v[r]) > 0.0);
+            }
+            // Triangle ijk: (u1, v1) = baseline ij, (u2, v2) = baseline jk.
+            let t3 = read_table_version(&path, "OI_T3", ver).unwrap();
+            let (u1, u2, mjd) = (
+                f64_col(&t3, "U1COORD"),
+                f64_col(&t3, "U2COORD"),
+                f64_col(&t3, "MJD"),
+            );
+            for r in 0..t3.nrows() {
+                let (i, j, k) = gravity_ft::geometry::TRIANGLES[r % 4];
+                assert!((u1[r] - g.uvw(mjd[r], i, j)[0]).abs() < 1e-9);
+                assert!((u2[r] - g.uvw(mjd[r], j, k)[0]).abs() < 1e-9);
+            }
+        }
+    }
+    // Unknown stations (U1..U4 without coordinates) or no RA/DEC: zeros and a note.
+    let mut h = sky_header(false);
+    h.set("ESO ISS CONF STATION2", KeyValue::Str("U2".into()), "");
+    let wl = vec![2.2e-6; NWAVE];
+    for hdr in [h, header()] {
+        let p =
+            OifitsProduct::from_header(&hdr, &wl, &wl, Polarization::Combined, result(1), "adu");
+        assert!(!p.baselines_known);
+        let path = dir.join("unknown.fits");
+        write_oifits(&path, &p, true).unwrap();
+        let vis = read_table_version(&path, "OI_VIS", 20).unwrap();
+        assert!(f64_col(&vis, "UCOORD").iter().all(|&x| x == 0.0));
+        let hist = read_primary_header(&path).unwrap();
+        assert!(
+            hist.keywords
+                .iter()
+                .any(|k| matches!(&k.value, KeyValue::Str(s) if s.contains("projected baselines unknown"))),
+            "no note"
+        );
+    }
+}
+
+#[test]
+fn coherent_fluxes_in_electrons_when_the_gain_is_known() {
+    let dir = tmpdir("electrons");
+    let p = sky_product(true);
+    let adu = p.vis.exposure.as_ref().unwrap().flux.clone();
+    let e = p.clone().to_electrons(2.5);
+    assert_eq!(e.flux_unit, "e");
+    let path = dir.join("e.fits");
+    write_oifits(&path, &e, false).unwrap();
+    let t = read_table_version(&path, "OI_FLUX", 20).unwrap();
+    let got = f64_col(&t, "FLUXDATA");
+    for (g, a) in got.iter().zip(&adu) {
+        assert!((g - a / 2.5).abs() <= 1e-12 * a.abs());
+    }
+    let vis = read_table_version(&path, "OI_VIS", 20).unwrap();
+    let unit = vis.columns.iter().find(|c| c.name == "VISDATA").unwrap();
+    assert_eq!(unit.unit, "e");
+    // Normalised amplitudes do not change.
+    assert_eq!(
+        f64_col(&vis, "VISAMP"),
+        p.vis.exposure.as_ref().unwrap().vis_amp
+    );
+}
+
+/// The projected baselines against astropy's (tests/python/check_uv.py): apparent sidereal
+/// time and apparent place (TETE) with dUT1 = 0 and no polar motion, within 1 cm.
+#[test]
+fn projected_baselines_agree_with_astropy() {
+    let Some(py) = crate::python_fits::python() else {
+        return;
+    };
+    let dir = tmpdir("uv-astropy");
+    for (ra, dec, mjd) in [
+        (83.8221, -5.3911, 60000.25),
+        (266.4168, -29.0078, 61388.1),
+        (10.0, -70.0, 57396.45),
+    ] {
+        let mut h = sky_header(true);
+        h.set("RA", KeyValue::Float(ra), "");
+        h.set("DEC", KeyValue::Float(dec), "");
+        h.set("MJD-OBS", KeyValue::Float(mjd), "");
+        let wl: Vec<f64> = (0..NWAVE).map(|i| 2.0e-6 + 0.09e-6 * i as f64).collect();
+        let p = OifitsProduct::from_header(&h, &wl, &wl, Polarization::Combined, result(1), "adu");
+        let path = dir.join(format!("uv-{mjd}.fits"));
+        write_oifits(&path, &p, true).unwrap();
+        let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/python/check_uv.py");
+        let out = std::process::Command::new(&py)
+            .arg(script)
+            .arg(&path)
+            .args(["-24.62743941", "-70.40498688", "2681.0"])
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout).to_string()
+            + &String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success() && text.contains("OK"), "{text}");
+        eprintln!("{}", text.trim());
     }
 }

@@ -168,16 +168,18 @@ with fits.open(rec_path) as h:
     eff_wave = [float(x) for x in h["OI_WAVELENGTH"].data["EFF_WAVE"]]
 n_frames = len(np.unique(col("science_frame")))
 expect = {
-    "nwave": len(eff_wave), "flux_unit": "adu", "insnames": ["GRAVITY_FT"],
+    "nwave": len(eff_wave), "flux_unit": "e",
+    "insnames": ["GRAVITY_FT", "GRAVITY_FT_CYCLE", "GRAVITY_FT_FRAME"],
     "primary": {"CONTENT": "OIFITS2", "INSTRUME": "GRAVITY"},
     "tables": [
         {"extname": "OI_WAVELENGTH", "extver": 20, "nrows": len(eff_wave),
          "keywords": {"INSNAME": "GRAVITY_FT"}, "columns": {"EFF_WAVE": eff_wave}},
     ] + [
         {"extname": t, "extver": ver, "nrows": rows * per,
-         "keywords": {"VISKIND": kind}, "columns": {}}
-        for ver, kind, rows in [(20, "DEBIASED_EXPOSURE", 1), (120, "DEBIASED_CYCLE", n_frames // 4),
-                                (220, "RAW_FRAME", n_frames)]
+         "keywords": {"VISKIND": kind, "INSNAME": "GRAVITY_FT" + sfx}, "columns": {}}
+        for ver, kind, rows, sfx in [(20, "DEBIASED_EXPOSURE", 1, ""),
+                                     (120, "DEBIASED_CYCLE", n_frames // 4, "_CYCLE"),
+                                     (220, "RAW_FRAME", n_frames, "_FRAME")]
         for t, per in [("OI_VIS", 6), ("OI_VIS2", 6), ("OI_T3", 4), ("OI_FLUX", 4)]
     ],
 }

@@ -1,0 +1,251 @@
+//! Projected baselines: the (u, v, w) of a pair of VLTI stations towards a target at an instant
+//! (DESIGN.md §11 "Products", OIFITS bullet).
+//!
+//! The convention is the one DESIGN.md §11 states for the ESO GRAVITY pipeline's
+//! `gravi_eop_pointing_uv` (`gravi_eop.c`):
+//!
+//! - station coordinates `STAXYZ` are in ESO's [West, South, Up] frame (m, relative to the
+//!   array centre); the baseline of a row is `STAXYZ[STA_INDEX[1]] − STAXYZ[STA_INDEX[0]]`,
+//!   turned to local [East, North, Up] by `E = −W`, `N = −S` ([`wsu_to_enu`]);
+//! - the target's apparent place (true equator and equinox of date) from its ICRS (J2000)
+//!   RA/DEC through ERFA — here the pure-Rust `erfa` crate (0.2), which has the IAU 2006/2000A
+//!   bias-precession-nutation matrix (`eraPnm06a`), the Greenwich apparent sidereal time
+//!   (`eraGst06a`) and the Earth's barycentric velocity (`eraEpv00`) but no apparent-place
+//!   routine (`eraAtci13`): [`apparent_ra_dec`] applies the annual aberration (the Lorentz
+//!   transformation of `eraAb`, without the Sun's light deflection: at most a few mas away from
+//!   the Sun, under 0.002 mm on a 130 m baseline) and then that matrix;
+//! - dUT1 = 0 (UT1 = UTC) and no polar motion (no EOP table); TT = UTC + (TAI − UTC) + 32.184 s;
+//! - the hour angle `H = GAST + λ − α_app` with λ the site's east longitude (`ESO ISS GEOLON`,
+//!   default Paranal 70°24′15″ W) and the latitude φ (`ESO ISS GEOLAT`, default 24°37′38″ S);
+//! - the baseline in equatorial components, `X` towards (H = 0, δ = 0), `Y` towards
+//!   (H = −6 h, δ = 0), `Z` towards the pole:
+//!   `X = −sin φ·N + cos φ·U`, `Y = E`, `Z = cos φ·N + sin φ·U`, and
+//!
+//!   ```text
+//!   u =  sin H·X + cos H·Y
+//!   v = −sin δ cos H·X + sin δ sin H·Y + cos δ·Z
+//!   w =  cos δ cos H·X − cos δ sin H·Y + sin δ·Z
+//!   ```
+//!
+//!   (u towards the east and v towards the north on the plane of the sky, w towards the
+//!   target; Thompson, Moran & Swenson, "Interferometry and Synthesis in Radio Astronomy",
+//!   Eq. 4.1).
+//!
+//! Station coordinates of named VLTI stations ([`vlti_station_wsu`]) are taken only from a
+//! public source: the ESO pipeline's test products in `testdata/eso/` (`gravi_p2vm_map.fits`
+//! and `gravi_dark_map.fits`, `ESO ISS CONF STATION1..4` = A1, H0, G1, J5 with `ESO ISS CONF
+//! T1X..T4Z`). Other stations are unknown (`None`): their baselines are never invented.
+
+use crate::io::recording::Header;
+use std::f64::consts::PI;
+
+/// Site of the array (geodetic, WGS84).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Site {
+    /// Geodetic latitude (deg, north positive).
+    pub lat_deg: f64,
+    /// Longitude (deg, east positive).
+    pub lon_deg: f64,
+    /// Height above the ellipsoid (m).
+    pub elev_m: f64,
+}
+
+/// Paranal as DESIGN.md §11 states it: 24°37′38″ S, 70°24′15″ W, 2635 m.
+pub const PARANAL: Site = Site {
+    lat_deg: -(24.0 + 37.0 / 60.0 + 38.0 / 3600.0),
+    lon_deg: -(70.0 + 24.0 / 60.0 + 15.0 / 3600.0),
+    elev_m: 2635.0,
+};
+
+impl Site {
+    /// The site of a recording: `ESO ISS GEOLAT/GEOLON/GEOELEV`, each defaulting to
+    /// [`PARANAL`]'s value when absent or not finite.
+    pub fn from_header(h: &Header) -> Site {
+        let get = |k: &str, d: f64| h.float(k).filter(|v| v.is_finite()).unwrap_or(d);
+        Site {
+            lat_deg: get("ESO ISS GEOLAT", PARANAL.lat_deg),
+            lon_deg: get("ESO ISS GEOLON", PARANAL.lon_deg),
+            elev_m: get("ESO ISS GEOELEV", PARANAL.elev_m),
+        }
+    }
+}
+
+/// Coordinates [West, South, Up] (m, relative to the VLTI array centre) of the stations whose
+/// coordinates a cited public source gives: the ESO GRAVITY pipeline's test products
+/// (`testdata/eso/gravi_p2vm_map.fits`, `ESO ISS CONF T{n}X/Y/Z` of stations A1, H0, G1, J5).
+/// `None` for any other station.
+pub fn vlti_station_wsu(name: &str) -> Option<[f64; 3]> {
+    match name.trim().to_ascii_uppercase().as_str() {
+        "A1" => Some([-38.063049, 12.289359, 4.5397]),
+        "H0" => Some([-114.459582, 62.15127, 4.5397]),
+        "G1" => Some([-88.8, 12.3, 4.5397]),
+        "J5" => Some([-48.8, -24.6, 4.5397]),
+        _ => None,
+    }
+}
+
+/// ESO's [West, South, Up] to local [East, North, Up].
+pub fn wsu_to_enu(wsu: [f64; 3]) -> [f64; 3] {
+    [-wsu[0], -wsu[1], wsu[2]]
+}
+
+/// TAI − UTC (s) at a UTC MJD, from the leap seconds since 1999 (32 s before: the error of a
+/// wrong count on the precession-nutation is below 1e-10 rad).
+pub fn tai_minus_utc_s(mjd_utc: f64) -> f64 {
+    const STEPS: [(f64, f64); 5] = [
+        (53736.0, 33.0), // 2006-01-01
+        (54832.0, 34.0), // 2009-01-01
+        (56109.0, 35.0), // 2012-07-01
+        (57204.0, 36.0), // 2015-07-01
+        (57754.0, 37.0), // 2017-01-01
+    ];
+    STEPS
+        .iter()
+        .rev()
+        .find(|(m, _)| mjd_utc >= *m)
+        .map_or(32.0, |s| s.1)
+}
+
+const MJD_ZERO: f64 = 2_400_000.5;
+/// Speed of light in AU per day (ERFA's `ERFA_CMPS`·86400/`ERFA_DAU`).
+const C_AU_PER_DAY: f64 = 173.144_632_674_240_3;
+
+/// Apparent right ascension and declination (rad; true equator and equinox of date,
+/// geocentric) of an ICRS direction (`ra_deg`, `dec_deg`, J2000) at a UTC MJD: annual
+/// aberration from the Earth's barycentric velocity (`eraEpv00`, Lorentz form as `eraAb`,
+/// no light deflection) then the IAU 2006/2000A bias-precession-nutation matrix (`eraPnm06a`).
+pub fn apparent_ra_dec(ra_deg: f64, dec_deg: f64, mjd_utc: f64) -> (f64, f64) {
+    let tt = mjd_utc + (tai_minus_utc_s(mjd_utc) + 32.184) / 86400.0;
+    let (ra, dec) = (ra_deg.to_radians(), dec_deg.to_radians());
+    let p = [dec.cos() * ra.cos(), dec.cos() * ra.sin(), dec.sin()];
+    // Earth's barycentric velocity (AU/day), in units of c.
+    let (_, _pvh, pvb) = erfa::earth::position_velocity_00(MJD_ZERO, tt);
+    let v = pvb[1].map(|x| x / C_AU_PER_DAY);
+    let v2 = v.iter().map(|x| x * x).sum::<f64>();
+    let bm1 = (1.0 - v2).sqrt();
+    let pdv = p.iter().zip(&v).map(|(a, b)| a * b).sum::<f64>();
+    let w1 = 1.0 + pdv / (1.0 + bm1);
+    let mut q = [0.0; 3];
+    for k in 0..3 {
+        q[k] = (bm1 * p[k] + w1 * v[k]) / (1.0 + pdv);
+    }
+    let n = q.iter().map(|x| x * x).sum::<f64>().sqrt();
+    let q = q.map(|x| x / n);
+    let r = erfa::prenut::pn_matrix_06a(MJD_ZERO, tt);
+    let a: [f64; 3] = std::array::from_fn(|i| (0..3).map(|k| r[i][k] * q[k]).sum());
+    (
+        a[1].atan2(a[0]).rem_euclid(2.0 * PI),
+        a[2].clamp(-1.0, 1.0).asin(),
+    )
+}
+
+/// Greenwich apparent sidereal time (rad) at a UTC MJD, UT1 = UTC (`eraGst06a`).
+pub fn gast_rad(mjd_utc: f64) -> f64 {
+    let tt = mjd_utc + (tai_minus_utc_s(mjd_utc) + 32.184) / 86400.0;
+    erfa::time::gst06a(MJD_ZERO, mjd_utc, MJD_ZERO, tt)
+}
+
+/// Hour angle and apparent declination (rad) of the target seen from `site` at a UTC MJD.
+pub fn hour_angle_dec(ra_deg: f64, dec_deg: f64, mjd_utc: f64, site: &Site) -> (f64, f64) {
+    let (ra, dec) = apparent_ra_dec(ra_deg, dec_deg, mjd_utc);
+    let h = (gast_rad(mjd_utc) + site.lon_deg.to_radians() - ra).rem_euclid(2.0 * PI);
+    (h, dec)
+}
+
+/// (u, v, w) (m) of a baseline given in local [East, North, Up] (m) for hour angle `ha`,
+/// declination `dec` and latitude `lat` (rad), by the equations of the module documentation.
+pub fn project_enu(b_enu: [f64; 3], ha: f64, dec: f64, lat: f64) -> [f64; 3] {
+    let [e, n, up] = b_enu;
+    let (sl, cl) = lat.sin_cos();
+    let x = -sl * n + cl * up;
+    let y = e;
+    let z = cl * n + sl * up;
+    let (sh, ch) = ha.sin_cos();
+    let (sd, cd) = dec.sin_cos();
+    [
+        sh * x + ch * y,
+        -sd * ch * x + sd * sh * y + cd * z,
+        cd * ch * x - cd * sh * y + sd * z,
+    ]
+}
+
+/// What the projection needs: the target (ICRS, deg), the site and the stations ([W, S, U], m).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Geometry {
+    /// Target RA, DEC (deg, J2000/ICRS).
+    pub ra_dec_deg: (f64, f64),
+    /// The site.
+    pub site: Site,
+    /// Station coordinates in ESO's [West, South, Up] frame (m), by beam.
+    pub staxyz_wsu: Vec<[f64; 3]>,
+}
+
+impl Geometry {
+    /// (u, v, w) (m) of the baseline from station `i` to station `j` (`STAXYZ[j] − STAXYZ[i]`,
+    /// `STA_INDEX = (i, j)`) at a UTC MJD.
+    pub fn uvw(&self, mjd_utc: f64, i: usize, j: usize) -> [f64; 3] {
+        let (ha, dec) = hour_angle_dec(self.ra_dec_deg.0, self.ra_dec_deg.1, mjd_utc, &self.site);
+        self.uvw_at(ha, dec, i, j)
+    }
+
+    /// (u, v, w) (m) of baseline `i → j` for an hour angle and apparent declination (rad)
+    /// already computed (all baselines of one instant share them).
+    pub fn uvw_at(&self, ha: f64, dec: f64, i: usize, j: usize) -> [f64; 3] {
+        let (a, b) = (self.staxyz_wsu[i], self.staxyz_wsu[j]);
+        let d = wsu_to_enu([b[0] - a[0], b[1] - a[1], b[2] - a[2]]);
+        project_enu(d, ha, dec, self.site.lat_deg.to_radians())
+    }
+
+    /// Hour angle and apparent declination (rad) at a UTC MJD.
+    pub fn pointing(&self, mjd_utc: f64) -> (f64, f64) {
+        hour_angle_dec(self.ra_dec_deg.0, self.ra_dec_deg.1, mjd_utc, &self.site)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn projection_limits() {
+        // A target at the zenith at transit sees the ground baseline as it is (u = E, v = N).
+        let lat = PARANAL.lat_deg.to_radians();
+        let uvw = project_enu([30.0, 40.0, 0.0], 0.0, lat, lat);
+        assert!(
+            (uvw[0] - 30.0).abs() < 1e-9 && (uvw[1] - 40.0).abs() < 1e-9,
+            "{uvw:?}"
+        );
+        assert!(uvw[2].abs() < 1e-9);
+        // The length is kept: |(u, v, w)| = |B|.
+        let b = [12.0, -70.0, 3.0];
+        let uvw = project_enu(b, 1.1, -0.7, lat);
+        let n = |x: [f64; 3]| x.iter().map(|a| a * a).sum::<f64>().sqrt();
+        assert!((n(uvw) - n(b)).abs() < 1e-9);
+    }
+
+    #[test]
+    fn stations_from_the_eso_products_only() {
+        assert_eq!(
+            vlti_station_wsu("a1"),
+            Some([-38.063049, 12.289359, 4.5397])
+        );
+        assert_eq!(vlti_station_wsu("U1"), None);
+        assert_eq!(wsu_to_enu([1.0, 2.0, 3.0]), [-1.0, -2.0, 3.0]);
+    }
+
+    #[test]
+    fn sidereal_time_and_aberration_magnitudes() {
+        // GAST at J2000.0 (UT1 = UTC) is 280.46° within the equation of the equinoxes.
+        let g = gast_rad(51544.5).to_degrees();
+        assert!((g - 280.46).abs() < 0.01, "{g}");
+        // The apparent place differs from J2000 by precession (~0.35° in 25 years) plus
+        // aberration (< 21″): a check of magnitude, not of the value.
+        let (ra, dec) = apparent_ra_dec(0.0, 0.0, 60_000.0);
+        assert!(
+            ra.to_degrees() > 0.2 && ra.to_degrees() < 0.5,
+            "{}",
+            ra.to_degrees()
+        );
+        assert!(dec.to_degrees().abs() < 0.2);
+    }
+}
