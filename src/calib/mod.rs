@@ -1080,7 +1080,9 @@ pub fn calibrate_recordings(
         dark_sigma: Some(dark_sigma.clone()),
         bad_pixels: Some(bad_pixels.clone()),
         gain_adu_per_e: Some(gain),
-        eso_convention: false,
+        // What write_p2vm will write (the phases in memory are ours whatever the file's).
+        eso_convention: true,
+        notes: vec![],
     };
     let mut wave_offsets = None;
     if let Some(w) = find(&files, Role::Wave) {

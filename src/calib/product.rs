@@ -7,12 +7,19 @@
 //! - our product also carries the dark: `IMAGING_DATA_FT` (its mean) and `IMAGING_ERR_FT` (its
 //!   σ), one row each, as an ESO dark map, and `IMAGING_BADPIX_FT` (1 = bad pixel).
 //!
-//! Phase convention. Our `PHASE` is the φ of the V2PM of [`crate::instrument`]:
-//! `q = T·F + coh·(cos φ ReΓ + sin φ ImΓ)`, with `COHERENCE = 2√(T_i T_j)·C`. The primary header
-//! says so with `ESO PRO P2VM PHASE CONV = 'GRAVITY-FT'`. The ESO pipeline's product (radians
-//! too, values in [0, 2π)) has the opposite sign: its non-reversed regions (34, 24) have output B
-//! at A − π/2 and its reversed ones (32, 31, 41, 21) at A + π/2, the conjugate of ours; a file
-//! without the keyword is read as ESO's and its phases are negated.
+//! Phase convention (DESIGN.md §11 "Phase convention of ESO files"). In memory
+//! ([`OutputCoefficients::phase`]) φ is the phase of the V2PM of [`crate::instrument`]:
+//! `q = T·F + coh·(cos φ ReΓ + sin φ ImΓ)`, with `COHERENCE = 2√(T_i T_j)·C` and Γ's phase
+//! `+2π(P_j − P_i)/λ`. The ESO pipeline's Γ is the conjugate of ours, so its `PHASE` column
+//! (radians, values in [0, 2π)) holds −φ: its non-reversed regions (34, 24) have output B at
+//! A − π/2 and its reversed ones (32, 31, 41, 21) at A + π/2. The file keeps one convention,
+//! ESO's, so that the same file means the same thing to ESO tools and to ours:
+//!
+//! - [`write_p2vm`] writes −φ and says so with `ESO PRO P2VM PHASE CONV = 'ESO'`;
+//! - [`load_p2vm`] negates `PHASE` when the keyword is absent (the ESO pipeline's own files) or
+//!   `'ESO'`; products of earlier versions of this project wrote φ itself with
+//!   `'GRAVITY-FT'`, and are still read as they were written; any other value is read as ESO's,
+//!   with a note ([`P2vmProduct::notes`]) that replay's summary shows.
 
 use super::CalibError;
 use crate::geometry::{parse_regname, RegionName, BASELINES, N_BASE, N_TEL};
@@ -22,10 +29,13 @@ use crate::io::fits::{Column, ColumnData, Table};
 use crate::io::{DetectorRegion, Header, KeyValue};
 use std::path::Path;
 
-/// Header keyword naming the phase convention of our product.
+/// Header keyword naming the phase convention of the `PHASE` column.
 pub const PHASE_CONV_KEY: &str = "ESO PRO P2VM PHASE CONV";
-/// Its value for our convention.
-pub const PHASE_CONV_OURS: &str = "GRAVITY-FT";
+/// Its value for ESO's sign (what [`write_p2vm`] writes, and how a file without it is read).
+pub const PHASE_CONV_ESO: &str = "ESO";
+/// Its value in products of earlier versions, whose `PHASE` had this project's sign (read as
+/// written, not negated).
+pub const PHASE_CONV_LEGACY: &str = "GRAVITY-FT";
 
 /// The fitted coefficients of one output (region) in one channel and polarization.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -65,8 +75,11 @@ pub struct P2vmProduct {
     pub bad_pixels: Option<Vec<bool>>,
     /// `ESO INS DET3 GAIN` of the product's header (ADU/e⁻ as this project uses it).
     pub gain_adu_per_e: Option<f64>,
-    /// True when the phases were read in the ESO pipeline's convention (and negated).
+    /// True when the file's phases were in the ESO pipeline's convention (and negated on
+    /// reading): every file but an older product with `PHASE CONV = 'GRAVITY-FT'`.
     pub eso_convention: bool,
+    /// What the reader noticed and the caller should report (an unknown phase convention).
+    pub notes: Vec<String>,
 }
 
 impl P2vmProduct {
@@ -194,7 +207,8 @@ pub fn product_tables(p: &P2vmProduct) -> Vec<Table> {
             for j in 0..nwave {
                 let c = &p.coefficients[j + nwave * pol][r];
                 co.push(c.coherence[b] as f32);
-                ph.push(c.phase[b].rem_euclid(2.0 * std::f64::consts::PI) as f32);
+                // ESO's sign (module documentation).
+                ph.push((-c.phase[b]).rem_euclid(2.0 * std::f64::consts::PI) as f32);
                 cm.push(c.c_matrix[b] as f32);
             }
         }
@@ -265,8 +279,8 @@ pub fn write_p2vm(
     );
     h.set(
         PHASE_CONV_KEY,
-        KeyValue::Str(PHASE_CONV_OURS.into()),
-        "PHASE: q = T.F + coh(cos phi ReG + sin phi ImG)",
+        KeyValue::Str(PHASE_CONV_ESO.into()),
+        "PHASE in the ESO pipeline's sign",
     );
     h.set(
         "ESO FT POLA MODE",
@@ -318,7 +332,19 @@ fn column_f64(path: &Path, t: &Table, name: &str, repeat: usize) -> Result<Vec<f
 /// no dark, phases in radians in the ESO convention, negated here).
 pub fn load_p2vm(path: &Path) -> Result<P2vmProduct, CalibError> {
     let header = read_primary_header(path)?;
-    let eso_convention = header.string(PHASE_CONV_KEY).map(str::trim) != Some(PHASE_CONV_OURS);
+    let mut notes = vec![];
+    let eso_convention = match header.string(PHASE_CONV_KEY).map(str::trim) {
+        None => true,
+        Some(v) if v.eq_ignore_ascii_case(PHASE_CONV_ESO) => true,
+        Some(v) if v.eq_ignore_ascii_case(PHASE_CONV_LEGACY) => false,
+        Some(v) => {
+            notes.push(format!(
+                "{}: unknown {PHASE_CONV_KEY} = '{v}': PHASE read in ESO's sign",
+                path.display()
+            ));
+            true
+        }
+    };
     let det = read_table(path, "IMAGING_DETECTOR_FT")?;
     let ext = "IMAGING_DETECTOR_FT";
     let names = det
@@ -464,6 +490,7 @@ pub fn load_p2vm(path: &Path) -> Result<P2vmProduct, CalibError> {
         bad_pixels: None,
         gain_adu_per_e: header.gain(),
         eso_convention,
+        notes,
     };
     if let (Ok(m), Ok(s)) = (
         read_table(path, "IMAGING_DATA_FT"),

@@ -169,6 +169,8 @@ pub fn setup(args: &CoreInputs, rec: &mut dyn Recording) -> Result<Setup> {
     } else {
         let product = load_p2vm(args.p2vm)
             .with_context(|| format!("reading the P2VM {}", args.p2vm.display()))?;
+        // What the reader noticed (an unknown phase convention) goes to the summary.
+        notes.extend(product.notes.iter().cloned());
         let dark = match args.dark {
             Some(d) => {
                 let (m, s, l) =

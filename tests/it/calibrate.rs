@@ -7,8 +7,9 @@
 //! 4 s scan has an amplitude A ≈ 2·(1/12)·0.93·3300 ≈ 510 e⁻ against ≈ 29 e⁻ of noise per DIT:
 //! σ_φ ≈ 29/(510·√(3636/2)) ≈ 1.3e-3 rad = 0.08° (limit 1°), σ_A/A ≈ 0.13 % (limit 2 %).
 
+use gravity_ft::calib::product::product_tables;
 use gravity_ft::calib::{
-    calibrate, classify, load_p2vm, write_p2vm, CalibError, CalibOptions, Role,
+    calibrate, classify, load_p2vm, write_p2vm, CalibError, CalibOptions, P2vmProduct, Role,
 };
 use gravity_ft::geometry::{pistons_to_opd, BASELINES, N_BASE, N_TEL};
 use gravity_ft::instrument::{Instrument, Polarization, V2pm, N_OUT};
@@ -321,11 +322,41 @@ fn check_against_truth_with(label: &str, cfg: &SimConfig, with_wave: bool, no_co
     );
     assert_eq!(
         h.string("ESO PRO P2VM PHASE CONV").map(str::trim),
-        Some("GRAVITY-FT")
+        Some("ESO")
     );
     let qc = h.float("ESO QC P2VM_COHERENCE_AVG_FT").unwrap();
     assert!((qc - cal.quality.coherence_avg).abs() < 1e-9);
-    assert!(!back.eso_convention);
+    assert!(back.eso_convention);
+    assert!(back.notes.is_empty(), "{:?}", back.notes);
+    // The instrument read back is the calibration's: its V2PM per channel to float32 rounding.
+    assert_same_v2pm(label, "written product", &back, inst);
+    // A product of the earlier convention (PHASE with our sign, PHASE CONV = 'GRAVITY-FT')
+    // still reads as the same instrument.
+    let legacy = dir.join("p2vm-legacy.fits");
+    write_legacy_p2vm(&legacy, &cal.product, &cal.header);
+    let old = load_p2vm(&legacy).unwrap();
+    assert!(!old.eso_convention);
+    assert!(old.notes.is_empty(), "{:?}", old.notes);
+    assert_same_v2pm(label, "legacy product", &old, inst);
+    // An unknown convention is read as ESO's, with a note for the caller.
+    let odd = dir.join("p2vm-odd.fits");
+    let mut hodd = h.clone();
+    hodd.set(
+        "ESO PRO P2VM PHASE CONV",
+        gravity_ft::io::KeyValue::Str("SOMETHING".into()),
+        "",
+    );
+    gravity_ft::io::fits::write_tables(&odd, &hodd, &product_tables(&cal.product), false).unwrap();
+    let unknown = load_p2vm(&odd).unwrap();
+    assert!(unknown.eso_convention);
+    assert!(
+        unknown.notes.len() == 1 && unknown.notes[0].contains("'SOMETHING'"),
+        "{:?}",
+        unknown.notes
+    );
+    assert_same_v2pm(label, "product of an unknown convention", &unknown, inst);
+    // Output B sits on the same side of A in our file as in the ESO pipeline's map.
+    assert_b_side_as_eso(label, &out);
     assert_eq!(back.nx, inst.nx);
     assert_eq!(back.polarization, inst.polarization);
     let inst2 = back.instrument(None, None).unwrap();
@@ -392,6 +423,94 @@ fn eso_p2vm_loads_and_inverts() {
         .instrument(Some((&vec![0.0; npix], &vec![1.0; npix], 1)), None)
         .unwrap();
     gravity_ft::rt::Core::new(gravity_ft::config::CoreConfig::default(), &inst).unwrap();
+}
+
+/// The V2PM of `p` against the calibration's, per channel and polarization, to float32
+/// rounding of the file's columns.
+fn assert_same_v2pm(label: &str, what: &str, p: &P2vmProduct, inst: &Instrument) {
+    let v = p.v2pm();
+    assert_eq!(v.len(), inst.v2pm.len());
+    for (k, (a, b)) in v.iter().zip(&inst.v2pm).enumerate() {
+        let d = (a - b).abs().max() / b.abs().max();
+        assert!(d < 1e-6, "{label}: {what}: V2PM {k} differs by {d:.2e}");
+    }
+    let back = p.instrument(None, None).unwrap();
+    for (a, b) in back.v2pm.iter().zip(&inst.v2pm) {
+        assert!((a - b).abs().max() < 1e-6 * b.abs().max());
+    }
+}
+
+/// `product` written as the earlier versions wrote it: PHASE with this project's sign,
+/// flagged `ESO PRO P2VM PHASE CONV = 'GRAVITY-FT'`.
+fn write_legacy_p2vm(path: &Path, product: &P2vmProduct, header: &gravity_ft::io::Header) {
+    let mut tables = product_tables(product);
+    let t = tables.iter_mut().find(|t| t.extname == "P2VM_FT").unwrap();
+    let c = t.columns.iter_mut().find(|c| c.name == "PHASE").unwrap();
+    match &mut c.data {
+        gravity_ft::io::fits::ColumnData::F32 { values, .. } => {
+            for v in values.iter_mut() {
+                *v = (-f64::from(*v)).rem_euclid(2.0 * PI) as f32;
+            }
+        }
+        other => panic!("PHASE is {other:?}"),
+    }
+    let mut h = header.clone();
+    h.set(
+        "ESO PRO P2VM PHASE CONV",
+        gravity_ft::io::KeyValue::Str("GRAVITY-FT".into()),
+        "",
+    );
+    gravity_ft::io::fits::write_tables(path, &h, &tables, false).unwrap();
+}
+
+/// The stored PHASE of output B relative to A on each region's own baseline, by region
+/// (`34-B`, ...) and channel: `(name, sign of wrap(B − A) per channel)`.
+fn b_side(path: &Path) -> Vec<(String, Vec<f64>)> {
+    let t = gravity_ft::io::fits::read_table(path, "P2VM_FT").unwrap();
+    let names: Vec<String> = t.column("REGNAME").unwrap().strings().unwrap().to_vec();
+    let nwave = t.dims("PHASE").unwrap()[0];
+    let (ph, rep) = t.f64_values("PHASE").unwrap();
+    let mut out = vec![];
+    for (rb, n) in names.iter().enumerate() {
+        let reg = gravity_ft::geometry::parse_regname(n.trim()).unwrap();
+        if reg.output != 1 {
+            continue;
+        }
+        // Output A of the same baseline and polarization (the same suffix).
+        let stem = |x: &str| x.trim()[..3].to_string() + &x.trim()[4..];
+        let ra = names
+            .iter()
+            .position(|m| m.trim().as_bytes()[3] == b'A' && stem(m) == stem(n))
+            .unwrap();
+        let b = reg.baseline;
+        let signs = (0..nwave)
+            .map(|j| {
+                let k = b * nwave + j;
+                wrap(ph[rb * rep + k] - ph[ra * rep + k]).signum()
+            })
+            .collect();
+        out.push((n.trim()[..4].to_string(), signs));
+    }
+    out
+}
+
+/// Output B on the same side of A, region by region and channel by channel, in our product
+/// and in the ESO pipeline's map (`testdata/eso/gravi_p2vm_map.fits`).
+fn assert_b_side_as_eso(label: &str, ours: &Path) {
+    let eso =
+        b_side(&Path::new(env!("CARGO_MANIFEST_DIR")).join("testdata/eso/gravi_p2vm_map.fits"));
+    let mine = b_side(ours);
+    assert_eq!(eso.len(), 6);
+    let mut compared = 0;
+    for (name, signs) in &mine {
+        let (_, e) = eso.iter().find(|(n, _)| n == name).unwrap();
+        for (j, s) in signs.iter().enumerate() {
+            assert_eq!(*s, e[0], "{label}: region {name} channel {j}: B − A sign");
+            assert!(e.iter().all(|x| x == &e[0]), "ESO {name}: {e:?}");
+            compared += 1;
+        }
+    }
+    assert!(compared >= 6 * 5, "{compared}");
 }
 
 fn expect_err(paths: &[PathBuf], needle: &str, file: Option<&Path>) -> String {

@@ -23,8 +23,8 @@ outputs sum to 1 per channel); each output of each pair fitted per channel to [1
 cos phi] with the OPD from the recorded piezo commands (PIEZO_DL_OFFSET volts through the header \
 taps ESO FT KAL P{t}_RESP{k}: opd = P_j - P_i); phases relative to output A; COHERENCE = \
 2 sqrt(Ti Tj) C; V2PM [T | coh cos phi | coh sin phi] and its SVD pseudo-inverse per channel and \
-polarization. The product has the ESO P2VM_FT layout (PHASE in radians, this project's sign, \
-keyword ESO PRO P2VM PHASE CONV = 'GRAVITY-FT') plus the dark.
+polarization. The product has the ESO P2VM_FT layout (PHASE in radians with the ESO \
+pipeline's sign, keyword ESO PRO P2VM PHASE CONV = 'ESO') plus the dark.
 
 With a WAVE (four beams scanning, commands recorded) the output-A phase of each baseline is \
 measured and taken out: the phases become absolute. A P2VM scan without recorded commands is \
