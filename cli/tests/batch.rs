@@ -121,16 +121,172 @@ fn files(dir: &Path) -> Vec<PathBuf> {
     out
 }
 
-/// A FITS file with its `DATE` cards blanked: the only provenance our FITS products carry
-/// that differs from run to run (DESIGN.md §11 "Products").
-fn fits_without_date(bytes: &[u8]) -> Vec<u8> {
-    let mut b = bytes.to_vec();
-    for card in b.chunks_mut(80) {
-        if card.starts_with(b"DATE    =") {
-            card.fill(b' ');
+/// Roles of inputs that are themselves products of the run (`calib/<set>/p2vm.fits`,
+/// `piezo.fits`, an observation's `ar.fits` for `--with-ar`): their bytes carry their own
+/// provenance (`DATE`, `GRAVITY-FT CMDLINE`), so their checksums and sizes differ from one run
+/// to the next with it, while their contents are compared without it file by file.
+const PRODUCT_ROLES: [&str; 3] = ["p2vm", "piezo", "ar"];
+/// The same products' `ESO PRO CATG`, as `CALn CATG` names them in a product's header.
+const PRODUCT_CATGS: [&str; 3] = ["P2VM", "PIEZO_FIT", "AR_FIT"];
+
+/// A FITS file without the cards that differ from one run on the same inputs to the next
+/// (DESIGN.md §11 "Products"): `DATE` (when it was written), `GRAVITY-FT CMDLINE` (the command
+/// line) and `GRAVITY-FT CALn BLAKE3` of the inputs that are products of the run
+/// ([`PRODUCT_CATGS`]), with their `CONTINUE` cards; they are removed, not blanked, since the
+/// command line's length changes the number of cards. Everything else — every other card, in
+/// order, and every data unit — is kept byte for byte.
+fn fits_without_provenance(bytes: &[u8]) -> Vec<u8> {
+    const BLOCK: usize = 2880;
+    let int = |card: &[u8]| -> usize {
+        std::str::from_utf8(&card[10..30])
+            .unwrap()
+            .trim()
+            .parse::<i64>()
+            .unwrap()
+            .unsigned_abs() as usize
+    };
+    let mut out = vec![];
+    let mut pos = 0;
+    while pos < bytes.len() {
+        let (mut bitpix, mut naxis, mut pcount, mut gcount) = (8, vec![], 0, 1);
+        let mut skipping = false;
+        let mut product_cals: Vec<String> = vec![];
+        loop {
+            let card = &bytes[pos..pos + 80];
+            pos += 80;
+            if card.starts_with(b"END") && card[3..].iter().all(|&c| c == b' ') {
+                out.extend_from_slice(card);
+                break;
+            }
+            let text = String::from_utf8_lossy(card).into_owned();
+            if skipping && text.starts_with("CONTINUE") {
+                continue;
+            }
+            skipping = false;
+            if let Some(rest) = text.strip_prefix("HIERARCH ESO PRO REC1 CAL") {
+                let (n, tail) = rest.split_once(' ').unwrap();
+                if tail.starts_with("CATG")
+                    && PRODUCT_CATGS.iter().any(|c| {
+                        tail.contains(&format!("'{c}'")) || tail.contains(&format!("'{c} "))
+                    })
+                {
+                    product_cals.push(n.to_string());
+                }
+            }
+            let product_digest = text
+                .strip_prefix("HIERARCH GRAVITY-FT CAL")
+                .and_then(|r| r.split_once(" BLAKE3"))
+                .is_some_and(|(n, _)| product_cals.iter().any(|c| c == n));
+            if text.starts_with("DATE    =")
+                || text.starts_with("HIERARCH GRAVITY-FT CMDLINE")
+                || product_digest
+            {
+                skipping = true;
+                continue;
+            }
+            let key = std::str::from_utf8(&card[..8]).unwrap().trim_end();
+            match key {
+                "BITPIX" => bitpix = int(card),
+                "NAXIS" => naxis = vec![0; int(card)],
+                "PCOUNT" => pcount = int(card),
+                "GCOUNT" => gcount = int(card),
+                k if k.starts_with("NAXIS") => {
+                    let n: usize = k[5..].parse().unwrap();
+                    naxis[n - 1] = int(card);
+                }
+                _ => {}
+            }
+            out.extend_from_slice(card);
         }
+        pos = pos.div_ceil(BLOCK) * BLOCK;
+        let data = if naxis.is_empty() {
+            0
+        } else {
+            bitpix / 8 * gcount * (pcount + naxis.iter().product::<usize>())
+        };
+        out.extend_from_slice(&bytes[pos..pos + data]);
+        pos += data.div_ceil(BLOCK) * BLOCK;
     }
-    b
+    out
+}
+
+/// A pretty-printed JSON file (`summary.json`, `batch.json`, `set.json`) with the lines that
+/// differ from one run on the same inputs to the next replaced by a placeholder, everything
+/// else compared byte for byte: `summary.json`'s provenance (`command_line`, `started`, `host`,
+/// at the top level) and, in an input of a [`PRODUCT_ROLES`] role, its checksum and size.
+fn json_without_provenance(bytes: &[u8]) -> Vec<u8> {
+    let text = std::str::from_utf8(bytes).unwrap();
+    let mut role = String::new();
+    let mut out = String::new();
+    for line in text.lines() {
+        let t = line.trim_start();
+        let top = line.len() - t.len() == 2;
+        if let Some(r) = t.strip_prefix("\"role\": \"") {
+            role = r.trim_end_matches(['"', ',']).to_string();
+        }
+        let provenance = top
+            && ["\"command_line\": ", "\"started\": ", "\"host\": "]
+                .iter()
+                .any(|k| t.starts_with(k));
+        let product_digest = PRODUCT_ROLES.contains(&role.as_str())
+            && [
+                "\"digest\": ",
+                "\"blake3\": ",
+                "\"sha256\": ",
+                "\"bytes\": ",
+            ]
+            .iter()
+            .any(|k| t.starts_with(k));
+        if t.starts_with('}') {
+            role.clear();
+        }
+        out.push_str(if provenance || product_digest {
+            "(provenance)"
+        } else {
+            line
+        });
+        out.push('\n');
+    }
+    out.into_bytes()
+}
+
+/// The provenance cards every FITS product carries (docs/formats.md "Provenance"), read back
+/// with the project's reader; returns the number of raw inputs, each named `raw_name` with its
+/// BLAKE3.
+fn assert_provenance(path: &Path, recipe: &str, catg: &str, raw_name: &str) -> usize {
+    let h = gravity_ft::io::fits::read_primary_header(path).unwrap();
+    let p = path.display();
+    assert_eq!(h.string("ESO PRO CATG"), Some(catg), "{p}");
+    assert_eq!(h.string("ESO PRO REC1 ID"), Some(recipe), "{p}");
+    assert_eq!(
+        h.string("ESO PRO REC1 DRS ID"),
+        Some(concat!("gravity-ft/", env!("CARGO_PKG_VERSION"))),
+        "{p}"
+    );
+    assert_eq!(
+        h.string("GRAVITY-FT VERSION"),
+        Some(env!("CARGO_PKG_VERSION")),
+        "{p}"
+    );
+    let cmd = h.string("GRAVITY-FT CMDLINE").unwrap_or_default();
+    assert!(
+        cmd.contains(&format!(" {recipe} ")) || cmd.contains(" batch "),
+        "{p}: {cmd}"
+    );
+    let date = h.string("DATE").unwrap_or_default();
+    assert!(
+        date.len() == 19 && date.starts_with("20"),
+        "{p}: DATE {date}"
+    );
+    let mut n = 0;
+    while let Some(name) = h.string(&format!("ESO PRO REC1 RAW{} NAME", n + 1)) {
+        assert_eq!(name, raw_name, "{p}");
+        let b3 = h.string(&format!("GRAVITY-FT RAW{} BLAKE3", n + 1));
+        assert_eq!(b3.map(str::len), Some(64), "{p}");
+        n += 1;
+    }
+    assert!(n > 0, "{p}: no ESO PRO REC1 RAW1 NAME");
+    n
 }
 
 /// The manifest's entries without what differs between runs (wall time, whether this run
@@ -144,6 +300,17 @@ fn entries(manifests: &[PathBuf]) -> BTreeMap<String, Value> {
             let o = e.as_object_mut().unwrap();
             o.remove("wall_s");
             o.remove("ran");
+            // The checksums of the run's own products carry their provenance (PRODUCT_ROLES).
+            for c in o
+                .get_mut("checksums")
+                .and_then(Value::as_array_mut)
+                .into_iter()
+                .flatten()
+            {
+                if PRODUCT_ROLES.contains(&c["role"].as_str().unwrap_or("")) {
+                    c.as_object_mut().unwrap().remove("digest");
+                }
+            }
             // A duplicate (the same exposure given twice) shares its identity: the place too.
             let id = format!(
                 "{}/{} {}[{}]",
@@ -192,7 +359,8 @@ fn assert_same_out(a: &Path, b: &Path) {
         );
         let ext = f.extension().map(|e| e.to_string_lossy().to_string());
         let (x, y) = match ext.as_deref() {
-            Some("fits" | "oifits") => (fits_without_date(&x), fits_without_date(&y)),
+            Some("fits" | "oifits") => (fits_without_provenance(&x), fits_without_provenance(&y)),
+            Some("json") => (json_without_provenance(&x), json_without_provenance(&y)),
             _ => (x, y),
         };
         assert!(
@@ -246,10 +414,35 @@ fn a_night_in_one_command_equals_the_standalone_subcommands() {
         ],
     );
     let calib = d.join("OUT").join(nightname).join("calib").join(set);
+    // Every product says what made it and from what (docs/formats.md "Provenance").
+    let p2vm_raws = assert_provenance(&d.join("p2vm.fits"), "calibrate", "P2VM", "night.mcap");
+    assert_eq!(p2vm_raws, 12, "DARK, 4 FLAT, 6 P2VM, WAVE");
+    let batch_p2vm = assert_provenance(&calib.join("p2vm.fits"), "calibrate", "P2VM", "night.mcap");
+    assert_eq!(batch_p2vm, 12);
+    assert_provenance(
+        &d.join("piezo.fits"),
+        "identify-piezo",
+        "PIEZO_FIT",
+        "night.mcap",
+    );
+    assert_provenance(
+        &calib.join("piezo.fits"),
+        "identify-piezo",
+        "PIEZO_FIT",
+        "night.mcap",
+    );
+    let h = gravity_ft::io::fits::read_primary_header(&calib.join("p2vm.fits")).unwrap();
+    let cmd = h.string("GRAVITY-FT CMDLINE").unwrap();
+    assert!(
+        cmd.contains(" batch ") && cmd.ends_with(&format!("unit={nightname}/calib/{set}")),
+        "{cmd}"
+    );
+    assert_eq!(h.string("ESO PRO REC1 RAW1 CATG"), Some("DARK_RAW"));
+    assert!(h.string("ESO ISS CONF STATION1").is_some() && h.string("ESO DPR TYPE").is_none());
     for f in ["p2vm.fits", "piezo.fits"] {
         assert_eq!(
-            fits_without_date(&std::fs::read(d.join(f)).unwrap()),
-            fits_without_date(&std::fs::read(calib.join(f)).unwrap()),
+            fits_without_provenance(&std::fs::read(d.join(f)).unwrap()),
+            fits_without_provenance(&std::fs::read(calib.join(f)).unwrap()),
             "{f}"
         );
     }
@@ -314,6 +507,50 @@ fn a_night_in_one_command_equals_the_standalone_subcommands() {
             "{f}: batch and replay differ"
         );
     }
+    assert_provenance(
+        &d.join("r13-ar.fits"),
+        "fit-atmosphere",
+        "AR_FIT",
+        "pol.parquet",
+    );
+    assert_provenance(
+        &outdir.join("ar.fits"),
+        "fit-atmosphere",
+        "AR_FIT",
+        "pol.parquet",
+    );
+    assert_provenance(
+        &d.join("r13/vis.oifits"),
+        "replay",
+        "GRAVITY_FT_VIS",
+        "night.mcap",
+    );
+    assert_provenance(
+        &outdir.join("vis.oifits"),
+        "replay",
+        "GRAVITY_FT_VIS",
+        "night.mcap",
+    );
+    let vis = gravity_ft::io::fits::read_primary_header(&d.join("r13/vis.oifits")).unwrap();
+    assert_eq!(vis.int("GRAVITY-FT RAW1 EXPOSURE"), Some(14));
+    assert_eq!(vis.string("ESO PRO REC1 CAL1 NAME"), Some("p2vm.fits"));
+    assert_eq!(vis.string("ESO PRO REC1 CAL3 NAME"), Some("sky.fits"));
+    assert!(
+        vis.string("GRAVITY-FT CMDLINE")
+            .unwrap()
+            .contains("replay night.mcap --exposure 14"),
+        "{:?}",
+        vis.string("GRAVITY-FT CMDLINE")
+    );
+    let s: Value =
+        serde_json::from_str(&std::fs::read_to_string(outdir.join("summary.json")).unwrap())
+            .unwrap();
+    assert!(
+        s["command_line"].as_str().unwrap().contains(" batch ")
+            && !s["host"].as_str().unwrap().is_empty()
+            && s["started"].as_str().unwrap().len() == 19,
+        "{s}"
+    );
     assert!(
         std::fs::read(d.join("r13-ar.parquet")).unwrap()
             == std::fs::read(outdir.join("ar.parquet")).unwrap(),

@@ -24,6 +24,7 @@ use crate::calib::{calibrate_recordings, write_p2vm, CalibOptions};
 use crate::io::columnar::TableFormat;
 use crate::products::atmosphere::AtmosphereJob;
 use crate::products::piezo::PiezoJob;
+use crate::products::provenance::calibration_provenance;
 use crate::products::replay::ReplayJob;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -57,6 +58,16 @@ pub struct BatchOptions {
     pub plots: bool,
     /// A lock whose heartbeat is older than this is taken over.
     pub lock_timeout: Duration,
+    /// The batch's command line: each product records it followed by `unit=NAME`, the unit
+    /// (`<night>/calib/<set>`, `<night>/<exposure id>`) that made it.
+    pub command_line: Vec<String>,
+}
+
+/// The batch's command line with the unit that ran (a product's `GRAVITY-FT CMDLINE`).
+fn unit_command_line(batch: &[String], unit: &str) -> Vec<String> {
+    let mut c = batch.to_vec();
+    c.push(format!("unit={unit}"));
+    c
 }
 
 /// Progress of a batch, for a progress bar.
@@ -314,12 +325,17 @@ impl Ctx<'_> {
         let mut products = vec![];
         let mut notes = vec![];
         // The P2VM.
+        let unit = format!("{}/calib/{}", set.night, set.id);
         let p2vm_note = if set.complete() {
             let mut recs = vec![];
+            let mut sources = vec![];
             let mut open_err = None;
             for &m in &set.members {
                 match ex[m].source.open() {
-                    Ok(r) => recs.push((PathBuf::from(ex[m].source.to_string()), r)),
+                    Ok(r) => {
+                        recs.push((PathBuf::from(ex[m].source.to_string()), r));
+                        sources.push(ex[m].source.clone());
+                    }
                     Err(e) => {
                         open_err = Some(e.to_string());
                         break;
@@ -336,7 +352,18 @@ impl Ctx<'_> {
                     calibrate_recordings(recs, &opts)
                         .map_err(|e| format!("calibrate: {e}"))
                         .and_then(|cal| {
-                            write_p2vm(&p2vm, &cal.product, &cal.header, true)
+                            let inputs: Vec<_> = sources
+                                .into_iter()
+                                .zip(cal.files.iter().map(|(_, r)| *r))
+                                .collect();
+                            let mut header = cal.header.clone();
+                            calibration_provenance(
+                                &unit_command_line(&self.opts.command_line, &unit),
+                                &inputs,
+                            )
+                            .apply(&mut header, "P2VM")
+                            .map_err(|e| e.full_text())?;
+                            write_p2vm(&p2vm, &cal.product, &header, true)
                                 .map_err(|e| format!("writing {}: {e}", p2vm.display()))
                         })
                 }
@@ -359,6 +386,7 @@ impl Ctx<'_> {
                 job.exposure = src.exposure;
                 job.plots = self.opts.plots;
                 job.force = true;
+                job.command_line = unit_command_line(&self.opts.command_line, &unit);
                 crate::products::piezo::run(&job)
                     .map(|s| {
                         if self.opts.plots {
@@ -454,6 +482,7 @@ impl Ctx<'_> {
         // with the OUTDIR, which the replay replaces).
         remove_leftovers(&out.join(&e.night), &format!("{}.partial-", e.identity));
         remove_leftovers(&out.join(&e.night), &format!("{}.old-", e.identity));
+        let unit = format!("{}/{}", e.night, e.identity);
         let replay_job = |ar: Option<PathBuf>, output: PathBuf| {
             let mut job = ReplayJob::new(
                 e.source.path.clone(),
@@ -469,6 +498,7 @@ impl Ctx<'_> {
             job.plots = self.opts.plots;
             job.force = true;
             job.format = TableFormat::Parquet;
+            job.command_line = unit_command_line(&self.opts.command_line, &unit);
             job
         };
         let summary = crate::products::replay::run(&replay_job(None, dir.clone()), &mut |_, _| {})
@@ -483,6 +513,7 @@ impl Ctx<'_> {
         let ar = dir.join("ar.fits");
         let mut job = AtmosphereJob::new(dir.join("pol.parquet"), ar.clone());
         job.force = true;
+        job.command_line = unit_command_line(&self.opts.command_line, &unit);
         if e.duration_s > 0.0 && e.duration_s < job.window {
             notes.push(format!(
                 "fit-atmosphere: window shortened from {} s to the exposure's {:.1} s",

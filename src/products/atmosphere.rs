@@ -7,6 +7,7 @@
 //! does; the CLI parses flags and prints.
 
 use super::error::{bail, Context, Result};
+use super::provenance::Provenance;
 use crate::geometry::BASELINE_NAMES;
 use crate::ident::ar_fit::ArMethod;
 use crate::ident::atmosphere_fit::{fit_atmosphere, product_table, AtmosphereFitConfig};
@@ -53,6 +54,8 @@ pub struct AtmosphereJob {
     pub lambda0_um: f64,
     /// Overwrite existing products.
     pub force: bool,
+    /// The command line that asked for the fit, recorded in the product's header.
+    pub command_line: Vec<String>,
 }
 
 impl AtmosphereJob {
@@ -74,6 +77,7 @@ impl AtmosphereJob {
             n_dit: None,
             lambda0_um: 2.2,
             force: false,
+            command_line: vec![],
         }
     }
 }
@@ -185,13 +189,23 @@ pub fn run(job: &AtmosphereJob, note: &mut dyn FnMut(&str)) -> Result<Summary> {
     let mut ph = Header::default();
     let s = |x: &str| KeyValue::Str(x.to_string());
     ph.set("ORIGIN", s("gravity-ft fit-atmosphere"), "");
-    ph.set("ESO PRO CATG", s("AR_FIT"), "AR(30) atmosphere model");
-    let name = job
-        .input
-        .file_name()
-        .map(|n| n.to_string_lossy().to_string())
-        .unwrap_or_default();
-    ph.set("ESO PRO REC1 RAW1 NAME", s(&name), "input file");
+    let mut prov = Provenance::new("fit-atmosphere", &job.command_line).with_raw(
+        &job.input,
+        job.exposure,
+        None,
+    );
+    if is_recording(&job.input) {
+        for (path, catg) in [
+            (job.p2vm.as_ref(), Some("P2VM")),
+            (job.piezo.as_ref(), Some("PIEZO_FIT")),
+            (job.dark.as_ref(), None),
+        ] {
+            if let Some(path) = path {
+                prov = prov.with_cal(path, catg);
+            }
+        }
+    }
+    prov.apply(&mut ph, "AR_FIT")?;
     let product = product_table(&fit);
     // The copy goes to a temporary file first and appears only once the FITS product is written.
     let (specs, values) = columnar_copy(&product);
@@ -382,6 +396,7 @@ fn recording_pol(
             exposure: job
                 .exposure
                 .or_else(|| crate::io::is_mcap(&job.input).then_some(0)),
+            p2vm_max_age_days: super::replay::DEFAULT_P2VM_MAX_AGE_DAYS,
         },
         rec.as_mut(),
     )?;

@@ -16,6 +16,7 @@
 //! - [`plots`]: the figures of `plots/`.
 //! - [`atmosphere`]: `fit-atmosphere`'s `ar.fits` and its table copy.
 //! - [`piezo`]: `identify-piezo`'s PIEZO_FIT product and Bode PNGs.
+//! - [`provenance`]: what made a FITS product, from what and when, in its primary header.
 //! - [`staging`]: OUTDIR written atomically, and the registry of the staging directories being
 //!   written that a signal handler empties.
 //! - [`error`]: [`ProductError`] and the context it is built with.
@@ -25,6 +26,7 @@ pub mod error;
 pub mod observer;
 pub mod piezo;
 pub mod plots;
+pub mod provenance;
 pub mod replay;
 pub mod staging;
 pub mod summary;

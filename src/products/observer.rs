@@ -69,6 +69,9 @@ pub struct ProductOptions {
     pub layout: Layout,
     /// Keep POL and flux per DIT for `--controller`.
     pub keep_for_rerun: bool,
+    /// Keywords for the primary header of `vis.oifits` beyond the OIFITS ones: the provenance
+    /// and the recording's `ESO` keywords ([`super::provenance`]).
+    pub vis_keywords: Header,
 }
 
 /// Columns of a table built row by row: the same function names the columns once (`Spec`) and
@@ -722,6 +725,12 @@ pub struct SummaryInputs<'a> {
     pub plots: bool,
     /// The inputs' checksums, computed on another thread while the replay runs.
     pub checksums: std::thread::JoinHandle<Result<Vec<InputFile>>>,
+    /// The command line, as text.
+    pub command_line: String,
+    /// When the replay started (UTC ISO).
+    pub started: String,
+    /// The host it ran on.
+    pub host: String,
 }
 
 /// The result of a scoped thread, its panic turned into an error.
@@ -1168,6 +1177,9 @@ impl Products {
         products.push("summary.json".into());
         let summary = Summary {
             tool: format!("gravity-ft {}", env!("CARGO_PKG_VERSION")),
+            command_line: inputs.command_line,
+            started: inputs.started,
+            host: inputs.host,
             inputs: files,
             exposure: inputs.exposure,
             replay: stats.clone(),
@@ -1207,6 +1219,10 @@ impl Products {
             vis,
             "adu",
         );
+        let mut product = product;
+        product
+            .extra_keywords
+            .extend(opts.vis_keywords.keywords.iter().cloned());
         let path = dir.join("vis.oifits");
         write_oifits(&path, &product, false).with_context(|| format!("writing {}", path.display()))
     }

@@ -5,6 +5,7 @@
 //! identify a night's actuators the way the command does; the CLI parses flags and prints.
 
 use super::error::{bail, Context, Result};
+use super::provenance::Provenance;
 use crate::calib::product::load_p2vm;
 use crate::config::CoreConfig;
 use crate::geometry::BASELINE_NAMES;
@@ -50,6 +51,8 @@ pub struct PiezoJob {
     pub p2vm: Option<PathBuf>,
     /// Overwrite existing products.
     pub force: bool,
+    /// The command line that asked for the identification, recorded in the product's header.
+    pub command_line: Vec<String>,
 }
 
 impl PiezoJob {
@@ -69,6 +72,7 @@ impl PiezoJob {
             from_pixels: false,
             p2vm: None,
             force: false,
+            command_line: vec![],
         }
     }
 }
@@ -361,12 +365,17 @@ pub fn run(job: &PiezoJob) -> Result<Summary> {
             ph.set(&key, s(st), "of the input");
         }
     }
-    let name = job
-        .file
-        .file_name()
-        .map(|n| n.to_string_lossy().to_string())
-        .unwrap_or_default();
-    ph.set("ESO PRO REC1 RAW1 NAME", s(&name), "input file");
+    // ESO's tags of the raw files (`PIEZOTF_RAW`, as `gravity_piezo` takes them).
+    let raw_catg = header.dpr_type().map(|t| format!("{}_RAW", t.as_str()));
+    let mut prov = Provenance::new("identify-piezo", &job.command_line).with_raw(
+        &job.file,
+        job.exposure,
+        raw_catg.as_deref(),
+    );
+    if let (Some(p), true) = (&job.p2vm, job.from_pixels) {
+        prov = prov.with_cal(p, Some("P2VM"));
+    }
+    prov.apply(&mut ph, "PIEZO_FIT")?;
     if let Some(h) = header.piezo_taps() {
         for (t, row) in h.iter().enumerate() {
             for (k, a) in row.iter().enumerate() {

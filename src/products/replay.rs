@@ -7,6 +7,7 @@
 
 use super::error::{bail, Context, Result};
 use super::observer::{ProductOptions, Products, RerunController, SummaryInputs};
+use super::provenance::{command_line_text, copy_eso_keywords, utc_now_iso, Provenance};
 use super::staging::Staging;
 use super::summary::{checksums, ChecksumAlgorithm, Summary};
 use crate::calib::load_dark;
@@ -61,7 +62,16 @@ pub struct ReplayJob {
     pub plots: bool,
     /// Checksum of the input files written into summary.json.
     pub checksum: ChecksumAlgorithm,
+    /// The command line that asked for the replay (`std::env::args()`, or a batch's with its
+    /// unit), recorded in `vis.oifits` and `summary.json`.
+    pub command_line: Vec<String>,
+    /// A P2VM older than this (days, before the recording) gets a note in the summary.
+    pub p2vm_max_age_days: f64,
 }
+
+/// The default of [`ReplayJob::p2vm_max_age_days`]: a P2VM is taken in the afternoon of its
+/// night; three days allow a calibration set of the night before to be used over a weekend.
+pub const DEFAULT_P2VM_MAX_AGE_DAYS: f64 = 3.0;
 
 impl ReplayJob {
     /// A job with the CLI's defaults for everything but the inputs and OUTDIR.
@@ -84,6 +94,8 @@ impl ReplayJob {
             format: TableFormat::Parquet,
             plots: true,
             checksum: ChecksumAlgorithm::Blake3,
+            command_line: vec![],
+            p2vm_max_age_days: DEFAULT_P2VM_MAX_AGE_DAYS,
         }
     }
 }
@@ -126,6 +138,8 @@ pub struct CoreInputs<'a> {
     pub gain: Option<f64>,
     /// The exposure of a night log: a night's truth file gives that exposure's tables.
     pub exposure: Option<usize>,
+    /// A P2VM product older than this (days) relative to the recording gets a note.
+    pub p2vm_max_age_days: f64,
 }
 
 /// Build the core's configuration: defaults or --config, the recording's rate and science DIT,
@@ -171,6 +185,7 @@ pub fn setup(args: &CoreInputs, rec: &mut dyn Recording) -> Result<Setup> {
             .with_context(|| format!("reading the P2VM {}", args.p2vm.display()))?;
         // What the reader noticed (an unknown phase convention) goes to the summary.
         notes.extend(product.notes.iter().cloned());
+        notes.extend(p2vm_age_note(args.p2vm, &header, args.p2vm_max_age_days)?);
         let dark = match args.dark {
             Some(d) => {
                 let (m, s, l) =
@@ -334,6 +349,44 @@ pub fn setup(args: &CoreInputs, rec: &mut dyn Recording) -> Result<Setup> {
     })
 }
 
+/// The MJD of an exposure from its header: `MJD-OBS`, else `DATE-OBS`.
+fn exposure_mjd(header: &crate::io::Header) -> Option<f64> {
+    header
+        .float("MJD-OBS")
+        .filter(|m| m.is_finite() && *m > 0.0)
+        .or_else(|| {
+            header
+                .string("DATE-OBS")
+                .and_then(|d| crate::io::UtcTime::parse_iso(d.trim()))
+                .map(|t| t.mjd())
+        })
+}
+
+/// A note when the P2VM was taken more than `max_age_days` before the recording: the
+/// instrument drifts (the phases of the outputs with temperature, the transmissions with the
+/// alignment), and an old P2VM is the first suspect of a poor replay. The P2VM's date is its
+/// `MJD-OBS`/`DATE-OBS` (a product of `calibrate` carries its reference scan's, an ESO P2VM its
+/// raw's); without a date on either side nothing is said.
+fn p2vm_age_note(
+    p2vm: &Path,
+    recording: &crate::io::Header,
+    max_age_days: f64,
+) -> Result<Option<String>> {
+    let header = crate::io::fits::read_primary_header(p2vm)
+        .with_context(|| format!("reading the P2VM {}", p2vm.display()))?;
+    let (Some(taken), Some(observed)) = (exposure_mjd(&header), exposure_mjd(recording)) else {
+        return Ok(None);
+    };
+    let age = observed - taken;
+    Ok((age > max_age_days).then(|| {
+        format!(
+            "the P2VM {} was taken {age:.1} days before the recording (more than {max_age_days} \
+             days, --p2vm-max-age-days): the instrument may have changed since",
+            p2vm.display()
+        )
+    }))
+}
+
 /// The frame rate from the median `TIME` step of the first 1024 frames; None for a single
 /// frame.
 fn recording_rate_hz(rec: &mut dyn Recording) -> Result<Option<f64>> {
@@ -465,12 +518,43 @@ fn random_walk_variances(
     Ok(Some((v2, w2)))
 }
 
+/// `ESO PRO CATG` of `vis.oifits`. Not ESO's `VIS_SINGLE_SCIENCE`: those are the science
+/// combiner's visibilities calibrated by the pipeline, these the fringe tracker's own, raw and
+/// debiased, from a replay.
+pub const VIS_CATG: &str = "GRAVITY_FT_VIS";
+
+/// The provenance of `vis.oifits`: the recording (`RAW1`) and the calibrations (`CALn`: P2VM, piezo, AR model, dark, initial state, configuration).
+fn vis_provenance(job: &ReplayJob) -> Provenance {
+    let mut p =
+        Provenance::new("replay", &job.command_line).with_raw(&job.recording, job.exposure, None);
+    for (path, catg) in [
+        (Some(&job.p2vm), Some("P2VM")),
+        (Some(&job.piezo), Some("PIEZO_FIT")),
+        (job.ar.as_ref(), Some("AR_FIT")),
+        (job.dark.as_ref(), None),
+        (job.initial_state.as_ref(), None),
+        (job.config.as_ref(), None),
+    ] {
+        if let Some(path) = path {
+            p = p.with_cal(path, catg);
+        }
+    }
+    p
+}
+
 /// Replay `job.recording` into `job.output`: what `gravity-ft replay` does, without printing.
 /// `progress(done, total)` is called with the DITs replayed so far, and with `(total, total)`
 /// once the core has stepped through the exposure (the products are written after that).
 /// Several jobs may run at once in one process into different OUTDIRs: each writes into its own
 /// staging directory, registered for [`remove_all_live`](super::staging::remove_all_live).
 pub fn run(job: &ReplayJob, progress: &mut dyn FnMut(usize, usize)) -> Result<Summary> {
+    let started = utc_now_iso();
+    if job.p2vm_max_age_days.is_nan() || job.p2vm_max_age_days < 0.0 {
+        bail!(
+            "--p2vm-max-age-days {} must be a number of days ≥ 0",
+            job.p2vm_max_age_days
+        );
+    }
     let mut rec = open_recording(&job.recording, job.exposure)
         .with_context(|| format!("opening {}", job.recording.display()))?;
     let mut files = vec![
@@ -507,9 +591,13 @@ pub fn run(job: &ReplayJob, progress: &mut dyn FnMut(usize, usize)) -> Result<Su
             exposure: job
                 .exposure
                 .or_else(|| crate::io::is_mcap(&job.recording).then_some(0)),
+            p2vm_max_age_days: job.p2vm_max_age_days,
         },
         rec.as_mut(),
     )?;
+    let mut vis_keywords = crate::io::Header::default();
+    copy_eso_keywords(rec.header(), &mut vis_keywords);
+    vis_provenance(job).apply(&mut vis_keywords, VIS_CATG)?;
     let n = rec.n_frames();
     let products = Products::new(ProductOptions {
         dir: staging.dir().to_path_buf(),
@@ -521,6 +609,7 @@ pub fn run(job: &ReplayJob, progress: &mut dyn FnMut(usize, usize)) -> Result<Su
         header: rec.header().clone(),
         layout: rec.layout().clone(),
         keep_for_rerun: job.controller.is_some(),
+        vis_keywords,
     })?;
     let algorithm = job.checksum;
     let checksums = std::thread::spawn(move || checksums(files, algorithm));
@@ -565,6 +654,9 @@ pub fn run(job: &ReplayJob, progress: &mut dyn FnMut(usize, usize)) -> Result<Su
             seed: job.seed,
             plots: job.plots,
             checksums,
+            command_line: command_line_text(&job.command_line),
+            started,
+            host: gethostname::gethostname().to_string_lossy().into_owned(),
         },
     )?;
     staging.commit()?;

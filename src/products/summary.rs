@@ -89,6 +89,12 @@ pub struct RerunSummary {
 pub struct Summary {
     /// Tool and version.
     pub tool: String,
+    /// The command line (provenance: differs between two runs on the same inputs).
+    pub command_line: String,
+    /// When the replay started, UTC ISO (provenance).
+    pub started: String,
+    /// The host it ran on (provenance).
+    pub host: String,
     /// Input files with checksums.
     pub inputs: Vec<InputFile>,
     /// Exposure of a night log.

@@ -158,6 +158,19 @@ with fits.open(f"{out}/vis.oifits") as h:
     for c in ["TIME", "MJD", "INT_TIME", "VISAMP", "VISAMPERR", "VISPHI", "VISPHIERR", "UCOORD", "VCOORD", "STA_INDEX", "FLAG"]:
         assert c in vis[0].columns.names, c
     assert all(np.all(np.isfinite(v.data["VISAMP"][~v.data["FLAG"]])) for v in vis)
+    # Provenance (docs/formats.md "Provenance"), as astropy reads it: the command line is a
+    # long string on CONTINUE cards, equal to summary.json's.
+    p = h[0].header
+    assert p["HIERARCH ESO PRO CATG"] == "GRAVITY_FT_VIS", p["HIERARCH ESO PRO CATG"]
+    assert p["HIERARCH ESO PRO REC1 ID"] == "replay"
+    assert p["HIERARCH ESO PRO REC1 DRS ID"].startswith("gravity-ft/")
+    assert p["HIERARCH GRAVITY-FT CMDLINE"] == summary["command_line"], (p["HIERARCH GRAVITY-FT CMDLINE"], summary["command_line"])
+    assert " replay " in summary["command_line"], summary["command_line"]
+    assert p["HIERARCH ESO PRO REC1 RAW1 NAME"] == "obs_at_good.fits"
+    rec_b3 = next(f["blake3"] for f in summary["inputs"] if f["role"] == "recording")
+    assert p["HIERARCH GRAVITY-FT RAW1 BLAKE3"] == rec_b3
+    assert p["HIERARCH ESO PRO REC1 CAL1 NAME"] == "p2vm.fits"
+    assert "HIERARCH ESO ISS CONF STATION1" in p and "HIERARCH ESO DPR TYPE" not in p
 
 # The whole OIFITS v2 check of tests/python/check_oifits.py (every required table, column,
 # format, unit and cross-reference) on the replay's own file, with the FT conventions of the

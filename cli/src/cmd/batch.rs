@@ -130,6 +130,7 @@ pub fn run(args: &BatchArgs, global: &Global) -> Result<bool> {
         gain: args.gain,
         plots: !args.no_plots,
         lock_timeout: Duration::from_secs_f64(args.lock_timeout),
+        command_line: std::env::args().collect(),
     };
     let pb = if args.quiet {
         ProgressBar::hidden()

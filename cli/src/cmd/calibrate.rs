@@ -9,6 +9,7 @@ use gravity_ft::calib::{calibrate_recordings, classify, write_p2vm, CalibOptions
 use gravity_ft::geometry::BASELINES;
 use gravity_ft::io::fits::is_truth_file;
 use gravity_ft::io::{selection, DprType, ExposureSelection, Recording};
+use gravity_ft::products::provenance::calibration_provenance;
 use serde::Serialize;
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -92,13 +93,17 @@ struct Skipped {
     reason: String,
 }
 
-/// Opened exposures, each with the name it goes by.
-type Labelled = Vec<(PathBuf, Box<dyn Recording>)>;
+/// Opened exposures, each with the name it goes by, and where each came from.
+type Labelled = (
+    Vec<(PathBuf, Box<dyn Recording>)>,
+    Vec<gravity_ft::io::ExposureSource>,
+);
 
 /// The calibration exposures among the inputs, opened, and those left out with the reason.
 fn calibration_inputs(args: &CalibrateArgs) -> Result<(Labelled, Vec<Skipped>)> {
     let sources = selection::expand(&args.files, args.exposure.as_ref())?;
     let mut used = vec![];
+    let mut used_sources = vec![];
     let mut skipped = vec![];
     for src in sources {
         let label = src.to_string();
@@ -138,8 +143,9 @@ fn calibration_inputs(args: &CalibrateArgs) -> Result<(Labelled, Vec<Skipped>)> 
             }
         }
         used.push((PathBuf::from(label), rec));
+        used_sources.push(src);
     }
-    Ok((used, skipped))
+    Ok(((used, used_sources), skipped))
 }
 
 /// Run the subcommand.
@@ -151,7 +157,7 @@ pub fn run(args: &CalibrateArgs, global: &Global) -> Result<()> {
         gain: args.gain,
         ..CalibOptions::default()
     };
-    let (recordings, skipped) = calibration_inputs(args)?;
+    let ((recordings, sources), skipped) = calibration_inputs(args)?;
     if recordings.is_empty() {
         bail!(
             "no calibration exposure among the inputs{}",
@@ -162,7 +168,17 @@ pub fn run(args: &CalibrateArgs, global: &Global) -> Result<()> {
         );
     }
     let cal = calibrate_recordings(recordings, &opts).context("calibrating the P2VM")?;
-    write_p2vm(&args.output, &cal.product, &cal.header, args.force)
+    // The roles of the inputs, in the order given (calibrate_recordings keeps it).
+    let inputs: Vec<_> = sources
+        .into_iter()
+        .zip(cal.files.iter().map(|(_, r)| *r))
+        .collect();
+    let command_line: Vec<String> = std::env::args().collect();
+    let mut header = cal.header.clone();
+    calibration_provenance(&command_line, &inputs)
+        .apply(&mut header, "P2VM")
+        .with_context(|| format!("writing {}", args.output.display()))?;
+    write_p2vm(&args.output, &cal.product, &header, args.force)
         .with_context(|| format!("writing {}", args.output.display()))?;
     let q = &cal.quality;
     let cmax = q.condition_number.iter().copied().fold(0.0, f64::max);

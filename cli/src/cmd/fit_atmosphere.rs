@@ -143,6 +143,7 @@ impl FitAtmosphereArgs {
             n_dit: self.n_dit,
             lambda0_um: self.lambda0_um,
             force: self.force,
+            command_line: std::env::args().collect(),
         })
     }
 }

@@ -97,6 +97,7 @@ impl IdentifyPiezoArgs {
             from_pixels: self.from_pixels,
             p2vm: self.p2vm.clone(),
             force: self.force,
+            command_line: std::env::args().collect(),
         })
     }
 }

@@ -130,6 +130,10 @@ pub struct ReplayArgs {
     /// Checksum of the input files written into summary.json
     #[arg(long, value_enum, default_value_t = ChecksumArg::Blake3)]
     pub checksum: ChecksumArg,
+    /// A P2VM taken more than this many days before the recording (their MJD-OBS or
+    /// DATE-OBS) gets a note in the summary
+    #[arg(long, value_name = "DAYS", default_value_t = gravity_ft::products::replay::DEFAULT_P2VM_MAX_AGE_DAYS)]
+    pub p2vm_max_age_days: f64,
     /// Replace an existing OUTDIR (only an earlier replay's: one with a summary.json and none
     /// of the inputs inside)
     #[arg(long)]
@@ -193,6 +197,8 @@ impl ReplayArgs {
             format: self.format.into(),
             plots: !self.no_plots,
             checksum: self.checksum.into(),
+            command_line: std::env::args().collect(),
+            p2vm_max_age_days: self.p2vm_max_age_days,
         })
     }
 }
