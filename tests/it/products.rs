@@ -135,7 +135,8 @@ fn dated_p2vm(path: &Path, mjd_obs: f64) {
 }
 
 /// A P2VM taken 10 days before the recording gets a note (with the default 3 days, and with
-/// `p2vm_max_age_days` = 12 none); one of the day before does not. vis.oifits records the
+/// `p2vm_max_age_days` = 12 none); one of the day before does not; one of an unknown phase
+/// convention is read as ESO's with a note. vis.oifits records the
 /// replay's provenance and the recording's ESO keywords, summary.json its command line, start
 /// and host.
 #[test]
@@ -180,6 +181,35 @@ fn replay_notes_an_old_p2vm_and_records_provenance() {
     assert_eq!(aged(&s_fresh), 0, "{:?}", s_fresh.notes);
     let s_lenient = run(&job(&old, "lenient", 12.0), &mut |_, _| {}).unwrap();
     assert_eq!(aged(&s_lenient), 0, "{:?}", s_lenient.notes);
+    // A P2VM of an unknown phase convention is read as ESO's, and the summary says so.
+    let odd = dir.join("odd.fits");
+    let mut h = gravity_ft::io::fits::read_primary_header(&fresh).unwrap();
+    h.set(
+        "ESO PRO P2VM PHASE CONV",
+        gravity_ft::io::KeyValue::Str("SOMETHING".into()),
+        "",
+    );
+    let product = gravity_ft::calib::load_p2vm(&fresh).unwrap();
+    gravity_ft::io::fits::write_tables(
+        &odd,
+        &h,
+        &gravity_ft::calib::product::product_tables(&product),
+        false,
+    )
+    .unwrap();
+    let s_odd = run(&job(&odd, "odd", 3.0), &mut |_, _| {}).unwrap();
+    assert!(
+        s_odd
+            .notes
+            .iter()
+            .any(|n| n.contains("unknown ESO PRO P2VM PHASE CONV = 'SOMETHING'")),
+        "{:?}",
+        s_odd.notes
+    );
+    assert_eq!(
+        s_odd.baselines[0].residual_rms_nm, s_fresh.baselines[0].residual_rms_nm,
+        "read as ESO's: the same instrument as the fresh P2VM's"
+    );
     // summary.json's provenance.
     let v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("old/summary.json")).unwrap())
