@@ -9,6 +9,7 @@ use gravity_ft::calib::{calibrate_recordings, classify, write_p2vm, CalibOptions
 use gravity_ft::geometry::BASELINES;
 use gravity_ft::io::fits::is_truth_file;
 use gravity_ft::io::{selection, DprType, ExposureSelection, Recording};
+use gravity_ft::products::provenance::calibration_provenance;
 use serde::Serialize;
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -23,8 +24,8 @@ outputs sum to 1 per channel); each output of each pair fitted per channel to [1
 cos phi] with the OPD from the recorded piezo commands (PIEZO_DL_OFFSET volts through the header \
 taps ESO FT KAL P{t}_RESP{k}: opd = P_j - P_i); phases relative to output A; COHERENCE = \
 2 sqrt(Ti Tj) C; V2PM [T | coh cos phi | coh sin phi] and its SVD pseudo-inverse per channel and \
-polarization. The product has the ESO P2VM_FT layout (PHASE in radians, this project's sign, \
-keyword ESO PRO P2VM PHASE CONV = 'GRAVITY-FT') plus the dark.
+polarization. The product has the ESO P2VM_FT layout (PHASE in radians with the ESO \
+pipeline's sign, keyword ESO PRO P2VM PHASE CONV = 'ESO') plus the dark.
 
 With a WAVE (four beams scanning, commands recorded) the output-A phase of each baseline is \
 measured and taken out: the phases become absolute. A P2VM scan without recorded commands is \
@@ -92,13 +93,17 @@ struct Skipped {
     reason: String,
 }
 
-/// Opened exposures, each with the name it goes by.
-type Labelled = Vec<(PathBuf, Box<dyn Recording>)>;
+/// Opened exposures, each with the name it goes by, and where each came from.
+type Labelled = (
+    Vec<(PathBuf, Box<dyn Recording>)>,
+    Vec<gravity_ft::io::ExposureSource>,
+);
 
 /// The calibration exposures among the inputs, opened, and those left out with the reason.
 fn calibration_inputs(args: &CalibrateArgs) -> Result<(Labelled, Vec<Skipped>)> {
     let sources = selection::expand(&args.files, args.exposure.as_ref())?;
     let mut used = vec![];
+    let mut used_sources = vec![];
     let mut skipped = vec![];
     for src in sources {
         let label = src.to_string();
@@ -138,8 +143,9 @@ fn calibration_inputs(args: &CalibrateArgs) -> Result<(Labelled, Vec<Skipped>)> 
             }
         }
         used.push((PathBuf::from(label), rec));
+        used_sources.push(src);
     }
-    Ok((used, skipped))
+    Ok(((used, used_sources), skipped))
 }
 
 /// Run the subcommand.
@@ -151,7 +157,7 @@ pub fn run(args: &CalibrateArgs, global: &Global) -> Result<()> {
         gain: args.gain,
         ..CalibOptions::default()
     };
-    let (recordings, skipped) = calibration_inputs(args)?;
+    let ((recordings, sources), skipped) = calibration_inputs(args)?;
     if recordings.is_empty() {
         bail!(
             "no calibration exposure among the inputs{}",
@@ -162,7 +168,17 @@ pub fn run(args: &CalibrateArgs, global: &Global) -> Result<()> {
         );
     }
     let cal = calibrate_recordings(recordings, &opts).context("calibrating the P2VM")?;
-    write_p2vm(&args.output, &cal.product, &cal.header, args.force)
+    // The roles of the inputs, in the order given (calibrate_recordings keeps it).
+    let inputs: Vec<_> = sources
+        .into_iter()
+        .zip(cal.files.iter().map(|(_, r)| *r))
+        .collect();
+    let command_line: Vec<String> = std::env::args().collect();
+    let mut header = cal.header.clone();
+    calibration_provenance(&command_line, &inputs)
+        .apply(&mut header, "P2VM")
+        .with_context(|| format!("writing {}", args.output.display()))?;
+    write_p2vm(&args.output, &cal.product, &header, args.force)
         .with_context(|| format!("writing {}", args.output.display()))?;
     let q = &cal.quality;
     let cmax = q.condition_number.iter().copied().fold(0.0, f64::max);
