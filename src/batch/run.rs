@@ -55,6 +55,8 @@ pub struct BatchOptions {
     pub gain: Option<f64>,
     /// Draw the plots.
     pub plots: bool,
+    /// The replays' tables (`--tables`): without the telemetry with `Minimal`.
+    pub tables: crate::products::replay::Tables,
     /// A lock whose heartbeat is older than this is taken over.
     pub lock_timeout: Duration,
 }
@@ -469,6 +471,7 @@ impl Ctx<'_> {
             job.plots = self.opts.plots;
             job.force = true;
             job.format = TableFormat::Parquet;
+            job.tables = self.opts.tables;
             job
         };
         let summary = crate::products::replay::run(&replay_job(None, dir.clone()), &mut |_, _| {})
@@ -564,13 +567,19 @@ fn config_hash(opts: &BatchOptions) -> Result<String, BatchError> {
     let mut h = blake3::Hasher::new();
     h.update(
         format!(
-            "gravity-ft {}\nwith_ar {}\ngain {:?}\nplots {}\np2vm {:?}\npiezo {:?}\n",
+            "gravity-ft {}\nwith_ar {}\ngain {:?}\nplots {}\np2vm {:?}\npiezo {:?}\n{}",
             env!("CARGO_PKG_VERSION"),
             opts.with_ar,
             opts.gain,
             opts.plots,
             opts.p2vm,
-            opts.piezo
+            opts.piezo,
+            // Absent for the default, so that a batch done before the option existed is
+            // still done (its products are what a full replay writes).
+            match opts.tables {
+                crate::products::replay::Tables::Full => String::new(),
+                t => format!("tables {}\n", t.name()),
+            }
         )
         .as_bytes(),
     );
@@ -880,4 +889,42 @@ pub fn run(
         ignored: plan.ignored.len(),
         manifest,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::products::replay::Tables;
+
+    /// `--tables minimal` is another configuration (its units are redone, not taken for a full
+    /// replay's); the default's hash is the one batches had before the option existed.
+    #[test]
+    fn config_hash_includes_the_tables() {
+        let mut opts = BatchOptions {
+            inputs: vec![],
+            output: PathBuf::from("OUT"),
+            jobs: 1,
+            shard: Shard::ALL,
+            p2vm: None,
+            piezo: None,
+            with_ar: false,
+            config: None,
+            gain: None,
+            plots: true,
+            tables: Tables::Full,
+            lock_timeout: Duration::from_secs(600),
+        };
+        let full = config_hash(&opts).unwrap();
+        let mut h = blake3::Hasher::new();
+        h.update(
+            format!(
+                "gravity-ft {}\nwith_ar false\ngain None\nplots true\np2vm None\npiezo None\n",
+                env!("CARGO_PKG_VERSION")
+            )
+            .as_bytes(),
+        );
+        assert_eq!(full, format!("blake3:{}", &h.finalize().to_hex()[..16]));
+        opts.tables = Tables::Minimal;
+        assert_ne!(config_hash(&opts).unwrap(), full);
+    }
 }

@@ -49,6 +49,30 @@ const PLOT_POINTS: usize = 4000;
 const TEL: [&str; N_TEL] = ["1", "2", "3", "4"];
 const TRI: [&str; N_TRI] = ["123", "124", "134", "234"];
 
+/// Which per-DIT tables a replay writes (`--tables`).
+///
+/// The telemetry table is most of a replay's size (161 MB of 206 MB for a 300 s exposure) and
+/// of what it moves through memory; a survey that keeps only the figures of its exposures can
+/// leave it out. Every other product is the same either way.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Tables {
+    /// POL, PSD, residual tables, OIFITS, plots and summary; no `telemetry` table.
+    Minimal,
+    /// Everything, the per-DIT `telemetry` table included (the default).
+    #[default]
+    Full,
+}
+
+impl Tables {
+    /// `minimal` or `full`, as the CLI and the batch's configuration hash spell it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Tables::Minimal => "minimal",
+            Tables::Full => "full",
+        }
+    }
+}
+
 /// Options of the products.
 pub struct ProductOptions {
     /// Staging directory.
@@ -69,6 +93,8 @@ pub struct ProductOptions {
     pub layout: Layout,
     /// Keep POL and flux per DIT for `--controller`.
     pub keep_for_rerun: bool,
+    /// Write the telemetry table ([`Tables::Full`]) or not.
+    pub tables: Tables,
 }
 
 /// Columns of a table built row by row: the same function names the columns once (`Spec`) and
@@ -530,13 +556,15 @@ impl Products {
     }
 
     fn dit_inner(&mut self, d: &DitRecord) -> Result<(), String> {
-        if self.telemetry.is_none() {
+        if self.pol.is_none() {
             self.ctx.has_sim = d.recorded.is_some_and(|r| r.sim_u_piezo.is_some());
             let open = |stem: &str, fill: fn(&mut Cols, &DitRecord, &RowContext), s: &Self| {
                 Streamed::new(&s.path(stem), s.opts.format, fill, d, &s.ctx)
                     .map_err(|e| e.full_text())
             };
-            self.telemetry = Some(open("telemetry", telemetry_row, self)?);
+            if self.opts.tables == Tables::Full {
+                self.telemetry = Some(open("telemetry", telemetry_row, self)?);
+            }
             self.pol = Some(open("pol", pol_row, self)?);
         }
         let ctx = &self.ctx;

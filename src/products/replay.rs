@@ -6,6 +6,7 @@
 //! progress and prints the [`Summary`].
 
 use super::error::{bail, Context, Result};
+pub use super::observer::Tables;
 use super::observer::{ProductOptions, Products, RerunController, SummaryInputs};
 use super::staging::Staging;
 use super::summary::{checksums, ChecksumAlgorithm, Summary};
@@ -61,6 +62,8 @@ pub struct ReplayJob {
     pub plots: bool,
     /// Checksum of the input files written into summary.json.
     pub checksum: ChecksumAlgorithm,
+    /// With [`Tables::Minimal`] no per-DIT telemetry table (most of a replay's bytes).
+    pub tables: Tables,
 }
 
 impl ReplayJob {
@@ -84,6 +87,7 @@ impl ReplayJob {
             format: TableFormat::Parquet,
             plots: true,
             checksum: ChecksumAlgorithm::Blake3,
+            tables: Tables::Full,
         }
     }
 }
@@ -519,6 +523,7 @@ pub fn run(job: &ReplayJob, progress: &mut dyn FnMut(usize, usize)) -> Result<Su
         header: rec.header().clone(),
         layout: rec.layout().clone(),
         keep_for_rerun: job.controller.is_some(),
+        tables: job.tables,
     })?;
     let algorithm = job.checksum;
     let checksums = std::thread::spawn(move || checksums(files, algorithm));

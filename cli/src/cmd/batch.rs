@@ -81,6 +81,9 @@ pub struct BatchArgs {
     /// Detector gain (ADU/e⁻) instead of ESO INS DET3 GAIN
     #[arg(long, value_name = "ADU_PER_E")]
     pub gain: Option<f64>,
+    /// Tables of each replay: `minimal` leaves out the per-DIT telemetry table
+    #[arg(long, value_enum, default_value_t = crate::cmd::replay::TablesArg::Full)]
+    pub tables: crate::cmd::replay::TablesArg,
     /// Do not draw the plots
     #[arg(long)]
     pub no_plots: bool,
@@ -129,6 +132,7 @@ pub fn run(args: &BatchArgs, global: &Global) -> Result<bool> {
         config: args.config.clone(),
         gain: args.gain,
         plots: !args.no_plots,
+        tables: args.tables.into(),
         lock_timeout: Duration::from_secs_f64(args.lock_timeout),
     };
     let pb = if args.quiet {

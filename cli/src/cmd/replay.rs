@@ -27,6 +27,7 @@ variance comes from the first 5 s of POL.
 
 OUTDIR receives:
   telemetry.parquet   per DIT: estimators, state, rank, weights, recomputed and recorded commands
+                      (not with --tables minimal)
   pol.parquet         per DIT: time (s), pol_12..pol_34 and res_12..res_34 (µm), var_12.. (rad²)
   psd.parquet         Welch PSDs of POL and residual (µm²/Hz), reverse cumulative RMS, rejection
   residuals.parquet   per baseline and window (science frame, exposure): RMS, S/N, tracking, jumps...
@@ -77,6 +78,24 @@ pub enum FormatArg {
     Csv,
 }
 
+/// Which per-DIT tables to write.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum TablesArg {
+    /// POL, PSD, residuals, OIFITS, plots, summary: no telemetry table (a fifth of the bytes)
+    Minimal,
+    /// Everything, the per-DIT telemetry table included
+    Full,
+}
+
+impl From<TablesArg> for gravity_ft::products::replay::Tables {
+    fn from(t: TablesArg) -> Self {
+        match t {
+            TablesArg::Minimal => Self::Minimal,
+            TablesArg::Full => Self::Full,
+        }
+    }
+}
+
 /// Flags of `gravity-ft replay`.
 #[derive(Debug, Args)]
 pub struct ReplayArgs {
@@ -124,6 +143,9 @@ pub struct ReplayArgs {
     /// Table format of telemetry, pol, psd (residuals are written in both)
     #[arg(long, value_enum, default_value_t = FormatArg::Parquet)]
     pub format: FormatArg,
+    /// Tables to write: `minimal` leaves out the per-DIT telemetry table (most of the bytes)
+    #[arg(long, value_enum, default_value_t = TablesArg::Full)]
+    pub tables: TablesArg,
     /// Do not draw the plots
     #[arg(long)]
     pub no_plots: bool,
@@ -193,6 +215,7 @@ impl ReplayArgs {
             format: self.format.into(),
             plots: !self.no_plots,
             checksum: self.checksum.into(),
+            tables: self.tables.into(),
         })
     }
 }
