@@ -73,7 +73,9 @@ fn register() {
     });
 }
 
-const COLOURS: [RGBColor; 6] = [
+/// The colours of curves, in order: one per baseline (12, 13, 14, 23, 24, 34), all distinct,
+/// so that a figure never shows two baselines alike (a palette that repeats does).
+pub const COLOURS: [RGBColor; 6] = [
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),
     RGBColor(44, 160, 44),
@@ -81,6 +83,38 @@ const COLOURS: [RGBColor; 6] = [
     RGBColor(148, 103, 189),
     RGBColor(140, 86, 75),
 ];
+
+/// The label of an axis tick: an integer value without a decimal point ("20000", not
+/// "20000.0", which reads as a measured precision the axis does not have), others in their
+/// shortest form after rounding to 12 significant digits (0.3, not 0.30000000000000004), in
+/// exponent form below 10⁻⁴ and from 10⁷.
+pub fn tick_label(v: f64) -> String {
+    if !v.is_finite() {
+        return format!("{v}");
+    }
+    if v == 0.0 {
+        return "0".into();
+    }
+    // Rounded to 12 significant digits: tick positions computed as k·step carry rounding.
+    let r: f64 = format!("{v:.11e}").parse().unwrap_or(v);
+    let a = r.abs();
+    if !(1e-4..1e7).contains(&a) {
+        return format!("{r:e}");
+    }
+    format!("{r}")
+}
+
+/// [`tick_label`] on an axis from `lo` to `hi`: on a linear axis the value is first rounded to
+/// 10⁻⁸ of the axis' span, so that a tick at zero computed as a sum of steps (2.1e-16) reads
+/// "0".
+fn axis_label(v: f64, log: bool, lo: f64, hi: f64) -> String {
+    let span = (hi - lo).abs();
+    if log || !(span.is_finite() && span > 0.0) {
+        return tick_label(v);
+    }
+    let q = 10f64.powi(span.log10().floor() as i32 - 8);
+    tick_label((v / q).round() * q)
+}
 
 fn range(values: impl Iterator<Item = f64>, log: bool) -> (f64, f64) {
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
@@ -146,11 +180,15 @@ impl LineChart {
             macro_rules! draw {
                 ($chart:expr) => {{
                     let mut chart = $chart.map_err(|e| err(e.to_string()))?;
+                    let fx = |v: &f64| axis_label(*v, self.log_x, x0, x1);
+                    let fy = |v: &f64| axis_label(*v, self.log_y, y0, y1);
                     chart
                         .configure_mesh()
                         .x_desc(&self.x_label)
                         .y_desc(&self.y_label)
                         .label_style(("sans-serif", 14))
+                        .x_label_formatter(&fx)
+                        .y_label_formatter(&fy)
                         .draw()
                         .map_err(|e| err(e.to_string()))?;
                     for (k, s) in self.series.iter().enumerate() {
@@ -525,6 +563,27 @@ fn encode_png(file: &Path, size: (u32, u32), rgb: &[u8]) -> Result<(), String> {
     w.finish().map_err(|e| e.to_string())
 }
 
+/// The runs of drawable points of a series (under the axes' log settings) between points that
+/// cannot be drawn (NaN: no data there).
+fn runs(points: &[(f64, f64)], log_x: bool, log_y: bool) -> Vec<Vec<(f64, f64)>> {
+    let ok = |&(x, y): &(f64, f64)| {
+        x.is_finite() && y.is_finite() && (!log_x || x > 0.0) && (!log_y || y > 0.0)
+    };
+    let mut out: Vec<Vec<(f64, f64)>> = vec![];
+    let mut cur = vec![];
+    for p in points {
+        if ok(p) {
+            cur.push(*p);
+        } else if !cur.is_empty() {
+            out.push(std::mem::take(&mut cur));
+        }
+    }
+    if !cur.is_empty() {
+        out.push(cur);
+    }
+    out
+}
+
 /// The drawable points of a series under the axes' log settings.
 fn drawable(points: &[(f64, f64)], log_x: bool, log_y: bool) -> Vec<(f64, f64)> {
     points
@@ -585,12 +644,21 @@ impl PanelFigure {
         let (x0, x1) = finite_range(pts.iter().flatten().flatten().map(|p| p.0), self.log_x)
             .ok_or_else(|| err("no finite x value".into()))?;
         let columns = self.size.0 as usize;
-        let pts: Vec<Vec<Vec<(f64, f64)>>> = pts
-            .into_iter()
+        // Each series as its runs between missing points (a POL without OPDC rows, a residual
+        // while untracked), decimated: a line across a gap would draw data that do not exist.
+        let pts: Vec<Vec<Runs>> = self
+            .panels
+            .iter()
             .map(|panel| {
                 panel
-                    .into_iter()
-                    .map(|s| decimate_min_max(&s, x0, x1, self.log_x, columns))
+                    .series
+                    .iter()
+                    .map(|s| {
+                        runs(&s.points, self.log_x, panel.log_y)
+                            .iter()
+                            .map(|r| decimate_min_max(r, x0, x1, self.log_x, columns))
+                            .collect()
+                    })
                     .collect()
             })
             .collect();
@@ -598,6 +666,7 @@ impl PanelFigure {
         for (p, v) in self.panels.iter().zip(&pts) {
             let ys = v
                 .iter()
+                .flatten()
                 .flatten()
                 .map(|q| q.1)
                 .chain(p.h_lines.iter().map(|h| h.0));
@@ -612,31 +681,46 @@ impl PanelFigure {
             for (k, ((panel, area), v)) in self.panels.iter().zip(&areas).zip(&pts).enumerate() {
                 let last = k + 1 == n;
                 let (y0, y1) = y_ranges[k];
-                let mut builder = ChartBuilder::on(area);
+                // The legend in a column of its own right of the data, never over them.
+                let (w, _) = area.dim_in_pixel();
+                let (area, legend_area) = area.split_horizontally(w as i32 - LEGEND_WIDTH);
+                let mut builder = ChartBuilder::on(&area);
                 builder
                     .margin(8)
                     .x_label_area_size(if last { 45 } else { 25 })
                     .y_label_area_size(80);
+                // Integer values (a state code) get integer ticks only.
+                let integers = integer_ticks(v.iter().flatten().flatten().map(|q| q.1));
                 macro_rules! draw {
-                    ($chart:expr) => {{
+                    ($chart:expr) => {
+                        draw!($chart, 10)
+                    };
+                    ($chart:expr, $y_labels:expr) => {{
                         let mut chart = $chart.map_err(|e| e.to_string())?;
+                        let fx = |v: &f64| axis_label(*v, self.log_x, x0, x1);
+                        let fy = |v: &f64| axis_label(*v, panel.log_y, y0, y1);
                         let mut mesh = chart.configure_mesh();
-                        mesh.y_desc(&panel.y_label).label_style(("sans-serif", 13));
+                        mesh.y_desc(&panel.y_label)
+                            .y_labels($y_labels)
+                            .label_style(("sans-serif", 13))
+                            .x_label_formatter(&fx)
+                            .y_label_formatter(&fy);
                         if last {
                             mesh.x_desc(&self.x_label);
                         }
                         mesh.draw().map_err(|e| e.to_string())?;
-                        for (j, (s, p)) in panel.series.iter().zip(v).enumerate() {
+                        for (j, series) in v.iter().enumerate() {
                             let c = COLOURS[j % COLOURS.len()];
-                            chart
-                                .draw_series(LineSeries::new(p.iter().copied(), c.stroke_width(1)))
-                                .map_err(|e| e.to_string())?
-                                .label(s.label.clone())
-                                .legend(move |(x, y)| {
-                                    PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2))
-                                });
+                            for p in series {
+                                chart
+                                    .draw_series(LineSeries::new(
+                                        p.iter().copied(),
+                                        c.stroke_width(1),
+                                    ))
+                                    .map_err(|e| e.to_string())?;
+                            }
                         }
-                        for (hv, label) in &panel.h_lines {
+                        for (hv, _) in &panel.h_lines {
                             let hv = *hv;
                             if !(hv.is_finite() && (!panel.log_y || hv > 0.0)) {
                                 continue;
@@ -646,30 +730,310 @@ impl PanelFigure {
                                     vec![(x0, hv), (x1, hv)],
                                     BLACK.mix(0.5),
                                 ))
-                                .map_err(|e| e.to_string())?
-                                .label(label.clone())
-                                .legend(|(x, y)| {
-                                    PathElement::new(vec![(x, y), (x + 20, y)], BLACK.mix(0.5))
-                                });
+                                .map_err(|e| e.to_string())?;
                         }
-                        chart
-                            .configure_series_labels()
-                            .position(SeriesLabelPosition::UpperRight)
-                            .background_style(WHITE.mix(0.8))
-                            .border_style(BLACK)
-                            .label_font(("sans-serif", 12))
-                            .draw()
-                            .map_err(|e| e.to_string())?;
                     }};
                 }
-                match (self.log_x, panel.log_y) {
-                    (false, false) => draw!(builder.build_cartesian_2d(x0..x1, y0..y1)),
-                    (true, false) => {
+                match (self.log_x, panel.log_y, integers) {
+                    (false, false, Some(key)) => {
+                        // Unit steps: as many labels as integers, a quarter unit of margin.
+                        let (a, b) = (key[0] - 0.25, key[key.len() - 1] + 0.25);
+                        draw!(builder.build_cartesian_2d(x0..x1, a..b), key.len())
+                    }
+                    (false, false, None) => draw!(builder.build_cartesian_2d(x0..x1, y0..y1)),
+                    (true, false, _) => {
                         draw!(builder.build_cartesian_2d(log_axis(x0, x1), y0..y1))
                     }
-                    (false, true) => {
+                    (false, true, _) => {
                         draw!(builder.build_cartesian_2d(x0..x1, log_axis(y0, y1)))
                     }
+                    (true, true, _) => {
+                        draw!(builder.build_cartesian_2d(log_axis(x0, x1), log_axis(y0, y1)))
+                    }
+                }
+                let mut entries: Vec<LegendEntry> = panel
+                    .series
+                    .iter()
+                    .enumerate()
+                    .map(|(j, s)| LegendEntry::line(&s.label, COLOURS[j % COLOURS.len()]))
+                    .collect();
+                entries.extend(panel.h_lines.iter().map(|(_, l)| LegendEntry {
+                    label: l.clone(),
+                    colour: RGBColor(128, 128, 128),
+                    dashed: false,
+                }));
+                draw_legend(&legend_area, &entries, 8)?;
+            }
+            Ok(())
+        })
+    }
+}
+
+/// A series as its runs of drawable points.
+type Runs = Vec<Vec<(f64, f64)>>;
+
+/// Pixels right of each panel of a [`PanelFigure`] for its legend.
+const LEGEND_WIDTH: i32 = 150;
+
+/// Integer tick positions for values that are all integers over at most 10 units (a state
+/// code), None otherwise (plotters' own ticks, which would label 0.5 steps of a state).
+fn integer_ticks(values: impl Iterator<Item = f64>) -> Option<Vec<f64>> {
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for v in values {
+        if v.fract() != 0.0 {
+            return None;
+        }
+        lo = lo.min(v);
+        hi = hi.max(v);
+    }
+    (lo.is_finite() && hi - lo <= 10.0).then(|| {
+        let (lo, hi) = (lo as i64, hi as i64);
+        (lo..=hi.max(lo + 1)).map(|k| k as f64).collect()
+    })
+}
+
+/// One entry of a legend drawn outside the data.
+#[derive(Debug, Clone)]
+pub struct LegendEntry {
+    /// Text.
+    pub label: String,
+    /// Colour of the line.
+    pub colour: RGBColor,
+    /// Dashed (a reference line) or solid (data).
+    pub dashed: bool,
+}
+
+impl LegendEntry {
+    fn line(label: &str, colour: RGBColor) -> LegendEntry {
+        LegendEntry {
+            label: label.into(),
+            colour,
+            dashed: false,
+        }
+    }
+}
+
+/// Draws `entries` one under the other from the top left of `area` (which holds no data).
+fn draw_legend(
+    area: &DrawingArea<BitMapBackend, Shift>,
+    entries: &[LegendEntry],
+    top: i32,
+) -> Result<(), String> {
+    for (i, e) in entries.iter().enumerate() {
+        let y = top + 8 + 18 * i as i32;
+        legend_mark(area, (4, y), e)?;
+        area.draw(&Text::new(
+            e.label.clone(),
+            (34, y - 7),
+            ("sans-serif", 13).into_font(),
+        ))
+        .map_err(|e| e.to_string())?;
+    }
+    Ok(())
+}
+
+/// The line of a legend entry, 24 pixels long from `at`.
+fn legend_mark(
+    area: &DrawingArea<BitMapBackend, Shift>,
+    at: (i32, i32),
+    e: &LegendEntry,
+) -> Result<(), String> {
+    let (x, y) = at;
+    let style = e.colour.stroke_width(2);
+    let segments: Vec<(i32, i32)> = if e.dashed {
+        vec![(0, 6), (9, 15), (18, 24)]
+    } else {
+        vec![(0, 24)]
+    };
+    for (a, b) in segments {
+        area.draw(&PathElement::new(vec![(x + a, y), (x + b, y)], style))
+            .map_err(|e| e.to_string())?;
+    }
+    Ok(())
+}
+
+/// One curve of a [`GridFigure`] panel, with its style.
+#[derive(Debug, Clone)]
+pub struct Curve {
+    /// Legend text (the figure's legend lists each label once).
+    pub label: String,
+    /// Points (x, y); non-finite (and, on log axes, non-positive) points are skipped.
+    pub points: Vec<(f64, f64)>,
+    /// Colour.
+    pub colour: RGBColor,
+    /// Dashed: a reference (f⁻², a noise floor), not data.
+    pub dashed: bool,
+    /// A reference does not widen the axes: it is drawn where it falls within the data's range.
+    pub reference: bool,
+}
+
+/// One panel of a [`GridFigure`].
+#[derive(Debug, Clone)]
+pub struct GridPanel {
+    /// Title above the panel (e.g. the baseline).
+    pub title: String,
+    /// Curves.
+    pub curves: Vec<Curve>,
+}
+
+/// Panels in a grid of rows × columns that share their axes' kind and labels, with one legend
+/// for the figure in a strip under the title, outside every panel's data: the PSDs of the six
+/// baselines, one panel each (a single panel of twelve curves cannot be read).
+#[derive(Debug, Clone)]
+pub struct GridFigure {
+    /// Title.
+    pub title: String,
+    /// Label of the x axes (with units).
+    pub x_label: String,
+    /// Label of the y axes (with units).
+    pub y_label: String,
+    /// Logarithmic x axes.
+    pub log_x: bool,
+    /// Logarithmic y axes.
+    pub log_y: bool,
+    /// The x range of every panel (e.g. from 1/segment to the Nyquist frequency); None: the
+    /// data's.
+    pub x_range: Option<(f64, f64)>,
+    /// Columns of the grid (rows follow from the panel count).
+    pub columns: usize,
+    /// Panels, row by row.
+    pub panels: Vec<GridPanel>,
+    /// Size in pixels.
+    pub size: (u32, u32),
+}
+
+impl GridFigure {
+    /// (rows, columns) of the grid.
+    pub fn grid(&self) -> (usize, usize) {
+        let c = self.columns.max(1);
+        (self.panels.len().div_ceil(c), c)
+    }
+
+    /// The figure's legend: each label once, in the order of first appearance.
+    pub fn legend(&self) -> Vec<LegendEntry> {
+        let mut out: Vec<LegendEntry> = vec![];
+        for c in self.panels.iter().flat_map(|p| &p.curves) {
+            if !out.iter().any(|e| e.label == c.label) {
+                out.push(LegendEntry {
+                    label: c.label.clone(),
+                    colour: c.colour,
+                    dashed: c.dashed,
+                });
+            }
+        }
+        out
+    }
+
+    /// Draws into a PNG at `path` (atomically).
+    ///
+    /// # Errors
+    /// [`PlotError`] for no panel, a panel without a drawable data point, a size below
+    /// 100 × 100, or a drawing/writing failure.
+    pub fn write_png(&self, path: &Path) -> Result<(), PlotError> {
+        let err = |m: String| PlotError {
+            file: path.display().to_string(),
+            message: m,
+        };
+        if self.panels.is_empty() {
+            return Err(err("figure has no panel".into()));
+        }
+        let mut ranges = vec![];
+        for (k, p) in self.panels.iter().enumerate() {
+            let data: Vec<(f64, f64)> = p
+                .curves
+                .iter()
+                .filter(|c| !c.reference)
+                .flat_map(|c| drawable(&c.points, self.log_x, self.log_y))
+                .filter(|q| self.x_range.is_none_or(|(a, b)| q.0 >= a && q.0 <= b))
+                .collect();
+            if data.is_empty() {
+                return Err(err(format!("panel {k} ({}) has no point to draw", p.title)));
+            }
+            let x = match self.x_range {
+                Some(r) => r,
+                None => finite_range(data.iter().map(|q| q.0), self.log_x)
+                    .ok_or_else(|| err("no finite x value".into()))?,
+            };
+            let y = finite_range(data.iter().map(|q| q.1), self.log_y)
+                .ok_or_else(|| err("no finite y value".into()))?;
+            ranges.push((x, y));
+        }
+        let (rows, cols) = self.grid();
+        let legend = self.legend();
+        write_png_atomic(path, self.size, |root| {
+            let root = root
+                .titled(&self.title, ("sans-serif", 22))
+                .map_err(|e| e.to_string())?;
+            // The legend's strip: entries side by side, wrapped in rows of four.
+            let per_row = 4;
+            let strip = 10 + 20 * legend.len().div_ceil(per_row) as i32;
+            let (legend_area, grid) = root.split_vertically(strip);
+            let (w, _) = legend_area.dim_in_pixel();
+            let col_w = (w as i32 - 20) / per_row as i32;
+            for (i, e) in legend.iter().enumerate() {
+                let x = 20 + col_w * (i % per_row) as i32;
+                let y = 10 + 20 * (i / per_row) as i32;
+                legend_mark(&legend_area, (x, y), e)?;
+                legend_area
+                    .draw(&Text::new(
+                        e.label.clone(),
+                        (x + 30, y - 7),
+                        ("sans-serif", 14).into_font(),
+                    ))
+                    .map_err(|e| e.to_string())?;
+            }
+            let areas = grid.split_evenly((rows, cols));
+            for ((panel, area), &((x0, x1), (y0, y1))) in
+                self.panels.iter().zip(&areas).zip(&ranges)
+            {
+                let mut builder = ChartBuilder::on(area);
+                builder
+                    .caption(&panel.title, ("sans-serif", 16))
+                    .margin(10)
+                    .x_label_area_size(40)
+                    .y_label_area_size(70);
+                macro_rules! draw {
+                    ($chart:expr) => {{
+                        let mut chart = $chart.map_err(|e| e.to_string())?;
+                        let fx = |v: &f64| axis_label(*v, self.log_x, x0, x1);
+                        let fy = |v: &f64| axis_label(*v, self.log_y, y0, y1);
+                        chart
+                            .configure_mesh()
+                            .x_desc(&self.x_label)
+                            .y_desc(&self.y_label)
+                            .label_style(("sans-serif", 12))
+                            .x_label_formatter(&fx)
+                            .y_label_formatter(&fy)
+                            .draw()
+                            .map_err(|e| e.to_string())?;
+                        for c in &panel.curves {
+                            let inside = |q: &(f64, f64)| {
+                                q.0 >= x0 && q.0 <= x1 && (!c.reference || (q.1 >= y0 && q.1 <= y1))
+                            };
+                            let pts: Vec<(f64, f64)> = drawable(&c.points, self.log_x, self.log_y)
+                                .into_iter()
+                                .filter(inside)
+                                .collect();
+                            // One pixel wide: plotters joins thicker lines with unlimited
+                            // miters, which draw a noisy spectrum's sharp dips as spikes far
+                            // beyond the data (and out of the panel).
+                            let style = c.colour.stroke_width(1);
+                            if c.dashed {
+                                chart
+                                    .draw_series(DashedLineSeries::new(pts, 6, 4, style))
+                                    .map_err(|e| e.to_string())?;
+                            } else {
+                                chart
+                                    .draw_series(LineSeries::new(pts, style))
+                                    .map_err(|e| e.to_string())?;
+                            }
+                        }
+                    }};
+                }
+                match (self.log_x, self.log_y) {
+                    (false, false) => draw!(builder.build_cartesian_2d(x0..x1, y0..y1)),
+                    (true, false) => draw!(builder.build_cartesian_2d(log_axis(x0, x1), y0..y1)),
+                    (false, true) => draw!(builder.build_cartesian_2d(x0..x1, log_axis(y0, y1))),
                     (true, true) => {
                         draw!(builder.build_cartesian_2d(log_axis(x0, x1), log_axis(y0, y1)))
                     }
@@ -734,11 +1098,15 @@ impl ScatterChart {
             macro_rules! draw {
                 ($chart:expr) => {{
                     let mut chart = $chart.map_err(|e| e.to_string())?;
+                    let fx = |v: &f64| axis_label(*v, self.log_x, x0, x1);
+                    let fy = |v: &f64| axis_label(*v, self.log_y, y0, y1);
                     chart
                         .configure_mesh()
                         .x_desc(&self.x_label)
                         .y_desc(&self.y_label)
                         .label_style(("sans-serif", 14))
+                        .x_label_formatter(&fx)
+                        .y_label_formatter(&fy)
                         .draw()
                         .map_err(|e| e.to_string())?;
                     for (k, (g, p)) in self.groups.iter().zip(&groups).enumerate() {
@@ -993,6 +1361,96 @@ mod tests {
         assert!(sc.write_png(&p).is_err());
         assert!(!p.exists());
         assert!(snr_noise_curve(2.2, 0.0, 10.0).points.is_empty());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// Tick labels: integers without a decimal point, decimals as written, tiny sums of steps
+    /// as zero on a linear axis.
+    #[test]
+    fn tick_labels_read_as_written() {
+        assert_eq!(tick_label(20000.0), "20000");
+        assert_eq!(tick_label(0.5), "0.5");
+        assert_eq!(tick_label(-3.0), "-3");
+        assert_eq!(tick_label(0.1 + 0.2), "0.3");
+        assert_eq!(tick_label(-0.0), "0");
+        assert_eq!(tick_label(1e-5), "1e-5");
+        assert_eq!(tick_label(2e7), "2e7");
+        assert_eq!(axis_label(2.0816681711721685e-16, false, -0.6, 0.6), "0");
+        assert_eq!(axis_label(0.2 + 0.1, false, -0.6, 0.6), "0.3");
+        assert_eq!(axis_label(1e-9, true, 1e-10, 1.0), "1e-9");
+        assert_eq!(
+            integer_ticks([1.0, 2.0, 2.0].into_iter()),
+            Some(vec![1.0, 2.0])
+        );
+        assert_eq!(integer_ticks([0.0, 0.5].into_iter()), None);
+    }
+
+    /// The baselines' colours are all distinct (a palette that repeats drew two baselines
+    /// alike), and a series is drawn as its runs between missing points.
+    #[test]
+    fn colours_are_distinct_and_gaps_are_not_bridged() {
+        for i in 0..COLOURS.len() {
+            for j in 0..i {
+                assert_ne!(COLOURS[i], COLOURS[j], "colours {i} and {j}");
+            }
+        }
+        let r = runs(
+            &[
+                (0.0, 1.0),
+                (1.0, f64::NAN),
+                (2.0, 3.0),
+                (3.0, 4.0),
+                (4.0, f64::NAN),
+            ],
+            false,
+            false,
+        );
+        assert_eq!(r, vec![vec![(0.0, 1.0)], vec![(2.0, 3.0), (3.0, 4.0)]]);
+    }
+
+    /// A grid of six panels is 3 × 2, its legend lists each label once, and its PNG has the
+    /// requested size; a panel without data is an error.
+    #[test]
+    fn grid_figure_layout_and_size() {
+        let dir = tmp_dir("grid");
+        let curve = |label: &str, c: RGBColor, reference: bool| Curve {
+            label: label.into(),
+            points: (1..200).map(|k| (k as f64, 1.0 / (k * k) as f64)).collect(),
+            colour: c,
+            dashed: reference,
+            reference,
+        };
+        let panels: Vec<GridPanel> = (0..6)
+            .map(|b| GridPanel {
+                title: format!("baseline {b}"),
+                curves: vec![
+                    curve("POL", COLOURS[0], false),
+                    curve("residual", COLOURS[3], false),
+                    curve("∝ f⁻²", RGBColor(0, 0, 0), true),
+                ],
+            })
+            .collect();
+        let mut fig = GridFigure {
+            title: "t".into(),
+            x_label: "frequency (Hz)".into(),
+            y_label: "PSD (µm²/Hz)".into(),
+            log_x: true,
+            log_y: true,
+            x_range: Some((1.0, 199.0)),
+            columns: 2,
+            panels,
+            size: (900, 1000),
+        };
+        assert_eq!(fig.grid(), (3, 2));
+        let labels: Vec<String> = fig.legend().into_iter().map(|e| e.label).collect();
+        assert_eq!(labels, ["POL", "residual", "∝ f⁻²"]);
+        let p = dir.join("grid.png");
+        fig.write_png(&p).unwrap();
+        assert_eq!(png_size(&p), (900, 1000));
+        fig.panels.truncate(5);
+        assert_eq!(fig.grid(), (3, 2));
+        fig.panels[4].curves.retain(|c| c.reference);
+        assert!(fig.write_png(&p).is_err(), "a panel with only a reference");
         let _ = std::fs::remove_dir_all(&dir);
     }
 

@@ -1068,8 +1068,8 @@ fn replay_of_the_shipped_sample_writes_every_product() {
     ] {
         assert!(out.join(f).is_file(), "{f} missing");
     }
-    assert_eq!(png_size(&out.join("plots/psd.png")), (1000, 900));
-    assert_eq!(png_size(&out.join("plots/timeseries.png")), (1100, 1300));
+    assert_eq!(png_size(&out.join("plots/psd.png")), (1200, 1300));
+    assert_eq!(png_size(&out.join("plots/timeseries.png")), (1200, 2000));
     assert_eq!(png_size(&out.join("plots/residual_vs_snr.png")), (900, 700));
     // summary.json on disk is what --json printed.
     let disk: Value =
@@ -1204,6 +1204,123 @@ fn replay_of_the_shipped_sample_keeps_its_figures() {
         );
         assert_eq!(s["baselines"][b]["set_point"], "STEPS");
     }
+}
+
+/// Every file under `dir`, relative, sorted.
+fn tree(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
+    let mut out = vec![];
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.push(p.strip_prefix(dir).unwrap().to_path_buf());
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+/// `--tables minimal` (issue #17): no telemetry table, every other product byte for byte a
+/// full replay's (vis.oifits but for its DATE card, summary.json but for its products list,
+/// which says what was written).
+#[test]
+fn replay_tables_minimal_leaves_out_only_the_telemetry() {
+    let dir = tmpdir("replay-tables");
+    let full = replay_sample(&dir.join("full"), &[]);
+    let minimal = replay_sample(&dir.join("minimal"), &["--tables", "minimal"]);
+    let (a, b) = (tree(&dir.join("full")), tree(&dir.join("minimal")));
+    let telemetry = std::path::PathBuf::from("telemetry.parquet");
+    assert!(a.contains(&telemetry), "{a:?}");
+    assert!(!b.contains(&telemetry), "{b:?}");
+    let rest: Vec<_> = a.iter().filter(|f| **f != telemetry).cloned().collect();
+    assert_eq!(rest, b);
+    let without_date = |bytes: Vec<u8>| -> Vec<u8> {
+        let mut b = bytes;
+        for card in b.chunks_mut(80) {
+            if card.starts_with(b"DATE    =") {
+                card.fill(b' ');
+            }
+        }
+        b
+    };
+    for f in &b {
+        let (x, y) = (
+            std::fs::read(dir.join("full").join(f)).unwrap(),
+            std::fs::read(dir.join("minimal").join(f)).unwrap(),
+        );
+        match f.to_str().unwrap() {
+            "summary.json" => {}
+            "vis.oifits" => assert!(without_date(x) == without_date(y), "{f:?} differs"),
+            _ => assert!(x == y, "{f:?} differs"),
+        }
+    }
+    let products = |s: &Value| -> Vec<String> {
+        s["products"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|p| p.as_str().unwrap().to_string())
+            .collect()
+    };
+    let mut expected = products(&full);
+    expected.retain(|p| p != "telemetry.parquet");
+    assert_eq!(products(&minimal), expected);
+    assert!(products(&full).contains(&"telemetry.parquet".to_string()));
+    let strip = |s: &Value| {
+        let mut s = s.clone();
+        s.as_object_mut().unwrap().remove("products");
+        s
+    };
+    assert_eq!(strip(&full), strip(&minimal));
+    // CSV tables likewise.
+    let m = replay_sample(
+        &dir.join("csv"),
+        &["--tables", "minimal", "--format", "csv"],
+    );
+    assert!(!dir.join("csv/telemetry.csv").exists());
+    assert!(dir.join("csv/pol.csv").is_file());
+    assert!(!m["products"].to_string().contains("telemetry"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Faint data (issue #17): the POL PSD is NaN on every baseline (each segment holds a DIT
+/// without POL) but some residual spectra exist; `psd.png` is still drawn, with the residual.
+#[test]
+fn replay_of_faint_data_draws_the_residual_psd() {
+    let dir = tmpdir("replay-faint");
+    let rec = dir.join("faint.fits");
+    simulate_observation(&rec, &["--preset", "faint"]);
+    let s = replay_json(&rec, &dir.join("out"), &[]);
+    let psd = &s["psd"];
+    // The case of the issue: no POL spectrum at all.
+    assert_eq!(
+        psd["pol_segments"],
+        serde_json::json!([0, 0, 0, 0, 0, 0]),
+        "{psd}"
+    );
+    assert!(
+        psd["residual_segments"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|n| n.as_u64().unwrap() > 0),
+        "{psd}"
+    );
+    assert!(
+        s["products"].to_string().contains("plots/psd.png"),
+        "{}",
+        s["products"]
+    );
+    assert_eq!(png_size(&dir.join("out/plots/psd.png")), (1200, 1300));
+    assert_eq!(
+        png_size(&dir.join("out/plots/timeseries.png")),
+        (1200, 2000)
+    );
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// `--format csv` writes the per-DIT tables as CSV, with the same values as Parquet's summary;

@@ -473,11 +473,14 @@ fn pol_row(c: &mut Cols, d: &DitRecord, ctx: &RowContext) {
 struct PlotBuffer {
     every: usize,
     time: Vec<f64>,
+    pol_um: Vec<[f64; N_BASE]>,
+    res_um: Vec<[f64; N_BASE]>,
     phi: Vec<[f64; N_BASE]>,
     gd_um: Vec<[f64; N_BASE]>,
     snr: Vec<[f64; N_BASE]>,
     flux: Vec<[f64; N_TEL]>,
-    u_um: Vec<[f64; N_TEL]>,
+    rec_piezo_v: Vec<[f64; N_TEL]>,
+    piezo_v: Vec<[f64; N_TEL]>,
     state: Vec<f64>,
 }
 
@@ -632,11 +635,18 @@ impl Products {
         if d.index.is_multiple_of(self.plot.every) {
             let p = &mut self.plot;
             p.time.push(tm.time_s);
+            p.pol_um.push(pol_um);
+            p.res_um.push(res_um);
             p.phi.push(tm.phi);
             p.gd_um.push(tm.psi.map(|x| x * ctx.r_factor * um));
             p.snr.push(tm.snr);
             p.flux.push(tm.flux);
-            p.u_um.push(tm.u_piezo.map(|x| x * um));
+            p.rec_piezo_v.push(
+                d.recorded
+                    .and_then(|r| r.piezo_volts)
+                    .unwrap_or([f64::NAN; N_TEL]),
+            );
+            p.piezo_v.push(tm.piezo_volts);
             p.state.push(tm.state as i32 as f64);
         }
         if self.opts.keep_for_rerun {
@@ -1047,11 +1057,14 @@ impl Products {
         }
         let series = PlotSeries {
             time_s: &self.plot.time,
+            pol_um: &self.plot.pol_um,
+            res_um: &self.plot.res_um,
             phi: &self.plot.phi,
             gd_um: &self.plot.gd_um,
             snr: &self.plot.snr,
             flux: &self.plot.flux,
-            u_um: &self.plot.u_um,
+            rec_piezo_v: &self.plot.rec_piezo_v,
+            piezo_v: &self.plot.piezo_v,
             state: &self.plot.state,
         };
         let opts = &self.opts;
@@ -1100,7 +1113,13 @@ impl Products {
                     }
                     let mut plots = vec![];
                     if inputs.plots {
-                        plots.push(plots::write_psd(&plots_dir, &psd_pol, &psd_res)?);
+                        plots.push(plots::write_psd(
+                            &plots_dir,
+                            &psd_pol,
+                            &psd_res,
+                            &rows,
+                            opts.config.rate_hz,
+                        )?);
                         plots.push(plots::write_residual_vs_snr(
                             &plots_dir,
                             &rows,
