@@ -49,6 +49,30 @@ const PLOT_POINTS: usize = 4000;
 const TEL: [&str; N_TEL] = ["1", "2", "3", "4"];
 const TRI: [&str; N_TRI] = ["123", "124", "134", "234"];
 
+/// Which per-DIT tables a replay writes (`--tables`).
+///
+/// The telemetry table is most of a replay's size (161 MB of 206 MB for a 300 s exposure) and
+/// of what it moves through memory; a survey that keeps only the figures of its exposures can
+/// leave it out. Every other product is the same either way.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Tables {
+    /// POL, PSD, residual tables, OIFITS, plots and summary; no `telemetry` table.
+    Minimal,
+    /// Everything, the per-DIT `telemetry` table included (the default).
+    #[default]
+    Full,
+}
+
+impl Tables {
+    /// `minimal` or `full`, as the CLI and the batch's configuration hash spell it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Tables::Minimal => "minimal",
+            Tables::Full => "full",
+        }
+    }
+}
+
 /// Options of the products.
 pub struct ProductOptions {
     /// Staging directory.
@@ -72,6 +96,8 @@ pub struct ProductOptions {
     /// Keywords for the primary header of `vis.oifits` beyond the OIFITS ones: the provenance
     /// and the recording's `ESO` keywords ([`super::provenance`]).
     pub vis_keywords: Header,
+    /// Write the telemetry table ([`Tables::Full`]) or not.
+    pub tables: Tables,
 }
 
 /// Columns of a table built row by row: the same function names the columns once (`Spec`) and
@@ -450,11 +476,14 @@ fn pol_row(c: &mut Cols, d: &DitRecord, ctx: &RowContext) {
 struct PlotBuffer {
     every: usize,
     time: Vec<f64>,
+    pol_um: Vec<[f64; N_BASE]>,
+    res_um: Vec<[f64; N_BASE]>,
     phi: Vec<[f64; N_BASE]>,
     gd_um: Vec<[f64; N_BASE]>,
     snr: Vec<[f64; N_BASE]>,
     flux: Vec<[f64; N_TEL]>,
-    u_um: Vec<[f64; N_TEL]>,
+    rec_piezo_v: Vec<[f64; N_TEL]>,
+    piezo_v: Vec<[f64; N_TEL]>,
     state: Vec<f64>,
 }
 
@@ -533,13 +562,15 @@ impl Products {
     }
 
     fn dit_inner(&mut self, d: &DitRecord) -> Result<(), String> {
-        if self.telemetry.is_none() {
+        if self.pol.is_none() {
             self.ctx.has_sim = d.recorded.is_some_and(|r| r.sim_u_piezo.is_some());
             let open = |stem: &str, fill: fn(&mut Cols, &DitRecord, &RowContext), s: &Self| {
                 Streamed::new(&s.path(stem), s.opts.format, fill, d, &s.ctx)
                     .map_err(|e| e.full_text())
             };
-            self.telemetry = Some(open("telemetry", telemetry_row, self)?);
+            if self.opts.tables == Tables::Full {
+                self.telemetry = Some(open("telemetry", telemetry_row, self)?);
+            }
             self.pol = Some(open("pol", pol_row, self)?);
         }
         let ctx = &self.ctx;
@@ -607,11 +638,18 @@ impl Products {
         if d.index.is_multiple_of(self.plot.every) {
             let p = &mut self.plot;
             p.time.push(tm.time_s);
+            p.pol_um.push(pol_um);
+            p.res_um.push(res_um);
             p.phi.push(tm.phi);
             p.gd_um.push(tm.psi.map(|x| x * ctx.r_factor * um));
             p.snr.push(tm.snr);
             p.flux.push(tm.flux);
-            p.u_um.push(tm.u_piezo.map(|x| x * um));
+            p.rec_piezo_v.push(
+                d.recorded
+                    .and_then(|r| r.piezo_volts)
+                    .unwrap_or([f64::NAN; N_TEL]),
+            );
+            p.piezo_v.push(tm.piezo_volts);
             p.state.push(tm.state as i32 as f64);
         }
         if self.opts.keep_for_rerun {
@@ -1028,11 +1066,14 @@ impl Products {
         }
         let series = PlotSeries {
             time_s: &self.plot.time,
+            pol_um: &self.plot.pol_um,
+            res_um: &self.plot.res_um,
             phi: &self.plot.phi,
             gd_um: &self.plot.gd_um,
             snr: &self.plot.snr,
             flux: &self.plot.flux,
-            u_um: &self.plot.u_um,
+            rec_piezo_v: &self.plot.rec_piezo_v,
+            piezo_v: &self.plot.piezo_v,
             state: &self.plot.state,
         };
         let opts = &self.opts;
@@ -1081,7 +1122,13 @@ impl Products {
                     }
                     let mut plots = vec![];
                     if inputs.plots {
-                        plots.push(plots::write_psd(&plots_dir, &psd_pol, &psd_res)?);
+                        plots.push(plots::write_psd(
+                            &plots_dir,
+                            &psd_pol,
+                            &psd_res,
+                            &rows,
+                            opts.config.rate_hz,
+                        )?);
                         plots.push(plots::write_residual_vs_snr(
                             &plots_dir,
                             &rows,

@@ -6,6 +6,7 @@
 //! progress and prints the [`Summary`].
 
 use super::error::{bail, Context, Result};
+pub use super::observer::Tables;
 use super::observer::{ProductOptions, Products, RerunController, SummaryInputs};
 use super::provenance::{command_line_text, copy_eso_keywords, utc_now_iso, Provenance};
 use super::staging::Staging;
@@ -67,6 +68,8 @@ pub struct ReplayJob {
     pub command_line: Vec<String>,
     /// A P2VM older than this (days, before the recording) gets a note in the summary.
     pub p2vm_max_age_days: f64,
+    /// With [`Tables::Minimal`] no per-DIT telemetry table (most of a replay's bytes).
+    pub tables: Tables,
 }
 
 /// The default of [`ReplayJob::p2vm_max_age_days`]: a P2VM is taken in the afternoon of its
@@ -96,6 +99,7 @@ impl ReplayJob {
             checksum: ChecksumAlgorithm::Blake3,
             command_line: vec![],
             p2vm_max_age_days: DEFAULT_P2VM_MAX_AGE_DAYS,
+            tables: Tables::Full,
         }
     }
 }
@@ -610,6 +614,7 @@ pub fn run(job: &ReplayJob, progress: &mut dyn FnMut(usize, usize)) -> Result<Su
         layout: rec.layout().clone(),
         keep_for_rerun: job.controller.is_some(),
         vis_keywords,
+        tables: job.tables,
     })?;
     let algorithm = job.checksum;
     let checksums = std::thread::spawn(move || checksums(files, algorithm));
