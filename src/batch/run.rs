@@ -944,6 +944,7 @@ mod tests {
             plots: true,
             tables: Tables::Full,
             lock_timeout: Duration::from_secs(600),
+            command_line: vec!["gravity-ft".into(), "batch".into()],
         };
         let full = config_hash(&opts).unwrap();
         let mut h = blake3::Hasher::new();
