@@ -1089,7 +1089,11 @@ impl ScatterChart {
         let (y0, y1) = finite_range(all().map(|p| p.1), self.log_y)
             .ok_or_else(|| err("no finite y value".into()))?;
         write_png_atomic(path, self.size, |root| {
-            let mut builder = ChartBuilder::on(root);
+            // The legend in a column right of the data: the points of an exposure cluster
+            // where a legend in a corner would hide them.
+            let (w, _) = root.dim_in_pixel();
+            let (area, legend_area) = root.split_horizontally(w as i32 - 230);
+            let mut builder = ChartBuilder::on(&area);
             builder
                 .caption(&self.title, ("sans-serif", 22))
                 .margin(15)
@@ -1131,14 +1135,6 @@ impl ScatterChart {
                                 PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2))
                             });
                     }
-                    chart
-                        .configure_series_labels()
-                        .position(SeriesLabelPosition::UpperRight)
-                        .background_style(WHITE.mix(0.8))
-                        .border_style(BLACK)
-                        .label_font(("sans-serif", 14))
-                        .draw()
-                        .map_err(|e| e.to_string())?;
                 }};
             }
             match (self.log_x, self.log_y) {
@@ -1149,6 +1145,22 @@ impl ScatterChart {
                     draw!(builder.build_cartesian_2d(log_axis(x0, x1), log_axis(y0, y1)))
                 }
             }
+            let mut entries: Vec<LegendEntry> = self
+                .groups
+                .iter()
+                .enumerate()
+                .map(|(k, g)| LegendEntry::line(&g.label, COLOURS[k % COLOURS.len()]))
+                .collect();
+            entries.extend(self.curves.iter().enumerate().map(|(k, g)| LegendEntry {
+                label: g.label.clone(),
+                colour: if k % 2 == 0 {
+                    RGBColor(51, 51, 51)
+                } else {
+                    RGBColor(153, 153, 153)
+                },
+                dashed: false,
+            }));
+            draw_legend(&legend_area, &entries, 50)?;
             Ok(())
         })
     }
