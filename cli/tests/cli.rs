@@ -3,6 +3,8 @@
 //! and the output policy of DESIGN.md §7 (`--json` on stdout, human text on stderr, errors with a
 //! message and a non-zero exit, never a panic).
 
+mod common;
+
 use serde_json::Value;
 use std::process::{Command, Output};
 
@@ -1238,15 +1240,6 @@ fn replay_tables_minimal_leaves_out_only_the_telemetry() {
     assert!(!b.contains(&telemetry), "{b:?}");
     let rest: Vec<_> = a.iter().filter(|f| **f != telemetry).cloned().collect();
     assert_eq!(rest, b);
-    let without_date = |bytes: Vec<u8>| -> Vec<u8> {
-        let mut b = bytes;
-        for card in b.chunks_mut(80) {
-            if card.starts_with(b"DATE    =") {
-                card.fill(b' ');
-            }
-        }
-        b
-    };
     for f in &b {
         let (x, y) = (
             std::fs::read(dir.join("full").join(f)).unwrap(),
@@ -1254,7 +1247,11 @@ fn replay_tables_minimal_leaves_out_only_the_telemetry() {
         );
         match f.to_str().unwrap() {
             "summary.json" => {}
-            "vis.oifits" => assert!(without_date(x) == without_date(y), "{f:?} differs"),
+            // The command line differs (`--tables minimal`, OUTDIR): provenance only.
+            "vis.oifits" => assert!(
+                common::fits_without_provenance(&x) == common::fits_without_provenance(&y),
+                "{f:?} differs"
+            ),
             _ => assert!(x == y, "{f:?} differs"),
         }
     }
@@ -1270,9 +1267,13 @@ fn replay_tables_minimal_leaves_out_only_the_telemetry() {
     expected.retain(|p| p != "telemetry.parquet");
     assert_eq!(products(&minimal), expected);
     assert!(products(&full).contains(&"telemetry.parquet".to_string()));
+    // Beyond the products list, only the provenance differs (the command line, when).
     let strip = |s: &Value| {
         let mut s = s.clone();
-        s.as_object_mut().unwrap().remove("products");
+        let o = s.as_object_mut().unwrap();
+        for k in ["products", "command_line", "started", "host"] {
+            o.remove(k);
+        }
         s
     };
     assert_eq!(strip(&full), strip(&minimal));
