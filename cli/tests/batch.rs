@@ -485,6 +485,12 @@ fn a_night_in_one_command_equals_the_standalone_subcommands() {
     let again = batch_json(&d, &[]);
     assert_eq!(again["ran"], 0, "{again}");
     assert_eq!(again["done"], 15);
+    // The same data by another path (inputs are compared by content): still nothing to do.
+    let other = ok_json(
+        &d,
+        &["--json", "batch", "./night.mcap", "-o", "./OUT", "-q"],
+    );
+    assert_eq!(other["ran"], 0, "{other}");
     // Another configuration (here --with-ar) is another hash: the observations are redone,
     // each with a second replay through the model fitted on it.
     let with = batch_json(&d, &["--with-ar"]);

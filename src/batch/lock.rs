@@ -67,14 +67,17 @@ fn read_info(path: &Path) -> Option<LockInfo> {
     serde_json::from_str(&text).ok()
 }
 
+/// Create the lock file with its content at once: written to a sibling, then hard-linked to
+/// `path` (which fails when `path` exists), so a lock file is never seen empty or half-written.
 fn write_new(path: &Path, info: &LockInfo) -> std::io::Result<()> {
-    use std::io::Write;
-    let mut f = std::fs::OpenOptions::new()
-        .write(true)
-        .create_new(true)
-        .open(path)?;
-    f.write_all(serde_json::to_string(info).unwrap_or_default().as_bytes())?;
-    f.sync_all()
+    // Threads of one batch share its pid and run id: a counter keeps their drafts apart.
+    static DRAFT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = DRAFT.fetch_add(1, Ordering::Relaxed);
+    let tmp = path.with_extension(format!("new.{}.{}.{n}", info.pid, info.run));
+    std::fs::write(&tmp, serde_json::to_string(info).unwrap_or_default())?;
+    let linked = std::fs::hard_link(&tmp, path);
+    let _ = std::fs::remove_file(&tmp);
+    linked
 }
 
 /// Replace the lock file's content atomically (write a sibling, rename over).

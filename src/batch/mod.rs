@@ -54,7 +54,15 @@ pub fn atomic_write(path: &std::path::Path, bytes: &[u8]) -> Result<(), BatchErr
         .file_name()
         .map(|n| n.to_string_lossy().to_string())
         .unwrap_or_default();
-    let tmp = path.with_file_name(format!(".{name}.{}.tmp", std::process::id()));
+    // Unique across hosts sharing OUT (two pods are both process 1): host, process, time.
+    let stamp = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos());
+    let tmp = path.with_file_name(format!(
+        ".{name}.{}-{}-{stamp}.tmp",
+        lock::host_name(),
+        std::process::id()
+    ));
     let write = || -> std::io::Result<()> {
         let mut f = std::fs::File::create(&tmp)?;
         f.write_all(bytes)?;

@@ -137,7 +137,8 @@ pub fn scan(inputs: &[PathBuf], exclude: Option<&Path>) -> Result<Inventory, sup
 /// PIEZOTF nearest to them.
 #[derive(Debug, Clone)]
 pub struct CalibSet {
-    /// Its name, unique in its night (`set1_000512_909Hz`).
+    /// Its name, unique in its night: its first exposure's time, rate and a hash of its setup
+    /// (`set_210000_909Hz_3fa2c1`).
     pub id: String,
     /// Night.
     pub night: String,
@@ -219,46 +220,44 @@ pub fn plan(inv: Inventory) -> Plan {
         ignored,
     } = inv;
     let mut not_reduced = vec![];
-    // The first of each identity is the exposure; a later one that is the same exposure (the
-    // same file given twice, or copied into two folders: same role, frames, start and setup)
-    // is a duplicate. Two different exposures that share a name (files written without their
-    // own ARCFILE) are both kept, the later one's identity suffixed with its place.
-    let mut seen: BTreeMap<String, usize> = BTreeMap::new();
+    // An exposure that is the same as an earlier one of its name (the same file given twice,
+    // or copied into two folders: same role, frames, start and setup) is a duplicate.
+    // Different exposures that share a name (files written without their own ARCFILE) are all
+    // kept, each identity suffixed with a hash of its place, so that batches given the inputs
+    // in another order name them alike.
+    let mut by_name: BTreeMap<String, Vec<usize>> = BTreeMap::new();
     let mut unique = vec![];
     for i in 0..exposures.len() {
         let same = |a: &ExposureMeta, b: &ExposureMeta| {
             a.role == b.role && a.n_frames == b.n_frames && a.start == b.start && a.setup == b.setup
         };
-        if let Some(&first) = seen.get(&exposures[i].identity) {
-            if same(&exposures[first], &exposures[i]) {
-                not_reduced.push((
-                    i,
-                    format!(
-                        "a duplicate of {} ({})",
-                        exposures[first].source, exposures[i].identity
-                    ),
-                ));
-                continue;
-            }
-            let e = &exposures[i];
-            let place = match e.source.exposure {
-                Some(k) => format!("{k:03}"),
-                None => e
-                    .source
-                    .path
-                    .file_stem()
-                    .map_or("x".into(), |s| s.to_string_lossy().to_string()),
-            };
-            let mut id = super::exposure::file_safe(&format!("{}_{place}", e.identity));
-            let mut n = 1;
-            while seen.contains_key(&id) {
-                n += 1;
-                id = super::exposure::file_safe(&format!("{}_{place}-{n}", e.identity));
-            }
-            exposures[i].identity = id;
+        let name = exposures[i].identity.clone();
+        let earlier = by_name.entry(name.clone()).or_default();
+        if let Some(&first) = earlier
+            .iter()
+            .find(|&&k| same(&exposures[k], &exposures[i]))
+        {
+            not_reduced.push((
+                i,
+                format!("a duplicate of {} ({name})", exposures[first].source),
+            ));
+            continue;
         }
-        seen.insert(exposures[i].identity.clone(), i);
+        earlier.push(i);
         unique.push(i);
+    }
+    for members in by_name.values().filter(|m| m.len() > 1) {
+        for &i in members {
+            let e = &exposures[i];
+            let place = e
+                .source
+                .path
+                .canonicalize()
+                .unwrap_or_else(|_| e.source.path.clone());
+            let h = blake3::hash(format!("{}#{:?}", place.display(), e.source.exposure).as_bytes());
+            exposures[i].identity =
+                super::exposure::file_safe(&format!("{}_{}", e.identity, &h.to_hex()[..8]));
+        }
     }
     let by_time = |list: &mut Vec<usize>| {
         list.sort_by(|&a, &b| {
@@ -290,7 +289,6 @@ pub fn plan(inv: Inventory) -> Plan {
         }
     }
     let mut sets: Vec<CalibSet> = vec![];
-    let mut count_in_night: BTreeMap<String, usize> = BTreeMap::new();
     for ((night, setup), (mut cals, piezos)) in groups {
         by_time(&mut cals);
         let mut chunks: Vec<Vec<usize>> = vec![];
@@ -312,8 +310,6 @@ pub fn plan(inv: Inventory) -> Plan {
             chunks.push(vec![]);
         }
         for members in chunks {
-            let n = count_in_night.entry(night.clone()).or_insert(0);
-            *n += 1;
             let first = members.first().or(piezos.first()).copied();
             let time = first
                 .and_then(|f| exposures[f].start)
@@ -333,7 +329,13 @@ pub fn plan(inv: Inventory) -> Plan {
                 })
             });
             sets.push(CalibSet {
-                id: format!("set{n}_{time}_{}Hz", setup.rate_hz),
+                // Named by what it is (its first exposure's time, its setup), not by a count,
+                // so that another input of the night does not rename it.
+                id: format!(
+                    "set_{time}_{}Hz_{}",
+                    setup.rate_hz,
+                    &blake3::hash(format!("{setup:?}").as_bytes()).to_hex()[..6]
+                ),
                 night: night.clone(),
                 setup: setup.clone(),
                 missing: missing_roles(&roles),
@@ -445,35 +447,54 @@ mod tests {
         }
     }
 
-    /// The same exposure twice is a duplicate; two exposures sharing a name are both kept.
+    /// The same exposure twice is a duplicate (of the first, or of a later namesake); different
+    /// exposures sharing a name are all kept, named by their place whatever the order.
     #[test]
     fn duplicates_and_namesakes() {
-        let inv = Inventory {
-            exposures: vec![
-                meta("a/obs.fits", "GRAVI.X", BatchRole::Object, 900, 0),
-                meta("b/obs.fits", "GRAVI.X", BatchRole::Object, 900, 0),
-                meta("c/other.fits", "GRAVI.X", BatchRole::Object, 1800, 0),
-                meta(
-                    "d/dark.fits",
-                    "GRAVI.X",
-                    BatchRole::Calibration(Role::Dark),
-                    900,
-                    0,
-                ),
-            ],
+        let a = meta("a/obs.fits", "GRAVI.X", BatchRole::Object, 900, 0);
+        let b = meta("b/obs.fits", "GRAVI.X", BatchRole::Object, 1800, 0);
+        let dup_a = meta("c/obs.fits", "GRAVI.X", BatchRole::Object, 900, 0);
+        let dup_b = meta("d/obs.fits", "GRAVI.X", BatchRole::Object, 1800, 0);
+        let dark = meta(
+            "e/dark.fits",
+            "GRAVI.X",
+            BatchRole::Calibration(Role::Dark),
+            900,
+            0,
+        );
+        let alone = meta("f/one.fits", "GRAVI.Y", BatchRole::Object, 900, 0);
+        let p = plan(Inventory {
+            exposures: vec![a.clone(), b.clone(), dup_a, dup_b, dark, alone],
             ..Inventory::default()
-        };
-        let p = plan(inv);
+        });
         let ids: Vec<&str> = p.exposures.iter().map(|e| e.identity.as_str()).collect();
-        assert_eq!(ids, ["GRAVI.X", "GRAVI.X", "GRAVI.X_other", "GRAVI.X_dark"]);
-        assert_eq!(p.not_reduced.len(), 1);
-        assert_eq!(p.not_reduced[0].0, 1);
+        for k in [0, 1, 4] {
+            assert!(
+                ids[k].starts_with("GRAVI.X_") && ids[k].len() == "GRAVI.X_".len() + 8,
+                "{ids:?}"
+            );
+        }
+        assert!(
+            ids[0] != ids[1] && ids[1] != ids[4] && ids[0] != ids[4],
+            "{ids:?}"
+        );
+        assert_eq!(ids[5], "GRAVI.Y", "a name of its own is kept as it is");
+        let dups: Vec<usize> = p.not_reduced.iter().map(|(i, _)| *i).collect();
+        assert_eq!(dups, [2, 3], "{:?}", p.not_reduced);
         assert!(p.not_reduced[0].1.contains("a duplicate of a/obs.fits"));
-        assert_eq!(p.observations.len(), 2);
+        assert!(p.not_reduced[1].1.contains("a duplicate of b/obs.fits"));
+        assert_eq!(p.observations.len(), 3);
+        // The order of the inputs does not change the names.
+        let q = plan(Inventory {
+            exposures: vec![b, a],
+            ..Inventory::default()
+        });
+        assert_eq!(q.exposures[0].identity, ids[1]);
+        assert_eq!(q.exposures[1].identity, ids[0]);
         // No complete set: the observations say why.
         for o in &p.observations {
             let why = o.set.as_ref().unwrap_err();
-            assert!(why.contains("set1_"), "{why}");
+            assert!(why.contains("set_"), "{why}");
             assert!(why.contains("lacks FLAT beam 1"), "{why}");
         }
     }

@@ -215,9 +215,18 @@ fn read_key(path: &Path) -> Option<Key> {
 
 /// True when the unit's key says it was made from these inputs and configuration and its
 /// products are all there.
+/// The inputs are the same when their roles and contents are: a path spelled otherwise (from
+/// another working directory, with `./`) names the same data.
+fn same_inputs(a: &[Checksum], b: &[Checksum]) -> bool {
+    a.len() == b.len()
+        && a.iter()
+            .zip(b)
+            .all(|(x, y)| x.role == y.role && x.digest == y.digest)
+}
+
 fn is_done(out: &Path, key_path: &Path, checksums: &[Checksum], hash: &str) -> Option<Key> {
     let key = read_key(key_path)?;
-    (key.checksums == checksums
+    (same_inputs(&key.checksums, checksums)
         && key.config_hash == hash
         && key.products.iter().all(|p| out.join(p).exists()))
     .then_some(key)
@@ -406,6 +415,11 @@ impl Ctx<'_> {
             }
             Err(e) => notes.push(e),
         }
+        // A failure that could go away (calibrate or identify-piezo failing on what they had:
+        // an I/O error, a full disk) leaves the set without its key, so that a rerun tries
+        // again; what cannot change (an incomplete set, no PIEZOTF) is recorded as done.
+        let p2vm_failed = set.complete() && !products.contains(&rel(out, &p2vm));
+        let piezo_failed = set.piezo.is_some() && !products.contains(&rel(out, &piezo));
         let key = Key {
             checksums,
             config_hash: self.config_hash.clone(),
@@ -416,9 +430,11 @@ impl Ctx<'_> {
         if lock.lost() {
             return failed("another batch took this set's lock over".into());
         }
-        let text = serde_json::to_string_pretty(&key).unwrap_or_default() + "\n";
-        if let Err(e) = atomic_write(&key_path, text.as_bytes()) {
-            return failed(e.to_string());
+        if !(p2vm_failed || piezo_failed) {
+            let text = serde_json::to_string_pretty(&key).unwrap_or_default() + "\n";
+            if let Err(e) = atomic_write(&key_path, text.as_bytes()) {
+                return failed(e.to_string());
+            }
         }
         drop(lock);
         from_key(key, true)
@@ -433,18 +449,29 @@ impl Ctx<'_> {
         }
         let dir = self.opts.output.join(&e.night).join("sky");
         let path = dir.join(format!("{}.fits", e.identity));
-        if path.is_file() {
+        // Reused only while its night log is the one it came from (a log re-downloaded or
+        // completed is extracted again): the source's checksum is kept beside it.
+        let source = self.sums.of("sky", &e.source.path, &self.opts.output)?;
+        let stamp = dir.join(format!("{}.source", e.identity));
+        let current = || {
+            path.is_file()
+                && std::fs::read_to_string(&stamp).is_ok_and(|d| d.trim() == source.digest)
+        };
+        if current() {
             return Ok(path);
         }
         std::fs::create_dir_all(&dir).map_err(|x| format!("{}: {x}", dir.display()))?;
         let lock = self.lock_or_wait(
             &self.lock_path(&e.night, &format!("sky-{}", e.identity)),
-            &|| path.is_file(),
+            &current,
         )?;
         if lock.is_some() {
             remove_leftovers(&dir, &format!("{}.fits.", e.identity));
+            remove_leftovers(&dir, &format!("{}.source.", e.identity));
             let mut rec = e.source.open().map_err(|x| x.to_string())?;
             crate::io::fits::write_recording(rec.as_mut(), &path, true)
+                .map_err(|x| x.to_string())?;
+            atomic_write(&stamp, format!("{}\n", source.digest).as_bytes())
                 .map_err(|x| x.to_string())?;
         }
         Ok(path)
@@ -512,6 +539,9 @@ impl Ctx<'_> {
             .map(|p| rel(out, &dir.join(p)))
             .collect();
         let mut notes = vec![];
+        if lock.lost() {
+            return Err("another batch took this exposure's lock over".into());
+        }
         // The atmosphere: 40 s windows every 5 s, shortened to the exposure.
         let ar = dir.join("ar.fits");
         let mut job = AtmosphereJob::new(dir.join("pol.parquet"), ar.clone());
@@ -640,6 +670,15 @@ pub fn run(
             return Err(BatchError::Output {
                 path: out.clone(),
                 message: format!("its directory {} does not exist", parent.display()),
+            });
+        }
+    }
+    // An input that does not exist stops the batch before anything is written.
+    for input in &opts.inputs {
+        if let Err(e) = std::fs::metadata(input) {
+            return Err(BatchError::Input {
+                path: input.clone(),
+                message: e.to_string(),
             });
         }
     }
@@ -884,7 +923,8 @@ pub fn run(
             products: vec![],
             dits: 0,
             wall_s: 0.0,
-            ran: true,
+            // Nothing was made: a rerun finds it failed again.
+            ran: false,
         });
     }
     entries.sort_by(|a, b| {

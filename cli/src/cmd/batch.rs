@@ -192,6 +192,16 @@ pub fn run(args: &BatchArgs, global: &Global) -> Result<bool> {
             e.message
         ));
     }
+    if report.manifest.entries.is_empty() {
+        text.push_str(&format!(
+            "note: no exposure found in {} (night logs .mcap, FITS .fits, folders of them)\n",
+            args.inputs
+                .iter()
+                .map(|p| p.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ));
+    }
     output::human(&text);
     if global.json {
         output::json(&report)?;
