@@ -73,7 +73,8 @@ fn write_new(path: &Path, info: &LockInfo) -> std::io::Result<()> {
     // Threads of one batch share its pid and run id: a counter keeps their drafts apart.
     static DRAFT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
     let n = DRAFT.fetch_add(1, Ordering::Relaxed);
-    let tmp = path.with_extension(format!("new.{}.{}.{n}", info.pid, info.run));
+    let tag = &blake3::hash(info.run.as_bytes()).to_hex()[..8];
+    let tmp = path.with_extension(format!("new{tag}{n}.{}", info.pid));
     std::fs::write(&tmp, serde_json::to_string(info).unwrap_or_default())?;
     let linked = std::fs::hard_link(&tmp, path);
     let _ = std::fs::remove_file(&tmp);
@@ -225,6 +226,41 @@ impl Drop for Lock {
     }
 }
 
+/// Remove from the lock folder `dir` the drafts and set-aside copies (`*.new…`, `*.beat.PID`,
+/// `*.stale.PID`) that killed processes left. These live for milliseconds, so one older than a
+/// minute is a leftover whatever host wrote it (process ids mean nothing across hosts);
+/// lock files themselves (`*.lock`) are never touched here.
+pub fn sweep(dir: &Path) {
+    sweep_older_than(dir, Duration::from_secs(60));
+}
+
+fn sweep_older_than(dir: &Path, age: Duration) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().to_string();
+        if name.ends_with(".lock") {
+            continue;
+        }
+        let Some((stem, pid)) = name.rsplit_once('.') else {
+            continue;
+        };
+        let kind = stem.rsplit_once('.').map_or("", |(_, k)| k);
+        let transient = pid.bytes().all(|b| b.is_ascii_digit())
+            && (kind == "beat" || kind == "stale" || kind.starts_with("new"));
+        let old = e
+            .metadata()
+            .and_then(|m| m.modified())
+            .ok()
+            .and_then(|t| t.elapsed().ok())
+            .is_some_and(|a| a >= age);
+        if transient && old {
+            let _ = std::fs::remove_file(e.path());
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -285,6 +321,32 @@ mod tests {
         let b = Lock::acquire(&p, "run-b", Duration::from_secs(10)).unwrap();
         assert_eq!(read_info(&p).unwrap().run, "run-b");
         drop(b);
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    #[test]
+    fn leftovers_are_swept_and_locks_kept() {
+        let d = dir("sweep");
+        for name in [
+            "a.new1f2e3d4c0.77",
+            "a.beat.77",
+            "a.stale.77",
+            "a.lock",
+            "a.b.lock",
+            "notes.txt",
+        ] {
+            std::fs::write(d.join(name), b"x").unwrap();
+        }
+        // Fresh ones may belong to a live process (of any host): kept.
+        sweep(&d);
+        assert_eq!(std::fs::read_dir(&d).unwrap().count(), 6);
+        sweep_older_than(&d, Duration::ZERO);
+        let mut left: Vec<String> = std::fs::read_dir(&d)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+            .collect();
+        left.sort();
+        assert_eq!(left, ["a.b.lock", "a.lock", "notes.txt"]);
         std::fs::remove_dir_all(&d).unwrap();
     }
 

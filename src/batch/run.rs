@@ -686,6 +686,7 @@ pub fn run(
         path: out.clone(),
         message: e.to_string(),
     })?;
+    super::lock::sweep(&out.join(".locks"));
     let hash = config_hash(opts)?;
     let plan = plan(scan(&opts.inputs, Some(out))?);
     let ex = &plan.exposures;

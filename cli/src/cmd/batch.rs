@@ -99,9 +99,17 @@ pub struct BatchArgs {
 pub fn run(args: &BatchArgs, global: &Global) -> Result<bool> {
     let shard = match args.shard {
         Some(s) => s,
-        None => Shard::from_env(|k| std::env::var(k).ok(), args.shards)
+        None => match Shard::from_env(|k| std::env::var(k).ok(), args.shards)
             .map_err(anyhow::Error::msg)?
-            .unwrap_or(Shard::ALL),
+        {
+            Some(s) => s,
+            // --shards without the index it goes with would make every pod do everything.
+            None if args.shards.is_some() => anyhow::bail!(
+                "--shards is for a Kubernetes Indexed Job, whose JOB_COMPLETION_INDEX is not \
+                 set here: give --shard i/n"
+            ),
+            None => Shard::ALL,
+        },
     };
     let jobs = args
         .jobs
