@@ -6,7 +6,7 @@
 
 mod common;
 
-use common::fits_without_provenance;
+use common::{files, fits_without_provenance};
 use serde_json::Value;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -101,27 +101,6 @@ fn batch_output(dir: &Path, extra: &[&str]) -> Output {
     let mut args = vec!["batch", "night.mcap", "-o", "OUT", "-q"];
     args.extend_from_slice(extra);
     run_in(dir, &args)
-}
-
-/// Every file under `dir` (the locks left out), relative.
-fn files(dir: &Path) -> Vec<PathBuf> {
-    let mut out = vec![];
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.file_name().unwrap() == ".locks" {
-                continue;
-            }
-            if p.is_dir() {
-                stack.push(p);
-            } else {
-                out.push(p.strip_prefix(dir).unwrap().to_path_buf());
-            }
-        }
-    }
-    out.sort();
-    out
 }
 
 /// Roles of inputs that are themselves products of the run (`calib/<set>/p2vm.fits`,

@@ -1210,20 +1210,7 @@ fn replay_of_the_shipped_sample_keeps_its_figures() {
 
 /// Every file under `dir`, relative, sorted.
 fn tree(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
-    let mut out = vec![];
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                stack.push(p);
-            } else {
-                out.push(p.strip_prefix(dir).unwrap().to_path_buf());
-            }
-        }
-    }
-    out.sort();
-    out
+    common::files(dir)
 }
 
 /// `--tables minimal` (issue #17): no telemetry table, every other product byte for byte a

@@ -1,4 +1,7 @@
-//! What the CLI's test crates share: comparing two runs' products without their provenance.
+//! What the CLI's test crates share: walking an output tree, comparing two runs' products
+//! without their provenance.
+
+use std::path::{Path, PathBuf};
 
 /// The same products' `ESO PRO CATG`, as `CALn CATG` names them in a product's header.
 pub const PRODUCT_CATGS: [&str; 3] = ["P2VM", "PIEZO_FIT", "AR_FIT"];
@@ -81,5 +84,26 @@ pub fn fits_without_provenance(bytes: &[u8]) -> Vec<u8> {
         out.extend_from_slice(&bytes[pos..pos + data]);
         pos += data.div_ceil(BLOCK) * BLOCK;
     }
+    out
+}
+
+/// Every file under `dir` (the locks left out), relative.
+pub fn files(dir: &Path) -> Vec<PathBuf> {
+    let mut out = vec![];
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.file_name().unwrap() == ".locks" {
+                continue;
+            }
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.push(p.strip_prefix(dir).unwrap().to_path_buf());
+            }
+        }
+    }
+    out.sort();
     out
 }
