@@ -459,6 +459,56 @@ fn a_night_in_one_command_equals_the_standalone_subcommands() {
         .as_str()
         .unwrap()
         .contains("window shortened from 40 s"));
+    // Exposure by exposure: the night's other observation alike.
+    ok_json(
+        &d,
+        &[
+            "--json",
+            "replay",
+            "night.mcap",
+            "--exposure",
+            "15",
+            "--p2vm",
+            "p2vm.fits",
+            "--piezo",
+            "piezo.fits",
+            "--dark",
+            "sky.fits",
+            "-o",
+            "r15",
+            "-q",
+        ],
+    );
+    ok_json(
+        &d,
+        &[
+            "--json",
+            "fit-atmosphere",
+            "r15/pol.parquet",
+            "--window",
+            "0",
+            "-o",
+            "r15-ar.fits",
+        ],
+    );
+    let outdir15 = d.join("OUT").join(nightname).join(
+        obs.iter().find(|e| e["exposure"] == 15).unwrap()["identity"]
+            .as_str()
+            .unwrap(),
+    );
+    for (a, b) in [
+        ("r15/telemetry.parquet", "telemetry.parquet"),
+        ("r15/pol.parquet", "pol.parquet"),
+        ("r15/psd.parquet", "psd.parquet"),
+        ("r15/residuals.parquet", "residuals.parquet"),
+        ("r15/residuals.csv", "residuals.csv"),
+        ("r15-ar.parquet", "ar.parquet"),
+    ] {
+        assert!(
+            std::fs::read(d.join(a)).unwrap() == std::fs::read(outdir15.join(b)).unwrap(),
+            "exposure 15, {b}: batch and the standalone subcommands differ"
+        );
+    }
 
     // Run again: nothing to do, the same manifest entries.
     let again = batch_json(&d, &[]);

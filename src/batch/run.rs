@@ -851,19 +851,25 @@ pub fn run(
 
     // The manifest: this shard's entries.
     let mut entries: Vec<Entry> = obs_entries;
-    let set_of = |i: usize| {
-        plan.sets
-            .iter()
-            .position(|s| s.members.contains(&i) || s.piezo == Some(i))
-    };
+    // Looked up once per exposure: an archive has thousands.
+    let observed: std::collections::HashSet<usize> =
+        plan.observations.iter().map(|o| o.exposure).collect();
+    let not_reduced: HashMap<usize, &String> =
+        plan.not_reduced.iter().map(|(k, why)| (*k, why)).collect();
+    let mut set_of: HashMap<usize, usize> = HashMap::new();
+    for (s, set) in plan.sets.iter().enumerate() {
+        for &m in set.members.iter().chain(set.piezo.iter()) {
+            set_of.entry(m).or_insert(s);
+        }
+    }
     for (i, e) in ex.iter().enumerate() {
-        if !owns_exposure(i) || plan.observations.iter().any(|o| o.exposure == i) {
+        if !owns_exposure(i) || observed.contains(&i) {
             continue;
         }
         let mut en = entry(e, &hash);
-        if let Some((_, why)) = plan.not_reduced.iter().find(|(k, _)| *k == i) {
-            en.message = why.clone();
-        } else if let Some(s) = set_of(i) {
+        if let Some(why) = not_reduced.get(&i) {
+            en.message = (*why).clone();
+        } else if let Some(&s) = set_of.get(&i) {
             let set = &plan.sets[s];
             en.calib_set = Some(set.id.clone());
             let so = &set_outcomes[&s];

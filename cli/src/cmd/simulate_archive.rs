@@ -96,9 +96,16 @@ pub fn run(args: &SimulateArgs, global: &Global) -> Result<()> {
             let stem = start.arcfile_stem();
             let label = format!("{} {} {}", night.name, e.label, e.index);
             let (file, truth, exposure_in_file, opdc) = match (&mut writer, e.fault) {
-                (Some(w), None) => {
+                (Some(w), fault) => {
+                    // A damaged exposure is a one-exposure night log of its own (damaged
+                    // below), so that the rest of its night stays readable.
+                    let own_file = dir.join(format!("{stem}.mcap"));
+                    let mut own = match fault {
+                        Some(_) => Some(NightLogWriter::create(&own_file, args.force)?),
+                        None => None,
+                    };
                     let (opdc, t) = night_exposure(
-                        w,
+                        own.as_mut().unwrap_or(w),
                         e.scenario,
                         &cfg,
                         e.seed,
@@ -107,33 +114,24 @@ pub fn run(args: &SimulateArgs, global: &Global) -> Result<()> {
                         args.quiet,
                         &label,
                     )?;
-                    truths.push(t);
-                    in_log += 1;
-                    (
-                        night_file.clone(),
-                        night_truth.clone(),
-                        Some(in_log - 1),
-                        opdc,
-                    )
-                }
-                (Some(_), Some(_)) => {
-                    // A one-exposure night log of its own, damaged below.
-                    let f = dir.join(format!("{stem}.mcap"));
-                    let tp = dir.join(format!("{stem}.truth.fits"));
-                    let mut w = NightLogWriter::create(&f, args.force)?;
-                    let (opdc, t) = night_exposure(
-                        &mut w,
-                        e.scenario,
-                        &cfg,
-                        e.seed,
-                        args.instrument_seed,
-                        start,
-                        args.quiet,
-                        &label,
-                    )?;
-                    w.finish()?;
-                    write_night_truth(&tp, &[t], args.force)?;
-                    (f, tp, Some(0), opdc)
+                    match own {
+                        Some(own) => {
+                            own.finish()?;
+                            let tp = dir.join(format!("{stem}.truth.fits"));
+                            write_night_truth(&tp, &[t], args.force)?;
+                            (own_file, tp, Some(0), opdc)
+                        }
+                        None => {
+                            truths.push(t);
+                            in_log += 1;
+                            (
+                                night_file.clone(),
+                                night_truth.clone(),
+                                Some(in_log - 1),
+                                opdc,
+                            )
+                        }
+                    }
                 }
                 (None, _) => {
                     let f = night_file.join(format!("{stem}.fits"));
