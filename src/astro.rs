@@ -31,10 +31,16 @@
 //!   target; Thompson, Moran & Swenson, "Interferometry and Synthesis in Radio Astronomy",
 //!   Eq. 4.1).
 //!
-//! Station coordinates of named VLTI stations ([`vlti_station_wsu`]) are taken only from a
-//! public source: the ESO pipeline's test products in `testdata/eso/` (`gravi_p2vm_map.fits`
-//! and `gravi_dark_map.fits`, `ESO ISS CONF STATION1..4` = A1, H0, G1, J5 with `ESO ISS CONF
-//! T1X..T4Z`). Other stations are unknown (`None`): their baselines are never invented.
+//! Station coordinates of named VLTI stations ([`vlti_station_wsu`]) come from ESO's public
+//! "VLTI Station Position Technical Data" (<https://www.eso.org/observing/etc/doc/viscalc/vltistations.html>):
+//! each station's platform coordinates (p, q), turned to the geographic grid by the platform
+//! rotation ν = −18.984° as that page gives it (`e = p cos ν + q sin ν`, `n = q cos ν − p sin ν`),
+//! then to [W, S, U] = (−e, −n, up). The page gives no height: the AT stations take
+//! `ESO ISS CONF T{n}Z` = 4.5397 m of the ESO pipeline's products in `testdata/eso/`; the UTs 0
+//! (all four alike, so that no UT baseline depends on it). A header's own `ESO ISS CONF
+//! T{n}X/Y/Z` always take precedence (the ESO test products in `testdata/eso/` carry
+//! coordinates that are not those of the stations they name). Other stations are unknown
+//! (`None`): their baselines are never invented.
 
 use crate::io::recording::Header;
 use std::f64::consts::PI;
@@ -70,18 +76,70 @@ impl Site {
     }
 }
 
-/// Coordinates [West, South, Up] (m, relative to the VLTI array centre) of the stations whose
-/// coordinates a cited public source gives: the ESO GRAVITY pipeline's test products
-/// (`testdata/eso/gravi_p2vm_map.fits`, `ESO ISS CONF T{n}X/Y/Z` of stations A1, H0, G1, J5).
-/// `None` for any other station.
+/// Platform coordinates (p, q) (m) of the VLTI stations, from ESO's "VLTI Station Position
+/// Technical Data" (see the module documentation).
+const VLTI_STATIONS_PQ: [(&str, f64, f64); 38] = [
+    ("A0", -32.001, -48.013),
+    ("A1", -32.001, -64.021),
+    ("B0", -23.991, -48.019),
+    ("B1", -23.991, -64.011),
+    ("B2", -23.991, -72.011),
+    ("B3", -23.991, -80.029),
+    ("B4", -23.991, -88.013),
+    ("B5", -23.991, -96.012),
+    ("C0", -16.002, -48.013),
+    ("C1", -16.002, -64.011),
+    ("C2", -16.002, -72.019),
+    ("C3", -16.002, -80.010),
+    ("D0", 0.010, -48.012),
+    ("D1", 0.010, -80.015),
+    ("D2", 0.010, -96.012),
+    ("E0", 16.011, -48.016),
+    ("G0", 32.017, -48.0172),
+    ("G1", 32.020, -112.010),
+    ("G2", 31.995, -24.003),
+    ("H0", 64.015, -48.007),
+    ("I1", 72.001, -87.997),
+    ("J1", 88.016, -71.992),
+    ("J2", 88.016, -96.005),
+    ("J3", 88.016, 7.996),
+    ("J4", 88.016, 23.993),
+    ("J5", 88.016, 47.987),
+    ("J6", 88.016, 71.990),
+    ("K0", 96.002, -48.006),
+    ("L0", 104.021, -47.998),
+    ("M0", 112.013, -48.000),
+    ("U1", -16.000, -16.000),
+    ("U2", 24.000, 24.000),
+    ("U3", 64.0013, 47.9725),
+    ("U4", 112.000, 8.000),
+    // The UTs' names as `ESO ISS CONF STATION{n}` may also spell them.
+    ("UT1", -16.000, -16.000),
+    ("UT2", 24.000, 24.000),
+    ("UT3", 64.0013, 47.9725),
+    ("UT4", 112.000, 8.000),
+];
+
+/// Rotation of the station platform from geographic north (deg, clockwise), as ESO gives it.
+const VLTI_PLATFORM_NU_DEG: f64 = -18.984;
+
+/// Height (m) of the AT stations' `ESO ISS CONF T{n}Z` in ESO's headers (`testdata/eso/`).
+const AT_STATION_UP_M: f64 = 4.5397;
+
+/// Coordinates [West, South, Up] (m, relative to the VLTI array centre) of a named VLTI
+/// station (`A0` … `M0`, `U1` … `U4`; case and surrounding blanks ignored), from ESO's station
+/// table (module documentation). `None` for a name not in the table.
 pub fn vlti_station_wsu(name: &str) -> Option<[f64; 3]> {
-    match name.trim().to_ascii_uppercase().as_str() {
-        "A1" => Some([-38.063049, 12.289359, 4.5397]),
-        "H0" => Some([-114.459582, 62.15127, 4.5397]),
-        "G1" => Some([-88.8, 12.3, 4.5397]),
-        "J5" => Some([-48.8, -24.6, 4.5397]),
-        _ => None,
-    }
+    let name = name.trim().to_ascii_uppercase();
+    let &(_, p, q) = VLTI_STATIONS_PQ.iter().find(|s| s.0 == name)?;
+    let (s, c) = VLTI_PLATFORM_NU_DEG.to_radians().sin_cos();
+    let (e, n) = (p * c + q * s, q * c - p * s);
+    let up = if name.starts_with('U') {
+        0.0
+    } else {
+        AT_STATION_UP_M
+    };
+    Some([-e, -n, up])
 }
 
 /// ESO's [West, South, Up] to local [East, North, Up].
@@ -224,12 +282,34 @@ mod tests {
     }
 
     #[test]
-    fn stations_from_the_eso_products_only() {
-        assert_eq!(
-            vlti_station_wsu("a1"),
-            Some([-38.063049, 12.289359, 4.5397])
-        );
-        assert_eq!(vlti_station_wsu("U1"), None);
+    fn stations_reproduce_esos_east_north_grid() {
+        // The (E, N) columns ESO lists next to (p, q), rounded to the mm there (U4's N was cut
+        // after "43.9" in the copy read here: 43.999 is this rotation's value, rounded).
+        for (name, e, n) in [
+            ("A0", -14.642, -55.812),
+            ("B2", 0.739, -75.899),
+            ("C1", 5.691, -65.735),
+            ("D0", 15.628, -45.397),
+            ("G1", 66.716, -95.501),
+            ("J5", 67.618, 74.009),
+            ("U1", -9.925, -20.335),
+            ("U2", 14.887, 30.502),
+            ("U3", 44.915, 66.183),
+            ("U4", 103.306, 43.999),
+        ] {
+            let wsu = vlti_station_wsu(name).unwrap();
+            let enu = wsu_to_enu(wsu);
+            assert!(
+                (enu[0] - e).abs() < 1.5e-3 && (enu[1] - n).abs() < 1.5e-3,
+                "{name}: {enu:?} against ({e}, {n})"
+            );
+        }
+        // G2 in ESO's [W, S] frame is what the pipeline's test products write as T1X/T1Y.
+        let g2 = vlti_station_wsu(" g2 ").unwrap();
+        assert!((g2[0] + 38.063049).abs() < 1e-3 && (g2[1] - 12.289359).abs() < 1e-3);
+        assert_eq!(g2[2], 4.5397);
+        assert_eq!(vlti_station_wsu("UT4"), vlti_station_wsu("U4"));
+        assert_eq!(vlti_station_wsu("Z9"), None);
         assert_eq!(wsu_to_enu([1.0, 2.0, 3.0]), [-1.0, -2.0, 3.0]);
     }
 

@@ -1234,11 +1234,27 @@ fn replay_tables_minimal_leaves_out_only_the_telemetry() {
         );
         match f.to_str().unwrap() {
             "summary.json" => {}
-            // The command line differs (`--tables minimal`, OUTDIR): provenance only.
-            "vis.oifits" => assert!(
-                common::fits_without_provenance(&x) == common::fits_without_provenance(&y),
-                "{f:?} differs"
-            ),
+            // The command line differs (`--tables minimal`, OUTDIR): provenance only, and the
+            // recorded value of the `tables` parameter.
+            "vis.oifits" => {
+                let tables_value = |card: &str| {
+                    card.starts_with("HIERARCH ESO PRO REC1 PARAM")
+                        && (card.contains("VALUE = 'full") || card.contains("VALUE = 'minimal"))
+                };
+                let (x, y) = (
+                    common::fits_without_provenance_and(&x, &tables_value),
+                    common::fits_without_provenance_and(&y, &tables_value),
+                );
+                assert!(x == y, "{f:?} differs");
+                let n = |b: &[u8]| {
+                    b.chunks(80)
+                        .filter(|c| {
+                            String::from_utf8_lossy(c).starts_with("HIERARCH ESO PRO REC1 PARAM")
+                        })
+                        .count()
+                };
+                assert!(n(&x) >= 13, "the other parameters are compared");
+            }
             _ => assert!(x == y, "{f:?} differs"),
         }
     }
@@ -2521,4 +2537,314 @@ fn simulate_archive_writes_what_archive_json_says() {
         let again = run_json(&forced);
         assert_eq!(again["nights"], a["nights"], "same seed, same archive");
     }
+}
+
+/// PMOIRED (the model-fitting tool GRAVITY users have, installed by `.ci/run`) fits the
+/// `binary` preset (6 mas at PA 30°, flux ratio 0.6, on the AT small configuration) from
+/// gravity-ft's OIFITS, calibrated by a point source observed as an independent exposure
+/// (another atmosphere: tests/python/check_pmoired.py divides V2, subtracts closure phases).
+/// This holds the whole geometry together: the simulator's visibilities on the projected
+/// baselines of each DIT and the OIFITS UCOORD/VCOORD of each row, with the sign of the phase
+/// that PMOIRED assumes (a sign error mirrors the PA to 210°, a wrong baseline moves the
+/// separation). Tolerances are the (3 %, 2°, 0.02). Measured with 10 s exposures and
+/// calibrator seeds 2 and 3: 5.991–5.996 mas, 30.12–30.20°, f = 0.606–0.607 (30 s: 5.998–6.001
+/// mas, 30.00–30.07°, f = 0.602).
+#[test]
+fn pmoired_fits_the_binary_preset() {
+    let Some(py) = std::env::var_os("GRAVITY_FT_PYTHON") else {
+        eprintln!("GRAVITY_FT_PYTHON not set: skipped");
+        return;
+    };
+    let dir = tmpdir("pmoired-binary");
+    let piezo = root().join("testdata/sim/piezo.fits");
+    let mut vis = Vec::new();
+    for (name, preset, seed) in [("binary", "binary", "1"), ("calibrator", "at-good", "2")] {
+        let rec = dir.join(format!("{name}.fits"));
+        let truth = dir.join(format!("{name}.truth.fits"));
+        let o = run(&[
+            "simulate",
+            "observation",
+            "--preset",
+            preset,
+            "--duration",
+            "10",
+            "--seed",
+            seed,
+            "-q",
+            "-o",
+            rec.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let out = dir.join(format!("out-{name}"));
+        let o = run(&[
+            "replay",
+            rec.to_str().unwrap(),
+            "--p2vm",
+            truth.to_str().unwrap(),
+            "--piezo",
+            piezo.to_str().unwrap(),
+            "--tables",
+            "minimal",
+            "--no-plots",
+            "-q",
+            "-o",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        vis.push(out.join("vis.oifits"));
+    }
+    let o = Command::new(&py)
+        .arg(root().join("tests/python/check_pmoired.py"))
+        .arg(&vis[0])
+        .arg(&vis[1])
+        .arg(&dir)
+        .env("MPLBACKEND", "Agg")
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let fit: Value = text
+        .lines()
+        .rev()
+        .find_map(|l| serde_json::from_str(l).ok())
+        .unwrap_or_else(|| panic!("no JSON from check_pmoired.py: {text}"));
+    eprintln!("PMOIRED: {fit}");
+    assert_eq!(fit["datasets"], 1, "one dataset (INSNAME GRAVITY_FT)");
+    // The AT small configuration's projected baselines: 11–34 m near the meridian.
+    assert!(num(&fit, &["baseline_min_m"]) > 10.0 && num(&fit, &["baseline_max_m"]) < 36.0);
+    let sep = num(&fit, &["separation_mas"]);
+    let pa = num(&fit, &["position_angle_deg"]);
+    let f = num(&fit, &["flux_ratio"]);
+    assert!((sep / 6.0 - 1.0).abs() < 0.03, "separation {sep} mas");
+    assert!((pa - 30.0).abs() < 2.0, "position angle {pa}°");
+    assert!((f - 0.6).abs() < 0.02, "flux ratio {f}");
+}
+
+/// The keywords DESIGN.md §7 and §11 "Raw files" list for every raw file, and those only an
+/// exposure on sky has (the target, the conditions).
+const RAW_KEYWORDS: &[&str] = &[
+    "ORIGIN",
+    "TELESCOP",
+    "INSTRUME",
+    "OBJECT",
+    "DATE-OBS",
+    "MJD-OBS",
+    "EXPTIME",
+    "ARCFILE",
+    "LST",
+    "ESO DPR CATG",
+    "ESO DPR TYPE",
+    "ESO DPR TECH",
+    "ESO TPL START",
+    "ESO INS POLA MODE",
+    "ESO FT POLA MODE",
+    "ESO INS SPEC RES",
+    "ESO INS FILT2 NAME",
+    "ESO INS OPTI1 NAME",
+    "ESO INS FDDL WINDOW",
+    "ESO INS TIM1 START",
+    "ESO INS TIM1 PERIOD",
+    "ESO INS DET3 GAIN",
+    "ESO INS SHUT11 ST",
+    "ESO INS SHUT12 ST",
+    "ESO INS SHUT13 ST",
+    "ESO INS SHUT14 ST",
+    "ESO DET2 NDIT",
+    "ESO DET3 NDIT",
+    "ESO DET2 SEQ1 DIT",
+    "ESO DET3 SEQ1 DIT",
+    "ESO FT RATE",
+    "ESO PCR ACQ START",
+    "ESO PCR ACQ END",
+    "ESO ISS GEOLAT",
+    "ESO ISS GEOLON",
+    "ESO ISS GEOELEV",
+];
+const SKY_KEYWORDS: &[&str] = &[
+    "RA",
+    "DEC",
+    "EQUINOX",
+    "ESO FT ROBJ NAME",
+    "ESO FT ROBJ ALPHA",
+    "ESO FT ROBJ DELTA",
+    "ESO FT ROBJ MAG",
+    "ESO ISS AMBI FWHM START",
+    "ESO ISS AMBI TAU0 START",
+];
+
+/// `YYYY-MM-DDThh:mm:ss` followed by a fraction when `fraction`.
+fn is_iso_time(s: &str, fraction: bool) -> bool {
+    let b = s.as_bytes();
+    let digits =
+        |r: std::ops::Range<usize>| r.clone().all(|i| b.get(i).is_some_and(u8::is_ascii_digit));
+    let base = b.len() >= 19
+        && digits(0..4)
+        && b[4] == b'-'
+        && digits(5..7)
+        && b[7] == b'-'
+        && digits(8..10)
+        && b[10] == b'T'
+        && digits(11..13)
+        && b[13] == b':'
+        && digits(14..16)
+        && b[16] == b':'
+        && digits(17..19);
+    if fraction {
+        base && b.len() > 20 && b[19] == b'.' && digits(20..b.len())
+    } else {
+        base && b.len() == 19
+    }
+}
+
+/// Every simulated raw file, each scenario and each exposure of a night log, has the keyword
+/// set of DESIGN.md §7/§11 "Raw files". The keywords it shares with the ESO pipeline's files in
+/// `testdata/eso` have ESO's value type (string, real, integer, logical) there; formats are
+/// ESO's (ISO times, ARCFILE, `hhmmss.ss`/`±ddmmss.ss`); station coordinates are those of the
+/// VLTI station table; each exposure's times follow its own start.
+#[test]
+fn simulated_raw_files_have_the_eso_raw_keywords() {
+    use gravity_ft::io::KeyValue;
+    let dir = tmpdir("raw-keywords");
+    let eso =
+        gravity_ft::io::fits::read_primary_header(&root().join("testdata/eso/gravi_p2vm_map.fits"))
+            .unwrap();
+    let kind = |v: &KeyValue| match v {
+        KeyValue::Str(_) => "string",
+        KeyValue::Float(_) => "real",
+        KeyValue::Int(_) => "integer",
+        KeyValue::Bool(_) => "logical",
+    };
+    let mut headers: Vec<(String, gravity_ft::io::Header)> = Vec::new();
+    for (name, extra) in [
+        ("observation", &["--preset", "ut-vibrations"][..]),
+        ("dark", &[][..]),
+        ("sky", &[][..]),
+        ("flat", &["--beam", "2"][..]),
+        ("p2vm", &["--pair", "13"][..]),
+        ("piezotf", &[][..]),
+        ("vltitf", &[][..]),
+        ("wave", &[][..]),
+    ] {
+        let path = dir.join(format!("{name}.fits"));
+        let mut args = vec!["simulate", name, "--duration", "0.3", "-q", "-o"];
+        args.push(path.to_str().unwrap());
+        args.extend_from_slice(extra);
+        let o = run(&args);
+        assert!(o.status.success(), "{name}: {}", stderr(&o));
+        headers.push((
+            name.to_string(),
+            gravity_ft::io::fits::read_primary_header(&path).unwrap(),
+        ));
+    }
+    let night = dir.join("night.mcap");
+    let o = run(&[
+        "simulate",
+        "night",
+        "--duration",
+        "0.3",
+        "--piezotf-duration",
+        "0.5",
+        "--observations",
+        "at-good,binary",
+        "-q",
+        "-o",
+        night.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let log = gravity_ft::io::mcap::NightLog::open(&night).unwrap();
+    let n_night = log.exposures().len();
+    assert!(n_night >= 15, "{n_night} exposures");
+    for k in 0..n_night {
+        let rec = gravity_ft::io::open_recording(&night, Some(k)).unwrap();
+        headers.push((format!("night #{k}"), rec.header().clone()));
+    }
+
+    let mut checked_types = 0;
+    for (name, h) in &headers {
+        let dpr = h.string("ESO DPR TYPE").unwrap_or_default().to_string();
+        let on_sky = dpr.starts_with("OBJECT") || dpr.starts_with("SKY");
+        let keys = RAW_KEYWORDS
+            .iter()
+            .chain(if on_sky { SKY_KEYWORDS } else { &[] });
+        for k in keys {
+            assert!(h.get(k).is_some(), "{name} ({dpr}): no {k}");
+        }
+        for n in 1..=4 {
+            let st = h
+                .string(&format!("ESO ISS CONF STATION{n}"))
+                .unwrap_or_else(|| panic!("{name}: no ESO ISS CONF STATION{n}"));
+            let want = gravity_ft::astro::vlti_station_wsu(st).unwrap();
+            for (a, w) in ["X", "Y", "Z"].iter().zip(want) {
+                let v = h.float(&format!("ESO ISS CONF T{n}{a}"));
+                assert_eq!(v, Some(w), "{name}: ESO ISS CONF T{n}{a} of {st}");
+            }
+        }
+        // ESO writes TYPE with its mode (`OBJECT,SINGLE`) and DPR TECH INTERFEROMETRY.
+        if dpr.starts_with("OBJECT") || dpr.starts_with("SKY") {
+            assert!(dpr.ends_with(",SINGLE"), "{name}: DPR TYPE {dpr}");
+        }
+        for k in [
+            "DATE-OBS",
+            "ESO PCR ACQ START",
+            "ESO PCR ACQ END",
+            "ESO INS TIM1 START",
+        ] {
+            let v = h.string(k).unwrap_or_default();
+            assert!(is_iso_time(v, true), "{name}: {k} = {v:?}");
+        }
+        let tpl = h.string("ESO TPL START").unwrap_or_default();
+        assert!(is_iso_time(tpl, false), "{name}: ESO TPL START = {tpl:?}");
+        let arc = h.string("ARCFILE").unwrap_or_default();
+        assert!(
+            arc.starts_with("GRAVI.")
+                && arc.ends_with(".fits")
+                && is_iso_time(&arc[6..arc.len() - 5], true),
+            "{name}: ARCFILE = {arc:?}"
+        );
+        // MJD-OBS is DATE-OBS.
+        let t = gravity_ft::io::UtcTime::parse_iso(h.string("DATE-OBS").unwrap()).unwrap();
+        assert!(
+            (t.mjd() - h.float("MJD-OBS").unwrap()).abs() < 1e-8,
+            "{name}: MJD-OBS"
+        );
+        if on_sky {
+            let a = h.string("ESO FT ROBJ ALPHA").unwrap();
+            let d = h.string("ESO FT ROBJ DELTA").unwrap();
+            let ok_a = a.len() == 9 && a.as_bytes()[6] == b'.';
+            let ok_d = d.len() == 10
+                && (d.starts_with('+') || d.starts_with('-'))
+                && d.as_bytes()[7] == b'.';
+            assert!(ok_a && ok_d, "{name}: ROBJ ALPHA/DELTA {a:?} {d:?}");
+        }
+        // Value types of the keywords ESO's files have too.
+        for kw in &h.keywords {
+            if let Some(ev) = eso.get(&kw.name) {
+                let (ours, theirs) = (kind(&kw.value), kind(ev));
+                // A real written without a fraction reads back as an integer in either file.
+                let compatible = ours == theirs || (theirs == "real" && ours == "integer");
+                assert!(
+                    compatible,
+                    "{name}: {} is {ours}, ESO's is {theirs}",
+                    kw.name
+                );
+                checked_types += 1;
+            }
+        }
+    }
+    // Each exposure of the night has its own start.
+    let starts: std::collections::BTreeSet<_> = headers
+        .iter()
+        .filter(|(n, _)| n.starts_with("night"))
+        .map(|(_, h)| h.string("ESO PCR ACQ START").unwrap().to_string())
+        .collect();
+    assert_eq!(starts.len(), n_night, "one start per exposure");
+    eprintln!(
+        "{} files, {checked_types} keyword types compared with ESO's",
+        headers.len()
+    );
+    assert!(checked_types > 20 * headers.len(), "{checked_types}");
 }

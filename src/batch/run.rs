@@ -371,6 +371,7 @@ impl Ctx<'_> {
                             calibration_provenance(
                                 &unit_command_line(&self.opts.command_line, &unit),
                                 &inputs,
+                                &opts,
                             )
                             .apply(&mut header, "P2VM")
                             .map_err(|e| e.full_text())?;

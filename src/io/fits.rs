@@ -3457,7 +3457,8 @@ fn opdc_table(file: &Path, o: &Opdc) -> Result<Table, IoError> {
 
 /// `ARRAY_GEOMETRY` from `ESO ISS CONF STATION1..4` (and `T{n}NAME` when present): one row per
 /// telescope, `TEL_NAME`, `STA_NAME`, `STA_INDEX`, `DIAMETER` (8 m for UTs, 1.8 m for ATs as in
-/// DESIGN.md §10, NaN when the telescope is not named).
+/// DESIGN.md §10, NaN when the telescope is not named), and `STAXYZ` ([W, S, U], m) when the
+/// header has every `ESO ISS CONF T{n}X/Y/Z`.
 fn array_geometry_table(h: &Header) -> Option<Table> {
     let stations: Vec<String> = (1..=4)
         .map(|n| {
@@ -3528,6 +3529,19 @@ fn array_geometry_table(h: &Header) -> Option<Table> {
                 repeat: 1,
             },
         ));
+    // STAXYZ in ESO's [West, South, Up] frame, as `ESO ISS CONF T{n}X/Y/Z` give it; absent
+    // (not zero) when a coordinate is unknown, so that no reader takes 0 for a position.
+    let staxyz: Option<Vec<f64>> = (1..=4)
+        .flat_map(|n| ["X", "Y", "Z"].map(move |a| format!("ESO ISS CONF T{n}{a}")))
+        .map(|k| h.float(&k).filter(|v| v.is_finite()))
+        .collect();
+    if let Some(values) = staxyz {
+        t = t.with_column(Column::new(
+            "STAXYZ",
+            "m",
+            ColumnData::F64 { values, repeat: 3 },
+        ));
+    }
     t.keywords = vec![kw("ARRNAME", KeyValue::Str("VLTI".into()), "Array name")];
     Some(t)
 }

@@ -184,8 +184,8 @@ impl OifitsProduct {
             );
         } else if from_table {
             notes.push(
-                "station positions of named stations from the VLTI station table of the ESO \
-                 pipeline's products (ESO ISS CONF T1X..T4Z missing)"
+                "station positions of named stations from ESO's VLTI station table (ESO ISS CONF \
+                 T1X..T4Z missing)"
                     .into(),
             );
         }

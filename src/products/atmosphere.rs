@@ -189,11 +189,27 @@ pub fn run(job: &AtmosphereJob, note: &mut dyn FnMut(&str)) -> Result<Summary> {
     let mut ph = Header::default();
     let s = |x: &str| KeyValue::Str(x.to_string());
     ph.set("ORIGIN", s("gravity-ft fit-atmosphere"), "");
-    let mut prov = Provenance::new("fit-atmosphere", &job.command_line).with_raw(
-        &job.input,
-        job.exposure,
-        None,
-    );
+    let opt =
+        |v: Option<f64>, absent: &str| v.map_or_else(|| absent.to_string(), |x| x.to_string());
+    let mut prov = Provenance::new("fit-atmosphere", &job.command_line)
+        .with_raw(&job.input, job.exposure, None)
+        .with_param(
+            "method",
+            match job.method {
+                ArMethod::Burg => "burg",
+                ArMethod::YuleWalker => "yule-walker",
+            },
+        )
+        .with_param("window", job.window)
+        .with_param("step", job.step)
+        .with_param("noise-var", opt(job.noise_var, "measured"))
+        .with_param("rate", opt(job.rate, "header"))
+        .with_param(
+            "n-dit",
+            job.n_dit
+                .map_or_else(|| "rate".to_string(), |n| n.to_string()),
+        )
+        .with_param("lambda0-um", job.lambda0_um);
     if is_recording(&job.input) {
         for (path, catg) in [
             (job.p2vm.as_ref(), Some("P2VM")),

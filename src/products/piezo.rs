@@ -367,11 +367,18 @@ pub fn run(job: &PiezoJob) -> Result<Summary> {
     }
     // ESO's tags of the raw files (`PIEZOTF_RAW`, as `gravity_piezo` takes them).
     let raw_catg = header.dpr_type().map(|t| format!("{}_RAW", t.as_str()));
-    let mut prov = Provenance::new("identify-piezo", &job.command_line).with_raw(
-        &job.file,
-        job.exposure,
-        raw_catg.as_deref(),
-    );
+    let mut prov = Provenance::new("identify-piezo", &job.command_line)
+        .with_raw(&job.file, job.exposure, raw_catg.as_deref())
+        .with_param("order", job.order)
+        .with_param("highpass", job.highpass)
+        .with_param("lambda0-um", job.lambda0_um)
+        .with_param(
+            "rate",
+            job.rate
+                .map_or_else(|| "header".to_string(), |r| r.to_string()),
+        )
+        .with_param("bode-step", job.bode_step)
+        .with_param("from-pixels", job.from_pixels);
     if let (Some(p), true) = (&job.p2vm, job.from_pixels) {
         prov = prov.with_cal(p, Some("P2VM"));
     }

@@ -17,6 +17,10 @@
 //!   `--exposure`); `GRAVITY-FT RAWn BLAKE3` / `CALn BLAKE3`: the BLAKE3 of the file (about
 //!   5 GB/s, each file read once however many of its exposures are inputs).
 //!
+//! - per recipe parameter, `ESO PRO REC1 PARAMn NAME` (the option's name as the command line
+//!   spells it, without `--`) and `ESO PRO REC1 PARAMn VALUE` (its value in effect, defaults
+//!   included, as a string), as ESO's recipes record theirs.
+//!
 //! Names without a folder keep a product independent of where its inputs were when it was
 //! made: a batch and the standalone subcommands on the same files write the same cards but the
 //! command line and `DATE`, the only cards that differ from one run to the next.
@@ -54,6 +58,8 @@ pub struct Provenance {
     pub raw: Vec<ProvenanceInput>,
     /// Calibrations (`CALn`).
     pub cal: Vec<ProvenanceInput>,
+    /// Recipe parameters in effect (`PARAMn NAME`, `PARAMn VALUE`), in the recipe's order.
+    pub params: Vec<(String, String)>,
 }
 
 impl Provenance {
@@ -64,7 +70,15 @@ impl Provenance {
             command_line: command_line.to_vec(),
             raw: vec![],
             cal: vec![],
+            params: vec![],
         }
+    }
+
+    /// Add a recipe parameter in effect (`name` without `--`; the value as a user would type
+    /// it).
+    pub fn with_param(mut self, name: &str, value: impl std::fmt::Display) -> Self {
+        self.params.push((name.to_string(), value.to_string()));
+        self
     }
 
     /// Add a raw exposure.
@@ -106,6 +120,19 @@ impl Provenance {
             s(&command_line_text(&self.command_line)),
             "command line",
         );
+        for (n, (name, value)) in self.params.iter().enumerate() {
+            let n = n + 1;
+            header.set(
+                &format!("ESO PRO REC1 PARAM{n} NAME"),
+                s(name),
+                "Recipe parameter",
+            );
+            header.set(
+                &format!("ESO PRO REC1 PARAM{n} VALUE"),
+                s(value),
+                "Value in effect",
+            );
+        }
         let mut digests: BTreeMap<PathBuf, String> = BTreeMap::new();
         for (kind, inputs) in [("RAW", &self.raw), ("CAL", &self.cal)] {
             for (n, input) in inputs.iter().enumerate() {
@@ -160,6 +187,7 @@ impl Provenance {
 pub fn calibration_provenance(
     command_line: &[String],
     inputs: &[(crate::io::ExposureSource, crate::calib::Role)],
+    opts: &crate::calib::CalibOptions,
 ) -> Provenance {
     use crate::calib::Role;
     let mut sorted: Vec<_> = inputs.iter().collect();
@@ -170,7 +198,9 @@ pub fn calibration_provenance(
             &b.0.path,
         ))
     });
-    let mut p = Provenance::new("calibrate", command_line);
+    let mut p = Provenance::new("calibrate", command_line)
+        .with_param("gain", gain_param(opts.gain))
+        .with_param("lambda0-um", opts.lambda0_um);
     for (src, role) in sorted {
         let catg = match role {
             Role::Dark => "DARK_RAW",
@@ -181,6 +211,11 @@ pub fn calibration_provenance(
         p = p.with_raw(&src.path, src.exposure, Some(catg));
     }
     p
+}
+
+/// A `--gain` parameter's value: the number given, else `header` (`ESO INS DET3 GAIN`).
+pub fn gain_param(gain: Option<f64>) -> String {
+    gain.map_or_else(|| "header".to_string(), |g| g.to_string())
 }
 
 fn blake3_of(path: &Path) -> Result<String> {
@@ -268,7 +303,8 @@ mod tests {
         let p = Provenance::new("calibrate", &["gravity-ft".into(), "calibrate".into()])
             .with_raw(&f, Some(3), Some("DARK_RAW"))
             .with_raw(&f, Some(4), None)
-            .with_cal(&f, Some("P2VM"));
+            .with_cal(&f, Some("P2VM"))
+            .with_param("wave-sign", "auto");
         let mut h = Header::default();
         p.apply(&mut h, "P2VM").unwrap();
         assert_eq!(h.string("ESO PRO REC1 RAW1 NAME"), Some("night.mcap"));
@@ -276,6 +312,9 @@ mod tests {
         assert_eq!(h.string("ESO PRO REC1 RAW2 CATG"), None);
         assert_eq!(h.string("ESO PRO REC1 CAL1 NAME"), Some("night.mcap"));
         assert_eq!(h.string("ESO PRO REC1 ID"), Some("calibrate"));
+        assert_eq!(h.string("ESO PRO REC1 PARAM1 NAME"), Some("wave-sign"));
+        assert_eq!(h.string("ESO PRO REC1 PARAM1 VALUE"), Some("auto"));
+        assert_eq!(h.string("ESO PRO REC1 PARAM2 NAME"), None);
         assert_eq!(h.string("ESO PRO REC1 DRS ID"), Some(DRS_ID));
         assert_eq!(
             h.string("GRAVITY-FT RAW1 BLAKE3"),

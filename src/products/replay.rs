@@ -529,8 +529,21 @@ pub const VIS_CATG: &str = "GRAVITY_FT_VIS";
 
 /// The provenance of `vis.oifits`: the recording (`RAW1`) and the calibrations (`CALn`: P2VM, piezo, AR model, dark, initial state, configuration).
 fn vis_provenance(job: &ReplayJob) -> Provenance {
-    let mut p =
-        Provenance::new("replay", &job.command_line).with_raw(&job.recording, job.exposure, None);
+    let controller = match job.controller {
+        None => "none",
+        Some(RerunController::Default) => "default",
+        Some(RerunController::RecordedModel) => "recorded-model",
+        Some(RerunController::TimeVaryingKalman) => "time-varying-kalman",
+    };
+    let mut p = Provenance::new("replay", &job.command_line)
+        .with_raw(&job.recording, job.exposure, None)
+        .with_param("gain", super::provenance::gain_param(job.gain))
+        .with_param("nperseg", job.nperseg)
+        .with_param("controller", controller)
+        .with_param("seed", job.seed)
+        .with_param("tables", job.tables.name())
+        .with_param("format", job.format.extension())
+        .with_param("p2vm-max-age-days", job.p2vm_max_age_days);
     for (path, catg) in [
         (Some(&job.p2vm), Some("P2VM")),
         (Some(&job.piezo), Some("PIEZO_FIT")),

@@ -439,7 +439,7 @@ pub fn plan_archive(opts: &ArchiveOptions, seed: u64) -> ArchivePlan {
         nights.push(NightPlan {
             name: night_start.night(),
             telescope: kind,
-            stations: stations(kind).iter().map(|s| s.0.to_string()).collect(),
+            stations: stations(kind).iter().map(|s| s.to_string()).collect(),
             calibrations_missing,
             exposures,
         });

@@ -314,7 +314,7 @@ impl SimConfig {
             },
             "binary" => SimConfig {
                 target: Target::Binary {
-                    separation_mas: 4.0,
+                    separation_mas: 6.0,
                     position_angle_deg: 30.0,
                     flux_ratio: 0.6,
                 },
@@ -556,31 +556,90 @@ pub fn simulated_instrument(cfg: &SimConfig, instrument_seed: u64) -> Instrument
     inst
 }
 
-/// Station positions (east, north; m) of a representative configuration: UT1–UT4, or the AT
-/// small configuration A0-B2-C1-D0. Only used for the binary's visibilities and ARRAY_GEOMETRY.
-pub fn stations(kind: TelescopeKind) -> [(&'static str, f64, f64); N_TEL] {
+/// The stations of a representative configuration: UT1–UT4, or the AT small configuration
+/// A0-B2-C1-D0. Their coordinates are ESO's ([`crate::astro::vlti_station_wsu`]).
+pub fn stations(kind: TelescopeKind) -> [&'static str; N_TEL] {
     match kind {
-        TelescopeKind::UT => [
-            ("U1", -9.9, -20.3),
-            ("U2", 14.8, 30.5),
-            ("U3", 44.9, 66.7),
-            ("U4", 103.3, 43.9),
-        ],
-        TelescopeKind::AT => [
-            ("A0", -14.6, -55.8),
-            ("B2", 0.0, -35.1),
-            ("C1", 15.1, -30.9),
-            ("D0", 14.6, -55.8),
-        ],
+        TelescopeKind::UT => ["U1", "U2", "U3", "U4"],
+        TelescopeKind::AT => ["A0", "B2", "C1", "D0"],
     }
 }
 
-/// The object's complex visibility per channel and baseline (`j·6 + b`), normalised.
-pub fn visibilities(target: &Target, kind: TelescopeKind, wavelengths_m: &[f64]) -> Vec<Complex64> {
-    let st = stations(kind);
+/// [`stations`]' coordinates in ESO's [West, South, Up] frame (m), as `ESO ISS CONF T{n}X/Y/Z`
+/// and `ARRAY_GEOMETRY.STAXYZ` carry them.
+pub fn station_wsu(kind: TelescopeKind) -> [[f64; 3]; N_TEL] {
+    // Every name of `stations` is in the table (tested), so the fallback is never taken.
+    stations(kind).map(|s| crate::astro::vlti_station_wsu(s).unwrap_or([0.0; 3]))
+}
+
+/// Sidereal rate of the hour angle (rad per SI second of UT1).
+const SIDEREAL_RATE_RAD_S: f64 = 2.0 * PI * 1.002_737_909_350_795 / 86_400.0;
+
+/// The projected baselines of an exposure (DESIGN.md §11: the simulator projects as the
+/// OIFITS does, [`crate::astro`]): the pointing (hour angle, apparent declination) through ERFA
+/// once at the acquisition start, then the hour angle advancing at the sidereal rate (over an
+/// hour the apparent declination and the rate move by under 1e-8 rad, far below the OPD a
+/// baseline's (u, v) can show).
+#[derive(Debug, Clone)]
+pub struct SkyBaselines {
+    geometry: crate::astro::Geometry,
+    ha0: f64,
+    dec: f64,
+}
+
+impl SkyBaselines {
+    /// The baselines of `cfg`'s stations towards its object, from `start` (the acquisition
+    /// start, t = 0 of `TIME`).
+    pub fn new(cfg: &SimConfig, start: UtcTime) -> SkyBaselines {
+        let geometry = crate::astro::Geometry {
+            ra_dec_deg: (cfg.object.ra_deg, cfg.object.dec_deg),
+            site: crate::astro::Site {
+                lat_deg: PARANAL_LAT_DEG,
+                lon_deg: PARANAL_LON_DEG,
+                elev_m: PARANAL_ELEV_M,
+            },
+            staxyz_wsu: station_wsu(cfg.telescope).to_vec(),
+        };
+        let (ha0, dec) = geometry.pointing(start.mjd());
+        SkyBaselines { geometry, ha0, dec }
+    }
+
+    /// (u, v) (m) of the six baselines (`STAXYZ[j] − STAXYZ[i]` for baseline ij) `t_s`
+    /// seconds after the acquisition start.
+    pub fn uv(&self, t_s: f64) -> [[f64; 2]; N_BASE] {
+        let ha = self.ha0 + SIDEREAL_RATE_RAD_S * t_s;
+        std::array::from_fn(|b| {
+            let (i, j) = BASELINES[b];
+            let uvw = self.geometry.uvw_at(ha, self.dec, i, j);
+            [uvw[0], uvw[1]]
+        })
+    }
+}
+
+/// The object's complex visibility per channel and baseline (`j·6 + b`), normalised, on the
+/// projected baselines `uv` (m; u east, v north on the sky). A binary's secondary sits at
+/// (sep·sin PA, sep·cos PA) east and north of the primary, and its fringe has the phase
+/// `−2π (u·x + v·y)/λ` (the OIFITS sign, which PMOIRED fits).
+pub fn visibilities(
+    target: &Target,
+    uv: &[[f64; 2]; N_BASE],
+    wavelengths_m: &[f64],
+) -> Vec<Complex64> {
     let mut out = Vec::with_capacity(wavelengths_m.len() * N_BASE);
+    visibilities_into(target, uv, wavelengths_m, &mut out);
+    out
+}
+
+/// [`visibilities`] into a buffer, so that the per-DIT update does not allocate.
+fn visibilities_into(
+    target: &Target,
+    uv: &[[f64; 2]; N_BASE],
+    wavelengths_m: &[f64],
+    out: &mut Vec<Complex64>,
+) {
+    out.clear();
     for &l in wavelengths_m {
-        for &(i, j) in BASELINES.iter() {
+        for b in uv {
             let v = match target {
                 Target::Point => Complex64::new(1.0, 0.0),
                 Target::Binary {
@@ -588,11 +647,10 @@ pub fn visibilities(target: &Target, kind: TelescopeKind, wavelengths_m: &[f64])
                     position_angle_deg,
                     flux_ratio,
                 } => {
-                    let (bx, by) = (st[j].1 - st[i].1, st[j].2 - st[i].2);
                     let sep = separation_mas * 1e-3 / 206_264.806;
                     let pa = position_angle_deg.to_radians();
                     let (sx, sy) = (sep * pa.sin(), sep * pa.cos());
-                    let phase = -2.0 * PI * (bx * sx + by * sy) / l;
+                    let phase = -2.0 * PI * (b[0] * sx + b[1] * sy) / l;
                     (Complex64::new(1.0, 0.0) + flux_ratio * Complex64::from_polar(1.0, phase))
                         / (1.0 + flux_ratio)
                 }
@@ -600,7 +658,6 @@ pub fn visibilities(target: &Target, kind: TelescopeKind, wavelengths_m: &[f64])
             out.push(v);
         }
     }
-    out
 }
 
 /// Paranal, as DESIGN.md §11 "Products" states it: latitude 24°37′38″ S (degrees).
@@ -630,7 +687,8 @@ pub fn telescop(kind: TelescopeKind) -> &'static str {
 
 /// The primary header of a simulated exposure whose acquisition starts at `start` (DESIGN.md
 /// §7 and §11 "Raw files": what every ESO raw file has and what the ESO pipeline's recipes
-/// require). `n_frames` recorded frames give `ESO DET2 NDIT`; `EXPTIME` is the recorded
+/// require). `n_frames` recorded frames give `ESO DET3 NDIT` (and, over the science DIT,
+/// `ESO DET2 NDIT`); `EXPTIME` is the recorded
 /// duration and `ESO PCR ACQ END` the start plus the warm-up (closed loop) and that duration.
 ///
 /// The time keywords follow `start`: `ESO PCR ACQ START`, `DATE-OBS` and `ESO INS TIM1 START`
@@ -668,7 +726,11 @@ pub fn exposure_header(
     if on_sky {
         h.set("RA", f(cfg.object.ra_deg), "[deg] target right ascension");
         h.set("DEC", f(cfg.object.dec_deg), "[deg] target declination");
-        h.set("EQUINOX", f(2000.0), "Standard FK5 (years)");
+        h.set(
+            "EQUINOX",
+            KeyValue::Int(2000),
+            "Standard FK5 (years), an integer as ESO writes it",
+        );
     }
     h.set("DATE-OBS", s(&start.iso_us()), "Observing date");
     h.set("MJD-OBS", f(start.mjd()), "Obs start");
@@ -769,6 +831,11 @@ pub fn exposure_header(
         .round()
         .max(1.0) as i64;
     h.set("ESO DET2 NDIT", KeyValue::Int(ndit), "science DITs");
+    h.set(
+        "ESO DET3 NDIT",
+        KeyValue::Int(n_frames as i64),
+        "fringe-tracker frames recorded",
+    );
     for t in 0..N_TEL {
         for k in 0..5 {
             h.set(
@@ -778,8 +845,19 @@ pub fn exposure_header(
             );
         }
     }
-    for (t, st) in stations(cfg.telescope).iter().enumerate() {
-        h.set(&format!("ESO ISS CONF STATION{}", t + 1), s(st.0), "");
+    for (t, (st, xyz)) in stations(cfg.telescope)
+        .iter()
+        .zip(station_wsu(cfg.telescope))
+        .enumerate()
+    {
+        h.set(&format!("ESO ISS CONF STATION{}", t + 1), s(st), "");
+        for (a, v) in ["X", "Y", "Z"].iter().zip(xyz) {
+            h.set(
+                &format!("ESO ISS CONF T{}{a}", t + 1),
+                f(v),
+                &format!("[m] Telescope {a} coordinate (West, South, Up)"),
+            );
+        }
         h.set(
             &format!("ESO ISS CONF T{}NAME", t + 1),
             s(&format!(
@@ -906,7 +984,17 @@ pub fn run_at(
     let mut vibrations = Vibrations::new(&cfg.vibrations, cfg.rate_hz);
     let mut injection = Injection::new(&cfg.injection, cfg.rate_hz);
     let photons = cfg.photons();
-    let vis = visibilities(&cfg.target, cfg.telescope, &inst.wavelengths_m);
+    // The object's visibilities follow the projected baselines DIT by DIT (a point source's
+    // are 1 whatever the baselines); the truth keeps those of the recorded exposure's middle.
+    let sky = SkyBaselines::new(cfg, start);
+    let warmup_s_rec = if closed_loop { cfg.warmup_s } else { 0.0 };
+    let truth_vis = visibilities(
+        &cfg.target,
+        &sky.uv(warmup_s_rec + cfg.duration_s / 2.0),
+        &inst.wavelengths_m,
+    );
+    let varying_vis = !matches!(cfg.target, Target::Point);
+    let mut vis = visibilities(&cfg.target, &sky.uv(0.0), &inst.wavelengths_m);
     let shutters = scenario.shutters();
     let internal_source = scenario != Scenario::Observation;
 
@@ -939,7 +1027,7 @@ pub fn run_at(
         atmosphere_um: Vec::with_capacity(n_rec),
         opd_um: Vec::with_capacity(n_rec),
         flux: Vec::with_capacity(n_rec),
-        visibility: vis.clone(),
+        visibility: truth_vis,
         v2pm: inst.v2pm.clone(),
         piezo_taps: cfg.piezo_taps,
         instrument: inst.clone(),
@@ -1000,6 +1088,9 @@ pub fn run_at(
                 0.0
             }
         });
+        if varying_vis {
+            visibilities_into(&cfg.target, &sky.uv(t_s), &inst.wavelengths_m, &mut vis);
+        }
         synthesize_frame(
             &inst,
             core_cfg.lambda0_um,

@@ -183,10 +183,12 @@ fn written_values_read_back() {
     assert_eq!(h.string("CONTENT"), Some("OIFITS2"));
     assert_eq!(h.string("DATE-OBS"), Some("2023-02-25T06:00:00.000"));
     assert_eq!(h.string("OBJECT"), Some("HD 12345"));
-    // Positions are not in the header: zeros, and a note in the file.
-    assert!(p.notes.iter().any(|n| n.contains("positions unknown")));
+    // Positions are not in the header: those of ESO's station table for U1..U4, and a note in
+    // the file; without RA/DEC the baselines are still unknown (another note).
+    assert!(p.notes.iter().any(|n| n.contains("VLTI station table")));
     assert!(h.keywords.iter().any(|k| k.name == "HISTORY"
-        && matches!(&k.value, KeyValue::Str(s) if s.contains("positions unknown"))));
+        && matches!(&k.value, KeyValue::Str(s) if s.contains("target coordinates unknown"))));
+    assert!(!p.baselines_known);
     let arr = gravity_ft::io::fits::read_table(&path, "OI_ARRAY").unwrap();
     let names: Vec<&str> = arr
         .column("STA_NAME")
@@ -197,8 +199,46 @@ fn written_values_read_back() {
         .map(|s| s.trim())
         .collect();
     assert_eq!(names, vec!["U1", "U2", "U3", "U4"]);
-    assert_eq!(f64_col(&arr, "STAXYZ"), vec![0.0; 12]);
+    let table: Vec<f64> = names
+        .iter()
+        .flat_map(|n| gravity_ft::astro::vlti_station_wsu(n).unwrap())
+        .collect();
+    assert_eq!(f64_col(&arr, "STAXYZ"), table);
     assert_eq!(f64_col(&arr, "DIAMETER"), vec![8.0; 4]);
+}
+
+/// A station neither in the header's `ESO ISS CONF T{n}X/Y/Z` nor in ESO's station table: no
+/// position is invented (STAXYZ = 0, a note, baselines unknown), even with RA/DEC known.
+#[test]
+fn unknown_station_positions_stay_zero() {
+    let mut h = header();
+    h.set("ESO ISS CONF STATION4", KeyValue::Str("X9".into()), "");
+    h.set("RA", KeyValue::Float(83.8221), "");
+    h.set("DEC", KeyValue::Float(-5.3911), "");
+    let wl: Vec<f64> = (0..NWAVE).map(|i| 2.0e-6 + 0.09e-6 * i as f64).collect();
+    let p = OifitsProduct::from_header(&h, &wl, &wl, Polarization::Combined, result(1), "e");
+    assert!(!p.baselines_known);
+    assert!(
+        p.notes.iter().any(|n| n.contains("positions unknown")),
+        "{:?}",
+        p.notes
+    );
+    let dir = tmpdir("unknown-station");
+    let path = dir.join("vis.fits");
+    write_oifits(&path, &p, false).unwrap();
+    let hh = read_primary_header(&path).unwrap();
+    assert!(hh.keywords.iter().any(|k| k.name == "HISTORY"
+        && matches!(&k.value, KeyValue::Str(s) if s.contains("positions unknown"))));
+    // The known stations keep their coordinates; the unknown one is 0, never invented.
+    let arr = gravity_ft::io::fits::read_table(&path, "OI_ARRAY").unwrap();
+    let xyz = f64_col(&arr, "STAXYZ");
+    assert_eq!(&xyz[9..], &[0.0; 3]);
+    assert_eq!(
+        &xyz[..3],
+        &gravity_ft::astro::vlti_station_wsu("U1").unwrap()
+    );
+    let vis = read_table_version(&path, "OI_VIS", 20).unwrap();
+    assert!(f64_col(&vis, "UCOORD").iter().all(|&u| u == 0.0));
 }
 
 #[test]
@@ -396,8 +436,8 @@ fn written_file_passes_fitsverify() {
     }
 }
 
-/// The header of a recording with the stations of the ESO products (A1, H0, G1, J5, their
-/// `ESO ISS CONF T{n}X/Y/Z`), a target and the site.
+/// The header of a recording with the stations of the ESO products (A1, H0, G1, J5, with
+/// `ESO ISS CONF T{n}X/Y/Z` from the VLTI station table when asked), a target and the site.
 fn sky_header(with_xyz: bool) -> Header {
     let mut h = header();
     h.set("RA", KeyValue::Float(83.8221), "");
@@ -455,7 +495,10 @@ fn projected_baselines_are_written_and_unknown_ones_stay_zero() {
         write_oifits(&path, &p, false).unwrap();
         let arr = gravity_ft::io::fits::read_table(&path, "OI_ARRAY").unwrap();
         let xyz = f64_col(&arr, "STAXYZ");
-        assert_eq!(&xyz[..3], &[-38.063049, 12.289359, 4.5397]);
+        assert_eq!(
+            &xyz[..3],
+            &gravity_ft::astro::vlti_station_wsu("A1").unwrap()
+        );
         let g = p.geometry().unwrap();
         for ver in [20, 120, 220] {
             let vis = read_table_version(&path, "OI_VIS", ver).unwrap();
@@ -487,9 +530,10 @@ fn projected_baselines_are_written_and_unknown_ones_stay_zero() {
             }
         }
     }
-    // Unknown stations (U1..U4 without coordinates) or no RA/DEC: zeros and a note.
+    // An unknown station (neither coordinates nor in ESO's table) or no RA/DEC: zeros and a
+    // note.
     let mut h = sky_header(false);
-    h.set("ESO ISS CONF STATION2", KeyValue::Str("U2".into()), "");
+    h.set("ESO ISS CONF STATION2", KeyValue::Str("X9".into()), "");
     let wl = vec![2.2e-6; NWAVE];
     for hdr in [h, header()] {
         let p =

@@ -175,7 +175,7 @@ pub fn run(args: &CalibrateArgs, global: &Global) -> Result<()> {
         .collect();
     let command_line: Vec<String> = std::env::args().collect();
     let mut header = cal.header.clone();
-    calibration_provenance(&command_line, &inputs)
+    calibration_provenance(&command_line, &inputs, &opts)
         .apply(&mut header, "P2VM")
         .with_context(|| format!("writing {}", args.output.display()))?;
     write_p2vm(&args.output, &cal.product, &header, args.force)

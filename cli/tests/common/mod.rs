@@ -12,7 +12,16 @@ pub const PRODUCT_CATGS: [&str; 3] = ["P2VM", "PIEZO_FIT", "AR_FIT"];
 /// ([`PRODUCT_CATGS`]), with their `CONTINUE` cards; they are removed, not blanked, since the
 /// command line's length changes the number of cards. Everything else — every other card, in
 /// order, and every data unit — is kept byte for byte.
+// Each test crate compiles this module and uses one of the two comparisons.
+#[allow(dead_code)]
 pub fn fits_without_provenance(bytes: &[u8]) -> Vec<u8> {
+    fits_without_provenance_and(bytes, &|_| false)
+}
+
+/// [`fits_without_provenance`], and without the cards for which `also(card)` holds (e.g. the
+/// `ESO PRO REC1 PARAMn VALUE` of a parameter two runs were given differently on purpose).
+#[allow(dead_code)]
+pub fn fits_without_provenance_and(bytes: &[u8], also: &dyn Fn(&str) -> bool) -> Vec<u8> {
     const BLOCK: usize = 2880;
     let int = |card: &[u8]| -> usize {
         std::str::from_utf8(&card[10..30])
@@ -57,6 +66,7 @@ pub fn fits_without_provenance(bytes: &[u8]) -> Vec<u8> {
             if text.starts_with("DATE    =")
                 || text.starts_with("HIERARCH GRAVITY-FT CMDLINE")
                 || product_digest
+                || also(&text)
             {
                 skipping = true;
                 continue;
