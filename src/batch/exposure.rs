@@ -3,7 +3,7 @@
 
 use crate::calib::{classify, Role};
 use crate::io::mcap::ExposureInfo;
-use crate::io::UtcTime;
+use crate::io::{ExposureIdentity, UtcTime};
 use crate::io::{DprType, ExposureSource, Header, Layout};
 use serde::Serialize;
 use std::fmt;
@@ -94,40 +94,6 @@ pub struct ExposureMeta {
     pub target: Option<String>,
 }
 
-/// Keeps letters, digits and `._-` of `s` (others become `_`), so that an identity taken from
-/// a header can name a directory and never a path elsewhere.
-pub(crate) fn file_safe(s: &str) -> String {
-    let t: String = s
-        .trim()
-        .chars()
-        .map(|c| {
-            if c.is_ascii_alphanumeric() || "._-".contains(c) {
-                c
-            } else {
-                '_'
-            }
-        })
-        .collect();
-    let t = t.trim_start_matches('.').to_string();
-    if t.is_empty() {
-        "exposure".into()
-    } else {
-        t
-    }
-}
-
-/// The start of an exposure: `DATE-OBS`, else `ESO PCR ACQ START`.
-pub fn start_of(header: &Header) -> Option<UtcTime> {
-    header
-        .string("DATE-OBS")
-        .and_then(UtcTime::parse_iso)
-        .or_else(|| {
-            header
-                .string("ESO PCR ACQ START")
-                .and_then(UtcTime::parse_iso)
-        })
-}
-
 impl ExposureMeta {
     /// Describe an exposure from its header and layout. `night_log_start_ns` is a night log's
     /// start of the exposure (ns since the Unix epoch), used when the header gives none.
@@ -138,8 +104,9 @@ impl ExposureMeta {
         n_frames: usize,
         night_log_start_ns: Option<u64>,
     ) -> ExposureMeta {
-        let start = start_of(header).or_else(|| night_log_start_ns.map(|ns| UtcTime(ns as i64)));
-        let dpr_type = header.dpr_type();
+        let id = ExposureIdentity::from_header(header, &source, night_log_start_ns);
+        let start = id.start;
+        let dpr_type = id.dpr_type;
         let role = match classify(header) {
             Ok(r) => BatchRole::Calibration(r),
             Err(_) => match dpr_type {
@@ -151,10 +118,6 @@ impl ExposureMeta {
         };
         let period = header.ft_period_s().filter(|p| *p > 0.0);
         let rate_hz = period.map_or(0, |p| (1.0 / p).round() as u32);
-        let stations: Vec<String> = (1..=4)
-            .filter_map(|t| header.string(&format!("ESO ISS CONF STATION{t}")))
-            .map(|s| s.trim().to_string())
-            .collect();
         let setup = Setup {
             rate_hz,
             channels: layout.wavelengths_m.len(),
@@ -163,46 +126,19 @@ impl ExposureMeta {
                 crate::instrument::Polarization::Split => "SPLIT".into(),
             },
             nx: layout.nx,
-            stations: stations.join("-"),
+            stations: id.stations.clone(),
         };
-        let night = start.map_or_else(|| "unknown-night".to_string(), UtcTime::night);
-        let kind = dpr_type.map_or("UNKNOWN", |t| t.as_str());
-        let identity = match header.string("ARCFILE").map(str::trim) {
-            Some(a) if !a.is_empty() => file_safe(a.strip_suffix(".fits").unwrap_or(a)),
-            _ => {
-                let place = match source.exposure {
-                    Some(k) => format!(
-                        "{}-{k:03}",
-                        source
-                            .path
-                            .file_stem()
-                            .map_or("night".into(), |s| s.to_string_lossy().to_string())
-                    ),
-                    None => source
-                        .path
-                        .file_stem()
-                        .map_or("exposure".into(), |s| s.to_string_lossy().to_string()),
-                };
-                let time = start.map_or("nostart".into(), |t| t.format("%H%M%S"));
-                file_safe(&format!("{night}_{place}_{kind}_{time}"))
-            }
-        };
-        let target = header
-            .string("ESO FT ROBJ NAME")
-            .or_else(|| header.string("OBJECT"))
-            .map(|s| s.trim().to_string())
-            .filter(|s| !s.is_empty());
         ExposureMeta {
             source,
-            identity,
-            night,
+            identity: id.exposure_id,
+            night: id.night,
             dpr_type,
             role,
             setup,
             start,
             n_frames,
             duration_s: period.map_or(0.0, |p| n_frames as f64 * p),
-            target,
+            target: id.target,
         }
     }
 
@@ -243,16 +179,5 @@ mod tests {
         assert_eq!(night("2027-01-01T03:00:00.000000Z"), "2026-12-31");
         assert!(UtcTime::parse_iso("2026-13-01T00:00:00").is_none());
         assert!(UtcTime::parse_iso("yesterday").is_none());
-    }
-
-    #[test]
-    fn identities_are_safe_names() {
-        assert_eq!(
-            file_safe("GRAVI.2026-12-14T00:00:00.000"),
-            "GRAVI.2026-12-14T00_00_00.000"
-        );
-        assert_eq!(file_safe("../../etc/passwd"), "_.._etc_passwd");
-        assert_eq!(file_safe("..."), "exposure");
-        assert_eq!(file_safe(" "), "exposure");
     }
 }

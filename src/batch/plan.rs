@@ -256,7 +256,7 @@ pub fn plan(inv: Inventory) -> Plan {
                 .unwrap_or_else(|_| e.source.path.clone());
             let h = blake3::hash(format!("{}#{:?}", place.display(), e.source.exposure).as_bytes());
             exposures[i].identity =
-                super::exposure::file_safe(&format!("{}_{}", e.identity, &h.to_hex()[..8]));
+                crate::io::identity::file_safe(&format!("{}_{}", e.identity, &h.to_hex()[..8]));
         }
     }
     let by_time = |list: &mut Vec<usize>| {

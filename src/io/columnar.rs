@@ -311,6 +311,8 @@ pub struct TableWriter {
     /// float32 ones), singles.
     split_widths: (usize, usize),
     rows: usize,
+    /// Key-value metadata of the Parquet file ([`TableWriter::set_metadata`]).
+    metadata: Vec<(String, String)>,
     /// None once finished (or after a failed finish, when the temporary file is gone too).
     sink: Option<Sink>,
 }
@@ -425,8 +427,18 @@ impl TableWriter {
             split_widths: (columns.len() - singles, singles),
             columns,
             rows: 0,
+            metadata: vec![],
             sink: Some(sink),
         })
+    }
+
+    /// Key-value pairs for the Parquet file's footer (its key-value metadata, which pyarrow,
+    /// polars and DuckDB read): what the table is of (the exposure's identity, DESIGN.md §11
+    /// "Products"), which a row-oriented table could only say by repeating it in every row. A
+    /// CSV file has no place for them and ignores them. Replaces what was set before; may be
+    /// called until [`TableWriter::finish`].
+    pub fn set_metadata(&mut self, metadata: Vec<(String, String)>) {
+        self.metadata = metadata;
     }
 
     /// The product's path (where `finish` puts the table).
@@ -644,7 +656,7 @@ impl TableWriter {
         let file = match sink {
             Sink::Csv(w) => w.into_inner().map_err(|e| io(e.into_error()))?,
             #[cfg(feature = "parquet")]
-            Sink::Parquet(p) => (*p).finish(&self.columns).map_err(|e| match e {
+            Sink::Parquet(p) => (*p).finish(&self.columns, &self.metadata).map_err(|e| match e {
                 parquet::FinishError::Io(source) => io(source),
                 parquet::FinishError::Parquet(message) => ColumnarError::Parquet {
                     file: self.path.clone(),
@@ -681,10 +693,42 @@ pub fn write_table(
     columns: Vec<(ColumnSpec, ColumnValues)>,
     force: bool,
 ) -> Result<(), ColumnarError> {
+    write_table_with_metadata(path, format, columns, vec![], force)
+}
+
+/// [`write_table`] with key-value metadata ([`TableWriter::set_metadata`]).
+///
+/// # Errors
+/// As [`write_table`].
+pub fn write_table_with_metadata(
+    path: &Path,
+    format: TableFormat,
+    columns: Vec<(ColumnSpec, ColumnValues)>,
+    metadata: Vec<(String, String)>,
+    force: bool,
+) -> Result<(), ColumnarError> {
     let (specs, values): (Vec<ColumnSpec>, Vec<ColumnValues>) = columns.into_iter().unzip();
     let mut w = TableWriter::create(path, format, specs, force)?;
+    w.set_metadata(metadata);
     w.write_batch(&values)?;
     w.finish()
+}
+
+/// The key-value metadata of a Parquet table, in the file's order (a key without a value reads
+/// as an empty string); none for CSV, which has no place for it.
+///
+/// # Errors
+/// As [`read_table`].
+pub fn read_metadata(path: &Path) -> Result<Vec<(String, String)>, ColumnarError> {
+    let format = TableFormat::from_path(path)
+        .ok_or_else(|| ColumnarError::UnknownFormat { file: path.into() })?;
+    match format {
+        TableFormat::Csv => Ok(vec![]),
+        #[cfg(feature = "parquet")]
+        TableFormat::Parquet => parquet::read_metadata(path),
+        #[cfg(not(feature = "parquet"))]
+        TableFormat::Parquet => Err(ColumnarError::NoParquet { file: path.into() }),
+    }
 }
 
 /// Reads a table; the format comes from the extension (`.parquet`/`.pq` or `.csv`).
@@ -1264,13 +1308,23 @@ mod parquet {
             Ok(())
         }
 
-        pub(super) fn finish(mut self, specs: &[ColumnSpec]) -> Result<File, FinishError> {
+        pub(super) fn finish(
+            mut self,
+            specs: &[ColumnSpec],
+            metadata: &[(String, String)],
+        ) -> Result<File, FinishError> {
             self.flush_pending(specs).map_err(FinishError::Parquet)?;
             Self::writer(&mut self.state, &self.schema, specs, |_| true)
                 .map_err(FinishError::Parquet)?;
-            let Some(State::Writing(writer)) = self.state.take() else {
+            let Some(State::Writing(mut writer)) = self.state.take() else {
                 unreachable!("made by writer()")
             };
+            for (key, value) in metadata {
+                writer.append_key_value_metadata(parquet::file::metadata::KeyValue::new(
+                    key.clone(),
+                    value.clone(),
+                ));
+            }
             let w = writer
                 .into_inner()
                 .map_err(|e| FinishError::Parquet(e.to_string()))?;
@@ -1362,6 +1416,32 @@ mod parquet {
         std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| read_file(file)))
             .map_err(|_| perr("the decoder failed (corrupt file)".into()))?
             .map_err(perr)
+    }
+
+    pub(super) fn read_metadata(path: &Path) -> Result<Vec<(String, String)>, ColumnarError> {
+        let perr = |message: String| ColumnarError::Parquet {
+            file: path.into(),
+            message,
+        };
+        let file = File::open(path).map_err(|source| ColumnarError::Io {
+            file: path.into(),
+            source,
+        })?;
+        let reader = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            SerializedFileReader::new(file).map_err(|e| e.to_string())
+        }))
+        .map_err(|_| perr("the decoder failed (corrupt file)".into()))?
+        .map_err(perr)?;
+        Ok(reader
+            .metadata()
+            .file_metadata()
+            .key_value_metadata()
+            .map(|kv| {
+                kv.iter()
+                    .map(|k| (k.key.clone(), k.value.clone().unwrap_or_default()))
+                    .collect()
+            })
+            .unwrap_or_default())
     }
 
     fn read_file(file: File) -> Result<Vec<(String, ColumnValues)>, String> {

@@ -1816,6 +1816,10 @@ impl Recording for McapRecording {
         &self.info.layout
     }
 
+    fn acquisition_start_ns(&self) -> Option<u64> {
+        Some(self.info.start_ns)
+    }
+
     fn n_frames(&self) -> usize {
         self.info.n_frames
     }

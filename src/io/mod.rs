@@ -7,6 +7,7 @@
 
 pub mod columnar;
 pub mod fits;
+pub mod identity;
 pub mod mcap;
 pub mod oifits;
 pub mod recording;
@@ -18,6 +19,7 @@ pub use recording::{
     DetectorRegion, DprType, FrameBlock, Header, IoError, KeyValue, Keyword, Layout, Opdc,
     Recording,
 };
+pub use identity::ExposureIdentity;
 pub use selection::{ExposureSelection, ExposureSource};
 pub use utc::UtcTime;
 

@@ -564,6 +564,12 @@ pub trait Recording: Send {
     fn layout(&self) -> &Layout;
     /// Number of frames.
     fn n_frames(&self) -> usize;
+    /// A night log's acquisition start of the exposure (ns since the Unix epoch), which names
+    /// it when its header has no date ([`crate::io::ExposureIdentity`]); None for a FITS file,
+    /// whose header is all there is.
+    fn acquisition_start_ns(&self) -> Option<u64> {
+        None
+    }
     /// The largest value the pixels' storage can hold, when they are stored as integers (a
     /// pixel there was clipped by the format: saturated). `None` for floating-point pixels.
     fn pixel_ceiling(&self) -> Option<f64> {
