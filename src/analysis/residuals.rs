@@ -92,8 +92,9 @@ pub struct DitSample {
 /// definitions).
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct ResidualRow {
-    /// `"frame K"` or `"exposure"`.
-    pub window: String,
+    /// What the row covers: `"frame K"` or `"exposure"` (the tables' `scope`: `window` is a
+    /// reserved word of SQL).
+    pub scope: String,
     /// Science frame index K (None for the exposure).
     pub science_frame: Option<u64>,
     /// Window start (s since acquisition start): `K·DIT₂`, or the first DIT's time.
@@ -137,8 +138,8 @@ pub struct ResidualRow {
     pub set_point: &'static str,
 }
 
-/// Names of [`ResidualRow::row_values`], in order (the string fields `window` and `baseline`
-/// excluded; `science_frame` is NaN for the exposure).
+/// Names of [`ResidualRow::row_values`], in order (the string fields `scope` and `baseline`
+/// excluded; `science_frame` is NaN for the exposure here, −1 in the tables).
 pub const RESIDUAL_COLUMNS: &[&str] = &[
     "science_frame",
     "t_start_s",
@@ -498,7 +499,7 @@ impl BaselineAcc {
             _ => f64::NAN,
         };
         let row = ResidualRow {
-            window,
+            scope: window,
             science_frame,
             t_start_s,
             t_end_s,

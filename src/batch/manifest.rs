@@ -3,7 +3,7 @@
 //! wall time (issue #15 item 2). A shard writes `manifest-shard-I-of-N.*` with the entries it
 //! owns, so that the shards' manifests together are one batch's.
 
-use crate::io::columnar::{write_table, ColumnSpec, ColumnValues, TableFormat};
+use crate::io::columnar::{write_table_with_metadata, ColumnSpec, ColumnValues, TableFormat};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -119,9 +119,27 @@ impl Manifest {
         let text = serde_json::to_string_pretty(self).map_err(|e| err(&json, e.to_string()))?;
         super::atomic_write(&json, (text + "\n").as_bytes())?;
         let parquet = dir.join(format!("{stem}.parquet"));
-        write_table(&parquet, TableFormat::Parquet, self.columns(), true)
-            .map_err(|e| err(&parquet, e.to_string()))?;
+        write_table_with_metadata(
+            &parquet,
+            TableFormat::Parquet,
+            self.columns(),
+            self.metadata(),
+            true,
+        )
+        .map_err(|e| err(&parquet, e.to_string()))?;
         Ok(vec![json, parquet])
+    }
+
+    /// The key-value metadata of `manifest.parquet`: the table is of many exposures, whose
+    /// identities are its rows, so it says what it is, who wrote it and which shard
+    /// (docs/formats.md "Identity of a table").
+    fn metadata(&self) -> Vec<(String, String)> {
+        use crate::products::identity::{PRODUCT_KEY, VERSION_KEY};
+        vec![
+            (PRODUCT_KEY.into(), "manifest".into()),
+            ("shard".into(), self.shard.clone()),
+            (VERSION_KEY.into(), self.version.clone()),
+        ]
     }
 
     /// The table: one row per entry; lists joined by `;` (checksums as `role=digest`),

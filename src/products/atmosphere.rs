@@ -11,7 +11,10 @@ use super::provenance::Provenance;
 use crate::geometry::BASELINE_NAMES;
 use crate::ident::ar_fit::ArMethod;
 use crate::ident::atmosphere_fit::{fit_atmosphere, product_table, AtmosphereFitConfig};
-use crate::io::columnar::{ColumnSpec, ColumnValues, TableFormat, TableWriter};
+use super::identity::TableIdentity;
+use crate::io::columnar::{
+    read_metadata, ColumnKind, ColumnSpec, ColumnValues, TableFormat, TableWriter,
+};
 use crate::io::fits::{write_tables, ColumnData, Table};
 use crate::io::table::read_baseline_table;
 use crate::io::{Header, KeyValue};
@@ -165,10 +168,16 @@ pub fn run(job: &AtmosphereJob, note: &mut dyn FnMut(&str)) -> Result<Summary> {
     if !job.force && table_path.exists() {
         bail!("{} exists; use --force to overwrite", table_path.display());
     }
-    let table = if is_recording(&job.input) {
+    let (table, identity) = if is_recording(&job.input) {
         recording_pol(job, note)?
     } else {
-        read_baseline_table(&job.input, job.lambda0_um)?
+        // A table of ours (replay's pol.parquet) says what exposure it is of: the model
+        // inherits it; a plain table says nothing.
+        let metadata = read_metadata(&job.input).unwrap_or_default();
+        (
+            read_baseline_table(&job.input, job.lambda0_um)?,
+            TableIdentity::of_metadata(&metadata),
+        )
     };
     let cfg = AtmosphereFitConfig {
         method: job.method,
@@ -208,8 +217,9 @@ pub fn run(job: &AtmosphereJob, note: &mut dyn FnMut(&str)) -> Result<Summary> {
     prov.apply(&mut ph, "AR_FIT")?;
     let product = product_table(&fit);
     // The copy goes to a temporary file first and appears only once the FITS product is written.
-    let (specs, values) = columnar_copy(&product);
+    let (specs, values) = table_copy(&product);
     let mut copy = TableWriter::create(&table_path, format, specs, job.force)?;
+    copy.set_metadata(identity.metadata("ar"));
     copy.write_batch(&values)?;
     write_tables(&job.output, &ph, &[product], job.force)
         .with_context(|| format!("writing {}", job.output.display()))?;
@@ -354,6 +364,28 @@ pub fn columnar_copy(table: &Table) -> (Vec<ColumnSpec>, Vec<ColumnValues>) {
     (specs, values)
 }
 
+/// The table copy of the `AR_FIT` table: [`columnar_copy`], with `WINDOW` as `fit_window`
+/// (`window` is a reserved word of SQL: `SELECT window FROM` is a DuckDB parser error) and
+/// `BASELINE` as the integer `12` … `34` that every table product holds (docs/formats.md).
+fn table_copy(product: &Table) -> (Vec<ColumnSpec>, Vec<ColumnValues>) {
+    let (mut specs, mut values) = columnar_copy(product);
+    for (spec, v) in specs.iter_mut().zip(values.iter_mut()) {
+        match (spec.name.as_str(), &*v) {
+            ("window", _) => spec.name = "fit_window".into(),
+            ("baseline", ColumnValues::Str(names)) => {
+                let numbers = names
+                    .iter()
+                    .map(|n| n.trim().parse::<i64>().unwrap_or(-1))
+                    .collect();
+                *v = ColumnValues::I64(numbers);
+                spec.kind = ColumnKind::I64;
+            }
+            _ => {}
+        }
+    }
+    (specs, values)
+}
+
 /// The spec of a column named `name` holding `v`.
 fn spec_like(name: &str, v: &ColumnValues) -> ColumnSpec {
     ColumnSpec {
@@ -373,7 +405,7 @@ fn is_recording(path: &Path) -> bool {
 fn recording_pol(
     job: &AtmosphereJob,
     note: &mut dyn FnMut(&str),
-) -> Result<crate::io::table::BaselineTable> {
+) -> Result<(crate::io::table::BaselineTable, TableIdentity)> {
     use crate::geometry::N_BASE;
     use crate::replay::{run, DitRecord, ReplayObserver, ReplaySetup};
     let (Some(p2vm), Some(piezo)) = (&job.p2vm, &job.piezo) else {
@@ -403,6 +435,14 @@ fn recording_pol(
     for n in &setup.notes {
         note(n);
     }
+    let identity = TableIdentity::of_recording(
+        rec.as_ref(),
+        &crate::io::ExposureSource {
+            path: job.input.clone(),
+            exposure: job.exposure,
+        },
+        &setup.config,
+    );
     struct Collect {
         time: Vec<f64>,
         pol: [Vec<f64>; N_BASE],
@@ -442,11 +482,16 @@ fn recording_pol(
             job.input.display()
         );
     }
-    Ok(crate::io::table::BaselineTable {
-        time_s: c.time,
-        phase_rad: c.pol,
-        noise_var: Some(c.var),
-        columns: std::array::from_fn(|b| format!("pol_{}", crate::geometry::BASELINE_NAMES[b])),
-        from_um: false,
-    })
+    Ok((
+        crate::io::table::BaselineTable {
+            time_s: c.time,
+            phase_rad: c.pol,
+            noise_var: Some(c.var),
+            columns: std::array::from_fn(|b| {
+                format!("pol_{}", crate::geometry::BASELINE_NAMES[b])
+            }),
+            from_um: false,
+        },
+        identity,
+    ))
 }

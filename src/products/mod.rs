@@ -16,6 +16,7 @@
 //! - [`plots`]: the figures of `plots/`.
 //! - [`atmosphere`]: `fit-atmosphere`'s `ar.fits` and its table copy.
 //! - [`piezo`]: `identify-piezo`'s PIEZO_FIT product and Bode PNGs.
+//! - [`identity`]: what a table product is of, in its key-value metadata.
 //! - [`provenance`]: what made a FITS product, from what and when, in its primary header.
 //! - [`staging`]: OUTDIR written atomically, and the registry of the staging directories being
 //!   written that a signal handler empties.
@@ -23,6 +24,7 @@
 
 pub mod atmosphere;
 pub mod error;
+pub mod identity;
 pub mod observer;
 pub mod piezo;
 pub mod plots;

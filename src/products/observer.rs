@@ -6,6 +6,7 @@
 //! batch of replays in one process writes exactly what `gravity-ft replay` writes.
 
 use super::error::{bail, Context, ProductError, Result};
+use super::identity::TableIdentity;
 use super::plots::{self, PlotSeries};
 use super::summary::{
     missing_opdc, BaselineSummary, InputFile, PsdSummary, RerunSummary, Summary, VisSummary,
@@ -18,7 +19,9 @@ use crate::config::CoreConfig;
 use crate::geometry::{BASELINE_NAMES, N_BASE, N_TEL, N_TRI};
 use crate::ident::ar_fit::{fit_atmosphere_model, ArMethod};
 use crate::instrument::Instrument;
-use crate::io::columnar::{write_table, ColumnSpec, ColumnValues, TableFormat, TableWriter};
+use crate::io::columnar::{
+    write_table_with_metadata, ColumnSpec, ColumnValues, TableFormat, TableWriter,
+};
 use crate::io::oifits::{write_oifits, OifitsProduct};
 use crate::io::{Header, Layout};
 use crate::replay::{DitRecord, ReplayObserver, ReplayStats};
@@ -98,6 +101,9 @@ pub struct ProductOptions {
     pub vis_keywords: Header,
     /// Write the telemetry table ([`Tables::Full`]) or not.
     pub tables: Tables,
+    /// What the tables are of: their key-value metadata, and the `night` and `exposure_id`
+    /// columns of the residual and baseline tables.
+    pub identity: TableIdentity,
 }
 
 /// Columns of a table built row by row: the same function names the columns once (`Spec`) and
@@ -230,7 +236,6 @@ struct Streamed {
 struct RowContext {
     lambda0_um: f64,
     r_factor: f64,
-    has_sim: bool,
 }
 
 impl Drop for Streamed {
@@ -249,6 +254,7 @@ impl Streamed {
         fill: fn(&mut Cols, &DitRecord, &RowContext),
         sample: &DitRecord,
         ctx: &RowContext,
+        metadata: Vec<(String, String)>,
     ) -> Result<Streamed> {
         let mut spec = Cols::Spec(vec![]);
         fill(&mut spec, sample, ctx);
@@ -257,6 +263,7 @@ impl Streamed {
         };
         let mut writer = TableWriter::create(path, format, specs, false)
             .with_context(|| format!("creating {}", path.display()))?;
+        writer.set_metadata(metadata);
         let widths = writer.split_widths();
         let (tx, rx) = std::sync::mpsc::sync_channel::<Option<Rows>>(TABLE_BUFFERS - 1);
         let (back_tx, back) = std::sync::mpsc::channel::<Rows>();
@@ -368,7 +375,7 @@ impl Streamed {
 /// far above its resolution (6e-8 relative), ESO's OPDC table records them so, and the table
 /// is what a replay moves most through memory (about 30 % of its time in double precision).
 /// The commands stay float64, as the core computes them: they are compared to 1e-9 rad.
-fn telemetry_row(c: &mut Cols, d: &DitRecord, ctx: &RowContext) {
+fn telemetry_row(c: &mut Cols, d: &DitRecord, _: &RowContext) {
     let tm = d.telemetry;
     c.f64("time", "", d.time_us as f64 * 1e-6);
     c.i64("frame", d.index as i64);
@@ -442,13 +449,14 @@ fn telemetry_row(c: &mut Cols, d: &DitRecord, ctx: &RowContext) {
         "rec_baseline_state",
         r.and_then(|r| r.baseline_state).map_or(-1, |s| s as i64),
     );
-    if ctx.has_sim {
-        c.f64s(
-            "sim_u_piezo_",
-            &TEL,
-            &r.and_then(|r| r.sim_u_piezo).unwrap_or(nan4),
-        );
-    }
+    // The simulator's double-precision commands: in every telemetry table, NaN for a real
+    // recording, so that the column set does not depend on where the recording came from (a
+    // glob over real and simulated exposures reads as one table; docs/formats.md).
+    c.f64s(
+        "sim_u_piezo_",
+        &TEL,
+        &r.and_then(|r| r.sim_u_piezo).unwrap_or(nan4),
+    );
 }
 
 fn pol_row(c: &mut Cols, d: &DitRecord, ctx: &RowContext) {
@@ -533,7 +541,6 @@ impl Products {
             ctx: RowContext {
                 lambda0_um: c.lambda0_um,
                 r_factor,
-                has_sim: false,
             },
             telemetry: None,
             pol: None,
@@ -563,9 +570,9 @@ impl Products {
 
     fn dit_inner(&mut self, d: &DitRecord) -> Result<(), String> {
         if self.pol.is_none() {
-            self.ctx.has_sim = d.recorded.is_some_and(|r| r.sim_u_piezo.is_some());
             let open = |stem: &str, fill: fn(&mut Cols, &DitRecord, &RowContext), s: &Self| {
-                Streamed::new(&s.path(stem), s.opts.format, fill, d, &s.ctx)
+                let metadata = s.opts.identity.metadata(stem);
+                Streamed::new(&s.path(stem), s.opts.format, fill, d, &s.ctx, metadata)
                     .map_err(|e| e.full_text())
             };
             if self.opts.tables == Tables::Full {
@@ -940,42 +947,109 @@ fn set_point_notes(stats: &ReplayStats, notes: &mut Vec<String>) {
     }
 }
 
-fn residual_columns(rows: &[ResidualRow]) -> Vec<(ColumnSpec, ColumnValues)> {
-    let mut cols = vec![
+/// A baseline name (`12` … `34`) as the integer the tables hold: unquoted in CSV, so that every
+/// reader (ours, polars, DuckDB, pandas) types it as Parquet does, `Int64` (a quoted `"12"`
+/// read back as an integer in polars and DuckDB and as a string in ours).
+fn baseline_number(name: &str) -> i64 {
+    name.parse().expect("baseline names are two digits")
+}
+
+/// The identity columns of the residual and baseline tables, `n` rows.
+fn identity_columns(id: &TableIdentity, n: usize) -> Vec<(ColumnSpec, ColumnValues)> {
+    vec![
         (
-            ColumnSpec::str("window"),
-            ColumnValues::Str(rows.iter().map(|r| r.window.clone()).collect()),
+            ColumnSpec::str("night"),
+            ColumnValues::Str(vec![id.night().to_string(); n]),
         ),
         (
-            ColumnSpec::str("baseline"),
-            ColumnValues::Str(rows.iter().map(|r| r.baseline.to_string()).collect()),
+            ColumnSpec::str("exposure_id"),
+            ColumnValues::Str(vec![id.exposure_id().to_string(); n]),
+        ),
+    ]
+}
+
+/// The residual fields of `rows` from column `first` of [`RESIDUAL_COLUMNS`] on. Counts and
+/// `science_frame` as integers, as summary.json has them (`science_frame` −1 on the exposure's
+/// rows: one type per column name in every product, and telemetry's `science_frame` is an
+/// integer).
+fn residual_fields(rows: &[ResidualRow], first: usize) -> Vec<(ColumnSpec, ColumnValues)> {
+    let values: Vec<Vec<f64>> = rows.iter().map(|r| r.row_values()).collect();
+    let mut cols = vec![];
+    for (k, name) in RESIDUAL_COLUMNS.iter().enumerate().skip(first) {
+        let col = match *name {
+            "science_frame" => (
+                ColumnSpec::i64(*name),
+                ColumnValues::I64(
+                    rows.iter()
+                        .map(|r| r.science_frame.map_or(-1, |f| f as i64))
+                        .collect(),
+                ),
+            ),
+            "n_dit" | "n_tracked" | "fringe_jumps" | "dropouts" | "pol_order_changes" => (
+                ColumnSpec::i64(*name),
+                // Exact: the counts are integers below 2⁵³.
+                ColumnValues::I64(values.iter().map(|v| v[k] as i64).collect()),
+            ),
+            _ => (
+                ColumnSpec::f64(*name),
+                ColumnValues::F64(values.iter().map(|v| v[k]).collect()),
+            ),
+        };
+        cols.push(col);
+    }
+    cols
+}
+
+/// `residuals.*`: one row per science frame and baseline, then the exposure's rows. `scope`
+/// (`frame K` or `exposure`) was `window`, a reserved word of SQL (`WHERE window = …` is a
+/// DuckDB parser error).
+fn residual_columns(rows: &[ResidualRow], id: &TableIdentity) -> Vec<(ColumnSpec, ColumnValues)> {
+    let mut cols = identity_columns(id, rows.len());
+    cols.extend([
+        (
+            ColumnSpec::str("scope"),
+            ColumnValues::Str(rows.iter().map(|r| r.scope.clone()).collect()),
+        ),
+        (
+            ColumnSpec::i64("baseline"),
+            ColumnValues::I64(rows.iter().map(|r| baseline_number(r.baseline)).collect()),
         ),
         (
             ColumnSpec::str("set_point"),
             ColumnValues::Str(rows.iter().map(|r| r.set_point.to_string()).collect()),
         ),
-    ];
-    let values: Vec<Vec<f64>> = rows.iter().map(|r| r.row_values()).collect();
-    for (k, name) in RESIDUAL_COLUMNS.iter().enumerate() {
-        // Counts as integers, as summary.json has them (`science_frame` stays a float: NaN for
-        // the exposure's rows).
-        let count = matches!(
-            *name,
-            "n_dit" | "n_tracked" | "fringe_jumps" | "dropouts" | "pol_order_changes"
-        );
-        cols.push(if count {
-            (
-                ColumnSpec::i64(*name),
-                // Exact: the counts are integers below 2⁵³.
-                ColumnValues::I64(values.iter().map(|v| v[k] as i64).collect()),
-            )
-        } else {
-            (
-                ColumnSpec::f64(*name),
-                ColumnValues::F64(values.iter().map(|v| v[k]).collect()),
-            )
-        });
-    }
+    ]);
+    cols.extend(residual_fields(rows, 0));
+    cols
+}
+
+/// `baselines.*`: one row per baseline, the exposure's rows of the residual table (the window
+/// and science-frame columns aside), so that a glob over many OUTDIRs is a table of exposures
+/// and baselines without a filter.
+fn baseline_columns(rows: &[ResidualRow], id: &TableIdentity) -> Vec<(ColumnSpec, ColumnValues)> {
+    let exposure: Vec<ResidualRow> = rows
+        .iter()
+        .filter(|r| r.science_frame.is_none())
+        .cloned()
+        .collect();
+    let mut cols = identity_columns(id, exposure.len());
+    cols.extend([
+        (
+            ColumnSpec::i64("baseline"),
+            ColumnValues::I64(
+                exposure
+                    .iter()
+                    .map(|r| baseline_number(r.baseline))
+                    .collect(),
+            ),
+        ),
+        (
+            ColumnSpec::str("set_point"),
+            ColumnValues::Str(exposure.iter().map(|r| r.set_point.to_string()).collect()),
+        ),
+    ]);
+    // From `t_start_s` on: `science_frame` is −1 on every one of these rows.
+    cols.extend(residual_fields(&exposure, 1));
     cols
 }
 
@@ -1111,14 +1185,32 @@ impl Products {
                     }
                     if psd_written {
                         let path = dir.join(format!("psd.{ext}"));
-                        write_table(&path, opts.format, psd_columns(&psd_pol, &psd_res), false)
-                            .with_context(|| format!("writing {}", path.display()))?;
+                        write_table_with_metadata(
+                            &path,
+                            opts.format,
+                            psd_columns(&psd_pol, &psd_res),
+                            opts.identity.metadata("psd"),
+                            false,
+                        )
+                        .with_context(|| format!("writing {}", path.display()))?;
                     }
                     let rows = residuals.map(|r| r.finish()).unwrap_or_default();
+                    let id = &opts.identity;
                     for format in [TableFormat::Parquet, TableFormat::Csv] {
-                        let path = dir.join(format!("residuals.{}", format.extension()));
-                        write_table(&path, format, residual_columns(&rows), false)
+                        for (stem, columns) in [
+                            ("residuals", residual_columns(&rows, id)),
+                            ("baselines", baseline_columns(&rows, id)),
+                        ] {
+                            let path = dir.join(format!("{stem}.{}", format.extension()));
+                            write_table_with_metadata(
+                                &path,
+                                format,
+                                columns,
+                                id.metadata(stem),
+                                false,
+                            )
                             .with_context(|| format!("writing {}", path.display()))?;
+                        }
                     }
                     let mut plots = vec![];
                     if inputs.plots {
@@ -1167,6 +1259,8 @@ impl Products {
         notes.extend(vis_note);
         products.push("residuals.parquet".into());
         products.push("residuals.csv".into());
+        products.push("baselines.parquet".into());
+        products.push("baselines.csv".into());
         if has_vis {
             products.push("vis.oifits".into());
         }

@@ -326,7 +326,7 @@ mod tests {
 
     fn exposure_row(b: usize, noise_nm: f64) -> ResidualRow {
         ResidualRow {
-            window: "exposure".into(),
+            scope: "exposure".into(),
             science_frame: None,
             t_start_s: 0.0,
             t_end_s: 1.0,

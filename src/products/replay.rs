@@ -9,6 +9,7 @@ use super::error::{bail, Context, Result};
 pub use super::observer::Tables;
 use super::observer::{ProductOptions, Products, RerunController, SummaryInputs};
 use super::provenance::{command_line_text, copy_eso_keywords, utc_now_iso, Provenance};
+use super::identity::TableIdentity;
 use super::staging::Staging;
 use super::summary::{checksums, ChecksumAlgorithm, Summary};
 use crate::calib::load_dark;
@@ -19,7 +20,7 @@ use crate::ident::atmosphere_fit::load_ar;
 use crate::ident::piezo_fit::load_piezo;
 use crate::instrument::Instrument;
 use crate::io::columnar::TableFormat;
-use crate::io::{open_recording, DprType, Recording};
+use crate::io::{open_recording, DprType, ExposureSource, Recording};
 use crate::replay::{self, DitRecord, ReplayObserver, ReplaySetup};
 use crate::rt::CoreState;
 use crate::sim::truth;
@@ -615,6 +616,14 @@ pub fn run(job: &ReplayJob, progress: &mut dyn FnMut(usize, usize)) -> Result<Su
         keep_for_rerun: job.controller.is_some(),
         vis_keywords,
         tables: job.tables,
+        identity: TableIdentity::of_recording(
+            rec.as_ref(),
+            &ExposureSource {
+                path: job.recording.clone(),
+                exposure: job.exposure,
+            },
+            &setup.config,
+        ),
     })?;
     let algorithm = job.checksum;
     let checksums = std::thread::spawn(move || checksums(files, algorithm));

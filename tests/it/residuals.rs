@@ -38,7 +38,7 @@ fn exact_median(x: &[f64]) -> f64 {
 
 fn row<'a>(rows: &'a [ResidualRow], window: &str, baseline: &str) -> &'a ResidualRow {
     rows.iter()
-        .find(|r| r.window == window && r.baseline == baseline)
+        .find(|r| r.scope == window && r.baseline == baseline)
         .unwrap_or_else(|| panic!("no row {window} / {baseline}"))
 }
 
@@ -174,7 +174,7 @@ fn rms_noise_and_contrast_on_a_sinusoid_plus_white_noise() {
             None => assert!(val.is_nan(), "{name}: JSON null for a number"),
         }
     }
-    assert_eq!(json["window"], "exposure");
+    assert_eq!(json["scope"], "exposure");
     assert_eq!(json["baseline"], "12");
 }
 
@@ -261,7 +261,7 @@ fn short_windows_are_merged_into_the_exposure() {
     }
     let rows = acc.finish();
     const { assert!(5 < MIN_FRAME_DITS) };
-    assert!(rows.iter().all(|r| r.window != "frame 20"));
+    assert!(rows.iter().all(|r| r.scope != "frame 20"));
     assert_eq!(
         rows.iter().filter(|r| r.science_frame.is_some()).count(),
         20 * 6
@@ -272,7 +272,7 @@ fn short_windows_are_merged_into_the_exposure() {
     // Windows in order, then the exposure.
     let frames: Vec<u64> = rows.iter().filter_map(|r| r.science_frame).collect();
     assert!(frames.windows(2).all(|w| w[0] <= w[1]));
-    assert_eq!(rows.last().unwrap().window, "exposure");
+    assert_eq!(rows.last().unwrap().scope, "exposure");
 
     // 5 ms science frames at 909 Hz hold 4 or 5 DITs: only the exposure remains.
     let mut acc = ResidualAccumulator::new(L0, FS, 0.005, 1000);
@@ -283,7 +283,7 @@ fn short_windows_are_merged_into_the_exposure() {
     assert_eq!(rows.len(), 6);
     assert!(rows
         .iter()
-        .all(|r| r.window == "exposure" && r.n_dit == 1000));
+        .all(|r| r.scope == "exposure" && r.n_dit == 1000));
     // A DIT with a non-finite time counts for the exposure only; drain_rows hands out completed
     // frames once.
     let mut acc = ResidualAccumulator::new(L0, FS, 0.5, 1000);
