@@ -400,6 +400,8 @@ fn a_night_in_one_command_equals_the_standalone_subcommands() {
         "psd.parquet",
         "residuals.parquet",
         "residuals.csv",
+        "baselines.parquet",
+        "baselines.csv",
     ] {
         assert!(
             std::fs::read(d.join("r13").join(f)).unwrap() == std::fs::read(outdir.join(f)).unwrap(),
@@ -502,6 +504,8 @@ fn a_night_in_one_command_equals_the_standalone_subcommands() {
         ("r15/psd.parquet", "psd.parquet"),
         ("r15/residuals.parquet", "residuals.parquet"),
         ("r15/residuals.csv", "residuals.csv"),
+        ("r15/baselines.parquet", "baselines.parquet"),
+        ("r15/baselines.csv", "baselines.csv"),
         ("r15-ar.parquet", "ar.parquet"),
     ] {
         assert!(

@@ -1065,6 +1065,8 @@ fn replay_of_the_shipped_sample_writes_every_product() {
         "psd.parquet",
         "residuals.parquet",
         "residuals.csv",
+        "baselines.parquet",
+        "baselines.csv",
         "vis.oifits",
         "summary.json",
     ] {
@@ -1337,6 +1339,8 @@ fn replay_csv_format() {
         "psd.csv",
         "residuals.csv",
         "residuals.parquet",
+        "baselines.csv",
+        "baselines.parquet",
     ] {
         assert!(out.join(f).is_file(), "{f} missing");
     }
@@ -1717,7 +1721,7 @@ fn replay_with_steps_that_say_nothing_usable() {
             .position(|h| h.trim_matches('"') == name)
             .unwrap()
     };
-    let (scope, set_point) = (col("window"), col("set_point"));
+    let (scope, set_point) = (col("scope"), col("set_point"));
     let (t0, t1) = (col("t_start_s"), col("t_end_s"));
     let rows: Vec<Vec<String>> = table
         .lines()

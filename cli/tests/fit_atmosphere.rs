@@ -9,7 +9,8 @@ use std::path::Path;
 use std::process::Command;
 
 /// Every column of the FITS product's `AR_FIT` table equals the copy's columns: scalar cells by
-/// name in lower case, vector cells element k as `name_k` (bit for bit: both are f64).
+/// name in lower case (but `WINDOW` as `fit_window`: `window` is a reserved word of SQL), vector
+/// cells element k as `name_k` (bit for bit: both are f64); `BASELINE` as the integer 12…34.
 fn assert_copy_equals_fits(fits_path: &Path, copy: &Path) {
     let t = fits::read_table(fits_path, "AR_FIT").unwrap();
     let c = read_table(copy).unwrap();
@@ -23,11 +24,20 @@ fn assert_copy_equals_fits(fits_path: &Path, copy: &Path) {
     assert_eq!(nrows, 18, "3 windows × 6 baselines");
     let mut expected_columns = 0;
     for col in &t.columns {
-        let name = col.name.to_lowercase();
+        let name = match col.name.to_lowercase() {
+            n if n == "window" => "fit_window".to_string(),
+            n => n,
+        };
         if let Some(s) = col.strings() {
             expected_columns += 1;
             let want: Vec<String> = s.iter().map(|x| x.trim_end().to_string()).collect();
-            assert_eq!(get(&name), ColumnValues::Str(want), "{name}");
+            if name == "baseline" {
+                let numbers = want.iter().map(|b| b.parse::<i64>().unwrap()).collect();
+                assert_eq!(get(&name), ColumnValues::I64(numbers), "{name}");
+                assert!(want.iter().all(|b| b.len() == 2), "{want:?}");
+            } else {
+                assert_eq!(get(&name), ColumnValues::Str(want), "{name}");
+            }
             continue;
         }
         let (v, repeat) = col.f64_values().unwrap();
@@ -52,7 +62,7 @@ fn assert_copy_equals_fits(fits_path: &Path, copy: &Path) {
     assert_eq!(expected_columns, 104);
     assert_eq!(c.len(), expected_columns);
     assert_eq!(
-        get("window"),
+        get("fit_window"),
         ColumnValues::I64((0..18).map(|r| r / 6).collect())
     );
 }

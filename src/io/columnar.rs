@@ -17,8 +17,9 @@
 //!
 //! - one header line with the column names (quoted only when they hold `,`, `"` or a line break);
 //! - `f64` in Rust's shortest round-trip representation (`{:?}`: `0.1`, `1.0`, `1e-7`), so a value
-//!   read back is bit-for-bit the one written and always has a `.` or an exponent; `NaN`, `inf`,
-//!   `-inf` for the non-finite values;
+//!   read back is bit-for-bit the one written and always has a `.` or an exponent; `NaN`, and
+//!   `1e999`/`-1e999` for ±∞ (read as ±∞ by every reader; DuckDB's sniffer types a column that
+//!   starts with `inf` as text);
 //! - `i64` as decimal integers, `bool` as `true`/`false`;
 //! - strings always in double quotes (`"` doubled inside), so `"12"` stays a string.
 //!
@@ -777,15 +778,34 @@ fn csv_quote(s: &str) -> String {
     format!("\"{}\"", s.replace('"', "\"\""))
 }
 
-/// Shortest round-trip representation with a `.` or an exponent (`NaN`, `inf`, `-inf`).
+/// How an infinite value is written: `1e999` overflows to +∞ in every reader (ours, polars,
+/// DuckDB, pyarrow, numpy, Python's `float`), whereas DuckDB's CSV sniffer types a column whose
+/// first value is spelled `inf` (or `Infinity`) as text, and polars reads `Infinity` as text.
+/// A replay's `var_phi_*` start at +∞ (the variance window is not full yet).
+const CSV_INFINITY: &str = "1e999";
+
+/// Shortest round-trip representation with a `.` or an exponent (`NaN`; `1e999`, `-1e999` for
+/// ±∞: [`CSV_INFINITY`]).
 fn fmt_f64(out: &mut String, x: f64) {
-    let _ = write!(out, "{x:?}");
+    if x.is_infinite() {
+        if x < 0.0 {
+            out.push('-');
+        }
+        out.push_str(CSV_INFINITY);
+    } else {
+        let _ = write!(out, "{x:?}");
+    }
 }
 
 /// The shortest representation of the nearest `f32`, the value an `f32` column holds (`0.1`,
-/// not `0.10000000149011612`).
+/// not `0.10000000149011612`); ±∞ and NaN as [`fmt_f64`] writes them.
 fn fmt_f32(out: &mut String, x: f64) {
-    let _ = write!(out, "{:?}", x as f32);
+    let single = x as f32;
+    if single.is_finite() {
+        let _ = write!(out, "{single:?}");
+    } else {
+        fmt_f64(out, f64::from(single));
+    }
 }
 
 fn write_csv_rows(

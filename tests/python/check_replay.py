@@ -133,14 +133,15 @@ for c in r_pq.columns:
         a, b = r_pq[c].to_numpy(), r_csv[c].cast(pl.Float64).to_numpy()
         assert np.array_equal(np.isnan(a), np.isnan(b)), c
         assert np.allclose(a[~np.isnan(a)], b[~np.isnan(b)], rtol=1e-15, atol=0), c
-exp = r_pq.filter(pl.col("window") == "exposure")
+exp = r_pq.filter(pl.col("scope") == "exposure")
 assert exp.height == 6, exp
 # Counts are integers in both formats; the same numbers as summary.json's.
 for c in ["n_dit", "n_tracked", "fringe_jumps", "dropouts"]:
     assert r_pq[c].dtype == pl.Int64 and r_csv[c].dtype == pl.Int64, (c, r_pq[c].dtype, r_csv[c].dtype)
     assert r_pq[c].to_list() == r_csv[c].to_list(), c
 for b in summary["baselines"]:
-    row = exp.filter(pl.col("baseline") == b["baseline"])
+    # summary.json names the baseline "12", the tables hold the integer 12.
+    row = exp.filter(pl.col("baseline") == int(b["baseline"]))
     for c in ["fringe_jumps", "dropouts"]:
         assert row[c][0] == b[c], (b["baseline"], c, row[c][0], b[c])
 
