@@ -152,6 +152,12 @@ fn csv_special_floats_and_kind_inference() {
     };
     let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
     assert_eq!(bits(got), bits(&xs));
+    // ±∞ spelled as an overflowing literal, which DuckDB's sniffer takes for a number even as a
+    // column's first value (it types a column starting with `inf` as text).
+    let text = std::fs::read_to_string(&path).unwrap();
+    let cells: Vec<&str> = text.lines().skip(1).map(|l| l.split(',').next().unwrap()).collect();
+    assert_eq!(&cells[4..6], &["1e999", "-1e999"]);
+    assert!(!text.contains("inf"), "{text}");
     // Quoted digits stay strings.
     assert_eq!(
         back[1].1,
@@ -283,6 +289,51 @@ mod parquet {
     use super::*;
     use gravity_ft::geometry::BASELINE_NAMES;
     use gravity_ft::ident::atmosphere_fit::{fit_atmosphere, AtmosphereFitConfig};
+
+    /// Key-value metadata (what a table is of, docs/formats.md) goes into the footer as given,
+    /// in order, and reads back; a CSV has none; a table without it has none.
+    #[test]
+    fn parquet_key_value_metadata_round_trip() {
+        use gravity_ft::io::columnar::{read_metadata, write_table_with_metadata};
+        let d = dir("parquet-metadata");
+        let kv: Vec<(String, String)> = [
+            ("product", "residuals"),
+            ("night", "2026-12-13"),
+            ("target", "HD 1234 ∗"),
+            ("empty", ""),
+        ]
+        .iter()
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .collect();
+        for format in [TableFormat::Parquet, TableFormat::Csv] {
+            let path = d.join(format!("t.{}", format.extension()));
+            let cols = vec![(ColumnSpec::i64("n"), ColumnValues::I64(vec![1, 2]))];
+            write_table_with_metadata(&path, format, cols, kv.clone(), false).unwrap();
+            let want = if format == TableFormat::Parquet {
+                kv.clone()
+            } else {
+                vec![]
+            };
+            assert_eq!(read_metadata(&path).unwrap(), want);
+            assert_eq!(read_table(&path).unwrap()[0].1, ColumnValues::I64(vec![1, 2]));
+        }
+        // Streamed, set after the rows: still in the footer.
+        let path = d.join("streamed.parquet");
+        let mut w = TableWriter::create(&path, TableFormat::Parquet, specs(), false).unwrap();
+        w.write_batch(&rows(0, 5)).unwrap();
+        w.set_metadata(kv[..2].to_vec());
+        w.finish().unwrap();
+        assert_eq!(read_metadata(&path).unwrap(), kv[..2].to_vec());
+        let plain = d.join("plain.parquet");
+        write_table(
+            &plain,
+            TableFormat::Parquet,
+            vec![(ColumnSpec::f64("x"), ColumnValues::F64(vec![0.5]))],
+            false,
+        )
+        .unwrap();
+        assert!(read_metadata(&plain).unwrap().is_empty());
+    }
 
     #[test]
     fn parquet_round_trip_in_batches_is_exact() {
