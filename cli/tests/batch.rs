@@ -394,6 +394,33 @@ fn a_night_in_one_command_equals_the_standalone_subcommands() {
             .as_str()
             .unwrap(),
     );
+    // The tables know their exposure (docs/formats.md "What a table is of"): the identity
+    // that names the OUTDIR, the night that names its folder, in the metadata and the columns.
+    let kv = gravity_ft::io::columnar::read_metadata(&outdir.join("residuals.parquet")).unwrap();
+    let get = |k: &str| kv.iter().find(|(key, _)| key == k).unwrap().1.clone();
+    assert_eq!(
+        get("exposure_id"),
+        outdir.file_name().unwrap().to_str().unwrap()
+    );
+    assert_eq!(get("night"), nightname);
+    assert_eq!(get("dpr_type"), "OBJECT");
+    let table = gravity_ft::io::columnar::read_table(&outdir.join("baselines.parquet")).unwrap();
+    let column = |n: &str| table.iter().find(|(m, _)| m == n).unwrap().1.clone();
+    assert_eq!(
+        column("exposure_id"),
+        gravity_ft::io::columnar::ColumnValues::Str(vec![get("exposure_id"); 6])
+    );
+    assert_eq!(
+        column("night"),
+        gravity_ft::io::columnar::ColumnValues::Str(vec![nightname.to_string(); 6])
+    );
+    let manifest = d.join("OUT/manifest.parquet");
+    let mkv = gravity_ft::io::columnar::read_metadata(&manifest).unwrap();
+    assert_eq!(mkv[0], ("product".to_string(), "manifest".to_string()));
+    assert!(
+        mkv.contains(&("shard".to_string(), "0/1".to_string())),
+        "{mkv:?}"
+    );
     for f in [
         "telemetry.parquet",
         "pol.parquet",

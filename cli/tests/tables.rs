@@ -130,12 +130,18 @@ fn table_products_know_their_exposure() {
         assert_eq!(get("gravity_ft_version"), env!("CARGO_PKG_VERSION"));
     }
     // A CSV has no metadata.
-    assert!(read_metadata(&csv_out.join("telemetry.csv")).unwrap().is_empty());
+    assert!(read_metadata(&csv_out.join("telemetry.csv"))
+        .unwrap()
+        .is_empty());
     let ar_kv = read_metadata(&dir.join("ar.parquet")).unwrap();
     let sim_kv = read_metadata(&sim_out.join("pol.parquet")).unwrap();
     for key in ["night", "exposure_id", "mjd_obs", "core_config_hash"] {
         let get = |kv: &[(String, String)]| kv.iter().find(|(k, _)| k == key).unwrap().1.clone();
-        assert_eq!(get(&ar_kv), get(&sim_kv), "{key}: ar.parquet inherits pol.parquet's");
+        assert_eq!(
+            get(&ar_kv),
+            get(&sim_kv),
+            "{key}: ar.parquet inherits pol.parquet's"
+        );
     }
 
     // The residual and baseline tables: identity columns, integer baselines, scope.

@@ -3,8 +3,8 @@
 
 use crate::calib::{classify, Role};
 use crate::io::mcap::ExposureInfo;
-use crate::io::{ExposureIdentity, UtcTime};
 use crate::io::{DprType, ExposureSource, Header, Layout};
+use crate::io::{ExposureIdentity, UtcTime};
 use serde::Serialize;
 use std::fmt;
 

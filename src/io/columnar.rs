@@ -657,13 +657,16 @@ impl TableWriter {
         let file = match sink {
             Sink::Csv(w) => w.into_inner().map_err(|e| io(e.into_error()))?,
             #[cfg(feature = "parquet")]
-            Sink::Parquet(p) => (*p).finish(&self.columns, &self.metadata).map_err(|e| match e {
-                parquet::FinishError::Io(source) => io(source),
-                parquet::FinishError::Parquet(message) => ColumnarError::Parquet {
-                    file: self.path.clone(),
-                    message,
-                },
-            })?,
+            Sink::Parquet(p) => {
+                (*p).finish(&self.columns, &self.metadata)
+                    .map_err(|e| match e {
+                        parquet::FinishError::Io(source) => io(source),
+                        parquet::FinishError::Parquet(message) => ColumnarError::Parquet {
+                            file: self.path.clone(),
+                            message,
+                        },
+                    })?
+            }
         };
         drop(file);
         if !self.force && self.path.exists() {

@@ -149,12 +149,7 @@ impl ExposureIdentity {
             mjd_obs,
             telescope: telescope_type(header, &stations),
             stations: stations.join("-"),
-            rate_hz: finite(
-                header
-                    .ft_period_s()
-                    .filter(|p| *p > 0.0)
-                    .map(|p| 1.0 / p),
-            ),
+            rate_hz: finite(header.ft_period_s().filter(|p| *p > 0.0).map(|p| 1.0 / p)),
             start,
         }
     }

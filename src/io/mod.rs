@@ -15,11 +15,11 @@ pub mod selection;
 pub mod table;
 pub mod utc;
 
+pub use identity::ExposureIdentity;
 pub use recording::{
     DetectorRegion, DprType, FrameBlock, Header, IoError, KeyValue, Keyword, Layout, Opdc,
     Recording,
 };
-pub use identity::ExposureIdentity;
 pub use selection::{ExposureSelection, ExposureSource};
 pub use utc::UtcTime;
 

@@ -7,11 +7,11 @@
 //! does; the CLI parses flags and prints.
 
 use super::error::{bail, Context, Result};
+use super::identity::TableIdentity;
 use super::provenance::Provenance;
 use crate::geometry::BASELINE_NAMES;
 use crate::ident::ar_fit::ArMethod;
 use crate::ident::atmosphere_fit::{fit_atmosphere, product_table, AtmosphereFitConfig};
-use super::identity::TableIdentity;
 use crate::io::columnar::{
     read_metadata, ColumnKind, ColumnSpec, ColumnValues, TableFormat, TableWriter,
 };
@@ -487,9 +487,7 @@ fn recording_pol(
             time_s: c.time,
             phase_rad: c.pol,
             noise_var: Some(c.var),
-            columns: std::array::from_fn(|b| {
-                format!("pol_{}", crate::geometry::BASELINE_NAMES[b])
-            }),
+            columns: std::array::from_fn(|b| format!("pol_{}", crate::geometry::BASELINE_NAMES[b])),
             from_um: false,
         },
         identity,

@@ -136,7 +136,15 @@ mod tests {
         assert_eq!(inherited.core_config_hash, "blake3:0123");
         let keys: Vec<String> = inherited.exposure.iter().map(|(k, _)| k.clone()).collect();
         assert_eq!(keys, IDENTITY_KEYS);
-        let value = |k: &str| inherited.exposure.iter().find(|(x, _)| x == k).unwrap().1.clone();
+        let value = |k: &str| {
+            inherited
+                .exposure
+                .iter()
+                .find(|(x, _)| x == k)
+                .unwrap()
+                .1
+                .clone()
+        };
         assert_eq!(value("mjd_obs"), "61384.5");
         assert_eq!(value("ra_deg"), "NaN");
         assert_eq!(value("target"), "");

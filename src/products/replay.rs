@@ -6,10 +6,10 @@
 //! progress and prints the [`Summary`].
 
 use super::error::{bail, Context, Result};
+use super::identity::TableIdentity;
 pub use super::observer::Tables;
 use super::observer::{ProductOptions, Products, RerunController, SummaryInputs};
 use super::provenance::{command_line_text, copy_eso_keywords, utc_now_iso, Provenance};
-use super::identity::TableIdentity;
 use super::staging::Staging;
 use super::summary::{checksums, ChecksumAlgorithm, Summary};
 use crate::calib::load_dark;

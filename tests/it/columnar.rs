@@ -155,7 +155,11 @@ fn csv_special_floats_and_kind_inference() {
     // ±∞ spelled as an overflowing literal, which DuckDB's sniffer takes for a number even as a
     // column's first value (it types a column starting with `inf` as text).
     let text = std::fs::read_to_string(&path).unwrap();
-    let cells: Vec<&str> = text.lines().skip(1).map(|l| l.split(',').next().unwrap()).collect();
+    let cells: Vec<&str> = text
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').next().unwrap())
+        .collect();
     assert_eq!(&cells[4..6], &["1e999", "-1e999"]);
     assert!(!text.contains("inf"), "{text}");
     // Quoted digits stay strings.
@@ -315,7 +319,10 @@ mod parquet {
                 vec![]
             };
             assert_eq!(read_metadata(&path).unwrap(), want);
-            assert_eq!(read_table(&path).unwrap()[0].1, ColumnValues::I64(vec![1, 2]));
+            assert_eq!(
+                read_table(&path).unwrap()[0].1,
+                ColumnValues::I64(vec![1, 2])
+            );
         }
         // Streamed, set after the rows: still in the footer.
         let path = d.join("streamed.parquet");
