@@ -105,8 +105,9 @@ fn table_products_know_their_exposure() {
     real_like(&real_rec);
     replay(&sim_rec, &sim_out, &[]);
     replay(&real_rec, &real_out, &[]);
-    let csv_out = dir.join("csv");
-    replay(&sim_rec, &csv_out, &["--format", "csv", "--tables", "full"]);
+    let (csv_out, real_csv_out) = (dir.join("csv"), dir.join("csv-real"));
+    replay(&sim_rec, &csv_out, &["--format", "csv"]);
+    replay(&real_rec, &real_csv_out, &["--format", "csv"]);
     let ar = dir.join("ar.fits");
     gravity_ft(&[
         "fit-atmosphere",
@@ -184,6 +185,7 @@ fn table_products_know_their_exposure() {
                 .arg(root().join("tests/python/check_tables.py"))
                 .args([&sim_out, &sim_rec, &real_out, &real_rec, &csv_out])
                 .arg(dir.join("ar.parquet"))
+                .arg(&real_csv_out)
                 .output()
                 .unwrap();
             assert!(

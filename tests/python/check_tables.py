@@ -15,8 +15,8 @@ with, DuckDB and polars (pyarrow and astropy for the expectations):
 - one type per column name over every product, and no column named after a DuckDB keyword that
   cannot name a column unquoted.
 
-usage: check_tables.py SIM_OUT SIM_REC REAL_OUT REAL_REC CSV_OUT AR_PARQUET
-(CSV_OUT: a `--format csv` replay of SIM_REC.) Prints OK, or raises.
+usage: check_tables.py SIM_OUT SIM_REC REAL_OUT REAL_REC CSV_OUT AR_PARQUET REAL_CSV_OUT
+(CSV_OUT, REAL_CSV_OUT: `--format csv` replays of SIM_REC and REAL_REC.) Prints OK, or raises.
 """
 import datetime
 import glob
@@ -30,7 +30,7 @@ import polars as pl
 import pyarrow.parquet as pq
 from astropy.io import fits
 
-sim_out, sim_rec, real_out, real_rec, csv_out, ar_parquet = sys.argv[1:7]
+sim_out, sim_rec, real_out, real_rec, csv_out, ar_parquet, real_csv_out = sys.argv[1:8]
 baselines = [12, 13, 14, 23, 24, 34]
 con = duckdb.connect()
 
@@ -179,7 +179,12 @@ def kind_duckdb(t):
 
 
 pairs = [(f"{sim_out}/{p}.parquet", f"{sim_out}/{p}.csv") for p in ["residuals", "baselines"]]
-pairs += [(f"{sim_out}/{p}.parquet", f"{csv_out}/{p}.csv") for p in ["telemetry", "pol", "psd"]]
+# The real recording's recorded-only columns (sim_u_piezo_*) are NaN throughout: still floats.
+pairs += [
+    (f"{o}/{p}.parquet", f"{c}/{p}.csv")
+    for o, c in [(sim_out, csv_out), (real_out, real_csv_out)]
+    for p in ["telemetry", "pol", "psd"]
+]
 for pq_path, csv_path in pairs:
     a = pl.read_parquet_schema(pq_path)
     b = pl.read_csv(csv_path).schema
@@ -218,7 +223,7 @@ forbidden = {
 }
 assert "window" in forbidden and "end" in forbidden, "DuckDB's keyword list changed"
 names = set(types)
-for c in glob.glob(f"{csv_out}/*.csv"):
+for c in glob.glob(f"{csv_out}/*.csv") + glob.glob(f"{real_csv_out}/*.csv"):
     names |= set(pl.read_csv(c, n_rows=1).columns)
 clash = sorted(n for n in names if n.lower() in forbidden)
 assert not clash, clash
