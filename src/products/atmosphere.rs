@@ -439,7 +439,11 @@ fn recording_pol(
         rec.as_ref(),
         &crate::io::ExposureSource {
             path: job.input.clone(),
-            exposure: job.exposure,
+            // A night log of one exposure opens without --exposure: exposure 0, as the batch
+            // names it.
+            exposure: job
+                .exposure
+                .or_else(|| crate::io::is_mcap(&job.input).then_some(0)),
         },
         &setup.config,
     );

@@ -620,7 +620,11 @@ pub fn run(job: &ReplayJob, progress: &mut dyn FnMut(usize, usize)) -> Result<Su
             rec.as_ref(),
             &ExposureSource {
                 path: job.recording.clone(),
-                exposure: job.exposure,
+                // A night log of one exposure opens without --exposure: exposure 0, as the
+                // batch names it.
+                exposure: job
+                    .exposure
+                    .or_else(|| crate::io::is_mcap(&job.recording).then_some(0)),
             },
             &setup.config,
         ),
