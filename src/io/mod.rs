@@ -7,6 +7,7 @@
 
 pub mod columnar;
 pub mod fits;
+pub mod identity;
 pub mod mcap;
 pub mod oifits;
 pub mod recording;
@@ -14,6 +15,7 @@ pub mod selection;
 pub mod table;
 pub mod utc;
 
+pub use identity::ExposureIdentity;
 pub use recording::{
     DetectorRegion, DprType, FrameBlock, Header, IoError, KeyValue, Keyword, Layout, Opdc,
     Recording,

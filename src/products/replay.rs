@@ -6,6 +6,7 @@
 //! progress and prints the [`Summary`].
 
 use super::error::{bail, Context, Result};
+use super::identity::TableIdentity;
 pub use super::observer::Tables;
 use super::observer::{ProductOptions, Products, RerunController, SummaryInputs};
 use super::provenance::{command_line_text, copy_eso_keywords, utc_now_iso, Provenance};
@@ -19,7 +20,7 @@ use crate::ident::atmosphere_fit::load_ar;
 use crate::ident::piezo_fit::load_piezo;
 use crate::instrument::Instrument;
 use crate::io::columnar::TableFormat;
-use crate::io::{open_recording, DprType, Recording};
+use crate::io::{open_recording, DprType, ExposureSource, Recording};
 use crate::replay::{self, DitRecord, ReplayObserver, ReplaySetup};
 use crate::rt::CoreState;
 use crate::sim::truth;
@@ -628,6 +629,18 @@ pub fn run(job: &ReplayJob, progress: &mut dyn FnMut(usize, usize)) -> Result<Su
         keep_for_rerun: job.controller.is_some(),
         vis_keywords,
         tables: job.tables,
+        identity: TableIdentity::of_recording(
+            rec.as_ref(),
+            &ExposureSource {
+                path: job.recording.clone(),
+                // A night log of one exposure opens without --exposure: exposure 0, as the
+                // batch names it.
+                exposure: job
+                    .exposure
+                    .or_else(|| crate::io::is_mcap(&job.recording).then_some(0)),
+            },
+            &setup.config,
+        ),
     })?;
     let algorithm = job.checksum;
     let checksums = std::thread::spawn(move || checksums(files, algorithm));
