@@ -32,6 +32,8 @@ pub mod plot;
 #[cfg(feature = "products")]
 pub mod products;
 pub mod replay;
+#[cfg(feature = "report")]
+pub mod report;
 pub mod rt;
 pub mod sensitivity;
 pub mod sim;

@@ -59,6 +59,10 @@ enum Command {
     /// resumable, parallel, sharded.
     #[command(long_about = cmd::batch::LONG_ABOUT)]
     Batch(cmd::batch::BatchArgs),
+    /// Tables and the paper's results figures over batch outputs: exposures, baselines,
+    /// triangles, nights; photons vs K, S/N vs photons, residual vs S/N; report.html.
+    #[command(long_about = cmd::report::LONG_ABOUT)]
+    Report(cmd::report::ReportArgs),
     /// Write exposures of a night log as ESO-layout FITS recordings.
     #[command(long_about = cmd::extract::LONG_ABOUT)]
     Extract(cmd::extract::ExtractArgs),
@@ -83,6 +87,7 @@ fn main() -> ExitCode {
         Command::Info(args) => cmd::info::run(args, &global),
         Command::Calibrate(args) => cmd::calibrate::run(args, &global),
         Command::Extract(args) => cmd::extract::run(args, &global),
+        Command::Report(args) => cmd::report::run_cmd(args, &global),
         Command::Batch(args) => match cmd::batch::run(args, &global) {
             Ok(true) => Ok(()),
             Ok(false) => return ExitCode::from(cmd::batch::EXIT_SOME_FAILED),

@@ -517,6 +517,9 @@ pub struct Products {
     rerun_pol: Vec<[f64; N_BASE]>,
     rerun_flux: Vec<[f64; N_TEL]>,
     rerun_time: Vec<f64>,
+    /// Sum and count of the finite flux estimates per telescope (`exposure_stats`).
+    flux_sum: [f64; N_TEL],
+    flux_n: [u64; N_TEL],
     error: Option<String>,
 }
 
@@ -557,6 +560,8 @@ impl Products {
             rerun_pol: vec![],
             rerun_flux: vec![],
             rerun_time: vec![],
+            flux_sum: [0.0; N_TEL],
+            flux_n: [0; N_TEL],
             error: None,
             opts,
         })
@@ -641,6 +646,12 @@ impl Products {
                 valid,
             );
             closed = v.take_frames();
+        }
+        for t in 0..N_TEL {
+            if tm.flux[t].is_finite() {
+                self.flux_sum[t] += tm.flux[t];
+                self.flux_n[t] += 1;
+            }
         }
         if d.index.is_multiple_of(self.plot.every) {
             let p = &mut self.plot;
@@ -1316,8 +1327,36 @@ impl Products {
             .join()
             .map_err(|_| ProductError::msg("the checksum thread panicked"))??;
         products.push("summary.json".into());
+        let header = &self.opts.header;
+        let gain = self.opts.instrument.gain_adu_per_e;
+        let rate = self.opts.config.rate_hz;
+        let flux: [f64; N_TEL] = std::array::from_fn(|t| {
+            if self.flux_n[t] > 0 {
+                self.flux_sum[t] / self.flux_n[t] as f64
+            } else {
+                f64::NAN
+            }
+        });
+        let exposure_stats = super::summary::ExposureStats {
+            kmag: header.float("ESO FT ROBJ MAG").unwrap_or(f64::NAN),
+            dit_s: header.float("ESO DET3 SEQ1 DIT").unwrap_or(f64::NAN),
+            duration_s: self.opts.n_frames as f64 / rate,
+            gain_adu_per_e: gain,
+            flux_adu_per_dit: flux,
+            photons_per_dit: flux.map(|f| f / gain),
+            photons_per_s: flux.map(|f| f / gain * rate),
+        };
+        let identity: serde_json::Map<String, serde_json::Value> = self
+            .opts
+            .identity
+            .exposure
+            .iter()
+            .map(|(k, v)| (k.clone(), serde_json::Value::String(v.clone())))
+            .collect();
         let summary = Summary {
             tool: format!("gravity-ft {}", env!("CARGO_PKG_VERSION")),
+            identity,
+            exposure_stats,
             command_line: inputs.command_line,
             started: inputs.started,
             host: inputs.host,

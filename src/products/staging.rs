@@ -108,6 +108,17 @@ impl Staging {
     /// (a directory with a `summary.json`) that holds none of `inputs`: a mistyped `-o` must not
     /// delete a recording or a folder of them.
     pub fn new(target: &Path, force: bool, inputs: &[&Path]) -> Result<Staging> {
+        Staging::with_marker(target, force, inputs, "summary.json")
+    }
+
+    /// [`Staging::new`] for an output folder that another product's `marker` file identifies
+    /// (a report's `report.json`): `--force` replaces only a folder holding it.
+    pub fn with_marker(
+        target: &Path,
+        force: bool,
+        inputs: &[&Path],
+        marker: &str,
+    ) -> Result<Staging> {
         if target.exists() && !force {
             bail!("{} exists: give --force to replace it", target.display());
         }
@@ -118,9 +129,9 @@ impl Staging {
                     target.display()
                 );
             }
-            if !target.join("summary.json").is_file() {
+            if !target.join(marker).is_file() {
                 bail!(
-                    "{} has no summary.json: it is not an earlier replay's OUTDIR, and --force \
+                    "{} has no {marker}: it is not an earlier output of this kind, and --force \
                      replaces only those",
                     target.display()
                 );

@@ -99,6 +99,11 @@ pub struct Summary {
     pub inputs: Vec<InputFile>,
     /// Exposure of a night log.
     pub exposure: Option<usize>,
+    /// The exposure's identity, as its tables' key-value metadata has it (docs/formats.md).
+    pub identity: serde_json::Map<String, serde_json::Value>,
+    /// Photons, K magnitude, DIT and duration of the exposure (what `gravity-ft report`
+    /// needs of it).
+    pub exposure_stats: ExposureStats,
     /// Frames, OPDC rows, gaps, command differences...
     pub replay: ReplayStats,
     /// The PD model in use.
@@ -123,6 +128,28 @@ pub struct Summary {
     pub notes: Vec<String>,
     /// The effective core configuration.
     pub config: CoreConfig,
+}
+
+/// What an exposure's photons and timing were (`summary.json`'s `exposure_stats`): Fig.
+/// "fig:Photons" and Fig. "fig:SNR" are made of these.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct ExposureStats {
+    /// K magnitude of the FT target, `ESO FT ROBJ MAG` (NaN, written null, without it).
+    pub kmag: f64,
+    /// Detector integration time, `ESO DET3 SEQ1 DIT` (s; NaN without it).
+    pub dit_s: f64,
+    /// Recorded duration: frames / frame rate (s).
+    pub duration_s: f64,
+    /// Gain used (ADU/e⁻).
+    pub gain_adu_per_e: f64,
+    /// Mean flux estimate F_t per telescope (P2VM outputs summed over channels, ADU per DIT),
+    /// over the DITs where it is finite.
+    pub flux_adu_per_dit: [f64; 4],
+    /// The same over the gain: photo-electrons detected per telescope per DIT, one per
+    /// detected photon.
+    pub photons_per_dit: [f64; 4],
+    /// Per second at the frame rate.
+    pub photons_per_s: [f64; 4],
 }
 
 /// The Welch estimate of `psd.parquet` (Hann, 50 % overlap, DESIGN.md §5).

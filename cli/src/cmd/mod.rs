@@ -7,6 +7,7 @@ pub mod fit_atmosphere;
 pub mod identify_piezo;
 pub mod info;
 pub mod replay;
+pub mod report;
 pub mod sensitivity;
 pub mod simulate;
 pub mod simulate_archive;
