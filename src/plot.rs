@@ -312,6 +312,10 @@ pub struct ScatterChart {
     pub groups: Vec<Series>,
     /// Reference curves drawn as grey/black lines (e.g. [`snr_noise_curve`]).
     pub curves: Vec<Series>,
+    /// Per curve, the group whose colour it takes (a theory curve drawn with its points), and
+    /// whether it is drawn light (a secondary curve of the same group); absent or `None`:
+    /// grey/black.
+    pub curve_style: Vec<Option<(usize, bool)>>,
     /// Size in pixels.
     pub size: (u32, u32),
 }
@@ -1045,6 +1049,26 @@ impl GridFigure {
 }
 
 impl ScatterChart {
+    fn curve_colour(&self, k: usize) -> RGBAColor {
+        match self.curve_style.get(k).copied().flatten() {
+            Some((g, light)) => COLOURS[g % COLOURS.len()].mix(if light { 0.45 } else { 1.0 }),
+            None if k.is_multiple_of(2) => BLACK.mix(0.8),
+            None => BLACK.mix(0.4),
+        }
+    }
+
+    fn curve_legend_colour(&self, k: usize) -> RGBColor {
+        let blend = |c: RGBColor, a: f64| {
+            let m = |x: u8| (f64::from(x) * a + 255.0 * (1.0 - a)).round() as u8;
+            RGBColor(m(c.0), m(c.1), m(c.2))
+        };
+        match self.curve_style.get(k).copied().flatten() {
+            Some((g, light)) => blend(COLOURS[g % COLOURS.len()], if light { 0.45 } else { 1.0 }),
+            None if k.is_multiple_of(2) => RGBColor(51, 51, 51),
+            None => RGBColor(153, 153, 153),
+        }
+    }
+
     /// A log-log chart without points, default size 900 × 700.
     pub fn new(title: &str, x_label: &str, y_label: &str) -> ScatterChart {
         ScatterChart {
@@ -1055,6 +1079,7 @@ impl ScatterChart {
             log_y: true,
             groups: vec![],
             curves: vec![],
+            curve_style: vec![],
             size: (900, 700),
         }
     }
@@ -1122,11 +1147,7 @@ impl ScatterChart {
                             .legend(move |(x, y)| Circle::new((x + 10, y), 3, c.filled()));
                     }
                     for (k, (g, p)) in self.curves.iter().zip(&curves).enumerate() {
-                        let c = if k % 2 == 0 {
-                            BLACK.mix(0.8)
-                        } else {
-                            BLACK.mix(0.4)
-                        };
+                        let c = self.curve_colour(k);
                         chart
                             .draw_series(LineSeries::new(p.iter().copied(), c.stroke_width(2)))
                             .map_err(|e| e.to_string())?
@@ -1153,11 +1174,7 @@ impl ScatterChart {
                 .collect();
             entries.extend(self.curves.iter().enumerate().map(|(k, g)| LegendEntry {
                 label: g.label.clone(),
-                colour: if k % 2 == 0 {
-                    RGBColor(51, 51, 51)
-                } else {
-                    RGBColor(153, 153, 153)
-                },
+                colour: self.curve_legend_colour(k),
                 dashed: false,
             }));
             draw_legend(&legend_area, &entries, 50)?;

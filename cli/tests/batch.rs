@@ -954,3 +954,124 @@ fn an_archive_with_faults_is_reduced_around_them() {
         let _ = std::fs::remove_dir_all(&d);
     }
 }
+
+/// `gravity-ft report` (issue #16) over a batch of a simulated archive: 3 nights of 14
+/// observations (seed 1: two UT nights at 909 and 303 Hz, one AT night at 909, 303 and 97 Hz;
+/// checked from `archive.json` before anything else). tests/python/check_report.py then holds
+/// the report against independent expectations:
+///
+/// - photons per telescope per second against K: slope −0.4 dex per magnitude within 0.02 per
+///   telescope type, and the UT/AT ratio at equal K the collecting areas' (8/1.8)² within 10 %
+///   (measured: −0.407 AT, −0.401 UT; 19.82 against 19.75);
+/// - S/N against photons: point sources tracked > 80 %, the median S/N over `sensitivity`'s
+///   V = 1 curve at the same photons and rate, within [0.5, 1.0]. Above: the simulator's
+///   instrumental contrast is 0.93 ± 0.02 (< 1, so no point may sit above the curve). Below:
+///   the S/N is V·(the V = 1 curve) in both noise regimes, and V here is the contrast times the
+///   loss to the residual jitter, exp(−σ²/2), which at the 400 nm that the archive's worst
+///   conditions (τ0 down to 2 ms on UTs with vibrations; the paper's > 380 nm below 3 ms) reach
+///   is 0.93·0.55 ≈ 0.5 (measured: 0.67–0.92, median 0.86, 153 points);
+/// - residual against S/N: each baseline row is its own replay's residuals.parquet exposure
+///   row, exactly;
+/// - docs/report.md's DuckDB and polars queries agree with each other and with nights.parquet;
+/// - report.html parses as strict HTML5 with every figure embedded;
+/// - the report of the batch run as two shards into one OUT equals the whole batch's.
+///
+/// And the bad inputs: a folder that is not a batch output, an existing report without
+/// `--force`.
+#[test]
+fn report_of_an_archive_holds_the_papers_figures() {
+    let Some(py) = std::env::var_os("GRAVITY_FT_PYTHON") else {
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "CI must set GRAVITY_FT_PYTHON"
+        );
+        eprintln!("GRAVITY_FT_PYTHON not set: skipped");
+        return;
+    };
+    let d = tmpdir("report");
+    let o = run_in(
+        &d,
+        &[
+            "simulate",
+            "archive",
+            "--nights",
+            "3",
+            "--observations-per-night",
+            "14",
+            "--seed",
+            "1",
+            "-q",
+            "-o",
+            "arc",
+        ],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let archive: Value =
+        serde_json::from_slice(&std::fs::read(d.join("arc/archive.json")).unwrap()).unwrap();
+    let nights = archive["nights"].as_array().unwrap();
+    let obs: Vec<&Value> = nights
+        .iter()
+        .flat_map(|n| n["exposures"].as_array().unwrap())
+        .filter(|e| e["label"] == "OBJECT")
+        .collect();
+    let kinds: std::collections::BTreeSet<&str> = nights
+        .iter()
+        .map(|n| n["telescope"].as_str().unwrap())
+        .collect();
+    let rates: std::collections::BTreeSet<i64> = obs
+        .iter()
+        .map(|e| e["rate_hz"].as_f64().unwrap() as i64)
+        .collect();
+    assert!(
+        nights.len() >= 3 && obs.len() >= 40,
+        "{} observations",
+        obs.len()
+    );
+    assert_eq!(kinds.len(), 2, "AT and UT nights: {kinds:?}");
+    assert_eq!(rates.len(), 3, "three frame rates: {rates:?}");
+
+    let common = ["--tables", "minimal", "--no-plots", "--jobs", "2", "-q"];
+    let batch = |out: &str, extra: &[&str]| {
+        let mut args = vec!["batch", "arc", "-o", out];
+        args.extend_from_slice(&common);
+        args.extend_from_slice(extra);
+        let o = run_in(&d, &args);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
+    batch("OUT", &[]);
+    batch("SHARDED", &["--shard", "0/2"]);
+    batch("SHARDED", &["--shard", "1/2"]);
+    let r = ok_json(&d, &["--json", "report", "OUT", "-o", "REPORT", "-q"]);
+    assert_eq!(r["exposures"].as_u64(), Some(obs.len() as u64), "{r}");
+    assert_eq!(r["failed"], 0, "{r}");
+    let rs = ok_json(&d, &["--json", "report", "SHARDED", "-o", "REPORT2", "-q"]);
+    assert_eq!(rs["manifests"].as_array().unwrap().len(), 2, "{rs}");
+
+    let o = Command::new(&py)
+        .arg(repo().join("tests/python/check_report.py"))
+        .args(["REPORT", "OUT", "arc/archive.json", "REPORT2"])
+        .args(["--snr-ratio", "0.5", "1.0"])
+        .current_dir(&d)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    eprintln!("check_report: {}", text.trim());
+
+    // Not a batch output; an existing report without --force.
+    let o = run_in(&d, &["report", "arc", "-o", "R3"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("arc") && err.contains("manifest"),
+        "{err}"
+    );
+    assert!(!d.join("R3").exists());
+    let o = run_in(&d, &["report", "OUT", "-o", "REPORT"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("--force"), "{err}");
+    let _ = std::fs::remove_dir_all(&d);
+}

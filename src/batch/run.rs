@@ -943,6 +943,14 @@ pub fn run(
             b.exposure,
         ))
     });
+    // Paths inside OUT are said relative to it, as the products' are: the same batch into
+    // another OUT (or its shards into one) gives the same messages.
+    let prefix = format!("{}/", out.display());
+    for e in &mut entries {
+        if e.message.contains(&prefix) {
+            e.message = e.message.replace(&prefix, "");
+        }
+    }
     let manifest = Manifest {
         version: env!("CARGO_PKG_VERSION").into(),
         shard: opts.shard.to_string(),

@@ -105,6 +105,7 @@ pub fn photons_vs_k(points: &[ExposurePoint]) -> ScatterChart {
                 label: format!("1 % transmission, {kind}"),
                 points: line,
             });
+            c.curve_style.push(Some((usize::from(kind == "UT"), true)));
         }
     }
     c
@@ -151,7 +152,7 @@ pub fn snr_vs_photons(points: &[BaselinePoint]) -> ScatterChart {
         let grid: Vec<f64> = (0..48)
             .map(|i| (lo + (hi - lo) * f64::from(i) / 47.0).exp())
             .collect();
-        for &r in &rates {
+        for (g, &r) in rates.iter().enumerate() {
             let p = sensitivity_for(Telescope::At, r);
             let noise = p.noise();
             let (sky, _) = p.sigma_sky();
@@ -159,6 +160,7 @@ pub fn snr_vs_photons(points: &[BaselinePoint]) -> ScatterChart {
                 label: format!("theory {r:.0} Hz, σ_sky = {sky} ADU"),
                 points: grid.iter().map(|&n| (n, noise.snr(n))).collect(),
             });
+            c.curve_style.push(Some((g, false)));
             c.curves.push(Series {
                 label: format!("photon noise only, {r:.0} Hz"),
                 points: grid
@@ -166,11 +168,13 @@ pub fn snr_vs_photons(points: &[BaselinePoint]) -> ScatterChart {
                     .map(|&n| (n, noise.snr_photon_only(n)))
                     .collect(),
             });
+            c.curve_style.push(Some((g, true)));
         }
         c.curves.push(Series {
             label: "S/N = 1.5".into(),
             points: vec![(grid[0], 1.5), (grid[grid.len() - 1], 1.5)],
         });
+        c.curve_style.push(None);
     }
     c
 }

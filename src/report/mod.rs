@@ -371,7 +371,23 @@ fn baseline_photons_expr() -> Expr {
     e
 }
 
+/// NaN (an unknown or undefined number) as null in every float column. A missing value in a
+/// table for queries is null; and a NaN in a Parquet column's statistics makes DuckDB skip the
+/// row group on a range filter (`WHERE tracking_ratio < 0.8` found nothing in a file whose
+/// statistics polars had written with a NaN minimum).
+fn nan_to_null(df: &DataFrame) -> Result<DataFrame> {
+    let floats: Vec<Expr> = df
+        .columns()
+        .iter()
+        .filter(|c| c.dtype().is_float())
+        .map(|c| col(c.name().clone()).fill_nan(lit(NULL)))
+        .collect();
+    Ok(df.clone().lazy().with_columns(floats).collect()?)
+}
+
 fn write_parquet(df: &mut DataFrame, path: &Path, product: &str) -> Result<()> {
+    let mut df = nan_to_null(df)?;
+    let df = &mut df;
     let file = std::fs::File::create(path).map_err(|e| ReportError::Output {
         path: path.to_path_buf(),
         message: e.to_string(),
@@ -572,7 +588,10 @@ pub fn run(job: &ReportJob, progress: &mut dyn FnMut(usize, usize)) -> Result<Re
     ));
     let qc_tracking: Vec<bool> = infos
         .iter()
-        .map(|i| i.as_ref().is_some_and(|i| !(i.tracking_ratio >= 0.8)))
+        .map(|i| {
+            i.as_ref()
+                .is_some_and(|i| i.tracking_ratio.is_nan() || i.tracking_ratio < 0.8)
+        })
         .collect();
     let qc_jumps: Vec<bool> = infos
         .iter()

@@ -93,7 +93,8 @@ pub struct ArchiveOptions {
     pub observations_per_night: usize,
     /// Duration of a dark or flat (s).
     pub calibration_duration_s: f64,
-    /// Duration of a P2VM scan, a WAVE and a PIEZOTF (s); a P2VM scan's period is 2 s.
+    /// Duration of a P2VM scan, a WAVE and a PIEZOTF (s); a P2VM scan's period is 2 s. A
+    /// PIEZOTF below 909 Hz is longer by 909/rate (the same number of frames).
     pub scan_duration_s: f64,
     /// Duration of the SKY (s).
     pub sky_duration_s: f64,
@@ -399,6 +400,9 @@ pub fn plan_archive(opts: &ArchiveOptions, seed: u64) -> ArchivePlan {
                 for sc in calibration_scenarios() {
                     let d = match sc {
                         Scenario::Dark | Scenario::Flat(_) => opts.calibration_duration_s,
+                        // As many frames as at 909 Hz: identify-piezo's 201-sample high-pass
+                        // and 20 unknowns need ≥ 401 samples, which 2 s at 97 Hz (194) lack.
+                        Scenario::Piezotf => opts.scan_duration_s * (909.0 / rate).max(1.0),
                         _ => opts.scan_duration_s,
                     };
                     push(&mut exposures, &mut t, sc, blank(d, rate));

@@ -60,7 +60,11 @@ def main():
     done = exp.filter(pl.col("status") == "done")
     result["exposures"] = exp.height
     result["done"] = done.height
-    if bl.height != 6 * done.height or tri.height != 4 * done.height:
+    # An exposure that never tracked has no debiased visibilities (a note of the report).
+    notes = json.load(open(os.path.join(report, "report.json")))["notes"]
+    no_vis = sum(1 for n in notes if "no V²" in n)
+    result["without_visibilities"] = no_vis
+    if bl.height != 6 * done.height or tri.height != 4 * (done.height - no_vis):
         fail(f"{bl.height} baseline rows, {tri.height} triangle rows for {done.height} exposures")
 
     # K magnitudes are the archive's.
@@ -118,13 +122,16 @@ def main():
         if res.height != 1:
             fail(f"{row['exposure_id']} {row['baseline']}: {res.height} exposure rows")
         for c in ["rms_nm", "median_snr", "tracking_ratio"]:
+            # The report writes a missing number as null, the replay's table as NaN.
             a, b = row[c], res[c][0]
+            a = math.nan if a is None else a
+            b = math.nan if b is None else b
             if not (a == b or (math.isnan(a) and math.isnan(b))):
                 fail(f"{row['exposure_id']} {row['baseline']} {c}: report {a}, replay {b}")
 
     # docs/report.md's queries.
     con = duckdb.connect()
-    q1 = con.execute(
+    q1 = con.sql(
         f"""SELECT night, baseline, median(rms_nm) AS median_rms_nm, count(*) AS n
             FROM read_parquet('{out}/*/*/baselines.parquet')
             GROUP BY night, baseline ORDER BY night, baseline"""
@@ -143,7 +150,7 @@ def main():
         d = np.abs(q["median_rms_nm"].to_numpy() - ours["median_rms_nm"].to_numpy())
         if d.max() > 1e-9 or list(q["n"]) != list(ours["exposures"]):
             fail(f"per night and baseline: {d.max()} nm off nights.parquet")
-    q2 = con.execute(
+    q2 = con.sql(
         f"""SELECT night, exposure_id, tracking_ratio FROM read_parquet('{report}/exposures.parquet')
             WHERE status = 'done' AND tracking_ratio < 0.8 ORDER BY night, exposure_id"""
     ).pl()
