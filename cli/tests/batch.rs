@@ -1073,5 +1073,23 @@ fn report_of_an_archive_holds_the_papers_figures() {
     let o = run_in(&d, &["report", "OUT", "-o", "REPORT"]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("--force"), "{err}");
+    // A replayed exposure whose summary.json is damaged: an error naming the file, and the
+    // earlier report left as it was (nothing half-written).
+    let before = std::fs::read(d.join("REPORT/exposures.parquet")).unwrap();
+    let victim = files(&d.join("OUT"))
+        .into_iter()
+        .find(|f| f.ends_with("summary.json"))
+        .unwrap();
+    std::fs::write(d.join("OUT").join(&victim), b"{ not json").unwrap();
+    let o = run_in(&d, &["report", "OUT", "-o", "REPORT", "--force"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains(&*victim.to_string_lossy()) && err.contains("JSON"),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read(d.join("REPORT/exposures.parquet")).unwrap(),
+        before
+    );
     let _ = std::fs::remove_dir_all(&d);
 }
