@@ -347,6 +347,52 @@ fn oifits_row_means(path: &Path, ext: &str, column: &str) -> Option<Vec<f64>> {
     )
 }
 
+/// Per-exposure rows of baselines or triangles gathered column by column: `night`,
+/// `exposure_id`, the item's code and named float values.
+struct Gathered {
+    item: &'static str,
+    names: &'static [&'static str],
+    night: Vec<String>,
+    exposure_id: Vec<String>,
+    code: Vec<i64>,
+    values: Vec<Vec<f64>>,
+}
+
+impl Gathered {
+    fn new(item: &'static str, names: &'static [&'static str]) -> Gathered {
+        Gathered {
+            item,
+            names,
+            night: vec![],
+            exposure_id: vec![],
+            code: vec![],
+            values: vec![vec![]; names.len()],
+        }
+    }
+
+    fn push(&mut self, e: &Entry, code: i64, values: &[f64]) {
+        self.night.push(e.night.clone());
+        self.exposure_id.push(e.exposure_id.clone());
+        self.code.push(code);
+        for (column, v) in self.values.iter_mut().zip(values) {
+            column.push(*v);
+        }
+    }
+
+    fn frame(self) -> PolarsResult<DataFrame> {
+        let n = self.code.len();
+        let mut columns = vec![
+            Column::new("night".into(), self.night),
+            Column::new("exposure_id".into(), self.exposure_id),
+            Column::new(self.item.into(), self.code),
+        ];
+        for (name, v) in self.names.iter().zip(self.values) {
+            columns.push(Column::new((*name).into(), v));
+        }
+        DataFrame::new(n, columns)
+    }
+}
+
 fn baseline_code(b: usize) -> i64 {
     let (i, j) = BASELINES[b];
     ((i + 1) * 10 + j + 1) as i64
@@ -453,8 +499,8 @@ pub fn run(job: &ReportJob, progress: &mut dyn FnMut(usize, usize)) -> Result<Re
     let n = entries.len();
     let mut infos: Vec<Option<ExposureInfo>> = Vec::with_capacity(n);
     let mut baseline_files = Vec::new();
-    let mut v2_rows: Vec<(String, String, i64, f64)> = Vec::new();
-    let mut t3_rows: Vec<(String, String, i64, f64, f64, f64)> = Vec::new();
+    let mut v2_rows = Gathered::new("baseline", &["mean_v2"]);
+    let mut t3_rows = Gathered::new("triangle", &["t3phi_deg", "t3phi_err_deg", "t3amp"]);
     for (k, e) in entries.iter().enumerate() {
         progress(k, n);
         if e.status != "done" {
@@ -475,7 +521,7 @@ pub fn run(job: &ReportJob, progress: &mut dyn FnMut(usize, usize)) -> Result<Re
         match oifits_row_means(&vis, "OI_VIS2", "VIS2DATA") {
             Some(v2) => {
                 for (b, x) in v2.iter().take(BASELINES.len()).enumerate() {
-                    v2_rows.push((e.night.clone(), e.exposure_id.clone(), baseline_code(b), *x));
+                    v2_rows.push(e, baseline_code(b), &[*x]);
                 }
             }
             None => notes.push(format!(
@@ -489,14 +535,8 @@ pub fn run(job: &ReportJob, progress: &mut dyn FnMut(usize, usize)) -> Result<Re
             oifits_row_means(&vis, "OI_T3", "T3AMP"),
         ) {
             for t in 0..TRIANGLES.len().min(phi.len()) {
-                t3_rows.push((
-                    e.night.clone(),
-                    e.exposure_id.clone(),
-                    triangle_code(t),
-                    phi[t],
-                    err.get(t).copied().unwrap_or(f64::NAN),
-                    amp.get(t).copied().unwrap_or(f64::NAN),
-                ));
+                let at = |v: &[f64]| v.get(t).copied().unwrap_or(f64::NAN);
+                t3_rows.push(e, triangle_code(t), &[phi[t], at(&err), at(&amp)]);
             }
         }
         infos.push(Some(info));
@@ -617,27 +657,7 @@ pub fn run(job: &ReportJob, progress: &mut dyn FnMut(usize, usize)) -> Result<Re
         col("photons_per_dit_3"),
         col("photons_per_dit_4"),
     ]);
-    let v2 = DataFrame::new(
-        v2_rows.len(),
-        vec![
-            Column::new(
-                "night".into(),
-                v2_rows.iter().map(|r| r.0.clone()).collect::<Vec<_>>(),
-            ),
-            Column::new(
-                "exposure_id".into(),
-                v2_rows.iter().map(|r| r.1.clone()).collect::<Vec<_>>(),
-            ),
-            Column::new(
-                "baseline".into(),
-                v2_rows.iter().map(|r| r.2).collect::<Vec<_>>(),
-            ),
-            Column::new(
-                "mean_v2".into(),
-                v2_rows.iter().map(|r| r.3).collect::<Vec<_>>(),
-            ),
-        ],
-    )?;
+    let v2 = v2_rows.frame()?;
     let keys = [col("night"), col("exposure_id")];
     let mut baselines = if baseline_files.is_empty() {
         notes
@@ -699,35 +719,7 @@ pub fn run(job: &ReportJob, progress: &mut dyn FnMut(usize, usize)) -> Result<Re
             .collect();
         b.with_column(Column::new("snr_theory".into(), theory))?;
     }
-    let mut triangles = DataFrame::new(
-        t3_rows.len(),
-        vec![
-            Column::new(
-                "night".into(),
-                t3_rows.iter().map(|r| r.0.clone()).collect::<Vec<_>>(),
-            ),
-            Column::new(
-                "exposure_id".into(),
-                t3_rows.iter().map(|r| r.1.clone()).collect::<Vec<_>>(),
-            ),
-            Column::new(
-                "triangle".into(),
-                t3_rows.iter().map(|r| r.2).collect::<Vec<_>>(),
-            ),
-            Column::new(
-                "t3phi_deg".into(),
-                t3_rows.iter().map(|r| r.3).collect::<Vec<_>>(),
-            ),
-            Column::new(
-                "t3phi_err_deg".into(),
-                t3_rows.iter().map(|r| r.4).collect::<Vec<_>>(),
-            ),
-            Column::new(
-                "t3amp".into(),
-                t3_rows.iter().map(|r| r.5).collect::<Vec<_>>(),
-            ),
-        ],
-    )?;
+    let mut triangles = t3_rows.frame()?;
     // nights.parquet: per night and baseline.
     let mut nights = match &baselines {
         Some(b) => Some(
