@@ -540,17 +540,9 @@ fn write_png_atomic(
             .and_then(|_| root.present().map_err(|e| e.to_string()))
             .map_err(err)?;
     }
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().to_string())
-        .unwrap_or_default();
-    let tmp = path.with_file_name(format!(".{name}.partial"));
-    let written = encode_png(&tmp, size, &rgb)
-        .and_then(|_| std::fs::rename(&tmp, path).map_err(|e| e.to_string()));
-    if written.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    written.map_err(err)
+    let target = crate::io::atomic::AtomicFile::new(path, true).map_err(|e| err(e.message))?;
+    encode_png(target.tmp(), size, &rgb).map_err(err)?;
+    target.commit().map_err(|e| err(e.message))
 }
 
 /// An 8-bit RGB image as a PNG file.

@@ -81,6 +81,10 @@ enum Command {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let global = Global { json: cli.json };
+    // `replay` and `batch` install their own handler (the same removal, their own message).
+    if !matches!(cli.command, Command::Replay(_) | Command::Batch(_)) {
+        output::remove_partial_products_on_interrupt();
+    }
     let result = match &cli.command {
         Command::Sensitivity(args) => cmd::sensitivity::run(args, &global),
         Command::Simulate(args) => cmd::simulate::run_cmd(args, &global),

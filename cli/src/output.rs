@@ -30,3 +30,20 @@ pub fn error(e: &anyhow::Error) {
     }
     human(&s);
 }
+
+/// On SIGINT/SIGTERM/SIGHUP: remove the product files and folders being written
+/// (`gravity_ft::io::atomic`, `gravity_ft::products::staging`), say so, exit 130. Installed once
+/// per process, before any product is started (`replay` and `batch` install their own, which
+/// do the same and say more).
+pub fn remove_partial_products_on_interrupt() {
+    let _ = ctrlc::set_handler(|| {
+        // Both registries stay locked until `exit`: nothing is renamed into place meanwhile.
+        let folders = gravity_ft::products::staging::remove_all_live();
+        let files = gravity_ft::io::atomic::remove_all_live();
+        human(&format!(
+            "interrupted: {} unfinished file(s) and folder(s) removed; what was complete stays\n",
+            files.removed().len() + folders.removed().len()
+        ));
+        std::process::exit(130);
+    });
+}

@@ -2852,3 +2852,117 @@ fn simulated_raw_files_have_the_eso_raw_keywords() {
     );
     assert!(checked_types > 20 * headers.len(), "{checked_types}");
 }
+
+/// One writer for every product file (issue #18 item 2, `gravity_ft::io::atomic`): `simulate`
+/// interrupted by SIGINT while it writes leaves no temporary file (exit 130); killed by
+/// SIGKILL it leaves one, which the next `simulate` into the same place removes as it
+/// completes; `-o` into a folder that does not exist is an error naming it, for a file
+/// product and for a folder product, and creates nothing.
+#[cfg(unix)]
+#[test]
+fn product_files_are_whole_or_absent() {
+    let dir = tmpdir("atomic-writers");
+    let leftovers = || -> Vec<String> {
+        std::fs::read_dir(&dir)
+            .unwrap()
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().to_string())
+            .filter(|n| n.ends_with(".tmp") || n.contains(".partial"))
+            .collect()
+    };
+    let obs = dir.join("obs.fits");
+    let sim = || {
+        Command::new(env!("CARGO_BIN_EXE_gravity-ft"))
+            .args([
+                "simulate",
+                "observation",
+                "--duration",
+                "60",
+                "-q",
+                "--force",
+                "-o",
+            ])
+            .arg(&obs)
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    // Wait until the writer's temporary file exists (or the process ended).
+    let wait_for_tmp = |child: &mut std::process::Child| {
+        let t0 = std::time::Instant::now();
+        while leftovers().is_empty()
+            && child.try_wait().unwrap().is_none()
+            && t0.elapsed() < std::time::Duration::from_secs(60)
+        {
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+    };
+    for signal in ["-INT", "-TERM"] {
+        let mut child = sim();
+        wait_for_tmp(&mut child);
+        assert!(!leftovers().is_empty(), "no temporary file seen");
+        let _ = Command::new("kill")
+            .args([signal, &child.id().to_string()])
+            .status();
+        let o = child.wait_with_output().unwrap();
+        assert_eq!(o.status.code(), Some(130), "{signal}: {}", stderr(&o));
+        assert!(stderr(&o).contains("interrupted"), "{}", stderr(&o));
+        assert_eq!(leftovers(), Vec::<String>::new(), "{signal} left a file");
+        assert!(!obs.exists());
+    }
+    // SIGKILL: nothing can clean up; the next writer of obs.fits does.
+    let mut child = sim();
+    wait_for_tmp(&mut child);
+    let _ = Command::new("kill")
+        .args(["-KILL", &child.id().to_string()])
+        .status();
+    let _ = child.wait();
+    let left = leftovers();
+    assert_eq!(left.len(), 1, "{left:?}");
+    assert!(left[0].starts_with(".obs.fits.") && left[0].ends_with(".tmp"));
+    let o = run(&[
+        "simulate",
+        "observation",
+        "--duration",
+        "0.2",
+        "-q",
+        "-o",
+        obs.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(obs.is_file());
+    assert_eq!(
+        leftovers(),
+        Vec::<String>::new(),
+        "the killed writer's file stayed"
+    );
+
+    // -o into a folder that does not exist.
+    let missing = dir.join("no/such");
+    let o = run(&[
+        "simulate",
+        "observation",
+        "--duration",
+        "0.2",
+        "-q",
+        "-o",
+        missing.join("obs.fits").to_str().unwrap(),
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("does not exist"),
+        "{}",
+        stderr(&o)
+    );
+    let out = missing.join("replay-out");
+    let o = run_strings(&replay_args(
+        &root().join("testdata/sim/obs_at_good.fits"),
+        &out,
+        &["-q"],
+    ));
+    assert!(
+        !o.status.success() && stderr(&o).contains("does not exist"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!dir.join("no").exists(), "a tree was created");
+}

@@ -99,6 +99,8 @@ fn column<'a>(t: &'a [(String, ColumnValues)], name: &str) -> &'a ColumnValues {
 fn table_products_know_their_exposure() {
     let dir = tmpdir("identity");
     let replays = dir.join("replays");
+    // Replay writes its OUTDIR into a folder that exists (it creates no tree).
+    std::fs::create_dir_all(&replays).unwrap();
     let (sim_out, real_out) = (replays.join("sim"), replays.join("real"));
     let sim_rec = root().join("testdata/sim/obs_at_good.fits");
     let real_rec = dir.join("real.fits");

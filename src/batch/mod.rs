@@ -45,32 +45,8 @@ pub enum BatchError {
 /// # Errors
 /// The file cannot be written.
 pub fn atomic_write(path: &std::path::Path, bytes: &[u8]) -> Result<(), BatchError> {
-    use std::io::Write;
-    let err = |e: std::io::Error| BatchError::Output {
+    crate::io::atomic::write_bytes(path, bytes, true).map_err(|e| BatchError::Output {
         path: path.into(),
-        message: e.to_string(),
-    };
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().to_string())
-        .unwrap_or_default();
-    // Unique across hosts sharing OUT (two pods are both process 1): host, process, time.
-    let stamp = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_nanos());
-    let tmp = path.with_file_name(format!(
-        ".{name}.{}-{}-{stamp}.tmp",
-        lock::host_name(),
-        std::process::id()
-    ));
-    let write = || -> std::io::Result<()> {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    };
-    write().map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        err(e)
+        message: e.message,
     })
 }

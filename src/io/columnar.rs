@@ -31,7 +31,6 @@ use std::fmt::Write as _;
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 /// The container of a table.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -306,6 +305,9 @@ enum Sink {
 pub struct TableWriter {
     path: PathBuf,
     tmp: PathBuf,
+    /// The file being written (`io::atomic`): renamed into place by `finish`, removed if the
+    /// writer is dropped or fails.
+    target: Option<super::atomic::AtomicFile>,
     force: bool,
     columns: Vec<ColumnSpec>,
     /// Values per row of [`TableWriter::write_rows_split`]: doubles (every column but the
@@ -327,18 +329,6 @@ impl std::fmt::Debug for TableWriter {
             .field("rows", &self.rows)
             .finish()
     }
-}
-
-/// Distinguishes the temporary files of several writers of one process.
-static TMP_COUNTER: AtomicUsize = AtomicUsize::new(0);
-
-fn tmp_path(path: &Path) -> PathBuf {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().to_string())
-        .unwrap_or_else(|| "table".into());
-    let n = TMP_COUNTER.fetch_add(1, Ordering::Relaxed);
-    path.with_file_name(format!(".{name}.tmp-{}-{n}", std::process::id()))
 }
 
 impl TableWriter {
@@ -377,7 +367,12 @@ impl TableWriter {
         if format == TableFormat::Parquet {
             return Err(ColumnarError::NoParquet { file: path.into() });
         }
-        let tmp = tmp_path(path);
+        let target =
+            super::atomic::AtomicFile::new(path, force).map_err(|e| ColumnarError::Io {
+                file: path.into(),
+                source: std::io::Error::other(e.message),
+            })?;
+        let tmp = target.tmp().to_path_buf();
         let file = std::fs::OpenOptions::new()
             .write(true)
             .create_new(true)
@@ -394,7 +389,6 @@ impl TableWriter {
                 let sink = Sink::Csv(w);
                 if let Err(source) = r {
                     drop(sink);
-                    let _ = std::fs::remove_file(&tmp);
                     return Err(ColumnarError::Io {
                         file: path.into(),
                         source,
@@ -406,7 +400,6 @@ impl TableWriter {
             TableFormat::Parquet => match parquet::ParquetSink::new(file, &columns) {
                 Ok(s) => Sink::Parquet(Box::new(s)),
                 Err(message) => {
-                    let _ = std::fs::remove_file(&tmp);
                     return Err(ColumnarError::Parquet {
                         file: path.into(),
                         message,
@@ -416,7 +409,6 @@ impl TableWriter {
             #[cfg(not(feature = "parquet"))]
             TableFormat::Parquet => {
                 drop(file);
-                let _ = std::fs::remove_file(&tmp);
                 return Err(ColumnarError::NoParquet { file: path.into() });
             }
         };
@@ -424,6 +416,7 @@ impl TableWriter {
         Ok(TableWriter {
             path: path.into(),
             tmp,
+            target: Some(target),
             force,
             split_widths: (columns.len() - singles, singles),
             columns,
@@ -641,7 +634,7 @@ impl TableWriter {
     pub fn finish(mut self) -> Result<(), ColumnarError> {
         let r = self.finish_inner();
         if r.is_err() {
-            let _ = std::fs::remove_file(&self.tmp);
+            drop(self.target.take());
         }
         r
     }
@@ -674,16 +667,18 @@ impl TableWriter {
                 file: self.path.clone(),
             });
         }
-        std::fs::rename(&self.tmp, &self.path).map_err(io)
+        match self.target.take() {
+            Some(t) => t.commit().map_err(|e| io(std::io::Error::other(e.message))),
+            None => Ok(()),
+        }
     }
 }
 
 impl Drop for TableWriter {
     fn drop(&mut self) {
-        if let Some(sink) = self.sink.take() {
-            drop(sink);
-            let _ = std::fs::remove_file(&self.tmp);
-        }
+        // The file closes before its temporary name goes (the target's drop).
+        drop(self.sink.take());
+        drop(self.target.take());
     }
 }
 

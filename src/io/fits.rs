@@ -38,7 +38,6 @@ use std::ffi::CString;
 use std::os::raw::{c_char, c_int, c_long};
 use std::path::{Path, PathBuf};
 use std::ptr;
-use std::sync::atomic::{AtomicU64, Ordering};
 
 mod mapped;
 use mapped::MappedColumn;
@@ -1898,65 +1897,27 @@ fn open_scanned(path: &Path) -> Result<(Fits, Vec<HduEntry>), IoError> {
     Ok((fits, hdus))
 }
 
-static TMP_COUNTER: AtomicU64 = AtomicU64::new(0);
-
-/// A temporary file next to the target, removed unless committed.
+/// The product file being written: [`super::atomic::AtomicFile`] (a temporary sibling renamed
+/// into place, removed unless committed, swept after a crash), with the paths cfitsio needs.
 struct TempTarget {
+    file: super::atomic::AtomicFile,
     tmp: PathBuf,
     path: PathBuf,
-    force: bool,
-    done: bool,
 }
 
 impl TempTarget {
     fn new(path: &Path, force: bool) -> Result<TempTarget, IoError> {
-        if !force && std::fs::symlink_metadata(path).is_ok() {
-            return Err(file_err(
-                path,
-                "already exists; not overwritten without force (--force)",
-            ));
-        }
-        let Some(name) = path.file_name() else {
-            return Err(file_err(path, "not a file name"));
-        };
-        let n = TMP_COUNTER.fetch_add(1, Ordering::Relaxed);
-        let tmp = path.with_file_name(format!(
-            ".{}.{}-{n}.tmp",
-            name.to_string_lossy(),
-            std::process::id()
-        ));
-        let _ = std::fs::remove_file(&tmp);
+        let file =
+            super::atomic::AtomicFile::new(path, force).map_err(|e| file_err(path, e.message))?;
         Ok(TempTarget {
-            tmp,
+            tmp: file.tmp().to_path_buf(),
             path: path.to_path_buf(),
-            force,
-            done: false,
+            file,
         })
     }
 
-    fn commit(mut self) -> Result<(), IoError> {
-        if !self.force && std::fs::symlink_metadata(&self.path).is_ok() {
-            return Err(file_err(
-                &self.path,
-                "appeared while being written; not overwritten without force",
-            ));
-        }
-        std::fs::rename(&self.tmp, &self.path).map_err(|e| {
-            file_err(
-                &self.path,
-                format!("cannot move the completed file into place: {e}"),
-            )
-        })?;
-        self.done = true;
-        Ok(())
-    }
-}
-
-impl Drop for TempTarget {
-    fn drop(&mut self) {
-        if !self.done {
-            let _ = std::fs::remove_file(&self.tmp);
-        }
+    fn commit(self) -> Result<(), IoError> {
+        self.file.commit().map_err(|e| file_err(&e.path, e.message))
     }
 }
 

@@ -48,7 +48,6 @@ use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
 use std::io::{BufWriter, Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 
 /// Topic of the frames (one message per DIT).
@@ -564,8 +563,6 @@ const CH_OPDC: usize = 1;
 const CH_EXPOSURE: usize = 2;
 const CH_EVENTS: usize = 3;
 
-static TMP_COUNTER: AtomicU64 = AtomicU64::new(0);
-
 /// Log time of `TIME` = `time_us` in an exposure that started at `start_ns`.
 fn log_time(start_ns: u64, time_us: i64) -> Option<u64> {
     u64::try_from(start_ns as i128 + time_us as i128 * 1000).ok()
@@ -605,6 +602,8 @@ struct OpenExposure {
 pub struct NightLogWriter {
     path: PathBuf,
     tmp: PathBuf,
+    /// The file being written (`io::atomic`), renamed into place by `finish`.
+    target: Option<super::atomic::AtomicFile>,
     force: bool,
     mcap: Option<::mcap::Writer<BufWriter<File>>>,
     channels: [u16; 4],
@@ -626,22 +625,10 @@ impl NightLogWriter {
                 "already exists (use --force to overwrite)",
             ));
         }
-        let name = path
-            .file_name()
-            .ok_or_else(|| file_error(path, "not a file name"))?
-            .to_string_lossy()
-            .into_owned();
-        let tmp = path.with_file_name(format!(
-            ".{name}.{}-{}.partial",
-            std::process::id(),
-            TMP_COUNTER.fetch_add(1, Ordering::Relaxed)
-        ));
-        let file = File::create(&tmp).map_err(|e| {
-            file_error(
-                path,
-                format!("cannot create the temporary file {}: {e}", tmp.display()),
-            )
-        })?;
+        let target =
+            super::atomic::AtomicFile::new(path, force).map_err(|e| file_error(path, e.message))?;
+        let tmp = target.tmp().to_path_buf();
+        let file = target.create().map_err(|e| file_error(path, e.message))?;
         let options = ::mcap::WriteOptions::new()
             .compression(Some(::mcap::Compression::Zstd))
             .compression_threads(0)
@@ -653,6 +640,7 @@ impl NightLogWriter {
         let mut w = NightLogWriter {
             path: path.to_path_buf(),
             tmp,
+            target: Some(target),
             force,
             mcap: None,
             channels: [0; 4],
@@ -990,12 +978,9 @@ impl NightLogWriter {
                 "appeared while writing (use --force to overwrite)",
             ));
         }
-        std::fs::rename(&self.tmp, &self.path).map_err(|e| {
-            file_error(
-                &self.path,
-                format!("cannot move {} into place: {e}", self.tmp.display()),
-            )
-        })?;
+        if let Some(t) = self.target.take() {
+            t.commit().map_err(|e| file_error(&self.path, e.message))?;
+        }
         self.renamed = true;
         Ok(())
     }
@@ -1007,9 +992,8 @@ impl Drop for NightLogWriter {
             // `into_inner` skips the summary that dropping an mcap writer would write.
             drop(w.into_inner());
         }
-        if !self.renamed {
-            let _ = std::fs::remove_file(&self.tmp);
-        }
+        // Closed above; the temporary file goes with the target (removed unless renamed).
+        drop(self.target.take());
     }
 }
 

@@ -5,6 +5,7 @@
 //! - [`mcap`]: night logs in MCAP with protobuf messages and embedded schemas;
 //! - [`selection`]: `--exposure` over night logs, and the exposures a list of inputs names.
 
+pub mod atomic;
 pub mod columnar;
 pub mod fits;
 pub mod identity;

@@ -199,5 +199,5 @@ pub fn write_baseline_csv(
         }
         s.push('\n');
     }
-    std::fs::write(path, s)
+    super::atomic::write_bytes(path, s.as_bytes(), true).map_err(std::io::Error::other)
 }

@@ -153,6 +153,15 @@ impl Staging {
             Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
             _ => PathBuf::from("."),
         };
+        // The folder is the product; the one it goes into must exist (a mistyped `-o` must not
+        // create a tree).
+        if !parent.is_dir() {
+            bail!(
+                "{}: the folder {} does not exist",
+                target.display(),
+                parent.display()
+            );
+        }
         let name = target
             .file_name()
             .with_context(|| {

@@ -123,6 +123,7 @@ pub fn run(args: &BatchArgs, global: &Global) -> Result<bool> {
     // batch on this host takes them over at once.
     let _ = ctrlc::set_handler(|| {
         let interruption = gravity_ft::products::staging::remove_all_live();
+        let _files = gravity_ft::io::atomic::remove_all_live();
         output::human(&format!(
             "interrupted: {} unit(s) in progress removed; run the same command again to resume\n",
             interruption.removed().len()

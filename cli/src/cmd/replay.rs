@@ -254,6 +254,7 @@ pub fn remove_staging_on_interrupt() {
     let _ = ctrlc::set_handler(|| {
         // Held until `exit`: no thread can rename or create anything meanwhile.
         let interruption = gravity_ft::products::staging::remove_all_live();
+        let _files = gravity_ft::io::atomic::remove_all_live();
         match interruption.committed() {
             Some(target) if interruption.removed().is_empty() => output::human(&format!(
                 "interrupted after the products were written: {} is complete\n",

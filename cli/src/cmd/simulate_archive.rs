@@ -236,10 +236,11 @@ pub fn run(args: &SimulateArgs, global: &Global) -> Result<()> {
         "nights": nights_json,
     });
     let path: PathBuf = dir.join("archive.json");
-    let tmp = dir.join(".archive.json.tmp");
-    std::fs::write(&tmp, serde_json::to_string_pretty(&manifest)? + "\n")
-        .with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, &path).with_context(|| format!("writing {}", path.display()))?;
+    gravity_ft::io::atomic::write_bytes(
+        &path,
+        (serde_json::to_string_pretty(&manifest)? + "\n").as_bytes(),
+        true,
+    )?;
     text.push_str(&format!(
         "  {} written in {:.1} s\n",
         path.display(),
