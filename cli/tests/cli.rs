@@ -2966,3 +2966,113 @@ fn product_files_are_whole_or_absent() {
     );
     assert!(!dir.join("no").exists(), "a tree was created");
 }
+
+/// A night log whose writer died (issue #18 item 3): cut short at several places, it opens by
+/// walking its chunks; every exposure it holds whole reads exactly as in the complete log
+/// (frames, times, OPDC), the one it ends in is reported with what it lacks (`info`, and a
+/// failed entry of `batch`), and a log cut before its first whole chunk stays an error naming
+/// the file.
+#[test]
+fn a_truncated_night_log_loses_only_what_is_lost() {
+    use gravity_ft::io::mcap::NightLog;
+    use gravity_ft::io::{FrameBlock, Recording};
+    let dir = tmpdir("truncated-night");
+    let full = dir.join("full.mcap");
+    let o = run(&[
+        "simulate",
+        "night",
+        "--duration",
+        "0.5",
+        "--piezotf-duration",
+        "1",
+        "--observations",
+        "at-good",
+        "-q",
+        "-o",
+        full.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let whole = NightLog::open(&full).unwrap();
+    let bytes = std::fs::read(&full).unwrap();
+    let read_all = |log: &NightLog, k: usize| {
+        let mut rec = log.exposure(k).unwrap();
+        let mut block = FrameBlock::default();
+        rec.read_frames(0, rec.n_frames(), &mut block).unwrap();
+        (
+            block.time_us.clone(),
+            block.pix.clone(),
+            rec.opdc().unwrap(),
+        )
+    };
+    let mut seen_incomplete = 0;
+    for fraction in [0.35, 0.6, 0.93] {
+        let cut = dir.join(format!("cut{fraction}.mcap"));
+        std::fs::write(&cut, &bytes[..(bytes.len() as f64 * fraction) as usize]).unwrap();
+        let log = NightLog::open(&cut).unwrap_or_else(|e| panic!("{fraction}: {e}"));
+        let n = log.exposures().len();
+        assert!(
+            n >= 1 && n <= whole.exposures().len(),
+            "{fraction}: {n} exposures"
+        );
+        for (k, info) in log.exposures().iter().enumerate() {
+            match &info.incomplete {
+                None => {
+                    assert_eq!(info, &whole.exposures()[k], "{fraction}: exposure {k}");
+                    assert!(
+                        read_all(&log, k) == read_all(&whole, k),
+                        "{fraction}: exposure {k}"
+                    );
+                }
+                Some(what) => {
+                    // Only the last one can be cut, and it says what it holds.
+                    assert_eq!(k, n - 1, "{fraction}: {what}");
+                    assert!(
+                        what.contains("frames") && what.contains("EXPOSURE_END"),
+                        "{what}"
+                    );
+                    assert!(
+                        info.n_frames < whole.exposures()[k].n_frames
+                            || n < whole.exposures().len()
+                    );
+                    let e = match log.exposure(k) {
+                        Ok(_) => panic!("{fraction}: the cut exposure {k} opened"),
+                        Err(e) => e.to_string(),
+                    };
+                    assert!(e.contains("incomplete") && e.contains("cut"), "{e}");
+                    seen_incomplete += 1;
+                }
+            }
+        }
+        let v = run_json(&["--json", "info", cut.to_str().unwrap()]);
+        let listed =
+            v["exposures"].as_array().unwrap().len() + v["incomplete"].as_array().unwrap().len();
+        assert_eq!(listed, n, "{v}");
+    }
+    assert!(seen_incomplete > 0, "no cut fell inside an exposure");
+    // batch: the whole exposures done, the cut one a failed entry naming the file.
+    let o = Command::new(env!("CARGO_BIN_EXE_gravity-ft"))
+        .current_dir(&dir)
+        .args(["--json", "batch", "cut0.93.mcap", "-o", "OUT", "-q"])
+        .output()
+        .unwrap();
+    let m: Value =
+        serde_json::from_slice(&std::fs::read(dir.join("OUT/manifest.json")).unwrap()).unwrap();
+    let failed: Vec<&Value> = m["entries"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|e| e["status"] == "failed")
+        .collect();
+    assert!(
+        failed
+            .iter()
+            .any(|e| e["message"].as_str().unwrap().contains("incomplete")),
+        "{}",
+        stderr(&o)
+    );
+    // Cut inside the header: no whole chunk, an error naming the file.
+    let tiny = dir.join("tiny.mcap");
+    std::fs::write(&tiny, &bytes[..64]).unwrap();
+    let e = NightLog::open(&tiny).unwrap_err().to_string();
+    assert!(e.contains("tiny.mcap"), "{e}");
+}

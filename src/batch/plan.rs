@@ -41,12 +41,21 @@ fn is_fits(path: &Path) -> bool {
 fn scan_file(path: &Path, inv: &mut Inventory) {
     if is_mcap(path) {
         match NightLog::open(path) {
-            Ok(night) => inv.exposures.extend(
-                night
-                    .exposures()
-                    .iter()
-                    .map(|info| ExposureMeta::of_night_exposure(path, info)),
-            ),
+            Ok(night) => {
+                // A log whose writer died: its whole exposures are reduced, the one it ends
+                // in is a failed entry saying what it lacks.
+                for (k, info) in night.exposures().iter().enumerate() {
+                    match &info.incomplete {
+                        None => inv
+                            .exposures
+                            .push(ExposureMeta::of_night_exposure(path, info)),
+                        Some(what) => inv.unreadable.push(Unreadable {
+                            path: path.into(),
+                            message: format!("{}: exposure {k} is {what}", path.display()),
+                        }),
+                    }
+                }
+            }
             Err(e) => inv.unreadable.push(Unreadable {
                 path: path.into(),
                 message: e.to_string(),

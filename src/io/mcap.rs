@@ -1082,6 +1082,9 @@ pub struct ExposureInfo {
     pub header: Header,
     /// Detector layout.
     pub layout: Layout,
+    /// In a night log whose writer did not finish: what of this exposure is missing (its
+    /// frames and OPDC rows on disk end without its `EXPOSURE_END` event). `None` when whole.
+    pub incomplete: Option<String>,
 }
 
 /// One message of `/ft/events`.
@@ -1203,6 +1206,120 @@ fn read_summary(path: &Path, file: &mut File, len: u64) -> Result<::mcap::Summar
         .ok_or_else(|| bad("no summary section".into()))
 }
 
+/// The summary of a night log whose writer did not finish (no summary section; the last
+/// chunk cut short): the file's records walked from the start, every chunk that is whole
+/// (length within the file, CRC and decompression good) kept with the schemas and channels
+/// it declares, up to the first record that is not. The chunk indexes carry no message
+/// indexes, so [`NightLog::open`] reads every message of every chunk. Also returns what was
+/// lost, for a note.
+fn recover_summary(
+    path: &Path,
+    file: &mut File,
+    len: u64,
+) -> Result<(::mcap::Summary, String), IoError> {
+    use ::mcap::records::{ChunkIndex, Record};
+    let mut magic = [0u8; 8];
+    file.seek(SeekFrom::Start(0))
+        .and_then(|_| file.read_exact(&mut magic))
+        .map_err(|e| file_error(path, format!("not an MCAP file: {e}")))?;
+    if &magic != b"\x89MCAP0\r\n" {
+        return Err(file_error(path, "not an MCAP file (bad magic)"));
+    }
+    let mut summary = ::mcap::Summary::default();
+    let mut schemas: HashMap<u16, Arc<::mcap::Schema<'static>>> = HashMap::new();
+    let mut pending: Vec<::mcap::records::Channel> = Vec::new();
+    let mut buf = Vec::new();
+    let mut pos = 8u64;
+    let end = loop {
+        let mut h = [0u8; 9];
+        if pos + 9 > len
+            || file
+                .seek(SeekFrom::Start(pos))
+                .and_then(|_| file.read_exact(&mut h))
+                .is_err()
+        {
+            break format!("the file ends at byte {len}, inside a record's header");
+        }
+        let opcode = h[0];
+        let length = u64::from_le_bytes(h[1..9].try_into().unwrap_or_default());
+        let Some(next) = pos.checked_add(9).and_then(|p| p.checked_add(length)) else {
+            break format!("record at byte {pos} has an impossible length");
+        };
+        if next > len {
+            break format!(
+                "the record at byte {pos} (opcode {opcode:#04x}) needs {} bytes, the file has {}",
+                length,
+                len - pos - 9
+            );
+        }
+        match opcode {
+            0x06 => {
+                let loc = ChunkLoc {
+                    offset: pos,
+                    length: 9 + length,
+                };
+                let mut found = vec![];
+                let whole = for_each_record(file, path, "MCAP chunk", loc, &mut buf, |r| {
+                    match r {
+                        Record::Schema { header, data } => {
+                            schemas.insert(
+                                header.id,
+                                Arc::new(::mcap::Schema {
+                                    id: header.id,
+                                    name: header.name,
+                                    encoding: header.encoding,
+                                    data: std::borrow::Cow::Owned(data.into_owned()),
+                                }),
+                            );
+                        }
+                        Record::Channel(c) => found.push(c),
+                        _ => {}
+                    }
+                    Ok(())
+                });
+                if let Err(e) = whole {
+                    break format!("the chunk at byte {pos} is damaged ({e})");
+                }
+                pending.extend(found);
+                summary.chunk_indexes.push(ChunkIndex {
+                    message_start_time: 0,
+                    message_end_time: 0,
+                    chunk_start_offset: pos,
+                    chunk_length: 9 + length,
+                    message_index_offsets: Default::default(),
+                    message_index_length: 0,
+                    compression: String::new(),
+                    compressed_size: 0,
+                    uncompressed_size: 0,
+                });
+            }
+            // Data end, footer: the data section is whole, only the summary is not.
+            0x0F | 0x02 => break "no summary section".into(),
+            _ => {}
+        }
+        pos = next;
+    };
+    for c in pending {
+        summary.channels.insert(
+            c.id,
+            Arc::new(::mcap::Channel {
+                id: c.id,
+                topic: c.topic,
+                schema: schemas.get(&c.schema_id).cloned(),
+                message_encoding: c.message_encoding,
+                metadata: c.metadata,
+            }),
+        );
+    }
+    summary.schemas = schemas;
+    let note = format!(
+        "the night log's writer did not finish (no summary): {} whole chunks read by walking \
+         the file; {end}",
+        summary.chunk_indexes.len()
+    );
+    Ok((summary, note))
+}
+
 /// Read chunk `loc` and call `f(header, data)` for each of its messages, in file order.
 ///
 /// The chunk is decompressed whole and its CRC checked before any record is parsed, with every
@@ -1215,6 +1332,22 @@ fn for_each_message(
     loc: ChunkLoc,
     buf: &mut Vec<u8>,
     mut f: impl FnMut(&MessageHeader, &[u8]) -> Result<(), IoError>,
+) -> Result<(), IoError> {
+    for_each_record(file, path, channel, loc, buf, |record| match record {
+        ::mcap::records::Record::Message { header, data } => f(&header, &data),
+        _ => Ok(()),
+    })
+}
+
+/// Read chunk `loc` and call `f` with each of its records (messages, schemas, channels), in
+/// file order, under the same checks as [`for_each_message`].
+fn for_each_record(
+    file: &mut File,
+    path: &Path,
+    channel: &str,
+    loc: ChunkLoc,
+    buf: &mut Vec<u8>,
+    mut f: impl FnMut(::mcap::records::Record<'_>) -> Result<(), IoError>,
 ) -> Result<(), IoError> {
     use ::mcap::records::Record;
     use ::mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
@@ -1262,12 +1395,9 @@ fn for_each_message(
                 rest = &rest[n..];
             }
             LinearReadEvent::Record { data, opcode } => {
-                if opcode == 0x05 {
-                    if let Record::Message { header, data } =
-                        ::mcap::parse_record(opcode, data).map_err(|e| bad(e.to_string()))?
-                    {
-                        f(&header, &data)?;
-                    }
+                // Messages, schemas and channels; nothing else lives in a chunk.
+                if matches!(opcode, 0x03..=0x05) {
+                    f(::mcap::parse_record(opcode, data).map_err(|e| bad(e.to_string()))?)?;
                 }
             }
         }
@@ -1375,6 +1505,7 @@ fn exposure_from_proto(path: &Path, m: proto::Exposure) -> Result<ExposureInfo, 
             nx: m.nx as usize,
             polarization,
         },
+        incomplete: None,
     })
 }
 
@@ -1388,7 +1519,13 @@ impl NightLog {
             .metadata()
             .map_err(|e| file_error(path, e.to_string()))?
             .len();
-        let summary = read_summary(path, &mut file, len)?;
+        let (summary, recovered) = match read_summary(path, &mut file, len) {
+            Ok(s) => (s, None),
+            Err(e) => match recover_summary(path, &mut file, len) {
+                Ok((s, note)) if !s.chunk_indexes.is_empty() => (s, Some(note)),
+                _ => return Err(e),
+            },
+        };
 
         let find = |topic: &str, schema: &str| -> Result<u16, IoError> {
             let ch = summary
@@ -1582,6 +1719,21 @@ impl NightLog {
             info.n_frames = total(&s.frames);
             info.n_opdc = total(&s.opdc);
         }
+        if let Some(note) = &recovered {
+            // Whole exposures end with their EXPOSURE_END event; the one the log ends in does
+            // not, and is kept out of reach with what it lacks.
+            for info in exposures.iter_mut() {
+                let ended = events
+                    .iter()
+                    .any(|e| e.kind == EVENT_EXPOSURE_END && e.exposure == Some(info.index));
+                if !ended {
+                    info.incomplete = Some(format!(
+                        "incomplete: {} frames and {} OPDC rows on disk, no EXPOSURE_END ({note})",
+                        info.n_frames, info.n_opdc
+                    ));
+                }
+            }
+        }
         if let Some(stats) = &summary.stats {
             for (ch, topic, n) in [
                 (
@@ -1644,6 +1796,14 @@ impl NightLog {
                 ),
             )
         })?;
+        if let Some(what) = &info.incomplete {
+            return Err(IoError::content(
+                &self.path,
+                TOPIC_FRAMES,
+                None,
+                format!("exposure {i} is {what}"),
+            ));
+        }
         info.layout.validate().map_err(|e| {
             IoError::content(
                 &self.path,

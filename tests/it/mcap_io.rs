@@ -470,12 +470,39 @@ fn truncated_and_corrupt_files_are_errors() {
     let path = dir.join("night.mcap");
     write_night(&path, &night());
     let bytes = std::fs::read(&path).unwrap();
-    for keep in [0, 7, 30, bytes.len() / 3, bytes.len() - 40, bytes.len() - 1] {
+    let whole = NightLog::open(&path).unwrap();
+    // Cut before the first whole chunk: an error naming the file. Cut later (a writer that
+    // died): the exposures held whole are those of the complete log, the last one may be
+    // incomplete and says so (issue #18 item 3).
+    for keep in [0, 7, 30] {
         let cut = dir.join(format!("cut-{keep}.mcap"));
         std::fs::write(&cut, &bytes[..keep]).unwrap();
         let e = NightLog::open(&cut).unwrap_err();
         assert!(names_file(&e, &cut), "{e}");
         assert!(e.to_string().contains("truncated"), "{e}");
+    }
+    for keep in [bytes.len() / 3, bytes.len() - 40, bytes.len() - 1] {
+        let cut = dir.join(format!("cut-{keep}.mcap"));
+        std::fs::write(&cut, &bytes[..keep]).unwrap();
+        let log = NightLog::open(&cut).unwrap_or_else(|e| panic!("{keep}: {e}"));
+        let n = log.exposures().len();
+        assert!(n >= 1, "{keep}");
+        for (k, info) in log.exposures().iter().enumerate() {
+            match &info.incomplete {
+                None => assert_eq!(info, &whole.exposures()[k], "{keep}: exposure {k}"),
+                Some(what) => {
+                    assert_eq!(k, n - 1, "{keep}: {what}");
+                    let e = log
+                        .exposure(k)
+                        .err()
+                        .expect("an incomplete exposure opened");
+                    assert!(
+                        names_file(&e, &cut) && e.to_string().contains("incomplete"),
+                        "{e}"
+                    );
+                }
+            }
+        }
     }
     let e = NightLog::open(&dir.join("absent.mcap")).unwrap_err();
     assert!(matches!(e, IoError::File { .. }), "{e}");

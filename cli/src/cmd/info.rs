@@ -75,6 +75,15 @@ struct Summary {
     file: PathBuf,
     container: &'static str,
     exposures: Vec<ExposureSummary>,
+    /// Exposures of a night log whose writer did not finish that are not whole: what is missing.
+    incomplete: Vec<Incomplete>,
+}
+
+/// An exposure a truncated night log holds only in part.
+#[derive(Debug, Serialize)]
+struct Incomplete {
+    index: usize,
+    message: String,
 }
 
 const OPDC_COLUMNS: [&str; 9] = [
@@ -290,6 +299,7 @@ pub fn run(args: &InfoArgs, global: &Global) -> Result<()> {
         anyhow::bail!("{}: no such file", path.display());
     }
     let mcap = is_mcap(path);
+    let mut incomplete = vec![];
     let (container, exposures) = if mcap {
         let night = NightLog::open(path)?;
         let chosen = match &args.exposure {
@@ -301,6 +311,13 @@ pub fn run(args: &InfoArgs, global: &Global) -> Result<()> {
         };
         let mut ex = vec![];
         for i in chosen {
+            if let Some(what) = &night.exposures()[i].incomplete {
+                incomplete.push(Incomplete {
+                    index: i,
+                    message: what.clone(),
+                });
+                continue;
+            }
             let meta = ExposureMeta::of_night_exposure(path, &night.exposures()[i]);
             let mut rec = night.exposure(i)?;
             ex.push(summarise(i, &meta, &mut rec).with_context(|| format!("exposure {i}"))?);
@@ -340,6 +357,9 @@ pub fn run(args: &InfoArgs, global: &Global) -> Result<()> {
         for e in &exposures {
             line(e, &mut text);
         }
+        for e in &incomplete {
+            let _ = writeln!(text, "{:>3}  {}", e.index, e.message);
+        }
         let _ = writeln!(
             text,
             "(--exposure N, a list or type=TYPE describes exposures in full; --json gives all)"
@@ -347,6 +367,9 @@ pub fn run(args: &InfoArgs, global: &Global) -> Result<()> {
     } else {
         for e in &exposures {
             describe(e, &mut text);
+        }
+        for e in &incomplete {
+            let _ = writeln!(text, "exposure {}: {}", e.index, e.message);
         }
     }
     output::human(&text);
@@ -356,6 +379,7 @@ pub fn run(args: &InfoArgs, global: &Global) -> Result<()> {
             file: path.clone(),
             container,
             exposures,
+            incomplete,
         })?;
     }
     Ok(())
