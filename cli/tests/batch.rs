@@ -1093,3 +1093,116 @@ fn report_of_an_archive_holds_the_papers_figures() {
     );
     let _ = std::fs::remove_dir_all(&d);
 }
+
+/// A tmpfs mounted at `dir` for the length of a test (root only), unmounted on drop.
+struct Tmpfs(PathBuf);
+
+impl Tmpfs {
+    fn mount(dir: &Path, options: &str) -> Option<Tmpfs> {
+        std::fs::create_dir_all(dir).unwrap();
+        let ok = Command::new("mount")
+            .args(["-t", "tmpfs", "-o", options, "tmpfs"])
+            .arg(dir)
+            .stderr(Stdio::null())
+            .status()
+            .is_ok_and(|s| s.success());
+        ok.then(|| Tmpfs(dir.to_path_buf()))
+    }
+
+    fn remount(&self, options: &str) {
+        let s = Command::new("mount")
+            .args(["-o", &format!("remount,{options}")])
+            .arg(&self.0)
+            .status()
+            .unwrap();
+        assert!(s.success(), "remount {options}");
+    }
+}
+
+impl Drop for Tmpfs {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg(&self.0).status();
+    }
+}
+
+/// Faults of the disk during a batch (issue #18 item 4), on a small tmpfs: full, the batch
+/// fails with the cause in its messages and leaves no partial product (no temporary file, no
+/// staging folder; every product there is whole: the same as an undisturbed batch's); with
+/// space again, the same command completes and OUT equals the undisturbed batch's. Read-only,
+/// it is an error naming OUT before any work. Needs root (mount), as `.ci/run` runs; skipped
+/// with a message otherwise.
+#[cfg(target_os = "linux")]
+#[test]
+fn a_full_or_read_only_disk_is_a_clear_error() {
+    let d = tmpdir("disk");
+    night(&d);
+    let reference = batch_output(&d, &[]);
+    assert!(
+        reference.status.success(),
+        "{}",
+        String::from_utf8_lossy(&reference.stderr)
+    );
+    let Some(fs) = Tmpfs::mount(&d.join("mnt"), "size=3m") else {
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "CI runs as root: mount must work"
+        );
+        eprintln!("skipped: cannot mount a tmpfs (not root)");
+        return;
+    };
+    // The same command line inside the tmpfs as outside (the summaries name their inputs as
+    // given): the night log by a symbolic link, OUT by the same name.
+    let mnt = d.join("mnt");
+    std::os::unix::fs::symlink(d.join("night.mcap"), mnt.join("night.mcap")).unwrap();
+    let run = |out: &str| run_in(&mnt, &["batch", "night.mcap", "-o", out, "-q"]);
+    // Full.
+    let o = run("OUT");
+    let err = String::from_utf8_lossy(&o.stderr).to_string();
+    assert!(!o.status.success(), "a batch into 3 MB succeeded");
+    let said = err.contains("No space left") || err.contains("space");
+    let manifest = std::fs::read_to_string(d.join("mnt/OUT/manifest.json")).unwrap_or_default();
+    assert!(
+        said || manifest.contains("No space left"),
+        "{err}\n{manifest}"
+    );
+    let partial: Vec<PathBuf> = files(&d.join("mnt"))
+        .into_iter()
+        .filter(|f| {
+            let n = f.to_string_lossy();
+            n.ends_with(".tmp") || n.contains(".partial-") || n.contains(".old-")
+        })
+        .collect();
+    assert!(partial.is_empty(), "left behind: {partial:?}");
+    for f in files(&d.join("mnt/OUT")) {
+        let name = f.file_name().unwrap().to_string_lossy().to_string();
+        if f.components().count() == 1 || name == "batch.json" || name == "set.json" {
+            continue; // the manifest and the units' keys say what this run did
+        }
+        let (x, y) = (
+            std::fs::read(d.join("mnt/OUT").join(&f)).unwrap(),
+            std::fs::read(d.join("OUT").join(&f)).unwrap_or_default(),
+        );
+        let same = match f.extension().and_then(|e| e.to_str()) {
+            Some("fits" | "oifits") => fits_without_provenance(&x) == fits_without_provenance(&y),
+            Some("json") => json_without_provenance(&x) == json_without_provenance(&y),
+            _ => x == y,
+        };
+        assert!(same, "{} is not whole", f.display());
+    }
+    // Space again: the same command completes what is missing.
+    fs.remount("size=200m");
+    let o = run("OUT");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_same_out(&d.join("OUT"), &d.join("mnt/OUT"));
+    // Read-only: an error naming OUT, nothing done.
+    fs.remount("ro");
+    let o = run("OUT2");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("OUT2") && err.contains("Read-only"),
+        "{err}"
+    );
+    assert!(!mnt.join("OUT2").exists());
+    drop(fs);
+    let _ = std::fs::remove_dir_all(&d);
+}
