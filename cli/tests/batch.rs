@@ -568,8 +568,9 @@ fn a_night_in_one_command_equals_the_standalone_subcommands() {
     let _ = std::fs::remove_dir_all(&d);
 }
 
-/// SIGKILL at three points of a batch (seeded delays within its run time), then a rerun: the
-/// final OUT equals an uninterrupted batch's, and the rerun's manifest says what it did.
+/// SIGKILL at ten points of a batch (seeded delays spread over its run time: issue #18 item 4
+/// asks ten trials), then a rerun: the final OUT equals an uninterrupted batch's, no temporary
+/// file or staging folder is left, and the rerun's manifest says what it did.
 #[test]
 fn a_killed_batch_run_again_ends_as_an_uninterrupted_one() {
     let d = tmpdir("kill");
@@ -578,10 +579,23 @@ fn a_killed_batch_run_again_ends_as_an_uninterrupted_one() {
     let t0 = std::time::Instant::now();
     batch_json(&whole, &["--jobs", "2"]);
     let t_full = t0.elapsed().as_secs_f64();
-    // Points spread over the run: early (calibration), middle, late (observations).
+    // Points spread over the run, early (calibration) to late (observations): one per tenth,
+    // at a seeded place inside it (xorshift, seed 18).
+    let mut state: u64 = 18;
+    let fractions: Vec<f64> = (0..10)
+        .map(|k| {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (k as f64 + (state % 1000) as f64 / 1000.0) / 10.0
+        })
+        .collect();
     let mut killed = 0;
-    for (k, frac) in [0.15, 0.5, 0.85].into_iter().enumerate() {
-        let trial = copies(&d, &[&format!("trial{k}")]).remove(0);
+    for (k, frac) in fractions.into_iter().enumerate() {
+        // The night log hard-linked, not copied: ten trials would hold ten copies.
+        let trial = d.join(format!("trial{k}"));
+        std::fs::create_dir_all(&trial).unwrap();
+        std::fs::hard_link(d.join("night.mcap"), trial.join("night.mcap")).unwrap();
         let mut child = Command::new(bin())
             .current_dir(&trial)
             .args(["batch", "night.mcap", "-o", "OUT", "-q", "--jobs", "2"])
@@ -600,13 +614,15 @@ fn a_killed_batch_run_again_ends_as_an_uninterrupted_one() {
             // Killed before its end: the rerun did the rest, and said so.
             assert!(r["ran"].as_u64().unwrap() > 0, "trial {k}: {r}");
         }
-        // No temporary file is left: every product went through a rename.
+        // No temporary file or staging folder is left: every product went through a rename.
         assert!(
-            files(&trial.join("OUT"))
-                .iter()
-                .all(|f| !f.to_string_lossy().contains(".tmp")),
+            files(&trial.join("OUT")).iter().all(|f| {
+                let n = f.to_string_lossy();
+                !n.contains(".tmp") && !n.contains(".partial-")
+            }),
             "trial {k}"
         );
+        let _ = std::fs::remove_dir_all(&trial);
     }
     // What a SIGKILL while writing leaves (a writer's temporary file, a staging directory of
     // a dead process) in units without their key files: the rerun removes it and redoes them.
@@ -637,9 +653,12 @@ fn a_killed_batch_run_again_ends_as_an_uninterrupted_one() {
         "the set and its observations redone: {r}"
     );
     assert_same_out(&whole.join("OUT"), &planted.join("OUT"));
+    // The last tenth may end before its signal; most must not (the run times vary by tens
+    // of per cent on a shared machine).
+    eprintln!("{killed} of 10 trials killed before their end ({t_full:.2} s)");
     assert!(
-        killed >= 2,
-        "only {killed} of 3 trials were killed before their end ({t_full:.2} s)"
+        killed >= 6,
+        "only {killed} of 10 trials were killed before their end ({t_full:.2} s)"
     );
     let _ = std::fs::remove_dir_all(&d);
 }
