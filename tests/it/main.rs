@@ -18,6 +18,7 @@ mod mcap_io;
 mod oifits;
 #[cfg(feature = "products")]
 mod products;
+mod properties;
 mod psd_stream;
 mod python_fits;
 mod recorded_loop;
