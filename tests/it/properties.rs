@@ -228,3 +228,145 @@ proptest! {
         prop_assert!(r.is_ok(), "from_toml panicked");
     }
 }
+
+/// The readers of calibration products and truth files, on a damaged copy of a real file
+/// (`testdata`): `read` returns Ok or an error whose text names the copy, never a panic.
+fn damaged_file_is_read_or_refused(
+    name: &str,
+    original: &str,
+    pos: usize,
+    xor: u8,
+    cut: Option<usize>,
+    read: &dyn Fn(&Path) -> Result<(), String>,
+) -> Result<(), TestCaseError> {
+    static BYTES: OnceLock<std::sync::Mutex<std::collections::HashMap<String, Vec<u8>>>> =
+        OnceLock::new();
+    let bytes = {
+        let mut m = BYTES
+            .get_or_init(Default::default)
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        m.entry(original.to_string())
+            .or_insert_with(|| std::fs::read(original).unwrap())
+            .clone()
+    };
+    let path = unique(name);
+    std::fs::write(&path, damaged(&bytes, pos, xor, cut)).unwrap();
+    let r = catch_unwind(AssertUnwindSafe(|| read(&path)));
+    let _ = std::fs::remove_file(&path);
+    match r {
+        Err(_) => prop_assert!(false, "the reader of {} panicked", name),
+        Ok(Err(e)) => prop_assert!(e.contains(name), "{}", e),
+        Ok(Ok(())) => {}
+    }
+    Ok(())
+}
+
+const SIM: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/testdata/sim");
+const ESO: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/testdata/eso");
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 400, ..ProptestConfig::default() })]
+
+    #[test]
+    fn damaged_calibration_products_are_read_or_refused(
+        pos in any::<usize>(), xor in 1u8.., cut in prop::option::weighted(0.3, any::<usize>()),
+        which in 0usize..4,
+    ) {
+        let (name, original): (&str, String) = match which {
+            0 => ("p2vm.fits", format!("{SIM}/p2vm.fits")),
+            1 => ("eso-p2vm.fits", format!("{ESO}/gravi_p2vm_map.fits")),
+            2 => ("dark.fits", format!("{ESO}/gravi_dark_map.fits")),
+            _ => ("piezo.fits", format!("{SIM}/piezo.fits")),
+        };
+        damaged_file_is_read_or_refused(name, &original, pos, xor, cut, &|p| match which {
+            0 | 1 => gravity_ft::calib::product::load_p2vm(p).map(|_| ()).map_err(|e| e.to_string()),
+            2 => gravity_ft::calib::load_dark(p).map(|_| ()).map_err(|e| e.to_string()),
+            _ => gravity_ft::ident::piezo_fit::load_piezo(p).map(|_| ()).map_err(|e| e.to_string()),
+        })?;
+    }
+
+    #[test]
+    fn a_damaged_truth_file_is_read_or_refused(
+        pos in any::<usize>(), xor in 1u8.., cut in prop::option::weighted(0.3, any::<usize>()),
+    ) {
+        let rec = FitsRecording::open(Path::new(&format!("{SIM}/obs_at_good.fits"))).unwrap();
+        let layout = rec.layout().clone();
+        damaged_file_is_read_or_refused(
+            "obs.truth.fits",
+            &format!("{SIM}/obs_at_good.truth.fits"),
+            pos,
+            xor,
+            cut,
+            &|p| {
+                gravity_ft::sim::truth::read_instrument(p, &layout, 7.0)
+                    .map(|_| ())
+                    .map_err(|e| e.to_string())
+            },
+        )?;
+    }
+}
+
+/// A plain baseline table (`time`, `12`…`34` in rad, `var_12`…) as fit-atmosphere reads it, in
+/// `format`, written once.
+fn table_bytes(format: gravity_ft::io::columnar::TableFormat) -> &'static [u8] {
+    use gravity_ft::io::columnar::{write_table, ColumnSpec, ColumnValues, TableFormat};
+    static P: OnceLock<Vec<u8>> = OnceLock::new();
+    static C: OnceLock<Vec<u8>> = OnceLock::new();
+    let cell = if format == TableFormat::Parquet {
+        &P
+    } else {
+        &C
+    };
+    cell.get_or_init(|| {
+        let n = 300;
+        let mut cols = vec![(
+            ColumnSpec::f64("time"),
+            ColumnValues::F64((0..n).map(|k| k as f64 / 909.0).collect()),
+        )];
+        for (b, name) in gravity_ft::geometry::BASELINE_NAMES.iter().enumerate() {
+            cols.push((
+                ColumnSpec::f64(name.to_string()),
+                ColumnValues::F64(
+                    (0..n)
+                        .map(|k| ((k * (b + 1)) as f64 * 0.01).sin())
+                        .collect(),
+                ),
+            ));
+            cols.push((
+                ColumnSpec::f64(format!("var_{name}")),
+                ColumnValues::F64(vec![0.01; n]),
+            ));
+        }
+        let path = dir().join(format!("base.{}", format.extension()));
+        let _ = std::fs::remove_file(&path);
+        write_table(&path, format, cols, true).unwrap();
+        std::fs::read(&path).unwrap()
+    })
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 1000, ..ProptestConfig::default() })]
+
+    #[test]
+    fn a_damaged_table_is_read_or_refused(
+        pos in any::<usize>(), xor in 1u8.., cut in prop::option::weighted(0.3, any::<usize>()),
+        parquet in any::<bool>(),
+    ) {
+        use gravity_ft::io::columnar::TableFormat;
+        // Parquet where the library is built with it (the workspace's tests are).
+        let parquet = parquet && cfg!(feature = "parquet");
+        let format = if parquet { TableFormat::Parquet } else { TableFormat::Csv };
+        let path = unique(&format!("table.{}", format.extension()));
+        std::fs::write(&path, damaged(table_bytes(format), pos, xor, cut)).unwrap();
+        let r = catch_unwind(AssertUnwindSafe(|| {
+            gravity_ft::io::table::read_baseline_table(&path, 2.2)
+        }));
+        let _ = std::fs::remove_file(&path);
+        match r {
+            Err(_) => prop_assert!(false, "the table reader panicked"),
+            Ok(Err(e)) => prop_assert!(e.to_string().contains("table."), "{}", e),
+            Ok(Ok(t)) => prop_assert!(t.time_s.len() <= 300),
+        }
+    }
+}
