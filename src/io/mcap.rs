@@ -1519,10 +1519,14 @@ impl NightLog {
             .metadata()
             .map_err(|e| file_error(path, e.to_string()))?
             .len();
+        let mut summary_error = None;
         let (summary, recovered) = match read_summary(path, &mut file, len) {
             Ok(s) => (s, None),
             Err(e) => match recover_summary(path, &mut file, len) {
-                Ok((s, note)) if !s.chunk_indexes.is_empty() => (s, Some(note)),
+                Ok((s, note)) if !s.chunk_indexes.is_empty() => {
+                    summary_error = Some(e);
+                    (s, Some(note))
+                }
                 _ => return Err(e),
             },
         };
@@ -1718,6 +1722,10 @@ impl NightLog {
         for (info, s) in exposures.iter_mut().zip(&spans) {
             info.n_frames = total(&s.frames);
             info.n_opdc = total(&s.opdc);
+        }
+        if let (true, Some(e)) = (exposures.is_empty(), summary_error) {
+            // Nothing of the night survived whole: the damage is the answer.
+            return Err(e);
         }
         if let Some(note) = &recovered {
             // Whole exposures end with their EXPOSURE_END event; the one the log ends in does
