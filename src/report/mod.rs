@@ -227,14 +227,7 @@ fn read_manifests(inputs: &[PathBuf], manifests: &mut Vec<String>) -> Result<Vec
             UniqueKeepStrategy::First,
         )
         .collect()?;
-    let s = |name: &str| -> Result<Vec<String>> {
-        Ok(df
-            .column(name)?
-            .str()?
-            .iter()
-            .map(|v| v.unwrap_or("").to_string())
-            .collect())
-    };
+    let s = |name: &str| strings(&df, name);
     let (night, id, status, message, out_dir) = (
         s("night")?,
         s("exposure_id")?,
