@@ -12,6 +12,7 @@ mod columnar;
 mod debias;
 mod fit_atmosphere;
 mod fits_io;
+mod fuzz_regressions;
 mod harness;
 mod identify_piezo;
 mod mcap_io;

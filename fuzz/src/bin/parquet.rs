@@ -1,0 +1,7 @@
+//! AFL++ harness: `parquet` of `targets.rs` (fuzz/README.md).
+
+fn main() {
+    afl::fuzz!(|data: &[u8]| {
+        gravity_ft_fuzz::targets::run("parquet", data);
+    });
+}
