@@ -12,4 +12,9 @@ mkdir -p out
 out=out/$target
 # A rerun goes on from where the last one stopped ("-i -" resumes).
 if [ -d "$out/default/queue" ]; then input=-; else input=corpus/$target; fi
-exec cargo afl fuzz -i "$input" -o "$out" -V "$seconds" -- "target/release/$target"
+# FITS targets get a dictionary of header tokens (dict/fits.dict).
+dict=()
+case $target in
+    fits_mapped | fits_cfitsio | p2vm | dark | truth) dict=(-x dict/fits.dict) ;;
+esac
+exec cargo afl fuzz -i "$input" -o "$out" "${dict[@]}" -V "$seconds" -- "target/release/$target"

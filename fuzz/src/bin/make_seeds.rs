@@ -132,8 +132,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         ColumnSpec::str("scope"),
         ColumnValues::Str(vec!["exposure".into(); n]),
     ));
-    cols.push((ColumnSpec::i64("frame"), ColumnValues::I64((0..n as i64).collect())));
-    cols.push((ColumnSpec::bool("tracking"), ColumnValues::Bool(vec![true; n])));
+    cols.push((
+        ColumnSpec::i64("frame"),
+        ColumnValues::I64((0..n as i64).collect()),
+    ));
+    cols.push((
+        ColumnSpec::bool("tracking"),
+        ColumnValues::Bool(vec![true; n]),
+    ));
     columnar::write_table_with_metadata(
         &dir("parquet").join("baselines.parquet"),
         TableFormat::Parquet,
@@ -141,7 +147,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         vec![("gravity_ft.night".into(), "2026-12-24".into())],
         true,
     )?;
-    columnar::write_table(&dir("csv").join("baselines.csv"), TableFormat::Csv, cols, true)?;
+    columnar::write_table(
+        &dir("csv").join("baselines.csv"),
+        TableFormat::Csv,
+        cols,
+        true,
+    )?;
 
     // TOML: the default configuration, and the configuration and snapshot of the truth file.
     let truth = Path::new("../testdata/sim/obs_at_good.truth.fits");
