@@ -112,8 +112,28 @@ pub struct P2vmQuality {
 
 /// SVD pseudo-inverse of a V2PM. Singular values below `1e-10·s_max` are treated as zero so that
 /// a V2PM whose rows were masked (bad pixels) inverts to zero on the unknowns it no longer sees.
+///
+/// A V2PM with a non-finite coefficient, or one on which the SVD does not converge, inverts to
+/// zero with an infinite condition number and every singular value weak: nalgebra's `svd`
+/// iterates until convergence, which never comes with a NaN (found by fuzzing the P2VM reader,
+/// which now rejects such files; this keeps every other caller from hanging). The iteration
+/// cap is far above what a 24 × 16 matrix needs, and the tolerance is `svd`'s (5 ε), so
+/// converging inversions are unchanged.
 pub fn pseudo_inverse(v2pm: &V2pm) -> (P2vm, P2vmQuality) {
-    let svd = v2pm.svd(true, true);
+    const MAX_SVD_ITERATIONS: usize = 100_000;
+    let unusable = (
+        P2vm::zeros(),
+        P2vmQuality {
+            condition_number: f64::INFINITY,
+            weak_singular_values: N_UNK,
+        },
+    );
+    if !v2pm.iter().all(|x| x.is_finite()) {
+        return unusable;
+    }
+    let Some(svd) = v2pm.try_svd(true, true, 5.0 * f64::EPSILON, MAX_SVD_ITERATIONS) else {
+        return unusable;
+    };
     let u = svd.u.expect("requested");
     let vt = svd.v_t.expect("requested");
     let s = svd.singular_values;
@@ -351,6 +371,18 @@ pub fn ideal_v2pm(
 mod tests {
     use super::*;
     use num_complex::Complex64;
+
+    /// A NaN made nalgebra's SVD loop forever (fuzz/regressions/p2vm/): it is now an unusable
+    /// inversion, returned at once.
+    #[test]
+    fn non_finite_v2pm_inverts_to_zero_without_hanging() {
+        let mut v2pm = Instrument::ideal(6, Polarization::Combined, 1).v2pm[0];
+        v2pm[(3, 5)] = f64::NAN;
+        let (p2vm, q) = pseudo_inverse(&v2pm);
+        assert!(p2vm.iter().all(|&x| x == 0.0));
+        assert_eq!(q.condition_number, f64::INFINITY);
+        assert_eq!(q.weak_singular_values, N_UNK);
+    }
 
     #[test]
     fn ideal_p2vm_inverts_v2pm() {

@@ -443,6 +443,27 @@ pub fn load_p2vm(path: &Path) -> Result<P2vmProduct, CalibError> {
     let ph = column_f64(path, &t, "PHASE", nwave * N_BASE)?;
     let cm = column_f64(path, &t, "C MATRIX", nwave * N_BASE)
         .unwrap_or_else(|_| vec![0.0; nreg * nwave * N_BASE]);
+    // A V2PM with a NaN or an infinity has no inverse, and the SVD that inverts it does not
+    // stop on one (found by fuzzing, fuzz/regressions/p2vm/): such a product is corrupt.
+    for (name, values, per_row) in [
+        ("TRANSMISSION", &tr, nwave * N_TEL),
+        ("COHERENCE", &co, nwave * N_BASE),
+        ("PHASE", &ph, nwave * N_BASE),
+    ] {
+        if let Some(i) = values.iter().position(|x| !x.is_finite()) {
+            return Err(content(
+                path,
+                "P2VM_FT",
+                Some(name),
+                format!(
+                    "row {}, value {}: {} (a P2VM's coefficients are finite)",
+                    i / per_row + 1,
+                    i % per_row + 1,
+                    values[i]
+                ),
+            ));
+        }
+    }
     for name in ["TRANSMISSION", "COHERENCE", "PHASE"] {
         if let Some(d) = t.dims(name) {
             let expect = if name == "TRANSMISSION" {
