@@ -46,31 +46,20 @@ pub fn run(name: &str, data: &[u8]) -> bool {
 }
 
 /// The readers take paths: the input goes to a file of this process's own (in `/dev/shm`
-/// where it exists, so that an execution costs no disk write), rewritten for every input.
+/// where it exists, so that an execution costs no disk write), removed after the read, so that
+/// the many processes of a fuzzing campaign leave nothing behind (AFL runs one input at a
+/// time in a process, and the regression test replays its files one after the other).
 fn with_file(data: &[u8], ext: &str, f: impl FnOnce(&Path)) {
-    let dir = scratch_dir();
-    let path = dir.join(format!("input.{ext}"));
+    let base = Path::new("/dev/shm");
+    let base = if base.is_dir() {
+        base.to_path_buf()
+    } else {
+        std::env::temp_dir()
+    };
+    let path: PathBuf = base.join(format!("gravity-ft-fuzz-{}.{ext}", std::process::id()));
     std::fs::write(&path, data).expect("the scratch directory is writable");
     f(&path);
-}
-
-fn scratch_dir() -> PathBuf {
-    use std::sync::OnceLock;
-    static DIR: OnceLock<PathBuf> = OnceLock::new();
-    DIR.get_or_init(|| {
-        let base = Path::new("/dev/shm");
-        let base = if base.is_dir() {
-            base.to_path_buf()
-        } else {
-            std::env::temp_dir()
-        };
-        // One file per process: AFL runs one input at a time, and the regression test
-        // replays its files one after the other.
-        let dir = base.join(format!("gravity-ft-fuzz-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).expect("the scratch directory can be made");
-        dir
-    })
-    .clone()
+    let _ = std::fs::remove_file(&path);
 }
 
 /// What a replay asks of a recording: its header and layout, frames in blocks, all frame
