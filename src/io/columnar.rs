@@ -304,7 +304,6 @@ enum Sink {
 /// A table written batch by batch (see the module documentation).
 pub struct TableWriter {
     path: PathBuf,
-    tmp: PathBuf,
     /// The file being written (`io::atomic`): renamed into place by `finish`, removed if the
     /// writer is dropped or fails.
     target: Option<super::atomic::AtomicFile>,
@@ -324,7 +323,7 @@ impl std::fmt::Debug for TableWriter {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("TableWriter")
             .field("path", &self.path)
-            .field("tmp", &self.tmp)
+            .field("tmp", &self.target.as_ref().map(|t| t.tmp()))
             .field("columns", &self.columns)
             .field("rows", &self.rows)
             .finish()
@@ -372,11 +371,10 @@ impl TableWriter {
                 file: path.into(),
                 source: std::io::Error::other(e.message),
             })?;
-        let tmp = target.tmp().to_path_buf();
         let file = std::fs::OpenOptions::new()
             .write(true)
             .create_new(true)
-            .open(&tmp)
+            .open(target.tmp())
             .map_err(|source| ColumnarError::Io {
                 file: path.into(),
                 source,
@@ -415,7 +413,6 @@ impl TableWriter {
         let singles = columns.iter().filter(|c| c.kind == ColumnKind::F32).count();
         Ok(TableWriter {
             path: path.into(),
-            tmp,
             target: Some(target),
             force,
             split_widths: (columns.len() - singles, singles),

@@ -1645,7 +1645,7 @@ impl TablesWriter {
     /// A new file at `path` (refused if it exists, unless `force`) with the primary `header`.
     pub fn create(path: &Path, header: &Header, force: bool) -> Result<TablesWriter, IoError> {
         let target = TempTarget::new(path, force)?;
-        let fits = Fits::create(&target.tmp)
+        let fits = Fits::create(target.tmp())
             .map_err(|s| file_err(path, format!("cannot create: {}", status_text(s))))?;
         fits.create_primary()
             .map_err(|s| IoError::content(path, PRIMARY, None, status_text(s)))?;
@@ -1662,11 +1662,11 @@ impl TablesWriter {
     pub fn write(&mut self, table: &Table) -> Result<(), IoError> {
         if self.failed {
             return Err(file_err(
-                &self.target.path,
+                self.target.path(),
                 "an earlier table could not be written",
             ));
         }
-        let r = write_table_hdu(&self.fits, &self.target.path, table);
+        let r = write_table_hdu(&self.fits, self.target.path(), table);
         self.failed = r.is_err();
         r
     }
@@ -1680,13 +1680,13 @@ impl TablesWriter {
         } = self;
         if failed {
             return Err(file_err(
-                &target.path,
+                target.path(),
                 "an earlier table could not be written",
             ));
         }
         fits.close().map_err(|s| {
             file_err(
-                &target.path,
+                target.path(),
                 format!("cannot complete the file: {}", status_text(s)),
             )
         })?;
@@ -1898,22 +1898,26 @@ fn open_scanned(path: &Path) -> Result<(Fits, Vec<HduEntry>), IoError> {
 }
 
 /// The product file being written: [`super::atomic::AtomicFile`] (a temporary sibling renamed
-/// into place, removed unless committed, swept after a crash), with the paths cfitsio needs.
+/// into place, removed unless committed, swept after a crash), with the errors of this module.
 struct TempTarget {
     file: super::atomic::AtomicFile,
-    tmp: PathBuf,
-    path: PathBuf,
 }
 
 impl TempTarget {
     fn new(path: &Path, force: bool) -> Result<TempTarget, IoError> {
         let file =
             super::atomic::AtomicFile::new(path, force).map_err(|e| file_err(path, e.message))?;
-        Ok(TempTarget {
-            tmp: file.tmp().to_path_buf(),
-            path: path.to_path_buf(),
-            file,
-        })
+        Ok(TempTarget { file })
+    }
+
+    /// Where cfitsio writes until [`TempTarget::commit`].
+    fn tmp(&self) -> &Path {
+        self.file.tmp()
+    }
+
+    /// The product.
+    fn path(&self) -> &Path {
+        self.file.path()
     }
 
     fn commit(self) -> Result<(), IoError> {
@@ -3020,7 +3024,7 @@ impl FitsWriter {
             ),
         }
         let target = TempTarget::new(path, force)?;
-        let fits = Fits::create(&target.tmp)
+        let fits = Fits::create(target.tmp())
             .map_err(|s| file_err(path, format!("cannot create: {}", status_text(s))))?;
         let mut w = FitsWriter {
             fits: Some(fits),

@@ -601,7 +601,6 @@ struct OpenExposure {
 /// ```
 pub struct NightLogWriter {
     path: PathBuf,
-    tmp: PathBuf,
     /// The file being written (`io::atomic`), renamed into place by `finish`.
     target: Option<super::atomic::AtomicFile>,
     force: bool,
@@ -612,7 +611,6 @@ pub struct NightLogWriter {
     open: Option<OpenExposure>,
     buf: Vec<u8>,
     frame: proto::Frame,
-    renamed: bool,
 }
 
 impl NightLogWriter {
@@ -627,7 +625,6 @@ impl NightLogWriter {
         }
         let target =
             super::atomic::AtomicFile::new(path, force).map_err(|e| file_error(path, e.message))?;
-        let tmp = target.tmp().to_path_buf();
         let file = target.create().map_err(|e| file_error(path, e.message))?;
         let options = ::mcap::WriteOptions::new()
             .compression(Some(::mcap::Compression::Zstd))
@@ -639,7 +636,6 @@ impl NightLogWriter {
             ));
         let mut w = NightLogWriter {
             path: path.to_path_buf(),
-            tmp,
             target: Some(target),
             force,
             mcap: None,
@@ -649,7 +645,6 @@ impl NightLogWriter {
             open: None,
             buf: Vec::with_capacity(4096),
             frame: proto::Frame::default(),
-            renamed: false,
         };
         // From here on, an error drops `w`, which removes the temporary file.
         let mut mcap = options
@@ -677,10 +672,13 @@ impl NightLogWriter {
     fn err(&self, e: impl std::fmt::Display) -> IoError {
         file_error(
             &self.path,
-            format!(
-                "writing the night log (temporary file {}): {e}",
-                self.tmp.display()
-            ),
+            match &self.target {
+                Some(t) => format!(
+                    "writing the night log (temporary file {}): {e}",
+                    t.tmp().display()
+                ),
+                None => format!("writing the night log: {e}"),
+            },
         )
     }
 
@@ -981,7 +979,6 @@ impl NightLogWriter {
         if let Some(t) = self.target.take() {
             t.commit().map_err(|e| file_error(&self.path, e.message))?;
         }
-        self.renamed = true;
         Ok(())
     }
 }

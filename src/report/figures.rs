@@ -58,6 +58,23 @@ fn telescope_of(name: &str) -> Option<Telescope> {
     }
 }
 
+/// Adds `points` as a group labelled `name (count)`.
+fn push_group(c: &mut ScatterChart, name: &str, points: Vec<(f64, f64)>) {
+    c.groups.push(Series {
+        label: format!("{name} ({})", points.len()),
+        points,
+    });
+}
+
+/// The smallest and largest x of the chart's points, None without any.
+fn x_extent(c: &ScatterChart) -> Option<(f64, f64)> {
+    let xs = c.groups.iter().flat_map(|g| g.points.iter().map(|p| p.0));
+    let (lo, hi) = xs.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| {
+        (a.min(x), b.max(x))
+    });
+    lo.is_finite().then_some((lo, hi))
+}
+
 /// The tracking ratio above which an exposure enters Fig. "fig:Photons" (DESIGN.md §11).
 pub const PHOTONS_MIN_TRACKING: f64 = 0.8;
 
@@ -72,7 +89,6 @@ pub fn photons_vs_k(points: &[ExposurePoint]) -> ScatterChart {
         "photons per telescope per second",
     );
     c.log_x = false;
-    let (mut kmin, mut kmax) = (f64::INFINITY, f64::NEG_INFINITY);
     for kind in ["AT", "UT"] {
         let pts: Vec<(f64, f64)> = points
             .iter()
@@ -80,16 +96,9 @@ pub fn photons_vs_k(points: &[ExposurePoint]) -> ScatterChart {
             .map(|p| (p.kmag, p.photons_per_s))
             .filter(|p| p.0.is_finite() && p.1 > 0.0)
             .collect();
-        for p in &pts {
-            kmin = kmin.min(p.0);
-            kmax = kmax.max(p.0);
-        }
-        c.groups.push(Series {
-            label: format!("{kind}s ({})", pts.len()),
-            points: pts,
-        });
+        push_group(&mut c, &format!("{kind}s"), pts);
     }
-    if kmin.is_finite() {
+    if let Some((kmin, kmax)) = x_extent(&c) {
         for kind in ["AT", "UT"] {
             let Some(t) = telescope_of(kind) else {
                 continue;
@@ -130,7 +139,6 @@ pub fn snr_vs_photons(points: &[BaselinePoint]) -> ScatterChart {
     let mut rates: Vec<f64> = points.iter().map(|p| p.rate_hz).collect();
     rates.sort_by(|a, b| b.total_cmp(a));
     rates.dedup_by(|a, b| (*a - *b).abs() < 0.5);
-    let (mut nmin, mut nmax) = (f64::INFINITY, f64::NEG_INFINITY);
     for &r in &rates {
         let pts: Vec<(f64, f64)> = points
             .iter()
@@ -138,16 +146,9 @@ pub fn snr_vs_photons(points: &[BaselinePoint]) -> ScatterChart {
             .map(|p| (p.photons_per_dit, p.median_snr))
             .filter(|p| p.0 > 0.0 && p.1 > 0.0)
             .collect();
-        for p in &pts {
-            nmin = nmin.min(p.0);
-            nmax = nmax.max(p.0);
-        }
-        c.groups.push(Series {
-            label: format!("{r:.0} Hz ({})", pts.len()),
-            points: pts,
-        });
+        push_group(&mut c, &format!("{r:.0} Hz"), pts);
     }
-    if nmin.is_finite() {
+    if let Some((nmin, nmax)) = x_extent(&c) {
         let (lo, hi) = ((nmin / 3.0).ln(), (nmax * 3.0).ln());
         let grid: Vec<f64> = (0..48)
             .map(|i| (lo + (hi - lo) * f64::from(i) / 47.0).exp())
@@ -187,7 +188,6 @@ pub fn residual_vs_snr(points: &[BaselinePoint], lambda0_um: f64) -> ScatterChar
         "median S/N per DIT",
         "residual OPD RMS (nm)",
     );
-    let (mut smin, mut smax) = (f64::INFINITY, f64::NEG_INFINITY);
     for kind in ["AT", "UT"] {
         let pts: Vec<(f64, f64)> = points
             .iter()
@@ -195,16 +195,9 @@ pub fn residual_vs_snr(points: &[BaselinePoint], lambda0_um: f64) -> ScatterChar
             .map(|p| (p.median_snr, p.rms_nm))
             .filter(|p| p.0 > 0.0 && p.1 > 0.0)
             .collect();
-        for p in &pts {
-            smin = smin.min(p.0);
-            smax = smax.max(p.0);
-        }
-        c.groups.push(Series {
-            label: format!("{kind}s ({})", pts.len()),
-            points: pts,
-        });
+        push_group(&mut c, &format!("{kind}s"), pts);
     }
-    if smin.is_finite() {
+    if let Some((smin, smax)) = x_extent(&c) {
         c.curves
             .push(snr_noise_curve(lambda0_um, smin / 1.5, smax * 1.5));
     }

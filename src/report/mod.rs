@@ -315,12 +315,16 @@ fn read_summary(outdir: &Path) -> Result<ExposureInfo> {
     })
 }
 
-/// Channel means of an OIFITS table column of the exposure results (EXTVER 20, or 21 for the
-/// first polarization), one per row (baseline or triangle).
-fn oifits_row_means(path: &Path, ext: &str, column: &str) -> Option<Vec<f64>> {
-    let t = [20, 21]
+/// The exposure results' table `ext` of an OIFITS file (EXTVER 20, or 21 for the first
+/// polarization), read once for all its columns.
+fn exposure_table(path: &Path, ext: &str) -> Option<crate::io::fits::Table> {
+    [20, 21]
         .iter()
-        .find_map(|&v| crate::io::fits::read_table_version(path, ext, v).ok())?;
+        .find_map(|&v| crate::io::fits::read_table_version(path, ext, v).ok())
+}
+
+/// Channel means (finite values) of `column`, one per row (baseline or triangle).
+fn row_means(t: &crate::io::fits::Table, column: &str) -> Option<Vec<f64>> {
     let (values, repeat) = t.f64_values(column)?;
     if repeat == 0 {
         return None;
@@ -410,23 +414,11 @@ fn baseline_photons_expr() -> Expr {
     e
 }
 
-/// NaN (an unknown or undefined number) as null in every float column. A missing value in a
-/// table for queries is null; and a NaN in a Parquet column's statistics makes DuckDB skip the
-/// row group on a range filter (`WHERE tracking_ratio < 0.8` found nothing in a file whose
-/// statistics polars had written with a NaN minimum).
-fn nan_to_null(df: &DataFrame) -> Result<DataFrame> {
-    let floats: Vec<Expr> = df
-        .columns()
-        .iter()
-        .filter(|c| c.dtype().is_float())
-        .map(|c| col(c.name().clone()).fill_nan(lit(NULL)))
-        .collect();
-    Ok(df.clone().lazy().with_columns(floats).collect()?)
-}
-
+/// Writes a report table. No min/max statistics: polars puts a column's NaN (an unknown K,
+/// an exposure not replayed) into them, and DuckDB then prunes row groups on a range filter
+/// (`WHERE tracking_ratio < 0.8` found nothing in such a file). Unknown numbers stay NaN, as
+/// the replay's own tables have them.
 fn write_parquet(df: &mut DataFrame, path: &Path, product: &str) -> Result<()> {
-    let mut df = nan_to_null(df)?;
-    let df = &mut df;
     let file = std::fs::File::create(path).map_err(|e| ReportError::Output {
         path: path.to_path_buf(),
         message: e.to_string(),
@@ -438,8 +430,16 @@ fn write_parquet(df: &mut DataFrame, path: &Path, product: &str) -> Result<()> {
             env!("CARGO_PKG_VERSION").into(),
         ),
     ]);
+    let statistics = StatisticsOptions {
+        min_value: false,
+        max_value: false,
+        distinct_count: false,
+        null_count: true,
+        ..StatisticsOptions::default()
+    };
     ParquetWriter::new(file)
         .with_key_value_metadata(Some(kv))
+        .with_statistics(statistics)
         .finish(df)?;
     Ok(())
 }
@@ -511,7 +511,7 @@ pub fn run(job: &ReportJob, progress: &mut dyn FnMut(usize, usize)) -> Result<Re
         }
         baseline_files.push(bl);
         let vis = outdir.join("vis.oifits");
-        match oifits_row_means(&vis, "OI_VIS2", "VIS2DATA") {
+        match exposure_table(&vis, "OI_VIS2").and_then(|t| row_means(&t, "VIS2DATA")) {
             Some(v2) => {
                 for (b, x) in v2.iter().take(BASELINES.len()).enumerate() {
                     v2_rows.push(e, baseline_code(b), &[*x]);
@@ -522,11 +522,11 @@ pub fn run(job: &ReportJob, progress: &mut dyn FnMut(usize, usize)) -> Result<Re
                 e.exposure_id
             )),
         }
-        if let (Some(phi), Some(err), Some(amp)) = (
-            oifits_row_means(&vis, "OI_T3", "T3PHI"),
-            oifits_row_means(&vis, "OI_T3", "T3PHIERR"),
-            oifits_row_means(&vis, "OI_T3", "T3AMP"),
-        ) {
+        let t3 = exposure_table(&vis, "OI_T3");
+        let t3_means = |c: &str| t3.as_ref().and_then(|t| row_means(t, c));
+        if let (Some(phi), Some(err), Some(amp)) =
+            (t3_means("T3PHI"), t3_means("T3PHIERR"), t3_means("T3AMP"))
+        {
             for t in 0..TRIANGLES.len().min(phi.len()) {
                 let at = |v: &[f64]| v.get(t).copied().unwrap_or(f64::NAN);
                 t3_rows.push(e, triangle_code(t), &[phi[t], at(&err), at(&amp)]);
