@@ -414,11 +414,23 @@ fn baseline_photons_expr() -> Expr {
     e
 }
 
-/// Writes a report table. No min/max statistics: polars puts a column's NaN (an unknown K,
-/// an exposure not replayed) into them, and DuckDB then prunes row groups on a range filter
-/// (`WHERE tracking_ratio < 0.8` found nothing in such a file). Unknown numbers stay NaN, as
-/// the replay's own tables have them.
-fn write_parquet(df: &mut DataFrame, path: &Path, product: &str) -> Result<()> {
+/// NaN (an unknown or undefined number: a K magnitude a header lacks, an exposure not
+/// replayed) as null in every float column. DuckDB's filter pushed into its scan of a polars
+/// file with NaN in a column drops rows: `WHERE tracking_ratio < 0.8` found none of the nine
+/// such exposures (each row's comparison was true), with or without the file's min/max
+/// statistics; with nulls it finds them.
+fn nan_to_null(df: &DataFrame) -> Result<DataFrame> {
+    let floats: Vec<Expr> = df
+        .columns()
+        .iter()
+        .filter(|c| c.dtype().is_float())
+        .map(|c| col(c.name().clone()).fill_nan(lit(NULL)))
+        .collect();
+    Ok(df.clone().lazy().with_columns(floats).collect()?)
+}
+
+fn write_parquet(df: &DataFrame, path: &Path, product: &str) -> Result<()> {
+    let mut df = nan_to_null(df)?;
     let file = std::fs::File::create(path).map_err(|e| ReportError::Output {
         path: path.to_path_buf(),
         message: e.to_string(),
@@ -430,17 +442,9 @@ fn write_parquet(df: &mut DataFrame, path: &Path, product: &str) -> Result<()> {
             env!("CARGO_PKG_VERSION").into(),
         ),
     ]);
-    let statistics = StatisticsOptions {
-        min_value: false,
-        max_value: false,
-        distinct_count: false,
-        null_count: true,
-        ..StatisticsOptions::default()
-    };
     ParquetWriter::new(file)
         .with_key_value_metadata(Some(kv))
-        .with_statistics(statistics)
-        .finish(df)?;
+        .finish(&mut df)?;
     Ok(())
 }
 
@@ -635,7 +639,7 @@ pub fn run(job: &ReportJob, progress: &mut dyn FnMut(usize, usize)) -> Result<Re
         qc_tracking.clone(),
     ));
     columns.push(Column::new("qc_fringe_jumps".into(), qc_jumps.clone()));
-    let mut exposures = DataFrame::new(n, columns)?;
+    let exposures = DataFrame::new(n, columns)?;
 
     // baselines.parquet: every OUTDIR's table at once, with the exposure's context joined.
     let context = exposures.clone().lazy().select([
@@ -712,9 +716,9 @@ pub fn run(job: &ReportJob, progress: &mut dyn FnMut(usize, usize)) -> Result<Re
             .collect();
         b.with_column(Column::new("snr_theory".into(), theory))?;
     }
-    let mut triangles = t3_rows.frame()?;
+    let triangles = t3_rows.frame()?;
     // nights.parquet: per night and baseline.
-    let mut nights = match &baselines {
+    let nights = match &baselines {
         Some(b) => Some(
             b.clone()
                 .lazy()
@@ -748,22 +752,22 @@ pub fn run(job: &ReportJob, progress: &mut dyn FnMut(usize, usize)) -> Result<Re
     let dir = staging.dir().to_path_buf();
     let mut products = vec![];
     write_parquet(
-        &mut exposures,
+        &exposures,
         &dir.join("exposures.parquet"),
         "report_exposures",
     )?;
     products.push("exposures.parquet".to_string());
-    if let Some(b) = baselines.as_mut() {
+    if let Some(b) = baselines.as_ref() {
         write_parquet(b, &dir.join("baselines.parquet"), "report_baselines")?;
         products.push("baselines.parquet".into());
     }
     write_parquet(
-        &mut triangles,
+        &triangles,
         &dir.join("triangles.parquet"),
         "report_triangles",
     )?;
     products.push("triangles.parquet".into());
-    if let Some(ni) = nights.as_mut() {
+    if let Some(ni) = nights.as_ref() {
         write_parquet(ni, &dir.join("nights.parquet"), "report_nights")?;
         products.push("nights.parquet".into());
     }

@@ -122,7 +122,7 @@ def main():
         if res.height != 1:
             fail(f"{row['exposure_id']} {row['baseline']}: {res.height} exposure rows")
         for c in ["rms_nm", "median_snr", "tracking_ratio"]:
-            # A missing number is NaN in both (null tolerated: polars may give None).
+            # The report writes a missing number as null, the replay's table as NaN.
             a, b = row[c], res[c][0]
             a = math.nan if a is None else a
             b = math.nan if b is None else b
