@@ -1198,9 +1198,52 @@ fn read_summary(path: &Path, file: &mut File, len: u64) -> Result<::mcap::Summar
             }
         }
     }
-    reader
+    let summary = reader
         .finish()
-        .ok_or_else(|| bad("no summary section".into()))
+        .ok_or_else(|| bad("no summary section".into()))?;
+    check_summary_crc(file, len).map_err(bad)?;
+    Ok(summary)
+}
+
+/// The footer's `summary_crc` (CRC32 of the bytes from the summary's start through the footer's
+/// `summary_offset_start`), which the mcap crate's reader does not check: a changed byte of the
+/// summary (a channel's id, say) would otherwise read as another night. 0 means not written.
+fn check_summary_crc(file: &mut File, len: u64) -> Result<(), String> {
+    // Footer record (opcode, length, summary_start, summary_offset_start, summary_crc) and the
+    // closing magic.
+    const FOOTER: u64 = 1 + 8 + 8 + 8 + 4;
+    if len < FOOTER + 8 + 8 {
+        return Err("too short for a footer".into());
+    }
+    let at = len - 8 - FOOTER;
+    let mut f = [0u8; FOOTER as usize];
+    file.seek(SeekFrom::Start(at))
+        .and_then(|_| file.read_exact(&mut f))
+        .map_err(|e| format!("cannot read the footer: {e}"))?;
+    let u64_at = |i: usize| u64::from_le_bytes(f[i..i + 8].try_into().unwrap_or_default());
+    let (start, crc) = (
+        u64_at(9),
+        u32::from_le_bytes(f[25..29].try_into().unwrap_or_default()),
+    );
+    if f[0] != 0x02 || crc == 0 || start == 0 {
+        return Ok(());
+    }
+    if start >= at {
+        return Err(format!(
+            "the footer's summary start {start} is past the footer"
+        ));
+    }
+    let mut bytes = vec![0u8; (at - start) as usize];
+    file.seek(SeekFrom::Start(start))
+        .and_then(|_| file.read_exact(&mut bytes))
+        .map_err(|e| format!("cannot read the summary: {e}"))?;
+    let mut h = crc32fast::Hasher::new();
+    h.update(&bytes);
+    h.update(&f[..25]);
+    if h.finalize() != crc {
+        return Err("the summary section is damaged (its CRC does not match)".into());
+    }
+    Ok(())
 }
 
 /// The summary of a night log whose writer did not finish (no summary section; the last

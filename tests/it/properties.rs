@@ -1,7 +1,8 @@
 //! Properties of the readers (issue #18 item 5): a valid file with one byte changed or cut
 //! short at a random place gives either the same result or a clear error naming the file,
 //! never a panic; the streaming readers give, block by block for random block sizes, what one
-//! whole read gives. proptest, seeded by its own defaults (failures are saved and replayed).
+//! whole read gives. proptest with a fixed seed (the same cases on every run: CI stays
+//! deterministic), failures found saved in `tests/proptest-regressions/` and replayed.
 //!
 //! FITS has no checksum of its data: a changed pixel byte reads as another pixel value, which
 //! no reader can tell from the true one; there the property is "no panic, and an error names
@@ -14,6 +15,7 @@ use gravity_ft::io::mcap::{NightLog, NightLogWriter};
 use gravity_ft::io::{FrameBlock, Header, KeyValue, Recording};
 use gravity_ft::sim::scenario::{exposure_layout, simulated_instrument, SimConfig};
 use proptest::prelude::*;
+use proptest::test_runner::RngSeed;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -130,7 +132,7 @@ fn unique(name: &str) -> PathBuf {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 2000, ..ProptestConfig::default() })]
+    #![proptest_config(ProptestConfig { cases: 2000, rng_seed: RngSeed::Fixed(18), ..ProptestConfig::default() })]
 
     #[test]
     fn a_damaged_recording_is_read_or_refused_by_name(
@@ -266,7 +268,7 @@ const SIM: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/testdata/sim");
 const ESO: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/testdata/eso");
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 400, ..ProptestConfig::default() })]
+    #![proptest_config(ProptestConfig { cases: 400, rng_seed: RngSeed::Fixed(18), ..ProptestConfig::default() })]
 
     #[test]
     fn damaged_calibration_products_are_read_or_refused(
@@ -346,7 +348,7 @@ fn table_bytes(format: gravity_ft::io::columnar::TableFormat) -> &'static [u8] {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 1000, ..ProptestConfig::default() })]
+    #![proptest_config(ProptestConfig { cases: 1000, rng_seed: RngSeed::Fixed(18), ..ProptestConfig::default() })]
 
     #[test]
     fn a_damaged_table_is_read_or_refused(
