@@ -260,6 +260,63 @@ impl Geometry {
     }
 }
 
+/// The pointing of a target over a span of time from ERFA at its two ends, interpolated
+/// linearly in between: the hour angle and apparent declination of an exposure's rows for two
+/// ERFA evaluations instead of one per row (each is the IAU 2000A nutation series and the
+/// Earth's ephemeris, about a million instructions).
+///
+/// Over a span, the hour angle is the Earth's rotation (linear in UT1) less the apparent right
+/// ascension and plus the equation of the equinoxes, which move by nutation and aberration
+/// whose shortest periods are days (the 13.7-day nutation term: 0.2″); the declination likewise.
+/// Their curvature over a few hours is below 1e-9 rad, a micrometre of (u, v) on a 130 m
+/// baseline (tested against one ERFA evaluation per row over two hours).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PointingTrack {
+    mjd_a: f64,
+    ha_a: f64,
+    dec_a: f64,
+    /// Changes per day from `mjd_a` (the hour angle's unwrapped).
+    dha: f64,
+    ddec: f64,
+}
+
+impl PointingTrack {
+    /// The track of `geometry`'s target over UTC MJDs `mjd_a ..= mjd_b` (equal ends: the
+    /// sidereal rate from that instant).
+    pub fn new(geometry: &Geometry, mjd_a: f64, mjd_b: f64) -> PointingTrack {
+        let (ha_a, dec_a) = geometry.pointing(mjd_a);
+        let span = mjd_b - mjd_a;
+        let (dha, ddec) = if span > 1e-9 {
+            let (ha_b, dec_b) = geometry.pointing(mjd_b);
+            // The hour angle turns once per sidereal day: unwrap the end about that.
+            let expected = ha_a + SIDEREAL_RATE_RAD_PER_DAY * span;
+            let ha_b = expected + crate::geometry::wrap(ha_b - expected);
+            ((ha_b - ha_a) / span, (dec_b - dec_a) / span)
+        } else {
+            (SIDEREAL_RATE_RAD_PER_DAY, 0.0)
+        };
+        PointingTrack {
+            mjd_a,
+            ha_a,
+            dec_a,
+            dha,
+            ddec,
+        }
+    }
+
+    /// Hour angle (rad, in [0, 2π)) and apparent declination (rad) at a UTC MJD of the span.
+    pub fn at(&self, mjd_utc: f64) -> (f64, f64) {
+        let d = mjd_utc - self.mjd_a;
+        (
+            (self.ha_a + self.dha * d).rem_euclid(2.0 * PI),
+            self.dec_a + self.ddec * d,
+        )
+    }
+}
+
+/// The Earth's rotation rate against the equinox (rad per UT1 day).
+pub const SIDEREAL_RATE_RAD_PER_DAY: f64 = 2.0 * PI * 1.002_737_909_350_795;
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -311,6 +368,55 @@ mod tests {
         assert_eq!(vlti_station_wsu("UT4"), vlti_station_wsu("U4"));
         assert_eq!(vlti_station_wsu("Z9"), None);
         assert_eq!(wsu_to_enu([1.0, 2.0, 3.0]), [-1.0, -2.0, 3.0]);
+    }
+
+    #[test]
+    fn pointing_track_equals_erfa_per_row() {
+        // Two hours of rows on the longest UT baseline (U1–U4, 130 m), targets from the
+        // south pole's side to the north's: the interpolated (u, v) against one ERFA
+        // evaluation per row.
+        let stations: Vec<[f64; 3]> = ["U1", "U2", "U3", "U4"]
+            .iter()
+            .map(|s| vlti_station_wsu(s).unwrap())
+            .collect();
+        for (ra, dec) in [(83.8, -5.4), (266.4, -29.0), (10.0, -80.0), (200.0, 15.0)] {
+            let g = Geometry {
+                ra_dec_deg: (ra, dec),
+                site: Site {
+                    lat_deg: -24.627_5,
+                    lon_deg: -70.404_2,
+                    elev_m: 2635.0,
+                },
+                staxyz_wsu: stations.clone(),
+            };
+            let (a, b) = (61_000.1, 61_000.1 + 2.0 / 24.0);
+            let track = PointingTrack::new(&g, a, b);
+            let mut worst: f64 = 0.0;
+            for k in 0..=48 {
+                let mjd = a + (b - a) * k as f64 / 48.0;
+                let (ha, dec) = track.at(mjd);
+                let t = g.uvw_at(ha, dec, 0, 3);
+                let e = g.uvw(mjd, 0, 3);
+                worst = worst.max((t[0] - e[0]).hypot(t[1] - e[1]));
+            }
+            assert!(worst < 1e-6, "({ra}, {dec}): {worst} m");
+        }
+        // A span of one instant advances at the sidereal rate.
+        let g = Geometry {
+            ra_dec_deg: (83.8, -5.4),
+            site: Site {
+                lat_deg: -24.627_5,
+                lon_deg: -70.404_2,
+                elev_m: 2635.0,
+            },
+            staxyz_wsu: stations,
+        };
+        let t = PointingTrack::new(&g, 61_000.1, 61_000.1);
+        let (h0, _) = t.at(61_000.1);
+        let (h1, _) = t.at(61_000.1 + 1.0 / 1440.0);
+        let step = crate::geometry::wrap(h1 - h0);
+        // An MJD near 61000 resolves 7e-12 day: 5e-11 rad of hour angle.
+        assert!((step - SIDEREAL_RATE_RAD_PER_DAY / 1440.0).abs() < 1e-9, "{step}");
     }
 
     #[test]

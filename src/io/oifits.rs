@@ -649,7 +649,8 @@ impl Ctx {
 
     /// Projected baselines (m) of each record's mid-time for the station pairs `pairs`
     /// (`STA_INDEX[0]`, `STA_INDEX[1]`): `names[2p]`/`names[2p+1]` hold u/v of pair p (one
-    /// pair for `OI_VIS`, two for `OI_T3`), `items` rows per record; 0 when unknown.
+    /// pair for `OI_VIS`, two for `OI_T3`), `items` rows per record; 0 when unknown. The
+    /// pointing comes from ERFA at the first and last record ([`crate::astro::PointingTrack`]).
     fn uv_columns(
         &self,
         names: &[&str],
@@ -658,11 +659,17 @@ impl Ctx {
     ) -> Vec<Column> {
         let npair = names.len() / 2;
         let mut cols: Vec<Vec<f64>> = vec![Vec::with_capacity(recs.len() * items.len()); 2 * npair];
+        let mjd = |r: &Record| self.mjd0 + r.time_s / 86400.0;
+        let (first, last) = recs.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), r| {
+            (a.min(mjd(r)), b.max(mjd(r)))
+        });
+        let track = self
+            .geometry
+            .as_ref()
+            .filter(|_| first <= last)
+            .map(|g| crate::astro::PointingTrack::new(g, first, last));
         for r in recs {
-            let pointing = self
-                .geometry
-                .as_ref()
-                .map(|g| g.pointing(self.mjd0 + r.time_s / 86400.0));
+            let pointing = track.map(|t| t.at(mjd(r)));
             for pairs in items {
                 for (p, &(i, j)) in pairs.iter().enumerate() {
                     let [u, v, _] = match (&self.geometry, pointing) {

@@ -573,7 +573,7 @@ pub fn station_wsu(kind: TelescopeKind) -> [[f64; 3]; N_TEL] {
 }
 
 /// Sidereal rate of the hour angle (rad per SI second of UT1).
-const SIDEREAL_RATE_RAD_S: f64 = 2.0 * PI * 1.002_737_909_350_795 / 86_400.0;
+const SIDEREAL_RATE_RAD_S: f64 = crate::astro::SIDEREAL_RATE_RAD_PER_DAY / 86_400.0;
 
 /// The projected baselines of an exposure (DESIGN.md §11: the simulator projects as the
 /// OIFITS does, [`crate::astro`]): the pointing (hour angle, apparent declination) through ERFA
