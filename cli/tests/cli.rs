@@ -3076,3 +3076,27 @@ fn a_truncated_night_log_loses_only_what_is_lost() {
     let e = NightLog::open(&tiny).unwrap_err().to_string();
     assert!(e.contains("tiny.mcap"), "{e}");
 }
+
+#[test]
+fn tables_the_parquet_decoder_panics_on_are_clean_errors() {
+    // Files found by fuzzing (fuzz/README.md) on which the `parquet` crate panics: the reader
+    // turns the panic into an error naming the file, and nothing of the panic is printed.
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../fuzz/regressions/parquet");
+    let d = tmpdir("parquet-panics");
+    for name in [
+        "panic_bit_util_read_num_bytes.parquet",
+        "panic_dict_decoder_unset.parquet",
+        "panic_negative_column_start.parquet",
+    ] {
+        let f = dir.join(name);
+        let out = d.join(format!("{name}.ar.fits"));
+        let o = run(&[
+            "fit-atmosphere",
+            f.to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+        ]);
+        assert_clean_failure(&o, &[name]);
+        assert!(!out.exists(), "{name}: a product was written");
+    }
+}

@@ -1428,7 +1428,7 @@ mod parquet {
             source,
         })?;
         // A corrupt file must give an error, not a panic in the decoder.
-        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| read_file(file)))
+        decode_quietly(|| read_file(file))
             .map_err(|_| perr("the decoder failed (corrupt file)".into()))?
             .map_err(perr)
     }
@@ -1442,9 +1442,7 @@ mod parquet {
             file: path.into(),
             source,
         })?;
-        let reader = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            SerializedFileReader::new(file).map_err(|e| e.to_string())
-        }))
+        let reader = decode_quietly(|| SerializedFileReader::new(file).map_err(|e| e.to_string()))
         .map_err(|_| perr("the decoder failed (corrupt file)".into()))?
         .map_err(perr)?;
         Ok(reader
@@ -1457,6 +1455,33 @@ mod parquet {
                     .collect()
             })
             .unwrap_or_default())
+    }
+
+    std::thread_local! {
+        /// Set while this thread runs the `parquet` crate's decoder under [`decode_quietly`].
+        static DECODING: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+    }
+
+    /// Runs the `parquet` crate's decoder so that a panic in it (it panics on some corrupt
+    /// files: `fuzz/regressions/parquet/`) is an `Err`, and prints nothing: the caller reports
+    /// the file as corrupt, and a user should not read "thread 'main' panicked" above that
+    /// error. The panic hook is chained once per process: it stays silent only for a panic on
+    /// a thread inside this function, so another thread's panic (a bug, which batch reports)
+    /// still prints as before.
+    fn decode_quietly<T>(f: impl FnOnce() -> T) -> Result<T, ()> {
+        static HOOK: std::sync::Once = std::sync::Once::new();
+        HOOK.call_once(|| {
+            let previous = std::panic::take_hook();
+            std::panic::set_hook(Box::new(move |info| {
+                if !DECODING.with(|d| d.get()) {
+                    previous(info)
+                }
+            }));
+        });
+        let was = DECODING.with(|d| d.replace(true));
+        let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f));
+        DECODING.with(|d| d.set(was));
+        r.map_err(|_| ())
     }
 
     fn read_file(file: File) -> Result<Vec<(String, ColumnValues)>, String> {
