@@ -21,7 +21,7 @@ dir="${BENCH_DIR:-/tmp/gravity-ft-bench}"
 target="${COUNT_TARGET_DIR:-/tmp/gravity-ft-target-v2}"
 mkdir -p "$dir"
 RUSTFLAGS="-C target-cpu=x86-64-v2" CARGO_TARGET_DIR="$target" \
-  cargo build --release -q -p gravity-ft-cli
+  cargo build --release -q -p gravity-ft-cli --no-default-features
 bin="$target/release/gravity-ft"
 f="$dir/obs60.fits"
 [ -f "$f" ] || "$bin" simulate observation --preset at-good --duration 60 --seed 1 \

@@ -61,6 +61,7 @@ enum Command {
     Batch(cmd::batch::BatchArgs),
     /// Tables and the paper's results figures over batch outputs: exposures, baselines,
     /// triangles, nights; photons vs K, S/N vs photons, residual vs S/N; report.html.
+    #[cfg(feature = "report")]
     #[command(long_about = cmd::report::LONG_ABOUT)]
     Report(cmd::report::ReportArgs),
     /// Write exposures of a night log as ESO-layout FITS recordings.
@@ -91,6 +92,7 @@ fn main() -> ExitCode {
         Command::Info(args) => cmd::info::run(args, &global),
         Command::Calibrate(args) => cmd::calibrate::run(args, &global),
         Command::Extract(args) => cmd::extract::run(args, &global),
+        #[cfg(feature = "report")]
         Command::Report(args) => cmd::report::run_cmd(args, &global),
         Command::Batch(args) => match cmd::batch::run(args, &global) {
             Ok(true) => Ok(()),

@@ -7,6 +7,7 @@ pub mod fit_atmosphere;
 pub mod identify_piezo;
 pub mod info;
 pub mod replay;
+#[cfg(feature = "report")]
 pub mod report;
 pub mod sensitivity;
 pub mod simulate;
