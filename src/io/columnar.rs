@@ -1484,10 +1484,36 @@ mod parquet {
         r.map_err(|_| ())
     }
 
+    /// Values (rows × columns) a Parquet file may declare per byte of its size, beyond
+    /// [`DECLARED_VALUES_FLOOR`]. The footer's row counts are not checked by the `parquet`
+    /// crate against anything, and a 2 kB file found by fuzzing declared 1.6e11 rows (the
+    /// reader then asked for 1.3 TB). The tables written here take 3.6 to 8 bytes per value
+    /// (a 60 s replay's telemetry, with its constant simulator columns, 3.9); a run-length or
+    /// delta encoding can pack a constant column far tighter, so the bound is generous: 1024
+    /// values per byte. (A page header's uncompressed size is trusted by the `parquet` crate up
+    /// to `i32::MAX`: fuzz/README.md, "What is left".)
+    const DECLARED_VALUES_PER_BYTE: u128 = 1024;
+    /// Values any file may declare (8 MB of f64).
+    const DECLARED_VALUES_FLOOR: u128 = 1 << 20;
+
     fn read_file(file: File) -> Result<Vec<(String, ColumnValues)>, String> {
+        let file_len = file.metadata().map_err(|e| e.to_string())?.len();
         let reader = SerializedFileReader::new(file).map_err(|e| e.to_string())?;
         let meta = reader.metadata();
         let schema = meta.file_metadata().schema_descr();
+        let declared_rows: u128 = meta
+            .row_groups()
+            .iter()
+            .map(|rg| rg.num_rows().max(0) as u128)
+            .sum();
+        let declared = declared_rows * schema.num_columns() as u128;
+        if declared > DECLARED_VALUES_FLOOR + DECLARED_VALUES_PER_BYTE * u128::from(file_len) {
+            return Err(format!(
+                "the footer declares {declared_rows} rows of {} columns in a file of {file_len} \
+                 bytes, more than any encoding holds (corrupt file)",
+                schema.num_columns()
+            ));
+        }
         let mut out = Vec::with_capacity(schema.num_columns());
         for (ci, descr) in schema.columns().iter().enumerate() {
             let name = descr.path().string();
@@ -1567,8 +1593,11 @@ mod parquet {
         rows: usize,
         nullable: bool,
     ) -> Result<(Vec<T>, Option<Vec<i16>>), String> {
-        let mut values = Vec::with_capacity(rows);
-        let mut def = nullable.then(|| Vec::with_capacity(rows));
+        // The declared count is bounded by the file's size (`read_file`); the buffers grow
+        // beyond a first row group's worth only as values actually come.
+        let cap = rows.min(ROW_GROUP_ROWS);
+        let mut values = Vec::with_capacity(cap);
+        let mut def = nullable.then(|| Vec::with_capacity(cap));
         let mut read = 0;
         while read < rows {
             let (n, _, _) = r

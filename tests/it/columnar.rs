@@ -829,3 +829,18 @@ fn rows_and_batches_mix_in_order() {
         .collect();
     assert_eq!(groups, vec![16384, 3616, 10, 3]);
 }
+
+#[test]
+fn a_footer_declaring_more_rows_than_the_file_holds_is_refused() {
+    // Found by fuzzing (fuzz/README.md): 2.4 kB whose footer declares 1.6e11 rows; the reader
+    // asked for 1.3 TB and aborted. It is refused from the footer, before any decoding.
+    let f = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("fuzz/regressions/parquet/oom_declared_rows.parquet");
+    let started = std::time::Instant::now();
+    let e = gravity_ft::io::columnar::read_table(&f).unwrap_err().to_string();
+    assert!(
+        e.contains("declares") && e.contains("oom_declared_rows.parquet"),
+        "{e}"
+    );
+    assert!(started.elapsed().as_secs_f64() < 1.0, "{:?}", started.elapsed());
+}
