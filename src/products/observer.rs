@@ -96,9 +96,12 @@ pub struct ProductOptions {
     pub layout: Layout,
     /// Keep POL and flux per DIT for `--controller`.
     pub keep_for_rerun: bool,
-    /// Keywords for the primary header of `vis.oifits` beyond the OIFITS ones: the provenance
-    /// and the recording's `ESO` keywords ([`super::provenance`]).
+    /// Keywords for the primary header of `vis.oifits` beyond the OIFITS ones: the
+    /// recording's `ESO` keywords.
     pub vis_keywords: Header,
+    /// The provenance of `vis.oifits` ([`super::provenance`]), applied when it is written
+    /// with the BLAKE3 digests of the inputs' checksums (so that no input is read twice).
+    pub vis_provenance: super::provenance::Provenance,
     /// Write the telemetry table ([`Tables::Full`]) or not.
     pub tables: Tables,
     /// What the tables are of: their key-value metadata, and the `night` and `exposure_id`
@@ -1074,6 +1077,15 @@ impl Products {
         let dir = self.opts.dir.clone();
         let mut products = vec![];
         let mut notes: Vec<String> = inputs.notes.to_vec();
+        // The checksums were taken while the replay ran; the OIFITS's provenance reuses them.
+        let files = inputs
+            .checksums
+            .join()
+            .map_err(|_| ProductError::msg("the checksum thread panicked"))??;
+        let digests: std::collections::BTreeMap<PathBuf, String> = files
+            .iter()
+            .filter_map(|f| Some((PathBuf::from(&f.path), f.blake3.clone()?)))
+            .collect();
         if stats.n_opdc_rows > 0 && 2 * stats.n_with_opdc < stats.n_frames {
             notes.push(format!(
                 "only {} of {} frames have an OPDC row within ±{} µs of their TIME, although the \
@@ -1180,7 +1192,8 @@ impl Products {
                     }
                     Ok(())
                 });
-                let oifits = vis.map(|v| scope.spawn(|| Self::write_vis(opts, v, &dir)));
+                let oifits =
+                    vis.map(|v| scope.spawn(|| Self::write_vis(opts, v, &dir, &digests)));
                 let here = (|| -> Result<_> {
                     let mut psd_pol = vec![];
                     let mut psd_res = vec![];
@@ -1322,10 +1335,6 @@ impl Products {
             Some(c) => Some(self.rerun(c, inputs.seed)?),
             None => None,
         };
-        let files = inputs
-            .checksums
-            .join()
-            .map_err(|_| ProductError::msg("the checksum thread panicked"))??;
         products.push("summary.json".into());
         let header = &self.opts.header;
         let gain = self.opts.instrument.gain_adu_per_e;
@@ -1379,7 +1388,12 @@ impl Products {
         Ok(summary)
     }
 
-    fn write_vis(opts: &ProductOptions, vis: VisResult, dir: &Path) -> Result<()> {
+    fn write_vis(
+        opts: &ProductOptions,
+        vis: VisResult,
+        dir: &Path,
+        digests: &std::collections::BTreeMap<PathBuf, String>,
+    ) -> Result<()> {
         let layout = &opts.layout;
         let wavelengths = &opts.instrument.wavelengths_m;
         let bandwidths = if layout.bandwidths_m.len() == wavelengths.len()
@@ -1401,9 +1415,10 @@ impl Products {
         )
         // The gain is always known here (replay requires it): VISDATA/FLUXDATA in e⁻.
         .to_electrons(opts.instrument.gain_adu_per_e);
-        product
-            .extra_keywords
-            .extend(opts.vis_keywords.keywords.iter().cloned());
+        let mut keywords = opts.vis_keywords.clone();
+        opts.vis_provenance
+            .apply_with_digests(&mut keywords, super::replay::VIS_CATG, digests)?;
+        product.extra_keywords.extend(keywords.keywords);
         let path = dir.join("vis.oifits");
         write_oifits(&path, &product, false).with_context(|| format!("writing {}", path.display()))
     }

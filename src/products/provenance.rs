@@ -104,6 +104,17 @@ impl Provenance {
     /// Set the provenance keywords of a product of category `catg` on `header` (module
     /// documentation). Reads every input once for its checksum.
     pub fn apply(&self, header: &mut Header, catg: &str) -> Result<()> {
+        self.apply_with_digests(header, catg, &BTreeMap::new())
+    }
+
+    /// [`Provenance::apply`] with the BLAKE3 digests (hex) of some inputs known already (a
+    /// replay computes them for `summary.json` while it runs): only the others are read.
+    pub fn apply_with_digests(
+        &self,
+        header: &mut Header,
+        catg: &str,
+        known: &BTreeMap<PathBuf, String>,
+    ) -> Result<()> {
         let s = |x: &str| KeyValue::Str(x.to_string());
         header.set("DATE", s(&utc_now_iso()), "UTC date the file was written");
         header.set("ESO PRO CATG", s(catg), "Category of the product");
@@ -133,7 +144,7 @@ impl Provenance {
                 "Value in effect",
             );
         }
-        let mut digests: BTreeMap<PathBuf, String> = BTreeMap::new();
+        let mut digests = known.clone();
         for (kind, inputs) in [("RAW", &self.raw), ("CAL", &self.cal)] {
             for (n, input) in inputs.iter().enumerate() {
                 let n = n + 1;

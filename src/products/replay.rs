@@ -615,7 +615,6 @@ pub fn run(job: &ReplayJob, progress: &mut dyn FnMut(usize, usize)) -> Result<Su
     )?;
     let mut vis_keywords = crate::io::Header::default();
     copy_eso_keywords(rec.header(), &mut vis_keywords);
-    vis_provenance(job).apply(&mut vis_keywords, VIS_CATG)?;
     let n = rec.n_frames();
     let products = Products::new(ProductOptions {
         dir: staging.dir().to_path_buf(),
@@ -628,6 +627,8 @@ pub fn run(job: &ReplayJob, progress: &mut dyn FnMut(usize, usize)) -> Result<Su
         layout: rec.layout().clone(),
         keep_for_rerun: job.controller.is_some(),
         vis_keywords,
+        // Applied when the OIFITS is written, with the checksums taken during the replay.
+        vis_provenance: vis_provenance(job),
         tables: job.tables,
         identity: TableIdentity::of_recording(
             rec.as_ref(),
