@@ -804,7 +804,17 @@ fn card_value(card: &mut [c_char]) -> St<(String, String)> {
     let mut value = [0 as c_char; FLEN_CARD + 1];
     let mut comm = [0 as c_char; FLEN_CARD + 1];
     let mut status = 0;
-    // SAFETY: NUL-terminated card; value and comment buffers of a card's length.
+    // cfitsio copies up to the card's NUL into buffers of a card's length: never hand it more
+    // than one card (fuzz/regressions/p2vm/continue_card_overflow.fits overflowed them).
+    let Some(last) = card.len().checked_sub(1) else {
+        return Ok((String::new(), String::new()));
+    };
+    let len = card.iter().position(|&c| c == 0).unwrap_or(card.len());
+    if len > FLEN_CARD - 1 || len == card.len() {
+        card[len.min(FLEN_CARD - 1).min(last)] = 0;
+    }
+    // SAFETY: NUL-terminated card of at most FLEN_CARD − 1 bytes; value and comment buffers of
+    // a card's length.
     unsafe {
         sys::ffpsvc(
             card.as_mut_ptr(),
@@ -898,6 +908,21 @@ fn format_real(x: f64) -> String {
     }
 }
 
+/// A `CONTINUE` card as a standard keyword's card, `CONTVAL = ` and the card's own bytes after
+/// column 10, NUL-terminated, at most a card long: built from the bytes, not the text, whose
+/// invalid UTF-8 grows into 3-byte replacement characters (a fuzzed card of them made a
+/// 220-byte card that overflowed cfitsio's buffers: fuzz/regressions/p2vm).
+fn continuation_card(card: &[c_char]) -> Vec<c_char> {
+    let tail = card.iter().take_while(|&&c| c != 0).skip(10);
+    b"CONTVAL = "
+        .iter()
+        .map(|&b| b as c_char)
+        .chain(tail.copied())
+        .take(FLEN_CARD - 1)
+        .chain([0])
+        .collect()
+}
+
 /// Read the keywords of the current HDU (commentary cards as `COMMENT`/`HISTORY` strings,
 /// long strings joined across `CONTINUE` cards).
 fn read_keywords(fits: &Fits, primary: bool) -> St<Vec<Keyword>> {
@@ -910,13 +935,7 @@ fn read_keywords(fits: &Fits, primary: bool) -> St<Vec<Keyword>> {
         let name = card_name(&mut card);
         if raw.starts_with("CONTINUE") {
             if continued {
-                // Parse the continuation as if it were a standard keyword's value.
-                let tail = raw.get(10..).unwrap_or("");
-                let mut fake: Vec<c_char> = format!("CONTVAL = {tail}")
-                    .bytes()
-                    .map(|b| b as c_char)
-                    .chain([0])
-                    .collect();
+                let mut fake = continuation_card(&card);
                 let (v, _) = card_value(&mut fake)?;
                 if let (Some(last), KeyValue::Str(more)) = (out.last_mut(), parse_value(&v)) {
                     if let KeyValue::Str(s) = &mut last.value {
@@ -3514,6 +3533,33 @@ fn array_geometry_table(h: &Header) -> Option<Table> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn continuation_cards_stay_a_card_long() {
+        // A CONTINUE card of bytes that are not UTF-8 (found by fuzzing): the text would be
+        // 10 + 70·3 bytes long; cfitsio's buffers hold a card.
+        let mut card: Vec<c_char> = b"CONTINUE  '".iter().map(|&b| b as c_char).collect();
+        card.extend(std::iter::repeat_n(0xFFu8 as c_char, 69));
+        card.push(0);
+        let fake = continuation_card(&card);
+        assert!(fake.len() <= FLEN_CARD, "{}", fake.len());
+        assert_eq!(fake.last(), Some(&0));
+        assert_eq!(&fake[..11], b"CONTVAL = '".map(|b| b as c_char).as_slice());
+        // A valid continuation is kept whole.
+        let ok: Vec<c_char> = b"CONTINUE  'more text&' / comment\0"
+            .iter()
+            .map(|&b| b as c_char)
+            .collect();
+        let text: Vec<u8> = continuation_card(&ok).iter().map(|&c| c as u8).collect();
+        assert_eq!(text, b"CONTVAL = 'more text&' / comment\0");
+        // And a card longer than a card (no NUL within 80 bytes) is cut for card_value.
+        let mut long: Vec<c_char> = b"KEY     = 'x' / ".iter().map(|&b| b as c_char).collect();
+        long.extend(std::iter::repeat_n(b'a' as c_char, 150));
+        long.push(0);
+        let (v, c) = card_value(&mut long).unwrap();
+        assert_eq!(v, "'x'");
+        assert!(c.len() <= FLEN_CARD - 1 && c.starts_with('a'), "{c}");
+    }
 
     #[test]
     fn reals_are_written_exactly_and_read_back() {
