@@ -21,14 +21,13 @@
 //!
 //! The residual is the recorded loop's ([`crate::analysis::set_point`]: the recorded `STEPS`
 //! modulation, science frames as its runs), and the POL's fringe order is decided with later
-//! DITs ([`crate::analysis::pol`]): both come [`POL_LOOKAHEAD`] DITs after their input, so the
-//! DITs wait in a fixed ring (`Pending`, with their fluxes) and reach the observer that many
-//! DITs after the core stepped through them, in order; the last ones at the end of the
-//! exposure.
+//! DITs ([`crate::analysis::pol`]): both come
+//! [`POL_LOOKAHEAD`](crate::analysis::pol::POL_LOOKAHEAD) DITs after their input, so the DITs
+//! wait, written once into batches of 256 (`Pending`, with their fluxes), are completed there,
+//! and reach the observer a whole batch at a time ([`ReplayObserver::dits`]) that many DITs
+//! after the core stepped through them, in order; the last ones at the end of the exposure.
 
-use crate::analysis::pol::{
-    ActuatorPhaseModel, PolInput, PolOutput, PolReconstructor, POL_LOOKAHEAD,
-};
+use crate::analysis::pol::{ActuatorPhaseModel, PolInput, PolOutput, PolReconstructor};
 use crate::analysis::set_point::{
     SetPointCounts, SetPointInput, SetPointOutput, SetPointSource, SetPointTracker,
 };
@@ -176,6 +175,60 @@ pub trait ReplayObserver {
     /// # Errors
     /// A message saying what could not be done (it stops the replay).
     fn dit(&mut self, d: &DitRecord) -> Result<(), String>;
+
+    /// A batch of consecutive DITs, complete; the batch is left empty (its storage may be
+    /// exchanged for other storage). [`run`] hands its DITs over this way: an observer that
+    /// moves them elsewhere (a thread of its own, [`ThreadedObserver`]) takes the whole batch
+    /// without copying it. The default gives each DIT to [`ReplayObserver::dit`].
+    ///
+    /// # Errors
+    /// As [`ReplayObserver::dit`].
+    fn dits(&mut self, batch: &mut DitBatch) -> Result<(), String> {
+        for d in batch.records() {
+            self.dit(&d)?;
+        }
+        batch.clear();
+        Ok(())
+    }
+}
+
+/// Consecutive DITs with their own storage ([`ReplayObserver::dits`]).
+#[derive(Default)]
+pub struct DitBatch {
+    dits: Vec<OwnedDit>,
+    coherent: Vec<Complex64>,
+    channel: Vec<f64>,
+}
+
+impl DitBatch {
+    /// The DITs, in order.
+    pub fn records(&self) -> impl Iterator<Item = DitRecord<'_>> {
+        let n = self.dits.len().max(1);
+        let (nc, nf) = (self.coherent.len() / n, self.channel.len() / n);
+        self.dits.iter().enumerate().map(move |(i, d)| {
+            d.record(
+                &self.coherent[i * nc..(i + 1) * nc],
+                &self.channel[i * nf..(i + 1) * nf],
+            )
+        })
+    }
+
+    /// DITs in the batch.
+    pub fn len(&self) -> usize {
+        self.dits.len()
+    }
+
+    /// No DIT in the batch.
+    pub fn is_empty(&self) -> bool {
+        self.dits.is_empty()
+    }
+
+    /// Empty the batch, keeping its storage.
+    pub fn clear(&mut self) {
+        self.dits.clear();
+        self.coherent.clear();
+        self.channel.clear();
+    }
 }
 
 /// What the replay saw, for the summary.
@@ -664,6 +717,7 @@ pub fn run(
     while let (Some(p), Some(sp)) = (pol.flush(), set_point.flush()) {
         pending.emit(p, sp, observer)?;
     }
+    pending.finish(observer)?;
     stats.pol_reanchors = pol.reanchors();
     stats.pol_order_changes = pol.order_changes();
     stats.pol_missing = pol.missing();
@@ -742,37 +796,34 @@ impl OwnedDit {
     }
 }
 
-/// Slots of [`Pending`]: the DITs between an input and its POL, and the one being emitted.
-const PENDING_SLOTS: usize = POL_LOOKAHEAD + 1;
-
-/// The DITs waiting for their POL and set point, which come [`POL_LOOKAHEAD`] DITs after their
-/// input: a fixed ring of slots (the DITs and their fluxes, `nc` and `nf` values each), filled
-/// and emitted in order, each DIT written once into its slot and lent to the observer from there.
+/// The DITs waiting for their POL and set point, which come [`POL_LOOKAHEAD`](crate::analysis::pol::POL_LOOKAHEAD) DITs after their
+/// input: batches of [`HANDOFF_DITS`] DITs, each DIT written once into the newest batch and
+/// completed in place when its POL comes; a batch whose DITs are all complete goes to the
+/// observer whole ([`ReplayObserver::dits`]), so a [`ThreadedObserver`] takes it without a copy.
 struct Pending {
-    slots: Vec<OwnedDit>,
-    coherent: Vec<Complex64>,
-    channel: Vec<f64>,
+    /// The batches being filled and completed, oldest first; `completed` DITs of the oldest
+    /// have their POL.
+    batches: std::collections::VecDeque<DitBatch>,
+    completed: usize,
+    /// Emptied batches, for reuse.
+    spare: Vec<DitBatch>,
     nc: usize,
     nf: usize,
-    /// DITs pushed and emitted.
-    pushed: usize,
-    emitted: usize,
 }
 
 impl Pending {
     fn new(nc: usize, nf: usize) -> Pending {
         Pending {
-            slots: vec![OwnedDit::waiting(); PENDING_SLOTS],
-            coherent: vec![Complex64::default(); PENDING_SLOTS * nc],
-            channel: vec![0.0; PENDING_SLOTS * nf],
+            batches: std::collections::VecDeque::with_capacity(4),
+            completed: 0,
+            spare: vec![],
             nc,
             nf,
-            pushed: 0,
-            emitted: 0,
         }
     }
 
-    /// The next DIT, into its slot (the fields its POL and set point fill stay until then).
+    /// The next DIT, into the newest batch (the fields its POL and set point fill stay as
+    /// [`OwnedDit::waiting`] has them until then).
     #[allow(clippy::too_many_arguments)]
     fn push(
         &mut self,
@@ -785,54 +836,90 @@ impl Pending {
         coherent: &[Complex64],
         channel: &[f64],
     ) {
-        let s = self.pushed % PENDING_SLOTS;
-        self.pushed += 1;
-        self.coherent[s * self.nc..(s + 1) * self.nc].copy_from_slice(coherent);
-        self.channel[s * self.nf..(s + 1) * self.nf].copy_from_slice(channel);
-        let d = &mut self.slots[s];
-        d.index = index;
-        d.time_us = time_us;
-        d.telemetry = *telemetry;
-        d.recorded = recorded;
-        d.gd_jump = gd_jump;
-        d.after_gap = after_gap;
+        if self
+            .batches
+            .back()
+            .is_none_or(|b| b.dits.len() == HANDOFF_DITS)
+        {
+            let mut b = self.spare.pop().unwrap_or_default();
+            b.dits.reserve(HANDOFF_DITS);
+            b.coherent.reserve(HANDOFF_DITS * self.nc);
+            b.channel.reserve(HANDOFF_DITS * self.nf);
+            self.batches.push_back(b);
+        }
+        let b = self.batches.back_mut().expect("a batch");
+        b.dits.push(OwnedDit {
+            index,
+            time_us,
+            telemetry: *telemetry,
+            recorded,
+            gd_jump,
+            after_gap,
+            ..OwnedDit::waiting()
+        });
+        b.coherent.extend_from_slice(coherent);
+        b.channel.extend_from_slice(channel);
     }
 
-    /// The oldest DIT not emitted, completed with its POL and set point, to the observer.
+    /// The oldest DIT without its POL gets it and its set point; a batch complete and full
+    /// goes to the observer.
     fn emit(
         &mut self,
         pol: PolOutput,
         set_point: SetPointOutput,
         observer: &mut dyn ReplayObserver,
     ) -> Result<(), ReplayError> {
-        if self.emitted == self.pushed {
+        let Some(d) = self
+            .batches
+            .front_mut()
+            .and_then(|b| b.dits.get_mut(self.completed))
+        else {
             return Err(ReplayError::Mismatch(
                 "POL output without a pending DIT (internal error)".into(),
             ));
-        }
-        let s = self.emitted % PENDING_SLOTS;
-        self.emitted += 1;
-        let d = &mut self.slots[s];
+        };
         d.pol = pol;
         d.residual = set_point.residual;
         d.science_frame = set_point.science_frame;
         d.set_point_u_mod = set_point.u_mod;
         d.set_point = set_point.source;
-        observer
-            .dit(&d.record(
-                &self.coherent[s * self.nc..(s + 1) * self.nc],
-                &self.channel[s * self.nf..(s + 1) * self.nf],
-            ))
-            .map_err(ReplayError::Observer)
+        self.completed += 1;
+        if self.completed == HANDOFF_DITS {
+            self.hand_over(observer)?;
+        }
+        Ok(())
     }
-}
 
-/// DITs in transit, with their coherent and channel fluxes flattened (`nc`, `nf` per DIT).
-#[derive(Default)]
-struct Handoff {
-    dits: Vec<OwnedDit>,
-    coherent: Vec<Complex64>,
-    channel: Vec<f64>,
+    /// The oldest batch, its DITs complete, to the observer.
+    fn hand_over(&mut self, observer: &mut dyn ReplayObserver) -> Result<(), ReplayError> {
+        let Some(mut b) = self.batches.pop_front() else {
+            return Ok(());
+        };
+        debug_assert_eq!(self.completed, b.dits.len());
+        self.completed = 0;
+        let r = observer.dits(&mut b).map_err(ReplayError::Observer);
+        b.clear();
+        self.spare.push(b);
+        r
+    }
+
+    /// After the last emit: the last, partial batch to the observer.
+    fn finish(&mut self, observer: &mut dyn ReplayObserver) -> Result<(), ReplayError> {
+        if self.batches.len() > 1
+            || self
+                .batches
+                .front()
+                .is_some_and(|b| b.dits.len() != self.completed)
+        {
+            return Err(ReplayError::Mismatch(
+                "DITs left without a POL (internal error)".into(),
+            ));
+        }
+        if self.completed > 0 {
+            self.hand_over(observer)?;
+        }
+        Ok(())
+    }
 }
 
 /// Runs an observer on a thread of its own, so that the products (tables, spectra,
@@ -847,37 +934,30 @@ struct Handoff {
 /// in flight), `run` succeeds and [`ThreadedObserver::finish`] returns the error. Callers must
 /// therefore treat both results.
 pub struct ThreadedObserver<O> {
-    current: Handoff,
-    tx: Option<std::sync::mpsc::SyncSender<Handoff>>,
-    back: std::sync::mpsc::Receiver<Handoff>,
+    current: DitBatch,
+    tx: Option<std::sync::mpsc::SyncSender<DitBatch>>,
+    back: std::sync::mpsc::Receiver<DitBatch>,
     worker: Option<std::thread::JoinHandle<Result<O, String>>>,
 }
 
 impl<O: ReplayObserver + Send + 'static> ThreadedObserver<O> {
     /// Start the observer's thread.
     pub fn spawn(mut observer: O) -> ThreadedObserver<O> {
-        let (tx, rx) = std::sync::mpsc::sync_channel::<Handoff>(HANDOFFS_IN_FLIGHT);
-        let (back_tx, back) = std::sync::mpsc::channel::<Handoff>();
+        let (tx, rx) = std::sync::mpsc::sync_channel::<DitBatch>(HANDOFFS_IN_FLIGHT);
+        let (back_tx, back) = std::sync::mpsc::channel::<DitBatch>();
         let worker = std::thread::spawn(move || -> Result<O, String> {
             for mut h in rx {
-                let nc = h.coherent.len() / h.dits.len().max(1);
-                let nf = h.channel.len() / h.dits.len().max(1);
-                for (i, d) in h.dits.iter().enumerate() {
-                    observer.dit(&d.record(
-                        &h.coherent[i * nc..(i + 1) * nc],
-                        &h.channel[i * nf..(i + 1) * nf],
-                    ))?;
+                for d in h.records() {
+                    observer.dit(&d)?;
                 }
-                h.dits.clear();
-                h.coherent.clear();
-                h.channel.clear();
+                h.clear();
                 // The replay may have finished already: a batch not taken back is just freed.
                 let _ = back_tx.send(h);
             }
             Ok(observer)
         });
         ThreadedObserver {
-            current: Handoff::default(),
+            current: DitBatch::default(),
             tx: Some(tx),
             back,
             worker: Some(worker),
@@ -961,5 +1041,17 @@ impl<O: ReplayObserver + Send + 'static> ReplayObserver for ThreadedObserver<O> 
             self.send()?;
         }
         Ok(())
+    }
+
+    /// The whole batch to the observer's thread (after the DITs given one by one before it),
+    /// its storage exchanged for a batch the thread has emptied: no DIT is copied.
+    fn dits(&mut self, batch: &mut DitBatch) -> Result<(), String> {
+        self.send()?;
+        if batch.is_empty() {
+            return Ok(());
+        }
+        let empty = self.back.try_recv().unwrap_or_default();
+        self.current = std::mem::replace(batch, empty);
+        self.send()
     }
 }
