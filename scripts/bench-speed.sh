@@ -5,6 +5,10 @@
 # ratios measured in one run are what compare).
 #
 #   scripts/bench-speed.sh [RUNS]      (default 5 replays of each kind; needs GNU /usr/bin/time)
+#   BASELINE=/path/to/other/gravity-ft scripts/bench-speed.sh [RUNS]
+#
+# With BASELINE, every replay of this build is paired with one of that binary (alternating, so
+# that both see the same state of the machine) and both are printed, with their ratio.
 #
 # Prints, for the 300 s at-good exposure (272 700 DITs at 909 Hz, in the page cache):
 #   - Core::step (core_step/combined_6ch, criterion's median) in µs and DIT/s;
@@ -38,14 +42,14 @@ core_ns=$(python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['media
 awk -v t="$core_ns" 'BEGIN { printf "  %.3f µs per DIT (%.0f DIT/s)\n", t / 1000, 1e9 / t }'
 
 # One replay of obs$1.fits with extra arguments $3..., its "wall user sys peak_rss_kB" line
-# appended to $2.
+# appended to $2 (by $exe, default this build).
 once() {
   local s=$1 log=$2
   shift 2
   cat "$dir/obs$s.fits" > /dev/null
   rm -rf "$dir/s$s"
   sync
-  /usr/bin/time -o "$dir/time.tmp" -f "%e %U %S %M" "$bin" replay "$dir/obs$s.fits" \
+  /usr/bin/time -o "$dir/time.tmp" -f "%e %U %S %M" "${exe:-$bin}" replay "$dir/obs$s.fits" \
     --p2vm testdata/sim/p2vm.fits --piezo testdata/sim/piezo.fits -o "$dir/s$s" -q "$@" \
     > /dev/null 2> /dev/null
   tail -n 1 "$dir/time.tmp" >> "$log"
@@ -53,21 +57,33 @@ once() {
 median_col() { sort -n -k"$2" "$1" | awk -v c="$2" '{ v[NR] = $c } END { print v[int((NR + 1) / 2)] }'; }
 median_cpu() { awk '{ print $2 + $3 }' "$1" | sort -n | awk '{ v[NR] = $1 } END { print v[int((NR + 1) / 2)] }'; }
 
-# Full products and --tables minimal alternate, so that both see the same machine.
-: > "$dir/speed.full"
-: > "$dir/speed.minimal"
+# Full products and --tables minimal alternate (and this build with BASELINE), so that all
+# see the same machine.
+kinds="full minimal"
+[ -n "${BASELINE:-}" ] && kinds="full minimal baseline-full baseline-minimal"
+for kind in $kinds; do : > "$dir/speed.$kind"; done
 for _ in $(seq "$runs"); do
+  if [ -n "${BASELINE:-}" ]; then
+    exe=$BASELINE once 300 "$dir/speed.baseline-full"
+    exe=$BASELINE once 300 "$dir/speed.baseline-minimal" --tables minimal
+  fi
   once 300 "$dir/speed.full"
   once 300 "$dir/speed.minimal" --tables minimal
 done
 n=272700
-for kind in full minimal; do
+for kind in $kinds; do
   w=$(median_col "$dir/speed.$kind" 1)
   c=$(median_cpu "$dir/speed.$kind")
   awk -v k="$kind" -v w="$w" -v c="$c" -v n=$n -v t="$core_ns" 'BEGIN {
-    printf "replay, %-7s: median wall %.3f s (%.0f DIT/s) = %.2f x Core::step; CPU %.3f s = %.2f µs per DIT = %.2f x Core::step\n",
+    printf "replay, %-16s: median wall %.3f s (%.0f DIT/s) = %.2f x Core::step; CPU %.3f s = %.2f µs per DIT = %.2f x Core::step\n",
       k, w, n / w, (n / w) / (1e9 / t), c, 1e6 * c / n, (1e9 * c / n) / t }'
 done
+if [ -n "${BASELINE:-}" ]; then
+  for kind in full minimal; do
+    awk -v a="$(median_col "$dir/speed.baseline-$kind" 1)" -v b="$(median_col "$dir/speed.$kind" 1)" \
+      -v k="$kind" 'BEGIN { printf "  %s: median wall, this / baseline: %.3f\n", k, b / a }'
+  done
+fi
 
 : > "$dir/speed.60"
 : > "$dir/speed.600"
