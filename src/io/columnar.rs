@@ -1443,8 +1443,8 @@ mod parquet {
             source,
         })?;
         let reader = decode_quietly(|| SerializedFileReader::new(file).map_err(|e| e.to_string()))
-        .map_err(|_| perr("the decoder failed (corrupt file)".into()))?
-        .map_err(perr)?;
+            .map_err(|_| perr("the decoder failed (corrupt file)".into()))?
+            .map_err(perr)?;
         Ok(reader
             .metadata()
             .file_metadata()
@@ -1498,6 +1498,7 @@ mod parquet {
 
     fn read_file(file: File) -> Result<Vec<(String, ColumnValues)>, String> {
         let file_len = file.metadata().map_err(|e| e.to_string())?.len();
+        let pages = file.try_clone().map_err(|e| e.to_string())?;
         let reader = SerializedFileReader::new(file).map_err(|e| e.to_string())?;
         let meta = reader.metadata();
         let schema = meta.file_metadata().schema_descr();
@@ -1573,8 +1574,28 @@ mod parquet {
                 }
                 other => return Err(ctx(format!("unsupported type {other}"))),
             };
+            // Bits per value of a PLAIN-encoded dictionary entry, at least.
+            let value_bits = match descr.physical_type() {
+                Physical::BOOLEAN => 1,
+                Physical::INT32 | Physical::FLOAT | Physical::BYTE_ARRAY => 32,
+                Physical::INT64 | Physical::DOUBLE => 64,
+                Physical::INT96 => 96,
+                Physical::FIXED_LEN_BYTE_ARRAY => 8,
+            };
             let mut first_row = 0;
             for rgi in 0..reader.num_row_groups() {
+                // The page headers first: the crate trusts their sizes (`io::parquet_pages`).
+                let chunk = meta.row_group(rgi).column(ci);
+                crate::io::parquet_pages::check_column_chunk(
+                    &pages,
+                    file_len,
+                    chunk
+                        .dictionary_page_offset()
+                        .unwrap_or(chunk.data_page_offset()),
+                    chunk.compressed_size(),
+                    value_bits,
+                )
+                .map_err(|m| ctx(format!("row group {rgi}: {m}")))?;
                 let rg = reader.get_row_group(rgi).map_err(|e| ctx(e.to_string()))?;
                 let rows = rg.metadata().num_rows().max(0) as usize;
                 let cr = rg.get_column_reader(ci).map_err(|e| ctx(e.to_string()))?;

@@ -3,7 +3,9 @@
 //! - [`recording`]: the container-independent model of an exposure and the [`Recording`] trait;
 //! - [`fits`]: ESO-layout FITS exposures (read and write) and generic FITS binary tables;
 //! - [`mcap`]: night logs in MCAP with protobuf messages and embedded schemas;
-//! - [`selection`]: `--exposure` over night logs, and the exposures a list of inputs names.
+//! - [`selection`]: `--exposure` over night logs, and the exposures a list of inputs names;
+//! - `parquet_pages` (feature `parquet`): the page headers of Parquet column chunks, checked
+//!   before the `parquet` crate decodes them.
 
 pub mod atomic;
 pub mod columnar;
@@ -11,6 +13,8 @@ pub mod fits;
 pub mod identity;
 pub mod mcap;
 pub mod oifits;
+#[cfg(feature = "parquet")]
+pub mod parquet_pages;
 pub mod recording;
 pub mod selection;
 pub mod table;

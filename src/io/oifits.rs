@@ -660,9 +660,11 @@ impl Ctx {
         let npair = names.len() / 2;
         let mut cols: Vec<Vec<f64>> = vec![Vec::with_capacity(recs.len() * items.len()); 2 * npair];
         let mjd = |r: &Record| self.mjd0 + r.time_s / 86400.0;
-        let (first, last) = recs.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), r| {
-            (a.min(mjd(r)), b.max(mjd(r)))
-        });
+        let (first, last) = recs
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), r| {
+                (a.min(mjd(r)), b.max(mjd(r)))
+            });
         let track = self
             .geometry
             .as_ref()

@@ -837,10 +837,85 @@ fn a_footer_declaring_more_rows_than_the_file_holds_is_refused() {
     let f = Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("fuzz/regressions/parquet/oom_declared_rows.parquet");
     let started = std::time::Instant::now();
-    let e = gravity_ft::io::columnar::read_table(&f).unwrap_err().to_string();
+    let e = gravity_ft::io::columnar::read_table(&f)
+        .unwrap_err()
+        .to_string();
     assert!(
         e.contains("declares") && e.contains("oom_declared_rows.parquet"),
         "{e}"
     );
-    assert!(started.elapsed().as_secs_f64() < 1.0, "{:?}", started.elapsed());
+    assert!(
+        started.elapsed().as_secs_f64() < 1.0,
+        "{:?}",
+        started.elapsed()
+    );
+}
+
+#[test]
+fn page_headers_declaring_impossible_sizes_are_refused() {
+    // Found by fuzzing (fuzz/README.md): a dictionary page declaring 5.4e9 values (the
+    // `parquet` crate asked for 43 GB and the process aborted) and pages declaring 1.36 GB
+    // uncompressed from a few hundred bytes (seconds of decompression). The page headers are
+    // read before the crate decodes them (`io::parquet_pages`).
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/regressions/parquet");
+    for (name, what) in [
+        // Its pages' headers are not even valid Thrift (a type 13).
+        ("oom_dictionary_values.parquet", "page header"),
+        ("slow_declared_rows.parquet", "uncompressed"),
+        ("slow_page_size_2.parquet", "uncompressed"),
+    ] {
+        let started = std::time::Instant::now();
+        let e = gravity_ft::io::columnar::read_table(&dir.join(name))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(what) && e.contains(name), "{name}: {e}");
+        assert!(
+            started.elapsed().as_secs_f64() < 1.0,
+            "{name}: {:?}",
+            started.elapsed()
+        );
+    }
+}
+
+#[test]
+fn tables_written_by_pyarrow_pass_the_page_checks() {
+    // The page-header reader (`io::parquet_pages`) against another writer's pages: the
+    // compressions the reader supports (not gzip), format 1.0 and 2.6, data pages v1 and v2, statistics, a
+    // dictionary-encoded constant column, a string column, small pages (many per chunk).
+    let Some(py) = crate::python_fits::python() else {
+        return;
+    };
+    let d = dir("pyarrow-pages");
+    let script = r#"
+import sys, numpy as np, pyarrow as pa, pyarrow.parquet as pq
+rng = np.random.default_rng(1)
+n = 20000
+cols = {"time": np.arange(n) / 909.0, "const": np.zeros(n), "label": ["x"] * n,
+        "count": np.arange(n, dtype=np.int64)}
+for b in ["12", "13", "14", "23", "24", "34"]:
+    cols[b] = np.cumsum(rng.normal(0, 0.05, n))
+t = pa.table(cols)
+for comp in ["zstd", "snappy", "lz4", "none"]:
+    for v in ["1.0", "2.6"]:
+        for dpv in ["1.0", "2.0"]:
+            pq.write_table(t, f"{sys.argv[1]}/{comp}_{v}_{dpv}.parquet", compression=comp,
+                           version=v, data_page_version=dpv, data_page_size=4096)
+"#;
+    let o = std::process::Command::new(py)
+        .args(["-c", script, d.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let mut n = 0;
+    for e in std::fs::read_dir(&d).unwrap() {
+        let f = e.unwrap().path();
+        let cols = read_table(&f).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
+        let count = cols.iter().find(|(name, _)| name == "count").unwrap();
+        match &count.1 {
+            ColumnValues::I64(v) => assert_eq!(v.len(), 20000),
+            _ => panic!("count"),
+        }
+        n += 1;
+    }
+    assert_eq!(n, 16);
 }
