@@ -416,7 +416,10 @@ mod tests {
         let (h1, _) = t.at(61_000.1 + 1.0 / 1440.0);
         let step = crate::geometry::wrap(h1 - h0);
         // An MJD near 61000 resolves 7e-12 day: 5e-11 rad of hour angle.
-        assert!((step - SIDEREAL_RATE_RAD_PER_DAY / 1440.0).abs() < 1e-9, "{step}");
+        assert!(
+            (step - SIDEREAL_RATE_RAD_PER_DAY / 1440.0).abs() < 1e-9,
+            "{step}"
+        );
     }
 
     #[test]

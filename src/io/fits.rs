@@ -3558,7 +3558,7 @@ mod tests {
         long.push(0);
         let (v, c) = card_value(&mut long).unwrap();
         assert_eq!(v, "'x'");
-        assert!(c.len() <= FLEN_CARD - 1 && c.starts_with('a'), "{c}");
+        assert!(c.len() < FLEN_CARD && c.starts_with('a'), "{c}");
     }
 
     #[test]

@@ -107,7 +107,7 @@ impl Compact<'_> {
         }
         match ty {
             1 | 2 if in_struct => Ok(()),
-            1 | 2 | 3 => self.skip_bytes(1),
+            1..=3 => self.skip_bytes(1),
             4..=6 => self.varint().map(|_| ()),
             7 => self.skip_bytes(8),
             8 => {

@@ -1192,8 +1192,7 @@ impl Products {
                     }
                     Ok(())
                 });
-                let oifits =
-                    vis.map(|v| scope.spawn(|| Self::write_vis(opts, v, &dir, &digests)));
+                let oifits = vis.map(|v| scope.spawn(|| Self::write_vis(opts, v, &dir, &digests)));
                 let here = (|| -> Result<_> {
                     let mut psd_pol = vec![];
                     let mut psd_res = vec![];
