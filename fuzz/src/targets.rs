@@ -48,7 +48,8 @@ pub fn run(name: &str, data: &[u8]) -> bool {
 /// The readers take paths: the input goes to a file of this process's own (in `/dev/shm`
 /// where it exists, so that an execution costs no disk write), removed after the read, so that
 /// the many processes of a fuzzing campaign leave nothing behind (AFL runs one input at a
-/// time in a process, and the regression test replays its files one after the other).
+/// time in a process, and the regression test replays its files one after the other); the
+/// files of crashed executions are swept by the next process.
 fn with_file(data: &[u8], ext: &str, f: impl FnOnce(&Path)) {
     let base = Path::new("/dev/shm");
     let base = if base.is_dir() {
@@ -56,6 +57,21 @@ fn with_file(data: &[u8], ext: &str, f: impl FnOnce(&Path)) {
     } else {
         std::env::temp_dir()
     };
+    // An execution that crashed or was stopped for a hang left its file: once per process,
+    // those of processes that are gone are removed.
+    static SWEEP: std::sync::Once = std::sync::Once::new();
+    SWEEP.call_once(|| {
+        for e in std::fs::read_dir(&base).into_iter().flatten().flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            let pid = name
+                .strip_prefix("gravity-ft-fuzz-")
+                .and_then(|r| r.split('.').next())
+                .and_then(|p| p.parse::<u32>().ok());
+            if pid.is_some_and(|p| !Path::new(&format!("/proc/{p}")).exists()) {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    });
     let path: PathBuf = base.join(format!("gravity-ft-fuzz-{}.{ext}", std::process::id()));
     std::fs::write(&path, data).expect("the scratch directory is writable");
     f(&path);
