@@ -5,7 +5,8 @@
 #
 #   scripts/count-instructions.sh [TOP]     (default: the 6 heaviest functions per thread)
 #
-# Needs valgrind (Debian package `valgrind`). Builds the release binary for x86-64-v2 into
+# Needs valgrind (Debian package `valgrind`). Builds the release binary (without `report`, so
+# without polars) for x86-64-v2 into
 # $COUNT_TARGET_DIR (default /tmp/gravity-ft-target-v2): valgrind 3.19 (Debian's) cannot run
 # the AVX-512 instructions of the native build (.cargo/config.toml), nor every AVX encoding of
 # an x86-64-v3 build (it stops on `vmovq xmm, xmm`, VEX opcode D6, which the v3 build of the
