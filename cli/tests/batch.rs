@@ -6,6 +6,9 @@
 
 mod common;
 
+#[path = "../../tests/it/scratch.rs"]
+mod scratch;
+
 use common::{files, fits_without_provenance};
 use serde_json::Value;
 use std::collections::BTreeMap;
@@ -42,6 +45,7 @@ fn ok_json(dir: &Path, args: &[&str]) -> Value {
 }
 
 fn tmpdir(name: &str) -> PathBuf {
+    scratch::sweep_dead();
     let d = Path::new(env!("CARGO_TARGET_TMPDIR"))
         .join(format!("gravity-ft-batch-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);

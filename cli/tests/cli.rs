@@ -5,6 +5,9 @@
 
 mod common;
 
+#[path = "../../tests/it/scratch.rs"]
+mod scratch;
+
 use serde_json::Value;
 use std::process::{Command, Output};
 
@@ -253,6 +256,7 @@ fn help_names_units() {
 // ---- simulate and info ------------------------------------------------------------------
 
 fn tmpdir(name: &str) -> std::path::PathBuf {
+    scratch::sweep_dead();
     let d = std::path::Path::new(env!("CARGO_TARGET_TMPDIR"))
         .join(format!("gravity-ft-cli-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);

@@ -7,6 +7,9 @@
 //! Rust side checks what needs no Python: the metadata through our own reader, the columns of
 //! the residual and baseline tables.
 
+#[path = "../../tests/it/scratch.rs"]
+mod scratch;
+
 use gravity_ft::io::columnar::{read_metadata, read_table, ColumnValues};
 use gravity_ft::io::fits::{FitsRecording, FitsWriter, PixelType};
 use gravity_ft::io::{FrameBlock, KeyValue, Recording, UtcTime};
@@ -21,6 +24,7 @@ fn root() -> PathBuf {
 }
 
 fn tmpdir(name: &str) -> PathBuf {
+    scratch::sweep_dead();
     let d = Path::new(env!("CARGO_TARGET_TMPDIR"))
         .join(format!("gravity-ft-tables-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);

@@ -10,6 +10,7 @@ use gravity_ft::io::table::read_baseline_table;
 use std::path::{Path, PathBuf};
 
 fn dir(name: &str) -> PathBuf {
+    crate::scratch::sweep_dead();
     let d = Path::new(env!("CARGO_TARGET_TMPDIR"))
         .join("columnar")
         .join(format!("{}-{name}", std::process::id()));

@@ -26,6 +26,7 @@ mod recorded_loop;
 mod replay;
 mod rerun;
 mod residuals;
+mod scratch;
 mod sim_files;
 mod simulator;
 mod startup;

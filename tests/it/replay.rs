@@ -24,6 +24,7 @@ impl FrameSink for Sink<'_> {
 /// An empty directory of its own for test `name`, and a writer of an observation of `cfg`
 /// (`obs.fits` in it) with its header.
 fn recording_writer(name: &str, cfg: &SimConfig) -> (PathBuf, FitsWriter, gravity_ft::io::Header) {
+    crate::scratch::sweep_dead();
     let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR"))
         .join(format!("gft-replay-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);

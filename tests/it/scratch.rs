@@ -1,0 +1,44 @@
+//! The tests' scratch folders under `CARGO_TARGET_TMPDIR` are named after the process that made
+//! them (`…-PID`, `…-PID-…`, `columnar/PID-…`) and kept after a run for inspection. Each test
+//! process removes, once, those of test processes that are gone, so that a developer's machine
+//! keeps about one run's worth (a run of the suite leaves about 1 GB) instead of every run's.
+//! Included by path in the CLI's test binaries too.
+
+use std::path::Path;
+
+/// Remove the scratch folders of test processes that are gone (once per process).
+pub fn sweep_dead() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        let root = Path::new(env!("CARGO_TARGET_TMPDIR"));
+        let me = std::process::id();
+        for e in std::fs::read_dir(root).into_iter().flatten().flatten() {
+            let path = e.path();
+            let name = e.file_name().to_string_lossy().into_owned();
+            if !path.is_dir() {
+                continue;
+            }
+            if owner_gone(&name, me) {
+                let _ = std::fs::remove_dir_all(&path);
+                continue;
+            }
+            // Folders of folders named by process: `columnar/PID-name`.
+            for s in std::fs::read_dir(&path).into_iter().flatten().flatten() {
+                let n = s.file_name().to_string_lossy().into_owned();
+                if owner_gone(&n, me) && s.path().is_dir() {
+                    let _ = std::fs::remove_dir_all(s.path());
+                }
+            }
+        }
+    });
+}
+
+/// The name holds the id of a process that is gone: a number of at least 300 between `-` (the
+/// names' other numbers are small parameters such as `nx`), not this process, without a
+/// `/proc` entry.
+fn owner_gone(name: &str, me: u32) -> bool {
+    name.split('-')
+        .filter_map(|t| t.parse::<u32>().ok())
+        .filter(|&p| p >= 300)
+        .any(|p| p != me && !Path::new(&format!("/proc/{p}")).exists())
+}
