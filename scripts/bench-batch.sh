@@ -14,7 +14,7 @@ cd "$(dirname "$0")/.."
 n_obs=${1:-12}
 dur=${2:-300}
 work=${3:-${TMPDIR:-/tmp}/gft-bench-batch}
-cargo build --release -q -p gravity-ft-cli
+cargo build --release -q -p gravity-ft-cli --no-default-features
 bin=$PWD/target/release/gravity-ft
 mkdir -p "$work/night"
 cd "$work"

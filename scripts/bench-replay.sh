@@ -22,7 +22,7 @@ cd "$(dirname "$0")/.."
 runs="${1:-5}"
 dir="${BENCH_DIR:-/tmp/gravity-ft-bench}"
 mkdir -p "$dir"
-cargo build --release -q -p gravity-ft-cli
+cargo build --release -q -p gravity-ft-cli --no-default-features
 bin="${CARGO_TARGET_DIR:-target}/release/gravity-ft"
 for s in 60 300 600; do
   f="$dir/obs$s.fits"
