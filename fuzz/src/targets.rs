@@ -67,7 +67,7 @@ fn with_file(data: &[u8], ext: &str, f: impl FnOnce(&Path)) {
                 .strip_prefix("gravity-ft-fuzz-")
                 .and_then(|r| r.split('.').next())
                 .and_then(|p| p.parse::<u32>().ok());
-            if pid.is_some_and(|p| !Path::new(&format!("/proc/{p}")).exists()) {
+            if pid.is_some_and(gravity_ft::io::atomic::process_gone) {
                 let _ = std::fs::remove_file(e.path());
             }
         }

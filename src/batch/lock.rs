@@ -38,11 +38,6 @@ pub fn host_name() -> String {
     gethostname::gethostname().to_string_lossy().into_owned()
 }
 
-/// True when process `pid` exists on this host (Linux: `/proc/PID`).
-fn process_alive(pid: u32) -> bool {
-    Path::new("/proc").join(pid.to_string()).exists()
-}
-
 /// Why a lock could not be taken.
 #[derive(Debug)]
 pub enum LockError {
@@ -136,7 +131,7 @@ impl Lock {
                 }
             };
             let stale = now_s() - held.heartbeat > timeout.as_secs_f64()
-                || (held.host == host && !process_alive(held.pid));
+                || (held.host == host && crate::io::atomic::process_gone(held.pid));
             if !stale {
                 return Err(LockError::Held(held));
             }

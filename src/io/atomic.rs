@@ -61,12 +61,19 @@ fn host() -> String {
     }
 }
 
+/// Whether `pid` names a process of this host that has ended: never this process, and never
+/// where `/proc` does not say which processes run (nothing is then taken for gone). The one
+/// test of the sweeps of leftovers (temporary files, staging directories) and of a batch's
+/// locks.
+pub fn process_gone(pid: u32) -> bool {
+    pid != std::process::id()
+        && Path::new("/proc/self").exists()
+        && !Path::new(&format!("/proc/{pid}")).exists()
+}
+
 /// Temporary files of `name` in `dir` left by processes of this host that no longer run:
-/// removed. Only where `/proc` says which processes run.
+/// removed ([`process_gone`]).
 fn sweep(dir: &Path, name: &str, host: &str) {
-    if !Path::new("/proc/self").exists() {
-        return;
-    }
     let prefix = format!(".{name}.{host}-");
     let Ok(entries) = std::fs::read_dir(dir) else {
         return;
@@ -80,9 +87,7 @@ fn sweep(dir: &Path, name: &str, host: &str) {
             continue;
         };
         let pid = rest.split('-').next().and_then(|p| p.parse::<u32>().ok());
-        if pid.is_some_and(|pid| {
-            pid != std::process::id() && !Path::new(&format!("/proc/{pid}")).exists()
-        }) {
+        if pid.is_some_and(process_gone) {
             let _ = std::fs::remove_file(e.path());
         }
     }

@@ -71,11 +71,8 @@ pub fn live() -> Vec<PathBuf> {
 
 /// Staging directories of replays into `name` that no running process owns (killed by a signal
 /// the handler cannot catch): removed before a new one starts. Only where `/proc` says which
-/// processes run.
+/// processes run ([`crate::io::atomic::process_gone`]).
 fn remove_stale_staging(parent: &Path, name: &str) {
-    if !Path::new("/proc/self").exists() {
-        return;
-    }
     let prefix = format!(".{name}.partial-");
     let Ok(entries) = std::fs::read_dir(parent) else {
         return;
@@ -85,9 +82,10 @@ fn remove_stale_staging(parent: &Path, name: &str) {
         let Some(pid) = file_name.strip_prefix(&prefix) else {
             continue;
         };
-        if pid.parse::<u32>().is_ok_and(|pid| {
-            pid != std::process::id() && !Path::new(&format!("/proc/{pid}")).exists()
-        }) {
+        if pid
+            .parse::<u32>()
+            .is_ok_and(crate::io::atomic::process_gone)
+        {
             let _ = std::fs::remove_dir_all(e.path());
         }
     }

@@ -23,21 +23,20 @@ pub fn sweep_dead() {
     static ONCE: std::sync::Once = std::sync::Once::new();
     ONCE.call_once(|| {
         let root = Path::new(env!("CARGO_TARGET_TMPDIR"));
-        let me = std::process::id();
         for e in std::fs::read_dir(root).into_iter().flatten().flatten() {
             let path = e.path();
             let name = e.file_name().to_string_lossy().into_owned();
             if !path.is_dir() {
                 continue;
             }
-            if owner_gone(&name, me) && stale(&path) {
+            if owner_gone(&name) && stale(&path) {
                 let _ = std::fs::remove_dir_all(&path);
                 continue;
             }
             // Folders of folders named by process: `columnar/PID-name`.
             for s in std::fs::read_dir(&path).into_iter().flatten().flatten() {
                 let n = s.file_name().to_string_lossy().into_owned();
-                if owner_gone(&n, me) && s.path().is_dir() && stale(&s.path()) {
+                if owner_gone(&n) && s.path().is_dir() && stale(&s.path()) {
                     let _ = std::fs::remove_dir_all(s.path());
                 }
             }
@@ -45,12 +44,12 @@ pub fn sweep_dead() {
     });
 }
 
-/// The name holds the id of a process that is gone: a number of at least 300 between `-` (the
-/// names' other numbers are small parameters such as `nx`), not this process, without a
-/// `/proc` entry.
-fn owner_gone(name: &str, me: u32) -> bool {
+/// The name holds the id of a process that is gone ([`gravity_ft::io::atomic::process_gone`]):
+/// a number of at least 300 between `-` (the names' other numbers are small parameters such as
+/// `nx`).
+fn owner_gone(name: &str) -> bool {
     name.split('-')
         .filter_map(|t| t.parse::<u32>().ok())
         .filter(|&p| p >= 300)
-        .any(|p| p != me && !Path::new(&format!("/proc/{p}")).exists())
+        .any(gravity_ft::io::atomic::process_gone)
 }
