@@ -304,6 +304,16 @@ impl PointingTrack {
         }
     }
 
+    /// Hour angle (rad, not reduced to [0, 2π)) and apparent declination (rad) `t_s` seconds
+    /// after the span's start, for a caller that counts time from there (the simulator's
+    /// `TIME`): no MJD arithmetic, whose resolution is 1 µs.
+    pub fn after_s(&self, t_s: f64) -> (f64, f64) {
+        (
+            self.ha_a + self.dha / 86_400.0 * t_s,
+            self.dec_a + self.ddec / 86_400.0 * t_s,
+        )
+    }
+
     /// Hour angle (rad, in [0, 2π)) and apparent declination (rad) at a UTC MJD of the span.
     pub fn at(&self, mjd_utc: f64) -> (f64, f64) {
         let d = mjd_utc - self.mjd_a;

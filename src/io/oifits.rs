@@ -458,15 +458,6 @@ pub fn write_oifits(path: &Path, product: &OifitsProduct, force: bool) -> Result
     let mjd_end = p.vis.frames.last().map_or(p.mjd_start, |f| {
         p.mjd_start + (f.time_s + 0.5 * f.int_time_s) / 86400.0
     });
-    let ctx = Ctx {
-        nwave,
-        nk: nwave * npol,
-        date_obs: date_obs.clone(),
-        mjd0: p.mjd_start,
-        day0,
-        flux_unit: p.flux_unit.clone(),
-        geometry,
-    };
     let kinds: Vec<(Kind, Vec<Record>)> = vec![
         (
             Kind::Exposure,
@@ -486,6 +477,28 @@ pub fn write_oifits(path: &Path, product: &OifitsProduct, force: bool) -> Result
         ),
         (Kind::Raw, p.vis.frames.iter().map(frame_record).collect()),
     ];
+    // The pointing of every row from ERFA at the first and last of them.
+    let mjd = |r: &Record| p.mjd_start + r.time_s / 86400.0;
+    let (first, last) = kinds
+        .iter()
+        .flat_map(|(_, recs)| recs)
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), r| {
+            (a.min(mjd(r)), b.max(mjd(r)))
+        });
+    let track = geometry
+        .as_ref()
+        .filter(|_| first <= last)
+        .map(|g| crate::astro::PointingTrack::new(g, first, last));
+    let ctx = Ctx {
+        nwave,
+        nk: nwave * npol,
+        date_obs: date_obs.clone(),
+        mjd0: p.mjd_start,
+        day0,
+        flux_unit: p.flux_unit.clone(),
+        geometry,
+        track,
+    };
     let header = primary_header(p, &date_obs, mjd_end, &history);
     // Each table is written as soon as it is made and then dropped: the raw visibilities of a
     // long exposure are several MB per table.
@@ -544,6 +557,8 @@ struct Ctx {
     day0: f64,
     flux_unit: String,
     geometry: Option<Geometry>,
+    /// The pointing over the rows ([`crate::astro::PointingTrack`]), with `geometry`.
+    track: Option<crate::astro::PointingTrack>,
 }
 
 fn col(name: &str, unit: &str, data: ColumnData) -> Column {
@@ -649,8 +664,7 @@ impl Ctx {
 
     /// Projected baselines (m) of each record's mid-time for the station pairs `pairs`
     /// (`STA_INDEX[0]`, `STA_INDEX[1]`): `names[2p]`/`names[2p+1]` hold u/v of pair p (one
-    /// pair for `OI_VIS`, two for `OI_T3`), `items` rows per record; 0 when unknown. The
-    /// pointing comes from ERFA at the first and last record ([`crate::astro::PointingTrack`]).
+    /// pair for `OI_VIS`, two for `OI_T3`), `items` rows per record; 0 when unknown.
     fn uv_columns(
         &self,
         names: &[&str],
@@ -659,19 +673,8 @@ impl Ctx {
     ) -> Vec<Column> {
         let npair = names.len() / 2;
         let mut cols: Vec<Vec<f64>> = vec![Vec::with_capacity(recs.len() * items.len()); 2 * npair];
-        let mjd = |r: &Record| self.mjd0 + r.time_s / 86400.0;
-        let (first, last) = recs
-            .iter()
-            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), r| {
-                (a.min(mjd(r)), b.max(mjd(r)))
-            });
-        let track = self
-            .geometry
-            .as_ref()
-            .filter(|_| first <= last)
-            .map(|g| crate::astro::PointingTrack::new(g, first, last));
         for r in recs {
-            let pointing = track.map(|t| t.at(mjd(r)));
+            let pointing = self.track.map(|t| t.at(self.mjd0 + r.time_s / 86400.0));
             for pairs in items {
                 for (p, &(i, j)) in pairs.iter().enumerate() {
                     let [u, v, _] = match (&self.geometry, pointing) {

@@ -572,19 +572,15 @@ pub fn station_wsu(kind: TelescopeKind) -> [[f64; 3]; N_TEL] {
     stations(kind).map(|s| crate::astro::vlti_station_wsu(s).unwrap_or([0.0; 3]))
 }
 
-/// Sidereal rate of the hour angle (rad per SI second of UT1).
-const SIDEREAL_RATE_RAD_S: f64 = crate::astro::SIDEREAL_RATE_RAD_PER_DAY / 86_400.0;
-
 /// The projected baselines of an exposure (DESIGN.md §11: the simulator projects as the
 /// OIFITS does, [`crate::astro`]): the pointing (hour angle, apparent declination) through ERFA
-/// once at the acquisition start, then the hour angle advancing at the sidereal rate (over an
-/// hour the apparent declination and the rate move by under 1e-8 rad, far below the OPD a
-/// baseline's (u, v) can show).
+/// once at the acquisition start, then the hour angle advancing at the sidereal rate
+/// ([`crate::astro::PointingTrack`] of that one instant; over an hour the apparent declination
+/// and the rate move by under 1e-8 rad, far below the OPD a baseline's (u, v) can show).
 #[derive(Debug, Clone)]
 pub struct SkyBaselines {
     geometry: crate::astro::Geometry,
-    ha0: f64,
-    dec: f64,
+    track: crate::astro::PointingTrack,
 }
 
 impl SkyBaselines {
@@ -600,17 +596,17 @@ impl SkyBaselines {
             },
             staxyz_wsu: station_wsu(cfg.telescope).to_vec(),
         };
-        let (ha0, dec) = geometry.pointing(start.mjd());
-        SkyBaselines { geometry, ha0, dec }
+        let track = crate::astro::PointingTrack::new(&geometry, start.mjd(), start.mjd());
+        SkyBaselines { geometry, track }
     }
 
     /// (u, v) (m) of the six baselines (`STAXYZ[j] − STAXYZ[i]` for baseline ij) `t_s`
     /// seconds after the acquisition start.
     pub fn uv(&self, t_s: f64) -> [[f64; 2]; N_BASE] {
-        let ha = self.ha0 + SIDEREAL_RATE_RAD_S * t_s;
+        let (ha, dec) = self.track.after_s(t_s);
         std::array::from_fn(|b| {
             let (i, j) = BASELINES[b];
-            let uvw = self.geometry.uvw_at(ha, self.dec, i, j);
+            let uvw = self.geometry.uvw_at(ha, dec, i, j);
             [uvw[0], uvw[1]]
         })
     }
