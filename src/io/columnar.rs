@@ -1490,8 +1490,7 @@ mod parquet {
     /// reader then asked for 1.3 TB). The tables written here take 3.6 to 8 bytes per value
     /// (a 60 s replay's telemetry, with its constant simulator columns, 3.9); a run-length or
     /// delta encoding can pack a constant column far tighter, so the bound is generous: 1024
-    /// values per byte. (A page header's uncompressed size is trusted by the `parquet` crate up
-    /// to `i32::MAX`: fuzz/README.md, "What is left".)
+    /// values per byte. (What the page headers declare is checked by `io::parquet_pages`.)
     const DECLARED_VALUES_PER_BYTE: u128 = 1024;
     /// Values any file may declare (8 MB of f64).
     const DECLARED_VALUES_FLOOR: u128 = 1 << 20;
@@ -1574,14 +1573,6 @@ mod parquet {
                 }
                 other => return Err(ctx(format!("unsupported type {other}"))),
             };
-            // Bits per value of a PLAIN-encoded dictionary entry, at least.
-            let value_bits = match descr.physical_type() {
-                Physical::BOOLEAN => 1,
-                Physical::INT32 | Physical::FLOAT | Physical::BYTE_ARRAY => 32,
-                Physical::INT64 | Physical::DOUBLE => 64,
-                Physical::INT96 => 96,
-                Physical::FIXED_LEN_BYTE_ARRAY => 8,
-            };
             let mut first_row = 0;
             for rgi in 0..reader.num_row_groups() {
                 // The page headers first: the crate trusts their sizes (`io::parquet_pages`).
@@ -1593,7 +1584,7 @@ mod parquet {
                         .dictionary_page_offset()
                         .unwrap_or(chunk.data_page_offset()),
                     chunk.compressed_size(),
-                    value_bits,
+                    descr.physical_type(),
                 )
                 .map_err(|m| ctx(format!("row group {rgi}: {m}")))?;
                 let rg = reader.get_row_group(rgi).map_err(|e| ctx(e.to_string()))?;

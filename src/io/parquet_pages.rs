@@ -10,6 +10,7 @@
 //! 7: dictionary_page_header with 1: num_values), every other field skipped, walking the chunk
 //! from page to page as the crate does (header, then `compressed_page_size` bytes).
 
+use parquet::basic::Type as Physical;
 use std::fs::File;
 use std::os::unix::fs::FileExt;
 
@@ -188,10 +189,21 @@ fn parse_page_header(b: &[u8]) -> Result<PageInfo, ParseError> {
     })
 }
 
+/// Bits a value of a physical type takes at least in a PLAIN-encoded page (a dictionary page
+/// is PLAIN-encoded; a byte array has its 4-byte length).
+fn plain_bits(physical: Physical) -> u64 {
+    match physical {
+        Physical::BOOLEAN => 1,
+        Physical::INT32 | Physical::FLOAT | Physical::BYTE_ARRAY => 32,
+        Physical::INT64 | Physical::DOUBLE => 64,
+        Physical::INT96 => 96,
+        Physical::FIXED_LEN_BYTE_ARRAY => 8,
+    }
+}
+
 /// Checks every page header of the column chunk at `start .. start + len` of `file` (of
-/// `file_len` bytes) whose values take at least `value_bits` bits each uncompressed (a
-/// dictionary page is PLAIN-encoded): sizes not negative, a page inside the chunk, an
-/// uncompressed size within [`MAX_EXPANSION`] of the compressed one beyond
+/// `file_len` bytes) holding values of `physical` type: sizes not negative, a page inside the
+/// chunk, an uncompressed size within [`MAX_EXPANSION`] of the compressed one beyond
 /// [`LARGE_PAGE_BYTES`], a dictionary no larger than its page holds.
 ///
 /// # Errors
@@ -201,8 +213,9 @@ pub fn check_column_chunk(
     file_len: u64,
     start: i64,
     len: i64,
-    value_bits: u64,
+    physical: Physical,
 ) -> Result<(), String> {
+    let value_bits = plain_bits(physical);
     if start < 0 || len < 0 || (start as u64).saturating_add(len as u64) > file_len {
         return Err(format!(
             "a column chunk at bytes {start} + {len} of a {file_len}-byte file"
@@ -346,7 +359,7 @@ mod tests {
     fn chunks_with_impossible_sizes_are_refused() {
         let dir = std::env::temp_dir().join(format!("gft-pages-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
-        let check = |pages: &[(Vec<u8>, usize)], bits: u64| {
+        let check = |pages: &[(Vec<u8>, usize)], physical: Physical| {
             let mut bytes = vec![];
             for (h, body) in pages {
                 bytes.extend(h);
@@ -355,30 +368,47 @@ mod tests {
             let f = dir.join("chunk");
             std::fs::write(&f, &bytes).unwrap();
             let file = File::open(&f).unwrap();
-            check_column_chunk(&file, bytes.len() as u64, 0, bytes.len() as i64, bits)
+            check_column_chunk(&file, bytes.len() as u64, 0, bytes.len() as i64, physical)
         };
         // A dictionary of 100 doubles in 800 bytes, then a data page: fine.
         let ok = [
             (header(2, 800, 120, Some(100)), 120),
             (header(0, 5000, 300, None), 300),
         ];
-        assert_eq!(check(&ok, 64), Ok(()));
+        assert_eq!(check(&ok, Physical::DOUBLE), Ok(()));
         // 101 doubles do not fit in 800 bytes.
-        let e = check(&[(header(2, 800, 120, Some(101)), 120)], 64).unwrap_err();
+        let e = check(&[(header(2, 800, 120, Some(101)), 120)], Physical::DOUBLE).unwrap_err();
         assert!(e.contains("dictionary") && e.contains("101"), "{e}");
+        // Four bytes per 32-bit value (and per byte array's length).
+        assert_eq!(
+            check(&[(header(2, 400, 120, Some(100)), 120)], Physical::INT32),
+            Ok(())
+        );
+        assert!(check(
+            &[(header(2, 400, 120, Some(101)), 120)],
+            Physical::BYTE_ARRAY
+        )
+        .is_err());
         // 1.36 GB from 300 bytes.
-        let e = check(&[(header(0, 1_360_000_000, 300, None), 300)], 64).unwrap_err();
+        let e = check(
+            &[(header(0, 1_360_000_000, 300, None), 300)],
+            Physical::DOUBLE,
+        )
+        .unwrap_err();
         assert!(e.contains("1360000000"), "{e}");
         // 100 MB from 20 kB (an expansion of 5000) is believed.
         assert_eq!(
-            check(&[(header(0, 100_000_000, 20_000, None), 20_000)], 64),
+            check(
+                &[(header(0, 100_000_000, 20_000, None), 20_000)],
+                Physical::DOUBLE
+            ),
             Ok(())
         );
         // A page running past the chunk's end.
-        let e = check(&[(header(0, 10, 10, None), 5)], 64).unwrap_err();
+        let e = check(&[(header(0, 10, 10, None), 5)], Physical::DOUBLE).unwrap_err();
         assert!(e.contains("runs past") || e.contains("page header"), "{e}");
         // Negative sizes.
-        assert!(check(&[(header(0, -1, 0, None), 0)], 64).is_err());
+        assert!(check(&[(header(0, -1, 0, None), 0)], Physical::DOUBLE).is_err());
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
