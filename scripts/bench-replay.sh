@@ -20,16 +20,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 runs="${1:-5}"
-dir="${BENCH_DIR:-/tmp/gravity-ft-bench}"
-mkdir -p "$dir"
-cargo build --release -q -p gravity-ft-cli --no-default-features
-bin="${CARGO_TARGET_DIR:-target}/release/gravity-ft"
-for s in 60 300 600; do
-  f="$dir/obs$s.fits"
-  [ -f "$f" ] || "$bin" simulate observation --preset at-good --duration "$s" --seed 1 \
-    --instrument-seed 1 -q -o "$f"
-  cat "$f" > /dev/null
-done
+. scripts/bench-inputs.sh
+cat "$dir"/obs60.fits "$dir"/obs300.fits "$dir"/obs600.fits > /dev/null
 
 # One replay of obs$1.fits by binary $2, its "wall user sys peak_rss_kB" line appended to $3.
 once() {

@@ -23,16 +23,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 runs="${1:-5}"
-dir="${BENCH_DIR:-/tmp/gravity-ft-bench}"
-mkdir -p "$dir"
 command -v /usr/bin/time >/dev/null || { echo "needs GNU time (apt-get install time)" >&2; exit 1; }
-cargo build --release -q -p gravity-ft-cli --no-default-features
-bin="${CARGO_TARGET_DIR:-target}/release/gravity-ft"
-for s in 60 300 600; do
-  f="$dir/obs$s.fits"
-  [ -f "$f" ] || "$bin" simulate observation --preset at-good --duration "$s" --seed 1 \
-    --instrument-seed 1 -q -o "$f"
-done
+. scripts/bench-inputs.sh
 
 echo "Core::step (cargo bench --bench core_step -- core_step/combined_6ch):"
 cargo bench -q --bench core_step -- --quiet core_step/combined_6ch > "$dir/criterion.log" 2>&1 \
