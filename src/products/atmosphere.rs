@@ -168,7 +168,7 @@ pub fn run(job: &AtmosphereJob, note: &mut dyn FnMut(&str)) -> Result<Summary> {
     if !job.force && table_path.exists() {
         bail!("{} exists; use --force to overwrite", table_path.display());
     }
-    let (table, identity) = if is_recording(&job.input) {
+    let (table, identity, input_catg) = if is_recording(&job.input) {
         recording_pol(job, note)?
     } else {
         // A table of ours (replay's pol.parquet) says what exposure it is of: the model
@@ -177,6 +177,7 @@ pub fn run(job: &AtmosphereJob, note: &mut dyn FnMut(&str)) -> Result<Summary> {
         (
             read_baseline_table(&job.input, job.lambda0_um)?,
             TableIdentity::of_metadata(&metadata),
+            super::provenance::TABLE_CATG.to_string(),
         )
     };
     let cfg = AtmosphereFitConfig {
@@ -201,7 +202,7 @@ pub fn run(job: &AtmosphereJob, note: &mut dyn FnMut(&str)) -> Result<Summary> {
     let opt =
         |v: Option<f64>, absent: &str| v.map_or_else(|| absent.to_string(), |x| x.to_string());
     let mut prov = Provenance::new("fit-atmosphere", &job.command_line)
-        .with_raw(&job.input, job.exposure, None)
+        .with_raw(&job.input, job.exposure, &input_catg)
         .with_param(
             "method",
             match job.method {
@@ -221,9 +222,9 @@ pub fn run(job: &AtmosphereJob, note: &mut dyn FnMut(&str)) -> Result<Summary> {
         .with_param("lambda0-um", job.lambda0_um);
     if is_recording(&job.input) {
         for (path, catg) in [
-            (job.p2vm.as_ref(), Some("P2VM")),
-            (job.piezo.as_ref(), Some("PIEZO_FIT")),
-            (job.dark.as_ref(), None),
+            (job.p2vm.as_ref(), "P2VM"),
+            (job.piezo.as_ref(), "PIEZO_FIT"),
+            (job.dark.as_ref(), super::provenance::DARK_CATG),
         ] {
             if let Some(path) = path {
                 prov = prov.with_cal(path, catg);
@@ -421,7 +422,7 @@ fn is_recording(path: &Path) -> bool {
 fn recording_pol(
     job: &AtmosphereJob,
     note: &mut dyn FnMut(&str),
-) -> Result<(crate::io::table::BaselineTable, TableIdentity)> {
+) -> Result<(crate::io::table::BaselineTable, TableIdentity, String)> {
     use crate::geometry::N_BASE;
     use crate::replay::{run, DitRecord, ReplayObserver, ReplaySetup};
     let (Some(p2vm), Some(piezo)) = (&job.p2vm, &job.piezo) else {
@@ -451,6 +452,7 @@ fn recording_pol(
     for n in &setup.notes {
         note(n);
     }
+    let catg = super::provenance::raw_catg(rec.header());
     let identity = TableIdentity::of_recording(
         rec.as_ref(),
         &crate::io::ExposureSource {
@@ -511,5 +513,6 @@ fn recording_pol(
             from_um: false,
         },
         identity,
+        catg,
     ))
 }

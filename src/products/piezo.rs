@@ -366,9 +366,12 @@ pub fn run(job: &PiezoJob) -> Result<Summary> {
         }
     }
     // ESO's tags of the raw files (`PIEZOTF_RAW`, as `gravity_piezo` takes them).
-    let raw_catg = header.dpr_type().map(|t| format!("{}_RAW", t.as_str()));
     let mut prov = Provenance::new("identify-piezo", &job.command_line)
-        .with_raw(&job.file, job.exposure, raw_catg.as_deref())
+        .with_raw(
+            &job.file,
+            job.exposure,
+            &super::provenance::raw_catg(&header),
+        )
         .with_param("order", job.order)
         .with_param("highpass", job.highpass)
         .with_param("lambda0-um", job.lambda0_um)
@@ -380,7 +383,7 @@ pub fn run(job: &PiezoJob) -> Result<Summary> {
         .with_param("bode-step", job.bode_step)
         .with_param("from-pixels", job.from_pixels);
     if let (Some(p), true) = (&job.p2vm, job.from_pixels) {
-        prov = prov.with_cal(p, Some("P2VM"));
+        prov = prov.with_cal(p, "P2VM");
     }
     prov.apply(&mut ph, "PIEZO_FIT")?;
     if let Some(h) = header.piezo_taps() {

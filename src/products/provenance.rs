@@ -7,12 +7,14 @@
 //! - `DATE` (UTC, when the file was written), `ESO PRO CATG` (the caller's), `ESO PRO TYPE =
 //!   'REDUCED'`;
 //! - `ESO PRO REC1 ID` (the subcommand: `calibrate`, `identify-piezo`, `fit-atmosphere`,
-//!   `replay`), `ESO PRO REC1 DRS ID = 'gravity-ft/<version>'`, `GRAVITY-FT VERSION`;
+//!   `replay`), `ESO PRO REC1 DRS ID` and `PIPE ID = 'gravity-ft/<version>'`, `GRAVITY-FT
+//!   VERSION`;
 //! - `GRAVITY-FT CMDLINE`: the command line, shell-quoted (a long string continued on `CONTINUE`
 //!   cards, which `io::fits` writes and reads);
 //! - per input, `ESO PRO REC1 RAWn NAME` (raw exposures) or `ESO PRO REC1 CALn NAME`
 //!   (calibrations) with the file's name without its folder, as ESO writes it; `RAWn CATG` /
-//!   `CALn CATG` where the role is known (ESO's `P2VM_RAW`, ..., our products' categories);
+//!   `CALn CATG` for every input (ESO's raw tags, [`raw_catg`], our products' categories, and
+//!   [`DARK_CATG`]… for the rest: PMOIRED reads them all, with `PIPE ID`);
 //!   `GRAVITY-FT RAWn EXPOSURE` / `CALn EXPOSURE` for an exposure of a night log (0-based, as
 //!   `--exposure`); `GRAVITY-FT RAWn BLAKE3` / `CALn BLAKE3`: the BLAKE3 of the file (about
 //!   5 GB/s, each file read once however many of its exposures are inputs).
@@ -44,7 +46,7 @@ pub struct ProvenanceInput {
     /// The exposure of a night log.
     pub exposure: Option<usize>,
     /// Its category (`P2VM_RAW`, `PIEZO_FIT`, ...), when known.
-    pub catg: Option<String>,
+    pub catg: String,
 }
 
 /// What a product was made by and from.
@@ -82,21 +84,21 @@ impl Provenance {
     }
 
     /// Add a raw exposure.
-    pub fn with_raw(mut self, path: &Path, exposure: Option<usize>, catg: Option<&str>) -> Self {
+    pub fn with_raw(mut self, path: &Path, exposure: Option<usize>, catg: &str) -> Self {
         self.raw.push(ProvenanceInput {
             path: path.to_path_buf(),
             exposure,
-            catg: catg.map(str::to_string),
+            catg: catg.to_string(),
         });
         self
     }
 
     /// Add a calibration.
-    pub fn with_cal(mut self, path: &Path, catg: Option<&str>) -> Self {
+    pub fn with_cal(mut self, path: &Path, catg: &str) -> Self {
         self.cal.push(ProvenanceInput {
             path: path.to_path_buf(),
             exposure: None,
-            catg: catg.map(str::to_string),
+            catg: catg.to_string(),
         });
         self
     }
@@ -121,6 +123,11 @@ impl Provenance {
         header.set("ESO PRO TYPE", s("REDUCED"), "Product type");
         header.set("ESO PRO REC1 ID", s(&self.recipe), "gravity-ft subcommand");
         header.set("ESO PRO REC1 DRS ID", s(DRS_ID), "Software and version");
+        header.set(
+            "ESO PRO REC1 PIPE ID",
+            s(DRS_ID),
+            "Pipeline (unique) identifier",
+        );
         header.set(
             "GRAVITY-FT VERSION",
             s(env!("CARGO_PKG_VERSION")),
@@ -157,13 +164,11 @@ impl Provenance {
                     s(&name),
                     "File name of the input",
                 );
-                if let Some(c) = &input.catg {
-                    header.set(
-                        &format!("ESO PRO REC1 {kind}{n} CATG"),
-                        s(c),
-                        "Category of the input",
-                    );
-                }
+                header.set(
+                    &format!("ESO PRO REC1 {kind}{n} CATG"),
+                    s(&input.catg),
+                    "Category of the input",
+                );
                 if let Some(k) = input.exposure {
                     header.set(
                         &format!("GRAVITY-FT {kind}{n} EXPOSURE"),
@@ -219,10 +224,43 @@ pub fn calibration_provenance(
             Role::Pair(..) => "P2VM_RAW",
             Role::Wave => "WAVE_RAW",
         };
-        p = p.with_raw(&src.path, src.exposure, Some(catg));
+        p = p.with_raw(&src.path, src.exposure, catg);
     }
     p
 }
+
+/// ESO's tag of a raw exposure, from its `ESO DPR TYPE` and `ESO DPR CATG`, as the GRAVITY
+/// pipeline's recipes take them: an observation `SINGLE_SCI_VIS`, `SINGLE_CAL_VIS` (DPR CATG
+/// CALIB) or `DUAL_…` (DPR TYPE `OBJECT,DUAL`), a sky `SINGLE_SKY_RAW` or `DUAL_SKY_RAW`, the
+/// calibrations `DARK_RAW`, `FLAT_RAW`, `P2VM_RAW`, `WAVE_RAW`, `PIEZOTF_RAW`, `VLTITF_RAW`;
+/// `RAW` when the header has no DPR TYPE this reads.
+pub fn raw_catg(header: &Header) -> String {
+    use crate::io::DprType;
+    let mode = match header.string("ESO DPR TYPE") {
+        Some(t) if t.to_ascii_uppercase().contains("DUAL") => "DUAL",
+        _ => "SINGLE",
+    };
+    let calib = header
+        .string("ESO DPR CATG")
+        .is_some_and(|c| c.trim().eq_ignore_ascii_case("CALIB"));
+    match header.dpr_type() {
+        Some(DprType::Object) if calib => format!("{mode}_CAL_VIS"),
+        Some(DprType::Object) => format!("{mode}_SCI_VIS"),
+        Some(DprType::Sky) => format!("{mode}_SKY_RAW"),
+        Some(t) => format!("{}_RAW", t.as_str()),
+        None => "RAW".into(),
+    }
+}
+
+/// Categories of inputs that are not ESO's: a dark given to a replay (a raw DARK or a dark
+/// map), the truth file of `--initial-state`, a `--config` file, a table fit-atmosphere reads.
+pub const DARK_CATG: &str = "DARK";
+/// See [`DARK_CATG`].
+pub const TRUTH_CATG: &str = "GRAVITY_FT_TRUTH";
+/// See [`DARK_CATG`].
+pub const CONFIG_CATG: &str = "GRAVITY_FT_CONFIG";
+/// See [`DARK_CATG`].
+pub const TABLE_CATG: &str = "GRAVITY_FT_POL_TABLE";
 
 /// A `--gain` parameter's value: the number given, else `header` (`ESO INS DET3 GAIN`).
 pub fn gain_param(gain: Option<f64>) -> String {
@@ -306,21 +344,48 @@ mod tests {
     }
 
     #[test]
+    fn raw_exposures_are_tagged_as_esos_recipes_take_them() {
+        let tag = |dpr_type: Option<&str>, dpr_catg: Option<&str>| {
+            let mut h = Header::default();
+            if let Some(t) = dpr_type {
+                h.set("ESO DPR TYPE", KeyValue::Str(t.into()), "");
+            }
+            if let Some(c) = dpr_catg {
+                h.set("ESO DPR CATG", KeyValue::Str(c.into()), "");
+            }
+            raw_catg(&h)
+        };
+        assert_eq!(
+            tag(Some("OBJECT,SINGLE"), Some("SCIENCE")),
+            "SINGLE_SCI_VIS"
+        );
+        assert_eq!(tag(Some("OBJECT,SINGLE"), Some("CALIB")), "SINGLE_CAL_VIS");
+        assert_eq!(tag(Some("OBJECT,DUAL"), Some("SCIENCE")), "DUAL_SCI_VIS");
+        assert_eq!(tag(Some("SKY,SINGLE"), None), "SINGLE_SKY_RAW");
+        assert_eq!(tag(Some("PIEZOTF"), Some("CALIB")), "PIEZOTF_RAW");
+        assert_eq!(tag(Some("DARK"), None), "DARK_RAW");
+        assert_eq!(tag(None, None), "RAW");
+    }
+
+    #[test]
     fn keywords_name_inputs_without_their_folders() {
         let dir = std::env::temp_dir().join(format!("gft-prov-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let f = dir.join("night.mcap");
         std::fs::write(&f, b"abc").unwrap();
         let p = Provenance::new("calibrate", &["gravity-ft".into(), "calibrate".into()])
-            .with_raw(&f, Some(3), Some("DARK_RAW"))
-            .with_raw(&f, Some(4), None)
-            .with_cal(&f, Some("P2VM"))
+            .with_raw(&f, Some(3), "DARK_RAW")
+            .with_raw(&f, Some(4), "FLAT_RAW")
+            .with_cal(&f, "P2VM")
             .with_param("wave-sign", "auto");
         let mut h = Header::default();
         p.apply(&mut h, "P2VM").unwrap();
         assert_eq!(h.string("ESO PRO REC1 RAW1 NAME"), Some("night.mcap"));
         assert_eq!(h.string("ESO PRO REC1 RAW1 CATG"), Some("DARK_RAW"));
-        assert_eq!(h.string("ESO PRO REC1 RAW2 CATG"), None);
+        // Every input has its category (PMOIRED reads every RAWn/CALn CATG).
+        assert_eq!(h.string("ESO PRO REC1 RAW2 CATG"), Some("FLAT_RAW"));
+        assert_eq!(h.string("ESO PRO REC1 CAL1 CATG"), Some("P2VM"));
+        assert_eq!(h.string("ESO PRO REC1 PIPE ID"), Some(DRS_ID));
         assert_eq!(h.string("ESO PRO REC1 CAL1 NAME"), Some("night.mcap"));
         assert_eq!(h.string("ESO PRO REC1 ID"), Some("calibrate"));
         assert_eq!(h.string("ESO PRO REC1 PARAM1 NAME"), Some("wave-sign"));

@@ -529,7 +529,8 @@ fn random_walk_variances(
 pub const VIS_CATG: &str = "GRAVITY_FT_VIS";
 
 /// The provenance of `vis.oifits`: the recording (`RAW1`) and the calibrations (`CALn`: P2VM, piezo, AR model, dark, initial state, configuration).
-fn vis_provenance(job: &ReplayJob) -> Provenance {
+fn vis_provenance(job: &ReplayJob, recording: &crate::io::Header) -> Provenance {
+    use super::provenance::{raw_catg, CONFIG_CATG, DARK_CATG, TRUTH_CATG};
     let controller = match job.controller {
         None => "none",
         Some(RerunController::Default) => "default",
@@ -537,7 +538,7 @@ fn vis_provenance(job: &ReplayJob) -> Provenance {
         Some(RerunController::TimeVaryingKalman) => "time-varying-kalman",
     };
     let mut p = Provenance::new("replay", &job.command_line)
-        .with_raw(&job.recording, job.exposure, None)
+        .with_raw(&job.recording, job.exposure, &raw_catg(recording))
         .with_param("gain", super::provenance::gain_param(job.gain))
         .with_param("nperseg", job.nperseg)
         .with_param("controller", controller)
@@ -546,12 +547,12 @@ fn vis_provenance(job: &ReplayJob) -> Provenance {
         .with_param("format", job.format.extension())
         .with_param("p2vm-max-age-days", job.p2vm_max_age_days);
     for (path, catg) in [
-        (Some(&job.p2vm), Some("P2VM")),
-        (Some(&job.piezo), Some("PIEZO_FIT")),
-        (job.ar.as_ref(), Some("AR_FIT")),
-        (job.dark.as_ref(), None),
-        (job.initial_state.as_ref(), None),
-        (job.config.as_ref(), None),
+        (Some(&job.p2vm), "P2VM"),
+        (Some(&job.piezo), "PIEZO_FIT"),
+        (job.ar.as_ref(), "AR_FIT"),
+        (job.dark.as_ref(), DARK_CATG),
+        (job.initial_state.as_ref(), TRUTH_CATG),
+        (job.config.as_ref(), CONFIG_CATG),
     ] {
         if let Some(path) = path {
             p = p.with_cal(path, catg);
@@ -628,7 +629,7 @@ pub fn run(job: &ReplayJob, progress: &mut dyn FnMut(usize, usize)) -> Result<Su
         keep_for_rerun: job.controller.is_some(),
         vis_keywords,
         // Applied when the OIFITS is written, with the checksums taken during the replay.
-        vis_provenance: vis_provenance(job),
+        vis_provenance: vis_provenance(job, rec.header()),
         tables: job.tables,
         identity: TableIdentity::of_recording(
             rec.as_ref(),

@@ -64,6 +64,11 @@ def main():
     import pmoired
 
     oi = pmoired.OI(calibrated, insname="GRAVITY_FT", verbose=False)
+    # PMOIRED keeps the ESO recipe parameters of what it loads; a header it cannot read them
+    # from (a RAWn/CALn without CATG, no PIPE ID) only prints a warning, so ask directly.
+    recipes = pmoired.oifits.getESOPipelineParams(fits.getheader(sci), verbose=False)
+    assert recipes, "PMOIRED finds no ESO recipe parameters"
+    assert all(any("(" in f for f in r["files"]) for r in recipes.values()), recipes
     oi.setupFit({"obs": ["V2", "T3PHI"]})
     # A start away from the truth (6 mas at PA 30°, f = 0.6 for the `binary` preset).
     guess = {"*,ud": 0.0, "c,f": 0.4, "c,x": 1.5, "c,y": 3.0, "c,ud": 0.0}
