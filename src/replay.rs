@@ -206,6 +206,13 @@ impl DitBatch {
         let n = self.dits.len().max(1);
         let (nc, nf) = (self.coherent.len() / n, self.channel.len() / n);
         self.dits.iter().enumerate().map(move |(i, d)| {
+            // Written by the replay's core: a later DIT's lines asked for now (see `run`).
+            let k = i + PREFETCH_DITS;
+            if let Some(later) = self.dits.get(k) {
+                prefetch(std::slice::from_ref(later));
+                prefetch(self.coherent.get(k * nc..(k + 1) * nc).unwrap_or_default());
+                prefetch(self.channel.get(k * nf..(k + 1) * nf).unwrap_or_default());
+            }
             d.record(
                 &self.coherent[i * nc..(i + 1) * nc],
                 &self.channel[i * nf..(i + 1) * nf],
@@ -617,6 +624,16 @@ pub fn run(
                 )));
             }
             for i in 0..count {
+                // The block was written by the reader's core: ask for a later DIT's lines
+                // now, so that they have arrived when that DIT is taken (measured: the
+                // controller otherwise waits on them, a third of its time).
+                if i + PREFETCH_DITS < count {
+                    let k = i + PREFETCH_DITS;
+                    prefetch(std::slice::from_ref(&got.estimates[k]));
+                    prefetch(std::slice::from_ref(&got.rows[k]));
+                    prefetch(&got.coherent[k * nc..(k + 1) * nc]);
+                    prefetch(&got.channel[k * nf..(k + 1) * nf]);
+                }
                 let index = start + i;
                 let time_us = got.frames.time_us[i];
                 let tm = controller.control(time_us as f64 * 1e-6, &got.estimates[i]);
@@ -723,6 +740,27 @@ pub fn run(
     stats.pol_missing = pol.missing();
     stats.set_point = set_point.counts();
     Ok(stats)
+}
+
+/// How many DITs ahead of the one taken [`run`] asks for a handed-over block's lines.
+const PREFETCH_DITS: usize = 4;
+
+/// Asks the processor to bring every cache line of `values` into its caches (a hint: nothing
+/// is read, and nothing happens on processors without the instruction).
+#[inline(always)]
+pub(crate) fn prefetch<T>(values: &[T]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        let first = values.as_ptr().cast::<i8>();
+        for offset in (0..std::mem::size_of_val(values)).step_by(64) {
+            // SAFETY: SSE is part of every x86-64 processor, and a prefetch neither reads
+            // nor faults, whatever the address (these are inside `values`).
+            unsafe { _mm_prefetch::<_MM_HINT_T0>(first.wrapping_add(offset)) };
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = values;
 }
 
 /// DITs handed to the observer thread at a time: large enough that the channel costs nothing
