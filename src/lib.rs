@@ -29,6 +29,7 @@ pub mod ident;
 pub mod instrument;
 pub mod io;
 pub mod plot;
+pub mod prefetch;
 #[cfg(feature = "products")]
 pub mod products;
 pub mod replay;

@@ -35,6 +35,7 @@ use crate::config::CoreConfig;
 use crate::geometry::{pistons_to_opd, N_BASE, N_TEL};
 use crate::instrument::Instrument;
 use crate::io::recording::{decode_steps, FrameBlock, IoError, Opdc, Recording};
+use crate::prefetch::prefetch;
 use crate::rt::estimators::{is_left_out, Estimates, Estimator};
 use crate::rt::{Core, CoreError, CoreState, Telemetry, TrackState};
 use num_complex::Complex64;
@@ -744,24 +745,6 @@ pub fn run(
 
 /// How many DITs ahead of the one taken [`run`] asks for a handed-over block's lines.
 const PREFETCH_DITS: usize = 4;
-
-/// Asks the processor to bring every cache line of `values` into its caches (a hint: nothing
-/// is read, and nothing happens on processors without the instruction).
-#[inline(always)]
-pub(crate) fn prefetch<T>(values: &[T]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-        let first = values.as_ptr().cast::<i8>();
-        for offset in (0..std::mem::size_of_val(values)).step_by(64) {
-            // SAFETY: SSE is part of every x86-64 processor, and a prefetch neither reads
-            // nor faults, whatever the address (these are inside `values`).
-            unsafe { _mm_prefetch::<_MM_HINT_T0>(first.wrapping_add(offset)) };
-        }
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = values;
-}
 
 /// DITs handed to the observer thread at a time: large enough that the channel costs nothing
 /// per DIT, small enough (≈ 0.7 MB) to stay in cache.

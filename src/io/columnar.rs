@@ -1269,6 +1269,11 @@ mod parquet {
                     let m = TILE_ROWS.min(done + take - tile_start);
                     let tile_64 = &doubles[tile_start * w64..][..m * w64];
                     let tile_32 = &singles[tile_start * w32..][..m * w32];
+                    // The rows come from the thread that built them: the next tile's lines
+                    // are asked for while this one is transposed.
+                    let next = (tile_start + m)..(tile_start + m + TILE_ROWS).min(n);
+                    crate::prefetch::prefetch(&doubles[next.start * w64..next.end * w64]);
+                    crate::prefetch::prefetch(&singles[next.start * w32..next.end * w32]);
                     // Rows by `chunks_exact`, not the column by `step_by(w)`: the same
                     // values, 15 % faster.
                     for &(single, slot) in &self.place {
