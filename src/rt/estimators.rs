@@ -11,6 +11,8 @@
 //! - Phase variance, Eq. "eq:varPhi", with the 5-DIT coherent average.
 //! - Group delay, Eqs. "eq:psiavg" and "eq:gd", with the 40-DIT average of `Γ' e^{−iΦ}`.
 //! - Closure-phase bispectra of Sect. "sec:cp", averaged over 300 DIT.
+//! - The twenty angles of a DIT (Φ, Ψ, both closure phases) are taken together, lane by lane
+//!   ([`super::angle`]).
 //!
 //! In split polarization the polarizations are extra spectral channels: Φ sums Γ' over both;
 //! the group delay sums the consecutive-channel products within each polarization.
@@ -482,10 +484,6 @@ pub fn estimate(
         }
     }
 
-    for b in 0..N_BASE {
-        est.phi[b] = est.coherent[b].arg();
-    }
-
     // Phase variance (Eq. "eq:varPhi"), 5-DIT coherent average.
     state.coherent_5.push(&est.coherent);
     state.variance_5.push(&sum_var);
@@ -545,7 +543,6 @@ pub fn estimate(
             }
         }
         *phasor = if model.psi_conjugate { acc.conj() } else { acc };
-        est.psi[b] = if est.psi_valid { phasor.arg() } else { 0.0 };
     }
 
     // Closure-phase bispectra (Sect. "sec:cp"), 300-DIT averages.
@@ -559,20 +556,44 @@ pub fn estimate(
     }
     state.bisp_pd_300.push(&bpd);
     state.bisp_gd_300.push(&bgd);
+
+    // The twenty angles at once (`angle`): Φ, Ψ, and the closure phases from Φ and from Ψ.
+    let phasors = est
+        .coherent
+        .iter()
+        .chain(&gd_phasor)
+        .chain(state.bisp_pd_300.sum())
+        .chain(state.bisp_gd_300.sum());
+    let mut re = [0.0; ANGLES];
+    let mut im = [0.0; ANGLES];
+    for (k, z) in phasors.enumerate().take(ANGLES) {
+        (re[k], im[k]) = (z.re, z.im);
+    }
+    let angle = super::angle::atan2_lanes(&im, &re);
+    let (phi, rest) = angle.split_at(N_BASE);
+    let (psi, rest) = rest.split_at(N_BASE);
+    let (theta_pd, theta_gd) = rest.split_at(N_TRI);
+    est.phi.copy_from_slice(phi);
+    for b in 0..N_BASE {
+        est.psi[b] = if est.psi_valid { psi[b] } else { 0.0 };
+    }
     for t in 0..N_TRI {
         est.theta_pd_raw[t] = if state.bisp_pd_300.is_full() {
-            state.bisp_pd_300.sum()[t].arg()
+            theta_pd[t]
         } else {
             f64::NAN
         };
         est.theta_gd_raw[t] = if state.bisp_gd_300.is_full() && est.psi_valid {
-            state.bisp_gd_300.sum()[t].arg()
+            theta_gd[t]
         } else {
             f64::NAN
         };
     }
     est
 }
+
+/// Angles taken per DIT: Φ and Ψ per baseline, the closure phases of Φ and of Ψ per triangle.
+const ANGLES: usize = 2 * N_BASE + 2 * N_TRI;
 
 /// True for the coherent flux of a (baseline, channel) that the estimators left out of a DIT
 /// (`leave_out_unmeasured`: its P2VM rows are 0, so Γ is exactly 0, which measured data never

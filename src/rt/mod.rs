@@ -18,6 +18,7 @@
 //! configured delay (1 s). Rank changes never reset `u'_GD`, `x̂` or `x_P`.
 
 pub mod actuators;
+pub mod angle;
 pub mod estimators;
 pub mod gd;
 pub mod pd;
