@@ -517,8 +517,10 @@ pub fn estimate(
 
     // Group delay (Eqs. "eq:psiavg", "eq:gd").
     for b in 0..N_BASE {
-        // e^{−iΦ} without trigonometry: the conjugate phasor of Σ Γ', normalised.
-        let norm = est.coherent[b].norm();
+        // e^{−iΦ} without trigonometry: the conjugate phasor of Σ Γ', normalised (by the
+        // square root of |Σ Γ'|², not `hypot`, a library call that guards against overflows
+        // fluxes in ADU cannot reach).
+        let norm = est.coherent[b].norm_sqr().sqrt();
         let rot = if norm > 0.0 {
             est.coherent[b].conj() / norm
         } else {
