@@ -395,26 +395,31 @@ pub fn estimate(
             photon[r] = qr.max(0.0);
         };
         if fast {
+            // The pixels gathered first, then the outputs in one pass over arrays, which the
+            // compiler vectorises (the gather, by output, cannot be).
+            let mut raw_sum = [0.0f64; N_OUT];
             match model.nx {
                 1 => {
-                    for (r, &first) in first_pixel.iter().enumerate() {
-                        output(r, 0.0 + pixels[first] as f64);
+                    for (s, &first) in raw_sum.iter_mut().zip(first_pixel) {
+                        *s = 0.0 + pixels[first] as f64;
                     }
                 }
                 2 => {
-                    for (r, &first) in first_pixel.iter().enumerate() {
+                    for (s, &first) in raw_sum.iter_mut().zip(first_pixel) {
                         let (p0, p1) = (pixels[first], pixels[first + 1]);
-                        output(r, (0.0 + p0 as f64) + p1 as f64);
+                        *s = (0.0 + p0 as f64) + p1 as f64;
                     }
                 }
                 nx => {
-                    for (r, &first) in first_pixel.iter().enumerate() {
-                        let sum = pixels[first..first + nx]
+                    for (s, &first) in raw_sum.iter_mut().zip(first_pixel) {
+                        *s = pixels[first..first + nx]
                             .iter()
                             .fold(0.0, |s, &p| s + p as f64);
-                        output(r, sum);
                     }
                 }
+            }
+            for (r, &sum) in raw_sum.iter().enumerate() {
+                output(r, sum);
             }
         } else {
             for r in 0..N_OUT {
