@@ -571,6 +571,7 @@ mod parquet {
 /// columns apart (`write_rows_split`, every other chunk), integers up to 2⁵³ and NaN kept bit
 /// for bit, in both formats; a string column, a cut row or split arrays of different numbers of
 /// rows are refused.
+#[cfg(feature = "parquet")]
 #[test]
 fn row_major_batches_equal_column_batches() {
     use gravity_ft::io::columnar::ColumnKind;
@@ -682,6 +683,7 @@ fn row_major_batches_equal_column_batches() {
 /// The split row-major path with one of its arrays empty: a table of float32 columns only, and
 /// one without any, each across the end of a row group, read back as written (the float32
 /// values bit for bit), in both formats.
+#[cfg(feature = "parquet")]
 #[test]
 fn split_rows_of_a_single_kind() {
     let d = dir("split");
@@ -831,6 +833,7 @@ fn rows_and_batches_mix_in_order() {
     assert_eq!(groups, vec![16384, 3616, 10, 3]);
 }
 
+#[cfg(feature = "parquet")]
 #[test]
 fn a_footer_declaring_more_rows_than_the_file_holds_is_refused() {
     // Found by fuzzing (fuzz/README.md): 2.4 kB whose footer declares 1.6e11 rows; the reader
@@ -852,6 +855,7 @@ fn a_footer_declaring_more_rows_than_the_file_holds_is_refused() {
     );
 }
 
+#[cfg(feature = "parquet")]
 #[test]
 fn page_headers_declaring_impossible_sizes_are_refused() {
     // Found by fuzzing (fuzz/README.md): a dictionary page declaring 5.4e9 values (the
@@ -878,6 +882,7 @@ fn page_headers_declaring_impossible_sizes_are_refused() {
     }
 }
 
+#[cfg(feature = "parquet")]
 #[test]
 fn tables_written_by_pyarrow_pass_the_page_checks() {
     // The page-header reader (`io::parquet_pages`) against another writer's pages: the
