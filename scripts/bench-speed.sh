@@ -11,11 +11,12 @@
 # that both see the same state of the machine) and both are printed, with their ratio.
 #
 # Prints, for the 300 s at-good exposure (272 700 DITs at 909 Hz, in the page cache):
-#   - Core::step (core_step/combined_6ch, criterion's median) in µs and DIT/s;
+#   - Core::step (core_step/combined_6ch, criterion's median) in µs and DIT/s, before and after
+#     the replays (the ratios use the mean of the two);
 #   - replay with every product, and with --tables minimal: median wall clock, DIT/s, and the
 #     ratio of that throughput to Core::step's;
 #   - CPU time (user + sys) per DIT over Core::step's time;
-#   - peak RSS of a 1 min against a 10 min replay;
+#   - peak RSS of a 1 min against a 10 min replay (medians of three);
 #   - batch over a folder of four such exposures (--jobs 2) in DIT/s against what it does to
 #     each standalone (replay, then fit-atmosphere on its POL).
 # The exposures are simulated once into $BENCH_DIR (default /tmp/gravity-ft-bench, shared
@@ -26,12 +27,18 @@ runs="${1:-5}"
 command -v /usr/bin/time >/dev/null || { echo "needs GNU time (apt-get install time)" >&2; exit 1; }
 . scripts/bench-inputs.sh
 
+# Criterion's median of `Core::step` in ns. Measured before and after the replays: the
+# machine's speed drifts by tens of per cent within minutes, and the ratios use the mean of
+# the two (the drift is printed).
+core_step_ns() {
+  cargo bench -q --bench core_step -- --quiet core_step/combined_6ch > "$dir/criterion.log" 2>&1 \
+    || { cat "$dir/criterion.log" >&2; exit 1; }
+  python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['median']['point_estimate'])" \
+    "${CARGO_TARGET_DIR:-target}/criterion/core_step/combined_6ch/new/estimates.json"
+}
 echo "Core::step (cargo bench --bench core_step -- core_step/combined_6ch):"
-cargo bench -q --bench core_step -- --quiet core_step/combined_6ch > "$dir/criterion.log" 2>&1 \
-  || { cat "$dir/criterion.log" >&2; exit 1; }
-est="${CARGO_TARGET_DIR:-target}/criterion/core_step/combined_6ch/new/estimates.json"
-core_ns=$(python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['median']['point_estimate'])" "$est")
-awk -v t="$core_ns" 'BEGIN { printf "  %.3f µs per DIT (%.0f DIT/s)\n", t / 1000, 1e9 / t }'
+core_start=$(core_step_ns)
+awk -v t="$core_start" 'BEGIN { printf "  before the replays: %.3f µs per DIT (%.0f DIT/s)\n", t / 1000, 1e9 / t }'
 
 # One replay of obs$1.fits with extra arguments $3..., its "wall user sys peak_rss_kB" line
 # appended to $2 (by $exe, default this build).
@@ -62,6 +69,11 @@ for _ in $(seq "$runs"); do
   once 300 "$dir/speed.full"
   once 300 "$dir/speed.minimal" --tables minimal
 done
+core_end=$(core_step_ns)
+core_ns=$(awk -v a="$core_start" -v b="$core_end" 'BEGIN { print (a + b) / 2 }')
+awk -v a="$core_start" -v b="$core_end" -v t="$core_ns" 'BEGIN {
+  printf "  after the replays: %.3f µs per DIT (drift %+.1f %%); the ratios below use the mean, %.3f µs\n",
+    b / 1000, 100 * (b / a - 1), t / 1000 }'
 n=272700
 for kind in $kinds; do
   w=$(median_col "$dir/speed.$kind" 1)
@@ -77,12 +89,15 @@ if [ -n "${BASELINE:-}" ]; then
   done
 fi
 
+# Peak RSS: the median of three replays of each length, alternating.
 : > "$dir/speed.60"
 : > "$dir/speed.600"
-once 60 "$dir/speed.60"
-once 600 "$dir/speed.600"
-awk -v a="$(cut -d' ' -f4 "$dir/speed.60")" -v b="$(cut -d' ' -f4 "$dir/speed.600")" \
-  'BEGIN { printf "peak RSS: %d kB (1 min), %d kB (10 min): %+.1f %%\n", a, b, 100 * (b / a - 1) }'
+for _ in 1 2 3; do
+  once 60 "$dir/speed.60"
+  once 600 "$dir/speed.600"
+done
+awk -v a="$(median_col "$dir/speed.60" 4)" -v b="$(median_col "$dir/speed.600" 4)" \
+  'BEGIN { printf "peak RSS (median of 3): %d kB (1 min), %d kB (10 min): %+.1f %%\n", a, b, 100 * (b / a - 1) }'
 
 # A batch over a folder of four 300 s observations, against what it does for each of them
 # standalone: replay (the median above) and fit-atmosphere on its POL. The calibrations are
