@@ -52,9 +52,10 @@
 //! [`crate::analysis::set_point`]'s.
 
 use crate::config::PIEZO_TAPS;
-use crate::geometry::{pistons_to_opd, wrap, N_BASE, N_TEL};
+use crate::geometry::{pistons_to_opd, N_BASE, N_TEL};
 use std::collections::VecDeque;
 use std::f64::consts::{PI, TAU};
+use wide::f64x2;
 
 /// DITs between a DIT's input and its POL ([`PolReconstructor::push`] returns the POL of the
 /// DIT pushed this many DITs earlier): the lookahead of the order decision.
@@ -104,39 +105,47 @@ const VELOCITY_VAR_START: f64 = 0.01;
 /// A constant-velocity Kalman filter of a stretch's continuous phase `u` (rad, rad/DIT): it
 /// predicts where the next DIT's phase lies, drift included, so that the side of π is chosen
 /// against the prediction and a DIT is in reach when prediction and measurement are good to π/3
-/// together. Measurements are weighted by their Var Φ; white acceleration noise.
+/// together. Measurements are weighted by their Var Φ; white acceleration noise. Two
+/// baselines' filters side by side (the lanes of [`Lanes`]); the DIT of the last update, `n`,
+/// is a float (exact below 2⁵³), `−∞` where a baseline has no filter.
 #[derive(Debug, Clone, Copy)]
 struct PhaseTracker {
-    p: f64,
-    v: f64,
-    p00: f64,
-    p01: f64,
-    p11: f64,
-    /// The DIT of the last update.
-    n: usize,
+    p: f64x2,
+    v: f64x2,
+    p00: f64x2,
+    p01: f64x2,
+    p11: f64x2,
+    n: f64x2,
 }
 
 impl PhaseTracker {
-    fn start(u: f64, var: f64, n: usize) -> Self {
+    #[inline(always)]
+    fn start(u: f64x2, var: f64x2, n: f64x2) -> Self {
         PhaseTracker {
             p: u,
-            v: 0.0,
+            v: f64x2::ZERO,
             p00: var,
-            p01: 0.0,
-            p11: VELOCITY_VAR_START,
+            p01: f64x2::ZERO,
+            p11: f64x2::splat(VELOCITY_VAR_START),
             n,
         }
     }
 
     /// The state propagated to DIT `m` (≥ the last update), with acceleration noise `qa`.
-    fn predict(&self, m: usize, qa: f64) -> PhaseTracker {
-        let k = (m - self.n) as f64;
+    #[inline(always)]
+    fn predict(&self, m: f64x2, qa: f64x2) -> PhaseTracker {
+        let k = m - self.n;
         let qk = qa * k;
+        let (two, half, third) = (
+            f64x2::splat(2.0),
+            f64x2::splat(0.5),
+            f64x2::splat(1.0 / 3.0),
+        );
         PhaseTracker {
             p: self.p + k * self.v,
             v: self.v,
-            p00: self.p00 + k * (2.0 * self.p01 + k * (self.p11 + qk * (1.0 / 3.0))),
-            p01: self.p01 + k * (self.p11 + 0.5 * qk),
+            p00: self.p00 + k * (two * self.p01 + k * (self.p11 + qk * third)),
+            p01: self.p01 + k * (self.p11 + half * qk),
             p11: self.p11 + qk,
             n: m,
         }
@@ -144,19 +153,96 @@ impl PhaseTracker {
 
     /// The prediction `self` updated with a measurement `u`; `inv_s` is the inverse of the
     /// innovation's variance (the prediction's plus the measurement's).
-    fn update(self, u: f64, inv_s: f64) -> PhaseTracker {
+    #[inline(always)]
+    fn update(self, u: f64x2, inv_s: f64x2) -> PhaseTracker {
         let t = self;
+        let one = f64x2::ONE;
         let (kp, kv) = (t.p00 * inv_s, t.p01 * inv_s);
         let e = u - t.p;
         PhaseTracker {
             p: t.p + kp * e,
             v: t.v + kv * e,
-            p00: (1.0 - kp) * t.p00,
-            p01: (1.0 - kp) * t.p01,
+            p00: (one - kp) * t.p00,
+            p01: (one - kp) * t.p01,
             p11: t.p11 - kv * t.p01,
             n: t.n,
         }
     }
+
+    /// `a` where `mask` is set, else `b`, lane by lane.
+    #[inline(always)]
+    fn select(mask: f64x2, a: PhaseTracker, b: PhaseTracker) -> PhaseTracker {
+        PhaseTracker {
+            p: mask.select(a.p, b.p),
+            v: mask.select(a.v, b.v),
+            p00: mask.select(a.p00, b.p00),
+            p01: mask.select(a.p01, b.p01),
+            p11: mask.select(a.p11, b.p11),
+            n: mask.select(a.n, b.n),
+        }
+    }
+}
+
+/// A lane mask's "true": all bits set.
+const TRUE: f64 = f64::from_bits(u64::MAX);
+
+/// The mask of two booleans.
+#[inline(always)]
+fn mask(a: bool, b: bool) -> f64x2 {
+    f64x2::new([if a { TRUE } else { 0.0 }, if b { TRUE } else { 0.0 }])
+}
+
+/// Baselines `2c` and `2c + 1` of `a`.
+#[inline(always)]
+fn load(a: &[f64; N_BASE], c: usize) -> f64x2 {
+    f64x2::new([a[2 * c], a[2 * c + 1]])
+}
+
+#[inline(always)]
+fn store(a: &mut [f64; N_BASE], c: usize, v: f64x2) {
+    let [x, y] = v.to_array();
+    a[2 * c] = x;
+    a[2 * c + 1] = y;
+}
+
+/// [`crate::geometry::wrap`] on two lanes, bit for bit (an angle already in `[−π, π)` is
+/// returned as it is).
+#[inline(always)]
+fn wrap_x2(x: f64x2) -> f64x2 {
+    let (pi, tau) = (f64x2::splat(PI), f64x2::splat(2.0 * PI));
+    let y = x - tau * ((x + pi) / tau).floor();
+    // Rounding can land exactly on π (or just below −π) for inputs near an odd multiple of π.
+    let y = y
+        .simd_ge(pi)
+        .select(y - tau, y.simd_lt(-pi).select(y + tau, y));
+    (x.simd_ge(-pi) & x.simd_lt(pi)).select(x, y)
+}
+
+/// `is_finite` on two lanes, in two instructions: `x − x` is 0 for a finite `x`, NaN otherwise.
+#[inline(always)]
+fn finite(x: f64x2) -> f64x2 {
+    (x - x).simd_eq(f64x2::ZERO)
+}
+
+/// `x + 1` where `mask` is set, else `x`
+/// (a count: `x ≥ 0`, so adding `+0` leaves it as it is).
+#[inline(always)]
+fn count_where(mask: f64x2, x: f64x2) -> f64x2 {
+    x + (mask & f64x2::ONE)
+}
+
+/// `x + y` where `mask` is set, else `x`, bit for bit: `x − (−y)` is `x + y`, and `x − (+0)`
+/// is `x` whatever its sign.
+#[inline(always)]
+fn add_where(mask: f64x2, x: f64x2, y: f64x2) -> f64x2 {
+    x - (mask & -y)
+}
+
+/// `f64::clamp` on two lanes: NaN stays NaN.
+#[inline(always)]
+fn clamp_x2(x: f64x2, lo: f64, hi: f64) -> f64x2 {
+    let c = x.max(f64x2::splat(lo)).min(f64x2::splat(hi));
+    x.is_nan().select(x, c)
 }
 
 /// The actuator models POL needs.
@@ -202,76 +288,6 @@ pub const FLUX_DROP_FRACTION: f64 = 0.25;
 /// Weight of a DIT in the recent mean flux (≈ 100-DIT memory).
 const FLUX_EMA_WEIGHT: f64 = 0.01;
 
-/// One DIT of one baseline in the order ring.
-#[derive(Debug, Clone, Copy)]
-struct Entry {
-    /// Continuous value `u` in its stretch (rad, arbitrary multiple of 2π); NaN outside one.
-    u: f64,
-    /// The stretch's number.
-    stretch: u64,
-    /// Sum and count of the order estimates `a` of the stretch up to this DIT.
-    cum_a: f64,
-    cum_n: u32,
-    /// This DIT's order estimate (NaN: none).
-    a: f64,
-}
-
-/// A stretch whose DITs are still in the ring.
-#[derive(Debug, Clone, Copy)]
-struct Stretch {
-    id: u64,
-    start: usize,
-    last: usize,
-}
-
-/// From DIT `from` on, the DITs of stretch `stretch` have the fringe order `order`.
-#[derive(Debug, Clone, Copy)]
-struct OrderFrom {
-    stretch: u64,
-    from: usize,
-    order: f64,
-}
-
-/// Per-baseline state of the reconstruction.
-#[derive(Debug, Clone)]
-struct BaselineOrder {
-    /// The open stretch's phase tracker.
-    tracker: Option<PhaseTracker>,
-    /// The first DIT at which the order may be checked again.
-    next_check: usize,
-    /// Variance of one order estimate about the order (fringes²), from their scatter; before
-    /// any is measured, from the S/N of the first estimate's DIT.
-    estimate_var: Option<f64>,
-    /// Its acceleration noise (rad² per DIT³), adapted to the innovations.
-    accel_var: f64,
-    /// The open stretch's running order sums.
-    cum_a: f64,
-    cum_n: u32,
-    /// Stretches numbered from 1 (0: none yet).
-    next_id: u64,
-    /// The last `gd_window` total phases `u + M·act + Ref_Φ` of the open stretch (NaN for its
-    /// DITs without `u`), the sum and count of the finite ones, and the DITs of the stretch it
-    /// spans (up to `gd_window`).
-    window: Vec<f64>,
-    window_sum: f64,
-    window_count: usize,
-    window_span: usize,
-    /// The slot of `window` the next DIT takes.
-    window_pos: usize,
-    ring: Vec<Entry>,
-    stretches: VecDeque<Stretch>,
-    /// The orders decided on the input side, in DIT order; the output side takes the one in
-    /// force at its DIT (so a correction reaches back to the slip for the DITs not yet out).
-    orders: VecDeque<OrderFrom>,
-    /// The output side: the stretch of the last output DIT and the order in use there (fringes).
-    out_stretch: u64,
-    out_order: Option<f64>,
-    anchored_once: bool,
-    reanchors: u32,
-    order_changes: u32,
-    missing: PolMissing,
-}
-
 /// DITs without a POL on one baseline, by cause (`unusable` and `out_of_reach` are counted as
 /// the DITs come in, `unanchored` as they go out: the totals are whole after the last output).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
@@ -286,96 +302,415 @@ pub struct PolMissing {
     pub unanchored: u64,
 }
 
-impl BaselineOrder {
-    /// DIT `n`'s place in the ring.
-    fn slot(&self, n: usize) -> usize {
-        // The ring's length is a power of two.
-        n & (self.ring.len() - 1)
-    }
+/// The input side's state that every DIT touches, one lane per baseline (the order of
+/// [`crate::geometry::BASELINES`]), so that the six baselines' arithmetic runs in the vector
+/// lanes of [`step_lanes`]. The integers in it (DIT indices, counts, stretch numbers) are
+/// floats, exact below 2⁵³.
+#[derive(Debug, Clone)]
+struct Lanes {
+    /// The open stretch's phase tracker ([`PhaseTracker`]'s fields); `t_n = −∞`: none.
+    t_p: [f64; N_BASE],
+    t_v: [f64; N_BASE],
+    t_p00: [f64; N_BASE],
+    t_p01: [f64; N_BASE],
+    t_p11: [f64; N_BASE],
+    t_n: [f64; N_BASE],
+    /// The tracker's acceleration noise (rad² per DIT³), adapted to the innovations.
+    accel_var: [f64; N_BASE],
+    /// Variance of one order estimate about the order (fringes²), from their scatter; before
+    /// any is measured, from the S/N of the first estimate's DIT; NaN before the first estimate.
+    estimate_var: [f64; N_BASE],
+    /// The open stretch's running order sums.
+    cum_a: [f64; N_BASE],
+    cum_n: [f64; N_BASE],
+    /// Sum and count of the finite total phases `u + M·act + Ref_Φ` in the group-delay window
+    /// ([`PolReconstructor`]'s `window`), and the DITs of the open stretch it spans (up to
+    /// `gd_window`).
+    window_sum: [f64; N_BASE],
+    window_count: [f64; N_BASE],
+    window_span: [f64; N_BASE],
+    /// The most recent stretch: its number (0: none yet), its first DIT and its last DIT with a
+    /// `u` (the [`Stretch`] in `stretches` has the last one only once it is closed).
+    open_id: [f64; N_BASE],
+    open_start: [f64; N_BASE],
+    open_last: [f64; N_BASE],
+    /// The number of the next stretch (from 1).
+    next_id: [f64; N_BASE],
+    /// [`PolMissing`]'s `unusable` and `out_of_reach`.
+    unusable: [f64; N_BASE],
+    out_of_reach: [f64; N_BASE],
+}
 
-    /// DIT `n`'s total phase (NaN: none) into the group-delay window of the open stretch.
-    fn push_window(&mut self, total: f64) {
-        let w_len = self.window.len();
-        let slot = self.window_pos;
-        self.window_pos = if slot + 1 == w_len { 0 } else { slot + 1 };
-        if self.window_span == w_len {
-            let old = self.window[slot];
-            if old.is_finite() {
-                self.window_sum -= old;
-                self.window_count -= 1;
-            }
+impl Lanes {
+    fn new() -> Self {
+        Lanes {
+            t_p: [0.0; N_BASE],
+            t_v: [0.0; N_BASE],
+            t_p00: [0.0; N_BASE],
+            t_p01: [0.0; N_BASE],
+            t_p11: [0.0; N_BASE],
+            t_n: [f64::NEG_INFINITY; N_BASE],
+            accel_var: [ACCEL_VAR_START; N_BASE],
+            estimate_var: [f64::NAN; N_BASE],
+            cum_a: [0.0; N_BASE],
+            cum_n: [0.0; N_BASE],
+            window_sum: [0.0; N_BASE],
+            window_count: [0.0; N_BASE],
+            window_span: [0.0; N_BASE],
+            open_id: [0.0; N_BASE],
+            open_start: [0.0; N_BASE],
+            open_last: [0.0; N_BASE],
+            next_id: [1.0; N_BASE],
+            unusable: [0.0; N_BASE],
+            out_of_reach: [0.0; N_BASE],
         }
-        self.window[slot] = total;
-        if total.is_finite() {
-            self.window_sum += total;
-            self.window_count += 1;
-        }
-        self.window_span = (self.window_span + 1).min(w_len);
     }
+}
 
-    /// DIT `n` has no `u`; it keeps the open stretch's order sums, so that sums over the
-    /// stretch may start or end at it.
-    fn mark_missing(&mut self, n: usize) {
-        let i = self.slot(n);
-        self.ring[i] = Entry {
-            u: f64::NAN,
-            stretch: 0,
-            cum_a: self.cum_a,
-            cum_n: self.cum_n,
-            a: f64::NAN,
+/// One DIT of the six baselines in the order ring.
+#[derive(Debug, Clone, Copy)]
+struct Entries {
+    /// Continuous value `u` in its stretch (rad, arbitrary multiple of 2π); NaN outside one.
+    u: [f64; N_BASE],
+    /// The stretch's number (0: none).
+    stretch: [f64; N_BASE],
+    /// Sum and count of the order estimates `a` of the stretch up to this DIT.
+    cum_a: [f64; N_BASE],
+    cum_n: [f64; N_BASE],
+    /// This DIT's order estimate (NaN: none).
+    a: [f64; N_BASE],
+}
+
+impl Entries {
+    const NONE: Entries = Entries {
+        u: [f64::NAN; N_BASE],
+        stretch: [0.0; N_BASE],
+        cum_a: [0.0; N_BASE],
+        cum_n: [0.0; N_BASE],
+        a: [f64::NAN; N_BASE],
+    };
+}
+
+/// What is fixed for one DIT of [`step_lanes`].
+#[derive(Debug, Clone, Copy)]
+struct LaneDit {
+    /// The DIT.
+    n: f64,
+    /// No gap before it and a full piezo history.
+    inputs_ok: bool,
+    snr_threshold: f64,
+    r_factor: f64,
+    gd_window: f64,
+}
+
+/// What DIT `n` did on each baseline, for the decisions taken baseline by baseline.
+#[derive(Debug, Clone, Copy)]
+struct LaneStep {
+    /// It has a `u`.
+    has_u: [bool; N_BASE],
+    /// It opened a stretch; `prev_last`: the last DIT with a `u` of the stretch before.
+    new_stretch: [bool; N_BASE],
+    prev_last: [f64; N_BASE],
+}
+
+/// DIT `n` of the six baselines, the continuity and the order estimate (module documentation),
+/// as the same straight-line arithmetic in every lane, two baselines to a vector: `window` is
+/// the group-delay window's slot this DIT takes, `entry` its slot of the order ring,
+/// `a_window_ago` the order estimates `gd_window` DITs before.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn step_lanes(
+    l: &mut Lanes,
+    window: &mut [f64; N_BASE],
+    entry: &mut Entries,
+    a_window_ago: &[f64; N_BASE],
+    x: &PolInput,
+    actuator_phase: &[f64; N_BASE],
+    dropped: &[bool; N_BASE],
+    dit: LaneDit,
+) -> LaneStep {
+    let splat = f64x2::splat;
+    let (zero, one, nan) = (f64x2::ZERO, f64x2::ONE, splat(f64::NAN));
+    let n = splat(dit.n);
+    let inputs_ok = mask(dit.inputs_ok, dit.inputs_ok);
+    let psi_valid = mask(x.psi_valid, x.psi_valid);
+    let gd_window = splat(dit.gd_window);
+    let bridge = splat(MAX_BRIDGE_DITS as f64);
+    let mut step = LaneStep {
+        has_u: [false; N_BASE],
+        new_stretch: [false; N_BASE],
+        prev_last: l.open_last,
+    };
+    for c in 0..N_BASE / 2 {
+        let w = wrap_x2(load(&x.phi, c) - load(actuator_phase, c) - load(&x.ref_phi, c));
+        // A NaN delay-line position in the history makes `w` NaN: the stretch ends, and the NaN
+        // stays out of the continuity. A flux drop-out measures no fringes: no `u`, but the
+        // stretch goes on when the next good DIT is within reach (a short dip of a faint
+        // beam); a longer one ends it there, as a DIT out of reach does.
+        let usable = inputs_ok & finite(w);
+        let valid = usable & !mask(dropped[2 * c], dropped[2 * c + 1]);
+        let snr = load(&x.snr, c);
+        let good = snr.simd_ge(splat(dit.snr_threshold));
+        let var = load(&x.var_phi, c);
+        let tracker = PhaseTracker {
+            p: load(&l.t_p, c),
+            v: load(&l.t_v, c),
+            p00: load(&l.t_p00, c),
+            p01: load(&l.t_p01, c),
+            p11: load(&l.t_p11, c),
+            n: load(&l.t_n, c),
         };
+        // Where the stretch's tracker expects the phase, and whether DIT n is within reach of
+        // that: 3σ of the prediction and the measurement within π (squared).
+        let since = n - tracker.n;
+        let in_time = since.simd_le(bridge);
+        let accel_var = load(&l.accel_var, c);
+        let pred = tracker.predict(n, accel_var);
+        let s2 = in_time.select(pred.p00 + var, splat(f64::INFINITY));
+        let inv_s2 = one / s2;
+        // The normalised innovation adapts the tracker's acceleration noise (on the wrapped
+        // innovation, in reach or not, so that an estimate too high once cannot keep every
+        // later DIT out of reach); exp(x) to second order (|x| ≤ 0.16: within 7e-4).
+        let e = wrap_x2(w - pred.p);
+        let nis = (e * e * inv_s2).min(splat(9.0));
+        let xa = splat(ACCEL_ADAPT) * (nis - one);
+        let adapted = clamp_x2(
+            accel_var * (one + xa * (one + splat(0.5) * xa)),
+            ACCEL_VAR_MIN,
+            ACCEL_VAR_MAX,
+        );
+        let adapt = valid & good & in_time & finite(nis);
+        store(&mut l.accel_var, c, adapt.select(adapted, accel_var));
+        let reach = in_time
+            & finite(s2)
+            & (splat(BRIDGE_SIGMAS * BRIDGE_SIGMAS) * s2).simd_le(splat(PI * PI));
+        // In reach, the side of π nearest the prediction (ties to even: one instruction with
+        // SSE4.1, and a tie is measure zero); out of reach, a good DIT opens a new stretch and
+        // one below the threshold has no `u`.
+        let u_reach = w + splat(TAU) * ((pred.p - w) * splat(1.0 / TAU)).round_ties_even();
+        let has_u = valid & (reach | good);
+        let new = valid & !reach & good;
+        let u = reach.select(u_reach, w);
+        let next = PhaseTracker::select(
+            reach,
+            pred.update(u_reach, inv_s2),
+            PhaseTracker::start(w, var, n),
+        );
+        let ends = !usable | (!has_u & since.simd_gt(bridge));
+        let kept = PhaseTracker {
+            n: ends.select(splat(f64::NEG_INFINITY), tracker.n),
+            ..tracker
+        };
+        let tracker = PhaseTracker::select(has_u, next, kept);
+        store(&mut l.t_p, c, tracker.p);
+        store(&mut l.t_v, c, tracker.v);
+        store(&mut l.t_p00, c, tracker.p00);
+        store(&mut l.t_p01, c, tracker.p01);
+        store(&mut l.t_p11, c, tracker.p11);
+        store(&mut l.t_n, c, tracker.n);
+        // A new stretch: its sums start empty.
+        let mut cum_a = load(&l.cum_a, c) & !new;
+        let mut cum_n = load(&l.cum_n, c) & !new;
+        let mut sum = load(&l.window_sum, c) & !new;
+        let mut count = load(&l.window_count, c) & !new;
+        let span = load(&l.window_span, c) & !new;
+        let next_id = load(&l.next_id, c);
+        let id = new.select(next_id, load(&l.open_id, c));
+        store(&mut l.open_id, c, id);
+        store(&mut l.next_id, c, count_where(new, next_id));
+        let start = new.select(n, load(&l.open_start, c));
+        store(&mut l.open_start, c, start);
+        let open_last = load(&l.open_last, c);
+        store(&mut l.open_last, c, has_u.select(n, open_last));
+        // The group-delay window: DIT n's total phase (NaN without `u`) in, the oldest out
+        // once the window spans the stretch that far.
+        let total = has_u.select(u + load(actuator_phase, c) + load(&x.ref_phi, c), nan);
+        let old = load(window, c);
+        let drop_old = span.simd_eq(gd_window) & finite(old);
+        sum = sum - (drop_old & old);
+        count = count - (drop_old & one);
+        store(window, c, total);
+        let add = finite(total);
+        sum = add_where(add, sum, total);
+        count = count_where(add, count);
+        let span = (span + one).min(gd_window);
+        // Ψ averages the last `gd_window` DITs: compared with the mean total phase of the same
+        // DITs (a modulation step inside the window moves both alike; the window's DITs
+        // without `u`, at most half of them, are left out of the mean).
+        let psi = load(&x.psi, c);
+        let estimated = has_u
+            & span.simd_eq(gd_window)
+            & (splat(2.0) * count).simd_ge(gd_window)
+            & psi_valid
+            & finite(psi);
+        let mean = sum / count;
+        let a = (splat(dit.r_factor) * psi - mean) / splat(2.0 * PI);
+        cum_a = add_where(estimated, cum_a, a);
+        cum_n = count_where(estimated, cum_n);
+        // The estimates' noise: assumed from the S/N of the first one (an invalid S/N, 0 or
+        // NaN, assumes the largest), then measured on pairs a window apart (independent
+        // windows, Var = 2σ²), so that a slip, which moves the estimates by a whole fringe for
+        // a window only, hardly raises it (the difference is clipped to a fringe).
+        let sigma = splat(ESTIMATE_SIGMA_AT_SNR_1) / snr;
+        let first = finite(sigma).select(sigma * sigma, splat(ESTIMATE_VAR_MAX));
+        let estimate_var = load(&l.estimate_var, c);
+        let estimate_var = (estimated & estimate_var.is_nan()).select(
+            clamp_x2(first, ESTIMATE_VAR_MIN, ESTIMATE_VAR_MAX),
+            estimate_var,
+        );
+        let d = clamp_x2(a - load(a_window_ago, c), -1.0, 1.0);
+        let measured = estimated & n.simd_ge(start + gd_window) & finite(d);
+        let measured_var =
+            estimate_var + splat(ESTIMATE_VAR_WEIGHT) * (splat(0.5) * d * d - estimate_var);
+        store(
+            &mut l.estimate_var,
+            c,
+            measured.select(measured_var, estimate_var),
+        );
+        store(&mut l.cum_a, c, cum_a);
+        store(&mut l.cum_n, c, cum_n);
+        store(&mut l.window_sum, c, sum);
+        store(&mut l.window_count, c, count);
+        store(&mut l.window_span, c, span);
+        store(&mut entry.u, c, has_u.select(u, nan));
+        store(&mut entry.stretch, c, has_u.select(id, zero));
+        store(&mut entry.cum_a, c, cum_a);
+        store(&mut entry.cum_n, c, cum_n);
+        store(&mut entry.a, c, estimated.select(a, nan));
+        let unusable = load(&l.unusable, c);
+        store(&mut l.unusable, c, count_where(!valid, unusable));
+        let out_of_reach = load(&l.out_of_reach, c);
+        store(
+            &mut l.out_of_reach,
+            c,
+            count_where(valid & !has_u, out_of_reach),
+        );
+        let (has_u, new) = (has_u.to_bitmask(), new.to_bitmask());
+        for k in 0..2 {
+            step.has_u[2 * c + k] = has_u & (1 << k) != 0;
+            step.new_stretch[2 * c + k] = new & (1 << k) != 0;
+        }
+    }
+    step
+}
+
+/// A stretch whose DITs are still in the ring (its number a float, as in [`Lanes`]).
+#[derive(Debug, Clone, Copy)]
+struct Stretch {
+    id: f64,
+    start: usize,
+    last: usize,
+}
+
+/// From DIT `from` on, the DITs of stretch `stretch` have the fringe order `order`.
+#[derive(Debug, Clone, Copy)]
+struct OrderFrom {
+    stretch: f64,
+    from: usize,
+    order: f64,
+}
+
+/// One baseline's order estimates: its lane of the order ring and their noise.
+#[derive(Debug, Clone, Copy)]
+struct Estimates<'a> {
+    ring: &'a [Entries],
+    b: usize,
+    /// Variance of one estimate (fringes², NaN: none yet).
+    var: f64,
+    gd_window: usize,
+}
+
+impl Estimates<'_> {
+    /// DIT `n`'s entry of the ring (its length is a power of two).
+    fn at(&self, n: usize) -> &Entries {
+        &self.ring[n & (self.ring.len() - 1)]
     }
 
     /// Sum and count of the order estimates of `stretch` over DITs `lo ..= hi` (in it).
-    fn estimates(&self, stretch: Stretch, lo: usize, hi: usize) -> (f64, u32) {
-        let end = self.ring[self.slot(hi)];
+    fn sum(&self, stretch: Stretch, lo: usize, hi: usize) -> (f64, u32) {
+        let (b, end) = (self.b, self.at(hi));
+        // The counts are whole numbers held as floats.
         if lo > stretch.start {
-            let before = self.ring[self.slot(lo - 1)];
-            (end.cum_a - before.cum_a, end.cum_n - before.cum_n)
+            let before = self.at(lo - 1);
+            (
+                end.cum_a[b] - before.cum_a[b],
+                (end.cum_n[b] - before.cum_n[b]) as u32,
+            )
         } else {
-            (end.cum_a, end.cum_n)
+            (end.cum_a[b], end.cum_n[b] as u32)
         }
     }
 
     /// The standard error (fringes) of the mean of `count` consecutive order estimates: they
     /// are averages over `gd_window` DITs, so `count` of them hold about `count / gd_window`
     /// independent ones (one, when fewer than a window).
-    fn standard_error(&self, count: u32, gd_window: usize) -> f64 {
-        let var = self.estimate_var.unwrap_or(ESTIMATE_VAR_MAX);
-        (var * gd_window as f64 / f64::from(count).max(gd_window as f64)).sqrt()
+    fn standard_error(&self, count: u32) -> f64 {
+        let var = if self.var.is_nan() {
+            ESTIMATE_VAR_MAX
+        } else {
+            self.var
+        };
+        let gd_window = self.gd_window as f64;
+        (var * gd_window / f64::from(count).max(gd_window)).sqrt()
     }
 
     /// The mean of `count` estimates summing to `sum`, when it says which order it is with
     /// confidence: within `0.5 − ANCHOR_SIGMAS·SE` of a whole number.
-    fn confident_order(&self, sum: f64, count: u32, gd_window: usize) -> Option<f64> {
+    fn confident_order(&self, sum: f64, count: u32) -> Option<f64> {
         if count == 0 {
             return None;
         }
         let mean = sum / f64::from(count);
-        let se = self.standard_error(count, gd_window);
+        let se = self.standard_error(count);
         ((mean - mean.round()).abs() + ANCHOR_SIGMAS * se <= 0.5).then(|| mean.round())
     }
+}
 
-    /// The input side's decision at DIT `n` of `stretch` (`estimate`: the order estimate this
-    /// DIT added): its first order as soon as its estimates say it with confidence
-    /// ([`BaselineOrder::confident_order`]), then a correction when the mean of the trailing
+/// Per-baseline state of the reconstruction that is not in [`Lanes`]: the stretches and the
+/// orders decided for them, and the output side.
+#[derive(Debug, Clone)]
+struct BaselineOrder {
+    /// The first DIT at which the order may be checked again.
+    next_check: usize,
+    stretches: VecDeque<Stretch>,
+    /// The orders decided on the input side, in DIT order; the output side takes the one in
+    /// force at its DIT (so a correction reaches back to the slip for the DITs not yet out).
+    orders: VecDeque<OrderFrom>,
+    /// The output side: the stretch of the last output DIT and the order in use there (fringes).
+    out_stretch: f64,
+    out_order: Option<f64>,
+    anchored_once: bool,
+    reanchors: u32,
+    order_changes: u32,
+    /// [`PolMissing`]'s `unanchored`.
+    unanchored: u64,
+}
+
+impl BaselineOrder {
+    fn new() -> Self {
+        BaselineOrder {
+            next_check: 0,
+            stretches: VecDeque::with_capacity(16),
+            orders: VecDeque::with_capacity(16),
+            out_stretch: 0.0,
+            out_order: None,
+            anchored_once: false,
+            reanchors: 0,
+            order_changes: 0,
+            unanchored: 0,
+        }
+    }
+
+    /// The input side's decision at DIT `n` of `stretch` (every [`CHECK_STRIDE`] DITs): its
+    /// first order as soon as its estimates say it with confidence
+    /// ([`Estimates::confident_order`]), then a correction when the mean of the trailing
     /// [`CHECK_DITS`] estimates is further from the order in force than the larger of half a
     /// fringe plus [`ORDER_HYSTERESIS`] and [`CHECK_SIGMAS`] standard errors. A correction takes
     /// effect from the slip: among the DITs not output yet, the one whose step was the largest
     /// in the slip's direction and beyond π/2 (the continuity took the wrong side of π there),
     /// else the first of them. If none of the stretch is out yet, its first order is replaced
     /// instead (a wrong anchoring, not a slip; not counted).
-    fn check_order(&mut self, n: usize, stretch: Stretch, estimate: Option<f64>, gd_window: usize) {
-        if let (Some(a), true) = (estimate, n >= stretch.start + gd_window) {
-            // The estimates' noise from pairs a window apart (independent windows, Var = 2σ²),
-            // so that a slip, which moves the estimates by a whole fringe for a window only,
-            // hardly raises it (the difference is clipped to a fringe).
-            let d = (a - self.ring[self.slot(n - gd_window)].a).clamp(-1.0, 1.0);
-            if d.is_finite() {
-                let v = self.estimate_var.get_or_insert(0.5 * d * d);
-                *v += ESTIMATE_VAR_WEIGHT * (0.5 * d * d - *v);
-            }
-        }
+    fn check_order(&mut self, n: usize, stretch: Stretch, est: Estimates) {
         // The decisions every few DITs: a slip is still placed at its DIT, an anchoring comes
         // a few DITs later, both well within the lookahead.
         if n < self.next_check {
@@ -390,8 +725,8 @@ impl BaselineOrder {
             .filter(|o| o.stretch == stretch.id)
             .copied();
         let Some(current) = current else {
-            let (sum, count) = self.estimates(stretch, stretch.start, n);
-            if let Some(order) = self.confident_order(sum, count, gd_window) {
+            let (sum, count) = est.sum(stretch, stretch.start, n);
+            if let Some(order) = est.confident_order(sum, count) {
                 self.orders.push_back(OrderFrom {
                     stretch: stretch.id,
                     from: stretch.start,
@@ -401,13 +736,12 @@ impl BaselineOrder {
             return;
         };
         let lo = (n + 1).saturating_sub(CHECK_DITS).max(stretch.start);
-        let (sum, count) = self.estimates(stretch, lo, n);
+        let (sum, count) = est.sum(stretch, lo, n);
         if 2 * (count as usize) < CHECK_DITS || n < current.from + CHECK_DITS {
             return;
         }
         let mean = sum / f64::from(count);
-        let threshold =
-            (0.5 + ORDER_HYSTERESIS).max(CHECK_SIGMAS * self.standard_error(count, gd_window));
+        let threshold = (0.5 + ORDER_HYSTERESIS).max(CHECK_SIGMAS * est.standard_error(count));
         if (mean - current.order).abs() <= threshold {
             return;
         }
@@ -427,9 +761,9 @@ impl BaselineOrder {
         // one may sit inside the slip), the largest in the slip's direction and beyond π/2;
         // without such a step, from the first DIT not output yet.
         let (mut slip, mut best) = (first, PI / 2.0);
-        let mut prev = self.ring[self.slot(first - 1)].u;
+        let mut prev = est.at(first - 1).u[est.b];
         for k in first..=n {
-            let u = self.ring[self.slot(k)].u;
+            let u = est.at(k).u[est.b];
             if u.is_nan() {
                 continue;
             }
@@ -444,42 +778,6 @@ impl BaselineOrder {
             from: slip,
             order,
         });
-    }
-
-    fn new(gd_window: usize) -> Self {
-        BaselineOrder {
-            tracker: None,
-            next_check: 0,
-            estimate_var: None,
-            accel_var: ACCEL_VAR_START,
-            cum_a: 0.0,
-            cum_n: 0,
-            next_id: 1,
-            window: vec![0.0; gd_window],
-            window_sum: 0.0,
-            window_count: 0,
-            window_span: 0,
-            window_pos: 0,
-            ring: vec![
-                Entry {
-                    u: f64::NAN,
-                    stretch: 0,
-                    cum_a: 0.0,
-                    cum_n: 0,
-                    a: f64::NAN,
-                };
-                ORDER_RING
-                    .max((POL_LOOKAHEAD + CHECK_DITS + gd_window + 2).next_power_of_two())
-            ],
-            stretches: VecDeque::with_capacity(16),
-            orders: VecDeque::with_capacity(16),
-            out_stretch: 0,
-            out_order: None,
-            anchored_once: false,
-            reanchors: 0,
-            order_changes: 0,
-            missing: PolMissing::default(),
-        }
     }
 }
 
@@ -499,7 +797,17 @@ pub struct PolReconstructor {
     filled: usize,
     /// Recent mean flux per beam (exponential average over DITs not dropped).
     mean_flux: [Option<f64>; N_TEL],
+    lanes: Lanes,
     baselines: Vec<BaselineOrder>,
+    /// The last `gd_window` total phases `u + M·act + Ref_Φ` of each baseline's open stretch
+    /// (NaN for its DITs without `u`; [`Lanes`] says how many of them are in the stretch), and
+    /// the slot the next DIT takes.
+    window: Vec<[f64; N_BASE]>,
+    window_pos: usize,
+    /// The order ring: a DIT's entries stay until its output, the search for a slip looks
+    /// `POL_LOOKAHEAD` back and the estimates' noise a window back. By DIT index modulo its
+    /// length, a power of two.
+    ring: Vec<Entries>,
     /// Actuator phase of the DITs not yet output, by DIT index modulo [`ORDER_RING`].
     actuator_ring: Vec<[f64; N_BASE]>,
     /// DITs pushed, and output.
@@ -531,6 +839,7 @@ impl PolReconstructor {
     ) -> Self {
         let n = model.dl_delay + 1;
         let gd_window = gd_window.max(1);
+        let ring = ORDER_RING.max((POL_LOOKAHEAD + CHECK_DITS + gd_window + 2).next_power_of_two());
         PolReconstructor {
             model,
             r_factor,
@@ -540,7 +849,11 @@ impl PolReconstructor {
             dl_history: vec![[0.0; N_TEL]; n],
             filled: 0,
             mean_flux: [None; N_TEL],
-            baselines: (0..N_BASE).map(|_| BaselineOrder::new(gd_window)).collect(),
+            lanes: Lanes::new(),
+            baselines: (0..N_BASE).map(|_| BaselineOrder::new()).collect(),
+            window: vec![[0.0; N_BASE]; gd_window],
+            window_pos: 0,
+            ring: vec![Entries::NONE; ring],
             actuator_ring: vec![[0.0; N_BASE]; ORDER_RING],
             pushed: 0,
             output: 0,
@@ -554,7 +867,11 @@ impl PolReconstructor {
 
     /// DITs without a POL per baseline, by cause (counted as they are output).
     pub fn missing(&self) -> [PolMissing; N_BASE] {
-        std::array::from_fn(|b| self.baselines[b].missing)
+        std::array::from_fn(|b| PolMissing {
+            unusable: self.lanes.unusable[b] as u64,
+            out_of_reach: self.lanes.out_of_reach[b] as u64,
+            unanchored: self.baselines[b].unanchored,
+        })
     }
 
     /// Corrections of the fringe order within a stretch, per baseline.
@@ -599,7 +916,6 @@ impl PolReconstructor {
         }
         let actuator_phase = pistons_to_opd(&beam);
         self.actuator_ring[n % ORDER_RING] = actuator_phase;
-        let history_ok = self.filled >= PIEZO_TAPS;
         let mut beam_ok = [true; N_TEL];
         for t in 0..N_TEL {
             let f = x.flux[t];
@@ -611,129 +927,58 @@ impl PolReconstructor {
                 None => beam_ok[t] = false,
             }
         }
-        let w_len = self.gd_window;
-        for (b, &(i, j)) in crate::geometry::BASELINES.iter().enumerate() {
-            let st = &mut self.baselines[b];
-            let w = wrap(x.phi[b] - actuator_phase[b] - x.ref_phi[b]);
-            // A NaN delay-line position in the history makes `w` NaN: the stretch ends, and the
-            // NaN stays out of the continuity.
-            let usable = history_ok && !x.after_gap && w.is_finite();
-            let dropped = !(beam_ok[i] && beam_ok[j]);
-            if !usable || dropped {
-                // A flux drop-out measures no fringes: no POL, but the stretch goes on when the
-                // next good DIT is within reach (a short dip of a faint beam); a longer one ends
-                // it there, as a DIT out of reach does.
-                if !usable || st.tracker.is_some_and(|t| n - t.n > MAX_BRIDGE_DITS) {
-                    st.tracker = None;
+        let dropped = crate::geometry::BASELINES.map(|(i, j)| !(beam_ok[i] && beam_ok[j]));
+        let slot = self.window_pos;
+        self.window_pos = if slot + 1 == self.gd_window {
+            0
+        } else {
+            slot + 1
+        };
+        let mask = self.ring.len() - 1;
+        let a_window_ago = self.ring[n.wrapping_sub(self.gd_window) & mask].a;
+        let step = step_lanes(
+            &mut self.lanes,
+            &mut self.window[slot],
+            &mut self.ring[n & mask],
+            &a_window_ago,
+            x,
+            &actuator_phase,
+            &dropped,
+            LaneDit {
+                n: n as f64,
+                inputs_ok: self.filled >= PIEZO_TAPS && !x.after_gap,
+                snr_threshold: self.snr_threshold,
+                r_factor: self.r_factor,
+                gd_window: self.gd_window as f64,
+            },
+        );
+        for b in 0..N_BASE {
+            if step.new_stretch[b] {
+                let stretches = &mut self.baselines[b].stretches;
+                // The stretch before is closed: its last DIT with a `u` is final.
+                if let Some(s) = stretches.back_mut() {
+                    s.last = step.prev_last[b] as usize;
                 }
-                st.push_window(f64::NAN);
-                st.mark_missing(n);
-                st.missing.unusable += 1;
-                continue;
+                stretches.push_back(Stretch {
+                    id: self.lanes.open_id[b],
+                    start: n,
+                    last: n,
+                });
             }
-            let good = x.snr[b] >= self.snr_threshold;
-            let var = x.var_phi[b];
-            // Where the stretch's tracker expects the phase, and whether DIT n is within reach
-            // of that: 3σ of the prediction and the measurement within π.
-            let predicted = st
-                .tracker
-                .filter(|t| n - t.n <= MAX_BRIDGE_DITS)
-                .map(|t| t.predict(n, st.accel_var));
-            // The innovation's variance, prediction and measurement, and its inverse.
-            let s2 = predicted.map_or(f64::INFINITY, |pred| pred.p00 + var);
-            let inv_s2 = 1.0 / s2;
-            if good {
-                if let Some(pred) = predicted {
-                    // The normalised innovation adapts the tracker's acceleration noise (on the
-                    // wrapped innovation, in reach or not, so that an estimate too high once
-                    // cannot keep every later DIT out of reach).
-                    let e = wrap(w - pred.p);
-                    let nis = (e * e * inv_s2).min(9.0);
-                    if nis.is_finite() {
-                        // exp(x) to second order (|x| ≤ 0.16: within 7e-4), without a call.
-                        let x = ACCEL_ADAPT * (nis - 1.0);
-                        st.accel_var = (st.accel_var * (1.0 + x * (1.0 + 0.5 * x)))
-                            .clamp(ACCEL_VAR_MIN, ACCEL_VAR_MAX);
-                    }
-                }
+            if step.has_u[b] && n >= self.baselines[b].next_check {
+                let stretch = Stretch {
+                    id: self.lanes.open_id[b],
+                    start: self.lanes.open_start[b] as usize,
+                    last: n,
+                };
+                let est = Estimates {
+                    ring: &self.ring,
+                    b,
+                    var: self.lanes.estimate_var[b],
+                    gd_window: self.gd_window,
+                };
+                self.baselines[b].check_order(n, stretch, est);
             }
-            // 3σ ≤ π, squared.
-            let reach = predicted
-                .filter(|_| s2.is_finite() && BRIDGE_SIGMAS * BRIDGE_SIGMAS * s2 <= PI * PI);
-            let u = match (reach, good) {
-                (Some(pred), _) => {
-                    // (Ties to even: one instruction with SSE4.1, and a tie is measure zero.)
-                    let u = w + TAU * ((pred.p - w) * (1.0 / TAU)).round_ties_even();
-                    st.tracker = Some(pred.update(u, inv_s2));
-                    u
-                }
-                (None, true) => {
-                    // A new stretch.
-                    st.cum_a = 0.0;
-                    st.cum_n = 0;
-                    st.window_sum = 0.0;
-                    st.window_count = 0;
-                    st.window_span = 0;
-                    st.stretches.push_back(Stretch {
-                        id: st.next_id,
-                        start: n,
-                        last: n,
-                    });
-                    st.next_id += 1;
-                    st.tracker = Some(PhaseTracker::start(w, var, n));
-                    w
-                }
-                (None, false) => {
-                    // A DIT below the threshold out of reach: no POL; the stretch ends unless
-                    // a later DIT is still within reach.
-                    if st.tracker.is_some_and(|t| n - t.n > MAX_BRIDGE_DITS) {
-                        st.tracker = None;
-                    }
-                    st.push_window(f64::NAN);
-                    st.mark_missing(n);
-                    st.missing.out_of_reach += 1;
-                    continue;
-                }
-            };
-            st.push_window(u + actuator_phase[b] + x.ref_phi[b]);
-            let estimate = if st.window_span == w_len
-                && 2 * st.window_count >= w_len
-                && x.psi_valid
-                && x.psi[b].is_finite()
-            {
-                // Ψ averages the last `gd_window` DITs: compared with the mean total phase of
-                // the same DITs (a modulation step inside the window moves both alike; the
-                // window's DITs without `u`, at most half of them, are left out of the mean).
-                let mean = st.window_sum / st.window_count as f64;
-                let a = (self.r_factor * x.psi[b] - mean) / (2.0 * PI);
-                st.cum_a += a;
-                st.cum_n += 1;
-                if st.estimate_var.is_none() {
-                    let sigma = ESTIMATE_SIGMA_AT_SNR_1 / x.snr[b];
-                    // An invalid S/N (0, NaN) assumes the largest noise.
-                    let var = if sigma.is_finite() {
-                        sigma * sigma
-                    } else {
-                        ESTIMATE_VAR_MAX
-                    };
-                    st.estimate_var = Some(var.clamp(ESTIMATE_VAR_MIN, ESTIMATE_VAR_MAX));
-                }
-                Some(a)
-            } else {
-                None
-            };
-            let stretch = st.stretches.back_mut().expect("a stretch is open");
-            stretch.last = n;
-            let stretch = *stretch;
-            let i = st.slot(n);
-            st.ring[i] = Entry {
-                u,
-                stretch: stretch.id,
-                cum_a: st.cum_a,
-                cum_n: st.cum_n,
-                a: estimate.unwrap_or(f64::NAN),
-            };
-            st.check_order(n, stretch, estimate, self.gd_window);
         }
         match x.piezo_volts {
             // A row whose commands are not all finite is no command: as a missing row.
@@ -758,30 +1003,54 @@ impl PolReconstructor {
         self.output += 1;
         let mut pol = [f64::NAN; N_BASE];
         let mut order_changed = [false; N_BASE];
-        let gd_window = self.gd_window;
-        for (b, st) in self.baselines.iter_mut().enumerate() {
-            let e = st.ring[st.slot(m)];
+        let entries = self.ring[m & (self.ring.len() - 1)];
+        for b in 0..N_BASE {
+            let (u, id) = (entries.u[b], entries.stretch[b]);
+            let est = Estimates {
+                ring: &self.ring,
+                b,
+                var: self.lanes.estimate_var[b],
+                gd_window: self.gd_window,
+            };
+            let lanes = &self.lanes;
+            let st = &mut self.baselines[b];
             // The common case: the stretch and the order of the previous output, and no order
             // decided since that takes over at this DIT.
             if let Some(k) = st.out_order {
-                if e.u.is_finite()
-                    && e.stretch == st.out_stretch
+                if u.is_finite()
+                    && id == st.out_stretch
                     && st
                         .orders
                         .get(1)
-                        .is_none_or(|o| o.stretch != e.stretch || o.from > m)
+                        .is_none_or(|o| o.stretch != id || o.from > m)
                 {
-                    pol[b] = e.u + 2.0 * PI * k;
+                    pol[b] = u + 2.0 * PI * k;
                     continue;
                 }
             }
-            while st.stretches.front().is_some_and(|s| s.last < m) {
+            // The open stretch's last DIT is in the lanes.
+            let last = |s: &Stretch| {
+                if s.id == lanes.open_id[b] {
+                    lanes.open_last[b] as usize
+                } else {
+                    s.last
+                }
+            };
+            while st.stretches.front().is_some_and(|s| last(s) < m) {
                 st.stretches.pop_front();
             }
-            if e.u.is_nan() {
+            if u.is_nan() {
                 continue;
             }
-            let Some(stretch) = st.stretches.front().copied().filter(|s| s.id == e.stretch) else {
+            let Some(stretch) = st
+                .stretches
+                .front()
+                .filter(|s| s.id == id)
+                .map(|s| Stretch {
+                    last: last(s),
+                    ..*s
+                })
+            else {
                 continue;
             };
             // The orders of earlier stretches, and those superseded at this DIT, are done.
@@ -797,8 +1066,8 @@ impl PolReconstructor {
                 // Not anchored by the input side yet: the estimates the stretch has by now (a
                 // later stretch may have lowered their noise since) may say it with
                 // confidence.
-                let (sum, count) = st.estimates(stretch, stretch.start, stretch.last);
-                if let Some(order) = st.confident_order(sum, count, gd_window) {
+                let (sum, count) = est.sum(stretch, stretch.start, stretch.last);
+                if let Some(order) = est.confident_order(sum, count) {
                     st.orders.push_front(OrderFrom {
                         stretch: stretch.id,
                         from: stretch.start,
@@ -830,8 +1099,8 @@ impl PolReconstructor {
             }
             st.out_order = order;
             match order {
-                Some(k) => pol[b] = e.u + 2.0 * PI * k,
-                None => st.missing.unanchored += 1,
+                Some(k) => pol[b] = u + 2.0 * PI * k,
+                None => st.unanchored += 1,
             }
         }
         PolOutput {
@@ -845,8 +1114,40 @@ impl PolReconstructor {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geometry::wrap;
     use rand::{Rng, SeedableRng};
     use rand_distr::StandardNormal;
+
+    /// The vectorisable wrap gives the same bits as `geometry::wrap`, at the seams of its
+    /// branches too.
+    #[test]
+    fn wrap_x2_is_wrap_bit_for_bit() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+        let mut xs = vec![
+            0.0,
+            -0.0,
+            PI,
+            -PI,
+            TAU,
+            -TAU,
+            3.0 * PI,
+            -3.0 * PI,
+            f64::NAN,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            1e300,
+        ];
+        for k in -40..=40 {
+            let c = f64::from(k) * PI;
+            xs.extend([c, c.next_up(), c.next_down()]);
+        }
+        xs.extend((0..100_000).map(|_| rng.random_range(-1e3..1e3)));
+        for x in xs {
+            let lanes = wrap_x2(f64x2::new([x, -x])).to_array();
+            assert_eq!(lanes[0].to_bits(), wrap(x).to_bits(), "wrap({x:e})");
+            assert_eq!(lanes[1].to_bits(), wrap(-x).to_bits(), "wrap({:e})", -x);
+        }
+    }
 
     fn model() -> ActuatorPhaseModel {
         ActuatorPhaseModel {
