@@ -220,6 +220,7 @@ fn wrap_x2(x: f64x2) -> f64x2 {
 
 /// `is_finite` on two lanes, in two instructions: `x − x` is 0 for a finite `x`, NaN otherwise.
 #[inline(always)]
+#[allow(clippy::eq_op)]
 fn finite(x: f64x2) -> f64x2 {
     (x - x).simd_eq(f64x2::ZERO)
 }
@@ -527,8 +528,8 @@ fn step_lanes(
         let total = has_u.select(u + load(actuator_phase, c) + load(&x.ref_phi, c), nan);
         let old = load(window, c);
         let drop_old = span.simd_eq(gd_window) & finite(old);
-        sum = sum - (drop_old & old);
-        count = count - (drop_old & one);
+        sum -= drop_old & old;
+        count -= drop_old & one;
         store(window, c, total);
         let add = finite(total);
         sum = add_where(add, sum, total);
