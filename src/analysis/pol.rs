@@ -242,7 +242,9 @@ fn add_where(mask: f64x2, x: f64x2, y: f64x2) -> f64x2 {
 /// `f64::clamp` on two lanes: NaN stays NaN.
 #[inline(always)]
 fn clamp_x2(x: f64x2, lo: f64, hi: f64) -> f64x2 {
-    let c = x.max(f64x2::splat(lo)).min(f64x2::splat(hi));
+    // `maxpd`/`minpd` return their second operand when one is NaN: with constant bounds that is
+    // `f64::max`/`min` (wide's `max`/`min` test the bounds for NaN at every call).
+    let c = x.fast_max(f64x2::splat(lo)).fast_min(f64x2::splat(hi));
     x.is_nan().select(x, c)
 }
 
@@ -473,7 +475,7 @@ fn step_lanes(
         // innovation, in reach or not, so that an estimate too high once cannot keep every
         // later DIT out of reach); exp(x) to second order (|x| ≤ 0.16: within 7e-4).
         let e = wrap_x2(w - pred.p);
-        let nis = (e * e * inv_s2).min(splat(9.0));
+        let nis = (e * e * inv_s2).fast_min(splat(9.0));
         let xa = splat(ACCEL_ADAPT) * (nis - one);
         let adapted = clamp_x2(
             accel_var * (one + xa * (one + splat(0.5) * xa)),
@@ -534,7 +536,7 @@ fn step_lanes(
         let add = finite(total);
         sum = add_where(add, sum, total);
         count = count_where(add, count);
-        let span = (span + one).min(gd_window);
+        let span = (span + one).fast_min(gd_window);
         // Ψ averages the last `gd_window` DITs: compared with the mean total phase of the same
         // DITs (a modulation step inside the window moves both alike; the window's DITs
         // without `u`, at most half of them, are left out of the mean).

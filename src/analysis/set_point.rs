@@ -211,6 +211,13 @@ struct StretchMean {
 }
 
 impl StretchMean {
+    const NONE: StretchMean = StretchMean {
+        id: 0,
+        reference: 0.0,
+        sum: 0.0,
+        count: 0,
+    };
+
     fn new(id: u64, x: f64) -> Self {
         StretchMean {
             id,
@@ -276,8 +283,10 @@ pub struct SetPointTracker {
     run_pattern: Option<usize>,
     run_len: u64,
     prev: Option<Tags>,
-    /// The means of the stretches in the ring, per baseline, and the next stretch number.
+    /// The means of the stretches in the ring, per baseline: the closed ones, and the one the
+    /// last finalized DIT may continue (id 0: none yet); the next stretch number.
     stretches: Vec<VecDeque<StretchMean>>,
+    open: [StretchMean; N_BASE],
     next_stretch: u64,
     /// Output side.
     frame: Option<u64>,
@@ -306,6 +315,7 @@ impl SetPointTracker {
             run_len: 0,
             prev: None,
             stretches: vec![VecDeque::with_capacity(8); N_BASE],
+            open: [StretchMean::NONE; N_BASE],
             next_stretch: 1,
             frame: None,
             frame_len: 0,
@@ -439,24 +449,27 @@ impl SetPointTracker {
             ),
             None => (false, -1),
         };
+        let prev_stretch = prev.map(|q| q.stretch);
         for b in 0..N_BASE {
             let x = wrap(p.phi_ref[b] - m[b]);
             p.x[b] = x;
             if !(p.usable[b] && x.is_finite()) {
                 continue;
             }
+            // The previous DIT's stretch on this baseline is the open one.
             let continues =
-                same_dit && (bits_changed >> b) & 1 == 0 && prev.is_some_and(|q| q.stretch[b] != 0);
-            let means = &mut self.stretches[b];
+                same_dit && (bits_changed >> b) & 1 == 0 && prev_stretch.is_some_and(|s| s[b] != 0);
+            let open = &mut self.open[b];
             if continues {
-                let last = means.back_mut().expect("the open stretch");
-                last.add(x);
-                p.stretch[b] = last.id;
+                open.add(x);
             } else {
-                means.push_back(StretchMean::new(self.next_stretch, x));
-                p.stretch[b] = self.next_stretch;
+                if open.id != 0 {
+                    self.stretches[b].push_back(*open);
+                }
+                *open = StretchMean::new(self.next_stretch, x);
                 self.next_stretch += 1;
             }
+            p.stretch[b] = open.id;
         }
         self.prev = Some(Tags {
             source,
@@ -503,7 +516,8 @@ impl SetPointTracker {
             while means.front().is_some_and(|s| s.id < id) {
                 means.pop_front();
             }
-            match means.front() {
+            let open = &self.open[b];
+            match means.front().or((open.id == id).then_some(open)) {
                 // Too short a stretch says little of its offset: the mean of a few DITs is
                 // the DITs themselves (one alone would have a residual of exactly 0).
                 Some(s) if s.count as usize >= MIN_STRETCH_DITS => {
