@@ -119,18 +119,6 @@ struct PhaseTracker {
 }
 
 impl PhaseTracker {
-    #[inline(always)]
-    fn start(u: f64x2, var: f64x2, n: f64x2) -> Self {
-        PhaseTracker {
-            p: u,
-            v: f64x2::ZERO,
-            p00: var,
-            p01: f64x2::ZERO,
-            p11: f64x2::splat(VELOCITY_VAR_START),
-            n,
-        }
-    }
-
     /// The state propagated to DIT `m` (≥ the last update), with acceleration noise `qa`.
     #[inline(always)]
     fn predict(&self, m: f64x2, qa: f64x2) -> PhaseTracker {
@@ -327,18 +315,16 @@ struct Lanes {
     cum_a: [f64; N_BASE],
     cum_n: [f64; N_BASE],
     /// Sum and count of the finite total phases `u + M·act + Ref_Φ` in the group-delay window
-    /// ([`PolReconstructor`]'s `window`), and the DITs of the open stretch it spans (up to
-    /// `gd_window`).
+    /// ([`PolReconstructor`]'s `window`); it spans the DITs since the open stretch's start, up to
+    /// `gd_window` (before the first stretch, since DIT 0).
     window_sum: [f64; N_BASE],
     window_count: [f64; N_BASE],
-    window_span: [f64; N_BASE],
-    /// The most recent stretch: its number (0: none yet), its first DIT and its last DIT with a
-    /// `u` (the [`Stretch`] in `stretches` has the last one only once it is closed).
+    /// The most recent stretch: its number (0: none yet; a baseline's stretches are numbered
+    /// 1, 2, …), its first DIT and its last DIT with a `u` (the [`Stretch`] in `stretches` has
+    /// the last one only once it is closed).
     open_id: [f64; N_BASE],
     open_start: [f64; N_BASE],
     open_last: [f64; N_BASE],
-    /// The number of the next stretch (from 1).
-    next_id: [f64; N_BASE],
     /// [`PolMissing`]'s `unusable` and `out_of_reach`.
     unusable: [f64; N_BASE],
     out_of_reach: [f64; N_BASE],
@@ -359,11 +345,9 @@ impl Lanes {
             cum_n: [0.0; N_BASE],
             window_sum: [0.0; N_BASE],
             window_count: [0.0; N_BASE],
-            window_span: [0.0; N_BASE],
             open_id: [0.0; N_BASE],
             open_start: [0.0; N_BASE],
             open_last: [0.0; N_BASE],
-            next_id: [1.0; N_BASE],
             unusable: [0.0; N_BASE],
             out_of_reach: [0.0; N_BASE],
         }
@@ -494,11 +478,18 @@ fn step_lanes(
         let has_u = valid & (reach | good);
         let new = valid & !reach & good;
         let u = reach.select(u_reach, w);
-        let next = PhaseTracker::select(
-            reach,
-            pred.update(u_reach, inv_s2),
-            PhaseTracker::start(w, var, n),
-        );
+        // With a `u`: the updated prediction in reach, at a new stretch a new tracker (at the
+        // measurement with its variance, no velocity, the starting velocity variance); without
+        // one the tracker is kept, or ends.
+        let updated = pred.update(u_reach, inv_s2);
+        let next = PhaseTracker {
+            p: reach.select(updated.p, w),
+            v: updated.v & reach,
+            p00: reach.select(updated.p00, var),
+            p01: updated.p01 & reach,
+            p11: reach.select(updated.p11, splat(VELOCITY_VAR_START)),
+            n,
+        };
         let ends = !usable | (!has_u & since.simd_gt(bridge));
         let kept = PhaseTracker {
             n: ends.select(splat(f64::NEG_INFINITY), tracker.n),
@@ -516,13 +507,11 @@ fn step_lanes(
         let mut cum_n = load(&l.cum_n, c) & !new;
         let mut sum = load(&l.window_sum, c) & !new;
         let mut count = load(&l.window_count, c) & !new;
-        let span = load(&l.window_span, c) & !new;
-        let next_id = load(&l.next_id, c);
-        let id = new.select(next_id, load(&l.open_id, c));
+        let id = count_where(new, load(&l.open_id, c));
         store(&mut l.open_id, c, id);
-        store(&mut l.next_id, c, count_where(new, next_id));
         let start = new.select(n, load(&l.open_start, c));
         store(&mut l.open_start, c, start);
+        let span = (n - start).fast_min(gd_window);
         let open_last = load(&l.open_last, c);
         store(&mut l.open_last, c, has_u.select(n, open_last));
         // The group-delay window: DIT n's total phase (NaN without `u`) in, the oldest out
@@ -536,7 +525,7 @@ fn step_lanes(
         let add = finite(total);
         sum = add_where(add, sum, total);
         count = count_where(add, count);
-        let span = (span + one).fast_min(gd_window);
+        let span = (n - start + one).fast_min(gd_window);
         // Ψ averages the last `gd_window` DITs: compared with the mean total phase of the same
         // DITs (a modulation step inside the window moves both alike; the window's DITs
         // without `u`, at most half of them, are left out of the mean).
@@ -574,7 +563,6 @@ fn step_lanes(
         store(&mut l.cum_n, c, cum_n);
         store(&mut l.window_sum, c, sum);
         store(&mut l.window_count, c, count);
-        store(&mut l.window_span, c, span);
         store(&mut entry.u, c, has_u.select(u, nan));
         store(&mut entry.stretch, c, has_u.select(id, zero));
         store(&mut entry.cum_a, c, cum_a);
