@@ -48,6 +48,13 @@
 //! Memory: rings of [`ORDER_RING`] DITs per baseline (more for a group-delay window beyond 126
 //! DITs), nothing that grows with the exposure.
 //!
+//! **Layout.** The input side's work of every DIT (the continuity, the group-delay window, the
+//! order estimate and its noise) is the same straight-line arithmetic on every baseline, so it
+//! runs on the six at once, two to a vector (`step_lanes`, `wide::f64x2`): per-baseline state
+//! in lanes (`Lanes`), the order ring and the window as rows of six. Only IEEE operations
+//! and selects, so the results are those of the scalar code bit for bit, in every build. The
+//! decisions (anchoring, corrections, the stretches' bookkeeping) stay baseline by baseline.
+//!
 //! The residual of a DIT against the recorded loop's set point is
 //! [`crate::analysis::set_point`]'s.
 
