@@ -228,7 +228,8 @@ fn count_where(mask: f64x2, x: f64x2) -> f64x2 {
 }
 
 /// `x + y` where `mask` is set, else `x`, bit for bit: `x − (−y)` is `x + y`, and `x − (+0)`
-/// is `x` whatever its sign.
+/// is `x` whatever its sign (a NaN sum may differ in its sign bit; the callers add finite
+/// values only).
 #[inline(always)]
 fn add_where(mask: f64x2, x: f64x2, y: f64x2) -> f64x2 {
     x - (mask & -y)
@@ -237,10 +238,18 @@ fn add_where(mask: f64x2, x: f64x2, y: f64x2) -> f64x2 {
 /// `f64::clamp` on two lanes: NaN stays NaN.
 #[inline(always)]
 fn clamp_x2(x: f64x2, lo: f64, hi: f64) -> f64x2 {
-    // `maxpd`/`minpd` return their second operand when one is NaN: with constant bounds that is
-    // `f64::max`/`min` (wide's `max`/`min` test the bounds for NaN at every call).
+    // wide's `fast_max`/`fast_min` differ from `f64::max`/`min` only when an operand is NaN (on
+    // x86 they return the bound, on AArch64 NaN): the bounds are not, and a NaN `x` is taken
+    // apart. (wide's `max`/`min` test the bounds for NaN at every call.)
     let c = x.fast_max(f64x2::splat(lo)).fast_min(f64x2::splat(hi));
     x.is_nan().select(x, c)
+}
+
+/// `f64::min(x, hi)` on two lanes, for a bound that is not NaN: a NaN `x` gives `hi`.
+#[inline(always)]
+fn min_x2(x: f64x2, hi: f64) -> f64x2 {
+    let hi = f64x2::splat(hi);
+    x.is_nan().select(hi, x.fast_min(hi))
 }
 
 /// The actuator models POL needs.
@@ -466,7 +475,7 @@ fn step_lanes(
         // innovation, in reach or not, so that an estimate too high once cannot keep every
         // later DIT out of reach); exp(x) to second order (|x| ≤ 0.16: within 7e-4).
         let e = wrap_x2(w - pred.p);
-        let nis = (e * e * inv_s2).fast_min(splat(9.0));
+        let nis = min_x2(e * e * inv_s2, 9.0);
         let xa = splat(ACCEL_ADAPT) * (nis - one);
         let adapted = clamp_x2(
             accel_var * (one + xa * (one + splat(0.5) * xa)),
@@ -518,6 +527,7 @@ fn step_lanes(
         store(&mut l.open_id, c, id);
         let start = new.select(n, load(&l.open_start, c));
         store(&mut l.open_start, c, start);
+        // (No NaN here: `fast_min` is `min`.)
         let span = (n - start).fast_min(gd_window);
         let open_last = load(&l.open_last, c);
         store(&mut l.open_last, c, has_u.select(n, open_last));
@@ -1115,6 +1125,62 @@ mod tests {
     use crate::geometry::wrap;
     use rand::{Rng, SeedableRng};
     use rand_distr::StandardNormal;
+
+    /// The lane helpers give `f64`'s results bit for bit, NaN, infinities and signed zeros
+    /// included.
+    #[test]
+    fn lane_helpers_are_f64_bit_for_bit() {
+        let xs = [
+            0.0,
+            -0.0,
+            0.3,
+            -0.3,
+            1.0,
+            -1.0,
+            9.0,
+            12.0,
+            -7.5,
+            1e-320,
+            f64::NAN,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+        ];
+        let bits = |v: f64x2| v.to_array().map(f64::to_bits);
+        for &x in &xs {
+            for &y in &xs {
+                let v = f64x2::new([x, y]);
+                assert_eq!(
+                    bits(clamp_x2(v, -1.0, 1.0)),
+                    [x.clamp(-1.0, 1.0).to_bits(), y.clamp(-1.0, 1.0).to_bits()],
+                    "clamp({x}, {y})"
+                );
+                assert_eq!(
+                    bits(min_x2(v, 9.0)),
+                    [x.min(9.0).to_bits(), y.min(9.0).to_bits()],
+                    "min({x}, {y})"
+                );
+                assert_eq!(
+                    finite(v).to_bitmask(),
+                    u32::from(x.is_finite()) | u32::from(y.is_finite()) << 1,
+                    "finite({x}, {y})"
+                );
+                for (m, k) in [(mask(true, false), 0), (mask(false, true), 1)] {
+                    let a = bits(add_where(m, v, f64x2::new([y, x])));
+                    let (u, w) = ([x, y][k], [y, x][k]);
+                    // A NaN sum may differ in its sign bit (`−NaN` is negated); `step_lanes`
+                    // adds only finite values.
+                    if (u + w).is_nan() {
+                        assert!(f64::from_bits(a[k]).is_nan(), "{u} + {w}");
+                    } else {
+                        assert_eq!(a[k], (u + w).to_bits(), "{u} + {w}");
+                    }
+                    assert_eq!(a[1 - k], [x, y][1 - k].to_bits(), "{x}, {y} unmasked");
+                }
+            }
+        }
+        let counts = count_where(mask(true, false), f64x2::new([3.0, 0.0])).to_array();
+        assert_eq!(counts, [4.0, 0.0]);
+    }
 
     /// The vectorisable wrap gives the same bits as `geometry::wrap`, at the seams of its
     /// branches too.
