@@ -574,7 +574,8 @@ fn a_night_in_one_command_equals_the_standalone_subcommands() {
 
 /// SIGKILL at ten points of a batch (seeded delays spread over its run time: issue #18 item 4
 /// asks ten trials), then a rerun: the final OUT equals an uninterrupted batch's, no temporary
-/// file or staging folder is left, and the rerun's manifest says what it did.
+/// file or staging folder is left, and the rerun's manifest says what it did (units run when
+/// the kill left any; none when it came after the last unit, while the manifest was written).
 #[test]
 fn a_killed_batch_run_again_ends_as_an_uninterrupted_one() {
     let d = tmpdir("kill");
@@ -610,13 +611,27 @@ fn a_killed_batch_run_again_ends_as_an_uninterrupted_one() {
         std::thread::sleep(Duration::from_secs_f64(frac * t_full));
         let _ = child.kill(); // SIGKILL
         let status = child.wait().unwrap();
+        // Whether the kill left work: a product of the uninterrupted batch (its top-level
+        // manifest apart) missing here. Units are renamed into place whole, so a kill after
+        // the last one (while the manifest is written, or the process exits) leaves none.
+        let out = trial.join("OUT");
+        let present = if out.is_dir() { files(&out) } else { vec![] };
+        let work_left = files(&whole.join("OUT"))
+            .iter()
+            .filter(|p| p.components().count() > 1)
+            .any(|p| !present.contains(p));
         let r = batch_json(&trial, &["--jobs", "2"]);
         assert_eq!(r["failed"], 0, "trial {k}: {r}");
         assert_same_out(&whole.join("OUT"), &trial.join("OUT"));
         if !status.success() {
-            killed += 1;
-            // Killed before its end: the rerun did the rest, and said so.
-            assert!(r["ran"].as_u64().unwrap() > 0, "trial {k}: {r}");
+            if work_left {
+                // Killed before its last unit: the rerun did the rest, and said so.
+                killed += 1;
+                assert!(r["ran"].as_u64().unwrap() > 0, "trial {k}: {r}");
+            } else {
+                // Killed after it: the rerun has nothing to run.
+                assert_eq!(r["ran"], 0, "trial {k}: killed after its last unit: {r}");
+            }
         }
         // No temporary file or staging folder is left: every product went through a rename.
         assert!(
@@ -659,10 +674,10 @@ fn a_killed_batch_run_again_ends_as_an_uninterrupted_one() {
     assert_same_out(&whole.join("OUT"), &planted.join("OUT"));
     // The last tenth may end before its signal; most must not (the run times vary by tens
     // of per cent on a shared machine).
-    eprintln!("{killed} of 10 trials killed before their end ({t_full:.2} s)");
+    eprintln!("{killed} of 10 trials killed before their last unit ({t_full:.2} s)");
     assert!(
         killed >= 6,
-        "only {killed} of 10 trials were killed before their end ({t_full:.2} s)"
+        "only {killed} of 10 trials were killed before their last unit ({t_full:.2} s)"
     );
     let _ = std::fs::remove_dir_all(&d);
 }
