@@ -356,25 +356,27 @@ impl LogHistogram {
 /// Running mean and sum of squared deviations (Welford).
 #[derive(Debug, Clone, Copy, Default)]
 struct Moments {
-    n: usize,
+    /// The count, as a float (exact below 2⁵³): the divisions take it so, and converting a
+    /// `usize` takes five instructions on x86-64 before AVX-512 (twelve pushes per DIT).
+    n: f64,
     mean: f64,
     m2: f64,
 }
 
 impl Moments {
     fn push(&mut self, x: f64) {
-        self.n += 1;
+        self.n += 1.0;
         let d = x - self.mean;
-        self.mean += d / self.n as f64;
+        self.mean += d / self.n;
         self.m2 += d * (x - self.mean);
     }
 
     /// Population standard deviation, NaN when empty.
     fn rms(&self) -> f64 {
-        if self.n == 0 {
+        if self.n == 0.0 {
             f64::NAN
         } else {
-            (self.m2 / self.n as f64).max(0.0).sqrt()
+            (self.m2 / self.n).max(0.0).sqrt()
         }
     }
 }
