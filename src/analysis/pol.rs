@@ -45,7 +45,7 @@
 //!   lookahead leaves no DIT a fringe off; one found later is corrected from the first DIT not
 //!   yet output. A stretch none of whose DITs is out yet is re-anchored instead (not counted).
 //!
-//! Memory: rings of [`ORDER_RING`] DITs per baseline (more for a group-delay window beyond 126
+//! Memory: rings of [`ORDER_RING`] DITs of the six baselines (more for a group-delay window beyond 126
 //! DITs), nothing that grows with the exposure.
 //!
 //! **Layout.** The input side's work of every DIT (the continuity, the group-delay window, the
@@ -89,7 +89,7 @@ pub const CHECK_STRIDE: usize = 8;
 /// the estimates hovers near 0.5 for a few DITs after a slip, and one correction is made, not a
 /// flicker of them.
 pub const ORDER_HYSTERESIS: f64 = 0.1;
-/// Entries of the per-baseline rings at least: a DIT's entry must stay until its output, the
+/// Entries of the order ring at least: a DIT's entry must stay until its output, the
 /// search for a slip looks `POL_LOOKAHEAD` back and the estimates' noise a window back (a
 /// group-delay window longer than `ORDER_RING − POL_LOOKAHEAD − CHECK_DITS − 2`, 126 DITs, makes
 /// the rings longer).
@@ -628,7 +628,17 @@ struct Estimates<'a> {
     gd_window: usize,
 }
 
-impl Estimates<'_> {
+impl<'a> Estimates<'a> {
+    /// Baseline `b`'s estimates in `ring`, their noise from `lanes`.
+    fn of(ring: &'a [Entries], lanes: &Lanes, b: usize, gd_window: usize) -> Self {
+        Estimates {
+            ring,
+            b,
+            var: lanes.estimate_var[b],
+            gd_window,
+        }
+    }
+
     /// DIT `n`'s entry of the ring (its length is a power of two).
     fn at(&self, n: usize) -> &Entries {
         &self.ring[n & (self.ring.len() - 1)]
@@ -979,12 +989,7 @@ impl PolReconstructor {
                     start: self.lanes.open_start[b] as usize,
                     last: n,
                 };
-                let est = Estimates {
-                    ring: &self.ring,
-                    b,
-                    var: self.lanes.estimate_var[b],
-                    gd_window: self.gd_window,
-                };
+                let est = Estimates::of(&self.ring, &self.lanes, b, self.gd_window);
                 self.baselines[b].check_order(n, stretch, est);
             }
         }
@@ -1014,12 +1019,6 @@ impl PolReconstructor {
         let entries = self.ring[m & (self.ring.len() - 1)];
         for b in 0..N_BASE {
             let (u, id) = (entries.u[b], entries.stretch[b]);
-            let est = Estimates {
-                ring: &self.ring,
-                b,
-                var: self.lanes.estimate_var[b],
-                gd_window: self.gd_window,
-            };
             let lanes = &self.lanes;
             let st = &mut self.baselines[b];
             // The common case: the stretch and the order of the previous output, and no order
@@ -1071,6 +1070,7 @@ impl PolReconstructor {
                 st.orders.pop_front();
             }
             if st.orders.front().is_none_or(|o| o.stretch != stretch.id) {
+                let est = Estimates::of(&self.ring, lanes, b, self.gd_window);
                 // Not anchored by the input side yet: the estimates the stretch has by now (a
                 // later stretch may have lowered their noise since) may say it with
                 // confidence.
