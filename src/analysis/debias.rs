@@ -94,6 +94,13 @@ pub enum DebiasError {
     BadWavelength(f64),
 }
 
+/// `!x.is_finite()` on the bits, so that a fold of it over a DIT's values has no branch (the
+/// compiler vectorises it; `all(is_finite)` stops at the first and tests value by value).
+fn not_finite(x: f64) -> bool {
+    const EXPONENT: u64 = 0x7ff0_0000_0000_0000;
+    x.to_bits() & EXPONENT == EXPONENT
+}
+
 /// Running sums over the DITs of one pattern within one science frame.
 #[derive(Debug, Clone)]
 struct Sums {
@@ -716,9 +723,11 @@ impl VisAccumulator {
             open.n_skipped += 1;
             return;
         }
-        let finite = gamma.iter().all(|g| g.re.is_finite() && g.im.is_finite())
-            && flux.iter().all(|f| f.is_finite())
-            && u_mod.iter().all(|u| u.is_finite());
+        let finite = !(gamma
+            .iter()
+            .fold(false, |a, g| a | not_finite(g.re) | not_finite(g.im))
+            | flux.iter().fold(false, |a, &f| a | not_finite(f))
+            | u_mod.iter().fold(false, |a, &u| a | not_finite(u)));
         if !valid || !finite {
             self.n_skipped += 1;
             open.n_skipped += 1;
@@ -1081,5 +1090,35 @@ fn frame_mean(f: &FrameVis) -> PatternMean {
         ff: f.ff_mean.clone(),
         flux: f.flux_mean.clone(),
         flux_var_mean: f.flux_var.iter().map(|&v| var_of_mean(v, n)).collect(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::not_finite;
+
+    /// The bit test is `!is_finite` on every class of double: zeros, subnormals, normals, the
+    /// largest finite values, both infinities and NaNs of either sign and any payload.
+    #[test]
+    fn not_finite_is_the_negation_of_is_finite() {
+        let values = [
+            0.0,
+            -0.0,
+            f64::MIN_POSITIVE / 3.0,
+            -f64::MIN_POSITIVE,
+            1.0,
+            -2.5e-300,
+            f64::MAX,
+            f64::MIN,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NAN,
+            -f64::NAN,
+            f64::from_bits(0x7ff0_0000_0000_0001),
+            f64::from_bits(0xfff8_dead_beef_0000),
+        ];
+        for x in values {
+            assert_eq!(not_finite(x), !x.is_finite(), "{x:e} ({:#x})", x.to_bits());
+        }
     }
 }

@@ -77,6 +77,7 @@ use crate::geometry::{opd_to_pistons, wrap, BASELINES, N_BASE, N_TEL};
 use crate::ident::ar::dot;
 use nalgebra::Vector6;
 use serde::{Deserialize, Serialize};
+use wide::f64x2;
 
 /// A 30 × 30 covariance matrix of one baseline's AR(30) state, row-major.
 pub type Covariance = [[f64; AR_ORDER]; AR_ORDER];
@@ -439,13 +440,24 @@ impl PdState {
                 }
                 None => &model.gain[b],
             };
-            // x̂_n = A_V x̂_{n−1} + G ε': the companion shift and the update in one backward
-            // pass (no memmove).
+            // x̂_n = A_V x̂_{n−1} + G ε': the companion shift (A_V x̂_{n−1} is the prediction
+            // followed by x̂_{n−1} moved down one lag) and the update, as one element-wise pass
+            // over a copy. Written in place as a backward pass, the loop was vectorised or
+            // left scalar depending on how the rest of the crate happened to be compiled (18 M
+            // instructions apart per minute of replay).
             let x = &mut self.x_hat[b];
-            for k in (1..AR_ORDER).rev() {
-                x[k] = x[k - 1] + g[k] * e1[b];
+            let mut shifted = [0.0; AR_ORDER];
+            shifted[0] = predicted[b];
+            shifted[1..].copy_from_slice(&x[..AR_ORDER - 1]);
+            // In lanes of two, spelt out: LLVM unrolled the plain loop into 30 scalar updates.
+            const _: () = assert!(AR_ORDER % 2 == 0, "the state is updated two lags at a time");
+            let e = f64x2::splat(e1[b]);
+            let lanes = x.chunks_exact_mut(2).zip(shifted.chunks_exact(2));
+            for ((x, s), g) in lanes.zip(g.chunks_exact(2)) {
+                let s = f64x2::from([s[0], s[1]]);
+                let g = f64x2::from([g[0], g[1]]);
+                x.copy_from_slice(&(s + g * e).to_array());
             }
-            x[0] = predicted[b] + g[0] * e1[b];
         }
         if model.consistent_lags > 0 {
             let closures = Closures::new(&proj.component);
