@@ -224,9 +224,12 @@ impl Welch {
         }
         self.fft
             .process_with_scratch(&mut self.buf, &mut self.scratch);
-        for (k, (pa, pb)) in acc_a.iter_mut().zip(acc_b.iter_mut()).enumerate() {
-            let z = self.buf[k];
-            let zc = self.buf[(n - k) % n].conj();
+        // Bin k pairs Z_k with Z_{N−k}: bin 0 with itself, the others with the transform read
+        // backwards from its end (an index `(n − k) % n` per bin costs a division).
+        let z = &self.buf[..n];
+        let mirrored = std::iter::once(&z[0]).chain(z[1..].iter().rev());
+        for (((pa, pb), &z), &zc) in acc_a.iter_mut().zip(acc_b.iter_mut()).zip(z).zip(mirrored) {
+            let zc = zc.conj();
             *pa += 0.25 * (z + zc).norm_sqr();
             *pb += 0.25 * (z - zc).norm_sqr();
         }

@@ -1024,8 +1024,12 @@ mod parquet {
     //! - Floating-point columns are written PLAIN (no cardinality estimate, no dictionary
     //!   attempt) and without min/max statistics: they are mostly noisy measurements, for which
     //!   a dictionary never pays.
-    //! - Integer and boolean columns keep the dictionary (states, ranks and flags are nearly
-    //!   constant and shrink to a few bytes per page) and chunk statistics.
+    //! - Integer columns are written DELTA_BINARY_PACKED, without a dictionary: frame numbers
+    //!   rise by one and states, ranks and counts are nearly constant, so their deltas pack
+    //!   into a few bits, without the hash lookup per value that a dictionary costs (on the
+    //!   60 s replay, 37 M instructions of telemetry encoding went to 15 M, and the file came
+    //!   out 1 % smaller). Boolean columns keep the writer's default. Both keep chunk
+    //!   statistics.
     //! - Compression (`LZ4_RAW`, read by pyarrow, polars and Spark) is chosen per column when
     //!   the first row group is written: a float column is compressed when at least a quarter
     //!   of its values repeat the one before (commands held between steps, references kept
@@ -1042,7 +1046,9 @@ mod parquet {
     //! and the kernel writes it back on its own (forcing 240 MB to disk took 0.2 s).
 
     use super::{ColumnKind, ColumnSpec, ColumnValues, ColumnarError};
-    use parquet::basic::{Compression, ConvertedType, LogicalType, Repetition, Type as Physical};
+    use parquet::basic::{
+        Compression, ConvertedType, Encoding, LogicalType, Repetition, Type as Physical,
+    };
     use parquet::column::reader::ColumnReader;
     use parquet::data_type::{
         BoolType, ByteArray, ByteArrayType, DoubleType, FloatType, Int64Type,
@@ -1179,6 +1185,11 @@ mod parquet {
                     // The row groups end where this module says.
                     .set_max_row_group_row_count(None);
                 for (j, c) in specs.iter().enumerate() {
+                    if c.kind == ColumnKind::I64 {
+                        let path = ColumnPath::from(c.name.as_str());
+                        props = props.set_column_dictionary_enabled(path.clone(), false);
+                        props = props.set_column_encoding(path, Encoding::DELTA_BINARY_PACKED);
+                    }
                     if matches!(c.kind, ColumnKind::F64 | ColumnKind::F32) {
                         let path = || ColumnPath::from(c.name.as_str());
                         props = props.set_column_dictionary_enabled(path(), false);

@@ -450,7 +450,10 @@ impl PdState {
             shifted[0] = predicted[b];
             shifted[1..].copy_from_slice(&x[..AR_ORDER - 1]);
             // In lanes of two, spelt out: LLVM unrolled the plain loop into 30 scalar updates.
-            const _: () = assert!(AR_ORDER.is_multiple_of(2), "the state is updated two lags at a time");
+            const _: () = assert!(
+                AR_ORDER.is_multiple_of(2),
+                "the state is updated two lags at a time"
+            );
             let e = f64x2::splat(e1[b]);
             let lanes = x.chunks_exact_mut(2).zip(shifted.chunks_exact(2));
             for ((x, s), g) in lanes.zip(g.chunks_exact(2)) {
