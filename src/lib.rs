@@ -28,6 +28,7 @@ pub mod geometry;
 pub mod ident;
 pub mod instrument;
 pub mod io;
+pub mod lanes;
 pub mod plot;
 pub mod prefetch;
 #[cfg(feature = "products")]

@@ -7,8 +7,9 @@
 //! baseline). Nothing grows with the exposure except the rows themselves (which
 //! [`ResidualAccumulator::drain_rows`] hands out as frames complete): running sums, a streaming
 //! Welch estimate of the POL and the residual together ([`WelchPair`]) and a fixed log-spaced
-//! histogram ([`LogHistogram`]) for the
-//! medians, per baseline, for the current science frame and for the exposure.
+//! histogram ([`LogHistogram`]) for the medians, per baseline, for the current science frame
+//! and for the exposure. The sums and counts of the six baselines are kept two to a vector
+//! ([`crate::lanes`]), bit for bit the scalar arithmetic.
 //!
 //! Definitions (the numbers the rows hold):
 //! - **Windows** (DESIGN.md §10): the science frames, then the whole exposure. `replay` gives
@@ -56,6 +57,8 @@
 use crate::analysis::psd::{cutoff_3db, rejection, Psd, WelchPair};
 use crate::analysis::set_point::SetPointSource;
 use crate::geometry::{BASELINES, BASELINE_NAMES};
+use crate::lanes::{add_where, count_where, finite, load, mask};
+use wide::f64x2;
 
 const NB: usize = 6;
 
@@ -353,128 +356,151 @@ impl LogHistogram {
     }
 }
 
-/// Running mean and sum of squared deviations (Welford).
+/// Running mean and sum of squared deviations (Welford), of the six baselines, two to a lane
+/// pair (`n` counts as a float, exact below 2⁵³).
 #[derive(Debug, Clone, Copy, Default)]
 struct Moments {
-    /// The count, as a float (exact below 2⁵³): the divisions take it so, and converting a
-    /// `usize` takes five instructions on x86-64 before AVX-512 (twelve pushes per DIT).
-    n: f64,
-    mean: f64,
-    m2: f64,
+    n: [f64x2; 3],
+    mean: [f64x2; 3],
+    m2: [f64x2; 3],
 }
 
 impl Moments {
-    fn push(&mut self, x: f64) {
-        self.n += 1.0;
-        let d = x - self.mean;
-        self.mean += d / self.n;
-        self.m2 += d * (x - self.mean);
+    /// Adds `x` to the baselines of lane pair `c` where `take` is set: for those, the scalar
+    /// update `n += 1; d = x − mean; mean += d/n; m2 += d·(x − mean)`, bit for bit.
+    #[inline(always)]
+    fn push_where(&mut self, c: usize, take: f64x2, x: f64x2) {
+        let n = count_where(take, self.n[c]);
+        let d = x - self.mean[c];
+        let mean = take.select(self.mean[c] + d / n, self.mean[c]);
+        self.m2[c] = take.select(self.m2[c] + d * (x - mean), self.m2[c]);
+        self.mean[c] = mean;
+        self.n[c] = n;
     }
 
-    /// Population standard deviation, NaN when empty.
-    fn rms(&self) -> f64 {
-        if self.n == 0.0 {
+    /// Population standard deviation of baseline `b`, NaN when empty.
+    fn rms(&self, b: usize) -> f64 {
+        let (n, m2) = (lane(&self.n, b), lane(&self.m2, b));
+        if n == 0.0 {
             f64::NAN
         } else {
-            (self.m2 / self.n).max(0.0).sqrt()
+            (m2 / n).max(0.0).sqrt()
         }
     }
 }
 
-/// One baseline's accumulators over one window.
-#[derive(Debug)]
-struct BaselineAcc {
-    n_dit: usize,
-    n_tracked: usize,
-    res: Moments,
-    pol: Moments,
-    var_sum: f64,
-    var_n: usize,
-    snr: LogHistogram,
-    jumps: u32,
-    dropouts: u32,
-    order_changes: u32,
-    /// DITs of each set-point source (STEPS, DIT rule).
-    sources: [usize; 2],
-    /// POL (first) and residual (second) spectra.
-    psd: Option<WelchPair>,
-    /// The window's POL has been finite once: the spectra start there.
-    psd_started: bool,
+/// Baseline `b` of lanes holding the six baselines.
+fn lane(v: &[f64x2; 3], b: usize) -> f64 {
+    v[b / 2].to_array()[b % 2]
 }
 
-impl BaselineAcc {
+/// A count of lanes as a row's integer (exact: counts stay far below 2⁵³).
+fn count(v: &[f64x2; 3], b: usize) -> usize {
+    lane(v, b) as usize
+}
+
+/// The six baselines' accumulators over one window: the sums and counts in lanes
+/// ([`crate::lanes`]), the S/N histograms and the spectra baseline by baseline.
+#[derive(Debug)]
+struct WindowAcc {
+    n_dit: usize,
+    /// DITs of each set-point source (STEPS, DIT rule).
+    sources: [usize; 2],
+    n_tracked: [f64x2; 3],
+    res: Moments,
+    pol: Moments,
+    var_sum: [f64x2; 3],
+    var_n: [f64x2; 3],
+    jumps: [f64x2; 3],
+    dropouts: [f64x2; 3],
+    order_changes: [f64x2; 3],
+    snr: [LogHistogram; NB],
+    /// POL (first) and residual (second) spectra.
+    psd: [Option<WelchPair>; NB],
+    /// The window's POL has been finite once: the spectra start there.
+    psd_started: [bool; NB],
+}
+
+impl WindowAcc {
     fn new(rate_hz: f64, nperseg: usize) -> Self {
         Self {
             n_dit: 0,
-            n_tracked: 0,
+            sources: [0; 2],
+            n_tracked: [f64x2::ZERO; 3],
             res: Moments::default(),
             pol: Moments::default(),
-            var_sum: 0.0,
-            var_n: 0,
-            snr: LogHistogram::new(),
-            jumps: 0,
-            dropouts: 0,
-            order_changes: 0,
-            sources: [0; 2],
-            psd: WelchPair::new(rate_hz, nperseg).ok(),
-            psd_started: false,
+            var_sum: [f64x2::ZERO; 3],
+            var_n: [f64x2::ZERO; 3],
+            jumps: [f64x2::ZERO; 3],
+            dropouts: [f64x2::ZERO; 3],
+            order_changes: [f64x2::ZERO; 3],
+            snr: std::array::from_fn(|_| LogHistogram::new()),
+            psd: std::array::from_fn(|_| WelchPair::new(rate_hz, nperseg).ok()),
+            psd_started: [false; NB],
         }
     }
 
-    /// One DIT of baseline `b`; `snr` is where its S/N falls in the S/N histograms.
-    fn push(&mut self, s: &DitSample, b: usize, dropout: bool, snr: Slot, source: SetPointSource) {
+    /// One DIT; `snr[b]` is where baseline `b`'s S/N falls in the S/N histograms.
+    fn push(
+        &mut self,
+        s: &DitSample,
+        dropout: &[bool; NB],
+        snr: &[Slot; NB],
+        source: SetPointSource,
+    ) {
         self.n_dit += 1;
         self.sources[(source == SetPointSource::DitRule) as usize] += 1;
-        if s.order_changed[b] {
-            self.order_changes += 1;
+        let flags = |f: &[bool; NB], c: usize| mask(f[2 * c], f[2 * c + 1]);
+        for c in 0..3 {
+            let tracked = flags(&s.tracked, c);
+            let res = load(&s.res_um, c);
+            let var = load(&s.var_phi, c);
+            let pol = load(&s.pol_um, c);
+            self.order_changes[c] = count_where(flags(&s.order_changed, c), self.order_changes[c]);
+            self.n_tracked[c] = count_where(tracked, self.n_tracked[c]);
+            self.res.push_where(c, tracked & finite(res), res);
+            let var_ok = tracked & finite(var);
+            self.var_sum[c] = add_where(var_ok, self.var_sum[c], var);
+            self.var_n[c] = count_where(var_ok, self.var_n[c]);
+            self.jumps[c] = count_where(tracked & flags(&s.gd_jump, c), self.jumps[c]);
+            self.pol.push_where(c, finite(pol), pol);
+            self.dropouts[c] = count_where(flags(dropout, c), self.dropouts[c]);
         }
-        let tracked = s.tracked[b];
-        let res = if tracked && s.res_um[b].is_finite() {
-            s.res_um[b]
-        } else {
-            f64::NAN
-        };
-        if tracked {
-            self.n_tracked += 1;
-            if res.is_finite() {
-                self.res.push(res);
+        for b in 0..NB {
+            let tracked = s.tracked[b];
+            if tracked {
+                self.snr[b].push_slot(snr[b]);
             }
-            if s.var_phi[b].is_finite() {
-                self.var_sum += s.var_phi[b];
-                self.var_n += 1;
+            // The POL's first DITs are NaN (the piezo history fills up): counted in, they would
+            // spoil the first segment, which is the only one of an exposure shorter than 4096
+            // DITs.
+            self.psd_started[b] |= s.pol_um[b].is_finite();
+            if let (Some(w), true) = (&mut self.psd[b], self.psd_started[b]) {
+                let res = if tracked && s.res_um[b].is_finite() {
+                    s.res_um[b]
+                } else {
+                    f64::NAN
+                };
+                w.push(s.pol_um[b], res);
             }
-            self.snr.push_slot(snr);
-            if s.gd_jump[b] {
-                self.jumps += 1;
-            }
-        }
-        if s.pol_um[b].is_finite() {
-            self.pol.push(s.pol_um[b]);
-        }
-        if dropout {
-            self.dropouts += 1;
-        }
-        // The POL's first DITs are NaN (the piezo history fills up): counted in, they would
-        // spoil the first segment, which is the only one of an exposure shorter than 4096 DITs.
-        self.psd_started |= s.pol_um[b].is_finite();
-        if let (Some(w), true) = (&mut self.psd, self.psd_started) {
-            w.push(s.pol_um[b], res);
         }
     }
 
-    /// Fills the statistics of `row` and empties the accumulators.
+    /// The statistics of baseline `b` as a row (its histogram and spectra emptied; the sums are
+    /// emptied for all six baselines by [`WindowAcc::clear`]).
     fn take_row(
         &mut self,
+        b: usize,
         lambda0_um: f64,
         window: String,
         science_frame: Option<u64>,
         t_start_s: f64,
         t_end_s: f64,
-        baseline: &'static str,
     ) -> ResidualRow {
-        let rms_um = self.res.rms();
-        let noise_um2 = if self.var_n > 0 && lambda0_um.is_finite() && lambda0_um > 0.0 {
-            (lambda0_um / (2.0 * std::f64::consts::PI)).powi(2) * (self.var_sum / self.var_n as f64)
+        let rms_um = self.res.rms(b);
+        let (var_sum, var_n) = (lane(&self.var_sum, b), count(&self.var_n, b));
+        let noise_um2 = if var_n > 0 && lambda0_um.is_finite() && lambda0_um > 0.0 {
+            (lambda0_um / (2.0 * std::f64::consts::PI)).powi(2) * (var_sum / var_n as f64)
         } else {
             f64::NAN
         };
@@ -485,7 +511,7 @@ impl BaselineAcc {
             f64::NAN
         };
         let sigma_rad = 2.0 * std::f64::consts::PI * ns_um / lambda0_um;
-        let (pol_psd, res_psd): (Option<Psd>, Option<Psd>) = match self.psd.as_mut() {
+        let (pol_psd, res_psd): (Option<Psd>, Option<Psd>) = match self.psd[b].as_mut() {
             Some(w) => {
                 let (p, r) = w.finish_and_reset();
                 (p.ok(), r.ok())
@@ -500,55 +526,78 @@ impl BaselineAcc {
             (Some(r), Some(p)) => cutoff_3db(&p.frequency_hz, &rejection(r, p)).unwrap_or(f64::NAN),
             _ => f64::NAN,
         };
+        let n_tracked = count(&self.n_tracked, b);
         let row = ResidualRow {
             scope: window,
             science_frame,
             t_start_s,
             t_end_s,
-            baseline,
+            baseline: BASELINE_NAMES[b],
             n_dit: self.n_dit,
-            n_tracked: self.n_tracked,
+            n_tracked,
             rms_nm: 1e3 * rms_um,
             rms_nm_noise_subtracted: 1e3 * ns_um,
             noise_nm: 1e3 * noise_um2.sqrt(),
-            median_snr: self.snr.median(),
+            median_snr: self.snr[b].median(),
             tracking_ratio: if self.n_dit > 0 {
-                self.n_tracked as f64 / self.n_dit as f64
+                n_tracked as f64 / self.n_dit as f64
             } else {
                 f64::NAN
             },
-            fringe_jumps: self.jumps,
-            dropouts: self.dropouts,
+            fringe_jumps: count(&self.jumps, b) as u32,
+            dropouts: count(&self.dropouts, b) as u32,
             contrast_loss: (-0.5 * sigma_rad * sigma_rad).exp(),
-            pol_rms_nm: 1e3 * self.pol.rms(),
+            pol_rms_nm: 1e3 * self.pol.rms(b),
             pol_psd_slope: fit.map_or(f64::NAN, |f| f.exponent),
             pol_psd_amplitude: fit.map_or(f64::NAN, |f| f.amplitude),
             cutoff_3db_hz: cutoff,
-            pol_order_changes: self.order_changes,
+            pol_order_changes: count(&self.order_changes, b) as u32,
             set_point: match self.sources {
                 [_, 0] => SetPointSource::Steps.as_str(),
                 [0, _] => SetPointSource::DitRule.as_str(),
                 _ => "mixed",
             },
         };
-        self.clear();
+        self.snr[b].clear();
+        self.psd_started[b] = false;
         row
     }
 
-    /// Empties the statistics (the Welch estimators are emptied by `take_row`).
+    /// The six rows of the window, then the window empty (the Welch estimators are emptied by
+    /// `take_row`).
+    fn take_rows(
+        &mut self,
+        lambda0_um: f64,
+        window: &str,
+        science_frame: Option<u64>,
+        (t_start_s, t_end_s): (f64, f64),
+    ) -> [ResidualRow; NB] {
+        let rows = std::array::from_fn(|b| {
+            self.take_row(
+                b,
+                lambda0_um,
+                window.to_string(),
+                science_frame,
+                t_start_s,
+                t_end_s,
+            )
+        });
+        self.clear();
+        rows
+    }
+
+    /// Empties the sums and counts.
     fn clear(&mut self) {
         self.n_dit = 0;
-        self.n_tracked = 0;
+        self.sources = [0; 2];
+        self.n_tracked = [f64x2::ZERO; 3];
         self.res = Moments::default();
         self.pol = Moments::default();
-        self.var_sum = 0.0;
-        self.var_n = 0;
-        self.snr.clear();
-        self.jumps = 0;
-        self.dropouts = 0;
-        self.order_changes = 0;
-        self.sources = [0; 2];
-        self.psd_started = false;
+        self.var_sum = [f64x2::ZERO; 3];
+        self.var_n = [f64x2::ZERO; 3];
+        self.jumps = [f64x2::ZERO; 3];
+        self.dropouts = [f64x2::ZERO; 3];
+        self.order_changes = [f64x2::ZERO; 3];
     }
 }
 
@@ -563,8 +612,8 @@ pub struct ResidualAccumulator {
     frame: Option<u64>,
     /// The current frame's first and last DIT times (s), when frames are given by the caller.
     frame_times: Option<(f64, f64)>,
-    frame_acc: Vec<BaselineAcc>,
-    exposure_acc: Vec<BaselineAcc>,
+    frame_acc: WindowAcc,
+    exposure_acc: WindowAcc,
     prev_lost: Option<[bool; 4]>,
     t_first: f64,
     t_last: f64,
@@ -600,10 +649,8 @@ impl ResidualAccumulator {
             science_dit_s,
             frame: None,
             frame_times: None,
-            frame_acc: (0..NB)
-                .map(|_| BaselineAcc::new(rate_hz, per_frame))
-                .collect(),
-            exposure_acc: (0..NB).map(|_| BaselineAcc::new(rate_hz, n_exp)).collect(),
+            frame_acc: WindowAcc::new(rate_hz, per_frame),
+            exposure_acc: WindowAcc::new(rate_hz, n_exp),
             prev_lost: None,
             t_first: f64::INFINITY,
             t_last: f64::NEG_INFINITY,
@@ -625,7 +672,7 @@ impl ResidualAccumulator {
     /// Closes the current science frame: its rows (when it has at least [`MIN_FRAME_DITS`] DITs).
     fn close_frame(&mut self) {
         let Some(k) = self.frame.take() else { return };
-        let enough = self.frame_acc[0].n_dit >= MIN_FRAME_DITS;
+        let enough = self.frame_acc.n_dit >= MIN_FRAME_DITS;
         let (t0, t1) = match self.frame_times.take() {
             Some((first, last)) => (first, last + self.dit_s()),
             None => (
@@ -633,18 +680,11 @@ impl ResidualAccumulator {
                 (k + 1) as f64 * self.science_dit_s,
             ),
         };
-        for b in 0..NB {
-            let row = self.frame_acc[b].take_row(
-                self.lambda0_um,
-                format!("frame {k}"),
-                Some(k),
-                t0,
-                t1,
-                BASELINE_NAMES[b],
-            );
-            if enough {
-                self.rows.push(row);
-            }
+        let rows =
+            self.frame_acc
+                .take_rows(self.lambda0_um, &format!("frame {k}"), Some(k), (t0, t1));
+        if enough {
+            self.rows.extend(rows);
         }
     }
 
@@ -694,14 +734,15 @@ impl ResidualAccumulator {
         }
         let prev = self.prev_lost.unwrap_or(s.lost);
         self.prev_lost = Some(s.lost);
-        for (b, &(i, j)) in BASELINES.iter().enumerate() {
-            let dropout = (s.lost[i] || s.lost[j]) && !(prev[i] || prev[j]);
-            // The frame's and the exposure's S/N histograms have the same bins.
-            let snr = self.exposure_acc[b].snr.slot(s.snr[b]);
-            self.exposure_acc[b].push(s, b, dropout, snr, source);
-            if frame.is_some() {
-                self.frame_acc[b].push(s, b, dropout, snr, source);
-            }
+        let dropout: [bool; NB] = std::array::from_fn(|b| {
+            let (i, j) = BASELINES[b];
+            (s.lost[i] || s.lost[j]) && !(prev[i] || prev[j])
+        });
+        // The frame's and the exposure's S/N histograms have the same bins.
+        let snr: [Slot; NB] = std::array::from_fn(|b| self.exposure_acc.snr[b].slot(s.snr[b]));
+        self.exposure_acc.push(s, &dropout, &snr, source);
+        if frame.is_some() {
+            self.frame_acc.push(s, &dropout, &snr, source);
         }
     }
 
@@ -720,17 +761,10 @@ impl ResidualAccumulator {
         } else {
             (f64::NAN, f64::NAN)
         };
-        for b in 0..NB {
-            let row = self.exposure_acc[b].take_row(
-                self.lambda0_um,
-                "exposure".to_string(),
-                None,
-                t0,
-                t1,
-                BASELINE_NAMES[b],
-            );
-            self.rows.push(row);
-        }
+        let rows = self
+            .exposure_acc
+            .take_rows(self.lambda0_um, "exposure", None, (t0, t1));
+        self.rows.extend(rows);
         self.rows
     }
 }
