@@ -324,7 +324,7 @@ mod tests {
     use super::*;
 
     /// The published BLAKE3 and SHA-256 digests of "" and "abc", and those of a 9 MiB + 17 B
-    /// file (which crosses the 8 MiB pieces of `for_each_piece`) as the Python `blake3` package
+    /// file (which crosses the 1 MiB pieces of `for_each_piece`) as the Python `blake3` package
     /// and `hashlib` give them.
     #[test]
     fn checksums_are_the_reference_digests() {
