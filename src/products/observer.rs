@@ -516,6 +516,8 @@ pub struct Products {
     /// The closed science frames' raw visibilities, written out as they come so that memory
     /// does not grow with the exposure; read back for the OIFITS at the end.
     vis_spill: Option<std::io::BufWriter<std::fs::File>>,
+    /// Frames written to `vis_spill`.
+    vis_spilled: usize,
     plot: PlotBuffer,
     rerun_pol: Vec<[f64; N_BASE]>,
     rerun_flux: Vec<[f64; N_TEL]>,
@@ -556,6 +558,7 @@ impl Products {
             residuals: Some(residuals),
             vis: Some(vis),
             vis_spill: None,
+            vis_spilled: 0,
             plot: PlotBuffer {
                 every: opts.n_frames.div_ceil(PLOT_POINTS).max(1),
                 ..PlotBuffer::default()
@@ -702,7 +705,9 @@ impl Products {
             f.encode(&mut bytes);
         }
         let w = self.vis_spill.as_mut().expect("opened above");
-        w.write_all(&bytes).map_err(err)
+        w.write_all(&bytes).map_err(err)?;
+        self.vis_spilled += frames.len();
+        Ok(())
     }
 
     /// The spilled frames, in order, before the ones still in `vis` (the scratch file is
@@ -721,7 +726,7 @@ impl Products {
         let reading =
             |e: std::io::Error| ProductError::msg(format!("reading {}: {e}", path.display()));
         let mut file = std::fs::File::open(&path).map_err(reading)?;
-        let mut frames = vec![];
+        let mut frames = Vec::with_capacity(self.vis_spilled + vis.frames.len());
         let mut buf: Vec<u8> = vec![];
         let mut chunk = vec![0u8; 1 << 20];
         loop {
