@@ -470,7 +470,7 @@ impl FrameVis {
         let x = |b: &mut &[u8]| take::<8>(b).map(f64::from_ne_bytes);
         // Each vector is made at its length: collected from an iterator of `Option`s, it grew
         // by doubling (the iterator does not tell its length), and the frames of a 10 min
-        // exposure, decoded at once for the OIFITS, took 10 MB instead of 6.
+        // exposure, decoded at once for the OIFITS, took 10 MB instead of 6.5.
         let f = |b: &mut &[u8]| -> Option<Vec<f64>> {
             let n = usize::try_from(u(b)?).ok()?;
             if b.len() < n.checked_mul(8)? {
