@@ -78,11 +78,12 @@ pub fn is_mcap(path: &Path) -> bool {
 }
 
 /// Hands a whole file to `f`, in order, in pieces of at most 1 MiB, and returns its length: for
-/// checksums of inputs that are hundreds of MB. The pieces are read into one buffer, reused:
-/// measured against handing out pieces of a memory map (released behind the checksum), reading
-/// costs the replay of a 206 MB exposure 3 % less CPU time, the page faults of a second mapping
-/// of the file cost more than the copy, and a file truncated meanwhile is an error rather than
-/// the end of the process (`SIGBUS`).
+/// checksums of inputs that are hundreds of MB. The pieces are read into one buffer, reused,
+/// rather than handed out from a memory map released behind the checksum: the copy costs no
+/// more than the page faults of a second mapping of the file (a replay of a 206 MB exposure
+/// took 1.4 to 2.7 % less CPU time on average over three runs of 8 to 12 alternating pairs,
+/// within the machine's noise), there is no `unsafe`, and a file truncated meanwhile is an
+/// error rather than the end of the process (`SIGBUS`).
 ///
 /// # Errors
 /// The file cannot be opened or read.
