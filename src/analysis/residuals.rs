@@ -164,7 +164,77 @@ pub const RESIDUAL_COLUMNS: &[&str] = &[
     "pol_order_changes",
 ];
 
+/// A window whose DITs had both set points.
+const MIXED: &str = "mixed";
+
+/// The set points a row can name, as [`ResidualRow::set_point`] holds them.
+const SET_POINTS: [&str; 3] = [
+    SetPointSource::Steps.as_str(),
+    SetPointSource::DitRule.as_str(),
+    MIXED,
+];
+
 impl ResidualRow {
+    /// Appends the row to `out` in a private binary form (native-endian, for a scratch file
+    /// read back by the same program with [`ResidualRow::decode`]): the baseline and the set
+    /// point by their index, the scope's bytes, then [`ResidualRow::row_values`].
+    pub fn encode(&self, out: &mut Vec<u8>) {
+        let index = |names: &[&str], name: &str| {
+            names
+                .iter()
+                .position(|n| *n == name)
+                .map_or(u8::MAX, |i| i as u8)
+        };
+        out.push(index(&BASELINE_NAMES, self.baseline));
+        out.push(index(&SET_POINTS, self.set_point));
+        out.extend_from_slice(&(self.scope.len() as u64).to_ne_bytes());
+        out.extend_from_slice(self.scope.as_bytes());
+        for v in self.row_values() {
+            out.extend_from_slice(&v.to_ne_bytes());
+        }
+    }
+
+    /// The row at the start of `bytes` (advanced past it), as [`ResidualRow::encode`] wrote it;
+    /// None when `bytes` does not start with a whole row.
+    pub fn decode(bytes: &mut &[u8]) -> Option<ResidualRow> {
+        let b = *bytes;
+        let (&[baseline, set_point], b) = b.split_first_chunk::<2>()?;
+        let (len, b) = b.split_first_chunk::<8>()?;
+        let len = usize::try_from(u64::from_ne_bytes(*len)).ok()?;
+        let (scope, mut b) = (b.get(..len)?, b.get(len..)?);
+        let mut v = [0.0; RESIDUAL_COLUMNS.len()];
+        for x in &mut v {
+            let (h, t) = b.split_first_chunk::<8>()?;
+            *x = f64::from_ne_bytes(*h);
+            b = t;
+        }
+        let row = ResidualRow {
+            scope: String::from_utf8(scope.to_vec()).ok()?,
+            science_frame: (!v[0].is_nan()).then_some(v[0] as u64),
+            t_start_s: v[1],
+            t_end_s: v[2],
+            baseline: BASELINE_NAMES.get(usize::from(baseline))?,
+            n_dit: v[3] as usize,
+            n_tracked: v[4] as usize,
+            rms_nm: v[5],
+            rms_nm_noise_subtracted: v[6],
+            noise_nm: v[7],
+            median_snr: v[8],
+            tracking_ratio: v[9],
+            fringe_jumps: v[10] as u32,
+            dropouts: v[11] as u32,
+            contrast_loss: v[12],
+            pol_rms_nm: v[13],
+            pol_psd_slope: v[14],
+            pol_psd_amplitude: v[15],
+            cutoff_3db_hz: v[16],
+            pol_order_changes: v[17] as u32,
+            set_point: SET_POINTS.get(usize::from(set_point))?,
+        };
+        *bytes = b;
+        Some(row)
+    }
+
     /// The numeric fields in the order of [`RESIDUAL_COLUMNS`] (counts as f64, exactly).
     pub fn row_values(&self) -> Vec<f64> {
         vec![
@@ -555,7 +625,7 @@ impl WindowAcc {
             set_point: match self.sources {
                 [_, 0] => SetPointSource::Steps.as_str(),
                 [0, _] => SetPointSource::DitRule.as_str(),
-                _ => "mixed",
+                _ => MIXED,
             },
         };
         self.snr[b].clear();
@@ -766,5 +836,73 @@ impl ResidualAccumulator {
             .take_rows(self.lambda0_um, "exposure", None, (t0, t1));
         self.rows.extend(rows);
         self.rows
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Rows come back from their scratch form as they were: every field, NaN payloads and the
+    /// exposure's missing frame number included, one after the other; a cut row is refused.
+    #[test]
+    fn rows_come_back_from_their_scratch_form() {
+        let row = |k: Option<u64>, b: usize, set_point: &'static str, x: f64| ResidualRow {
+            scope: k.map_or("exposure".into(), |k| format!("frame {k}")),
+            science_frame: k,
+            t_start_s: x,
+            t_end_s: x + 0.5,
+            baseline: BASELINE_NAMES[b],
+            n_dit: 454,
+            n_tracked: 450,
+            rms_nm: 137.25,
+            rms_nm_noise_subtracted: f64::NAN,
+            noise_nm: 1e-300,
+            median_snr: -0.0,
+            tracking_ratio: 450.0 / 454.0,
+            fringe_jumps: 3,
+            dropouts: 1,
+            contrast_loss: 0.75,
+            pol_rms_nm: f64::INFINITY,
+            pol_psd_slope: -2.0,
+            pol_psd_amplitude: f64::from_bits(0x7ff8_0000_dead_beef),
+            cutoff_3db_hz: 13.5,
+            pol_order_changes: u32::MAX,
+            set_point,
+        };
+        let rows = [
+            row(Some(0), 0, SET_POINTS[0], 0.0),
+            row(Some(123_456_789), 5, SET_POINTS[1], 61.5),
+            row(None, 3, SET_POINTS[2], f64::NAN),
+        ];
+        let mut bytes = vec![];
+        for r in &rows {
+            r.encode(&mut bytes);
+        }
+        let mut rest = &bytes[..];
+        for r in &rows {
+            let back = ResidualRow::decode(&mut rest).expect("a whole row");
+            assert_eq!(
+                (
+                    &back.scope,
+                    back.science_frame,
+                    back.baseline,
+                    back.set_point
+                ),
+                (&r.scope, r.science_frame, r.baseline, r.set_point)
+            );
+            let bits = |v: Vec<f64>| v.into_iter().map(f64::to_bits).collect::<Vec<_>>();
+            assert_eq!(bits(back.row_values()), bits(r.row_values()));
+            assert_eq!(
+                (back.n_dit, back.pol_order_changes),
+                (r.n_dit, r.pol_order_changes)
+            );
+        }
+        assert!(rest.is_empty());
+        let mut cut = &bytes[..bytes.len() - 1];
+        for _ in 0..2 {
+            assert!(ResidualRow::decode(&mut cut).is_some());
+        }
+        assert!(ResidualRow::decode(&mut cut).is_none(), "a cut row");
     }
 }

@@ -81,7 +81,7 @@ pub enum SetPointSource {
 
 impl SetPointSource {
     /// `"STEPS"` or `"DIT rule"`, as in the products.
-    pub fn as_str(self) -> &'static str {
+    pub const fn as_str(self) -> &'static str {
         match self {
             SetPointSource::Steps => "STEPS",
             SetPointSource::DitRule => "DIT rule",

@@ -513,11 +513,10 @@ pub struct Products {
     psd_too_short: Option<usize>,
     residuals: Option<ResidualAccumulator>,
     vis: Option<VisAccumulator>,
-    /// The closed science frames' raw visibilities, written out as they come so that memory
-    /// does not grow with the exposure; read back for the OIFITS at the end.
-    vis_spill: Option<std::io::BufWriter<std::fs::File>>,
-    /// Frames written to `vis_spill`.
-    vis_spilled: usize,
+    /// The closed science frames' raw visibilities, read back for the OIFITS at the end.
+    vis_spill: Spill,
+    /// The science frames' residual rows, read back for the residual tables at the end.
+    residual_spill: Spill,
     plot: PlotBuffer,
     rerun_pol: Vec<[f64; N_BASE]>,
     rerun_flux: Vec<[f64; N_TEL]>,
@@ -557,8 +556,8 @@ impl Products {
             psd_too_short: None,
             residuals: Some(residuals),
             vis: Some(vis),
-            vis_spill: None,
-            vis_spilled: 0,
+            vis_spill: Spill::new(opts.dir.join(VIS_SPILL)),
+            residual_spill: Spill::new(opts.dir.join(RESIDUAL_SPILL)),
             plot: PlotBuffer {
                 every: opts.n_frames.div_ceil(PLOT_POINTS).max(1),
                 ..PlotBuffer::default()
@@ -639,6 +638,8 @@ impl Products {
         }
         if let Some(r) = &mut self.residuals {
             r.push_in_frame(d.science_frame, tm.time_s, d.set_point, &sample);
+            self.residual_spill
+                .write(&r.drain_rows(), ResidualRow::encode)?;
         }
         let mut closed = vec![];
         if let Some(v) = &mut self.vis {
@@ -681,52 +682,71 @@ impl Products {
             self.rerun_flux.push(tm.flux);
             self.rerun_time.push(tm.time_s);
         }
-        if !closed.is_empty() {
-            self.spill_frames(&closed)?;
-        }
+        self.vis_spill
+            .write(&closed, crate::analysis::debias::FrameVis::encode)?;
         Ok(())
     }
 }
 
 const VIS_SPILL: &str = ".vis-frames.scratch";
+const RESIDUAL_SPILL: &str = ".residual-rows.scratch";
 
-impl Products {
-    fn spill_frames(&mut self, frames: &[crate::analysis::debias::FrameVis]) -> Result<(), String> {
+/// Records written out as they are complete to a scratch file in the staging directory, so that
+/// memory does not grow with the exposure, and read back once, in order, for the products at
+/// the end (the file is then removed).
+struct Spill {
+    path: PathBuf,
+    file: Option<std::io::BufWriter<std::fs::File>>,
+    records: usize,
+    bytes: Vec<u8>,
+}
+
+impl Spill {
+    fn new(path: PathBuf) -> Spill {
+        Spill {
+            path,
+            file: None,
+            records: 0,
+            bytes: vec![],
+        }
+    }
+
+    fn write<T>(&mut self, records: &[T], encode: fn(&T, &mut Vec<u8>)) -> Result<(), String> {
         use std::io::Write as _;
-        let path = self.opts.dir.join(VIS_SPILL);
-        let err = |e: std::io::Error| format!("{}: {e}", path.display());
-        if self.vis_spill.is_none() {
-            self.vis_spill = Some(std::io::BufWriter::new(
-                std::fs::File::create(&path).map_err(err)?,
-            ));
+        if records.is_empty() {
+            return Ok(());
         }
-        let mut bytes = vec![];
-        for f in frames {
-            f.encode(&mut bytes);
+        let err = |e: std::io::Error| format!("{}: {e}", self.path.display());
+        if self.file.is_none() {
+            let f = std::fs::File::create(&self.path).map_err(err)?;
+            self.file = Some(std::io::BufWriter::new(f));
         }
-        let w = self.vis_spill.as_mut().expect("opened above");
-        w.write_all(&bytes).map_err(err)?;
-        self.vis_spilled += frames.len();
+        self.bytes.clear();
+        for r in records {
+            encode(r, &mut self.bytes);
+        }
+        let w = self.file.as_mut().expect("opened above");
+        w.write_all(&self.bytes).map_err(err)?;
+        self.records += records.len();
         Ok(())
     }
 
-    /// The spilled frames, in order, before the ones still in `vis` (the scratch file is
-    /// removed).
-    fn unspill_frames(&mut self, vis: &mut VisResult) -> Result<()> {
-        let Some(w) = self.vis_spill.take() else {
-            return Ok(());
+    /// The records written, in order (none when nothing was), with room for `more`.
+    fn read_back<T>(&mut self, decode: fn(&mut &[u8]) -> Option<T>, more: usize) -> Result<Vec<T>> {
+        let Some(w) = self.file.take() else {
+            return Ok(Vec::with_capacity(more));
         };
-        let path = self.opts.dir.join(VIS_SPILL);
+        let path = &self.path;
         w.into_inner()
             .map_err(|e| e.into_error())
             .with_context(|| format!("writing {}", path.display()))?;
-        // Read in chunks, so that the file's bytes and the decoded frames are not both whole
+        // Read in chunks, so that the file's bytes and the decoded records are not both whole
         // in memory.
         use std::io::Read as _;
         let reading =
             |e: std::io::Error| ProductError::msg(format!("reading {}: {e}", path.display()));
-        let mut file = std::fs::File::open(&path).map_err(reading)?;
-        let mut frames = Vec::with_capacity(self.vis_spilled + vis.frames.len());
+        let mut file = std::fs::File::open(path).map_err(reading)?;
+        let mut records = Vec::with_capacity(self.records + more);
         let mut buf: Vec<u8> = vec![];
         let mut chunk = vec![0u8; 1 << 20];
         loop {
@@ -735,9 +755,9 @@ impl Products {
             let mut used = 0;
             loop {
                 let mut rest = &buf[used..];
-                match crate::analysis::debias::FrameVis::decode(&mut rest) {
-                    Some(f) => {
-                        frames.push(f);
+                match decode(&mut rest) {
+                    Some(r) => {
+                        records.push(r);
                         used = buf.len() - rest.len();
                     }
                     None => break,
@@ -749,14 +769,24 @@ impl Products {
             }
         }
         drop(file);
-        std::fs::remove_file(&path).with_context(|| format!("removing {}", path.display()))?;
+        std::fs::remove_file(path).with_context(|| format!("removing {}", path.display()))?;
         if !buf.is_empty() {
             bail!(
-                "{}: {} bytes after the last frame",
+                "{}: {} bytes after the last record",
                 path.display(),
                 buf.len()
             );
         }
+        Ok(records)
+    }
+}
+
+impl Products {
+    /// The spilled frames, in order, before the ones still in `vis`.
+    fn unspill_frames(&mut self, vis: &mut VisResult) -> Result<()> {
+        let mut frames = self
+            .vis_spill
+            .read_back(crate::analysis::debias::FrameVis::decode, vis.frames.len())?;
         frames.append(&mut vis.frames);
         vis.frames = frames;
         Ok(())
@@ -1140,6 +1170,11 @@ impl Products {
             psd_segment_notes(p, &mut notes);
         }
         let residuals = self.residuals.take();
+        // The science frames' rows written out so far, then the rest (the frame still open and
+        // the exposure's rows).
+        let spilled_rows = self
+            .residual_spill
+            .read_back(ResidualRow::decode, 2 * N_BASE)?;
         let mut vis = self.vis.take().map(|v| v.finish());
         let has_vis = vis.is_some();
         if let Some(v) = &mut vis {
@@ -1222,7 +1257,8 @@ impl Products {
                         )
                         .with_context(|| format!("writing {}", path.display()))?;
                     }
-                    let rows = residuals.map(|r| r.finish()).unwrap_or_default();
+                    let mut rows = spilled_rows;
+                    rows.extend(residuals.map(|r| r.finish()).unwrap_or_default());
                     let id = &opts.identity;
                     for format in [TableFormat::Parquet, TableFormat::Csv] {
                         for (stem, columns) in [
