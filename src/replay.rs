@@ -1065,14 +1065,16 @@ impl<O: ReplayObserver + Send + 'static> ReplayObserver for ThreadedObserver<O> 
     }
 
     /// The whole batch to the observer's thread (after the DITs given one by one before it),
-    /// its storage exchanged for a batch the thread has emptied: no DIT is copied.
+    /// its storage exchanged for the empty batch `current` holds (one the thread emptied): no
+    /// DIT is copied, and no storage is dropped, so the batches in circulation stay the same
+    /// ones (measured: taking a second batch back here and dropping `current` allocated a fresh
+    /// 0.7 MB batch per hand-over, 1 065 of them for a 300 s exposure, each page faulted in anew).
     fn dits(&mut self, batch: &mut DitBatch) -> Result<(), String> {
         self.send()?;
         if batch.is_empty() {
             return Ok(());
         }
-        let empty = self.back.try_recv().unwrap_or_default();
-        self.current = std::mem::replace(batch, empty);
+        std::mem::swap(&mut self.current, batch);
         self.send()
     }
 }
