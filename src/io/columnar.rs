@@ -1071,6 +1071,103 @@ mod parquet {
     /// The same for the float32 columns.
     const PENDING_STRIDE_32: usize = ROW_GROUP_ROWS + 16;
 
+    /// Values that move through [`transpose_tile`] in blocks of `LANES × LANES`.
+    trait Lane: Copy {
+        const LANES: usize;
+        /// The `LANES × LANES` block at `tile[row·w + col]` (rows `row..`, columns `col..`),
+        /// transposed into `columns[(col + j)·stride + at + row..][..LANES]` for each `j`.
+        fn block(
+            tile: &[Self],
+            w: usize,
+            row: usize,
+            col: usize,
+            columns: &mut [Self],
+            stride: usize,
+            at: usize,
+        );
+    }
+
+    impl Lane for f64 {
+        const LANES: usize = 4;
+        #[inline(always)]
+        fn block(
+            tile: &[f64],
+            w: usize,
+            row: usize,
+            col: usize,
+            columns: &mut [f64],
+            stride: usize,
+            at: usize,
+        ) {
+            let load = |r: usize| {
+                let v: [f64; 4] = tile[(row + r) * w + col..][..4]
+                    .try_into()
+                    .expect("4 values");
+                wide::f64x4::new(v)
+            };
+            let t = wide::f64x4::transpose([load(0), load(1), load(2), load(3)]);
+            for (j, v) in t.iter().enumerate() {
+                columns[(col + j) * stride + at + row..][..4].copy_from_slice(v.as_array());
+            }
+        }
+    }
+
+    impl Lane for f32 {
+        const LANES: usize = 8;
+        #[inline(always)]
+        fn block(
+            tile: &[f32],
+            w: usize,
+            row: usize,
+            col: usize,
+            columns: &mut [f32],
+            stride: usize,
+            at: usize,
+        ) {
+            let load = |r: usize| {
+                let v: [f32; 8] = tile[(row + r) * w + col..][..8]
+                    .try_into()
+                    .expect("8 values");
+                wide::f32x8::new(v)
+            };
+            let t = wide::f32x8::transpose(std::array::from_fn(load));
+            for (j, v) in t.iter().enumerate() {
+                columns[(col + j) * stride + at + row..][..8].copy_from_slice(v.as_array());
+            }
+        }
+    }
+
+    /// The rows of `tile` (row-major, `w` values each) into `columns` (value `c` of row `r`
+    /// at `c·stride + at + r`). Whole blocks of `LANES` rows and columns are transposed in
+    /// vector registers (four loads and four stores of four doubles, where one value at a
+    /// time took a load and a store each); the rest value by value. Only moves: the columns
+    /// hold the rows' values bit for bit.
+    fn transpose_tile<T: Lane>(tile: &[T], w: usize, columns: &mut [T], stride: usize, at: usize) {
+        if w == 0 {
+            return;
+        }
+        let m = tile.len() / w;
+        let (rows, cols) = (m - m % T::LANES, w - w % T::LANES);
+        for row in (0..rows).step_by(T::LANES) {
+            for col in (0..cols).step_by(T::LANES) {
+                T::block(tile, w, row, col, columns, stride, at);
+            }
+        }
+        // The columns past the last whole block, for the rows of whole blocks; then the last
+        // rows, every column.
+        for c in cols..w {
+            let out = &mut columns[c * stride + at..][..rows];
+            for (d, r) in out.iter_mut().zip(tile.chunks_exact(w)) {
+                *d = r[c];
+            }
+        }
+        for (r, row) in tile.chunks_exact(w).enumerate().skip(rows) {
+            for (c, &x) in row.iter().enumerate() {
+                columns[c * stride + at + r] = x;
+            }
+        }
+    }
+
     /// Why finishing failed.
     pub(super) enum FinishError {
         Io(std::io::Error),
@@ -1285,23 +1382,14 @@ mod parquet {
                     let next = (tile_start + m)..(tile_start + m + TILE_ROWS).min(n);
                     crate::prefetch::prefetch(&doubles[next.start * w64..next.end * w64]);
                     crate::prefetch::prefetch(&singles[next.start * w32..next.end * w32]);
-                    // Rows by `chunks_exact`, not the column by `step_by(w)`: the same
-                    // values, 15 % faster.
-                    for &(single, slot) in &self.place {
-                        if single {
-                            let at = slot * PENDING_STRIDE_32 + self.filled;
-                            let rows = tile_32.chunks_exact(w32);
-                            for (d, row) in self.pending_32[at..][..m].iter_mut().zip(rows) {
-                                *d = row[slot];
-                            }
-                        } else {
-                            let at = slot * PENDING_STRIDE + self.filled;
-                            let rows = tile_64.chunks_exact(w64);
-                            for (d, row) in self.pending[at..][..m].iter_mut().zip(rows) {
-                                *d = row[slot];
-                            }
-                        }
-                    }
+                    transpose_tile(tile_64, w64, &mut self.pending, PENDING_STRIDE, self.filled);
+                    transpose_tile(
+                        tile_32,
+                        w32,
+                        &mut self.pending_32,
+                        PENDING_STRIDE_32,
+                        self.filled,
+                    );
                     self.filled += m;
                     tile_start += m;
                 }
@@ -1717,5 +1805,57 @@ mod parquet {
             _ => return Err("the column's type changed between row groups".into()),
         }
         Ok(())
+    }
+
+    #[cfg(test)]
+    mod tests {
+        use super::{transpose_tile, Lane};
+
+        /// The blocked transposition puts every value where the value-by-value one does, bit
+        /// for bit (NaN payloads, signed zeros), for every shape around the block sizes, and
+        /// touches nothing else.
+        #[test]
+        fn transpose_tile_moves_each_value_to_its_column() {
+            fn check<T: Lane>(value: impl Fn(usize) -> T, fill: T, bits: fn(T) -> u64) {
+                for w in 0..=19 {
+                    for m in 0..=19 {
+                        let (stride, at) = (m + 5, 3);
+                        let tile: Vec<T> = (0..m * w).map(&value).collect();
+                        let mut got = vec![fill; w * stride + at];
+                        transpose_tile(&tile, w, &mut got, stride, at);
+                        let mut want = vec![fill; w * stride + at];
+                        for r in 0..m {
+                            for c in 0..w {
+                                want[c * stride + at + r] = tile[r * w + c];
+                            }
+                        }
+                        let (got, want): (Vec<u64>, Vec<u64>) = (
+                            got.into_iter().map(bits).collect(),
+                            want.into_iter().map(bits).collect(),
+                        );
+                        assert_eq!(got, want, "{m} rows of {w}");
+                    }
+                }
+            }
+            // Distinct bit patterns, among them NaNs with payloads and −0.
+            let value64 = |i: usize| {
+                let b = (i as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15);
+                match i % 5 {
+                    0 => f64::from_bits(0x7ff8_0000_0000_0000 | (b >> 13)),
+                    1 => -0.0,
+                    _ => f64::from_bits(b >> 2),
+                }
+            };
+            let value32 = |i: usize| {
+                let b = (i as u32).wrapping_mul(0x9e37_79b9);
+                match i % 5 {
+                    0 => f32::from_bits(0x7fc0_0000 | (b >> 10)),
+                    1 => -0.0,
+                    _ => f32::from_bits(b >> 2),
+                }
+            };
+            check(value64, f64::INFINITY, f64::to_bits);
+            check(value32, f32::INFINITY, |x| u64::from(x.to_bits()));
+        }
     }
 }
