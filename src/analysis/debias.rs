@@ -74,6 +74,7 @@ use crate::geometry::{pistons_to_opd, BASELINES, N_BASE, N_TEL, N_TRI, TRIANGLE_
 use crate::rt::estimators::is_left_out;
 use crate::rt::gd::MODULATION_PATTERNS;
 use num_complex::Complex64;
+use wide::f64x2;
 
 /// Two modulation phase vectors closer than this on every baseline (rad) are one pattern.
 pub const PATTERN_TOLERANCE_RAD: f64 = 1e-3;
@@ -135,6 +136,103 @@ impl Sums {
     }
 
     fn add(&mut self, nk: usize, gamma: &[Complex64], flux: &[f64]) {
+        // The FT's six channels, combined or split: the same sums on arrays of a length known
+        // when compiling, which LLVM unrolls and vectorises without the run-time overlap
+        // checks and remainder loops that slices of length `nk` cost on every DIT.
+        match nk {
+            6 => self.add_fixed::<6>(gamma, flux),
+            12 => self.add_fixed::<12>(gamma, flux),
+            _ => self.add_any(nk, gamma, flux),
+        }
+    }
+
+    /// [`Sums::add`] for `NK` values per baseline, telescope and triangle: the same operations
+    /// in the same order as [`Sums::add_any`], so the same sums bit for bit (the test
+    /// `fixed_and_any_channel_counts_give_the_same_sums`).
+    #[inline(always)]
+    fn add_fixed<const NK: usize>(&mut self, gamma: &[Complex64], flux: &[f64]) {
+        fn parts<T, const NK: usize>(v: &[T]) -> &[[T; NK]] {
+            v.as_chunks::<NK>().0
+        }
+        fn parts_mut<T, const NK: usize>(v: &mut [T]) -> &mut [[T; NK]] {
+            v.as_chunks_mut::<NK>().0
+        }
+        self.n += 1;
+        let g: &[[Complex64; NK]] = parts(gamma);
+        let f: &[[f64; NK]] = parts(flux);
+        let (sg, sg2, sl) = (
+            parts_mut::<_, NK>(&mut self.gamma),
+            parts_mut::<_, NK>(&mut self.gamma2),
+            parts_mut::<_, NK>(&mut self.left_out),
+        );
+        for b in 0..N_BASE {
+            for k in 0..NK {
+                let x = g[b][k];
+                sg[b][k] += x;
+                sg2[b][k] += x.norm_sqr();
+                sl[b][k] += u64::from(is_left_out(x));
+            }
+        }
+        let (sf, sf2) = (
+            parts_mut::<_, NK>(&mut self.flux),
+            parts_mut::<_, NK>(&mut self.flux2),
+        );
+        for t in 0..N_TEL {
+            for k in 0..NK {
+                let x = f[t][k];
+                sf[t][k] += x;
+                sf2[t][k] += x * x;
+            }
+        }
+        let (ff, sqff) = (
+            parts_mut::<_, NK>(&mut self.ff),
+            parts_mut::<_, NK>(&mut self.sqff),
+        );
+        // Two channels to a vector (`f64x2`): LLVM leaves the square roots and the complex
+        // products scalar otherwise.
+        const { assert!(NK % 2 == 0) };
+        let pair = |v: &[f64; NK], k: usize| f64x2::new([v[k], v[k + 1]]);
+        let add_to = |v: &mut [f64; NK], k: usize, x: f64x2| {
+            let [a, b] = (pair(v, k) + x).to_array();
+            v[k] = a;
+            v[k + 1] = b;
+        };
+        for (b, &(i, j)) in BASELINES.iter().enumerate() {
+            for k in (0..NK).step_by(2) {
+                let p = pair(&f[i], k) * pair(&f[j], k);
+                add_to(&mut ff[b], k, p);
+                // √|p| with the sign of p: `p.signum() · √|p|`, bit for bit, for every p but
+                // NaN (the fluxes are finite here, `VisAccumulator::push`).
+                let signed_root = p.abs().sqrt() | (p & f64x2::splat(-0.0));
+                add_to(&mut sqff[b], k, signed_root);
+            }
+        }
+        let (bis, bis2) = (
+            parts_mut::<_, NK>(&mut self.bis),
+            parts_mut::<_, NK>(&mut self.bis2),
+        );
+        let re = |v: &[Complex64; NK], k: usize| f64x2::new([v[k].re, v[k + 1].re]);
+        let im = |v: &[Complex64; NK], k: usize| f64x2::new([v[k].im, v[k + 1].im]);
+        for (t, &[ij, jk, ik]) in TRIANGLE_BASELINES.iter().enumerate() {
+            let (a, b, c) = (&g[ij], &g[jk], &g[ik]);
+            for k in (0..NK).step_by(2) {
+                // `a · b · conj(c)` as num-complex multiplies: (a·b) first, then by (cᵣ, −cᵢ).
+                let (ar, ai, br, bi) = (re(a, k), im(a, k), re(b, k), im(b, k));
+                let (x, y) = (ar * br - ai * bi, ar * bi + ai * br);
+                let (cr, ci) = (re(c, k), -im(c, k));
+                let (br_, bi_) = (x * cr - y * ci, x * ci + y * cr);
+                let s = &mut bis[t];
+                let (sr, si) = (re(s, k) + br_, im(s, k) + bi_);
+                let ([r0, r1], [i0, i1]) = (sr.to_array(), si.to_array());
+                s[k] = Complex64::new(r0, i0);
+                s[k + 1] = Complex64::new(r1, i1);
+                add_to(&mut bis2[t], k, br_ * br_ + bi_ * bi_);
+            }
+        }
+    }
+
+    /// [`Sums::add`] for any number of values per baseline, telescope and triangle.
+    fn add_any(&mut self, nk: usize, gamma: &[Complex64], flux: &[f64]) {
         self.n += 1;
         // Slices of one baseline, telescope or triangle (`nk` values) zipped together: the
         // same sums as indexing, without a bounds check per value.
@@ -1106,7 +1204,68 @@ fn frame_mean(f: &FrameVis) -> PatternMean {
 
 #[cfg(test)]
 mod tests {
-    use super::not_finite;
+    use super::{not_finite, Sums};
+    use crate::geometry::{N_BASE, N_TEL, N_TRI};
+    use num_complex::Complex64;
+    use rand::{Rng, SeedableRng};
+
+    /// The sums of the fixed-length path (6 and 12 channels) are those of the general one, bit
+    /// for bit, over DITs with negative fluxes (a signed square root), left-out baselines
+    /// (Γ = 0) and values of very different sizes.
+    #[test]
+    fn fixed_and_any_channel_counts_give_the_same_sums() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        for nk in [6, 12] {
+            let (mut fixed, mut any) = (Sums::new(nk), Sums::new(nk));
+            let mut negative_products = 0;
+            for dit in 0..200 {
+                let scale = 10f64.powi(rng.random_range(-3..6));
+                let gamma: Vec<Complex64> = (0..N_BASE * nk)
+                    .map(|i| {
+                        if (i + dit) % 17 == 0 {
+                            Complex64::new(0.0, 0.0)
+                        } else {
+                            Complex64::new(
+                                scale * rng.random_range(-1.0..1.0),
+                                scale * rng.random_range(-1.0..1.0),
+                            )
+                        }
+                    })
+                    .collect();
+                let flux: Vec<f64> = (0..N_TEL * nk)
+                    .map(|_| scale * rng.random_range(-0.2..1.0))
+                    .collect();
+                negative_products += flux.iter().filter(|&&f| f < 0.0).count();
+                match nk {
+                    6 => fixed.add_fixed::<6>(&gamma, &flux),
+                    _ => fixed.add_fixed::<12>(&gamma, &flux),
+                }
+                any.add_any(nk, &gamma, &flux);
+            }
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            let cbits = |v: &[Complex64]| {
+                v.iter()
+                    .flat_map(|c| [c.re.to_bits(), c.im.to_bits()])
+                    .collect::<Vec<_>>()
+            };
+            assert_eq!(fixed.n, any.n);
+            assert_eq!(cbits(&fixed.gamma), cbits(&any.gamma), "Σ Γ, {nk} channels");
+            assert_eq!(bits(&fixed.gamma2), bits(&any.gamma2), "Σ |Γ|²");
+            assert_eq!(bits(&fixed.flux), bits(&any.flux), "Σ F");
+            assert_eq!(bits(&fixed.flux2), bits(&any.flux2), "Σ F²");
+            assert_eq!(bits(&fixed.ff), bits(&any.ff), "Σ FᵢFⱼ");
+            assert_eq!(bits(&fixed.sqff), bits(&any.sqff), "Σ √(FᵢFⱼ)");
+            assert_eq!(cbits(&fixed.bis), cbits(&any.bis), "Σ B");
+            assert_eq!(bits(&fixed.bis2), bits(&any.bis2), "Σ |B|²");
+            assert_eq!(fixed.left_out, any.left_out);
+            assert_eq!(fixed.bis.len(), N_TRI * nk);
+            assert!(negative_products > 0, "negative fluxes were tested");
+            assert!(
+                fixed.left_out.iter().any(|&x| x > 0),
+                "a left-out Γ was tested"
+            );
+        }
+    }
 
     /// The bit test is `!is_finite` on every class of double: zeros, subnormals, normals, the
     /// largest finite values, both infinities and NaNs of either sign and any payload.
