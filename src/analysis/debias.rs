@@ -190,7 +190,7 @@ impl Sums {
         );
         // Two channels to a vector (`f64x2`): LLVM leaves the square roots and the complex
         // products scalar otherwise.
-        const { assert!(NK % 2 == 0) };
+        const { assert!(NK.is_multiple_of(2)) };
         let pair = |v: &[f64; NK], k: usize| f64x2::new([v[k], v[k + 1]]);
         let add_to = |v: &mut [f64; NK], k: usize, x: f64x2| {
             let [a, b] = (pair(v, k) + x).to_array();
