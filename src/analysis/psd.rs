@@ -24,6 +24,7 @@
 use rustfft::num_complex::Complex;
 use rustfft::{Fft, FftPlanner};
 use std::sync::Arc;
+use wide::f64x2;
 
 /// A one-sided power spectral density.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -227,11 +228,35 @@ impl Welch {
         // Bin k pairs Z_k with Z_{N−k}: bin 0 with itself, the others with the transform read
         // backwards from its end (an index `(n − k) % n` per bin costs a division).
         let z = &self.buf[..n];
-        let mirrored = std::iter::once(&z[0]).chain(z[1..].iter().rev());
-        for (((pa, pb), &z), &zc) in acc_a.iter_mut().zip(acc_b.iter_mut()).zip(z).zip(mirrored) {
+        let bin = |pa: &mut f64, pb: &mut f64, z: Complex<f64>, zc: Complex<f64>| {
             let zc = zc.conj();
             *pa += 0.25 * (z + zc).norm_sqr();
             *pb += 0.25 * (z - zc).norm_sqr();
+        };
+        let nfreq = acc_a.len().min(acc_b.len()).min(n);
+        if nfreq == 0 {
+            return;
+        }
+        bin(&mut acc_a[0], &mut acc_b[0], z[0], z[0]);
+        // Bins 1, 2, … two at a time (`f64x2` lanes: bins k and k + 1 against N − k and
+        // N − k − 1), the same operations as `bin` in the same order, so the same bits.
+        let quarter = f64x2::splat(0.25);
+        let mut k = 1;
+        while k + 1 < nfreq {
+            let (z0, z1, m0, m1) = (z[k], z[k + 1], z[n - k], z[n - k - 1]);
+            let (zr, zi) = (f64x2::new([z0.re, z1.re]), f64x2::new([z0.im, z1.im]));
+            // conj(Z_{N−k}): (mᵣ, −mᵢ).
+            let (mr, mi) = (f64x2::new([m0.re, m1.re]), -f64x2::new([m0.im, m1.im]));
+            let (sr, si) = (zr + mr, zi + mi);
+            let (dr, di) = (zr - mr, zi - mi);
+            let pa = f64x2::new([acc_a[k], acc_a[k + 1]]) + quarter * (sr * sr + si * si);
+            let pb = f64x2::new([acc_b[k], acc_b[k + 1]]) + quarter * (dr * dr + di * di);
+            [acc_a[k], acc_a[k + 1]] = pa.to_array();
+            [acc_b[k], acc_b[k + 1]] = pb.to_array();
+            k += 2;
+        }
+        if k < nfreq {
+            bin(&mut acc_a[k], &mut acc_b[k], z[k], z[n - k]);
         }
     }
 
@@ -763,5 +788,40 @@ impl Psd {
             n_points: pts.len(),
             rms_log_residual: (ss / m).sqrt(),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Welch;
+
+    /// The pair accumulation in lanes adds, bin by bin, what the scalar formula
+    /// `¼|Z_k + Z*_{N−k}|²`, `¼|Z_k − Z*_{N−k}|²` adds, bit for bit, for even and odd segment
+    /// lengths (the exposure's 4096, a science frame's 227) and the shortest ones.
+    #[test]
+    fn pair_accumulation_in_lanes_is_the_scalar_formula() {
+        for n in [2, 3, 4, 5, 16, 17, 227, 256] {
+            let mut w = Welch::new(909.0, n).unwrap();
+            let a: Vec<f64> = (0..n)
+                .map(|j| (0.37 * j as f64).sin() + 1e-3 * j as f64)
+                .collect();
+            let b: Vec<f64> = (0..n).map(|j| (1.3 * j as f64).cos() * 2.5).collect();
+            let nfreq = n / 2 + 1;
+            // Start from non-zero sums, as after earlier segments.
+            let start: Vec<f64> = (0..nfreq).map(|k| 0.1 * k as f64).collect();
+            let (mut acc_a, mut acc_b) = (start.clone(), start.clone());
+            w.accumulate_pair(&a, &b, &mut acc_a, &mut acc_b);
+            // The transform `accumulate_pair` took, from its buffer, and the scalar formula.
+            let z = w.buf.clone();
+            let (mut want_a, mut want_b) = (start.clone(), start);
+            for k in 0..nfreq {
+                let zc = z[(n - k) % n].conj();
+                want_a[k] += 0.25 * (z[k] + zc).norm_sqr();
+                want_b[k] += 0.25 * (z[k] - zc).norm_sqr();
+            }
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&acc_a), bits(&want_a), "nperseg {n}, first series");
+            assert_eq!(bits(&acc_b), bits(&want_b), "nperseg {n}, second series");
+        }
     }
 }
