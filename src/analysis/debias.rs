@@ -165,12 +165,26 @@ impl Sums {
             parts_mut::<_, NK>(&mut self.gamma2),
             parts_mut::<_, NK>(&mut self.left_out),
         );
+        // Γ as (re, im) vectors: Σ Γ one vector addition per value; |Γ|² = re² + im² for two
+        // channels at once from their squares, as `norm_sqr` adds them.
+        let v = |c: Complex64| f64x2::new([c.re, c.im]);
         for b in 0..N_BASE {
-            for k in 0..NK {
-                let x = g[b][k];
-                sg[b][k] += x;
-                sg2[b][k] += x.norm_sqr();
-                sl[b][k] += u64::from(is_left_out(x));
+            for k in (0..NK).step_by(2) {
+                let (x0, x1) = (g[b][k], g[b][k + 1]);
+                let ([r0, i0], [r1, i1]) = (
+                    (v(sg[b][k]) + v(x0)).to_array(),
+                    (v(sg[b][k + 1]) + v(x1)).to_array(),
+                );
+                sg[b][k] = Complex64::new(r0, i0);
+                sg[b][k + 1] = Complex64::new(r1, i1);
+                let ([q0r, q0i], [q1r, q1i]) =
+                    ((v(x0) * v(x0)).to_array(), (v(x1) * v(x1)).to_array());
+                let norm = f64x2::new([q0r, q1r]) + f64x2::new([q0i, q1i]);
+                let [n0, n1] = (f64x2::new([sg2[b][k], sg2[b][k + 1]]) + norm).to_array();
+                sg2[b][k] = n0;
+                sg2[b][k + 1] = n1;
+                sl[b][k] += u64::from(is_left_out(x0));
+                sl[b][k + 1] += u64::from(is_left_out(x1));
             }
         }
         let (sf, sf2) = (
