@@ -1087,55 +1087,36 @@ mod parquet {
         );
     }
 
-    impl Lane for f64 {
-        const LANES: usize = 4;
-        #[inline(always)]
-        fn block(
-            tile: &[f64],
-            w: usize,
-            row: usize,
-            col: usize,
-            columns: &mut [f64],
-            stride: usize,
-            at: usize,
-        ) {
-            let load = |r: usize| {
-                let v: [f64; 4] = tile[(row + r) * w + col..][..4]
-                    .try_into()
-                    .expect("4 values");
-                wide::f64x4::new(v)
-            };
-            let t = wide::f64x4::transpose([load(0), load(1), load(2), load(3)]);
-            for (j, v) in t.iter().enumerate() {
-                columns[(col + j) * stride + at + row..][..4].copy_from_slice(v.as_array());
+    /// `Lane` for a float type through `wide`'s square transpose of its vector type.
+    macro_rules! lane {
+        ($t:ty, $v:ty, $n:literal) => {
+            impl Lane for $t {
+                const LANES: usize = $n;
+                #[inline(always)]
+                fn block(
+                    tile: &[$t],
+                    w: usize,
+                    row: usize,
+                    col: usize,
+                    columns: &mut [$t],
+                    stride: usize,
+                    at: usize,
+                ) {
+                    let load = |r: usize| {
+                        let first = (row + r) * w + col;
+                        <$v>::new(std::array::from_fn(|i| tile[first + i]))
+                    };
+                    let t = <$v>::transpose(std::array::from_fn(load));
+                    for (j, v) in t.iter().enumerate() {
+                        columns[(col + j) * stride + at + row..][..$n]
+                            .copy_from_slice(v.as_array());
+                    }
+                }
             }
-        }
+        };
     }
-
-    impl Lane for f32 {
-        const LANES: usize = 8;
-        #[inline(always)]
-        fn block(
-            tile: &[f32],
-            w: usize,
-            row: usize,
-            col: usize,
-            columns: &mut [f32],
-            stride: usize,
-            at: usize,
-        ) {
-            let load = |r: usize| {
-                let v: [f32; 8] = tile[(row + r) * w + col..][..8]
-                    .try_into()
-                    .expect("8 values");
-                wide::f32x8::new(v)
-            };
-            let t = wide::f32x8::transpose(std::array::from_fn(load));
-            for (j, v) in t.iter().enumerate() {
-                columns[(col + j) * stride + at + row..][..8].copy_from_slice(v.as_array());
-            }
-        }
-    }
+    lane!(f64, wide::f64x4, 4);
+    lane!(f32, wide::f32x8, 8);
 
     /// The rows of `tile` (row-major, `w` values each) into `columns` (value `c` of row `r`
     /// at `c·stride + at + r`). Whole blocks of `LANES` rows and columns are transposed in
