@@ -225,8 +225,8 @@ impl Welch {
         }
         self.fft
             .process_with_scratch(&mut self.buf, &mut self.scratch);
-        // Bin k pairs Z_k with Z_{N−k}: bin 0 with itself, the others with the transform read
-        // backwards from its end (an index `(n − k) % n` per bin costs a division).
+        // Bin k pairs Z_k with Z_{N−k}: bin 0 with itself (N − 0 ≡ 0), the others with
+        // `z[n − k]`, indexed directly rather than as `(n − k) % n` (a division per bin).
         let z = &self.buf[..n];
         let bin = |pa: &mut f64, pb: &mut f64, z: Complex<f64>, zc: Complex<f64>| {
             let zc = zc.conj();
@@ -797,7 +797,8 @@ mod tests {
 
     /// The pair accumulation in lanes adds, bin by bin, what the scalar formula
     /// `¼|Z_k + Z*_{N−k}|²`, `¼|Z_k − Z*_{N−k}|²` adds, bit for bit, for even and odd segment
-    /// lengths (the exposure's 4096, a science frame's 227) and the shortest ones.
+    /// lengths (a science frame's 227 among them) and the shortest ones, where the bins are too
+    /// few for a pair of lanes.
     #[test]
     fn pair_accumulation_in_lanes_is_the_scalar_formula() {
         for n in [2, 3, 4, 5, 16, 17, 227, 256] {
