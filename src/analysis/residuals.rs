@@ -327,13 +327,17 @@ impl LogHistogram {
         let decades = decades.max(1);
         Self {
             lo,
-            hi: lo * 10f64.powi(decades as i32),
+            hi: Self::upper_edge(lo, decades),
             counts: vec![0; decades * Self::BINS_PER_DECADE],
             touched: None,
             under: 0,
             over: 0,
             n: 0,
         }
+    }
+
+    fn upper_edge(lo: f64, decades: usize) -> f64 {
+        lo * 10f64.powi(decades as i32)
     }
 
     /// Empties it (keeps the memory).
@@ -370,8 +374,11 @@ impl LogHistogram {
             Slot::Under
         } else if v >= self.hi {
             Slot::Over
+        } else if self.lo == Self::LO && self.counts.len() == Self::DECADES * Self::BINS_PER_DECADE
+        {
+            Slot::Bin(DefaultBins::get().bin(v))
         } else {
-            Slot::Bin(((v / self.lo).log10() * Self::BINS_PER_DECADE as f64) as usize)
+            Slot::Bin(bin_by_log(v, self.lo))
         }
     }
 
@@ -423,6 +430,81 @@ impl LogHistogram {
         } else {
             0.5 * (self.at_rank(lo) + self.at_rank(hi))
         }
+    }
+}
+
+/// The bin of `v ∈ [lo, lo·10^decades)`: the definition, which [`DefaultBins`] reproduces.
+fn bin_by_log(v: f64, lo: f64) -> usize {
+    ((v / lo).log10() * LogHistogram::BINS_PER_DECADE as f64) as usize
+}
+
+/// [`bin_by_log`] for the default range without a logarithm: the S/N of every DIT and baseline
+/// is binned (six logarithms per DIT were 1.3 % of a replay's CPU). The table holds, for each
+/// bin, the smallest double that [`bin_by_log`] puts in it, found from `LO·10^(b/1000)` by
+/// stepping one ulp at a time, so the bins are the definition's own (for a `log10` that does not
+/// decrease, as every libm's is near these values; the tests check each edge ±64 ulps). A
+/// double's bits above the 43rd (its exponent and 9 mantissa bits) name a cell narrower than a
+/// bin, `1 + 2⁻⁹` against `10^(1/1000) = 1 + 2.3e-3` in ratio, so at most one edge lies past a
+/// cell's first value: one comparison finds the bin.
+struct DefaultBins {
+    /// `edges[b]`: the smallest double of bin `b` (`edges[0] = LO`), then `+∞`.
+    edges: Vec<f64>,
+    /// The bin of each cell's first double in `[LO, HI)`.
+    first: Vec<u16>,
+}
+
+impl DefaultBins {
+    const CELL_SHIFT: u32 = 43;
+
+    fn get() -> &'static DefaultBins {
+        static BINS: std::sync::OnceLock<DefaultBins> = std::sync::OnceLock::new();
+        BINS.get_or_init(DefaultBins::new)
+    }
+
+    fn new() -> DefaultBins {
+        let lo = LogHistogram::LO;
+        let n_bins = LogHistogram::DECADES * LogHistogram::BINS_PER_DECADE;
+        let per_decade = LogHistogram::BINS_PER_DECADE as f64;
+        let mut edges = Vec::with_capacity(n_bins + 2);
+        edges.push(lo);
+        // Bin `n_bins` is what rounding may give just below `HI` (`push_slot` clamps it).
+        for b in 1..=n_bins {
+            let mut x = lo * 10f64.powf(b as f64 / per_decade);
+            if bin_by_log(x, lo) >= b {
+                while bin_by_log(x.next_down(), lo) >= b {
+                    x = x.next_down();
+                }
+            } else {
+                while bin_by_log(x, lo) < b {
+                    x = x.next_up();
+                }
+            }
+            edges.push(x);
+        }
+        edges.push(f64::INFINITY);
+        let first_cell = lo.to_bits() >> Self::CELL_SHIFT;
+        let hi = LogHistogram::upper_edge(lo, LogHistogram::DECADES);
+        let last_cell = hi.next_down().to_bits() >> Self::CELL_SHIFT;
+        let mut b = 0;
+        let first = (first_cell..=last_cell)
+            .map(|cell| {
+                let start = f64::from_bits(cell << Self::CELL_SHIFT).max(lo);
+                while edges[b + 1] <= start {
+                    b += 1;
+                }
+                b as u16
+            })
+            .collect();
+        DefaultBins { edges, first }
+    }
+
+    /// The bin of `v` in the default histogram's range (`LogHistogram::slot` checked it).
+    #[inline]
+    fn bin(&self, v: f64) -> usize {
+        let cell =
+            (v.to_bits() >> Self::CELL_SHIFT) - (LogHistogram::LO.to_bits() >> Self::CELL_SHIFT);
+        let b = usize::from(self.first[cell as usize]);
+        b + usize::from(v >= self.edges[b + 1])
     }
 }
 
@@ -842,6 +924,61 @@ impl ResidualAccumulator {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The table's bins are the logarithm's, exactly: at every edge and 64 ulps either side (where
+    /// a `log10` that decreased anywhere would show), at the range's ends, and for 400 000 values
+    /// spread over the seven decades, half of them log-uniform and half uniform in bits.
+    #[test]
+    fn default_bins_are_the_logarithms_bins() {
+        use rand::{Rng, SeedableRng};
+        let h = LogHistogram::new();
+        let lo = LogHistogram::LO;
+        let by_table = |v: f64| match h.slot(v) {
+            Slot::Bin(b) => Some(b),
+            _ => None,
+        };
+        let in_range = |v: f64| v >= lo && v < h.hi;
+        let bins = DefaultBins::get();
+        let n_bins = LogHistogram::DECADES * LogHistogram::BINS_PER_DECADE;
+        assert_eq!(bins.edges.len(), n_bins + 2);
+        for b in 0..=n_bins {
+            let edge = bins.edges[b];
+            assert_eq!(bin_by_log(edge, lo), b, "edge {b} = {edge:e}");
+            if b > 0 {
+                assert_eq!(bin_by_log(edge.next_down(), lo), b - 1, "below edge {b}");
+                assert!(
+                    edge / bins.edges[b - 1] > 1.0 + 2f64.powi(-9),
+                    "edges {b} too close"
+                );
+            }
+            let mut x = edge;
+            for _ in 0..64 {
+                x = x.next_down();
+            }
+            for _ in 0..129 {
+                if in_range(x) {
+                    assert_eq!(by_table(x), Some(bin_by_log(x, lo)), "{x:e} near edge {b}");
+                }
+                x = x.next_up();
+            }
+        }
+        assert_eq!(by_table(lo), Some(0));
+        let top = h.hi.next_down();
+        assert_eq!(by_table(top), Some(bin_by_log(top, lo)));
+        assert_eq!(h.slot(lo.next_down()), Slot::Under);
+        assert_eq!(h.slot(h.hi), Slot::Over);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(19);
+        let (lo_bits, hi_bits) = (lo.to_bits(), h.hi.to_bits());
+        for _ in 0..200_000 {
+            let log_uniform = lo * 10f64.powf(rng.random_range(0.0..7.0));
+            let bit_uniform = f64::from_bits(rng.random_range(lo_bits..hi_bits));
+            for v in [log_uniform, bit_uniform] {
+                if in_range(v) {
+                    assert_eq!(by_table(v), Some(bin_by_log(v, lo)), "{v:e}");
+                }
+            }
+        }
+    }
 
     /// Rows come back from their scratch form as they were: every field, NaN payloads and the
     /// exposure's missing frame number included, one after the other; a cut row is refused.
