@@ -1406,6 +1406,13 @@ const WRITE_BLOCK_BYTES: usize = 20 * 2880;
 
 /// Write one table as a new HDU.
 fn write_table_hdu(fits: &Fits, file: &Path, t: &Table) -> Result<(), IoError> {
+    let nrows = table_rows(file, t)?;
+    write_table_header(fits, file, t)?;
+    write_table_rows(fits, file, t, 0, nrows)
+}
+
+/// The rows of `t`, after checking its names and that every column has as many.
+fn table_rows(file: &Path, t: &Table) -> Result<usize, IoError> {
     let ext = t.extname.as_str();
     if ext.trim().is_empty() || !printable_ascii(ext) {
         return Err(IoError::content(
@@ -1461,39 +1468,23 @@ fn write_table_hdu(fits: &Fits, file: &Path, t: &Table) -> Result<(), IoError> {
             _ => nrows = Some(rows),
         }
     }
-    let defs: Vec<(String, String, String)> = t
-        .columns
+    Ok(nrows.unwrap_or(0))
+}
+
+/// What `ffcrtb` makes a column from: name, `TFORM`, unit.
+fn table_defs(t: &Table) -> Vec<(String, String, String)> {
+    t.columns
         .iter()
         .map(|c| (c.name.clone(), c.data.tform(), c.unit.clone()))
-        .collect();
+        .collect()
+}
+
+/// A new table HDU with `t`'s columns and keywords, and no rows yet.
+fn write_table_header(fits: &Fits, file: &Path, t: &Table) -> Result<(), IoError> {
+    let ext = t.extname.as_str();
     let ctx = |col: Option<&str>, s: c_int| IoError::content(file, ext, col, status_text(s));
-    fits.create_table(ext, &defs).map_err(|s| ctx(None, s))?;
-    // The table is row after row in the file, and cfitsio keeps only a few of its 2880-byte
-    // records in memory: writing it column after column would read and write every record
-    // again for each column (for a table of a few MB, hundreds of MB through the kernel).
-    // Blocks of rows that fit in its buffers are written column after column instead.
-    let row_bytes: usize = t.columns.iter().map(|c| c.data.row_bytes()).sum();
-    let block = (WRITE_BLOCK_BYTES / row_bytes.max(1)).max(1);
-    let nrows = nrows.unwrap_or(0);
-    for row0 in (0..nrows).step_by(block) {
-        let rows = block.min(nrows - row0);
-        for (i, c) in t.columns.iter().enumerate() {
-            let num = i as c_int + 1;
-            let (a, b) = (row0 * c.data.repeat(), (row0 + rows) * c.data.repeat());
-            let r = match &c.data {
-                ColumnData::F64 { values, .. } => fits.write_num::<f64>(num, row0, &values[a..b]),
-                ColumnData::F32 { values, .. } => fits.write_num::<f32>(num, row0, &values[a..b]),
-                ColumnData::I32 { values, .. } => fits.write_num::<i32>(num, row0, &values[a..b]),
-                ColumnData::I64 { values, .. } => fits.write_num::<i64>(num, row0, &values[a..b]),
-                ColumnData::I16 { values, .. } => fits.write_num::<i16>(num, row0, &values[a..b]),
-                ColumnData::C32 { values, .. } => fits.write_num(num, row0, &values[a..b]),
-                ColumnData::C64 { values, .. } => fits.write_num(num, row0, &values[a..b]),
-                ColumnData::Bool { values, .. } => fits.write_logical(num, row0, &values[a..b]),
-                ColumnData::Str { values, .. } => fits.write_strings(num, row0, &values[a..b]),
-            };
-            r.map_err(|s| ctx(Some(&c.name), s))?;
-        }
-    }
+    fits.create_table(ext, &table_defs(t))
+        .map_err(|s| ctx(None, s))?;
     // Cell shapes.
     for k in &t.keywords {
         if !indexed(&k.name, "TDIM") {
@@ -1536,6 +1527,46 @@ fn write_table_hdu(fits: &Fits, file: &Path, t: &Table) -> Result<(), IoError> {
         }
     }
     write_keywords(fits, file, ext, &t.keywords, false)
+}
+
+/// The `nrows` rows of `t` as the current table's rows from `first_row` on (0-based); cfitsio
+/// extends the table as they are written.
+fn write_table_rows(
+    fits: &Fits,
+    file: &Path,
+    t: &Table,
+    first_row: usize,
+    nrows: usize,
+) -> Result<(), IoError> {
+    let ext = t.extname.as_str();
+    let ctx = |col: Option<&str>, s: c_int| IoError::content(file, ext, col, status_text(s));
+    // The table is row after row in the file, and cfitsio keeps only a few of its 2880-byte
+    // records in memory: writing it column after column would read and write every record
+    // again for each column (for a table of a few MB, hundreds of MB through the kernel).
+    // Blocks of rows that fit in its buffers are written column after column instead.
+    let row_bytes: usize = t.columns.iter().map(|c| c.data.row_bytes()).sum();
+    let block = (WRITE_BLOCK_BYTES / row_bytes.max(1)).max(1);
+    for row0 in (0..nrows).step_by(block) {
+        let rows = block.min(nrows - row0);
+        for (i, c) in t.columns.iter().enumerate() {
+            let num = i as c_int + 1;
+            let (a, b) = (row0 * c.data.repeat(), (row0 + rows) * c.data.repeat());
+            let at = first_row + row0;
+            let r = match &c.data {
+                ColumnData::F64 { values, .. } => fits.write_num::<f64>(num, at, &values[a..b]),
+                ColumnData::F32 { values, .. } => fits.write_num::<f32>(num, at, &values[a..b]),
+                ColumnData::I32 { values, .. } => fits.write_num::<i32>(num, at, &values[a..b]),
+                ColumnData::I64 { values, .. } => fits.write_num::<i64>(num, at, &values[a..b]),
+                ColumnData::I16 { values, .. } => fits.write_num::<i16>(num, at, &values[a..b]),
+                ColumnData::C32 { values, .. } => fits.write_num(num, at, &values[a..b]),
+                ColumnData::C64 { values, .. } => fits.write_num(num, at, &values[a..b]),
+                ColumnData::Bool { values, .. } => fits.write_logical(num, at, &values[a..b]),
+                ColumnData::Str { values, .. } => fits.write_strings(num, at, &values[a..b]),
+            };
+            r.map_err(|s| ctx(Some(&c.name), s))?;
+        }
+    }
+    Ok(())
 }
 
 /// Read the current HDU as a table.
@@ -1653,11 +1684,17 @@ pub fn write_tables(
 /// [`write_tables`] one table at a time, so that a table can be dropped once written: the
 /// primary header at [`TablesWriter::create`], then each [`TablesWriter::write`], and the file
 /// appears under its name at [`TablesWriter::finish`] (dropped unfinished, nothing appears).
+///
+/// A table too large to hold whole can be written in parts of rows ([`TablesWriter::begin`],
+/// then [`TablesWriter::append`]): the file holds one HDU whatever the number of parts.
 pub struct TablesWriter {
     fits: Fits,
     target: TempTarget,
     /// A write failed: the file may hold half a table, and `finish` refuses to complete it.
     failed: bool,
+    /// The table being written in parts: its name, its columns' definitions and its rows so
+    /// far.
+    open: Option<(String, Vec<(String, String, String)>, usize)>,
 }
 
 impl TablesWriter {
@@ -1673,21 +1710,80 @@ impl TablesWriter {
             fits,
             target,
             failed: false,
+            open: None,
         })
     }
 
     /// Append one binary table. After an error the writer only refuses: its file is never
     /// completed.
     pub fn write(&mut self, table: &Table) -> Result<(), IoError> {
+        self.refuse_after_failure()?;
+        self.open = None;
+        let r = write_table_hdu(&self.fits, self.target.path(), table);
+        self.failed = r.is_err();
+        r
+    }
+
+    /// Begin a table written in parts: a new HDU with `first`'s name, keywords and columns, and
+    /// `first`'s rows. Each [`TablesWriter::append`] adds rows to it, until the next table
+    /// begins or the file is finished.
+    pub fn begin(&mut self, first: &Table) -> Result<(), IoError> {
+        self.refuse_after_failure()?;
+        self.open = None;
+        let file = self.target.path();
+        let r = table_rows(file, first).and_then(|rows| {
+            write_table_header(&self.fits, file, first)?;
+            write_table_rows(&self.fits, file, first, 0, rows)?;
+            Ok(rows)
+        });
+        self.failed = r.is_err();
+        self.open = Some((first.extname.clone(), table_defs(first), r?));
+        Ok(())
+    }
+
+    /// Append `part`'s rows to the table begun last. `part` must have that table's name and
+    /// columns (names, types, repeats, units); its keywords are not written again. As with
+    /// [`TablesWriter::write`], rows refused leave the file never completed.
+    pub fn append(&mut self, part: &Table) -> Result<(), IoError> {
+        self.refuse_after_failure()?;
+        let file = self.target.path();
+        let r = match &mut self.open {
+            None => Err(IoError::content(
+                file,
+                &part.extname,
+                None,
+                "rows appended where no table was begun",
+            )),
+            Some((extname, defs, _)) if part.extname != *extname || table_defs(part) != *defs => {
+                Err(IoError::content(
+                    file,
+                    extname.as_str(),
+                    None,
+                    format!(
+                        "rows appended with other columns ({} {:?}) than the table's",
+                        part.extname,
+                        table_defs(part)
+                    ),
+                ))
+            }
+            Some((_, _, rows)) => table_rows(file, part).and_then(|n| {
+                write_table_rows(&self.fits, file, part, *rows, n)?;
+                *rows += n;
+                Ok(())
+            }),
+        };
+        self.failed = r.is_err();
+        r
+    }
+
+    fn refuse_after_failure(&self) -> Result<(), IoError> {
         if self.failed {
             return Err(file_err(
                 self.target.path(),
                 "an earlier table could not be written",
             ));
         }
-        let r = write_table_hdu(&self.fits, self.target.path(), table);
-        self.failed = r.is_err();
-        r
+        Ok(())
     }
 
     /// Close the file and rename it into place.
@@ -1696,6 +1792,7 @@ impl TablesWriter {
             fits,
             target,
             failed,
+            open: _,
         } = self;
         if failed {
             return Err(file_err(

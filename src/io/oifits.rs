@@ -1,7 +1,8 @@
 //! OIFITS version 2 product of the π-modulation debiasing (DESIGN.md §5, §7 "Visibilities",
 //! §10 "OIFITS"; Duvert et al. 2017, A&A 597, A8).
 //!
-//! [`write_oifits`] writes one file with, in this order:
+//! [`write_oifits`] writes one file with, in this order (and [`write_oifits_with`] the same
+//! with raw frames read from a [`FrameSource`] a part at a time, not held in the product):
 //!
 //! - a primary header with the keywords OIFITS v2 requires of every file (`ORIGIN`, `DATE`,
 //!   `DATE-OBS`, `CONTENT = 'OIFITS2'`, `TELESCOP`, `INSTRUME`, `OBSERVER`, `OBJECT`, `INSMODE`,
@@ -110,7 +111,40 @@ pub struct OifitsProduct {
     pub notes: Vec<String>,
     /// Further primary-header keywords (e.g. the effective configuration).
     pub extra_keywords: Vec<Keyword>,
+    /// The gain (ADU/e⁻) the fluxes were converted to electrons with
+    /// ([`OifitsProduct::to_electrons`]), which frames given apart ([`FrameSource`]) are
+    /// converted with as they are read; `None` while the product is in its unit of origin.
+    pub gain_adu_per_e: Option<f64>,
 }
+
+/// Raw frames of an [`OifitsProduct`] kept outside it: a long exposure's frames wait in a
+/// scratch file, not in memory (replay), and [`write_oifits_with`] reads them once per table of
+/// raw frames, plus once to count them, rather than holding them all.
+pub trait FrameSource {
+    /// Calls `each` with every frame, in order, in parts of any size, and passes on the first
+    /// error. The frames are in the unit of [`OifitsProduct::from_header`] (`each` may convert
+    /// them in place).
+    fn for_each_part(
+        &mut self,
+        each: &mut dyn FnMut(&mut [FrameVis]) -> Result<(), IoError>,
+    ) -> Result<(), IoError>;
+}
+
+/// No frames.
+struct NoFrames;
+
+impl FrameSource for NoFrames {
+    fn for_each_part(
+        &mut self,
+        _each: &mut dyn FnMut(&mut [FrameVis]) -> Result<(), IoError>,
+    ) -> Result<(), IoError> {
+        Ok(())
+    }
+}
+
+/// Raw frames converted to a table at a time (the part a [`FrameSource`] gives is cut to this):
+/// the OI_VIS rows of 64 frames take about 140 kB.
+const RAW_PART: usize = 64;
 
 impl OifitsProduct {
     /// A product from a recording's primary header: target from `OBJECT` (or `ESO OBS TARG
@@ -237,6 +271,7 @@ impl OifitsProduct {
             baselines_known,
             notes,
             extra_keywords,
+            gain_adu_per_e: None,
         }
     }
 
@@ -250,10 +285,7 @@ impl OifitsProduct {
         }
         let g = gain_adu_per_e;
         for f in &mut self.vis.frames {
-            f.gamma_mean.iter_mut().for_each(|x| *x /= g);
-            f.gamma_var.iter_mut().for_each(|x| *x /= g * g);
-            f.flux_mean.iter_mut().for_each(|x| *x /= g);
-            f.flux_var.iter_mut().for_each(|x| *x /= g * g);
+            frame_to_electrons(f, g);
         }
         for d in self.vis.cycles.iter_mut().chain(self.vis.exposure.as_mut()) {
             d.gamma.iter_mut().for_each(|x| *x /= g);
@@ -262,6 +294,7 @@ impl OifitsProduct {
             d.flux_err.iter_mut().for_each(|x| *x /= g);
         }
         self.flux_unit = "e".into();
+        self.gain_adu_per_e = Some(g);
         self
     }
 
@@ -273,6 +306,14 @@ impl OifitsProduct {
             staxyz_wsu: self.stations.iter().map(|s| s.staxyz_m).collect(),
         })
     }
+}
+
+/// A raw frame's coherent fluxes and fluxes from ADU to electrons (their variances by `g²`).
+fn frame_to_electrons(f: &mut FrameVis, g: f64) {
+    f.gamma_mean.iter_mut().for_each(|x| *x /= g);
+    f.gamma_var.iter_mut().for_each(|x| *x /= g * g);
+    f.flux_mean.iter_mut().for_each(|x| *x /= g);
+    f.flux_var.iter_mut().for_each(|x| *x /= g * g);
 }
 
 /// Which result a set of data tables holds.
@@ -390,6 +431,19 @@ fn debiased_record(d: &DebiasedVis, cycle: bool) -> Record<'_> {
 /// Write `product` as an OIFITS v2 file, atomically; an existing `path` is not overwritten
 /// unless `force`.
 pub fn write_oifits(path: &Path, product: &OifitsProduct, force: bool) -> Result<(), IoError> {
+    write_oifits_with(path, product, &mut NoFrames, force)
+}
+
+/// [`write_oifits`] with raw frames given apart: those of `earlier`, then those of
+/// `product.vis.frames`, make the raw tables. `earlier`'s frames are converted to electrons as
+/// `product`'s were ([`OifitsProduct::gain_adu_per_e`]) and held a part at a time, so the
+/// memory the raw tables take does not grow with their rows.
+pub fn write_oifits_with(
+    path: &Path,
+    product: &OifitsProduct,
+    earlier: &mut dyn FrameSource,
+    force: bool,
+) -> Result<(), IoError> {
     let p = product;
     let nwave = p.vis.nwave;
     let npol = p.polarization.count();
@@ -455,9 +509,30 @@ pub fn write_oifits(path: &Path, product: &OifitsProduct, force: bool) -> Result
         history.push(format!("no debiased exposure (EXTVER 20): {n}"));
     }
     history.extend(p.vis.notes.iter().cloned());
-    let mjd_end = p.vis.frames.last().map_or(p.mjd_start, |f| {
-        p.mjd_start + (f.time_s + 0.5 * f.int_time_s) / 86400.0
-    });
+    // Every raw frame, `earlier`'s converted to the product's unit, in parts of RAW_PART.
+    let gain = p.gain_adu_per_e;
+    let mut raw_parts = |each: &mut dyn FnMut(&[FrameVis]) -> Result<(), IoError>| {
+        earlier.for_each_part(&mut |part| {
+            if let Some(g) = gain {
+                part.iter_mut().for_each(|f| frame_to_electrons(f, g));
+            }
+            part.chunks(RAW_PART).try_for_each(&mut *each)
+        })?;
+        p.vis.frames.chunks(RAW_PART).try_for_each(each)
+    };
+    // How many raw frames, their earliest and latest times and the end of the last one.
+    let mut n_raw = 0;
+    let mut raw_times = (f64::INFINITY, f64::NEG_INFINITY);
+    let mut last_end_s = None;
+    raw_parts(&mut |part| {
+        n_raw += part.len();
+        for f in part {
+            raw_times = (raw_times.0.min(f.time_s), raw_times.1.max(f.time_s));
+            last_end_s = Some(f.time_s + 0.5 * f.int_time_s);
+        }
+        Ok(())
+    })?;
+    let mjd_end = last_end_s.map_or(p.mjd_start, |t| p.mjd_start + t / 86400.0);
     let kinds: Vec<(Kind, Vec<Record>)> = vec![
         (
             Kind::Exposure,
@@ -475,16 +550,18 @@ pub fn write_oifits(path: &Path, product: &OifitsProduct, force: bool) -> Result
                 .map(|d| debiased_record(d, true))
                 .collect(),
         ),
-        (Kind::Raw, p.vis.frames.iter().map(frame_record).collect()),
     ];
     // The pointing of every row from ERFA at the first and last of them.
-    let mjd = |r: &Record| p.mjd_start + r.time_s / 86400.0;
-    let (first, last) = kinds
+    let mjd = |time_s: f64| p.mjd_start + time_s / 86400.0;
+    let (mut first, mut last) = kinds
         .iter()
         .flat_map(|(_, recs)| recs)
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), r| {
-            (a.min(mjd(r)), b.max(mjd(r)))
+            (a.min(mjd(r.time_s)), b.max(mjd(r.time_s)))
         });
+    if n_raw > 0 {
+        (first, last) = (first.min(mjd(raw_times.0)), last.max(mjd(raw_times.1)));
+    }
     let track = geometry
         .as_ref()
         .filter(|_| first <= last)
@@ -500,16 +577,18 @@ pub fn write_oifits(path: &Path, product: &OifitsProduct, force: bool) -> Result
         track,
     };
     let header = primary_header(p, &date_obs, mjd_end, &history);
-    // Each table is written as soon as it is made and then dropped: the raw visibilities of a
-    // long exposure are several MB per table.
+    // Each table is written as soon as it is made and then dropped, and the raw frames' tables
+    // a part at a time: the raw visibilities of a long exposure are several MB per table.
     let mut w = TablesWriter::create(path, &header, force)?;
     w.write(&target_table(p))?;
     w.write(&array_table(p))?;
+    let present = [
+        (Kind::Exposure, !kinds[0].1.is_empty()),
+        (Kind::Cycle, !kinds[1].1.is_empty()),
+        (Kind::Raw, n_raw > 0),
+    ];
     // One OI_WAVELENGTH per INSNAME, with the EXTVER of the tables that refer to it.
-    for (kind, recs) in &kinds {
-        if recs.is_empty() {
-            continue;
-        }
+    for (kind, _) in present.iter().filter(|(_, there)| *there) {
         for (name, off) in &ins {
             let insname = format!("{name}{}", kind.ins_suffix());
             w.write(&wavelength_table(p, &insname, kind.extver_base() + off))?;
@@ -522,26 +601,46 @@ pub fn write_oifits(path: &Path, product: &OifitsProduct, force: bool) -> Result
         Ctx::t3_table,
         Ctx::flux_table,
     ];
+    let label = |t: &mut Table, kind: Kind, name: &str, off: i64| {
+        t.set_keyword(
+            "INSNAME",
+            KeyValue::Str(format!("{name}{}", kind.ins_suffix())),
+            "Instrument name",
+        );
+        t.set_keyword("EXTVER", KeyValue::Int(kind.extver_base() + off), "");
+        t.set_keyword(
+            "VISKIND",
+            KeyValue::Str(kind.name().into()),
+            "raw per science frame or pi-modulation debiased",
+        );
+    };
     for (kind, recs) in &kinds {
         if recs.is_empty() {
             continue;
         }
         for (pol, (name, off)) in ins.iter().enumerate() {
-            let extver = kind.extver_base() + off;
             for make in makers {
                 let mut t = make(&ctx, *kind, recs, pol);
-                t.set_keyword(
-                    "INSNAME",
-                    KeyValue::Str(format!("{name}{}", kind.ins_suffix())),
-                    "Instrument name",
-                );
-                t.set_keyword("EXTVER", KeyValue::Int(extver), "");
-                t.set_keyword(
-                    "VISKIND",
-                    KeyValue::Str(kind.name().into()),
-                    "raw per science frame or pi-modulation debiased",
-                );
+                label(&mut t, *kind, name, *off);
                 w.write(&t)?;
+            }
+        }
+    }
+    if n_raw > 0 {
+        for (pol, (name, off)) in ins.iter().enumerate() {
+            for make in makers {
+                let mut begun = false;
+                raw_parts(&mut |part| {
+                    let recs: Vec<Record> = part.iter().map(frame_record).collect();
+                    let mut t = make(&ctx, Kind::Raw, &recs, pol);
+                    label(&mut t, Kind::Raw, name, *off);
+                    if begun {
+                        w.append(&t)
+                    } else {
+                        begun = true;
+                        w.begin(&t)
+                    }
+                })?;
             }
         }
     }

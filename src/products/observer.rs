@@ -11,7 +11,7 @@ use super::plots::{self, PlotSeries};
 use super::summary::{
     missing_opdc, BaselineSummary, InputFile, PsdSummary, RerunSummary, Summary, VisSummary,
 };
-use crate::analysis::debias::{VisAccumulator, VisResult};
+use crate::analysis::debias::{FrameVis, VisAccumulator, VisResult};
 use crate::analysis::psd::{rejection, Integration, Psd, PsdError, WelchPair};
 use crate::analysis::rerun::{rerun_all, Controller, RerunInput};
 use crate::analysis::residuals::{ResidualAccumulator, ResidualRow, RESIDUAL_COLUMNS};
@@ -22,8 +22,8 @@ use crate::instrument::Instrument;
 use crate::io::columnar::{
     write_table_with_metadata, ColumnSpec, ColumnValues, TableFormat, TableWriter,
 };
-use crate::io::oifits::{write_oifits, OifitsProduct};
-use crate::io::{Header, Layout};
+use crate::io::oifits::{write_oifits_with, OifitsProduct};
+use crate::io::{Header, IoError, Layout};
 use crate::replay::{DitRecord, ReplayObserver, ReplayStats};
 use std::f64::consts::PI;
 use std::path::{Path, PathBuf};
@@ -683,7 +683,7 @@ impl Products {
             self.rerun_time.push(tm.time_s);
         }
         self.vis_spill
-            .write(&closed, crate::analysis::debias::FrameVis::encode)?;
+            .write(&closed, FrameVis::encode)?;
         Ok(())
     }
 }
@@ -692,11 +692,14 @@ const VIS_SPILL: &str = ".vis-frames.scratch";
 const RESIDUAL_SPILL: &str = ".residual-rows.scratch";
 
 /// Records written out as they are complete to a scratch file in the staging directory, so that
-/// memory does not grow with the exposure, and read back once, in order, for the products at
-/// the end (the file is then removed).
+/// memory does not grow with the exposure, and read back in order for the products at the end
+/// (whole, or a part at a time as often as needed; the file is then removed).
+#[derive(Default)]
 struct Spill {
     path: PathBuf,
     file: Option<std::io::BufWriter<std::fs::File>>,
+    /// The file exists and holds every record written (after [`Spill::close_writing`]).
+    written: bool,
     records: usize,
     bytes: Vec<u8>,
 }
@@ -706,6 +709,7 @@ impl Spill {
         Spill {
             path,
             file: None,
+            written: false,
             records: 0,
             bytes: vec![],
         }
@@ -731,24 +735,50 @@ impl Spill {
         Ok(())
     }
 
-    /// The records written, in order (none when nothing was), with room for `more`.
+    /// The records written, in order (none when nothing was), with room for `more`; the file
+    /// is then removed.
     fn read_back<T>(&mut self, decode: fn(&mut &[u8]) -> Option<T>, more: usize) -> Result<Vec<T>> {
-        let Some(w) = self.file.take() else {
-            return Ok(Vec::with_capacity(more));
-        };
-        let path = &self.path;
-        w.into_inner()
-            .map_err(|e| e.into_error())
-            .with_context(|| format!("writing {}", path.display()))?;
+        let mut records = Vec::with_capacity(self.records + more);
+        self.close_writing()?;
+        self.read_parts(decode, &mut records, usize::MAX, &mut |_| Ok(()))?;
+        self.remove()?;
+        Ok(records)
+    }
+
+    /// Flush what was written, so that it can be read.
+    fn close_writing(&mut self) -> Result<()> {
+        if let Some(w) = self.file.take() {
+            w.into_inner()
+                .map_err(|e| e.into_error())
+                .with_context(|| format!("writing {}", self.path.display()))?;
+            self.written = true;
+        }
+        Ok(())
+    }
+
+    /// The records written, in order, decoded into `records` (after [`Spill::close_writing`];
+    /// any number of times): `each` is called with every `part` of them, and they are then
+    /// cleared; what is left of a last part stays in `records`.
+    fn read_parts<T>(
+        &self,
+        decode: fn(&mut &[u8]) -> Option<T>,
+        records: &mut Vec<T>,
+        part: usize,
+        each: &mut dyn FnMut(&mut Vec<T>) -> Result<()>,
+    ) -> Result<()> {
+        if !self.written {
+            return Ok(());
+        }
         // Read in chunks, so that the file's bytes and the decoded records are not both whole
-        // in memory.
+        // in memory; small ones, as the OIFITS reads its frames while the figures and the
+        // tables' footers are made (a frame is 5 kB).
         use std::io::Read as _;
+        let path = &self.path;
         let reading =
             |e: std::io::Error| ProductError::msg(format!("reading {}: {e}", path.display()));
         let mut file = std::fs::File::open(path).map_err(reading)?;
-        let mut records = Vec::with_capacity(self.records + more);
         let mut buf: Vec<u8> = vec![];
-        let mut chunk = vec![0u8; 1 << 20];
+        let mut chunk = vec![0u8; 64 << 10];
         loop {
             let got = file.read(&mut chunk).map_err(reading)?;
             buf.extend_from_slice(&chunk[..got]);
@@ -762,14 +792,16 @@ impl Spill {
                     }
                     None => break,
                 }
+                if records.len() >= part {
+                    each(records)?;
+                    records.clear();
+                }
             }
             buf.drain(..used);
             if got == 0 {
                 break;
             }
         }
-        drop(file);
-        std::fs::remove_file(path).with_context(|| format!("removing {}", path.display()))?;
         if !buf.is_empty() {
             bail!(
                 "{}: {} bytes after the last record",
@@ -777,19 +809,61 @@ impl Spill {
                 buf.len()
             );
         }
-        Ok(records)
+        Ok(())
+    }
+
+    /// Remove the file (the staging directory is renamed into OUTDIR with what it holds).
+    fn remove(&mut self) -> Result<()> {
+        self.file = None;
+        if std::mem::take(&mut self.written) {
+            std::fs::remove_file(&self.path)
+                .with_context(|| format!("removing {}", self.path.display()))?;
+        }
+        Ok(())
     }
 }
 
-impl Products {
-    /// The spilled frames, in order, before the ones still in `vis`.
-    fn unspill_frames(&mut self, vis: &mut VisResult) -> Result<()> {
-        let mut frames = self
-            .vis_spill
-            .read_back(crate::analysis::debias::FrameVis::decode, vis.frames.len())?;
-        frames.append(&mut vis.frames);
-        vis.frames = frames;
-        Ok(())
+/// Spilled frames decoded at a time for the OIFITS (5 kB each).
+const SPILLED_PART: usize = 64;
+
+/// The raw frames spilled while the replay ran, read from their scratch file a part at a time
+/// for each raw table of `vis.oifits` (`io::oifits::write_oifits_with`).
+struct SpilledFrames(Spill);
+
+impl crate::io::oifits::FrameSource for SpilledFrames {
+    fn for_each_part(
+        &mut self,
+        each: &mut dyn FnMut(&mut [FrameVis]) -> Result<(), IoError>,
+    ) -> Result<(), IoError> {
+        // The writer's error is passed on as it is; the scratch file's own (unreadable, cut
+        // short) as an I/O error naming it.
+        let mut writer_error = None;
+        let mut pass_on = |part: &mut Vec<FrameVis>| {
+            each(part).map_err(|e| {
+                let m = e.to_string();
+                writer_error = Some(e);
+                ProductError::msg(m)
+            })
+        };
+        let mut part = Vec::with_capacity(SPILLED_PART);
+        let r = self
+            .0
+            .read_parts(FrameVis::decode, &mut part, SPILLED_PART, &mut pass_on)
+            .and_then(|()| {
+                if part.is_empty() {
+                    Ok(())
+                } else {
+                    pass_on(&mut part)
+                }
+            });
+        match (r, writer_error) {
+            (_, Some(e)) => Err(e),
+            (Ok(()), None) => Ok(()),
+            (Err(e), None) => Err(IoError::File {
+                file: self.0.path.clone(),
+                message: e.full_text(),
+            }),
+        }
     }
 }
 
@@ -1175,13 +1249,15 @@ impl Products {
         let spilled_rows = self
             .residual_spill
             .read_back(ResidualRow::decode, 2 * N_BASE)?;
-        let mut vis = self.vis.take().map(|v| v.finish());
+        let vis = self.vis.take().map(|v| v.finish());
         let has_vis = vis.is_some();
-        if let Some(v) = &mut vis {
-            self.unspill_frames(v)?;
-        }
+        // The frames closed while the replay ran wait in their scratch file, which the OIFITS
+        // writer reads a part at a time; the frames still in `vis` come after them.
+        self.vis_spill.close_writing()?;
+        let spilled_frames = self.vis_spill.records;
+        let mut vis_spill = SpilledFrames(std::mem::take(&mut self.vis_spill));
         let vis_summary = VisSummary {
-            frames: vis.as_ref().map_or(0, |v| v.frames.len()),
+            frames: vis.as_ref().map_or(0, |v| spilled_frames + v.frames.len()),
             cycles: vis.as_ref().map_or(0, |v| v.cycles.len()),
             exposure_debiased: vis.as_ref().is_some_and(|v| v.exposure.is_some()),
             dits_skipped: vis.as_ref().map_or(0, |v| v.n_skipped),
@@ -1232,7 +1308,9 @@ impl Products {
                     }
                     Ok(())
                 });
-                let oifits = vis.map(|v| scope.spawn(|| Self::write_vis(opts, v, &dir, &digests)));
+                let oifits = vis.map(|v| {
+                    scope.spawn(|| Self::write_vis(opts, v, &mut vis_spill, &dir, &digests))
+                });
                 let here = (|| -> Result<_> {
                     let mut psd_pol = vec![];
                     let mut psd_res = vec![];
@@ -1431,6 +1509,7 @@ impl Products {
     fn write_vis(
         opts: &ProductOptions,
         vis: VisResult,
+        earlier: &mut SpilledFrames,
         dir: &Path,
         digests: &std::collections::BTreeMap<PathBuf, String>,
     ) -> Result<()> {
@@ -1460,7 +1539,9 @@ impl Products {
             .apply_with_digests(&mut keywords, super::replay::VIS_CATG, digests)?;
         product.extra_keywords.extend(keywords.keywords);
         let path = dir.join("vis.oifits");
-        write_oifits(&path, &product, false).with_context(|| format!("writing {}", path.display()))
+        write_oifits_with(&path, &product, earlier, false)
+            .with_context(|| format!("writing {}", path.display()))?;
+        earlier.0.remove()
     }
 
     fn rerun(&self, c: RerunController, seed: u64) -> Result<RerunSummary> {

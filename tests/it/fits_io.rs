@@ -598,6 +598,64 @@ fn generic_tables_round_trip_every_column_type() {
     assert_eq!(dir.entries(), vec!["t.fits"]);
 }
 
+/// Rows `a..b` of `t`, with its keywords.
+fn rows_of(t: &Table, a: usize, b: usize) -> Table {
+    fn cut<T: Clone>(v: &[T], per_row: usize, a: usize, b: usize) -> Vec<T> {
+        v[a * per_row..b * per_row].to_vec()
+    }
+    let columns = t
+        .columns
+        .iter()
+        .map(|c| {
+            let r = c.data.repeat();
+            let data = match &c.data {
+                ColumnData::F64 { values, repeat } => ColumnData::F64 {
+                    values: cut(values, r, a, b),
+                    repeat: *repeat,
+                },
+                ColumnData::F32 { values, repeat } => ColumnData::F32 {
+                    values: cut(values, r, a, b),
+                    repeat: *repeat,
+                },
+                ColumnData::I32 { values, repeat } => ColumnData::I32 {
+                    values: cut(values, r, a, b),
+                    repeat: *repeat,
+                },
+                ColumnData::I64 { values, repeat } => ColumnData::I64 {
+                    values: cut(values, r, a, b),
+                    repeat: *repeat,
+                },
+                ColumnData::I16 { values, repeat } => ColumnData::I16 {
+                    values: cut(values, r, a, b),
+                    repeat: *repeat,
+                },
+                ColumnData::C32 { values, repeat } => ColumnData::C32 {
+                    values: cut(values, r, a, b),
+                    repeat: *repeat,
+                },
+                ColumnData::C64 { values, repeat } => ColumnData::C64 {
+                    values: cut(values, r, a, b),
+                    repeat: *repeat,
+                },
+                ColumnData::Bool { values, repeat } => ColumnData::Bool {
+                    values: cut(values, r, a, b),
+                    repeat: *repeat,
+                },
+                ColumnData::Str { values, width } => ColumnData::Str {
+                    values: cut(values, 1, a, b),
+                    width: *width,
+                },
+            };
+            Column::new(&c.name, &c.unit, data)
+        })
+        .collect();
+    Table {
+        extname: t.extname.clone(),
+        keywords: t.keywords.clone(),
+        columns,
+    }
+}
+
 /// A table of many cfitsio record buffers (it is written in blocks of rows, each column after
 /// the other within a block) reads back value for value, in every column type, across the
 /// block boundaries.
@@ -682,7 +740,68 @@ fn tables_larger_than_the_write_buffers_round_trip() {
                 width: 8,
             },
         ));
-    write_tables(&path, &Header::default(), &[t], false).unwrap();
+    let mut t = t;
+    t.set_keyword("EXTVER", KeyValue::Int(3), "");
+    t.set_keyword("TDIM6", KeyValue::Str("(3)".into()), "");
+    let after = Table::new("AFTER").with_column(Column::new(
+        "X",
+        "m",
+        ColumnData::F64 {
+            values: vec![1.5, -2.5],
+            repeat: 1,
+        },
+    ));
+    write_tables(
+        &path,
+        &Header::default(),
+        &[t.clone(), after.clone()],
+        false,
+    )
+    .unwrap();
+
+    // Written in parts of rows (across the blocks and at their edges), then another table: the
+    // same file, byte for byte.
+    let parts_path = dir.file("parts.fits");
+    let mut w = TablesWriter::create(&parts_path, &Header::default(), false).unwrap();
+    let mut row0 = 0;
+    for (i, rows) in [1, 517, 518, 1000, 2963, 1].into_iter().enumerate() {
+        let part = rows_of(&t, row0, row0 + rows);
+        if i == 0 {
+            w.begin(&part).unwrap();
+        } else {
+            w.append(&Table {
+                keywords: vec![],
+                ..part
+            })
+            .unwrap();
+        }
+        row0 += rows;
+    }
+    assert_eq!(row0, n);
+    w.write(&after).unwrap();
+    w.finish().unwrap();
+    assert_eq!(
+        std::fs::read(&parts_path).unwrap(),
+        std::fs::read(&path).unwrap()
+    );
+    std::fs::remove_file(&parts_path).unwrap();
+    // Rows with other columns, or where no table was begun, are refused, and the file is not
+    // completed.
+    let refused = dir.file("refused.fits");
+    let mut w = TablesWriter::create(&refused, &Header::default(), false).unwrap();
+    let err = w.append(&after).unwrap_err().to_string();
+    assert!(err.contains("no table was begun"), "{err}");
+    assert!(w.finish().is_err());
+    let mut w = TablesWriter::create(&refused, &Header::default(), false).unwrap();
+    w.begin(&rows_of(&t, 0, 10)).unwrap();
+    let mut other = rows_of(&t, 10, 20);
+    other.columns[1].unit = "s".into();
+    let err = w.append(&other).unwrap_err().to_string();
+    assert!(err.contains("BIG") && err.contains("other columns"), "{err}");
+    assert!(w.append(&rows_of(&t, 10, 20)).is_err());
+    assert!(w.finish().is_err());
+    assert!(!refused.exists());
+
     let back = read_table(&path, "BIG").unwrap();
     assert_eq!(back.nrows(), n);
     let col = |name: &str| back.column(name).unwrap().data.clone();

@@ -2,12 +2,12 @@
 //! required table and column (tests/python/check_oifits.py), fitsverify finds no error, and an
 //! existing file is not overwritten without force.
 
-use gravity_ft::analysis::debias::{VisAccumulator, VisResult};
+use gravity_ft::analysis::debias::{FrameVis, VisAccumulator, VisResult};
 use gravity_ft::geometry::{pistons_to_opd, BASELINES, N_BASE, N_TEL};
 use gravity_ft::instrument::Polarization;
 use gravity_ft::io::fits::{read_primary_header, read_table_version, ColumnData};
-use gravity_ft::io::oifits::{write_oifits, OifitsProduct};
-use gravity_ft::io::{Header, KeyValue};
+use gravity_ft::io::oifits::{write_oifits, write_oifits_with, FrameSource, OifitsProduct};
+use gravity_ft::io::{Header, IoError, KeyValue};
 use gravity_ft::rt::gd::modulation;
 use num_complex::Complex64;
 use serde_json::{json, Value};
@@ -26,9 +26,14 @@ fn tmpdir(name: &str) -> PathBuf {
 
 /// Eight science frames (two cycles) of 6 DITs with a bias and a small deterministic jitter.
 fn result(npol: usize) -> VisResult {
+    result_of(npol, 8)
+}
+
+/// [`result`] with `frames` science frames.
+fn result_of(npol: usize, frames: u64) -> VisResult {
     let nk = NWAVE * npol;
     let mut acc = VisAccumulator::new(NWAVE, npol);
-    for f in 0..8u64 {
+    for f in 0..frames {
         let u = modulation(f);
         let ph = pistons_to_opd(&u);
         for n in 0..6 {
@@ -609,5 +614,90 @@ fn projected_baselines_agree_with_astropy() {
             + &String::from_utf8_lossy(&out.stderr);
         assert!(out.status.success() && text.contains("OK"), "{text}");
         eprintln!("{}", text.trim());
+    }
+}
+
+/// Frames given in parts of `.1`, as a scratch file gives them; `.2`: fail after that many parts
+/// over all calls (`.3` counts them).
+struct Parts(Vec<FrameVis>, usize, Option<usize>, usize);
+
+impl FrameSource for Parts {
+    fn for_each_part(
+        &mut self,
+        each: &mut dyn FnMut(&mut [FrameVis]) -> Result<(), IoError>,
+    ) -> Result<(), IoError> {
+        for part in self.0.chunks(self.1) {
+            self.3 += 1;
+            if self.2 == Some(self.3) {
+                return Err(IoError::File {
+                    file: "scratch".into(),
+                    message: "cut short".into(),
+                });
+            }
+            each(&mut part.to_vec())?;
+        }
+        Ok(())
+    }
+}
+
+/// A file's bytes with the value of its `DATE` card (the time it was written) blanked.
+fn undated(path: &std::path::Path) -> Vec<u8> {
+    let mut b = std::fs::read(path).unwrap();
+    let at = b
+        .windows(11)
+        .position(|w| w == b"DATE    = '")
+        .expect("a DATE card");
+    b[at + 11..at + 30].fill(b' ');
+    b
+}
+
+/// The raw frames given apart (a replay's scratch file, read a part at a time and converted to
+/// electrons as they come) make the same file, byte for byte, as the frames held in the
+/// product: parts of any size, across the writer's own parts of 64 frames, in both
+/// polarization modes. An error of the source is passed on and no file appears.
+#[test]
+fn raw_frames_given_apart_make_the_same_file() {
+    let dir = tmpdir("apart");
+    let wl: Vec<f64> = (0..NWAVE).map(|i| 2.0e-6 + 0.09e-6 * i as f64).collect();
+    let bw = vec![0.09e-6; NWAVE];
+    let gain = 2.5;
+    for pol in [Polarization::Combined, Polarization::Split] {
+        let all = result_of(pol.count(), 150);
+        assert_eq!(all.frames.len(), 150);
+        let product = |vis: VisResult| {
+            OifitsProduct::from_header(&header(), &wl, &bw, pol, vis, "adu").to_electrons(gain)
+        };
+        let whole = dir.join(format!("whole-{pol:?}.fits"));
+        write_oifits(&whole, &product(all.clone()), false).unwrap();
+        for (held, part) in [(100, 7), (0, 64), (149, 1), (150, 5)] {
+            let mut rest = all.clone();
+            let earlier: Vec<FrameVis> = rest.frames.drain(..150 - held).collect();
+            let path = dir.join(format!("apart-{pol:?}-{held}.fits"));
+            write_oifits_with(
+                &path,
+                &product(rest),
+                &mut Parts(earlier, part, None, 0),
+                false,
+            )
+            .unwrap();
+            assert!(
+                undated(&path) == undated(&whole),
+                "{pol:?}: {held} frames held, parts of {part}"
+            );
+        }
+        let mut rest = all.clone();
+        let earlier: Vec<FrameVis> = rest.frames.drain(..100).collect();
+        let path = dir.join(format!("failed-{pol:?}.fits"));
+        let err = write_oifits_with(
+            &path,
+            &product(rest),
+            // In the second pass: the first raw table.
+            &mut Parts(earlier, 10, Some(15), 0),
+            false,
+        )
+        .unwrap_err()
+        .to_string();
+        assert_eq!(err, "scratch: cut short");
+        assert!(!path.exists());
     }
 }
