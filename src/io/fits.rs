@@ -1692,9 +1692,15 @@ pub struct TablesWriter {
     target: TempTarget,
     /// A write failed: the file may hold half a table, and `finish` refuses to complete it.
     failed: bool,
-    /// The table being written in parts: its name, its columns' definitions and its rows so
-    /// far.
-    open: Option<(String, Vec<(String, String, String)>, usize)>,
+    /// The table being written in parts.
+    open: Option<OpenTable>,
+}
+
+/// A table begun by [`TablesWriter::begin`]: what its parts must match, and its rows so far.
+struct OpenTable {
+    extname: String,
+    defs: Vec<(String, String, String)>,
+    rows: usize,
 }
 
 impl TablesWriter {
@@ -1737,7 +1743,11 @@ impl TablesWriter {
             Ok(rows)
         });
         self.failed = r.is_err();
-        self.open = Some((first.extname.clone(), table_defs(first), r?));
+        self.open = Some(OpenTable {
+            extname: first.extname.clone(),
+            defs: table_defs(first),
+            rows: r?,
+        });
         Ok(())
     }
 
@@ -1754,10 +1764,10 @@ impl TablesWriter {
                 None,
                 "rows appended where no table was begun",
             )),
-            Some((extname, defs, _)) if part.extname != *extname || table_defs(part) != *defs => {
+            Some(open) if part.extname != open.extname || table_defs(part) != open.defs => {
                 Err(IoError::content(
                     file,
-                    extname.as_str(),
+                    open.extname.as_str(),
                     None,
                     format!(
                         "rows appended with other columns ({} {:?}) than the table's",
@@ -1766,9 +1776,9 @@ impl TablesWriter {
                     ),
                 ))
             }
-            Some((_, _, rows)) => table_rows(file, part).and_then(|n| {
-                write_table_rows(&self.fits, file, part, *rows, n)?;
-                *rows += n;
+            Some(open) => table_rows(file, part).and_then(|n| {
+                write_table_rows(&self.fits, file, part, open.rows, n)?;
+                open.rows += n;
                 Ok(())
             }),
         };

@@ -682,8 +682,7 @@ impl Products {
             self.rerun_flux.push(tm.flux);
             self.rerun_time.push(tm.time_s);
         }
-        self.vis_spill
-            .write(&closed, FrameVis::encode)?;
+        self.vis_spill.write(&closed, FrameVis::encode)?;
         Ok(())
     }
 }

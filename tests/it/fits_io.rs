@@ -797,7 +797,10 @@ fn tables_larger_than_the_write_buffers_round_trip() {
     let mut other = rows_of(&t, 10, 20);
     other.columns[1].unit = "s".into();
     let err = w.append(&other).unwrap_err().to_string();
-    assert!(err.contains("BIG") && err.contains("other columns"), "{err}");
+    assert!(
+        err.contains("BIG") && err.contains("other columns"),
+        "{err}"
+    );
     assert!(w.append(&rows_of(&t, 10, 20)).is_err());
     assert!(w.finish().is_err());
     assert!(!refused.exists());
