@@ -328,7 +328,10 @@ pub struct VisAccumulator {
     /// The last (up to four) frames, as pattern means and spans: the candidates for the next
     /// cycle.
     window: Vec<(PatternMean, FrameSpan)>,
+    /// Cycles not yet taken by [`VisAccumulator::take_cycles`].
     cycles: Vec<DebiasedVis>,
+    /// Cycles so far (taken or not).
+    n_cycles: usize,
     /// The exposure's frames pooled per pattern, in order of first appearance.
     pools: Vec<PatternPool>,
     exposure_span: Option<FrameSpan>,
@@ -512,33 +515,87 @@ pub struct FrameVis {
     pub t3_amp_err: Vec<f64>,
 }
 
+/// The private binary form of the scratch files (native-endian, read back by the same
+/// program): a `u64`, or a length then the values.
+mod scratch {
+    use num_complex::Complex64;
+
+    pub(super) fn put_u64(out: &mut Vec<u8>, x: u64) {
+        out.extend_from_slice(&x.to_ne_bytes());
+    }
+
+    pub(super) fn put_f64s(out: &mut Vec<u8>, v: &[f64]) {
+        put_u64(out, v.len() as u64);
+        for x in v {
+            out.extend_from_slice(&x.to_ne_bytes());
+        }
+    }
+
+    pub(super) fn put_c64s(out: &mut Vec<u8>, v: &[Complex64]) {
+        put_u64(out, v.len() as u64);
+        for x in v {
+            out.extend_from_slice(&x.re.to_ne_bytes());
+            out.extend_from_slice(&x.im.to_ne_bytes());
+        }
+    }
+
+    pub(super) fn u64(b: &mut &[u8]) -> Option<u64> {
+        let (h, t) = b.split_first_chunk::<8>()?;
+        *b = t;
+        Some(u64::from_ne_bytes(*h))
+    }
+
+    fn f64(b: &mut &[u8]) -> Option<f64> {
+        u64(b).map(f64::from_bits)
+    }
+
+    // Each vector is made at its length: collected from an iterator of `Option`s, it grew by
+    // doubling (the iterator does not tell its length), and the frames of a 10 min exposure,
+    // decoded at once for the OIFITS, took 10 MB instead of 6.5.
+    pub(super) fn f64s(b: &mut &[u8]) -> Option<Vec<f64>> {
+        let n = usize::try_from(u64(b)?).ok()?;
+        if b.len() < n.checked_mul(8)? {
+            return None;
+        }
+        let mut v = Vec::with_capacity(n);
+        for _ in 0..n {
+            v.push(f64(b)?);
+        }
+        Some(v)
+    }
+
+    pub(super) fn c64s(b: &mut &[u8]) -> Option<Vec<Complex64>> {
+        let n = usize::try_from(u64(b)?).ok()?;
+        if b.len() < n.checked_mul(16)? {
+            return None;
+        }
+        let mut v = Vec::with_capacity(n);
+        for _ in 0..n {
+            v.push(Complex64::new(f64(b)?, f64(b)?));
+        }
+        Some(v)
+    }
+
+    /// `N` values written by [`put_f64s`].
+    pub(super) fn array<const N: usize>(b: &mut &[u8]) -> Option<[f64; N]> {
+        f64s(b)?.try_into().ok()
+    }
+}
+
 impl FrameVis {
     /// Appends the frame to `out` in a private binary form (native-endian, for a scratch file
     /// read back by the same program with [`FrameVis::decode`]).
     pub fn encode(&self, out: &mut Vec<u8>) {
-        let u = |out: &mut Vec<u8>, x: u64| out.extend_from_slice(&x.to_ne_bytes());
-        let f = |out: &mut Vec<u8>, v: &[f64]| {
-            u(out, v.len() as u64);
-            for x in v {
-                out.extend_from_slice(&x.to_ne_bytes());
-            }
-        };
-        let c = |out: &mut Vec<u8>, v: &[Complex64]| {
-            u(out, v.len() as u64);
-            for x in v {
-                out.extend_from_slice(&x.re.to_ne_bytes());
-                out.extend_from_slice(&x.im.to_ne_bytes());
-            }
-        };
-        u(out, self.science_frame);
-        f(out, &[self.time_s, self.int_time_s]);
-        u(out, self.n_dit as u64);
-        u(out, self.n_skipped as u64);
-        u(out, self.n_other_pattern as u64);
-        f(out, &self.u_mod);
-        f(out, &self.modulation_phase);
-        u(out, self.pattern.map_or(u64::MAX, |p| p as u64));
-        c(out, &self.gamma_mean);
+        use scratch::{put_c64s, put_f64s, put_u64};
+        put_u64(out, self.science_frame);
+        put_f64s(out, &[self.time_s, self.int_time_s]);
+        put_u64(out, self.n_dit as u64);
+        put_u64(out, self.n_skipped as u64);
+        put_u64(out, self.n_other_pattern as u64);
+        put_f64s(out, &self.u_mod);
+        put_f64s(out, &self.modulation_phase);
+        put_u64(out, self.pattern.map_or(u64::MAX, |p| p as u64));
+        put_c64s(out, &self.gamma_mean);
         for v in [
             &self.gamma_var,
             &self.flux_mean,
@@ -546,9 +603,9 @@ impl FrameVis {
             &self.norm,
             &self.ff_mean,
         ] {
-            f(out, v);
+            put_f64s(out, v);
         }
-        c(out, &self.vis);
+        put_c64s(out, &self.vis);
         for v in [
             &self.vis_amp,
             &self.vis_amp_err,
@@ -557,66 +614,31 @@ impl FrameVis {
             &self.vis2,
             &self.vis2_err,
         ] {
-            f(out, v);
+            put_f64s(out, v);
         }
-        c(out, &self.bispectrum);
+        put_c64s(out, &self.bispectrum);
         for v in [
             &self.t3_phi,
             &self.t3_phi_err,
             &self.t3_amp,
             &self.t3_amp_err,
         ] {
-            f(out, v);
+            put_f64s(out, v);
         }
     }
 
     /// Reads one frame written by [`FrameVis::encode`] from the front of `bytes` (advancing
     /// it); `None` when `bytes` is empty or does not hold a whole frame.
     pub fn decode(bytes: &mut &[u8]) -> Option<FrameVis> {
-        fn take<const N: usize>(b: &mut &[u8]) -> Option<[u8; N]> {
-            let (h, t) = b.split_first_chunk::<N>()?;
-            *b = t;
-            Some(*h)
-        }
-        let u = |b: &mut &[u8]| take::<8>(b).map(u64::from_ne_bytes);
-        let x = |b: &mut &[u8]| take::<8>(b).map(f64::from_ne_bytes);
-        // Each vector is made at its length: collected from an iterator of `Option`s, it grew
-        // by doubling (the iterator does not tell its length), and the frames of a 10 min
-        // exposure, decoded at once for the OIFITS, took 10 MB instead of 6.5.
-        let f = |b: &mut &[u8]| -> Option<Vec<f64>> {
-            let n = usize::try_from(u(b)?).ok()?;
-            if b.len() < n.checked_mul(8)? {
-                return None;
-            }
-            let mut v = Vec::with_capacity(n);
-            for _ in 0..n {
-                v.push(x(b)?);
-            }
-            Some(v)
-        };
-        let c = |b: &mut &[u8]| -> Option<Vec<Complex64>> {
-            let n = usize::try_from(u(b)?).ok()?;
-            if b.len() < n.checked_mul(16)? {
-                return None;
-            }
-            let mut v = Vec::with_capacity(n);
-            for _ in 0..n {
-                v.push(Complex64::new(x(b)?, x(b)?));
-            }
-            Some(v)
-        };
-        let arr = |b: &mut &[u8]| -> Option<[f64; N_BASE]> { f(b)?.try_into().ok() };
-        let science_frame = u(bytes)?;
-        let times = f(bytes)?;
-        let [time_s, int_time_s] = times[..] else {
-            return None;
-        };
-        let n_dit = u(bytes)? as usize;
-        let n_skipped = u(bytes)? as usize;
-        let n_other_pattern = u(bytes)? as usize;
-        let u_mod: [f64; N_TEL] = f(bytes)?.try_into().ok()?;
-        let modulation_phase = arr(bytes)?;
-        let pattern = match u(bytes)? {
+        use scratch::{array, c64s, f64s, u64};
+        let science_frame = u64(bytes)?;
+        let [time_s, int_time_s] = array(bytes)?;
+        let n_dit = u64(bytes)? as usize;
+        let n_skipped = u64(bytes)? as usize;
+        let n_other_pattern = u64(bytes)? as usize;
+        let u_mod = array(bytes)?;
+        let modulation_phase = array(bytes)?;
+        let pattern = match u64(bytes)? {
             u64::MAX => None,
             p => Some(p as usize),
         };
@@ -630,24 +652,112 @@ impl FrameVis {
             u_mod,
             modulation_phase,
             pattern,
-            gamma_mean: c(bytes)?,
-            gamma_var: f(bytes)?,
-            flux_mean: f(bytes)?,
-            flux_var: f(bytes)?,
-            norm: f(bytes)?,
-            ff_mean: f(bytes)?,
-            vis: c(bytes)?,
-            vis_amp: f(bytes)?,
-            vis_amp_err: f(bytes)?,
-            vis_phi: f(bytes)?,
-            vis_phi_err: f(bytes)?,
-            vis2: f(bytes)?,
-            vis2_err: f(bytes)?,
-            bispectrum: c(bytes)?,
-            t3_phi: f(bytes)?,
-            t3_phi_err: f(bytes)?,
-            t3_amp: f(bytes)?,
-            t3_amp_err: f(bytes)?,
+            gamma_mean: c64s(bytes)?,
+            gamma_var: f64s(bytes)?,
+            flux_mean: f64s(bytes)?,
+            flux_var: f64s(bytes)?,
+            norm: f64s(bytes)?,
+            ff_mean: f64s(bytes)?,
+            vis: c64s(bytes)?,
+            vis_amp: f64s(bytes)?,
+            vis_amp_err: f64s(bytes)?,
+            vis_phi: f64s(bytes)?,
+            vis_phi_err: f64s(bytes)?,
+            vis2: f64s(bytes)?,
+            vis2_err: f64s(bytes)?,
+            bispectrum: c64s(bytes)?,
+            t3_phi: f64s(bytes)?,
+            t3_phi_err: f64s(bytes)?,
+            t3_amp: f64s(bytes)?,
+            t3_amp_err: f64s(bytes)?,
+        })
+    }
+}
+
+impl DebiasedVis {
+    /// Appends the cycle to `out` in the private binary form of [`FrameVis::encode`].
+    pub fn encode(&self, out: &mut Vec<u8>) {
+        use scratch::{put_c64s, put_f64s, put_u64};
+        put_u64(out, self.first_frame);
+        put_u64(out, self.last_frame);
+        put_u64(out, self.n_frames as u64);
+        put_u64(out, self.n_dit as u64);
+        put_f64s(out, &[self.time_s, self.int_time_s]);
+        put_u64(out, self.pattern_phases.len() as u64);
+        for p in &self.pattern_phases {
+            put_f64s(out, p);
+        }
+        put_c64s(out, &self.gamma);
+        for v in [
+            &self.gamma_err,
+            &self.norm,
+            &self.ff_mean,
+            &self.flux,
+            &self.flux_err,
+        ] {
+            put_f64s(out, v);
+        }
+        put_c64s(out, &self.vis);
+        for v in [
+            &self.vis_amp,
+            &self.vis_amp_err,
+            &self.vis_phi,
+            &self.vis_phi_err,
+            &self.vis2,
+            &self.vis2_err,
+            &self.t3_phi,
+            &self.t3_phi_err,
+            &self.t3_amp,
+            &self.t3_amp_err,
+            &self.bias_leak,
+        ] {
+            put_f64s(out, v);
+        }
+    }
+
+    /// Reads one cycle written by [`DebiasedVis::encode`] from the front of `bytes`
+    /// (advancing it); `None` when `bytes` is empty or does not hold a whole cycle.
+    pub fn decode(bytes: &mut &[u8]) -> Option<DebiasedVis> {
+        use scratch::{array, c64s, f64s, u64};
+        let first_frame = u64(bytes)?;
+        let last_frame = u64(bytes)?;
+        let n_frames = u64(bytes)? as usize;
+        let n_dit = u64(bytes)? as usize;
+        let [time_s, int_time_s] = array(bytes)?;
+        let n_patterns = usize::try_from(u64(bytes)?).ok()?;
+        // A pattern is 56 bytes: a count larger than what is left is not a cycle.
+        if n_patterns > bytes.len() / 56 {
+            return None;
+        }
+        let pattern_phases = (0..n_patterns)
+            .map(|_| array(bytes))
+            .collect::<Option<Vec<[f64; N_BASE]>>>()?;
+        Some(DebiasedVis {
+            first_frame,
+            last_frame,
+            n_frames,
+            n_dit,
+            time_s,
+            int_time_s,
+            pattern_phases,
+            gamma: c64s(bytes)?,
+            gamma_err: f64s(bytes)?,
+            norm: f64s(bytes)?,
+            ff_mean: f64s(bytes)?,
+            flux: f64s(bytes)?,
+            flux_err: f64s(bytes)?,
+            vis: c64s(bytes)?,
+            vis_amp: f64s(bytes)?,
+            vis_amp_err: f64s(bytes)?,
+            vis_phi: f64s(bytes)?,
+            vis_phi_err: f64s(bytes)?,
+            vis2: f64s(bytes)?,
+            vis2_err: f64s(bytes)?,
+            t3_phi: f64s(bytes)?,
+            t3_phi_err: f64s(bytes)?,
+            t3_amp: f64s(bytes)?,
+            t3_amp_err: f64s(bytes)?,
+            bias_leak: f64s(bytes)?,
         })
     }
 }
@@ -773,6 +883,7 @@ impl VisAccumulator {
             n_frames: 0,
             window: Vec::with_capacity(4),
             cycles: Vec::new(),
+            n_cycles: 0,
             pools: Vec::new(),
             exposure_span: None,
             notes: Vec::new(),
@@ -1035,6 +1146,7 @@ impl VisAccumulator {
                 let means: Vec<PatternMean> = self.window.drain(..).map(|(m, _)| m).collect();
                 let cycle = self.debias(&means, span);
                 self.cycles.push(cycle);
+                self.n_cycles += 1;
             } else {
                 self.window.remove(0);
             }
@@ -1060,6 +1172,12 @@ impl VisAccumulator {
         std::mem::take(&mut self.frames)
     }
 
+    /// The cycles debiased since the last call, in order, as [`VisAccumulator::take_frames`]
+    /// for the frames: they are then absent from [`VisResult::cycles`].
+    pub fn take_cycles(&mut self) -> Vec<DebiasedVis> {
+        std::mem::take(&mut self.cycles)
+    }
+
     /// Closes the current science frame, the last cycle and the exposure.
     pub fn finish(mut self) -> VisResult {
         self.close_frame();
@@ -1067,10 +1185,10 @@ impl VisAccumulator {
         let mut notes = std::mem::take(&mut self.notes);
         let cycles = std::mem::take(&mut self.cycles);
         let complete = self.n_frames / 4;
-        if cycles.len() < complete {
+        if self.n_cycles < complete {
             notes.push(format!(
                 "{} complete cycles of four patterns among {} frames (gaps, skipped frames or repeated patterns break cycles)",
-                cycles.len(),
+                self.n_cycles,
                 self.n_frames
             ));
         }

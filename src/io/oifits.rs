@@ -2,7 +2,7 @@
 //! §10 "OIFITS"; Duvert et al. 2017, A&A 597, A8).
 //!
 //! [`write_oifits`] writes one file with, in this order (and [`write_oifits_with`] the same
-//! with raw frames read from a [`FrameSource`] a part at a time, not held in the product):
+//! with raw frames and cycles read a part at a time, [`PartSource`], not held in the product):
 //!
 //! - a primary header with the keywords OIFITS v2 requires of every file (`ORIGIN`, `DATE`,
 //!   `DATE-OBS`, `CONTENT = 'OIFITS2'`, `TELESCOP`, `INSTRUME`, `OBSERVER`, `OBJECT`, `INSMODE`,
@@ -112,39 +112,48 @@ pub struct OifitsProduct {
     /// Further primary-header keywords (e.g. the effective configuration).
     pub extra_keywords: Vec<Keyword>,
     /// The gain (ADU/e⁻) the fluxes were converted to electrons with
-    /// ([`OifitsProduct::to_electrons`]), which frames given apart ([`FrameSource`]) are
+    /// ([`OifitsProduct::to_electrons`]), which frames and cycles given apart ([`Apart`]) are
     /// converted with as they are read; `None` while the product is in its unit of origin.
     pub gain_adu_per_e: Option<f64>,
 }
 
-/// Raw frames of an [`OifitsProduct`] kept outside it: a long exposure's frames wait in a
-/// scratch file, not in memory (replay), and [`write_oifits_with`] reads them once per table of
-/// raw frames, plus once to count them, rather than holding them all.
-pub trait FrameSource {
-    /// Calls `each` with every frame, in order, in parts of any size, and passes on the first
-    /// error. The frames are in the unit of [`OifitsProduct::from_header`] (`each` may convert
+/// Raw frames or debiased cycles of an [`OifitsProduct`] kept outside it: a long exposure's
+/// wait in scratch files, not in memory (replay), and [`write_oifits_with`] reads them once per
+/// table, plus once to count them, rather than holding them all.
+pub trait PartSource<T> {
+    /// Calls `each` with every item, in order, in parts of any size, and passes on the first
+    /// error. The items are in the unit of [`OifitsProduct::from_header`] (`each` may convert
     /// them in place).
     fn for_each_part(
         &mut self,
-        each: &mut dyn FnMut(&mut [FrameVis]) -> Result<(), IoError>,
+        each: &mut dyn FnMut(&mut [T]) -> Result<(), IoError>,
     ) -> Result<(), IoError>;
 }
 
-/// No frames.
-struct NoFrames;
+/// Nothing given apart.
+pub struct NoParts;
 
-impl FrameSource for NoFrames {
+impl<T> PartSource<T> for NoParts {
     fn for_each_part(
         &mut self,
-        _each: &mut dyn FnMut(&mut [FrameVis]) -> Result<(), IoError>,
+        _each: &mut dyn FnMut(&mut [T]) -> Result<(), IoError>,
     ) -> Result<(), IoError> {
         Ok(())
     }
 }
 
-/// Raw frames converted to a table at a time (the part a [`FrameSource`] gives is cut to this):
-/// the OI_VIS rows of 64 frames take about 140 kB.
-const RAW_PART: usize = 64;
+/// What [`write_oifits_with`] reads apart from the product: the frames and cycles that come
+/// before `product.vis.frames` and `product.vis.cycles`.
+pub struct Apart<'a> {
+    /// Raw frames.
+    pub frames: &'a mut dyn PartSource<FrameVis>,
+    /// Debiased cycles.
+    pub cycles: &'a mut dyn PartSource<DebiasedVis>,
+}
+
+/// Frames or cycles made into a table at a time (the part a [`PartSource`] gives is cut to
+/// this): the raw OI_VIS rows of 64 frames take about 140 kB.
+const TABLE_PART: usize = 64;
 
 impl OifitsProduct {
     /// A product from a recording's primary header: target from `OBJECT` (or `ESO OBS TARG
@@ -288,10 +297,7 @@ impl OifitsProduct {
             frame_to_electrons(f, g);
         }
         for d in self.vis.cycles.iter_mut().chain(self.vis.exposure.as_mut()) {
-            d.gamma.iter_mut().for_each(|x| *x /= g);
-            d.gamma_err.iter_mut().for_each(|x| *x /= g);
-            d.flux.iter_mut().for_each(|x| *x /= g);
-            d.flux_err.iter_mut().for_each(|x| *x /= g);
+            debiased_to_electrons(d, g);
         }
         self.flux_unit = "e".into();
         self.gain_adu_per_e = Some(g);
@@ -314,6 +320,14 @@ fn frame_to_electrons(f: &mut FrameVis, g: f64) {
     f.gamma_var.iter_mut().for_each(|x| *x /= g * g);
     f.flux_mean.iter_mut().for_each(|x| *x /= g);
     f.flux_var.iter_mut().for_each(|x| *x /= g * g);
+}
+
+/// A debiased result's coherent fluxes and fluxes, and their errors, from ADU to electrons.
+fn debiased_to_electrons(d: &mut DebiasedVis, g: f64) {
+    d.gamma.iter_mut().for_each(|x| *x /= g);
+    d.gamma_err.iter_mut().for_each(|x| *x /= g);
+    d.flux.iter_mut().for_each(|x| *x /= g);
+    d.flux_err.iter_mut().for_each(|x| *x /= g);
 }
 
 /// Which result a set of data tables holds.
@@ -431,17 +445,22 @@ fn debiased_record(d: &DebiasedVis, cycle: bool) -> Record<'_> {
 /// Write `product` as an OIFITS v2 file, atomically; an existing `path` is not overwritten
 /// unless `force`.
 pub fn write_oifits(path: &Path, product: &OifitsProduct, force: bool) -> Result<(), IoError> {
-    write_oifits_with(path, product, &mut NoFrames, force)
+    let apart = Apart {
+        frames: &mut NoParts,
+        cycles: &mut NoParts,
+    };
+    write_oifits_with(path, product, apart, force)
 }
 
-/// [`write_oifits`] with raw frames given apart: those of `earlier`, then those of
-/// `product.vis.frames`, make the raw tables. `earlier`'s frames are converted to electrons as
-/// `product`'s were ([`OifitsProduct::gain_adu_per_e`]) and held a part at a time, so the
-/// memory the raw tables take does not grow with their rows.
+/// [`write_oifits`] with raw frames and cycles given apart: `earlier.frames`, then
+/// `product.vis.frames`, make the raw tables, and `earlier.cycles`, then `product.vis.cycles`,
+/// the cycles' tables. What `earlier` gives is converted to electrons as `product` was
+/// ([`OifitsProduct::gain_adu_per_e`]) and held a part at a time, so the memory those tables
+/// take does not grow with their rows.
 pub fn write_oifits_with(
     path: &Path,
     product: &OifitsProduct,
-    earlier: &mut dyn FrameSource,
+    earlier: Apart<'_>,
     force: bool,
 ) -> Result<(), IoError> {
     let p = product;
@@ -509,59 +528,60 @@ pub fn write_oifits_with(
         history.push(format!("no debiased exposure (EXTVER 20): {n}"));
     }
     history.extend(p.vis.notes.iter().cloned());
-    // Every raw frame, `earlier`'s converted to the product's unit, in parts of RAW_PART.
+    // Every raw frame and cycle, `earlier`'s converted to the product's unit, in parts of
+    // TABLE_PART.
     let gain = p.gain_adu_per_e;
-    let mut raw_parts = |each: &mut dyn FnMut(&[FrameVis]) -> Result<(), IoError>| {
-        earlier.for_each_part(&mut |part| {
+    let Apart {
+        frames: earlier_frames,
+        cycles: earlier_cycles,
+    } = earlier;
+    let mut frame_parts = |each: &mut dyn FnMut(&[FrameVis]) -> Result<(), IoError>| {
+        earlier_frames.for_each_part(&mut |part| {
             if let Some(g) = gain {
                 part.iter_mut().for_each(|f| frame_to_electrons(f, g));
             }
-            part.chunks(RAW_PART).try_for_each(&mut *each)
+            part.chunks(TABLE_PART).try_for_each(&mut *each)
         })?;
-        p.vis.frames.chunks(RAW_PART).try_for_each(each)
+        p.vis.frames.chunks(TABLE_PART).try_for_each(each)
     };
-    // How many raw frames, their earliest and latest times and the end of the last one.
-    let mut n_raw = 0;
-    let mut raw_times = (f64::INFINITY, f64::NEG_INFINITY);
+    let mut cycle_parts = |each: &mut dyn FnMut(&[DebiasedVis]) -> Result<(), IoError>| {
+        earlier_cycles.for_each_part(&mut |part| {
+            if let Some(g) = gain {
+                part.iter_mut().for_each(|d| debiased_to_electrons(d, g));
+            }
+            part.chunks(TABLE_PART).try_for_each(&mut *each)
+        })?;
+        p.vis.cycles.chunks(TABLE_PART).try_for_each(each)
+    };
+    // How many frames and cycles, the earliest and latest row, and the end of the last frame.
+    let mjd = |time_s: f64| p.mjd_start + time_s / 86400.0;
+    let mut span = (f64::INFINITY, f64::NEG_INFINITY);
+    let mut seen = |time_s: f64| span = (span.0.min(mjd(time_s)), span.1.max(mjd(time_s)));
+    let (mut n_frames, mut n_cycles) = (0, 0);
     let mut last_end_s = None;
-    raw_parts(&mut |part| {
-        n_raw += part.len();
+    frame_parts(&mut |part| {
+        n_frames += part.len();
         for f in part {
-            raw_times = (raw_times.0.min(f.time_s), raw_times.1.max(f.time_s));
+            seen(f.time_s);
             last_end_s = Some(f.time_s + 0.5 * f.int_time_s);
         }
         Ok(())
     })?;
-    let mjd_end = last_end_s.map_or(p.mjd_start, |t| p.mjd_start + t / 86400.0);
-    let kinds: Vec<(Kind, Vec<Record>)> = vec![
-        (
-            Kind::Exposure,
-            p.vis
-                .exposure
-                .iter()
-                .map(|d| debiased_record(d, false))
-                .collect(),
-        ),
-        (
-            Kind::Cycle,
-            p.vis
-                .cycles
-                .iter()
-                .map(|d| debiased_record(d, true))
-                .collect(),
-        ),
-    ];
-    // The pointing of every row from ERFA at the first and last of them.
-    let mjd = |time_s: f64| p.mjd_start + time_s / 86400.0;
-    let (mut first, mut last) = kinds
+    cycle_parts(&mut |part| {
+        n_cycles += part.len();
+        part.iter().for_each(|d| seen(d.time_s));
+        Ok(())
+    })?;
+    let exposure: Vec<Record> = p
+        .vis
+        .exposure
         .iter()
-        .flat_map(|(_, recs)| recs)
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), r| {
-            (a.min(mjd(r.time_s)), b.max(mjd(r.time_s)))
-        });
-    if n_raw > 0 {
-        (first, last) = (first.min(mjd(raw_times.0)), last.max(mjd(raw_times.1)));
-    }
+        .map(|d| debiased_record(d, false))
+        .collect();
+    exposure.iter().for_each(|r| seen(r.time_s));
+    let mjd_end = last_end_s.map_or(p.mjd_start, |t| p.mjd_start + t / 86400.0);
+    // The pointing of every row from ERFA at the first and last of them.
+    let (first, last) = span;
     let track = geometry
         .as_ref()
         .filter(|_| first <= last)
@@ -577,15 +597,15 @@ pub fn write_oifits_with(
         track,
     };
     let header = primary_header(p, &date_obs, mjd_end, &history);
-    // Each table is written as soon as it is made and then dropped, and the raw frames' tables
-    // a part at a time: the raw visibilities of a long exposure are several MB per table.
+    // Each table is written as soon as it is made and then dropped, and the frames' and cycles'
+    // tables a part at a time: the raw visibilities of a long exposure are several MB per table.
     let mut w = TablesWriter::create(path, &header, force)?;
     w.write(&target_table(p))?;
     w.write(&array_table(p))?;
     let present = [
-        (Kind::Exposure, !kinds[0].1.is_empty()),
-        (Kind::Cycle, !kinds[1].1.is_empty()),
-        (Kind::Raw, n_raw > 0),
+        (Kind::Exposure, !exposure.is_empty()),
+        (Kind::Cycle, n_cycles > 0),
+        (Kind::Raw, n_frames > 0),
     ];
     // One OI_WAVELENGTH per INSNAME, with the EXTVER of the tables that refer to it.
     for (kind, _) in present.iter().filter(|(_, there)| *there) {
@@ -594,46 +614,75 @@ pub fn write_oifits_with(
             w.write(&wavelength_table(p, &insname, kind.extver_base() + off))?;
         }
     }
-    type MakeTable = fn(&Ctx, Kind, &[Record], usize) -> Table;
-    let makers: [MakeTable; 4] = [
-        Ctx::vis_table,
-        Ctx::vis2_table,
-        Ctx::t3_table,
-        Ctx::flux_table,
-    ];
-    let label = |t: &mut Table, kind: Kind, name: &str, off: i64| {
-        t.set_keyword(
-            "INSNAME",
-            KeyValue::Str(format!("{name}{}", kind.ins_suffix())),
-            "Instrument name",
-        );
-        t.set_keyword("EXTVER", KeyValue::Int(kind.extver_base() + off), "");
-        t.set_keyword(
-            "VISKIND",
-            KeyValue::Str(kind.name().into()),
-            "raw per science frame or pi-modulation debiased",
-        );
+    let tables = Tables {
+        ctx: &ctx,
+        ins: &ins,
     };
-    for (kind, recs) in &kinds {
-        if recs.is_empty() {
-            continue;
-        }
-        for (pol, (name, off)) in ins.iter().enumerate() {
-            for make in makers {
-                let mut t = make(&ctx, *kind, recs, pol);
-                label(&mut t, *kind, name, *off);
-                w.write(&t)?;
-            }
-        }
+    if !exposure.is_empty() {
+        tables.write(&mut w, Kind::Exposure, &mut |each| each(&exposure))?;
     }
-    if n_raw > 0 {
-        for (pol, (name, off)) in ins.iter().enumerate() {
+    if n_cycles > 0 {
+        tables.write(&mut w, Kind::Cycle, &mut |each| {
+            cycle_parts(&mut |part| {
+                let recs: Vec<Record> = part.iter().map(|d| debiased_record(d, true)).collect();
+                each(&recs)
+            })
+        })?;
+    }
+    if n_frames > 0 {
+        tables.write(&mut w, Kind::Raw, &mut |each| {
+            frame_parts(&mut |part| {
+                let recs: Vec<Record> = part.iter().map(frame_record).collect();
+                each(&recs)
+            })
+        })?;
+    }
+    w.finish()
+}
+
+/// The rows of one kind of result, given in parts: `parts(each)` calls `each` with every part.
+type RecordParts<'p> =
+    dyn FnMut(&mut dyn FnMut(&[Record]) -> Result<(), IoError>) -> Result<(), IoError> + 'p;
+
+/// Writes the data tables of each kind of result.
+struct Tables<'a> {
+    ctx: &'a Ctx,
+    /// `INSNAME` and `EXTVER` offset per polarization.
+    ins: &'a [(String, i64)],
+}
+
+impl Tables<'_> {
+    /// `OI_VIS`, `OI_VIS2`, `OI_T3` and `OI_FLUX` of `kind` per polarization, each table from
+    /// every part of `parts` in turn (one pass over them per table).
+    fn write(
+        &self,
+        w: &mut TablesWriter,
+        kind: Kind,
+        parts: &mut RecordParts,
+    ) -> Result<(), IoError> {
+        type MakeTable = fn(&Ctx, Kind, &[Record], usize) -> Table;
+        let makers: [MakeTable; 4] = [
+            Ctx::vis_table,
+            Ctx::vis2_table,
+            Ctx::t3_table,
+            Ctx::flux_table,
+        ];
+        for (pol, (name, off)) in self.ins.iter().enumerate() {
             for make in makers {
                 let mut begun = false;
-                raw_parts(&mut |part| {
-                    let recs: Vec<Record> = part.iter().map(frame_record).collect();
-                    let mut t = make(&ctx, Kind::Raw, &recs, pol);
-                    label(&mut t, Kind::Raw, name, *off);
+                parts(&mut |recs| {
+                    let mut t = make(self.ctx, kind, recs, pol);
+                    t.set_keyword(
+                        "INSNAME",
+                        KeyValue::Str(format!("{name}{}", kind.ins_suffix())),
+                        "Instrument name",
+                    );
+                    t.set_keyword("EXTVER", KeyValue::Int(kind.extver_base() + off), "");
+                    t.set_keyword(
+                        "VISKIND",
+                        KeyValue::Str(kind.name().into()),
+                        "raw per science frame or pi-modulation debiased",
+                    );
                     if begun {
                         w.append(&t)
                     } else {
@@ -643,8 +692,8 @@ pub fn write_oifits_with(
                 })?;
             }
         }
+        Ok(())
     }
-    w.finish()
 }
 
 /// What every data table needs.

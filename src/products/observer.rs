@@ -11,7 +11,7 @@ use super::plots::{self, PlotSeries};
 use super::summary::{
     missing_opdc, BaselineSummary, InputFile, PsdSummary, RerunSummary, Summary, VisSummary,
 };
-use crate::analysis::debias::{FrameVis, VisAccumulator, VisResult};
+use crate::analysis::debias::{DebiasedVis, FrameVis, VisAccumulator, VisResult};
 use crate::analysis::psd::{rejection, Integration, Psd, PsdError, WelchPair};
 use crate::analysis::rerun::{rerun_all, Controller, RerunInput};
 use crate::analysis::residuals::{ResidualAccumulator, ResidualRow, RESIDUAL_COLUMNS};
@@ -22,7 +22,7 @@ use crate::instrument::Instrument;
 use crate::io::columnar::{
     write_table_with_metadata, ColumnSpec, ColumnValues, TableFormat, TableWriter,
 };
-use crate::io::oifits::{write_oifits_with, OifitsProduct};
+use crate::io::oifits::{write_oifits_with, Apart, OifitsProduct};
 use crate::io::{Header, IoError, Layout};
 use crate::replay::{DitRecord, ReplayObserver, ReplayStats};
 use std::f64::consts::PI;
@@ -515,6 +515,7 @@ pub struct Products {
     vis: Option<VisAccumulator>,
     /// The closed science frames' raw visibilities, read back for the OIFITS at the end.
     vis_spill: Spill,
+    cycle_spill: Spill,
     /// The science frames' residual rows, read back for the residual tables at the end.
     residual_spill: Spill,
     plot: PlotBuffer,
@@ -557,6 +558,7 @@ impl Products {
             residuals: Some(residuals),
             vis: Some(vis),
             vis_spill: Spill::new(opts.dir.join(VIS_SPILL)),
+            cycle_spill: Spill::new(opts.dir.join(CYCLE_SPILL)),
             residual_spill: Spill::new(opts.dir.join(RESIDUAL_SPILL)),
             plot: PlotBuffer {
                 every: opts.n_frames.div_ceil(PLOT_POINTS).max(1),
@@ -641,7 +643,7 @@ impl Products {
             self.residual_spill
                 .write(&r.drain_rows(), ResidualRow::encode)?;
         }
-        let mut closed = vec![];
+        let (mut closed, mut cycles) = (vec![], vec![]);
         if let Some(v) = &mut self.vis {
             let valid = tm.state == crate::rt::TrackState::Tracking;
             v.push(
@@ -653,6 +655,7 @@ impl Products {
                 valid,
             );
             closed = v.take_frames();
+            cycles = v.take_cycles();
         }
         for t in 0..N_TEL {
             if tm.flux[t].is_finite() {
@@ -683,11 +686,13 @@ impl Products {
             self.rerun_time.push(tm.time_s);
         }
         self.vis_spill.write(&closed, FrameVis::encode)?;
+        self.cycle_spill.write(&cycles, DebiasedVis::encode)?;
         Ok(())
     }
 }
 
 const VIS_SPILL: &str = ".vis-frames.scratch";
+const CYCLE_SPILL: &str = ".vis-cycles.scratch";
 const RESIDUAL_SPILL: &str = ".residual-rows.scratch";
 
 /// Records written out as they are complete to a scratch file in the staging directory, so that
@@ -822,22 +827,25 @@ impl Spill {
     }
 }
 
-/// Spilled frames decoded at a time for the OIFITS (5 kB each).
+/// Spilled frames or cycles decoded at a time for the OIFITS (5 kB each).
 const SPILLED_PART: usize = 64;
 
-/// The raw frames spilled while the replay ran, read from their scratch file a part at a time
-/// for each raw table of `vis.oifits` (`io::oifits::write_oifits_with`).
-struct SpilledFrames(Spill);
+/// The raw frames or debiased cycles spilled while the replay ran, read from their scratch file
+/// a part at a time for each of their tables in `vis.oifits` (`io::oifits::write_oifits_with`).
+struct Spilled<T> {
+    spill: Spill,
+    decode: fn(&mut &[u8]) -> Option<T>,
+}
 
-impl crate::io::oifits::FrameSource for SpilledFrames {
+impl<T> crate::io::oifits::PartSource<T> for Spilled<T> {
     fn for_each_part(
         &mut self,
-        each: &mut dyn FnMut(&mut [FrameVis]) -> Result<(), IoError>,
+        each: &mut dyn FnMut(&mut [T]) -> Result<(), IoError>,
     ) -> Result<(), IoError> {
         // The writer's error is passed on as it is; the scratch file's own (unreadable, cut
         // short) as an I/O error naming it.
         let mut writer_error = None;
-        let mut pass_on = |part: &mut Vec<FrameVis>| {
+        let mut pass_on = |part: &mut Vec<T>| {
             each(part).map_err(|e| {
                 let m = e.to_string();
                 writer_error = Some(e);
@@ -846,8 +854,8 @@ impl crate::io::oifits::FrameSource for SpilledFrames {
         };
         let mut part = Vec::with_capacity(SPILLED_PART);
         let r = self
-            .0
-            .read_parts(FrameVis::decode, &mut part, SPILLED_PART, &mut pass_on)
+            .spill
+            .read_parts(self.decode, &mut part, SPILLED_PART, &mut pass_on)
             .and_then(|()| {
                 if part.is_empty() {
                     Ok(())
@@ -859,10 +867,21 @@ impl crate::io::oifits::FrameSource for SpilledFrames {
             (_, Some(e)) => Err(e),
             (Ok(()), None) => Ok(()),
             (Err(e), None) => Err(IoError::File {
-                file: self.0.path.clone(),
+                file: self.spill.path.clone(),
                 message: e.full_text(),
             }),
         }
+    }
+}
+
+impl<T> Spilled<T> {
+    /// The records of `spill` (its writing closed), read with `decode`.
+    fn new(spill: &mut Spill, decode: fn(&mut &[u8]) -> Option<T>) -> Result<Spilled<T>> {
+        spill.close_writing()?;
+        Ok(Spilled {
+            spill: std::mem::take(spill),
+            decode,
+        })
     }
 }
 
@@ -1252,12 +1271,14 @@ impl Products {
         let has_vis = vis.is_some();
         // The frames closed while the replay ran wait in their scratch file, which the OIFITS
         // writer reads a part at a time; the frames still in `vis` come after them.
-        self.vis_spill.close_writing()?;
-        let spilled_frames = self.vis_spill.records;
-        let mut vis_spill = SpilledFrames(std::mem::take(&mut self.vis_spill));
+        let (spilled_frames, spilled_cycles) = (self.vis_spill.records, self.cycle_spill.records);
+        let mut spilled = (
+            Spilled::new(&mut self.vis_spill, FrameVis::decode)?,
+            Spilled::new(&mut self.cycle_spill, DebiasedVis::decode)?,
+        );
         let vis_summary = VisSummary {
             frames: vis.as_ref().map_or(0, |v| spilled_frames + v.frames.len()),
-            cycles: vis.as_ref().map_or(0, |v| v.cycles.len()),
+            cycles: vis.as_ref().map_or(0, |v| spilled_cycles + v.cycles.len()),
             exposure_debiased: vis.as_ref().is_some_and(|v| v.exposure.is_some()),
             dits_skipped: vis.as_ref().map_or(0, |v| v.n_skipped),
         };
@@ -1308,7 +1329,7 @@ impl Products {
                     Ok(())
                 });
                 let oifits = vis.map(|v| {
-                    scope.spawn(|| Self::write_vis(opts, v, &mut vis_spill, &dir, &digests))
+                    scope.spawn(|| Self::write_vis(opts, v, &mut spilled, &dir, &digests))
                 });
                 let here = (|| -> Result<_> {
                     let mut psd_pol = vec![];
@@ -1508,7 +1529,7 @@ impl Products {
     fn write_vis(
         opts: &ProductOptions,
         vis: VisResult,
-        earlier: &mut SpilledFrames,
+        (frames, cycles): &mut (Spilled<FrameVis>, Spilled<DebiasedVis>),
         dir: &Path,
         digests: &std::collections::BTreeMap<PathBuf, String>,
     ) -> Result<()> {
@@ -1538,9 +1559,11 @@ impl Products {
             .apply_with_digests(&mut keywords, super::replay::VIS_CATG, digests)?;
         product.extra_keywords.extend(keywords.keywords);
         let path = dir.join("vis.oifits");
+        let earlier = Apart { frames, cycles };
         write_oifits_with(&path, &product, earlier, false)
             .with_context(|| format!("writing {}", path.display()))?;
-        earlier.0.remove()
+        frames.spill.remove()?;
+        cycles.spill.remove()
     }
 
     fn rerun(&self, c: RerunController, seed: u64) -> Result<RerunSummary> {

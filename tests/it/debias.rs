@@ -2,7 +2,7 @@
 //! with a known visibility, the modulation patterns the core applies and an additive bias,
 //! against closed forms.
 
-use gravity_ft::analysis::debias::{FrameVis, VisAccumulator, VisResult};
+use gravity_ft::analysis::debias::{DebiasedVis, FrameVis, VisAccumulator, VisResult};
 use gravity_ft::geometry::{pistons_to_opd, BASELINES, N_BASE, N_TEL, TRIANGLE_BASELINES};
 use gravity_ft::rt::gd::{modulation, MODULATION_PATTERNS};
 use num_complex::Complex64;
@@ -529,12 +529,47 @@ fn taking_frames_as_they_close_changes_nothing_and_pooling_is_exact() {
 
     let mut streamed = VisAccumulator::new(NWAVE, 1);
     let mut taken = vec![];
+    let mut taken_cycles = vec![];
     run_then(&sc, &mut streamed, &patterns, ndit, seed, &mut |acc| {
-        taken.extend(acc.take_frames())
+        taken.extend(acc.take_frames());
+        taken_cycles.extend(acc.take_cycles());
     });
     let mut streamed = streamed.finish();
     taken.append(&mut streamed.frames);
     assert_eq!(taken, whole.frames);
+    // The cycles taken as they come, and what is left at the end, are the whole run's; the
+    // note on broken cycles counts the taken ones too.
+    assert!(!taken_cycles.is_empty());
+    taken_cycles.append(&mut streamed.cycles);
+    assert_eq!(taken_cycles, whole.cycles);
+    assert_eq!(streamed.notes, whole.notes);
+    // With fewer cycles than a quarter of the frames, the note counts the cycles taken.
+    let broken = [0, 1, 2, 3, 0, 0, 1, 2, 3, 3, 0, 1];
+    let mut acc = VisAccumulator::new(NWAVE, 1);
+    let mut n_taken = 0;
+    run_then(&sc, &mut acc, &broken, ndit, seed, &mut |acc| {
+        n_taken += acc.take_cycles().len()
+    });
+    assert_eq!(n_taken, 2);
+    let notes = acc.finish().notes;
+    assert!(
+        notes
+            .iter()
+            .any(|n| n.starts_with("2 complete cycles of four patterns among 12 frames")),
+        "{notes:?}"
+    );
+    let mut bytes = vec![];
+    for c in &taken_cycles {
+        c.encode(&mut bytes);
+    }
+    let mut rest = &bytes[..];
+    let back: Vec<DebiasedVis> = std::iter::from_fn(|| DebiasedVis::decode(&mut rest)).collect();
+    assert!(rest.is_empty());
+    assert_eq!(back, taken_cycles);
+    assert_eq!(
+        DebiasedVis::decode(&mut &bytes[..bytes.len() / taken_cycles.len() - 8]),
+        None
+    );
     // The scratch encoding gives the frames back bit for bit, and a cut one is refused.
     let mut bytes = vec![];
     for f in &taken {
@@ -548,7 +583,6 @@ fn taking_frames_as_they_close_changes_nothing_and_pooling_is_exact() {
         FrameVis::decode(&mut &bytes[..bytes.len() / taken.len() - 8]),
         None
     );
-    assert_eq!(streamed.cycles, whole.cycles);
     assert_eq!(streamed.exposure, whole.exposure);
     assert_eq!(whole.cycles.len(), 3);
 

@@ -2,11 +2,11 @@
 //! required table and column (tests/python/check_oifits.py), fitsverify finds no error, and an
 //! existing file is not overwritten without force.
 
-use gravity_ft::analysis::debias::{FrameVis, VisAccumulator, VisResult};
+use gravity_ft::analysis::debias::{DebiasedVis, FrameVis, VisAccumulator, VisResult};
 use gravity_ft::geometry::{pistons_to_opd, BASELINES, N_BASE, N_TEL};
 use gravity_ft::instrument::Polarization;
 use gravity_ft::io::fits::{read_primary_header, read_table_version, ColumnData};
-use gravity_ft::io::oifits::{write_oifits, write_oifits_with, FrameSource, OifitsProduct};
+use gravity_ft::io::oifits::{write_oifits, write_oifits_with, Apart, OifitsProduct, PartSource};
 use gravity_ft::io::{Header, IoError, KeyValue};
 use gravity_ft::rt::gd::modulation;
 use num_complex::Complex64;
@@ -617,14 +617,14 @@ fn projected_baselines_agree_with_astropy() {
     }
 }
 
-/// Frames given in parts of `.1`, as a scratch file gives them; `.2`: fail after that many parts
+/// Items given in parts of `.1`, as a scratch file gives them; `.2`: fail after that many parts
 /// over all calls (`.3` counts them).
-struct Parts(Vec<FrameVis>, usize, Option<usize>, usize);
+struct Parts<T>(Vec<T>, usize, Option<usize>, usize);
 
-impl FrameSource for Parts {
+impl<T: Clone> PartSource<T> for Parts<T> {
     fn for_each_part(
         &mut self,
-        each: &mut dyn FnMut(&mut [FrameVis]) -> Result<(), IoError>,
+        each: &mut dyn FnMut(&mut [T]) -> Result<(), IoError>,
     ) -> Result<(), IoError> {
         for part in self.0.chunks(self.1) {
             self.3 += 1;
@@ -651,53 +651,56 @@ fn undated(path: &std::path::Path) -> Vec<u8> {
     b
 }
 
-/// The raw frames given apart (a replay's scratch file, read a part at a time and converted to
-/// electrons as they come) make the same file, byte for byte, as the frames held in the
-/// product: parts of any size, across the writer's own parts of 64 frames, in both
-/// polarization modes. An error of the source is passed on and no file appears.
+/// The raw frames and cycles given apart (a replay's scratch files, read a part at a time and
+/// converted to electrons as they come) make the same file, byte for byte, as those held in
+/// the product: parts of any size, across the writer's own parts of 64, in both polarization
+/// modes. An error of a source is passed on and no file appears.
 #[test]
-fn raw_frames_given_apart_make_the_same_file() {
+fn frames_and_cycles_given_apart_make_the_same_file() {
     let dir = tmpdir("apart");
     let wl: Vec<f64> = (0..NWAVE).map(|i| 2.0e-6 + 0.09e-6 * i as f64).collect();
     let bw = vec![0.09e-6; NWAVE];
     let gain = 2.5;
     for pol in [Polarization::Combined, Polarization::Split] {
-        let all = result_of(pol.count(), 150);
-        assert_eq!(all.frames.len(), 150);
+        // 300 frames make 75 cycles: both cross the parts of 64.
+        let all = result_of(pol.count(), 300);
+        assert_eq!((all.frames.len(), all.cycles.len()), (300, 75));
         let product = |vis: VisResult| {
             OifitsProduct::from_header(&header(), &wl, &bw, pol, vis, "adu").to_electrons(gain)
         };
         let whole = dir.join(format!("whole-{pol:?}.fits"));
         write_oifits(&whole, &product(all.clone()), false).unwrap();
-        for (held, part) in [(100, 7), (0, 64), (149, 1), (150, 5)] {
+        for (held, part) in [(100, 7), (0, 64), (299, 1), (300, 5)] {
             let mut rest = all.clone();
-            let earlier: Vec<FrameVis> = rest.frames.drain(..150 - held).collect();
+            let frames: Vec<FrameVis> = rest.frames.drain(..300 - held).collect();
+            let cycles: Vec<DebiasedVis> = rest.cycles.drain(..75 - held / 4).collect();
             let path = dir.join(format!("apart-{pol:?}-{held}.fits"));
-            write_oifits_with(
-                &path,
-                &product(rest),
-                &mut Parts(earlier, part, None, 0),
-                false,
-            )
-            .unwrap();
+            let apart = Apart {
+                frames: &mut Parts(frames, part, None, 0),
+                cycles: &mut Parts(cycles, part, None, 0),
+            };
+            write_oifits_with(&path, &product(rest), apart, false).unwrap();
             assert!(
                 undated(&path) == undated(&whole),
                 "{pol:?}: {held} frames held, parts of {part}"
             );
         }
-        let mut rest = all.clone();
-        let earlier: Vec<FrameVis> = rest.frames.drain(..100).collect();
-        let path = dir.join(format!("failed-{pol:?}.fits"));
-        let err = write_oifits_with(
-            &path,
-            &product(rest),
-            // In the second pass: the first raw table.
-            &mut Parts(earlier, 10, Some(15), 0),
-            false,
-        )
-        .unwrap_err()
-        .to_string();
-        assert_eq!(err, "scratch: cut short");
-        assert!(!path.exists());
+        for failing in ["frames", "cycles"] {
+            let mut rest = all.clone();
+            let frames: Vec<FrameVis> = rest.frames.drain(..100).collect();
+            let cycles: Vec<DebiasedVis> = rest.cycles.drain(..25).collect();
+            // In the second pass over each: the first table made of them.
+            let fail = |what: &str, at: usize| (failing == what).then_some(at);
+            let path = dir.join(format!("failed-{pol:?}-{failing}.fits"));
+            let apart = Apart {
+                frames: &mut Parts(frames, 10, fail("frames", 15), 0),
+                cycles: &mut Parts(cycles, 5, fail("cycles", 8), 0),
+            };
+            let err = write_oifits_with(&path, &product(rest), apart, false)
+                .unwrap_err()
+                .to_string();
+            assert_eq!(err, "scratch: cut short");
+            assert!(!path.exists());
+        }
     }
 }
