@@ -617,12 +617,14 @@ pub fn write_oifits_with(
     let tables = Tables {
         ctx: &ctx,
         ins: &ins,
+        path,
     };
     if !exposure.is_empty() {
-        tables.write(&mut w, Kind::Exposure, &mut |each| each(&exposure))?;
+        let n = exposure.len();
+        tables.write(&mut w, Kind::Exposure, n, &mut |each| each(&exposure))?;
     }
     if n_cycles > 0 {
-        tables.write(&mut w, Kind::Cycle, &mut |each| {
+        tables.write(&mut w, Kind::Cycle, n_cycles, &mut |each| {
             cycle_parts(&mut |part| {
                 let recs: Vec<Record> = part.iter().map(|d| debiased_record(d, true)).collect();
                 each(&recs)
@@ -630,7 +632,7 @@ pub fn write_oifits_with(
         })?;
     }
     if n_frames > 0 {
-        tables.write(&mut w, Kind::Raw, &mut |each| {
+        tables.write(&mut w, Kind::Raw, n_frames, &mut |each| {
             frame_parts(&mut |part| {
                 let recs: Vec<Record> = part.iter().map(frame_record).collect();
                 each(&recs)
@@ -649,15 +651,19 @@ struct Tables<'a> {
     ctx: &'a Ctx,
     /// `INSNAME` and `EXTVER` offset per polarization.
     ins: &'a [(String, i64)],
+    /// The file, for errors.
+    path: &'a Path,
 }
 
 impl Tables<'_> {
     /// `OI_VIS`, `OI_VIS2`, `OI_T3` and `OI_FLUX` of `kind` per polarization, each table from
-    /// every part of `parts` in turn (one pass over them per table).
+    /// every part of `parts` in turn (one pass over them per table), which must give the
+    /// `n_records` counted before the file's header was written.
     fn write(
         &self,
         w: &mut TablesWriter,
         kind: Kind,
+        n_records: usize,
         parts: &mut RecordParts,
     ) -> Result<(), IoError> {
         type MakeTable = fn(&Ctx, Kind, &[Record], usize) -> Table;
@@ -669,8 +675,10 @@ impl Tables<'_> {
         ];
         for (pol, (name, off)) in self.ins.iter().enumerate() {
             for make in makers {
-                let mut begun = false;
+                let mut given = 0;
                 parts(&mut |recs| {
+                    let begun = given > 0;
+                    given += recs.len();
                     let mut t = make(self.ctx, kind, recs, pol);
                     t.set_keyword(
                         "INSNAME",
@@ -686,10 +694,18 @@ impl Tables<'_> {
                     if begun {
                         w.append(&t)
                     } else {
-                        begun = true;
                         w.begin(&t)
                     }
                 })?;
+                if given != n_records {
+                    // A scratch file changed between two passes over it.
+                    return Err(IoError::content(
+                        self.path,
+                        kind.name(),
+                        None,
+                        format!("{given} rows given where {n_records} were counted"),
+                    ));
+                }
             }
         }
         Ok(())

@@ -6,7 +6,9 @@ use gravity_ft::analysis::debias::{DebiasedVis, FrameVis, VisAccumulator, VisRes
 use gravity_ft::geometry::{pistons_to_opd, BASELINES, N_BASE, N_TEL};
 use gravity_ft::instrument::Polarization;
 use gravity_ft::io::fits::{read_primary_header, read_table_version, ColumnData};
-use gravity_ft::io::oifits::{write_oifits, write_oifits_with, Apart, OifitsProduct, PartSource};
+use gravity_ft::io::oifits::{
+    write_oifits, write_oifits_with, Apart, NoParts, OifitsProduct, PartSource,
+};
 use gravity_ft::io::{Header, IoError, KeyValue};
 use gravity_ft::rt::gd::modulation;
 use num_complex::Complex64;
@@ -702,5 +704,35 @@ fn frames_and_cycles_given_apart_make_the_same_file() {
             assert_eq!(err, "scratch: cut short");
             assert!(!path.exists());
         }
+        // Frames that change between passes (a scratch file cut by someone else) are refused.
+        let mut rest = all.clone();
+        let frames: Vec<FrameVis> = rest.frames.drain(..100).collect();
+        let path = dir.join(format!("changed-{pol:?}.fits"));
+        let apart = Apart {
+            frames: &mut Shrinking(frames, 0),
+            cycles: &mut NoParts,
+        };
+        let err = write_oifits_with(&path, &product(rest), apart, false)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.ends_with("RAW_FRAME: 299 rows given where 300 were counted"),
+            "{err}"
+        );
+        assert!(!path.exists());
+    }
+}
+
+/// Frames of which every pass after the first gives one less.
+struct Shrinking(Vec<FrameVis>, usize);
+
+impl PartSource<FrameVis> for Shrinking {
+    fn for_each_part(
+        &mut self,
+        each: &mut dyn FnMut(&mut [FrameVis]) -> Result<(), IoError>,
+    ) -> Result<(), IoError> {
+        self.1 += 1;
+        let n = self.0.len() - usize::from(self.1 > 1);
+        each(&mut self.0[..n].to_vec())
     }
 }
