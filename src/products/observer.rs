@@ -744,7 +744,8 @@ impl Spill {
     fn read_back<T>(&mut self, decode: fn(&mut &[u8]) -> Option<T>, more: usize) -> Result<Vec<T>> {
         let mut records = Vec::with_capacity(self.records + more);
         self.close_writing()?;
-        self.read_parts(decode, &mut records, usize::MAX, &mut |_| Ok(()))?;
+        self.read_parts(decode, &mut records, usize::MAX, &mut |_| Ok(()))
+            .with_context(|| format!("reading {}", self.path.display()))?;
         self.remove()?;
         Ok(records)
     }
@@ -762,7 +763,8 @@ impl Spill {
 
     /// The records written, in order, decoded into `records` (after [`Spill::close_writing`];
     /// any number of times): `each` is called with every `part` of them, and they are then
-    /// cleared; what is left of a last part stays in `records`.
+    /// cleared; what is left of a last part stays in `records`. Its own errors do not name
+    /// the file: the caller does.
     fn read_parts<T>(
         &self,
         decode: fn(&mut &[u8]) -> Option<T>,
@@ -778,8 +780,7 @@ impl Spill {
         // tables' footers are made (a frame is 5 kB).
         use std::io::Read as _;
         let path = &self.path;
-        let reading =
-            |e: std::io::Error| ProductError::msg(format!("reading {}: {e}", path.display()));
+        let reading = |e: std::io::Error| ProductError::msg(e);
         let mut file = std::fs::File::open(path).map_err(reading)?;
         let mut buf: Vec<u8> = vec![];
         let mut chunk = vec![0u8; 64 << 10];
@@ -807,11 +808,7 @@ impl Spill {
             }
         }
         if !buf.is_empty() {
-            bail!(
-                "{}: {} bytes after the last record",
-                path.display(),
-                buf.len()
-            );
+            bail!("{} bytes after the last record", buf.len());
         }
         Ok(())
     }
@@ -1269,8 +1266,8 @@ impl Products {
             .read_back(ResidualRow::decode, 2 * N_BASE)?;
         let vis = self.vis.take().map(|v| v.finish());
         let has_vis = vis.is_some();
-        // The frames closed while the replay ran wait in their scratch file, which the OIFITS
-        // writer reads a part at a time; the frames still in `vis` come after them.
+        // The frames and cycles closed while the replay ran wait in their scratch files, which
+        // the OIFITS writer reads a part at a time; those still in `vis` come after them.
         let (spilled_frames, spilled_cycles) = (self.vis_spill.records, self.cycle_spill.records);
         let mut spilled = (
             Spilled::new(&mut self.vis_spill, FrameVis::decode)?,
@@ -1615,5 +1612,75 @@ impl Products {
             result,
             default,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::io::oifits::PartSource;
+
+    fn encode(x: &u64, out: &mut Vec<u8>) {
+        out.extend_from_slice(&x.to_ne_bytes());
+    }
+
+    fn decode(b: &mut &[u8]) -> Option<u64> {
+        let (h, t) = b.split_first_chunk::<8>()?;
+        *b = t;
+        Some(u64::from_ne_bytes(*h))
+    }
+
+    /// A spill gives its records back in order, whole or in parts of 64 as often as asked; the
+    /// writer's error passes through as it is, a cut file is named, and the file is removed.
+    #[test]
+    fn spilled_records_come_back_in_parts_and_a_cut_file_is_named() {
+        let dir = std::env::temp_dir().join(format!("gft-spill-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let values: Vec<u64> = (0..150).collect();
+        let mut spill = Spill::new(dir.join("parts.scratch"));
+        for c in values.chunks(7) {
+            spill.write(c, encode).unwrap();
+        }
+        let mut spilled = Spilled::new(&mut spill, decode).unwrap();
+        for _ in 0..2 {
+            let mut parts = vec![];
+            spilled
+                .for_each_part(&mut |p| {
+                    parts.push(p.to_vec());
+                    Ok(())
+                })
+                .unwrap();
+            assert_eq!(parts.iter().map(Vec::len).collect::<Vec<_>>(), [64, 64, 22]);
+            assert_eq!(parts.concat(), values);
+        }
+        let mut full = |_: &mut [u64]| -> Result<(), IoError> {
+            Err(IoError::File {
+                file: "vis.oifits".into(),
+                message: "disk full".into(),
+            })
+        };
+        let err = spilled.for_each_part(&mut full).unwrap_err();
+        assert_eq!(err.to_string(), "vis.oifits: disk full");
+        let path = spilled.spill.path.clone();
+        let bytes = std::fs::read(&path).unwrap();
+        std::fs::write(&path, &bytes[..bytes.len() - 3]).unwrap();
+        let err = spilled.for_each_part(&mut |_| Ok(())).unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            format!("{}: 5 bytes after the last record", path.display())
+        );
+        spilled.spill.remove().unwrap();
+        assert!(!path.exists());
+
+        let mut spill = Spill::new(dir.join("whole.scratch"));
+        spill.write(&values, encode).unwrap();
+        assert_eq!(spill.read_back(decode, 2).unwrap(), values);
+        assert!(!dir.join("whole.scratch").exists());
+        // Nothing written: nothing read, and no file made.
+        let mut spill = Spill::new(dir.join("empty.scratch"));
+        spill.write(&[], encode).unwrap();
+        assert!(spill.read_back(decode, 0).unwrap().is_empty());
+        assert!(!dir.join("empty.scratch").exists());
+        std::fs::remove_dir(&dir).unwrap();
     }
 }
