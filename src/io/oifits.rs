@@ -535,23 +535,21 @@ pub fn write_oifits_with(
         frames: earlier_frames,
         cycles: earlier_cycles,
     } = earlier;
+    let to_e = |f: &mut FrameVis| {
+        if let Some(g) = gain {
+            frame_to_electrons(f, g)
+        }
+    };
     let mut frame_parts = |each: &mut dyn FnMut(&[FrameVis]) -> Result<(), IoError>| {
-        earlier_frames.for_each_part(&mut |part| {
-            if let Some(g) = gain {
-                part.iter_mut().for_each(|f| frame_to_electrons(f, g));
-            }
-            part.chunks(TABLE_PART).try_for_each(&mut *each)
-        })?;
-        p.vis.frames.chunks(TABLE_PART).try_for_each(each)
+        table_parts(earlier_frames, &to_e, &p.vis.frames, each)
+    };
+    let to_e = |d: &mut DebiasedVis| {
+        if let Some(g) = gain {
+            debiased_to_electrons(d, g)
+        }
     };
     let mut cycle_parts = |each: &mut dyn FnMut(&[DebiasedVis]) -> Result<(), IoError>| {
-        earlier_cycles.for_each_part(&mut |part| {
-            if let Some(g) = gain {
-                part.iter_mut().for_each(|d| debiased_to_electrons(d, g));
-            }
-            part.chunks(TABLE_PART).try_for_each(&mut *each)
-        })?;
-        p.vis.cycles.chunks(TABLE_PART).try_for_each(each)
+        table_parts(earlier_cycles, &to_e, &p.vis.cycles, each)
     };
     // How many frames and cycles, the earliest and latest row, and the end of the last frame.
     let mjd = |time_s: f64| p.mjd_start + time_s / 86400.0;
@@ -640,6 +638,21 @@ pub fn write_oifits_with(
         })?;
     }
     w.finish()
+}
+
+/// `earlier`'s items, each converted by `convert`, then `held`, to `each` in parts of
+/// [`TABLE_PART`].
+fn table_parts<T>(
+    earlier: &mut dyn PartSource<T>,
+    convert: &dyn Fn(&mut T),
+    held: &[T],
+    each: &mut dyn FnMut(&[T]) -> Result<(), IoError>,
+) -> Result<(), IoError> {
+    earlier.for_each_part(&mut |part| {
+        part.iter_mut().for_each(convert);
+        part.chunks(TABLE_PART).try_for_each(&mut *each)
+    })?;
+    held.chunks(TABLE_PART).try_for_each(each)
 }
 
 /// The rows of one kind of result, given in parts: `parts(each)` calls `each` with every part.
