@@ -545,35 +545,31 @@ mod scratch {
         Some(u64::from_ne_bytes(*h))
     }
 
-    fn f64(b: &mut &[u8]) -> Option<f64> {
-        u64(b).map(f64::from_bits)
+    /// The `n` values of `size` bytes at the front of `b` (advancing it).
+    fn values<'a>(b: &mut &'a [u8], size: usize) -> Option<std::slice::ChunksExact<'a, u8>> {
+        let n = usize::try_from(u64(b)?).ok()?;
+        let (values, rest) = b.split_at_checked(n.checked_mul(size)?)?;
+        *b = rest;
+        Some(values.chunks_exact(size))
     }
 
-    // Each vector is made at its length: collected from an iterator of `Option`s, it grew by
-    // doubling (the iterator does not tell its length), and the frames of a 10 min exposure,
-    // decoded at once for the OIFITS, took 10 MB instead of 6.5.
+    fn f64_at(c: &[u8], at: usize) -> f64 {
+        let mut x = [0; 8];
+        x.copy_from_slice(&c[at..at + 8]);
+        f64::from_ne_bytes(x)
+    }
+
+    // Collected from an iterator of known length, each vector is made at its length.
     pub(super) fn f64s(b: &mut &[u8]) -> Option<Vec<f64>> {
-        let n = usize::try_from(u64(b)?).ok()?;
-        if b.len() < n.checked_mul(8)? {
-            return None;
-        }
-        let mut v = Vec::with_capacity(n);
-        for _ in 0..n {
-            v.push(f64(b)?);
-        }
-        Some(v)
+        Some(values(b, 8)?.map(|c| f64_at(c, 0)).collect())
     }
 
     pub(super) fn c64s(b: &mut &[u8]) -> Option<Vec<Complex64>> {
-        let n = usize::try_from(u64(b)?).ok()?;
-        if b.len() < n.checked_mul(16)? {
-            return None;
-        }
-        let mut v = Vec::with_capacity(n);
-        for _ in 0..n {
-            v.push(Complex64::new(f64(b)?, f64(b)?));
-        }
-        Some(v)
+        Some(
+            values(b, 16)?
+                .map(|c| Complex64::new(f64_at(c, 0), f64_at(c, 8)))
+                .collect(),
+        )
     }
 
     /// `N` values written by [`put_f64s`].
