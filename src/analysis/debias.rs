@@ -574,7 +574,15 @@ mod scratch {
 
     /// `N` values written by [`put_f64s`].
     pub(super) fn array<const N: usize>(b: &mut &[u8]) -> Option<[f64; N]> {
-        f64s(b)?.try_into().ok()
+        let values = values(b, 8)?;
+        if values.len() != N {
+            return None;
+        }
+        let mut a = [0.0; N];
+        for (x, c) in a.iter_mut().zip(values) {
+            *x = f64_at(c, 0);
+        }
+        Some(a)
     }
 }
 

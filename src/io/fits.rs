@@ -1404,11 +1404,12 @@ fn parse_tdim(s: &str) -> Option<Vec<usize>> {
 /// Bytes of table rows written per block: half of cfitsio's record buffers (40 of 2880 bytes).
 const WRITE_BLOCK_BYTES: usize = 20 * 2880;
 
-/// Write one table as a new HDU.
-fn write_table_hdu(fits: &Fits, file: &Path, t: &Table) -> Result<(), IoError> {
+/// Write one table as a new HDU; its rows.
+fn write_table_hdu(fits: &Fits, file: &Path, t: &Table) -> Result<usize, IoError> {
     let nrows = table_rows(file, t)?;
     write_table_header(fits, file, t)?;
-    write_table_rows(fits, file, t, 0, nrows)
+    write_table_rows(fits, file, t, 0, nrows)?;
+    Ok(nrows)
 }
 
 /// The rows of `t`, after checking its names and that every column has as many.
@@ -1727,7 +1728,7 @@ impl TablesWriter {
         self.open = None;
         let r = write_table_hdu(&self.fits, self.target.path(), table);
         self.failed = r.is_err();
-        r
+        r.map(|_| ())
     }
 
     /// Begin a table written in parts: a new HDU with `first`'s name, keywords and columns, and
@@ -1736,12 +1737,7 @@ impl TablesWriter {
     pub fn begin(&mut self, first: &Table) -> Result<(), IoError> {
         self.refuse_after_failure()?;
         self.open = None;
-        let file = self.target.path();
-        let r = table_rows(file, first).and_then(|rows| {
-            write_table_header(&self.fits, file, first)?;
-            write_table_rows(&self.fits, file, first, 0, rows)?;
-            Ok(rows)
-        });
+        let r = write_table_hdu(&self.fits, self.target.path(), first);
         self.failed = r.is_err();
         self.open = Some(OpenTable {
             extname: first.extname.clone(),

@@ -702,8 +702,7 @@ const RESIDUAL_SPILL: &str = ".residual-rows.scratch";
 struct Spill {
     path: PathBuf,
     file: Option<std::io::BufWriter<std::fs::File>>,
-    /// The file exists and holds every record written (after [`Spill::close_writing`]).
-    written: bool,
+    /// Records written: the file exists from the first one until [`Spill::remove`].
     records: usize,
     bytes: Vec<u8>,
 }
@@ -713,7 +712,6 @@ impl Spill {
         Spill {
             path,
             file: None,
-            written: false,
             records: 0,
             bytes: vec![],
         }
@@ -756,7 +754,6 @@ impl Spill {
             w.into_inner()
                 .map_err(|e| e.into_error())
                 .with_context(|| format!("writing {}", self.path.display()))?;
-            self.written = true;
         }
         Ok(())
     }
@@ -772,7 +769,9 @@ impl Spill {
         part: usize,
         each: &mut dyn FnMut(&mut Vec<T>) -> Result<()>,
     ) -> Result<()> {
-        if !self.written {
+        debug_assert!(self.file.is_none(), "read before close_writing");
+        // The file is made with the first record.
+        if self.records == 0 {
             return Ok(());
         }
         // Read in chunks, so that the file's bytes and the decoded records are not both whole
@@ -816,7 +815,7 @@ impl Spill {
     /// Remove the file (the staging directory is renamed into OUTDIR with what it holds).
     fn remove(&mut self) -> Result<()> {
         self.file = None;
-        if std::mem::take(&mut self.written) {
+        if std::mem::take(&mut self.records) > 0 {
             std::fs::remove_file(&self.path)
                 .with_context(|| format!("removing {}", self.path.display()))?;
         }

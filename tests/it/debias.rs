@@ -513,6 +513,24 @@ fn chromatic_derotation_and_bias_leak() {
         .is_err());
 }
 
+/// `items` encoded one after the other decode to themselves, and the first cut short of its
+/// last value does not decode.
+fn round_trips<T: PartialEq + std::fmt::Debug>(
+    items: &[T],
+    encode: fn(&T, &mut Vec<u8>),
+    decode: fn(&mut &[u8]) -> Option<T>,
+) {
+    let mut bytes = vec![];
+    for x in items {
+        encode(x, &mut bytes);
+    }
+    let mut rest = &bytes[..];
+    let back: Vec<T> = std::iter::from_fn(|| decode(&mut rest)).collect();
+    assert!(rest.is_empty());
+    assert_eq!(back, items);
+    assert_eq!(decode(&mut &bytes[..bytes.len() / items.len() - 8]), None);
+}
+
 /// Taking the closed frames as they come (what replay does, to spill them to disk) leaves the
 /// cycles and the exposure unchanged, and the exposure's pooled error — merged frame by frame —
 /// equals the two-pass variance of all DITs of each pattern computed here from the Γ values.
@@ -558,31 +576,10 @@ fn taking_frames_as_they_close_changes_nothing_and_pooling_is_exact() {
             .any(|n| n.starts_with("2 complete cycles of four patterns among 12 frames")),
         "{notes:?}"
     );
-    let mut bytes = vec![];
-    for c in &taken_cycles {
-        c.encode(&mut bytes);
-    }
-    let mut rest = &bytes[..];
-    let back: Vec<DebiasedVis> = std::iter::from_fn(|| DebiasedVis::decode(&mut rest)).collect();
-    assert!(rest.is_empty());
-    assert_eq!(back, taken_cycles);
-    assert_eq!(
-        DebiasedVis::decode(&mut &bytes[..bytes.len() / taken_cycles.len() - 8]),
-        None
-    );
-    // The scratch encoding gives the frames back bit for bit, and a cut one is refused.
-    let mut bytes = vec![];
-    for f in &taken {
-        f.encode(&mut bytes);
-    }
-    let mut rest = &bytes[..];
-    let back: Vec<FrameVis> = std::iter::from_fn(|| FrameVis::decode(&mut rest)).collect();
-    assert!(rest.is_empty());
-    assert_eq!(back, taken);
-    assert_eq!(
-        FrameVis::decode(&mut &bytes[..bytes.len() / taken.len() - 8]),
-        None
-    );
+    // The scratch encoding gives the frames and cycles back bit for bit, and a cut one is
+    // refused.
+    round_trips(&taken_cycles, DebiasedVis::encode, DebiasedVis::decode);
+    round_trips(&taken, FrameVis::encode, FrameVis::decode);
     assert_eq!(streamed.exposure, whole.exposure);
     assert_eq!(whole.cycles.len(), 3);
 

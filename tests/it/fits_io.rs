@@ -600,52 +600,25 @@ fn generic_tables_round_trip_every_column_type() {
 
 /// Rows `a..b` of `t`, with its keywords.
 fn rows_of(t: &Table, a: usize, b: usize) -> Table {
-    fn cut<T: Clone>(v: &[T], per_row: usize, a: usize, b: usize) -> Vec<T> {
-        v[a * per_row..b * per_row].to_vec()
+    macro_rules! cut {
+        ($data:expr, $($kind:ident),*) => {
+            match $data {
+                $(ColumnData::$kind { values, repeat } => ColumnData::$kind {
+                    values: values[a * repeat..b * repeat].to_vec(),
+                    repeat: *repeat,
+                },)*
+                ColumnData::Str { values, width } => ColumnData::Str {
+                    values: values[a..b].to_vec(),
+                    width: *width,
+                },
+            }
+        };
     }
     let columns = t
         .columns
         .iter()
         .map(|c| {
-            let r = c.data.repeat();
-            let data = match &c.data {
-                ColumnData::F64 { values, repeat } => ColumnData::F64 {
-                    values: cut(values, r, a, b),
-                    repeat: *repeat,
-                },
-                ColumnData::F32 { values, repeat } => ColumnData::F32 {
-                    values: cut(values, r, a, b),
-                    repeat: *repeat,
-                },
-                ColumnData::I32 { values, repeat } => ColumnData::I32 {
-                    values: cut(values, r, a, b),
-                    repeat: *repeat,
-                },
-                ColumnData::I64 { values, repeat } => ColumnData::I64 {
-                    values: cut(values, r, a, b),
-                    repeat: *repeat,
-                },
-                ColumnData::I16 { values, repeat } => ColumnData::I16 {
-                    values: cut(values, r, a, b),
-                    repeat: *repeat,
-                },
-                ColumnData::C32 { values, repeat } => ColumnData::C32 {
-                    values: cut(values, r, a, b),
-                    repeat: *repeat,
-                },
-                ColumnData::C64 { values, repeat } => ColumnData::C64 {
-                    values: cut(values, r, a, b),
-                    repeat: *repeat,
-                },
-                ColumnData::Bool { values, repeat } => ColumnData::Bool {
-                    values: cut(values, r, a, b),
-                    repeat: *repeat,
-                },
-                ColumnData::Str { values, width } => ColumnData::Str {
-                    values: cut(values, 1, a, b),
-                    width: *width,
-                },
-            };
+            let data = cut!(&c.data, F64, F32, I32, I64, I16, C32, C64, Bool);
             Column::new(&c.name, &c.unit, data)
         })
         .collect();
